@@ -1,0 +1,1 @@
+"""PLCQL math in plain PyTorch (no Ray anywhere below here)."""

@@ -1,0 +1,169 @@
+"""``python -m plcql_ray.data``: collect, validate and inspect datasets.
+
+Exit codes: 0 success, 2 invalid input or dataset (one line on stderr naming the file,
+column or field and the problem).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from plcql_ray.data.schema import DatasetCard, DatasetError
+
+
+def _cmd_collect(args) -> int:
+    from plcql_ray.data.collect import collect
+
+    card = collect(
+        args.task, args.quality, args.transitions, args.out, seed=args.seed,
+        shard_rows=args.shard_rows, overwrite=args.overwrite, progress=not args.quiet,
+    )
+    print(f"wrote {card.transitions} transitions ({card.episodes} episodes) to {args.out}")
+    return 0
+
+
+def _cmd_validate(args) -> int:
+    from plcql_ray.data.validate import validate_dataset
+
+    card = validate_dataset(args.path)
+    print(f"{args.path}: OK ({card.transitions} transitions, {card.episodes} episodes, "
+          f"{len(card.shards)} shard(s))")
+    return 0
+
+
+def describe(card: DatasetCard) -> str:
+    """A person-readable summary of a card."""
+    r = card.returns
+    ref = card.reference_returns
+    lines = [
+        f"task            {card.task}   quality {card.quality}   format v{card.format_version}",
+        f"agents          {card.n_agents}: {', '.join(card.agent_ids)}",
+        f"obs sizes       {card.obs_sizes}   state size {card.state_size}",
+    ]
+    if card.discrete:
+        lines.append(f"actions         discrete, {card.num_actions} per agent")
+    else:
+        lines.append(
+            f"actions         continuous, sizes {card.action_sizes}, bounds "
+            f"[{min(min(x) for x in card.action_low)}, {max(max(x) for x in card.action_high)}]"
+        )
+    lines += [
+        f"episodes        {card.episodes}   transitions {card.transitions}   "
+        f"episode length {card.episode_length}",
+        f"episode return  mean {r.get('mean', float('nan')):.3f}  std {r.get('std', float('nan')):.3f}"
+        f"  min {r.get('min', float('nan')):.3f}  max {r.get('max', float('nan')):.3f}",
+        f"reference       random {ref.get('random')}   expert {ref.get('expert')}",
+    ]
+    score = card.normalised_score(r["mean"]) if r else None
+    lines.append(
+        "normalised      " + (f"{score:.1f}" if score is not None else "n/a (no expert reference yet)")
+    )
+    lines += [
+        f"behaviour       {card.behaviour_policy}   seed {card.seed}",
+        f"reward          {card.reward}",
+        f"env             {json.dumps(card.env_settings, sort_keys=True)}",
+        f"generator       {json.dumps(card.generator, sort_keys=True)}",
+        f"shards          {len(card.shards)}: "
+        + ", ".join(f"{s['file']} ({s['rows']} rows)" for s in card.shards),
+    ]
+    return "\n".join(lines)
+
+
+def _cmd_info(args) -> int:
+    from plcql_ray.data.reader import load_arrays, load_card
+
+    card = load_card(args.path)
+    arrays = load_arrays(args.path, columns=["reward", "episode_id", "terminated", "truncated"])
+    stats = {
+        "reward_per_step": {
+            "mean": float(arrays["reward"].mean()), "std": float(arrays["reward"].std()),
+        },
+        "terminated_episodes": int(arrays["terminated"].sum()),
+        "truncated_episodes": int(arrays["truncated"].sum()),
+    }
+    if args.json:
+        print(json.dumps({"card": card.to_dict(), "stats": stats}, indent=2, sort_keys=True))
+    else:
+        print(describe(card))
+        print(f"reward/step     mean {stats['reward_per_step']['mean']:.4f}  "
+              f"std {stats['reward_per_step']['std']:.4f}")
+        print(f"episode ends    {stats['terminated_episodes']} terminated, "
+              f"{stats['truncated_episodes']} truncated")
+    return 0
+
+
+def _cmd_reference(args) -> int:
+    from plcql_ray.data.collect import evaluate_random_returns
+
+    r = evaluate_random_returns(args.task, args.episodes, args.seed)
+    print(json.dumps({"task": args.task, "policy": "random", "episodes": args.episodes,
+                      "mean": float(r.mean()), "std": float(r.std())}))
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    """Collect (once, cached) a random mpe/spread dataset, validate it, print its card."""
+    from plcql_ray.data.collect import collect
+    from plcql_ray.data.validate import validate_dataset
+    from plcql_ray.paths import dataset_cache_path
+
+    path = dataset_cache_path("mpe/spread", "random", "demo")
+    if not (path / "card.json").exists():
+        collect("mpe/spread", "random", 5000, path, seed=0, overwrite=True)
+    card = validate_dataset(path)
+    print(f"dataset: {path}")
+    print(describe(card))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m plcql_ray.data", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    c = sub.add_parser("collect", help="roll out a behaviour policy and write a dataset")
+    c.add_argument("--task", required=True, help="task id, e.g. mpe/spread")
+    c.add_argument("--quality", required=True, help="behaviour quality (random, ...)")
+    c.add_argument("--transitions", type=int, required=True,
+                   help="at least this many transitions (whole episodes)")
+    c.add_argument("--out", required=True, help="output dataset directory (must not exist)")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--shard-rows", type=int, default=100_000, help="target rows per shard")
+    c.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.set_defaults(fn=_cmd_collect)
+
+    v = sub.add_parser("validate", help="check a dataset completely (exit 2 if unsound)")
+    v.add_argument("path")
+    v.set_defaults(fn=_cmd_validate)
+
+    i = sub.add_parser("info", help="show a dataset's card and statistics")
+    i.add_argument("path")
+    i.add_argument("--json", action="store_true", help="machine-readable output")
+    i.set_defaults(fn=_cmd_info)
+
+    d = sub.add_parser("demo", help="collect, validate and describe a small mpe/spread dataset")
+    d.set_defaults(fn=_cmd_demo)
+
+    r = sub.add_parser("reference", help="measure the random policy's reference return")
+    r.add_argument("--task", required=True)
+    r.add_argument("--episodes", type=int, default=1000)
+    r.add_argument("--seed", type=int, default=0)
+    r.set_defaults(fn=_cmd_reference)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except (DatasetError, KeyError, ValueError) as e:
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
+        print(f"error: {msg}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,163 @@
+"""Roll out a behaviour policy in a task's real environment and write a dataset."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from plcql_ray.data.schema import DatasetCard
+from plcql_ray.data.writer import DatasetWriter
+from plcql_ray.envs import Task, get_task
+
+# policy(obs (n, obs_max) float32, legal (n, K) bool | None, rng) -> actions
+Policy = Callable[[np.ndarray, np.ndarray | None, np.random.Generator], np.ndarray]
+
+QUALITIES = ("random",)  # more come with the behaviour policies
+
+
+def random_policy(task: Task) -> Policy:
+    """Uniform over each agent's action box (continuous) or legal actions (discrete)."""
+    spec = task.spec
+    if spec.action_kind == "continuous":
+        low, high = spec.padded_bounds()
+
+        def act(obs, legal, rng):
+            return rng.uniform(low, high).astype(np.float32)
+    else:
+
+        def act(obs, legal, rng):
+            p = legal / legal.sum(axis=1, keepdims=True)
+            return np.array([rng.choice(len(pi), p=pi) for pi in p], np.int64)
+
+    return act
+
+
+def empty_card(task: Task, quality: str, behaviour_policy: str, seed: int | None) -> DatasetCard:
+    spec = task.spec
+    return DatasetCard(
+        task=spec.task_id,
+        agent_ids=list(spec.agent_ids),
+        obs_sizes=list(spec.obs_sizes),
+        action_kind=spec.action_kind,
+        action_sizes=list(spec.action_sizes),
+        action_low=[list(x) for x in spec.action_low] if spec.action_low else None,
+        action_high=[list(x) for x in spec.action_high] if spec.action_high else None,
+        num_actions=list(spec.num_actions) if spec.num_actions else None,
+        state_size=spec.state_size,
+        episode_length=spec.episode_length,
+        quality=quality,
+        behaviour_policy=behaviour_policy,
+        seed=seed,
+        reference_returns=dict(spec.reference_returns),
+        reward=spec.reward,
+        state=spec.state,
+        has_agent_rewards=True,
+        env_settings=dict(spec.env_settings),
+        generator={"packages": task.package_versions()},
+    )
+
+
+def _pad_obs(task: Task, obs: dict[str, np.ndarray]) -> np.ndarray:
+    spec = task.spec
+    out = np.zeros((spec.n_agents, spec.obs_max), np.float32)
+    for i, a in enumerate(spec.agent_ids):
+        out[i, : spec.obs_sizes[i]] = obs[a]
+    return out
+
+
+def rollout_episode(
+    task: Task, env, policy: Policy, rng: np.random.Generator, seed: int | None = None
+) -> dict[str, np.ndarray]:
+    """One episode as per-step arrays (the writer's ``add_episode`` keys)."""
+    spec = task.spec
+    obs, _ = env.reset(seed=seed)
+    keys = ("state", "obs", "actions", "reward", "agent_rewards", "next_state", "next_obs",
+            "terminated", "truncated")
+    ep: dict[str, list] = {k: [] for k in keys}
+    if spec.action_kind == "discrete":
+        ep["legal_actions"], ep["next_legal_actions"] = [], []
+    state = task.state(env, obs)
+    o = _pad_obs(task, obs)
+    while True:
+        legal = None
+        a = policy(o, legal, rng)
+        act = {
+            ag: a[i, : spec.action_sizes[i]] for i, ag in enumerate(spec.agent_ids)
+        }
+        act.update(task.fixed_actions(env, obs))
+        obs2, rew, term, trunc, _ = env.step(act)
+        o2 = _pad_obs(task, obs2)
+        state2 = task.state(env, obs2)
+        r_i = np.array([rew[ag] for ag in spec.agent_ids], np.float32)
+        terminated = all(bool(term[ag]) for ag in spec.agent_ids)
+        truncated = (not terminated) and any(bool(trunc[ag]) for ag in spec.agent_ids)
+        ep["state"].append(state)
+        ep["obs"].append(o)
+        ep["actions"].append(a)
+        ep["reward"].append(np.float32(r_i.sum()))
+        ep["agent_rewards"].append(r_i)
+        ep["next_state"].append(state2)
+        ep["next_obs"].append(o2)
+        ep["terminated"].append(terminated)
+        ep["truncated"].append(truncated)
+        if terminated or truncated or not env.agents:
+            if not (terminated or truncated):
+                ep["truncated"][-1] = True
+            break
+        obs, o, state = obs2, o2, state2
+    return {k: np.asarray(v) for k, v in ep.items()}
+
+
+def collect(
+    task_id: str,
+    quality: str,
+    transitions: int,
+    out: str | os.PathLike,
+    seed: int = 0,
+    shard_rows: int = 100_000,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> DatasetCard:
+    """Collect at least ``transitions`` rows (whole episodes) of ``quality`` data."""
+    if quality not in QUALITIES:
+        raise ValueError(
+            f"quality {quality!r} is not available yet; available: {', '.join(QUALITIES)}"
+        )
+    if transitions <= 0:
+        raise ValueError(f"transitions must be positive, got {transitions}")
+    task = get_task(task_id)
+    policy = random_policy(task)
+    card = empty_card(task, quality, "uniform random over each agent's action space", seed)
+    rng = np.random.default_rng(seed)
+    env = task.make_env()
+    done = 0
+    with (
+        DatasetWriter(Path(out), card, shard_rows=shard_rows, overwrite=overwrite) as writer,
+        tqdm(total=transitions, unit="step", desc=f"collect {task_id}/{quality}",
+             disable=not progress) as bar,
+    ):
+        first = True
+        while done < transitions:
+            ep = rollout_episode(task, env, policy, rng, seed=seed if first else None)
+            first = False
+            writer.add_episode(**ep)
+            done += len(ep["reward"])
+            bar.update(len(ep["reward"]))
+    env.close()
+    return writer.card
+
+
+def evaluate_random_returns(task_id: str, episodes: int = 1000, seed: int = 0) -> np.ndarray:
+    """Episode returns of the uniform-random policy (the 'random' reference)."""
+    task = get_task(task_id)
+    policy, rng, env = random_policy(task), np.random.default_rng(seed), task.make_env()
+    out = [
+        rollout_episode(task, env, policy, rng, seed=seed if i == 0 else None)["reward"].sum()
+        for i in range(episodes)
+    ]
+    env.close()
+    return np.asarray(out)

@@ -1,0 +1,139 @@
+"""Task registry.
+
+A *task* is a real environment from a package (mpe2, gymnasium-robotics, ...) plus
+everything the offline pipeline needs to know about it: which agents learn, their
+observation/action sizes, the global state, the episode length, and the reference
+returns that turn episode returns into normalised scores.
+
+Task ids look like ``mpe/spread``; parametrised variants add a suffix, e.g.
+``mpe/spread-n6`` for six agents. ``get_task`` is the only constructor callers use.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+ActionKind = Literal["continuous", "discrete"]
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """Static description of a task: sizes, bounds, horizon, reference returns."""
+
+    task_id: str
+    agent_ids: tuple[str, ...]
+    obs_sizes: tuple[int, ...]
+    action_kind: ActionKind
+    # Continuous: true action dimension per agent. Discrete: 1 per agent.
+    action_sizes: tuple[int, ...]
+    state_size: int
+    episode_length: int
+    # Continuous only: per-agent bounds of the true dimensions.
+    action_low: tuple[tuple[float, ...], ...] | None = None
+    action_high: tuple[tuple[float, ...], ...] | None = None
+    # Discrete only: number of actions per agent.
+    num_actions: tuple[int, ...] | None = None
+    reward: str = "sum of the learning agents' rewards"
+    state: str = "concatenation of the learning agents' observations"
+    env_settings: dict[str, Any] = field(default_factory=dict, compare=False)
+    # Mean episode return of the uniform-random and of the expert policy (>= 100 episodes
+    # each); ``None`` until measured. Normalised score = 100 (R - random) / (expert - random).
+    reference_returns: dict[str, float | None] = field(
+        default_factory=lambda: {"random": None, "expert": None}, compare=False
+    )
+
+    @property
+    def n_agents(self) -> int:
+        return len(self.agent_ids)
+
+    @property
+    def obs_max(self) -> int:
+        return max(self.obs_sizes)
+
+    @property
+    def act_max(self) -> int:
+        """Width of the padded action column (1 for discrete tasks)."""
+        return max(self.action_sizes)
+
+    @property
+    def num_actions_max(self) -> int:
+        return max(self.num_actions) if self.num_actions else 0
+
+    def padded_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-agent action bounds padded to ``act_max`` (zeros in padding). Shapes (n, A)."""
+        if self.action_kind != "continuous":
+            raise ValueError(f"task {self.task_id!r} has discrete actions: no bounds")
+        low = np.zeros((self.n_agents, self.act_max), np.float32)
+        high = np.zeros((self.n_agents, self.act_max), np.float32)
+        for i, (lo, hi) in enumerate(zip(self.action_low, self.action_high)):
+            low[i, : len(lo)] = lo
+            high[i, : len(hi)] = hi
+        return low, high
+
+
+class Task:
+    """A buildable task. Subclasses implement ``make_env`` and ``state``."""
+
+    spec: TaskSpec
+
+    def make_env(self, seed: int | None = None):
+        """A fresh PettingZoo ParallelEnv (not yet reset)."""
+        raise NotImplementedError
+
+    def state(self, env, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """Global state (state_size,) float32 for the current step."""
+        raise NotImplementedError
+
+    def fixed_actions(self, env, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Actions of agents that do not learn (fixed opponents); none by default."""
+        return {}
+
+    def package_versions(self) -> dict[str, str]:
+        """Versions of the packages that define this task's dynamics (recorded in cards)."""
+        return {}
+
+
+_Factory = Callable[[re.Match[str]], Task]
+_REGISTRY: list[tuple[re.Pattern[str], str, _Factory]] = []
+_CACHE: dict[str, Task] = {}
+
+
+def register_task(pattern: str, example: str, factory: _Factory) -> None:
+    """Register a task family: ``pattern`` is a full-match regex over task ids."""
+    _REGISTRY.append((re.compile(pattern), example, factory))
+
+
+def list_tasks() -> list[str]:
+    """Example id of every registered task family."""
+    _ensure_builtin()
+    return [example for _, example, _ in _REGISTRY]
+
+
+def get_task(task_id: str) -> Task:
+    """Build (once) and return the task for ``task_id``; a clear error if unknown."""
+    _ensure_builtin()
+    if task_id in _CACHE:
+        return _CACHE[task_id]
+    for pattern, _, factory in _REGISTRY:
+        m = pattern.fullmatch(task_id)
+        if m:
+            task = factory(m)
+            _CACHE[task_id] = task
+            return task
+    known = ", ".join(list_tasks())
+    raise KeyError(f"unknown task {task_id!r}; known tasks: {known}")
+
+
+_BUILTIN_LOADED = False
+
+
+def _ensure_builtin() -> None:
+    global _BUILTIN_LOADED
+    if not _BUILTIN_LOADED:
+        _BUILTIN_LOADED = True
+        from plcql_ray.envs import mpe  # noqa: F401  (registers its tasks)

@@ -1,0 +1,115 @@
+"""Shared fixtures: small synthetic datasets and a 2-CPU Ray instance."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("RAY_DATA_DISABLE_PROGRESS_BARS", "1")
+os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+os.environ.setdefault("TQDM_DISABLE", "1")
+
+from plcql_ray.data.schema import DatasetCard  # noqa: E402
+from plcql_ray.data.writer import DatasetWriter  # noqa: E402
+
+
+def synthetic_card(
+    obs_sizes=(4, 6), action_sizes=(2, 3), discrete=False, num_actions=(3, 5), episode_length=5
+) -> DatasetCard:
+    n = len(obs_sizes)
+    kw = {}
+    if discrete:
+        kw = dict(num_actions=list(num_actions), action_sizes=[1] * n)
+    else:
+        kw = dict(
+            action_sizes=list(action_sizes),
+            action_low=[[-1.0] * s for s in action_sizes],
+            action_high=[[1.0] * s for s in action_sizes],
+        )
+    return DatasetCard(
+        task="test/synthetic",
+        agent_ids=[f"a{i}" for i in range(n)],
+        obs_sizes=list(obs_sizes),
+        action_kind="discrete" if discrete else "continuous",
+        state_size=int(sum(obs_sizes)),
+        episode_length=episode_length,
+        quality="random",
+        behaviour_policy="synthetic",
+        seed=0,
+        has_agent_rewards=True,
+        reference_returns={"random": -1.0, "expert": 1.0},
+        **kw,
+    )
+
+
+def synthetic_episode(card: DatasetCard, T: int, rng: np.random.Generator, truncated=True):
+    """A consistent episode (next_obs = following obs) with zero padding."""
+    n, O = card.n_agents, card.obs_max
+    obs = np.zeros((T + 1, n, O), np.float32)
+    for i, s in enumerate(card.obs_sizes):
+        obs[:, i, :s] = rng.standard_normal((T + 1, s))
+    state = obs.reshape(T + 1, -1)[:, : card.state_size].copy()
+    if card.discrete:
+        K = card.num_actions_max
+        legal = np.zeros((T + 1, n, K), bool)
+        actions = np.zeros((T, n), np.int64)
+        for i, k in enumerate(card.num_actions):
+            legal[:, i, :k] = rng.random((T + 1, k)) < 0.7
+            legal[:, i, 0] = True
+            for t in range(T):
+                choices = np.flatnonzero(legal[t, i])
+                actions[t, i] = rng.choice(choices)
+    else:
+        actions = np.zeros((T, n, card.act_max), np.float32)
+        for i, s in enumerate(card.action_sizes):
+            actions[:, i, :s] = rng.uniform(-1, 1, (T, s))
+    ep = dict(
+        state=state[:-1], obs=obs[:-1], actions=actions,
+        reward=rng.standard_normal(T).astype(np.float32),
+        agent_rewards=rng.standard_normal((T, n)).astype(np.float32),
+        next_state=state[1:], next_obs=obs[1:],
+        terminated=np.r_[np.zeros(T - 1, bool), [not truncated]],
+        truncated=np.r_[np.zeros(T - 1, bool), [truncated]],
+    )
+    if card.discrete:
+        ep["legal_actions"] = legal[:-1]
+        ep["next_legal_actions"] = legal[1:]
+    return ep
+
+
+def write_synthetic(path, card=None, episodes=6, T=5, shard_rows=12, seed=0):
+    card = card or synthetic_card(episode_length=T)
+    rng = np.random.default_rng(seed)
+    eps = []
+    with DatasetWriter(path, card, shard_rows=shard_rows) as w:
+        for e in range(episodes):
+            ep = synthetic_episode(card, T, rng, truncated=e % 2 == 0)
+            w.add_episode(**ep)
+            eps.append(ep)
+    return w.card, eps
+
+
+@pytest.fixture
+def synthetic_dataset(tmp_path):
+    path = tmp_path / "ds"
+    card, eps = write_synthetic(path)
+    return path, card, eps
+
+
+@pytest.fixture(scope="session")
+def ray_2cpu():
+    """A local Ray instance with 2 CPUs (this project's CI machine), shared per session."""
+    import ray
+
+    if not ray.is_initialized():
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+                 configure_logging=False)
+    from ray.data import DataContext
+
+    ctx = DataContext.get_current()
+    ctx.enable_progress_bars = False
+    ctx.print_on_execution_start = False
+    yield ray
+    ray.shutdown()
