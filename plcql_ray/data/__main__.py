@@ -52,13 +52,14 @@ def describe(card: DatasetCard) -> str:
     lines += [
         f"episodes        {card.episodes}   transitions {card.transitions}   "
         f"episode length {card.episode_length}",
-        f"episode return  mean {r.get('mean', float('nan')):.3f}  std {r.get('std', float('nan')):.3f}"
-        f"  min {r.get('min', float('nan')):.3f}  max {r.get('max', float('nan')):.3f}",
+        "episode return  " + "  ".join(
+            f"{k} {r.get(k, float('nan')):.3f}" for k in ("mean", "std", "min", "max")),
         f"reference       random {ref.get('random')}   expert {ref.get('expert')}",
     ]
     score = card.normalised_score(r["mean"]) if r else None
     lines.append(
-        "normalised      " + (f"{score:.1f}" if score is not None else "n/a (no expert reference yet)")
+        "normalised      "
+        + (f"{score:.1f}" if score is not None else "n/a (no expert reference yet)")
     )
     lines += [
         f"behaviour       {card.behaviour_policy}   seed {card.seed}",

@@ -243,7 +243,9 @@ def columns_for(card: DatasetCard) -> list[Column]:
 
 def arrow_schema(card: DatasetCard) -> pa.Schema:
     """Arrow schema with the card (without shards) in its metadata."""
-    schema = pa.schema([pa.field(c.name, c.arrow_type(), nullable=False) for c in columns_for(card)])
+    schema = pa.schema(
+        [pa.field(c.name, c.arrow_type(), nullable=False) for c in columns_for(card)]
+    )
     return schema.with_metadata({CARD_METADATA_KEY: card.to_json(with_shards=False).encode()})
 
 
@@ -267,9 +269,6 @@ def to_numpy(array: pa.Array | pa.ChunkedArray, col: Column) -> np.ndarray:
         array = array.combine_chunks() if array.num_chunks != 1 else array.chunk(0)
     if not col.is_tensor:
         return array.to_numpy(zero_copy_only=False)
-    if isinstance(array, pa.ExtensionArray):
-        storage = array.storage
-    else:
-        storage = array
+    storage = array.storage if isinstance(array, pa.ExtensionArray) else array
     flat = storage.flatten().to_numpy(zero_copy_only=False)
     return flat.reshape((len(array), *col.shape))

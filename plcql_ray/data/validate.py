@@ -229,10 +229,8 @@ def _check_episodes(
                     f"{where}: column 'next_obs': row {row} differs from the next row's 'obs' "
                     f"inside episode {e}"
                 )
-            same = np.all(
-                (cols["next_actions"][a : b - 1] == cols["actions"][a + 1 : b]).reshape(b - a - 1, -1),
-                axis=1,
-            )
+            eq = cols["next_actions"][a : b - 1] == cols["actions"][a + 1 : b]
+            same = np.all(eq.reshape(b - a - 1, -1), axis=1)
             if not same.all():
                 row = a + int(np.flatnonzero(~same)[0])
                 raise DatasetError(

@@ -11,6 +11,7 @@ a ``card.json`` at the final path and is ignored by readers).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shutil
@@ -44,10 +45,8 @@ def package_versions(extra: dict[str, str] | None = None) -> dict[str, str]:
     """Versions recorded in every card, so a dataset says what made it."""
     out = {}
     for p in ("numpy", "pyarrow", "torch"):
-        try:
+        with contextlib.suppress(PackageNotFoundError):
             out[p] = version(p)
-        except PackageNotFoundError:
-            pass
     out.update(extra or {})
     return out
 

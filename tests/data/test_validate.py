@@ -119,8 +119,11 @@ def test_card_agent_count_disagrees(synthetic_dataset):
     path, _, _ = synthetic_dataset
 
     def f(c):
-        c["agent_ids"].append("a2"); c["obs_sizes"].append(6); c["action_sizes"].append(3)
-        c["action_low"].append([-1.0] * 3); c["action_high"].append([1.0] * 3)
+        c["agent_ids"].append("a2")
+        c["obs_sizes"].append(6)
+        c["action_sizes"].append(3)
+        c["action_low"].append([-1.0] * 3)
+        c["action_high"].append([1.0] * 3)
 
     _edit_card(path, f)
     _expect(path, r"column 'obs': expected shape \[3, 6\], found \[2, 6\]")
@@ -190,9 +193,9 @@ def test_writer_refuses_empty_dataset(tmp_path):
     from plcql_ray.data.writer import DatasetWriter
     from tests.conftest import synthetic_card
 
-    with pytest.raises(DatasetError, match="no episodes were written"):
-        with DatasetWriter(tmp_path / "e", synthetic_card()):
-            pass
+    with pytest.raises(DatasetError, match="no episodes were written"), \
+            DatasetWriter(tmp_path / "e", synthetic_card()):
+        pass
     assert not (tmp_path / "e").exists()
 
 

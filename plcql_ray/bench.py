@@ -1,0 +1,160 @@
+"""``python -m plcql_ray.bench``: performance figures (not timed tests).
+
+``core``: one full update of the chosen variant on random tensors at the given shapes,
+median over iterations after warm-up, with the PAR-target phase timed on its own and
+the target-ensemble evaluations per transition. ``--impl both`` also times the plain
+vectorised reference (full concatenated critic input, unchunked) in the same run and
+reports the ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+
+import torch
+
+from plcql_ray.core.config import VARIANTS, CoreConfig
+from plcql_ray.core.spec import AgentSpec
+from plcql_ray.core.update import Batch, PLCQLUpdater
+
+
+def random_batch(spec: AgentSpec, B: int, device: str = "cpu", seed: int = 0) -> Batch:
+    """A batch of the right shapes and dtypes (values are irrelevant to speed)."""
+    g = torch.Generator().manual_seed(seed)
+    n, O, S = spec.n_agents, spec.obs_dim, spec.state_dim
+
+    def r(*shape):
+        return torch.randn(*shape, generator=g)
+
+    if spec.discrete:
+        K = spec.n_actions_max
+        act = torch.randint(0, K, (B, n), generator=g)
+        nxt = torch.randint(0, K, (B, n), generator=g)
+        legal = torch.ones(B, n, K, dtype=torch.bool)
+        extra = dict(legal=legal, next_legal=legal.clone())
+    else:
+        act = torch.rand(B, n, spec.act_dim, generator=g) * 2 - 1
+        nxt = torch.rand(B, n, spec.act_dim, generator=g) * 2 - 1
+        extra = {}
+    b = Batch(r(B, S), r(B, n, O), act, r(B), r(B, S), r(B, n, O), nxt,
+              torch.rand(B, generator=g) > 0.04, (torch.rand(B, generator=g) < 0.01).float(),
+              **extra)
+    return Batch(**{k: (v.to(device) if isinstance(v, torch.Tensor) else v)
+                    for k, v in b.__dict__.items()})
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def time_update(cfg: CoreConfig, spec: AgentSpec, batch: int, iters: int, warmup: int,
+                device: str = "cpu", reference: bool = False) -> dict:
+    up = PLCQLUpdater(cfg, spec, device=device, seed=0, reference=reference)
+    b = random_batch(spec, batch, device)
+    for _ in range(warmup):
+        up.update(b)
+    full, tgt = [], []
+    res = None
+    for _ in range(iters):
+        _sync(device)
+        t0 = time.perf_counter()
+        res = up.update(b)
+        _sync(device)
+        full.append(time.perf_counter() - t0)
+    for _ in range(max(3, iters // 2)):
+        _sync(device)
+        t0 = time.perf_counter()
+        up.par_target(b)
+        _sync(device)
+        tgt.append(time.perf_counter() - t0)
+    med = statistics.median(full)
+    return {
+        "impl": "reference" if reference else "fast",
+        "ms_per_update": 1e3 * med,
+        "ms_p90": 1e3 * sorted(full)[int(0.9 * (len(full) - 1))],
+        "updates_per_s": 1.0 / med,
+        "target_phase_ms": 1e3 * statistics.median(tgt),
+        "target_evals_per_transition": res.target_evals_per_transition,
+    }
+
+
+def cmd_core(args) -> int:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.discrete:
+        spec = AgentSpec.discrete_agents(args.agents, args.agents * args.obs,
+                                         args.obs, args.num_actions)
+    else:
+        spec = AgentSpec.continuous(args.agents, args.agents * args.obs, args.obs, args.act,
+                                    low=0.0, high=1.0)
+    kw = dict(variant=args.variant, ensemble_size=args.ensemble,
+              critic_hidden=(args.hidden, args.hidden), actor_hidden=(args.hidden, args.hidden),
+              cql_samples=args.samples, cql_sampling=args.sampling, share_actor=args.share_actor)
+    if args.variant == "fixed-k":
+        kw["k"] = args.k or 1
+    cfg = CoreConfig(**kw).validate(spec.n_agents)
+    shapes = dict(agents=args.agents, batch=args.batch, ensemble=cfg.ensemble,
+                  hidden=args.hidden, samples=args.samples, sampling=args.sampling,
+                  obs=args.obs, act=args.act, discrete=args.discrete,
+                  threads=torch.get_num_threads(), device=args.device,
+                  torch=torch.__version__)
+    runs = []
+    impls = {"fast": [False], "reference": [True], "both": [False, True]}[args.impl]
+    for ref in impls:
+        r = time_update(cfg, spec, args.batch, args.iters, args.warmup, args.device, ref)
+        runs.append(r)
+        print(f"{args.variant:9s} n={args.agents:<3d} B={args.batch} E={cfg.ensemble} "
+              f"H={args.hidden} M={args.samples} [{r['impl']:9s}] "
+              f"{r['ms_per_update']:8.2f} ms/update (p90 {r['ms_p90']:.2f})  "
+              f"{r['updates_per_s']:7.2f} updates/s  target phase {r['target_phase_ms']:.2f} ms  "
+              f"target evals/transition {r['target_evals_per_transition']}")
+    out = {"variant": args.variant, "shapes": shapes, "runs": runs}
+    if len(runs) == 2:
+        out["speedup_vs_reference"] = runs[1]["ms_per_update"] / runs[0]["ms_per_update"]
+        print(f"speed-up over the plain vectorised reference: {out['speedup_vs_reference']:.2f}x")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m plcql_ray.bench", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("core", help="time one core update at given shapes")
+    c.add_argument("--agents", type=int, default=3)
+    c.add_argument("--variant", choices=VARIANTS, default="plcql")
+    c.add_argument("--k", type=int, default=None, help="fixed-k: agents replaced")
+    c.add_argument("--batch", type=int, default=1024)
+    c.add_argument("--ensemble", type=int, default=None, help="default: 10 (2 for cfcql)")
+    c.add_argument("--hidden", type=int, default=64)
+    c.add_argument("--samples", type=int, default=10, help="counterfactual samples M")
+    c.add_argument("--sampling", choices=["uniform", "uniform+policy"], default="uniform")
+    c.add_argument("--obs", type=int, default=18, help="observation size per agent")
+    c.add_argument("--act", type=int, default=5, help="action size per agent (continuous)")
+    c.add_argument("--discrete", action="store_true")
+    c.add_argument("--num-actions", type=int, default=10)
+    c.add_argument("--share-actor", action="store_true")
+    c.add_argument("--iters", type=int, default=20)
+    c.add_argument("--warmup", type=int, default=3)
+    c.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
+    c.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    c.add_argument("--impl", choices=["fast", "reference", "both"], default="fast")
+    c.add_argument("--json", default=None, help="write the figures to this file")
+    c.set_defaults(fn=cmd_core)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.fn(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

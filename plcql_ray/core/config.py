@@ -1,0 +1,159 @@
+"""Configuration of one PLCQL learner: every field documented, validated up front."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+VARIANTS = ("plcql", "plcql-w1", "fixed-k", "k-n", "spacql", "cfcql")
+PAR_POLICY_VARIANTS = ("plcql", "plcql-w1")
+
+
+class ConfigError(ValueError):
+    """An invalid or unsupported configuration (raised before any training starts)."""
+
+
+@dataclass(frozen=True)
+class CoreConfig:
+    """Hyper-parameters of the PLCQL update (ALGORITHM.md). Defaults: MPE spread (CFCQL)."""
+
+    # --- which algorithm ---
+    variant: str = "plcql"  # one of VARIANTS
+    k: int | None = None  # fixed-k only: agents replaced per transition (1..n)
+    ensemble_size: int | None = None  # Q members E; None -> 10 (2 for cfcql, its twin Q)
+    # --- networks ---
+    critic_hidden: tuple[int, ...] = (64, 64)  # Q-ensemble hidden widths
+    actor_hidden: tuple[int, ...] = (64, 64)  # per-agent actor hidden widths
+    par_hidden: tuple[int, ...] = (64, 64)  # PAR policy and value baseline hidden widths
+    share_actor: bool = False  # one actor for all agents with an agent-id input
+    # --- TD learning ---
+    gamma: float = 0.95  # discount
+    tau: float = 0.01  # Polyak rate of target critic and target actors
+    critic_lr: float = 0.01  # Adam learning rate of the Q ensemble
+    actor_lr: float = 0.01  # Adam learning rate of the actors
+    target_noise: float = 0.05  # target-policy smoothing sigma (fraction of half-range)
+    target_noise_clip: float = 0.1  # clip of that noise (same units)
+    policy_delay: int = 2  # critic updates per actor update
+    actor_reg: float = 1e-3  # weight of the actor's pre-tanh action-magnitude penalty
+    actor_entropy: float = 0.01  # discrete actors: entropy bonus beta
+    max_grad_norm: float | None = None  # clip each optimiser's gradient norm (None: off)
+    # --- counterfactual conservative penalty (CFCQL) ---
+    alpha: float = 1.0  # weight of the penalty xi_c
+    cql_samples: int = 10  # M samples per agent and sampling scheme (continuous)
+    cql_sampling: str = "uniform"  # "uniform" (MPE) or "uniform+policy" (MaMuJoCo, 3M samples)
+    cql_policy_noise: float = 0.2  # std of the Gaussian around policy samples (uniform+policy)
+    penalty_form: str = "logsumexp"  # "logsumexp" (CFCQL) or "expectation" (eq. 5)
+    lse_temperature: float = 1.0  # temperature of the logsumexp
+    cf_weights: tuple[float, ...] | None = None  # lambda_i per agent; None -> uniform 1/n
+    # --- PAR policy (contextual bandit, PPO) ---
+    temperature: float = 1.0  # T in w = sigmoid(-u_Q T) + 0.5
+    par_lr: float = 3e-4  # Adam learning rate of PAR policy and value baseline
+    ppo_clip: float = 0.2  # PPO clip epsilon
+    ppo_epochs: int = 4  # PPO passes over each batch
+    par_entropy: float = 0.0  # entropy bonus of the PAR policy
+    normalize_advantage: bool = True  # batch-normalise the bandit advantage
+    # --- performance knobs (no effect on the math) ---
+    penalty_chunk: int = 0  # transitions per penalty chunk; 0 -> auto (CPU: cache-sized)
+    extra: dict[str, Any] = field(default_factory=dict, compare=False)  # free-form notes
+
+    # ---- derived ----------------------------------------------------------------------
+    @property
+    def ensemble(self) -> int:
+        if self.ensemble_size is not None:
+            return self.ensemble_size
+        return 2 if self.variant == "cfcql" else 10
+
+    @property
+    def uses_par_policy(self) -> bool:
+        return self.variant in PAR_POLICY_VARIANTS
+
+    def validate(self, n_agents: int | None = None) -> CoreConfig:
+        """Raise ``ConfigError`` naming the field; return self for chaining."""
+        if self.variant not in VARIANTS:
+            raise ConfigError(f"variant: unknown {self.variant!r}; expected one of {VARIANTS}")
+        if self.variant == "fixed-k":
+            if self.k is None:
+                raise ConfigError("k: variant 'fixed-k' needs k (agents replaced, 1..n)")
+            if self.k < 1 or (n_agents is not None and self.k > n_agents):
+                raise ConfigError(f"k: must be within 1..n (n = {n_agents}), got {self.k}")
+        elif self.k is not None:
+            raise ConfigError(f"k: only used by variant 'fixed-k', not {self.variant!r}")
+        if self.ensemble < 1:
+            raise ConfigError(f"ensemble_size: must be >= 1, got {self.ensemble}")
+        if self.variant in ("plcql", "spacql") and self.ensemble < 2:
+            raise ConfigError(
+                f"ensemble_size: variant {self.variant!r} needs E >= 2 (its uncertainty is the "
+                f"ensemble's standard deviation), got {self.ensemble}"
+            )
+        if self.temperature <= 0:
+            raise ConfigError(f"temperature: must be > 0, got {self.temperature}")
+        for name in ("gamma", "tau"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ConfigError(f"{name}: must be within [0, 1], got {v}")
+        for name in ("critic_lr", "actor_lr", "par_lr"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"{name}: must be > 0, got {getattr(self, name)}")
+        if self.alpha < 0:
+            raise ConfigError(f"alpha: must be >= 0, got {self.alpha}")
+        if self.cql_samples < 1:
+            raise ConfigError(f"cql_samples: must be >= 1, got {self.cql_samples}")
+        if self.cql_sampling not in ("uniform", "uniform+policy"):
+            raise ConfigError(
+                f"cql_sampling: expected 'uniform' or 'uniform+policy', got {self.cql_sampling!r}"
+            )
+        if self.penalty_form not in ("logsumexp", "expectation"):
+            raise ConfigError(
+                f"penalty_form: expected 'logsumexp' or 'expectation', got {self.penalty_form!r}"
+            )
+        if self.policy_delay < 1 or self.ppo_epochs < 1:
+            raise ConfigError("policy_delay and ppo_epochs must be >= 1")
+        if not 0 < self.ppo_clip < 1:
+            raise ConfigError(f"ppo_clip: must be within (0, 1), got {self.ppo_clip}")
+        if self.lse_temperature <= 0:
+            raise ConfigError(f"lse_temperature: must be > 0, got {self.lse_temperature}")
+        if self.cf_weights is not None:
+            if n_agents is not None and len(self.cf_weights) != n_agents:
+                raise ConfigError(
+                    f"cf_weights: expected {n_agents} weights (one per agent), "
+                    f"got {len(self.cf_weights)}"
+                )
+            if any(w < 0 for w in self.cf_weights):
+                raise ConfigError("cf_weights: weights must be >= 0")
+        if not self.critic_hidden or not self.actor_hidden or not self.par_hidden:
+            raise ConfigError("hidden sizes must list at least one layer")
+        if self.penalty_chunk < 0:
+            raise ConfigError(f"penalty_chunk: must be >= 0, got {self.penalty_chunk}")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d.pop("extra")
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> CoreConfig:
+        known = {f.name for f in fields(cls)} - {"extra"}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ConfigError(f"unknown config field(s): {unknown}; known: {sorted(known)}")
+        kw = dict(d)
+        for name in ("critic_hidden", "actor_hidden", "par_hidden", "cf_weights"):
+            if kw.get(name) is not None:
+                kw[name] = tuple(kw[name])
+        return cls(**kw)
+
+    def replace(self, **kw: Any) -> CoreConfig:
+        return replace(self, **kw)
+
+
+def field_docs() -> dict[str, str]:
+    """Field name -> its one-line comment in this file (used to check the YAML defaults)."""
+    import inspect
+    import re
+
+    src = inspect.getsource(CoreConfig)
+    out = {}
+    for m in re.finditer(r"^\s+(\w+): [^=]+= [^#\n]+#\s*(.+)$", src, re.M):
+        out[m.group(1)] = m.group(2).strip()
+    return out

@@ -1,0 +1,164 @@
+"""Losses and targets of PLCQL and its baselines, as plain tensor functions.
+
+Shapes: E ensemble members, B batch, n agents, M counterfactual samples, K discrete
+actions. Each function names the equation it implements:
+  [PLCQL]  Jin & Montana, "Learning Partial Action Replacement in Offline MARL", Alg. 1.
+  [CFCQL]  Shao et al., "Counterfactual Conservative Q Learning for Offline MARL", eq. 4-6.
+  [SPaCQL] the soft partial-action-replacement target with inverse-uncertainty weights.
+The restatement the project implements is ALGORITHM.md (shared/).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch.nn import functional as F
+
+
+def td_target(reward: torch.Tensor, terminated: torch.Tensor, q_next: torch.Tensor,
+              gamma: float) -> torch.Tensor:
+    """[PLCQL Alg. 1 l.10] Y = r + gamma (1 - terminated) min_j Qbar_j(s', a'(k)).
+
+    reward, terminated (B,); q_next (E, B) target-ensemble values -> Y (B,).
+    """
+    return reward + gamma * (1.0 - terminated) * q_next.min(dim=0).values
+
+
+def spacql_target(reward: torch.Tensor, terminated: torch.Tensor, q_next: torch.Tensor,
+                  gamma: float, eps: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
+    """[SPaCQL] Y = r + gamma (1 - term) sum_k w_k min_j Qbar_j(s', a'(k)), w_k ∝ 1 / u_k.
+
+    q_next (n, E, B): one target evaluation per subset size k. u_k is the ensemble's
+    standard deviation at a'(k); weights are normalised over k per transition.
+    Returns (Y (B,), w (B, n)).
+    """
+    u = q_next.std(dim=1, unbiased=False)  # (n, B)
+    inv = 1.0 / (u + eps)
+    w = (inv / inv.sum(dim=0, keepdim=True)).transpose(0, 1)  # (B, n)
+    q_min = q_next.min(dim=1).values.transpose(0, 1)  # (B, n)
+    return reward + gamma * (1.0 - terminated) * (w * q_min).sum(dim=1), w
+
+
+def critic_td_loss(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """[PLCQL Alg. 1 l.11] sum_j mean_b (Q_j(s, a) - Y)^2. q (E, B), target (B,) -> scalar."""
+    return (q - target.detach().unsqueeze(0)).pow(2).mean(dim=1).sum()
+
+
+def cf_logsumexp(q_cf: torch.Tensor, log_density: torch.Tensor | float,
+                 weights: torch.Tensor, temperature: float = 1.0) -> torch.Tensor:
+    """[CFCQL eq. 6, continuous] sum_i lambda_i T logsumexp_m ((Q_j(s, a_i^m, a_-i) - log mu) / T).
+
+    q_cf (E, n, B, M) (agent-major): Q with only agent i's action replaced by sample m;
+    log_density: (n, B, M) or scalar, log density of the sampling distribution
+    (importance correction); weights (n,) lambda_i. -> (E, B).
+    """
+    x = (q_cf - log_density) / temperature
+    lse = temperature * torch.logsumexp(x, dim=-1)  # (E, n, B)
+    return (lse * weights[:, None]).sum(dim=1)
+
+
+def cf_expectation(q_cf: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """[PLCQL eq. 5, simplified form] sum_i lambda_i E_{a_i ~ pi_i} Q_j(s, a_i, a_-i).
+
+    q_cf (E, n, B, M) with samples from the policy -> (E, B).
+    """
+    return (q_cf.mean(dim=-1) * weights[:, None]).sum(dim=1)
+
+
+def cf_logsumexp_discrete(q_all: torch.Tensor, legal: torch.Tensor, weights: torch.Tensor,
+                          temperature: float = 1.0) -> torch.Tensor:
+    """[CFCQL eq. 6, discrete] sum_i lambda_i logsumexp over agent i's legal actions.
+
+    q_all (E, n, B, K): Q for every action of agent i, others from the dataset;
+    legal (n, B, K) bool (rows with none legal count as all legal) -> (E, B).
+    """
+    legal = legal | ~legal.any(dim=-1, keepdim=True)
+    x = (q_all / temperature).masked_fill(~legal, float("-inf"))
+    return (temperature * torch.logsumexp(x, dim=-1) * weights[:, None]).sum(dim=1)
+
+
+def conservative_penalty(cf_term: torch.Tensor, q_data: torch.Tensor, alpha: float,
+                         weights_sum: float = 1.0) -> torch.Tensor:
+    """[CFCQL eq. 4] xi_c = alpha * sum_j mean_b (sum_i lambda_i LSE_i - sum_i lambda_i Q_j(s, a)).
+
+    cf_term, q_data (E, B) -> scalar.
+    """
+    return alpha * (cf_term - weights_sum * q_data).mean(dim=1).sum()
+
+
+def actor_loss_continuous(q1_cf: torch.Tensor, pre_tanh: torch.Tensor,
+                          reg: float = 1e-3) -> torch.Tensor:
+    """[PLCQL Alg. 1 l.22] -mean_{b,i} Q_1(s, a_i = pi_i(o_i), a_-i from data) + reg * mean(pre^2).
+
+    q1_cf (n, B); pre_tanh (B, n, A) (padded dims are 0).
+    """
+    return -q1_cf.mean() + reg * pre_tanh.pow(2).mean()
+
+
+def actor_loss_discrete(logits: torch.Tensor, q1_all: torch.Tensor,
+                        entropy_coef: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Exact expectation over legal actions: -mean_{b,i} sum_a pi_i(a|o_i) Q_1(s, a, a_-i) - beta H.
+
+    logits, q1_all: same shape, (..., K); logits masked (-inf illegal). -> (loss, entropy).
+    """
+    logp = torch.log_softmax(logits, dim=-1)
+    p = logp.exp()
+    finite = torch.isfinite(logits)
+    ev = (p * q1_all.masked_fill(~finite, 0.0)).sum(dim=-1)
+    ent = -(p * logp.masked_fill(~finite, 0.0)).sum(dim=-1)
+    return -ev.mean() - entropy_coef * ent.mean(), ent.mean()
+
+
+def uncertainty_weight(u: torch.Tensor, temperature: float) -> torch.Tensor:
+    """[PLCQL Alg. 1 l.13] w = sigmoid(-u_Q T) + 0.5 (in (0.5, 1.5); 1 at u = 0)."""
+    return torch.sigmoid(-u * temperature) + 0.5
+
+
+def bandit_reward(q1_next: torch.Tensor, u: torch.Tensor, temperature: float,
+                  weighted: bool = True) -> torch.Tensor:
+    """[PLCQL Alg. 1 l.14] r_par = w Q_1(s', a'(k)); ``weighted=False`` is the w = 1 ablation."""
+    r = q1_next * uncertainty_weight(u, temperature) if weighted else q1_next
+    return r.detach()
+
+
+def normalise_advantage(adv: torch.Tensor, mask: torch.Tensor | None = None,
+                        eps: float = 1e-8) -> torch.Tensor:
+    """(A - mean) / std over the rows in ``mask`` (all rows if None)."""
+    if mask is None:
+        return (adv - adv.mean()) / (adv.std(unbiased=False) + eps)
+    m = mask.float()
+    cnt = m.sum().clamp_min(1.0)
+    mean = (adv * m).sum() / cnt
+    var = ((adv - mean).pow(2) * m).sum() / cnt
+    return (adv - mean) / (var.sqrt() + eps)
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    if mask is None:
+        return x.mean()
+    m = mask.float()
+    return (x * m).sum() / m.sum().clamp_min(1.0)
+
+
+def ppo_clip_loss(logp_new: torch.Tensor, logp_old: torch.Tensor, adv: torch.Tensor,
+                  clip: float, mask: torch.Tensor | None = None
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """[PLCQL Alg. 1 l.27] -E[min(rho A, clip(rho, 1-eps, 1+eps) A)], rho = pi/pi_old.
+
+    Returns (loss, fraction of rows where the clip was active).
+    """
+    ratio = torch.exp(logp_new - logp_old.detach())
+    adv = adv.detach()
+    surr = torch.minimum(ratio * adv, ratio.clamp(1.0 - clip, 1.0 + clip) * adv)
+    clipped = ((ratio - 1.0).abs() > clip).float()
+    return -masked_mean(surr, mask), masked_mean(clipped, mask)
+
+
+def value_loss(v: torch.Tensor, target: torch.Tensor,
+               mask: torch.Tensor | None = None) -> torch.Tensor:
+    """[PLCQL Alg. 1 l.15] mean (V_par(s') - r_par)^2."""
+    return masked_mean((v - target.detach()).pow(2), mask)
+
+
+def categorical_entropy(logits: torch.Tensor) -> torch.Tensor:
+    logp = F.log_softmax(logits, dim=-1)
+    return -(logp.exp() * logp).sum(dim=-1)

@@ -1,0 +1,266 @@
+"""Networks: vectorised Q ensemble, per-agent actors, PAR policy and value baseline.
+
+Shapes use E = ensemble members, B = batch, n = agents, A = action width seen by the
+critic (continuous dims, or one-hot width K for discrete), H = hidden width.
+
+The critic's first layer is split into a state block ``w_s`` (S, H) and one action block
+per agent ``w_a[i]`` (A, H). A joint action's first-layer pre-activation is
+``s @ w_s + sum_i a_i @ w_a[i] + b``, so a *counterfactual* row in which only agent i's
+action changes costs ``base - a_i @ w_a[i] + a_i' @ w_a[i]`` instead of a full
+first-layer matmul over the concatenated input (the state half is shared by every
+counterfactual sample of a transition). All members run in one batched matmul per layer.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from plcql_ray.core.spec import AgentSpec
+
+
+def _uniform_(t: torch.Tensor, fan_in: int) -> torch.Tensor:
+    bound = 1.0 / math.sqrt(fan_in)
+    with torch.no_grad():
+        return t.uniform_(-bound, bound)
+
+
+class EnsembleLinear(nn.Module):
+    """G independent linear layers applied as one batched matmul: (G, R, i) -> (G, R, o)."""
+
+    def __init__(self, groups: int, in_dim: int, out_dim: int):
+        super().__init__()
+        self.weight = nn.Parameter(_uniform_(torch.empty(groups, in_dim, out_dim), in_dim))
+        self.bias = nn.Parameter(_uniform_(torch.empty(groups, 1, out_dim), in_dim))
+
+    def forward(self, x: torch.Tensor, members: slice | None = None,
+                detach: bool = False) -> torch.Tensor:
+        w, b = self.weight, self.bias
+        if members is not None:
+            w, b = w[members], b[members]
+        if detach:
+            w, b = w.detach(), b.detach()
+        return torch.baddbmm(b, x, w)
+
+
+class QEnsemble(nn.Module):
+    """E centralised critics Q_j(s, a) with a split first layer (see module doc)."""
+
+    def __init__(self, ensemble: int, state_dim: int, n_agents: int, act_dim: int,
+                 hidden: tuple[int, ...] = (64, 64)):
+        super().__init__()
+        if not hidden:
+            raise ValueError("critic needs at least one hidden layer")
+        self.ensemble, self.n_agents, self.act_dim = ensemble, n_agents, act_dim
+        fan_in = state_dim + n_agents * act_dim
+        h1 = hidden[0]
+        self.w_s = nn.Parameter(_uniform_(torch.empty(ensemble, state_dim, h1), fan_in))
+        self.w_a = nn.Parameter(_uniform_(torch.empty(ensemble, n_agents, act_dim, h1), fan_in))
+        self.b1 = nn.Parameter(_uniform_(torch.empty(ensemble, 1, h1), fan_in))
+        dims = [*hidden, 1]
+        self.layers = nn.ModuleList(
+            EnsembleLinear(ensemble, dims[i], dims[i + 1]) for i in range(len(dims) - 1)
+        )
+
+    def _p(self, p: torch.Tensor, members: slice | None, detach: bool) -> torch.Tensor:
+        p = p if members is None else p[members]
+        return p.detach() if detach else p
+
+    def base(self, s: torch.Tensor, a: torch.Tensor, members: slice | None = None,
+             detach: bool = False) -> torch.Tensor:
+        """First-layer pre-activation of the joint (s, a). s (B, S), a (B, n, A) -> (E', B, H)."""
+        w_s, w_a = self._p(self.w_s, members, detach), self._p(self.w_a, members, detach)
+        b1 = self._p(self.b1, members, detach)
+        E = w_s.shape[0]
+        hs = torch.baddbmm(b1, s.unsqueeze(0).expand(E, -1, -1), w_s)  # (E', B, H)
+        ha = a.reshape(1, a.shape[0], -1).expand(E, -1, -1).bmm(w_a.reshape(E, -1, w_a.shape[-1]))
+        return hs + ha
+
+    def agent_contrib(self, a: torch.Tensor, members: slice | None = None,
+                      detach: bool = False) -> torch.Tensor:
+        """Each agent's own first-layer term, agent-major. a (n, B, X, A) -> (E', n, B, X, H).
+
+        One broadcast matmul over (member, agent) pairs; agent-major rows keep the
+        candidates' gradient a plain batched matmul as well (no permute copies).
+        """
+        w_a = self._p(self.w_a, members, detach)  # (E', n, A, H)
+        n, B, X, A = a.shape
+        out = torch.matmul(a.reshape(1, n, B * X, A), w_a)  # (E', n, B*X, H)
+        return out.view(out.shape[0], n, B, X, out.shape[-1])
+
+    def head(self, h1: torch.Tensor, members: slice | None = None,
+             detach: bool = False) -> torch.Tensor:
+        """ReLU and the remaining layers. h1 (E', *mid, H) -> Q (E', *mid)."""
+        E, mid = h1.shape[0], h1.shape[1:-1]
+        x = h1.reshape(E, -1, h1.shape[-1])
+        for layer in self.layers:
+            x = layer(F.relu(x), members, detach)
+        return x.reshape(E, *mid)
+
+    def forward(self, s: torch.Tensor, a: torch.Tensor, members: slice | None = None,
+                detach: bool = False) -> torch.Tensor:
+        """Q (E', B) of joint actions a (B, n, A)."""
+        return self.head(self.base(s, a, members, detach), members, detach)
+
+    def counterfactual(self, s: torch.Tensor, a: torch.Tensor, cand: torch.Tensor,
+                       members: slice | None = None, detach: bool = False) -> torch.Tensor:
+        """Q with agent i's action replaced by each candidate, all others from ``a``.
+
+        s (B, S), a (B, n, A), cand (n, B, X, A) agent-major -> Q (E', n, B, X).
+        """
+        base = self.base(s, a, members, detach)  # (E', B, H)
+        a_t = a.transpose(0, 1).unsqueeze(2)  # (n, B, 1, A)
+        own = self.agent_contrib(a_t, members, detach)  # (E', n, B, 1, H)
+        new = self.agent_contrib(cand, members, detach)  # (E', n, B, X, H)
+        return self.head(new - own + base[:, None, :, None, :], members, detach)
+
+    def counterfactual_onehot(self, s: torch.Tensor, a: torch.Tensor,
+                              members: slice | None = None, detach: bool = False) -> torch.Tensor:
+        """Discrete: Q for every action of every agent (others from ``a``, one-hot).
+
+        s (B, S), a (B, n, K) one-hot -> Q (E', n, B, K). A one-hot candidate's first-layer
+        term is a row of ``w_a``, so the candidates need no matmul.
+        """
+        base = self.base(s, a, members, detach)  # (E', B, H)
+        own = self.agent_contrib(a.transpose(0, 1).unsqueeze(2), members, detach)  # (E',n,B,1,H)
+        w_a = self._p(self.w_a, members, detach)  # (E', n, K, H)
+        return self.head(w_a[:, :, None] - own + base[:, None, :, None, :], members, detach)
+
+    def naive_forward(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Reference path: concatenated input, full first layer. (B, S), (B, n, A) -> (E, B).
+
+        Same parameters, independent arithmetic; used by tests and ``bench --impl naive``.
+        """
+        E = self.ensemble
+        w1 = torch.cat([self.w_s, self.w_a.reshape(E, -1, self.w_a.shape[-1])], dim=1)
+        x = torch.cat([s, a.reshape(a.shape[0], -1)], dim=1)
+        h = torch.baddbmm(self.b1, x.unsqueeze(0).expand(E, -1, -1), w1)
+        for layer in self.layers:
+            h = layer(F.relu(h))
+        return h.squeeze(-1)
+
+
+    def naive_counterfactual(self, s: torch.Tensor, a: torch.Tensor,
+                             cand: torch.Tensor) -> torch.Tensor:
+        """Reference for ``counterfactual``: materialise every joint input. -> (E, n, B, X)."""
+        n, B, X, A = cand.shape
+        joint = a[None, :, None].expand(n, B, X, n, A).clone()  # (n, B, X, n, A)
+        idx = torch.arange(n)
+        joint[idx, :, :, idx] = cand  # agent i's slot <- its candidates
+        s_rep = s[None, :, None].expand(n, B, X, s.shape[-1]).reshape(-1, s.shape[-1])
+        q = self.naive_forward(s_rep, joint.reshape(-1, n, A))
+        return q.reshape(self.ensemble, n, B, X)
+
+
+class AgentMLP(nn.Module):
+    """n per-agent MLPs run together (one batched matmul per layer), or one shared MLP
+    with an agent-id one-hot appended to the input (for many agents).
+
+    obs (B, n, O) -> (B, n, out).
+    """
+
+    def __init__(self, n_agents: int, in_dim: int, hidden: tuple[int, ...], out_dim: int,
+                 shared: bool = False):
+        super().__init__()
+        self.n_agents, self.shared = n_agents, shared
+        groups = 1 if shared else n_agents
+        dims = [in_dim + (n_agents if shared else 0), *hidden, out_dim]
+        self.layers = nn.ModuleList(
+            EnsembleLinear(groups, dims[i], dims[i + 1]) for i in range(len(dims) - 1)
+        )
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        B, n, _ = obs.shape
+        if self.shared:
+            ids = torch.eye(n, device=obs.device, dtype=obs.dtype).expand(B, n, n)
+            x = torch.cat([obs, ids], dim=-1).reshape(1, B * n, -1)
+        else:
+            x = obs.transpose(0, 1)  # (n, B, O)
+        for i, layer in enumerate(self.layers):
+            x = layer(x if i == 0 else F.relu(x))
+        if self.shared:
+            return x.reshape(B, n, -1)
+        return x.transpose(0, 1)
+
+
+class ContinuousActors(nn.Module):
+    """Deterministic tanh actors scaled to each agent's bounds; padded dims are 0."""
+
+    def __init__(self, spec: AgentSpec, hidden: tuple[int, ...] = (64, 64), shared: bool = False):
+        super().__init__()
+        self.net = AgentMLP(spec.n_agents, spec.obs_dim, hidden, spec.act_dim, shared)
+        low, high, mask = spec.bounds()
+        self.register_buffer("low", low)
+        self.register_buffer("high", high)
+        self.register_buffer("mask", mask)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """obs (B, n, O) -> (action (B, n, A) in bounds, pre-tanh output (B, n, A))."""
+        pre = self.net(obs)
+        act = self.low + 0.5 * (torch.tanh(pre) + 1.0) * (self.high - self.low)
+        return act * self.mask, pre * self.mask
+
+
+def masked_logits(logits: torch.Tensor, legal: torch.Tensor | None) -> torch.Tensor:
+    """Illegal actions -> -inf. Rows with no legal action are left unmasked (never NaN)."""
+    if legal is None:
+        return logits
+    any_legal = legal.any(dim=-1, keepdim=True)
+    legal = legal | ~any_legal
+    return logits.masked_fill(~legal, float("-inf"))
+
+
+class DiscreteActors(nn.Module):
+    """Categorical actors over each agent's legal actions."""
+
+    def __init__(self, spec: AgentSpec, hidden: tuple[int, ...] = (64, 64), shared: bool = False):
+        super().__init__()
+        K = spec.n_actions_max
+        self.net = AgentMLP(spec.n_agents, spec.obs_dim, hidden, K, shared)
+        valid = torch.zeros(spec.n_agents, K, dtype=torch.bool)
+        for i, k in enumerate(spec.num_actions):
+            valid[i, :k] = True
+        self.register_buffer("valid", valid)
+
+    def forward(self, obs: torch.Tensor, legal: torch.Tensor | None = None) -> torch.Tensor:
+        """Masked logits (B, n, K); padding actions beyond an agent's count are illegal."""
+        legal = self.valid if legal is None else legal & self.valid
+        return masked_logits(self.net(obs), legal.expand(obs.shape[0], -1, -1))
+
+
+class MLP(nn.Module):
+    """Plain MLP with tanh hidden units (the PAR policy and its value baseline)."""
+
+    def __init__(self, in_dim: int, hidden: tuple[int, ...], out_dim: int):
+        super().__init__()
+        dims = [in_dim, *hidden]
+        layers: list[nn.Module] = []
+        for a, b in zip(dims[:-1], dims[1:]):
+            layers += [nn.Linear(a, b), nn.Tanh()]
+        layers.append(nn.Linear(dims[-1], out_dim))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+class PARPolicy(nn.Module):
+    """pi_par(k | s'): softmax over k = 1..n (logit j is k = j + 1), and V_par(s')."""
+
+    def __init__(self, state_dim: int, n_agents: int, hidden: tuple[int, ...] = (64, 64)):
+        super().__init__()
+        self.n_agents = n_agents
+        self.policy = MLP(state_dim, hidden, n_agents)
+        self.value = MLP(state_dim, hidden, 1)
+        with torch.no_grad():  # start close to uniform over k
+            self.policy.net[-1].weight.mul_(0.01)
+            self.policy.net[-1].bias.zero_()
+
+    def logits(self, s: torch.Tensor) -> torch.Tensor:
+        return self.policy(s)
+
+    def v(self, s: torch.Tensor) -> torch.Tensor:
+        return self.value(s).squeeze(-1)

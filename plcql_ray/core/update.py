@@ -1,0 +1,474 @@
+"""One PLCQL update on a batch of tensors (Jin & Montana, Algorithm 1; ALGORITHM.md).
+
+Reads top to bottom: (1) PAR target, (2) critic step with the counterfactual penalty,
+(3) uncertainty-weighted bandit reward, (4) delayed actor step, (5) PPO epochs of the
+PAR policy and its value baseline, (6) Polyak targets. Each optimiser touches only its
+own parameters; targets are computed under ``no_grad``; actor and PAR losses read the
+critic through detached weights.
+
+Baselines share the path: ``fixed-k`` / ``k-n`` / ``cfcql`` replace k = const agents and
+skip (5); ``spacql`` evaluates one subset per k = 1..n and weights by inverse uncertainty.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import asdict, dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from plcql_ray.core import losses as L
+from plcql_ray.core import par as P
+from plcql_ray.core.config import CoreConfig
+from plcql_ray.core.networks import ContinuousActors, DiscreteActors, PARPolicy, QEnsemble
+from plcql_ray.core.spec import AgentSpec
+
+GradHook = Callable[[list[nn.Parameter]], None]
+
+
+@dataclass(frozen=True)
+class Batch:
+    """A batch of joint transitions as tensors (see docs/dataset-format.md)."""
+
+    state: torch.Tensor  # (B, S)
+    obs: torch.Tensor  # (B, n, O)
+    actions: torch.Tensor  # (B, n, A) float, or (B, n) int64 for discrete
+    reward: torch.Tensor  # (B,)
+    next_state: torch.Tensor  # (B, S)
+    next_obs: torch.Tensor  # (B, n, O)
+    next_actions: torch.Tensor  # like actions; logged a' (zeros where has_next is False)
+    has_next: torch.Tensor  # (B,) bool
+    terminated: torch.Tensor  # (B,) float 0/1
+    legal: torch.Tensor | None = None  # (B, n, K) bool, discrete only
+    next_legal: torch.Tensor | None = None  # (B, n, K) bool, discrete only
+
+    @property
+    def size(self) -> int:
+        return self.reward.shape[0]
+
+    @classmethod
+    def from_arrays(cls, a: Mapping[str, Any], device: torch.device | str = "cpu") -> Batch:
+        """From dataset columns (NumPy or torch), e.g. a Ray Data or ``iter_batches`` batch."""
+
+        def t(name, dtype):
+            x = a[name]
+            x = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x)
+            return x.to(device=device, dtype=dtype, non_blocking=True)
+
+        discrete = not torch.is_floating_point(torch.as_tensor(np.asarray(a["actions"][:1])))
+        act_dtype = torch.int64 if discrete else torch.float32
+        return cls(
+            state=t("state", torch.float32), obs=t("obs", torch.float32),
+            actions=t("actions", act_dtype), reward=t("reward", torch.float32),
+            next_state=t("next_state", torch.float32), next_obs=t("next_obs", torch.float32),
+            next_actions=t("next_actions", act_dtype),
+            has_next=t("has_next_actions", torch.bool),
+            terminated=t("terminated", torch.float32),
+            legal=t("legal_actions", torch.bool) if "legal_actions" in a else None,
+            next_legal=t("next_legal_actions", torch.bool) if "next_legal_actions" in a else None,
+        )
+
+
+@dataclass(frozen=True)
+class UpdateResult:
+    """Everything one update logs (ALGORITHM.md, "Logged per update")."""
+
+    update: int  # index of this update (0-based)
+    critic_td: float  # sum_j mean_b (Q_j - Y)^2
+    penalty: float  # xi_c (alpha included)
+    critic_loss: float  # critic_td + penalty
+    actor_loss: float  # NaN on updates without an actor step
+    actor_updated: bool
+    q_mean: float  # Q_j(s, a) over members and batch
+    q_min: float
+    q_max: float
+    target_mean: float  # mean Y
+    par_policy_loss: float  # PPO clipped surrogate (last epoch); NaN without a PAR policy
+    par_value_loss: float
+    par_entropy: float  # mean entropy of pi_par(. | s')
+    par_clip_frac: float
+    mean_k: float  # mean replaced agents per transition (sampled k)
+    expected_k: float  # mean over the batch of E[k | s'] under pi_par
+    k_hist: tuple[float, ...]  # fraction of transitions with k = 1..n
+    u_q_mean: float  # mean std_j Q_j(s', a'(k)) over the online ensemble
+    r_par_mean: float  # mean bandit reward
+    w_mean: float  # mean uncertainty weight
+    target_evals_per_transition: int  # target-ensemble evaluations per transition
+
+    def metrics(self) -> dict[str, float]:
+        """Flat metrics with stable prefixes (losses/, q/, par/, perf/)."""
+        d = {
+            "losses/critic_td": self.critic_td, "losses/penalty": self.penalty,
+            "losses/critic": self.critic_loss, "losses/actor": self.actor_loss,
+            "q/mean": self.q_mean, "q/min": self.q_min, "q/max": self.q_max,
+            "q/target_mean": self.target_mean,
+            "par/policy_loss": self.par_policy_loss, "par/value_loss": self.par_value_loss,
+            "par/entropy": self.par_entropy, "par/clip_frac": self.par_clip_frac,
+            "par/mean_k": self.mean_k, "par/expected_k": self.expected_k,
+            "par/u_q": self.u_q_mean, "par/r_par": self.r_par_mean, "par/w": self.w_mean,
+            "perf/target_evals_per_transition": float(self.target_evals_per_transition),
+        }
+        for i, f in enumerate(self.k_hist):
+            d[f"par/k_frac_{i + 1}"] = f
+        return d
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Tensor,
+                   k: torch.Tensor, logp_old: torch.Tensor, r_par: torch.Tensor,
+                   valid: torch.Tensor | None, cfg: CoreConfig,
+                   step: Callable[[], None] | None = None
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """[PLCQL Alg. 1 l.19, 26-27] PPO on the contextual bandit over k, plus the value baseline.
+
+    context (B, S) = s'; k (B,) in 1..n; logp_old (B,); r_par (B,) bandit reward; valid
+    (B,) rows whose k was drawn from pi_par. No transitions, so no GAE or discounting:
+    A = r_par - V_par(s'), normalised over the batch. Returns the last epoch's
+    (policy loss, value loss, clip fraction), detached.
+    """
+    with torch.no_grad():
+        adv = r_par - par.v(context)
+        if cfg.normalize_advantage:
+            adv = L.normalise_advantage(adv, valid)
+    for _ in range(cfg.ppo_epochs):
+        logits = par.logits(context)
+        logp = torch.log_softmax(logits, -1).gather(1, (k - 1)[:, None])[:, 0]
+        pg_loss, clip_frac = L.ppo_clip_loss(logp, logp_old, adv, cfg.ppo_clip, valid)
+        v_loss = L.value_loss(par.v(context), r_par, valid)
+        ent = L.masked_mean(L.categorical_entropy(logits), valid)
+        opt.zero_grad(set_to_none=True)
+        (pg_loss + v_loss - cfg.par_entropy * ent).backward()
+        step() if step is not None else opt.step()
+    return pg_loss.detach(), v_loss.detach(), clip_frac.detach()
+
+
+class ParTarget(NamedTuple):
+    """Output of the PAR-target phase."""
+
+    k: torch.Tensor  # (B,) sampled (or fixed) subset size, n where no a' was logged
+    logp_old: torch.Tensor | None  # (B,) log pi_par(k | s') at sampling time
+    mask: torch.Tensor  # (B, n) agents replaced
+    a_next: torch.Tensor  # (B, n, A) a'(k), encoded for the critic
+    y: torch.Tensor  # (B,) TD target
+    target_evals: int  # target-ensemble evaluations per transition
+
+
+class PLCQLNetworks(nn.Module):
+    """All networks of one learner (also what the RLModule wraps)."""
+
+    def __init__(self, spec: AgentSpec, cfg: CoreConfig):
+        super().__init__()
+        self.spec = spec
+        self.critic = QEnsemble(cfg.ensemble, spec.state_dim, spec.n_agents,
+                                spec.critic_action_dim, tuple(cfg.critic_hidden))
+        actor_cls = DiscreteActors if spec.discrete else ContinuousActors
+        self.actor = actor_cls(spec, tuple(cfg.actor_hidden), cfg.share_actor)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
+        self.par = PARPolicy(spec.state_dim, spec.n_agents, tuple(cfg.par_hidden))
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, legal: torch.Tensor | None = None,
+            explore: bool = False) -> torch.Tensor:
+        """Decentralised actions from each agent's own observation. obs (B, n, O)."""
+        if self.spec.discrete:
+            logits = self.actor(obs, legal)
+            return P.sample_categorical(logits) if explore else logits.argmax(dim=-1)
+        return self.actor(obs)[0]
+
+
+def _encode(actions: torch.Tensor, spec: AgentSpec) -> torch.Tensor:
+    """Actions as the critic sees them: (B, n, A) float; discrete -> one-hot (B, n, K)."""
+    if spec.discrete:
+        return F.one_hot(actions, spec.n_actions_max).to(torch.float32)
+    return actions
+
+
+def _polyak(target: nn.Module, online: nn.Module, tau: float) -> None:
+    t = [p for p in target.parameters()]
+    o = [p.detach() for p in online.parameters()]
+    torch._foreach_lerp_(t, o, tau)
+
+
+class PLCQLUpdater:
+    """Owns networks, optimisers, RNG and counters; ``update(batch)`` runs one step.
+
+    ``grad_hook(params)`` is called after each backward pass and before the optimiser
+    step: data-parallel learners pass an all-reduce there (core stays Ray-free).
+    """
+
+    def __init__(self, cfg: CoreConfig, spec: AgentSpec, device: torch.device | str = "cpu",
+                 seed: int = 0, grad_hook: GradHook | None = None, reference: bool = False):
+        self.cfg = cfg.validate(spec.n_agents)
+        self.spec = spec
+        self.device = torch.device(device)
+        torch.manual_seed(seed)  # parameter initialisation
+        self.nets = PLCQLNetworks(spec, cfg).to(self.device)
+        self.critic_opt = torch.optim.Adam(self.nets.critic.parameters(), lr=cfg.critic_lr)
+        self.actor_opt = torch.optim.Adam(self.nets.actor.parameters(), lr=cfg.actor_lr)
+        self.par_opt = torch.optim.Adam(self.nets.par.parameters(), lr=cfg.par_lr)
+        self.gen = torch.Generator(device=self.device)
+        self.gen.manual_seed(seed)
+        self.grad_hook = grad_hook
+        # reference=True: the plain vectorised implementation (full concatenated critic
+        # input for every counterfactual row, one unchunked pass). Same math and RNG
+        # draws; used by tests as an oracle and by the benchmark as the baseline.
+        self.reference = reference
+        self.num_updates = 0
+        n = spec.n_agents
+        w = torch.full((n,), 1.0 / n) if cfg.cf_weights is None else torch.tensor(cfg.cf_weights)
+        self.cf_weights = w.to(self.device, torch.float32)
+        if not spec.discrete:
+            self.low, self.high, self.act_mask = (x.to(self.device) for x in spec.bounds())
+
+    # ---- the update -------------------------------------------------------------------
+    def update(self, b: Batch) -> UpdateResult:
+        cfg, spec, nets = self.cfg, self.spec, self.nets
+        n, B = spec.n_agents, b.size
+        a_enc = _encode(b.actions, spec)  # (B, n, A)
+
+        # (1) PAR target ------------------------------------------------------------
+        tgt = self.par_target(b)
+        k, logp_old, mask, a_next, y = tgt.k, tgt.logp_old, tgt.mask, tgt.a_next, tgt.y
+
+        # (2) critic step: TD + counterfactual penalty -------------------------------
+        self.critic_opt.zero_grad(set_to_none=True)
+        q = nets.critic(b.state, a_enc)  # (E, B)
+        td = L.critic_td_loss(q, y)
+        wsum = float(self.cf_weights.sum())
+        # the dataset-action half of xi_c, over the whole batch
+        q_data_term = cfg.alpha * wsum * q.mean(dim=1).sum()
+        (td - q_data_term).backward()
+        cf_value = self._penalty_backward(b, a_enc)  # sum_j mean_b of the cf term (detached)
+        penalty = cfg.alpha * cf_value - q_data_term.detach()
+        self._step(self.critic_opt, list(nets.critic.parameters()))
+        _polyak(nets.critic_target, nets.critic, cfg.tau)
+
+        # (3) bandit reward with the updated critic ------------------------------------
+        with torch.no_grad():
+            q_next_online = nets.critic(b.next_state, a_next)  # (E, B)
+            u = q_next_online.std(dim=0, unbiased=False) if cfg.ensemble > 1 else \
+                torch.zeros(B, device=self.device)
+            w = L.uncertainty_weight(u, cfg.temperature)
+            r_par = L.bandit_reward(q_next_online[0], u, cfg.temperature,
+                                    weighted=cfg.variant != "plcql-w1")
+
+        # (4) delayed actor step ----------------------------------------------------------
+        actor_updated = self.num_updates % cfg.policy_delay == 0
+        actor_loss = torch.tensor(float("nan"), device=self.device)
+        if actor_updated:
+            self.actor_opt.zero_grad(set_to_none=True)
+            actor_loss = self._actor_loss(b, a_enc)
+            actor_loss.backward()
+            self._step(self.actor_opt, list(nets.actor.parameters()))
+            _polyak(nets.actor_target, nets.actor, cfg.tau)
+
+        # (5) PAR policy: PPO on the contextual bandit ------------------------------------
+        nan = torch.tensor(float("nan"), device=self.device)
+        pg_loss = v_loss = clip_frac = nan
+        if cfg.uses_par_policy:
+            pg_loss, v_loss, clip_frac = par_ppo_update(
+                nets.par, self.par_opt, b.next_state, k, logp_old, r_par, b.has_next, cfg,
+                step=lambda: self._step(self.par_opt, list(nets.par.parameters())),
+            )
+
+        # (6) metrics (one host sync) ---------------------------------------------------
+        with torch.no_grad():
+            if cfg.uses_par_policy:
+                probs = torch.softmax(nets.par.logits(b.next_state), -1)  # (B, n)
+                ks = torch.arange(1, n + 1, device=self.device, dtype=torch.float32)
+                expected_k = (probs * ks).sum(-1).mean()
+                par_ent = L.categorical_entropy(torch.log(probs.clamp_min(1e-12))).mean()
+            else:
+                expected_k = mask.sum(-1).float().mean()
+                par_ent = nan
+            k_used = mask.sum(-1)  # (B,) agents actually replaced
+            hist = torch.bincount(k_used, minlength=n + 1)[1:].float() / B
+            vals = torch.stack([
+                td.detach(), penalty, td.detach() + penalty, actor_loss.detach(),
+                q.detach().mean(), q.detach().min(), q.detach().max(), y.mean(),
+                pg_loss.detach(), v_loss.detach(), par_ent, clip_frac.detach(),
+                k_used.float().mean(), expected_k, u.mean(), r_par.mean(), w.mean(),
+            ]).tolist()
+            hist = hist.tolist()
+        res = UpdateResult(
+            self.num_updates, *vals[:4], actor_updated, *vals[4:12], vals[12], vals[13],
+            tuple(hist), vals[14], vals[15], vals[16], tgt.target_evals,
+        )
+        self.num_updates += 1
+        return res
+
+    # ---- pieces ---------------------------------------------------------------------------
+    @torch.no_grad()
+    def par_target(self, b: Batch) -> ParTarget:
+        """[PLCQL Alg. 1 l.6-10] k ~ pi_par(.|s'), a k-subset, a'(k) and Y (or SPaCQL's Y)."""
+        cfg, spec, nets, g = self.cfg, self.spec, self.nets, self.gen
+        n, B = spec.n_agents, b.size
+        logp_old = None
+        if cfg.uses_par_policy:
+            par_logits = nets.par.logits(b.next_state)  # (B, n)
+            k = P.sample_categorical(par_logits, g) + 1  # (B,) in 1..n
+            logp_old = torch.log_softmax(par_logits, -1).gather(1, (k - 1)[:, None])[:, 0]
+        else:
+            kk = cfg.k if cfg.variant == "fixed-k" else n
+            k = torch.full((B,), kk, device=self.device, dtype=torch.int64)
+        k = torch.where(b.has_next, k, torch.full_like(k, n))  # no logged a' -> k = n
+        pi_next = self._target_actions(b)  # (B, n, A) encoded
+        logged_next = _encode(b.next_actions, spec)
+        if cfg.variant == "spacql":
+            masks = P.force_full_replacement(P.spacql_masks(B, n, g, self.device), b.has_next)
+            a_next_all = P.replace_actions(logged_next, pi_next, masks)  # (n, B, n, A)
+            s_rep = b.next_state.repeat(n, 1)
+            q_t = nets.critic_target(s_rep, a_next_all.reshape(n * B, n, -1))
+            q_t = q_t.reshape(-1, n, B).transpose(0, 1)  # (n, E, B)
+            y, _ = L.spacql_target(b.reward, b.terminated, q_t, cfg.gamma)
+            # the bandit-reward/log path uses the k = n configuration
+            return ParTarget(k, logp_old, masks[-1], a_next_all[-1], y, n)
+        mask = P.force_full_replacement(P.subset_mask(k, n, g), b.has_next)
+        a_next = P.replace_actions(logged_next, pi_next, mask)  # (B, n, A)
+        q_t = nets.critic_target(b.next_state, a_next)  # (E, B)
+        y = L.td_target(b.reward, b.terminated, q_t, cfg.gamma)
+        return ParTarget(k, logp_old, mask, a_next, y, 1)
+
+    def _step(self, opt: torch.optim.Optimizer, params: list[nn.Parameter]) -> None:
+        if self.grad_hook is not None:
+            self.grad_hook(params)
+        if self.cfg.max_grad_norm is not None:
+            nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
+        opt.step()
+
+    @torch.no_grad()
+    def _target_actions(self, b: Batch) -> torch.Tensor:
+        """Target actors' next actions, encoded for the critic: (B, n, A)."""
+        spec, nets, cfg = self.spec, self.nets, self.cfg
+        if spec.discrete:
+            logits = nets.actor_target(b.next_obs, b.next_legal)
+            return _encode(P.sample_categorical(logits, self.gen), spec)
+        act, _ = nets.actor_target(b.next_obs)
+        return P.smoothed_target_actions(act, self.low, self.high, self.act_mask,
+                                         cfg.target_noise, cfg.target_noise_clip, self.gen)
+
+    def _penalty_chunk(self, B: int) -> int:
+        if self.cfg.penalty_chunk:
+            return self.cfg.penalty_chunk
+        if self.device.type != "cpu":
+            return B  # one large kernel per layer is best on accelerators
+        # keep one chunk's hidden activations (E x rows x H floats) around 4 MiB
+        per_transition = self.cfg.ensemble * self.spec.n_agents * max(self.cfg.critic_hidden)
+        per_transition *= self._samples_per_agent()
+        return max(16, min(B, (1 << 20) // max(per_transition, 1)))
+
+    def _samples_per_agent(self) -> int:
+        if self.spec.discrete:
+            return self.spec.n_actions_max
+        mult = 3 if self.cfg.cql_sampling == "uniform+policy" else 1
+        return self.cfg.cql_samples * (1 if self.cfg.penalty_form == "expectation" else mult)
+
+    def _cf_candidates(self, b: Batch) -> tuple[torch.Tensor, torch.Tensor | float]:
+        """Continuous penalty samples (n, B, M', A), agent-major, and log densities (n, B, M')."""
+        cfg, g = self.cfg, self.gen
+        B, n, A = b.size, self.spec.n_agents, self.spec.act_dim
+        M = cfg.cql_samples
+        low, high, mask = self.low, self.high, self.act_mask
+        lo, hi, m = low[:, None, None], high[:, None, None], mask[:, None, None]  # (n,1,1,A)
+        with torch.no_grad():
+            if cfg.penalty_form == "expectation":
+                pi = self.nets.actor(b.obs)[0].transpose(0, 1)[:, :, None]  # (n, B, 1, A)
+                noise = torch.randn((n, B, M, A), generator=g, device=self.device)
+                cand = pi + cfg.cql_policy_noise * noise * m
+                return torch.maximum(torch.minimum(cand, hi), lo) * m, 0.0
+            u = torch.rand((n, B, M, A), generator=g, device=self.device)
+            uni = (lo + u * (hi - lo)) * m
+            width = torch.where(mask > 0, high - low, torch.ones_like(high))
+            log_uni = (-torch.log(width).sum(-1)).view(n, 1, 1).expand(n, B, M)
+            if cfg.cql_sampling == "uniform":
+                return uni, log_uni
+            parts, logds = [uni], [log_uni]
+            sig = cfg.cql_policy_noise
+            d = mask.sum(-1).view(n, 1, 1)
+            for o in (b.obs, b.next_obs):
+                pi = self.nets.actor(o)[0].transpose(0, 1)[:, :, None]  # (n, B, 1, A)
+                eps = torch.randn((n, B, M, A), generator=g, device=self.device) * sig * m
+                parts.append(torch.maximum(torch.minimum(pi + eps, hi), lo) * m)
+                logds.append(-0.5 * (eps / sig).pow(2).sum(-1)
+                             - d * (np.log(sig) + 0.5 * np.log(2 * np.pi)))
+            return torch.cat(parts, dim=2), torch.cat(logds, dim=2)
+
+    def _penalty_backward(self, b: Batch, a_enc: torch.Tensor) -> torch.Tensor:
+        """Backward of alpha * sum_j mean_b cf_term, in cache-sized chunks of the batch.
+
+        The chunks' gradients add up to the full batch's exactly; returns the detached
+        value sum_j mean_b cf_term (alpha not applied).
+        """
+        cfg, critic = self.cfg, self.nets.critic
+        B = b.size
+        if cfg.alpha == 0:
+            return torch.zeros((), device=self.device)
+        if not self.spec.discrete:
+            cand, logd = self._cf_candidates(b)
+        chunk = B if self.reference else self._penalty_chunk(B)
+        total = torch.zeros((), device=self.device)
+        for s0 in range(0, B, chunk):
+            sl = slice(s0, min(B, s0 + chunk))
+            if self.spec.discrete:
+                q_all = critic.counterfactual_onehot(b.state[sl], a_enc[sl])  # (E, n, b, K)
+                term = L.cf_logsumexp_discrete(q_all, b.legal[sl].transpose(0, 1),
+                                               self.cf_weights, cfg.lse_temperature)
+            else:
+                cf = critic.naive_counterfactual if self.reference else critic.counterfactual
+                q_cf = cf(b.state[sl], a_enc[sl], cand[:, sl])  # (E, n, b, M')
+                if cfg.penalty_form == "expectation":
+                    term = L.cf_expectation(q_cf, self.cf_weights)
+                else:
+                    ld = logd if isinstance(logd, float) else logd[:, sl]
+                    term = L.cf_logsumexp(q_cf, ld, self.cf_weights, cfg.lse_temperature)
+            part = term.sum() / B  # contributes to sum_j mean_b
+            (cfg.alpha * part).backward()
+            total = total + part.detach()
+        return total
+
+    def _actor_loss(self, b: Batch, a_enc: torch.Tensor) -> torch.Tensor:
+        """Each agent maximises Q_1(s, a_i = pi_i(o_i), a_-i from the dataset)."""
+        nets, cfg = self.nets, self.cfg
+        first = slice(0, 1)
+        if self.spec.discrete:
+            logits = nets.actor(b.obs, b.legal)
+            with torch.no_grad():
+                q1 = nets.critic.counterfactual_onehot(b.state, a_enc, first)[0]  # (n, B, K)
+            loss, _ = L.actor_loss_discrete(logits, q1.transpose(0, 1), cfg.actor_entropy)
+            return loss
+        act, pre = nets.actor(b.obs)  # (B, n, A)
+        cand = act.transpose(0, 1).unsqueeze(2)  # (n, B, 1, A)
+        q1 = nets.critic.counterfactual(b.state, a_enc, cand, first, detach=True)  # (1,n,B,1)
+        return L.actor_loss_continuous(q1[0, :, :, 0], pre, cfg.actor_reg)
+
+    # ---- checkpointing -----------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """Networks, targets, optimisers, RNG stream and counters (a copy, never aliased)."""
+        return copy.deepcopy({
+            "nets": self.nets.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "par_opt": self.par_opt.state_dict(),
+            "rng": self.gen.get_state(),
+            "num_updates": self.num_updates,
+            "config": self.cfg.to_dict(),
+        })
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.nets.load_state_dict(state["nets"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.par_opt.load_state_dict(state["par_opt"])
+        self.gen.set_state(state["rng"].cpu() if hasattr(state["rng"], "cpu") else state["rng"])
+        self.num_updates = int(state["num_updates"])
+
+    def parameters(self) -> Iterable[nn.Parameter]:
+        return self.nets.parameters()

@@ -1,0 +1,160 @@
+"""Every loss and target against hand-computed or NumPy reference values."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from plcql_ray.core import losses as L
+
+
+def t(x):
+    return torch.tensor(x, dtype=torch.float32)
+
+
+def np_lse(x, axis):
+    m = np.max(x, axis=axis, keepdims=True)
+    return (m + np.log(np.sum(np.exp(x - m), axis=axis, keepdims=True))).squeeze(axis)
+
+
+def test_td_target_hand_computed():
+    # Y = r + 0.9 * (1 - done) * min_j Q_j
+    y = L.td_target(t([1.0, 2.0]), t([0.0, 1.0]), t([[3.0, 5.0], [4.0, -1.0]]), 0.9)
+    np.testing.assert_allclose(y.numpy(), [1.0 + 0.9 * 3.0, 2.0], rtol=1e-6)
+
+
+def test_spacql_target_weights_sum_to_one_and_match_numpy():
+    rng = np.random.default_rng(0)
+    n, E, B = 4, 5, 7
+    q = rng.normal(size=(n, E, B)).astype(np.float32)
+    r = rng.normal(size=B).astype(np.float32)
+    term = (rng.random(B) < 0.3).astype(np.float32)
+    y, w = L.spacql_target(t(r), t(term), t(q), 0.95, eps=1e-6)
+    np.testing.assert_allclose(w.sum(1).numpy(), np.ones(B), rtol=1e-5)
+    u = q.std(axis=1)  # (n, B), population std
+    inv = 1 / (u + 1e-6)
+    w_ref = (inv / inv.sum(0)).T
+    y_ref = r + 0.95 * (1 - term) * (w_ref * q.min(axis=1).T).sum(1)
+    np.testing.assert_allclose(w.numpy(), w_ref, rtol=1e-5)
+    np.testing.assert_allclose(y.numpy(), y_ref, rtol=1e-5)
+
+
+def test_spacql_weights_favour_low_uncertainty():
+    q = t([[[0.0], [0.0]], [[-1.0], [1.0]]])  # k=1: no spread, k=2: spread 1
+    _, w = L.spacql_target(t([0.0]), t([0.0]), q, 1.0, eps=1e-3)
+    assert w[0, 0] > 0.99 and w[0, 1] < 0.01
+
+
+def test_critic_td_loss_sums_members_means_batch():
+    q = t([[1.0, 2.0], [0.0, 4.0]])
+    y = t([1.0, 1.0])
+    # member 0: (0 + 1)/2 = 0.5; member 1: (1 + 9)/2 = 5 -> 5.5
+    assert L.critic_td_loss(q, y).item() == pytest.approx(5.5)
+
+
+def test_cf_logsumexp_matches_numpy():
+    rng = np.random.default_rng(1)
+    E, n, B, M = 3, 2, 4, 5
+    q = rng.normal(size=(E, n, B, M)).astype(np.float32)
+    logd = rng.normal(size=(n, B, M)).astype(np.float32)
+    lam = np.array([0.25, 0.75], np.float32)
+    temp = 0.7
+    got = L.cf_logsumexp(t(q), t(logd), t(lam), temp).numpy()
+    ref = (temp * np_lse((q - logd) / temp, axis=-1) * lam[None, :, None]).sum(1)
+    np.testing.assert_allclose(got, ref, rtol=1e-5)
+
+
+def test_cf_logsumexp_uniform_density_hand_computed():
+    # two samples with Q = 0 and log density log(1/2) each: log(2 * exp(log 2)) = log 4
+    q = torch.zeros(1, 1, 1, 2)
+    got = L.cf_logsumexp(q, float(np.log(0.5)), t([1.0]))
+    assert got.item() == pytest.approx(np.log(4.0), rel=1e-6)
+
+
+def test_cf_expectation_is_weighted_mean():
+    q = t([[[[1.0, 3.0]], [[10.0, 20.0]]]])  # (E=1, n=2, B=1, M=2)
+    got = L.cf_expectation(q, t([0.5, 0.5]))
+    assert got.item() == pytest.approx(0.5 * 2.0 + 0.5 * 15.0)
+
+
+def test_discrete_logsumexp_respects_legal_mask():
+    q = t([[[[1.0, 2.0, 100.0]]]])  # (E, n=1, B=1, K=3); action 2 illegal
+    legal = torch.tensor([[[True, True, False]]])
+    got = L.cf_logsumexp_discrete(q, legal, t([1.0]))
+    assert got.item() == pytest.approx(np.log(np.exp(1) + np.exp(2)), rel=1e-6)
+    none_legal = torch.zeros(1, 1, 3, dtype=torch.bool)  # treated as all legal, finite
+    assert torch.isfinite(L.cf_logsumexp_discrete(q, none_legal, t([1.0]))).all()
+
+
+def test_conservative_penalty_hand_computed():
+    cf = t([[2.0, 4.0], [1.0, 1.0]])
+    qd = t([[1.0, 1.0], [0.0, 2.0]])
+    # alpha * sum_j mean_b (cf - qd) = 2 * ((1 + 3)/2 + (1 - 1)/2) = 4
+    assert L.conservative_penalty(cf, qd, 2.0).item() == pytest.approx(4.0)
+
+
+def test_actor_loss_continuous():
+    q1 = t([[1.0, 3.0], [5.0, 7.0]])
+    pre = torch.ones(2, 2, 3)
+    assert L.actor_loss_continuous(q1, pre, reg=0.1).item() == pytest.approx(-4.0 + 0.1)
+
+
+def test_actor_loss_discrete_exact_expectation_and_entropy():
+    logits = torch.log(t([[[0.25, 0.75, 0.0]]]))  # third action illegal (-inf)
+    q = t([[[4.0, 8.0, 1000.0]]])
+    loss, ent = L.actor_loss_discrete(logits, q, entropy_coef=0.5)
+    ev = 0.25 * 4 + 0.75 * 8
+    h = -(0.25 * np.log(0.25) + 0.75 * np.log(0.75))
+    assert ent.item() == pytest.approx(h, rel=1e-5)
+    assert loss.item() == pytest.approx(-ev - 0.5 * h, rel=1e-5)
+
+
+def test_uncertainty_weight_and_bandit_reward():
+    u = t([0.0, 1.0, 1e6])
+    w = L.uncertainty_weight(u, temperature=2.0)
+    np.testing.assert_allclose(w.numpy(), [1.0, 1 / (1 + np.exp(2.0)) + 0.5, 0.5], rtol=1e-6)
+    q1 = t([2.0, 2.0, 2.0])
+    np.testing.assert_allclose(L.bandit_reward(q1, u, 2.0).numpy(), 2.0 * w.numpy(), rtol=1e-6)
+    np.testing.assert_allclose(L.bandit_reward(q1, u, 2.0, weighted=False).numpy(), q1.numpy())
+
+
+def test_ppo_clip_upper_edge_positive_advantage():
+    # rho = e^0.5 ~ 1.65 > 1.2 with A > 0: clipped at 1.2 * A, no gradient
+    lp_new = t([0.5]).requires_grad_()
+    loss, frac = L.ppo_clip_loss(lp_new, t([0.0]), t([2.0]), clip=0.2)
+    assert loss.item() == pytest.approx(-1.2 * 2.0)
+    assert frac.item() == 1.0
+    loss.backward()
+    assert lp_new.grad.item() == 0.0
+
+
+def test_ppo_clip_lower_edge_negative_advantage():
+    # rho = e^-0.5 ~ 0.61 < 0.8 with A < 0: min(rho A, 0.8 A) = 0.8 A (clipped), no gradient
+    lp_new = t([-0.5]).requires_grad_()
+    loss, _ = L.ppo_clip_loss(lp_new, t([0.0]), t([-1.0]), clip=0.2)
+    assert loss.item() == pytest.approx(0.8)
+    loss.backward()
+    assert lp_new.grad.item() == 0.0
+
+
+def test_ppo_unclipped_side_keeps_gradient():
+    # rho < 1 - eps but A > 0: min picks rho * A (unclipped), gradient = -rho * A
+    lp_new = t([-0.5]).requires_grad_()
+    loss, _ = L.ppo_clip_loss(lp_new, t([0.0]), t([1.0]), clip=0.2)
+    assert loss.item() == pytest.approx(-np.exp(-0.5), rel=1e-6)
+    loss.backward()
+    assert lp_new.grad.item() == pytest.approx(-np.exp(-0.5), rel=1e-6)
+
+
+def test_ppo_mask_excludes_rows():
+    loss, _ = L.ppo_clip_loss(t([0.0, 0.0]), t([0.0, 0.0]), t([1.0, 100.0]), 0.2,
+                              mask=torch.tensor([True, False]))
+    assert loss.item() == pytest.approx(-1.0)
+
+
+def test_value_loss_and_advantage_normalisation():
+    assert L.value_loss(t([1.0, 3.0]), t([0.0, 0.0])).item() == pytest.approx(5.0)
+    a = L.normalise_advantage(t([1.0, 2.0, 3.0, 100.0]), torch.tensor([True, True, True, False]))
+    np.testing.assert_allclose(a[:3].numpy(), (np.array([1, 2, 3]) - 2) / np.std([1, 2, 3]),
+                               rtol=1e-5)

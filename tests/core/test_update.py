@@ -1,0 +1,188 @@
+"""The full update: variants, gradient routing, oracle equality, config errors, resume."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from plcql_ray.bench import random_batch
+from plcql_ray.core.config import ConfigError, CoreConfig
+from plcql_ray.core.spec import AgentSpec
+from plcql_ray.core.update import PLCQLUpdater
+
+SPEC = AgentSpec.continuous(3, 12, 4, 2, low=0.0, high=1.0)
+DSPEC = AgentSpec.discrete_agents(3, 12, 4, 5)
+SMALL = dict(critic_hidden=(16, 16), actor_hidden=(16,), par_hidden=(16,), ensemble_size=4)
+
+
+def _cfg(**kw):
+    return CoreConfig(**{**SMALL, **kw})
+
+
+@pytest.mark.parametrize("variant", ["plcql", "plcql-w1", "fixed-k", "k-n", "spacql", "cfcql"])
+@pytest.mark.parametrize("spec", [SPEC, DSPEC], ids=["continuous", "discrete"])
+def test_every_variant_runs_finite(variant, spec):
+    cfg = _cfg(variant=variant, k=2 if variant == "fixed-k" else None,
+               ensemble_size=None if variant == "cfcql" else 4)
+    up = PLCQLUpdater(cfg, spec, seed=1)
+    b = random_batch(spec, 64)
+    for _ in range(3):
+        r = up.update(b)
+    for name in ("critic_td", "penalty", "q_mean", "target_mean", "u_q_mean", "r_par_mean"):
+        assert math.isfinite(getattr(r, name)), name
+    assert r.target_evals_per_transition == (3 if variant == "spacql" else 1)
+    if variant == "cfcql":
+        assert up.nets.critic.ensemble == 2
+    if variant in ("plcql", "plcql-w1"):
+        assert math.isfinite(r.par_policy_loss) and 1.0 <= r.expected_k <= 3.0
+    else:
+        assert math.isnan(r.par_policy_loss)
+    assert abs(sum(r.k_hist) - 1.0) < 1e-6
+
+
+@pytest.mark.parametrize("variant,k", [("fixed-k", 1), ("fixed-k", 2), ("k-n", None),
+                                       ("plcql", None)])
+@pytest.mark.parametrize("spec", [SPEC, DSPEC], ids=["continuous", "discrete"])
+def test_target_replaces_exactly_k_and_keeps_logged_actions(variant, k, spec):
+    up = PLCQLUpdater(_cfg(variant=variant, k=k), spec, seed=3)
+    b = random_batch(spec, 256)
+    tgt = up.par_target(b)
+    n = spec.n_agents
+    want = tgt.k if variant == "plcql" else torch.full((256,), k or n)
+    want = torch.where(b.has_next, want, torch.full_like(want, n))
+    assert torch.equal(tgt.mask.sum(1), want)
+    assert ((tgt.k >= 1) & (tgt.k <= n)).all()
+    logged = b.next_actions if not spec.discrete else torch.nn.functional.one_hot(
+        b.next_actions, spec.n_actions_max).float()
+    keep = ~tgt.mask
+    assert torch.equal(tgt.a_next[keep], logged[keep])  # bit for bit
+    assert not tgt.y.requires_grad  # targets are never differentiated
+
+
+def test_discrete_target_respects_next_legal_actions():
+    up = PLCQLUpdater(_cfg(variant="k-n"), DSPEC, seed=0)
+    b = random_batch(DSPEC, 512)
+    legal = torch.rand(512, 3, 5, generator=torch.Generator().manual_seed(1)) < 0.5
+    legal[..., 0] = True
+    b = type(b)(**{**b.__dict__, "next_legal": legal})
+    a = up.par_target(b).a_next.argmax(-1)
+    assert torch.gather(legal, 2, a[..., None]).all()
+
+
+@pytest.mark.parametrize("spec", [SPEC, DSPEC], ids=["continuous", "discrete"])
+def test_gradients_only_reach_their_own_optimiser(spec):
+    """Each backward pass leaves gradients only on the parameters its optimiser steps."""
+    up = PLCQLUpdater(_cfg(variant="plcql", policy_delay=1), spec, seed=0)
+    groups = {"critic": set(map(id, up.nets.critic.parameters())),
+              "actor": set(map(id, up.nets.actor.parameters())),
+              "par": set(map(id, up.nets.par.parameters()))}
+    everything = [p for p in up.nets.parameters()]
+    seen = []
+
+    last = {id(p): None for p in everything}
+
+    def hook(params):
+        ids = set(map(id, params))
+        name = next(k for k, v in groups.items() if v == ids)
+        seen.append(name)
+        for p in everything:
+            g = None if p.grad is None else p.grad.detach().clone()
+            if id(p) not in ids:  # another network's gradient must not have moved
+                prev = last[id(p)]
+                moved = g is not None and (prev is None or not torch.equal(prev, g))
+                assert not moved, f"{name} step: gradients leaked to other networks"
+            last[id(p)] = g
+
+    up.grad_hook = hook
+    b = random_batch(spec, 64)
+    for _ in range(2):
+        up.update(b)
+    assert seen[:2] == ["critic", "actor"] and seen.count("par") == 2 * up.cfg.ppo_epochs
+    for p in up.nets.critic_target.parameters():
+        assert not p.requires_grad
+
+
+def test_par_losses_do_not_change_critic_or_actor():
+    up = PLCQLUpdater(_cfg(variant="plcql"), SPEC, seed=0)
+    b = random_batch(SPEC, 64)
+    tgt = up.par_target(b)
+    before = [p.detach().clone() for p in [*up.nets.critic.parameters(),
+                                           *up.nets.actor.parameters()]]
+    from plcql_ray.core.update import par_ppo_update
+
+    par_ppo_update(up.nets.par, up.par_opt, b.next_state, tgt.k, tgt.logp_old,
+                   torch.randn(64), b.has_next, up.cfg)
+    after = [*up.nets.critic.parameters(), *up.nets.actor.parameters()]
+    assert all(torch.equal(x, y) for x, y in zip(before, after))
+
+
+@pytest.mark.parametrize("variant", ["plcql", "spacql", "cfcql"])
+def test_fast_path_equals_plain_reference_implementation(variant):
+    cfgs = dict(variant=variant, ensemble_size=None if variant == "cfcql" else 4,
+                penalty_chunk=5)
+    fast = PLCQLUpdater(_cfg(**cfgs), SPEC, seed=7)
+    ref = PLCQLUpdater(_cfg(**cfgs), SPEC, seed=7, reference=True)
+    b = random_batch(SPEC, 48)
+    for _ in range(3):
+        rf, rr = fast.update(b), ref.update(b)
+        for name in ("critic_td", "penalty", "actor_loss", "q_mean", "par_policy_loss"):
+            a, c = getattr(rf, name), getattr(rr, name)
+            assert (math.isnan(a) and math.isnan(c)) or a == pytest.approx(c, rel=1e-4, abs=1e-4)
+
+
+def test_penalty_chunking_does_not_change_results():
+    """Chunked backward passes add up to the unchunked critic gradient."""
+    grads = {}
+    b = random_batch(SPEC, 50)
+    for chunk in (3, 1000):
+        up = PLCQLUpdater(_cfg(penalty_chunk=chunk), SPEC, seed=2)
+        got = []
+        up.grad_hook = lambda ps, got=got: got.append([p.grad.clone() for p in ps]) \
+            if not got else None
+        r = up.update(b)
+        grads[chunk] = (got[0], r.critic_loss)
+    assert grads[3][1] == pytest.approx(grads[1000][1], rel=1e-5)
+    for ga, gb in zip(grads[3][0], grads[1000][0]):
+        torch.testing.assert_close(ga, gb, rtol=1e-4, atol=1e-6)
+
+
+def test_checkpoint_resume_gives_identical_next_update():
+    b = random_batch(SPEC, 64)
+    a = PLCQLUpdater(_cfg(), SPEC, seed=11)
+    for _ in range(3):
+        a.update(b)
+    state = a.state_dict()
+    expected = a.update(b)
+    c = PLCQLUpdater(_cfg(), SPEC, seed=999)
+    c.load_state_dict(state)
+    got = c.update(b)
+
+    def nan_safe(d):
+        return {k: ("nan" if isinstance(v, float) and math.isnan(v) else v) for k, v in d.items()}
+
+    assert nan_safe(got.to_dict()) == nan_safe(expected.to_dict())
+
+
+@pytest.mark.parametrize("kw,msg", [
+    (dict(temperature=0.0), "temperature: must be > 0"),
+    (dict(temperature=-1.0), "temperature: must be > 0"),
+    (dict(ensemble_size=1), "needs E >= 2"),
+    (dict(variant="spacql", ensemble_size=1), "needs E >= 2"),
+    (dict(variant="fixed-k", k=0), r"k: must be within 1..n"),
+    (dict(variant="fixed-k", k=4), r"k: must be within 1..n"),
+    (dict(variant="fixed-k"), "needs k"),
+    (dict(variant="plcql", k=2), "only used by variant 'fixed-k'"),
+    (dict(variant="cql"), "variant: unknown 'cql'"),
+    (dict(cql_sampling="gauss"), "cql_sampling"),
+    (dict(cf_weights=(0.5, 0.5)), "cf_weights: expected 3 weights"),
+])
+def test_config_validation_errors(kw, msg):
+    with pytest.raises(ConfigError, match=msg):
+        CoreConfig(**kw).validate(3)
+
+
+def test_w1_ensemble_of_one_is_allowed():
+    CoreConfig(variant="plcql-w1", ensemble_size=1).validate(3)
+    CoreConfig(variant="k-n", ensemble_size=1).validate(3)
