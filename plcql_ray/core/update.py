@@ -184,6 +184,14 @@ class PLCQLNetworks(nn.Module):
         return self.actor(obs)[0]
 
 
+def make_optimizers(nets: PLCQLNetworks, cfg: CoreConfig
+                    ) -> tuple[torch.optim.Optimizer, torch.optim.Optimizer, torch.optim.Optimizer]:
+    """One Adam per network group: critic ensemble, actors, PAR policy + value."""
+    return (torch.optim.Adam(nets.critic.parameters(), lr=cfg.critic_lr),
+            torch.optim.Adam(nets.actor.parameters(), lr=cfg.actor_lr),
+            torch.optim.Adam(nets.par.parameters(), lr=cfg.par_lr))
+
+
 def _encode(actions: torch.Tensor, spec: AgentSpec) -> torch.Tensor:
     """Actions as the critic sees them: (B, n, A) float; discrete -> one-hot (B, n, K)."""
     if spec.discrete:
@@ -205,15 +213,21 @@ class PLCQLUpdater:
     """
 
     def __init__(self, cfg: CoreConfig, spec: AgentSpec, device: torch.device | str = "cpu",
-                 seed: int = 0, grad_hook: GradHook | None = None, reference: bool = False):
+                 seed: int = 0, grad_hook: GradHook | None = None, reference: bool = False,
+                 nets: PLCQLNetworks | None = None,
+                 optimizers: tuple[torch.optim.Optimizer, ...] | None = None):
+        """``nets``/``optimizers`` (critic, actor, par) may come from outside, e.g. an
+        RLlib RLModule and the optimizers its Learner registered."""
         self.cfg = cfg.validate(spec.n_agents)
         self.spec = spec
         self.device = torch.device(device)
-        torch.manual_seed(seed)  # parameter initialisation
-        self.nets = PLCQLNetworks(spec, cfg).to(self.device)
-        self.critic_opt = torch.optim.Adam(self.nets.critic.parameters(), lr=cfg.critic_lr)
-        self.actor_opt = torch.optim.Adam(self.nets.actor.parameters(), lr=cfg.actor_lr)
-        self.par_opt = torch.optim.Adam(self.nets.par.parameters(), lr=cfg.par_lr)
+        if nets is None:
+            torch.manual_seed(seed)  # parameter initialisation
+            nets = PLCQLNetworks(spec, cfg)
+        self.nets = nets.to(self.device)
+        if optimizers is None:
+            optimizers = make_optimizers(self.nets, cfg)
+        self.critic_opt, self.actor_opt, self.par_opt = optimizers
         self.gen = torch.Generator(device=self.device)
         self.gen.manual_seed(seed)
         self.grad_hook = grad_hook

@@ -1,0 +1,78 @@
+"""Joint-transition Parquet rows -> learner batches, and the Ray Data pipeline around it.
+
+RLlib 2.60's stock ``OfflinePreLearner`` builds single-agent episodes and raises
+``NotImplementedError`` for multi-agent data. Our rows are already joint transitions,
+so the pre-learner only selects, casts and checks the columns a PLCQL update reads.
+It never touches the module (RLlib's pipeline copy of the module is never re-synced;
+all targets are computed in the Learner).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from ray.rllib.offline.offline_data import OfflineData
+
+from plcql_ray.data.reader import load_card, read_dataset
+
+# dataset column -> dtype the learner expects
+LEARNER_COLUMNS_CONTINUOUS = {
+    "state": np.float32, "obs": np.float32, "actions": np.float32, "reward": np.float32,
+    "next_state": np.float32, "next_obs": np.float32, "next_actions": np.float32,
+    "has_next_actions": np.bool_, "terminated": np.bool_,
+}
+LEARNER_COLUMNS_DISCRETE = {
+    **LEARNER_COLUMNS_CONTINUOUS, "actions": np.int64, "next_actions": np.int64,
+    "legal_actions": np.bool_, "next_legal_actions": np.bool_,
+}
+
+
+def prelearn_batch(batch: dict[str, Any], discrete: bool) -> dict[str, np.ndarray]:
+    """``map_batches`` function: NumPy batch of dataset rows -> learner columns."""
+    columns = LEARNER_COLUMNS_DISCRETE if discrete else LEARNER_COLUMNS_CONTINUOUS
+    out = {}
+    for name, dtype in columns.items():
+        if name not in batch:
+            raise KeyError(f"dataset batch has no column {name!r} (needed by the learner)")
+        out[name] = np.ascontiguousarray(np.asarray(batch[name]), dtype=dtype)
+    return out
+
+
+class PLCQLOfflineData(OfflineData):
+    """Ray Data pipeline over a joint-transition dataset (local path or URI).
+
+    Replaces RLlib's ``OfflineData``: reads the shards with ``read_parquet`` (one read
+    task per shard, in parallel on every node), maps them through the pre-learner as
+    plain tasks (no actor pool, so it cannot starve the learners of CPUs), and hands each
+    learner its own split of the stream.
+    """
+
+    def __init__(self, config):  # noqa: D107 - RLlib constructs it with the config
+        self.config = config
+        self.path = config.dataset_path
+        self.card = load_card(self.path)
+        self.data = read_dataset(self.path).map_batches(
+            prelearn_batch,
+            fn_kwargs={"discrete": self.card.discrete},
+            batch_format="numpy",
+            num_cpus=config.data_num_cpus,
+        )
+        self.data_is_mapped = True
+        # attributes RLlib's Algorithm.setup sets or reads
+        self.locality_hints = None
+        self.learner_handles = None
+        self.module_spec = None
+        self.spaces = None
+        self.iter_batches_kwargs = {}
+        self.map_batches_kwargs = {}
+        self.materialize_mapped_data = False
+
+    def splits(self, n: int) -> list:
+        """One ``DataIterator`` per learner (``n`` >= 1); each consumes its own rows."""
+        if n <= 1:
+            return [self.data.iterator()]
+        return self.data.streaming_split(n, equal=True, locality_hints=self.locality_hints)
+
+    def sample(self, *args, **kwargs):  # pragma: no cover - PLCQL uses splits()
+        raise NotImplementedError("PLCQL feeds learners through PLCQLOfflineData.splits()")

@@ -1,0 +1,352 @@
+"""PLCQL on RLlib's new API stack: ``PLCQLConfig`` and ``PLCQL``.
+
+Layout follows ``rllib/algorithms/<algo>/`` (cf. IQL, CQL, MARWIL in ray 2.60):
+the config's ``training()`` builder covers every core hyper-parameter, ``validate()``
+fails fast with clear messages before Ray starts anything, and the algorithm's
+``training_step`` drives the learners, which call ``plcql_ray.core.update``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, fields
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from ray.rllib.algorithms.algorithm import Algorithm
+from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
+from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+from ray.rllib.utils.annotations import override
+from ray.rllib.utils.metrics import LEARNER_RESULTS
+
+from plcql_ray.core.config import ConfigError, CoreConfig
+from plcql_ray.core.spec import AgentSpec
+from plcql_ray.data.schema import DatasetCard, DatasetError
+
+EVAL_RESULTS = "plcql_eval"
+_CORE_FIELDS = tuple(f.name for f in fields(CoreConfig) if f.name != "extra")
+
+
+class PLCQLConfig(AlgorithmConfig):
+    """Configuration of a PLCQL run.
+
+    >>> config = (PLCQLConfig()                                    # doctest: +SKIP
+    ...           .dataset("~/.cache/plcql_ray/datasets/mpe-spread/random")
+    ...           .training(variant="plcql", temperature=1.0, alpha=1.0)
+    ...           .learners(num_learners=2))
+    >>> algo = config.build_algo()                                  # doctest: +SKIP
+    """
+
+    def __init__(self, algo_class=None):
+        super().__init__(algo_class=algo_class or PLCQL)
+        core = CoreConfig()
+        for name in _CORE_FIELDS:
+            setattr(self, name, getattr(core, name))
+        self.gamma = core.gamma
+        self.train_batch_size_per_learner = 1024
+        # --- data ---
+        self.dataset_path: str | None = None  # dataset directory or URI (s3://, gs://, ...)
+        self.task: str | None = None  # expected task id; must match the dataset card
+        self.updates_per_iteration = 100  # PLCQL updates per learner per train() call
+        self.data_num_cpus = 0.5  # CPUs per Ray Data read/pre-learner task
+        # --- evaluation in the real environment ---
+        self.eval_interval = 0  # evaluate every N train() iterations (0: only on request)
+        self.eval_episodes = 20  # episodes per evaluation
+        self.eval_workers = 2  # parallel Ray workers for evaluation
+        self.eval_num_cpus = 0.5  # CPUs per evaluation worker
+        self._card: DatasetCard | None = None
+        self._is_online = False  # offline only: no env runners (evaluation is our own)
+
+    # ---- builders -----------------------------------------------------------------------
+    @override(AlgorithmConfig)
+    def training(
+        self,
+        *,
+        variant=NotProvided,
+        k=NotProvided,
+        ensemble_size=NotProvided,
+        critic_hidden=NotProvided,
+        actor_hidden=NotProvided,
+        par_hidden=NotProvided,
+        share_actor=NotProvided,
+        gamma=NotProvided,
+        tau=NotProvided,
+        critic_lr=NotProvided,
+        actor_lr=NotProvided,
+        target_noise=NotProvided,
+        target_noise_clip=NotProvided,
+        policy_delay=NotProvided,
+        actor_reg=NotProvided,
+        actor_entropy=NotProvided,
+        max_grad_norm=NotProvided,
+        alpha=NotProvided,
+        cql_samples=NotProvided,
+        cql_sampling=NotProvided,
+        cql_policy_noise=NotProvided,
+        penalty_form=NotProvided,
+        lse_temperature=NotProvided,
+        cf_weights=NotProvided,
+        temperature=NotProvided,
+        par_lr=NotProvided,
+        ppo_clip=NotProvided,
+        ppo_epochs=NotProvided,
+        par_entropy=NotProvided,
+        normalize_advantage=NotProvided,
+        penalty_chunk=NotProvided,
+        updates_per_iteration=NotProvided,
+        **kwargs,
+    ) -> PLCQLConfig:
+        """PLCQL's hyper-parameters (see ``plcql_ray.core.config.CoreConfig``).
+
+        Args:
+            variant: one of VARIANTS
+            k: fixed-k only: agents replaced per transition (1..n)
+            ensemble_size: Q members E; None -> 10 (2 for cfcql, its twin Q)
+            critic_hidden: Q-ensemble hidden widths
+            actor_hidden: per-agent actor hidden widths
+            par_hidden: PAR policy and value baseline hidden widths
+            share_actor: one actor for all agents with an agent-id input
+            gamma: discount
+            tau: Polyak rate of target critic and target actors
+            critic_lr: Adam learning rate of the Q ensemble
+            actor_lr: Adam learning rate of the actors
+            target_noise: target-policy smoothing sigma (fraction of half-range)
+            target_noise_clip: clip of that noise (same units)
+            policy_delay: critic updates per actor update
+            actor_reg: weight of the actor's pre-tanh action-magnitude penalty
+            actor_entropy: discrete actors: entropy bonus beta
+            max_grad_norm: clip each optimiser's gradient norm (None: off)
+            alpha: weight of the penalty xi_c
+            cql_samples: M samples per agent and sampling scheme (continuous)
+            cql_sampling: "uniform" (MPE) or "uniform+policy" (MaMuJoCo, 3M samples)
+            cql_policy_noise: std of the Gaussian around policy samples (uniform+policy)
+            penalty_form: "logsumexp" (CFCQL) or "expectation" (eq. 5)
+            lse_temperature: temperature of the logsumexp
+            cf_weights: lambda_i per agent; None -> uniform 1/n
+            temperature: T in w = sigmoid(-u_Q T) + 0.5
+            par_lr: Adam learning rate of PAR policy and value baseline
+            ppo_clip: PPO clip epsilon
+            ppo_epochs: PPO passes over each batch
+            par_entropy: entropy bonus of the PAR policy
+            normalize_advantage: batch-normalise the bandit advantage
+            penalty_chunk: transitions per penalty chunk; 0 -> auto (CPU: cache-sized)
+            updates_per_iteration: PLCQL updates per learner per ``train()`` call.
+        """
+        if gamma is not NotProvided:
+            kwargs["gamma"] = gamma
+        super().training(**kwargs)
+        if variant is not NotProvided:
+            self.variant = variant
+        if k is not NotProvided:
+            self.k = k
+        if ensemble_size is not NotProvided:
+            self.ensemble_size = ensemble_size
+        if critic_hidden is not NotProvided:
+            self.critic_hidden = critic_hidden
+        if actor_hidden is not NotProvided:
+            self.actor_hidden = actor_hidden
+        if par_hidden is not NotProvided:
+            self.par_hidden = par_hidden
+        if share_actor is not NotProvided:
+            self.share_actor = share_actor
+        if tau is not NotProvided:
+            self.tau = tau
+        if critic_lr is not NotProvided:
+            self.critic_lr = critic_lr
+        if actor_lr is not NotProvided:
+            self.actor_lr = actor_lr
+        if target_noise is not NotProvided:
+            self.target_noise = target_noise
+        if target_noise_clip is not NotProvided:
+            self.target_noise_clip = target_noise_clip
+        if policy_delay is not NotProvided:
+            self.policy_delay = policy_delay
+        if actor_reg is not NotProvided:
+            self.actor_reg = actor_reg
+        if actor_entropy is not NotProvided:
+            self.actor_entropy = actor_entropy
+        if max_grad_norm is not NotProvided:
+            self.max_grad_norm = max_grad_norm
+        if alpha is not NotProvided:
+            self.alpha = alpha
+        if cql_samples is not NotProvided:
+            self.cql_samples = cql_samples
+        if cql_sampling is not NotProvided:
+            self.cql_sampling = cql_sampling
+        if cql_policy_noise is not NotProvided:
+            self.cql_policy_noise = cql_policy_noise
+        if penalty_form is not NotProvided:
+            self.penalty_form = penalty_form
+        if lse_temperature is not NotProvided:
+            self.lse_temperature = lse_temperature
+        if cf_weights is not NotProvided:
+            self.cf_weights = cf_weights
+        if temperature is not NotProvided:
+            self.temperature = temperature
+        if par_lr is not NotProvided:
+            self.par_lr = par_lr
+        if ppo_clip is not NotProvided:
+            self.ppo_clip = ppo_clip
+        if ppo_epochs is not NotProvided:
+            self.ppo_epochs = ppo_epochs
+        if par_entropy is not NotProvided:
+            self.par_entropy = par_entropy
+        if normalize_advantage is not NotProvided:
+            self.normalize_advantage = normalize_advantage
+        if penalty_chunk is not NotProvided:
+            self.penalty_chunk = penalty_chunk
+        if updates_per_iteration is not NotProvided:
+            self.updates_per_iteration = updates_per_iteration
+        return self
+
+    def dataset(self, path: str, *, task: str | None = None,
+                data_num_cpus: float | None = None) -> PLCQLConfig:
+        """Train on the joint-transition dataset at ``path`` (local directory or URI)."""
+        from plcql_ray.algorithm.offline_prelearner import PLCQLOfflineData
+
+        self.dataset_path = str(path)
+        self.task = task if task is not None else self.task
+        if data_num_cpus is not None:
+            self.data_num_cpus = data_num_cpus
+        self._card = None
+        self.offline_data(input_=[self.dataset_path])
+        self.offline_data_class = PLCQLOfflineData
+        return self
+
+    def evaluation_plcql(self, *, interval: int | None = None, episodes: int | None = None,
+                         workers: int | None = None, num_cpus: float | None = None
+                         ) -> PLCQLConfig:
+        """Evaluation of the decentralised actors in the task's real environment."""
+        for name, v in (("eval_interval", interval), ("eval_episodes", episodes),
+                        ("eval_workers", workers), ("eval_num_cpus", num_cpus)):
+            if v is not None:
+                setattr(self, name, v)
+        return self
+
+    # ---- derived --------------------------------------------------------------------------
+    @property
+    def dataset_card(self) -> DatasetCard:
+        if self._card is None:
+            if not self.dataset_path:
+                raise ConfigError("dataset: no dataset given (PLCQLConfig().dataset(PATH))")
+            from plcql_ray.data.reader import load_card
+
+            self._card = load_card(self.dataset_path)
+        return self._card
+
+    def core_config(self) -> CoreConfig:
+        return CoreConfig(**{n: getattr(self, n) for n in _CORE_FIELDS})
+
+    def agent_spec(self) -> AgentSpec:
+        return AgentSpec.from_card(self.dataset_card)
+
+    def _spaces(self) -> tuple[gym.Space, gym.Space]:
+        spec = self.agent_spec()
+        obs = gym.spaces.Box(-np.inf, np.inf, (spec.n_agents, spec.obs_dim), np.float32)
+        if spec.discrete:
+            act = gym.spaces.MultiDiscrete(list(spec.num_actions))
+        else:
+            act = gym.spaces.Box(np.asarray(spec.low, np.float32),
+                                 np.asarray(spec.high, np.float32), dtype=np.float32)
+        return obs, act
+
+    @override(AlgorithmConfig)
+    def get_default_learner_class(self):
+        from plcql_ray.algorithm.torch.plcql_torch_learner import PLCQLTorchLearner
+
+        return PLCQLTorchLearner
+
+    @override(AlgorithmConfig)
+    def get_default_rl_module_spec(self) -> RLModuleSpec:
+        from plcql_ray.algorithm.torch.plcql_torch_rl_module import PLCQLTorchRLModule
+
+        return RLModuleSpec(
+            module_class=PLCQLTorchRLModule,
+            model_config={"spec": asdict(self.agent_spec()), "core": self.core_config().to_dict()},
+        )
+
+    def check(self) -> PLCQLConfig:
+        """Everything ``validate()`` checks of our own, without RLlib's part: the dataset
+        card, task/dataset agreement and the core hyper-parameters. Cheap; no Ray."""
+        try:
+            card = self.dataset_card
+        except DatasetError as e:
+            raise ConfigError(f"dataset: {e}") from None
+        if self.task is not None and self.task != card.task:
+            raise ConfigError(
+                f"task: {self.task!r} does not match the dataset, whose card says task "
+                f"{card.task!r} ({self.dataset_path})"
+            )
+        self.core_config().validate(card.n_agents)
+        if self.train_batch_size_per_learner < 1:
+            raise ConfigError("train_batch_size_per_learner: must be >= 1")
+        if self.updates_per_iteration < 1:
+            raise ConfigError("updates_per_iteration: must be >= 1")
+        return self
+
+    @override(AlgorithmConfig)
+    def validate(self) -> None:
+        self.check()
+        if self.observation_space is None or self.action_space is None:
+            obs, act = self._spaces()
+            self.observation_space = self.observation_space or obs
+            self.action_space = self.action_space or act
+        super().validate()
+
+
+class PLCQL(Algorithm):
+    """PLCQL: a Q ensemble trained with a learned partial-action-replacement target."""
+
+    @classmethod
+    @override(Algorithm)
+    def get_default_config(cls) -> PLCQLConfig:
+        return PLCQLConfig()
+
+    @override(Algorithm)
+    def setup(self, config) -> None:
+        super().setup(config)
+        self._last_eval = None
+        splits = self.offline_data.splits(max(1, self.config.num_learners))
+        rows = [r.get() for r in self.learner_group.foreach_learner(
+            lambda learner, splits=splits: learner.load_data(splits))]
+        self.rows_per_learner = rows
+
+    @override(Algorithm)
+    def training_step(self) -> None:
+        n, B = self.config.updates_per_iteration, self.config.train_batch_size_per_learner
+        results = self.learner_group.foreach_learner(
+            lambda learner, n=n, B=B: learner.run_updates(n, B))
+        self.metrics.aggregate([r.get() for r in results], key=LEARNER_RESULTS)
+        every = self.config.eval_interval
+        if every and (self.iteration + 1) % every == 0:
+            self.evaluate_actors()
+        elif self._last_eval is not None:
+            self._log_eval()  # keep the latest evaluation visible in every result
+
+    def actor_state(self) -> dict[str, Any]:
+        return next(iter(self.learner_group.foreach_learner(
+            lambda learner: learner.actor_state()))).get()
+
+    def evaluate_actors(self, episodes: int | None = None):
+        """Run the decentralised actors in the real environment; logs and returns the result."""
+        from plcql_ray.evaluation import evaluate
+
+        cfg = self.config
+        res = evaluate(cfg.dataset_card.task, cfg.agent_spec(), cfg.core_config(),
+                       self.actor_state(), episodes or cfg.eval_episodes, cfg.eval_workers,
+                       seed=int(cfg.seed or 0) + 100_003 * (self.iteration + 1),
+                       card=cfg.dataset_card, num_cpus_per_worker=cfg.eval_num_cpus)
+        self._last_eval = res
+        self._last_eval_iteration = self.iteration + 1
+        self._log_eval()
+        return res
+
+    def _log_eval(self) -> None:
+        res = self._last_eval
+        for k in ("return_mean", "return_std", "score_mean", "score_std"):
+            v = getattr(res, k)
+            if v is not None:
+                self.metrics.log_value((EVAL_RESULTS, k), v, window=1)
+        self.metrics.log_value((EVAL_RESULTS, "episodes"), res.episodes, window=1)
+        # which train() iteration the numbers come from (they are the latest, not the best)
+        self.metrics.log_value((EVAL_RESULTS, "iteration"), self._last_eval_iteration, window=1)

@@ -1,0 +1,160 @@
+"""PLCQL Learner: calls ``core.update`` and logs what it returns; no math of its own.
+
+Data: each learner receives its own split of the Ray Data stream once (``load_data``)
+and keeps it on its device; every update samples a minibatch from it with the
+learner's generator, which is part of the checkpoint, so a restored run continues the
+exact same stream of minibatches. Gradients of data-parallel learners are averaged
+with ``torch.distributed`` (gloo on CPU, NCCL on GPU) inside core's ``grad_hook``,
+after every backward pass, for the critic, the actors and the PAR policy alike.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import defaultdict
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from ray.rllib.core import DEFAULT_MODULE_ID
+from ray.rllib.core.learner.torch.torch_learner import TorchLearner
+
+from plcql_ray.algorithm import plcql_learner as K
+from plcql_ray.core.update import Batch, PLCQLUpdater
+
+CORE_STATE = "plcql_core"
+
+
+class PLCQLTorchLearner(TorchLearner):
+    def build(self) -> None:
+        super().build()
+        module = self.module[DEFAULT_MODULE_ID]
+        self._rank = dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
+        self._world = dist.get_world_size() if self._rank is not None and \
+            dist.is_available() and dist.is_initialized() else 1
+        if self._world > 1:  # identical start on every learner
+            for p in module.nets.state_dict().values():
+                dist.broadcast(p.data if hasattr(p, "data") else p, src=0)
+        seed = int(self.config.seed or 0)
+        self._updater = PLCQLUpdater(
+            module.core_config, module.agent_spec, device=self._device,
+            seed=seed + 7919 * self._rank,
+            grad_hook=self._allreduce_grads if self._world > 1 else None,
+            nets=module.nets,
+            optimizers=tuple(self.get_optimizer(DEFAULT_MODULE_ID, n)
+                             for n in (K.OPTIMIZER_CRITIC, K.OPTIMIZER_ACTOR, K.OPTIMIZER_PAR)),
+        )
+        self._buffer: dict[str, torch.Tensor] | None = None
+
+    # ---- optimisers: one per network group, registered so RLlib checkpoints them ----
+    def configure_optimizers_for_module(self, module_id, config=None) -> None:
+        module = self._module[module_id]
+        nets, cfg = module.nets, module.core_config
+        for name, net, lr in ((K.OPTIMIZER_CRITIC, nets.critic, cfg.critic_lr),
+                              (K.OPTIMIZER_ACTOR, nets.actor, cfg.actor_lr),
+                              (K.OPTIMIZER_PAR, nets.par, cfg.par_lr)):
+            params = list(net.parameters())
+            self.register_optimizer(module_id=module_id, optimizer_name=name,
+                                    optimizer=torch.optim.Adam(params, lr=lr), params=params,
+                                    lr_or_lr_schedule=lr)
+
+    def _make_modules_ddp_if_necessary(self) -> None:
+        """No DDP wrapper: core.update has several backward passes per step (critic,
+        actor, PPO epochs), so gradients are all-reduced explicitly in ``grad_hook``."""
+
+    def _allreduce_grads(self, params: list[torch.nn.Parameter]) -> None:
+        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+        flat = torch.cat([g.reshape(-1) for g in grads])
+        dist.all_reduce(flat)
+        flat /= self._world
+        offset = 0
+        for p, g in zip(params, grads):
+            numel = g.numel()
+            p.grad = flat[offset:offset + numel].view_as(p)
+            offset += numel
+
+    # ---- data ------------------------------------------------------------------------
+    def load_data(self, splits: list) -> int:
+        """Consume this learner's split of the Ray Data stream into a device buffer."""
+        split = splits[self._rank] if len(splits) > 1 else splits[0]
+        parts: dict[str, list[np.ndarray]] = defaultdict(list)
+        for b in split.iter_batches(batch_size=65536, batch_format="numpy"):
+            for k, v in b.items():
+                parts[k].append(np.asarray(v))
+        if not parts:
+            raise ValueError(f"learner {self._rank}: its data split is empty")
+        arrays = {k: np.concatenate(v) for k, v in parts.items()}
+        self._buffer = {k: torch.from_numpy(v).to(self._device) for k, v in arrays.items()}
+        return int(len(arrays["reward"]))
+
+    def _sample(self, batch_size: int) -> Batch:
+        n = self._buffer["reward"].shape[0]
+        idx = torch.randint(0, n, (batch_size,), generator=self._updater.gen,
+                            device=self._device)
+        return Batch.from_arrays({k: v.index_select(0, idx) for k, v in self._buffer.items()},
+                                 self._device)
+
+    # ---- updates ---------------------------------------------------------------------
+    def run_updates(self, num_updates: int, batch_size: int) -> dict[str, Any]:
+        """``num_updates`` PLCQL updates from the buffer; returns reduced metrics."""
+        if self._buffer is None:
+            raise RuntimeError("load_data() must run before run_updates()")
+        sums: dict[str, float] = defaultdict(float)
+        counts: dict[str, int] = defaultdict(int)
+        t_data = 0.0
+        t0 = time.perf_counter()
+        for _ in range(num_updates):
+            td = time.perf_counter()
+            batch = self._sample(batch_size)
+            t_data += time.perf_counter() - td
+            res = self._updater.update(batch)
+            for k, v in res.metrics().items():
+                if not math.isnan(v):
+                    sums[k] += v
+                    counts[k] += 1
+        if self._device.type == "cuda":
+            torch.cuda.synchronize(self._device)
+        wall = time.perf_counter() - t0
+        mid = DEFAULT_MODULE_ID
+        for k in sums:
+            self.metrics.log_value((mid, k), sums[k] / counts[k], window=1)
+        self.metrics.log_value((mid, K.PERF_UPDATES_PER_S), num_updates / wall, window=1)
+        self.metrics.log_value((mid, K.PERF_UPDATE_MS), 1e3 * wall / num_updates, window=1)
+        self.metrics.log_value((mid, K.PERF_DATA_WAIT_FRAC), t_data / wall, window=1)
+        self.metrics.log_value((mid, K.NUM_UPDATES), self._updater.num_updates, window=1)
+        return self.metrics.reduce()
+
+    def _update(self, batch: dict[str, Any]) -> tuple[Any, Any, Any]:
+        """RLlib's ``Learner.update`` path (batches pushed by the LearnerGroup)."""
+        mid, module_batch = next(iter(batch.items()))
+        res = self._updater.update(Batch.from_arrays(dict(module_batch), self._device))
+        for k, v in res.metrics().items():
+            if not math.isnan(v):
+                self.metrics.log_value((mid, k), v, window=1)
+        return {}, {mid: torch.tensor(res.critic_loss)}, {}
+
+    def compute_loss_for_module(self, *, module_id, config, batch, fwd_out):
+        raise NotImplementedError("PLCQL computes its losses in plcql_ray.core.update")
+
+    # ---- state -------------------------------------------------------------------------
+    def actor_state(self) -> dict[str, Any]:
+        return self.module[DEFAULT_MODULE_ID].actor_state()
+
+    def get_state(self, components=None, *, not_components=None, **kwargs):
+        state = super().get_state(components, not_components=not_components, **kwargs)
+        if self._check_component(CORE_STATE, components, not_components):
+            state[CORE_STATE] = {
+                "rng": self._updater.gen.get_state().numpy(),
+                "num_updates": self._updater.num_updates,
+            }
+        return state
+
+    def set_state(self, state) -> None:
+        super().set_state(state)
+        if CORE_STATE in state:
+            core = state[CORE_STATE]
+            self._updater.gen.set_state(torch.as_tensor(np.asarray(core["rng"]),
+                                                        dtype=torch.uint8))
+            self._updater.num_updates = int(core["num_updates"])
