@@ -52,6 +52,10 @@ class PLCQLOfflineData(OfflineData):
         self.config = config
         self.path = config.dataset_path
         self.card = load_card(self.path)
+        from ray.data import DataContext
+
+        # rows arrive in shard order, so a learner's buffer (and a resumed run) is reproducible
+        DataContext.get_current().execution_options.preserve_order = True
         self.data = read_dataset(self.path).map_batches(
             prelearn_batch,
             fn_kwargs={"discrete": self.card.discrete},

@@ -17,6 +17,7 @@ from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 from ray.rllib.utils.annotations import override
+from ray.rllib.utils.checkpoints import Checkpointable
 from ray.rllib.utils.metrics import LEARNER_RESULTS
 
 from plcql_ray.core.config import ConfigError, CoreConfig
@@ -260,8 +261,9 @@ class PLCQLConfig(AlgorithmConfig):
     def get_default_rl_module_spec(self) -> RLModuleSpec:
         from plcql_ray.algorithm.torch.plcql_torch_rl_module import PLCQLTorchRLModule
 
+        obs, act = self._spaces()
         return RLModuleSpec(
-            module_class=PLCQLTorchRLModule,
+            module_class=PLCQLTorchRLModule, observation_space=obs, action_space=act,
             model_config={"spec": asdict(self.agent_spec()), "core": self.core_config().to_dict()},
         )
 
@@ -322,6 +324,14 @@ class PLCQL(Algorithm):
             self.evaluate_actors()
         elif self._last_eval is not None:
             self._log_eval()  # keep the latest evaluation visible in every result
+
+    @override(Algorithm)
+    def restore_from_path(self, path, *args, **kwargs) -> None:
+        """Restore learners (networks, targets, optimisers, RNG, counters) and counters.
+
+        RLlib's version then syncs env runners; PLCQL has none (offline, own evaluation).
+        """
+        Checkpointable.restore_from_path(self, path, *args, **kwargs)
 
     def actor_state(self) -> dict[str, Any]:
         return next(iter(self.learner_group.foreach_learner(

@@ -31,9 +31,13 @@ class PLCQLTorchLearner(TorchLearner):
     def build(self) -> None:
         super().build()
         module = self.module[DEFAULT_MODULE_ID]
-        self._rank = dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
-        self._world = dist.get_world_size() if self._rank is not None and \
-            dist.is_available() and dist.is_initialized() else 1
+        distributed = dist.is_available() and dist.is_initialized()
+        self._rank = dist.get_rank() if distributed else 0
+        self._world = dist.get_world_size() if distributed else 1
+        if self.config.num_learners > 0 and self._device.type == "cpu":
+            # a remote CPU learner gets its own CPU share; more threads only oversubscribe
+            cpus = self.config.num_cpus_per_learner
+            torch.set_num_threads(max(1, int(cpus)) if isinstance(cpus, int | float) else 1)
         if self._world > 1:  # identical start on every learner
             for p in module.nets.state_dict().values():
                 dist.broadcast(p.data if hasattr(p, "data") else p, src=0)
@@ -158,3 +162,6 @@ class PLCQLTorchLearner(TorchLearner):
             self._updater.gen.set_state(torch.as_tensor(np.asarray(core["rng"]),
                                                         dtype=torch.uint8))
             self._updater.num_updates = int(core["num_updates"])
+            if self._rank > 0:  # the checkpoint holds rank 0's stream; keep ranks distinct
+                self._updater.gen.manual_seed(
+                    int(self.config.seed or 0) + 7919 * self._rank + self._updater.num_updates)

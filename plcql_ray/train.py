@@ -1,0 +1,361 @@
+"""``python -m plcql_ray.train``: train PLCQL (or a baseline) on an offline dataset.
+
+Runs the same way on a laptop and under ``ray job submit -- python -m plcql_ray.train``:
+it connects to a running Ray cluster when there is one (RAY_ADDRESS, or ``ray start``
+on this machine) and starts a local one otherwise.
+
+Writes under --output: result.json, metrics.jsonl and metrics.csv (one row per
+iteration), TensorBoard events, checkpoints/ (every --checkpoint-every updates and at
+the end, written atomically) and curves.png (score/return and E[k|s'] against updates).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from plcql_ray.core.config import VARIANTS, ConfigError, CoreConfig
+from plcql_ray.data.cache import ensure_dataset
+from plcql_ray.data.schema import DatasetError
+
+DEFAULT_TASK = "mpe/spread"
+DEFAULT_QUALITY = "random"
+RUN_KEYS = ("task", "quality", "dataset", "num_updates", "batch_size", "num_learners",
+            "num_gpus_per_learner", "eval_every", "eval_episodes", "eval_workers", "seed",
+            "checkpoint_every", "updates_per_iteration", "training")
+DEFAULTS: dict[str, Any] = {
+    "task": DEFAULT_TASK, "quality": DEFAULT_QUALITY, "dataset": None,
+    "num_updates": 1500, "batch_size": 256, "num_learners": 0, "num_gpus_per_learner": 0,
+    "eval_every": 250, "eval_episodes": 50, "eval_workers": 2, "seed": 0,
+    "checkpoint_every": 500, "updates_per_iteration": 50,
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m plcql_ray.train", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    a = p.add_argument
+    a("--task", help=f"task id (default {DEFAULT_TASK})")
+    a("--quality", help=f"dataset quality, used with --task (default {DEFAULT_QUALITY})")
+    a("--dataset", help="dataset directory or URI (overrides --task/--quality)")
+    a("--variant", choices=VARIANTS, help="algorithm variant (default plcql)")
+    a("--k", type=int, help="agents replaced per transition (variant fixed-k)")
+    a("--num-updates", type=int, help="total PLCQL updates per learner")
+    a("--num-learners", type=int, help="0: learn in this process; N >= 1: N Ray learner actors")
+    a("--num-gpus-per-learner", type=float, help="GPUs per learner (0: CPU)")
+    a("--batch-size", type=int, help="minibatch size per learner")
+    a("--eval-every", type=int, help="evaluate every N updates (0: only at the end)")
+    a("--eval-episodes", type=int, help="episodes per evaluation")
+    a("--eval-workers", type=int, help="parallel evaluation workers")
+    a("--checkpoint-every", type=int, help="checkpoint every N updates")
+    a("--updates-per-iteration", type=int, help="updates per algo.train() call")
+    a("--seed", type=int)
+    a("--config", help="YAML file: run keys and a `training:` mapping of PLCQL fields")
+    a("--set", action="append", default=[], metavar="FIELD=VALUE",
+      help="override one PLCQL field, e.g. --set alpha=2.5 (repeatable)")
+    a("--output", help="output directory (default results/<task>-<quality>-<variant>-<time>)")
+    a("--resume", action="store_true", help="continue from the latest checkpoint in --output")
+    a("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def _parse_value(v: str) -> Any:
+    return yaml.safe_load(v)
+
+
+def resolve_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """Defaults <- YAML --config <- command-line flags. Validates names up front."""
+    s = dict(DEFAULTS)
+    training: dict[str, Any] = {}
+    if args.config:
+        path = Path(args.config)
+        if not path.exists():
+            raise ConfigError(f"--config {path}: no such file")
+        try:
+            y = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as e:
+            raise ConfigError(f"--config {path}: not valid YAML ({e})") from None
+        if not isinstance(y, dict):
+            raise ConfigError(f"--config {path}: expected a mapping at the top level")
+        unknown = sorted(set(y) - set(RUN_KEYS))
+        if unknown:
+            raise ConfigError(f"--config {path}: unknown key(s) {unknown}; known: {list(RUN_KEYS)}")
+        training.update(y.pop("training", None) or {})
+        s.update(y)
+    for key in RUN_KEYS:
+        v = getattr(args, key, None)
+        if v is not None:
+            s[key] = v
+    if args.variant is not None:
+        training["variant"] = args.variant
+    if args.k is not None:
+        training["k"] = args.k
+    for item in args.set:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected FIELD=VALUE")
+        k, v = item.split("=", 1)
+        training[k.strip()] = _parse_value(v)
+    known = set(CoreConfig.__dataclass_fields__) - {"extra"}
+    unknown = sorted(set(training) - known)
+    if unknown:
+        raise ConfigError(f"training field(s) {unknown} unknown; known: {sorted(known)}")
+    s["training"] = training
+    return s
+
+
+def build_config(s: dict[str, Any], dataset: str):
+    from plcql_ray.algorithm import PLCQLConfig
+
+    cfg = (
+        PLCQLConfig()
+        .dataset(dataset, task=s["task"] if s.get("dataset") is None else s.get("task_check"))
+        .training(train_batch_size_per_learner=s["batch_size"],
+                  updates_per_iteration=s["updates_per_iteration"], **s["training"])
+        .learners(num_learners=s["num_learners"],
+                  num_gpus_per_learner=s["num_gpus_per_learner"])
+        .debugging(seed=s["seed"])
+        .evaluation_plcql(interval=0, episodes=s["eval_episodes"], workers=s["eval_workers"])
+    )
+    return cfg
+
+
+def _connect_ray(num_learners: int, eval_workers: int) -> str:
+    import ray
+
+    if ray.is_initialized():
+        return "existing"
+    try:
+        ray.init(address="auto", log_to_driver=False)
+        return "cluster"
+    except (ConnectionError, RuntimeError, ValueError):
+        pass
+    # a local instance: logical CPUs for the learners, evaluation and the data tasks
+    cpus = max(os.cpu_count() or 2, num_learners + eval_workers + 2)
+    ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False)
+    return "local"
+
+
+def _latest_checkpoint(out: Path) -> Path | None:
+    ck = sorted((out / "checkpoints").glob("update_*")) if (out / "checkpoints").exists() else []
+    ck = [c for c in ck if (c / ".complete").exists()]
+    return ck[-1] if ck else None
+
+
+def _save_checkpoint(algo, out: Path, updates: int, keep: int = 3) -> Path:
+    """Atomic: written to a temporary directory, marked complete, then renamed."""
+    root = out / "checkpoints"
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / f"update_{updates:08d}"
+    tmp = root / f".tmp-update_{updates:08d}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    algo.save_to_path(str(tmp.resolve()))
+    (tmp / ".complete").write_text(str(updates))
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    for old in sorted(p for p in root.glob("update_*") if p != final)[:-keep or None]:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def _flat_metrics(result: dict[str, Any]) -> dict[str, float]:
+    from plcql_ray.algorithm.plcql import EVAL_RESULTS
+
+    out = {}
+    learner = result.get("learners", {}).get("default_policy", {})
+    for k, v in learner.items():
+        if isinstance(v, int | float) and not isinstance(v, bool):
+            out[k] = float(v)
+    for k, v in result.get(EVAL_RESULTS, {}).items():
+        out[f"eval/{k}"] = float(v)
+    return out
+
+
+def plot_curves(rows: list[dict[str, float]], path: Path, has_score: bool) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.8))
+    ev = [r for r in rows if "eval/return_mean" in r]
+    key = "eval/score_mean" if has_score else "eval/return_mean"
+    if ev:
+        xs = [r["num_updates"] for r in ev]
+        ys = [r[key] for r in ev]
+        ax1.plot(xs, ys, marker="o")
+    ax1.set_xlabel("updates")
+    ax1.set_ylabel("normalised score" if has_score else "episode return")
+    ax1.set_title("evaluation (latest, not best)")
+    kk = [r for r in rows if "par/expected_k" in r]
+    if kk:
+        ax2.plot([r["num_updates"] for r in kk], [r["par/expected_k"] for r in kk])
+    ax2.set_xlabel("updates")
+    ax2.set_ylabel("E[k | s']")
+    ax2.set_title("agents replaced in the target")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        s = resolve_settings(args)
+        # --- dataset: resolve and check before anything starts ---
+        if s.get("dataset"):
+            dataset = s["dataset"]
+            # a --task given alongside --dataset must match the card
+            s["task_check"] = args.task or (s["task"] if args.config and "task" in (
+                yaml.safe_load(Path(args.config).read_text()) or {}) else None)
+        else:
+            dataset = str(ensure_dataset(s["task"], s["quality"], seed=s["seed"],
+                                         progress=not args.quiet))
+        cfg = build_config(s, dataset)
+        cfg.check()
+    except (ConfigError, DatasetError, ValueError, KeyError) as e:
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
+        print(f"error: {msg}", file=sys.stderr)
+        return 2
+
+    card = cfg.dataset_card
+    variant = cfg.core_config().variant
+    out = Path(args.output) if args.output else Path("results") / (
+        f"{card.task.replace('/', '-')}-{card.quality}-{variant}-"
+        f"{datetime.now().strftime('%Y%m%d-%H%M%S')}")
+    if out.exists() and not args.resume and any(out.iterdir()):
+        print(f"error: --output {out} exists and is not empty (use --resume to continue)",
+              file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"plcql_ray.train: {variant} on {card.task}/{card.quality} "
+          f"({card.transitions} transitions, {card.n_agents} agents)")
+    print(f"dataset: {dataset}")
+    print(f"outputs: {out.resolve()}", flush=True)
+
+    mode = _connect_ray(s["num_learners"], s["eval_workers"])
+    from ray.data import DataContext
+
+    ctx = DataContext.get_current()
+    ctx.enable_progress_bars = False
+    ctx.print_on_execution_start = False
+    algo = cfg.build_algo()
+    done = 0
+    rows: list[dict[str, float]] = []
+    metrics_path = out / "metrics.jsonl"
+    if args.resume:
+        ck = _latest_checkpoint(out)
+        if ck is not None:
+            algo.restore_from_path(str(ck.resolve()))
+            done = int((ck / ".complete").read_text())
+            if metrics_path.exists():
+                rows = [json.loads(x) for x in metrics_path.read_text().splitlines() if x]
+                rows = [r for r in rows if r.get("num_updates", 0) <= done]
+            print(f"resumed from {ck} at update {done}")
+        else:
+            print("no checkpoint to resume from; starting fresh")
+    metrics_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+    writer = None
+    try:
+        from tensorboardX import SummaryWriter
+
+        writer = SummaryWriter(str(out / "tb"))
+    except ImportError:  # pragma: no cover
+        pass
+
+    from tqdm.auto import tqdm
+
+    total = s["num_updates"]
+    per_iter = s["updates_per_iteration"]
+    eval_every = s["eval_every"] or total
+    ck_every = s["checkpoint_every"] or total
+    t_start = time.time()
+    train_time = 0.0
+    last_score = "-"
+    bar = tqdm(total=total, initial=done, unit="upd", disable=args.quiet, dynamic_ncols=True)
+    try:
+        while done < total:
+            algo.config._is_frozen = False
+            n = min(per_iter, total - done)
+            algo.config.updates_per_iteration = n
+            algo.config._is_frozen = True
+            t0 = time.time()
+            result = algo.train()
+            train_time += time.time() - t0
+            done += n
+            row = {"num_updates": done, **_flat_metrics(result)}
+            if done % eval_every == 0 or done >= total:
+                ev = algo.evaluate_actors()
+                row.update({f"eval/{k}": v for k, v in ev.to_dict().items()
+                            if k != "returns" and v is not None})
+                last_score = (f"{ev.score_mean:.1f}" if ev.score_mean is not None
+                              else f"R={ev.return_mean:.1f}")
+            row["time/wall_s"] = time.time() - t_start
+            rows.append(row)
+            with metrics_path.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+            if writer is not None:
+                for k, v in row.items():
+                    if isinstance(v, float) and math.isfinite(v):
+                        writer.add_scalar(k, v, done)
+            bar.update(n)
+            bar.set_postfix_str(
+                f"{row.get('perf/updates_per_s', float('nan')):.1f} upd/s "
+                f"td {row.get('losses/critic_td', float('nan')):.3g} "
+                f"pen {row.get('losses/penalty', float('nan')):.3g} "
+                f"k {row.get('par/mean_k', float('nan')):.2f} score {last_score}")
+            if done % ck_every == 0 or done >= total:
+                _save_checkpoint(algo, out, done)
+    finally:
+        bar.close()
+        if writer is not None:
+            writer.close()
+
+    final = next((r for r in reversed(rows) if "eval/return_mean" in r), {})
+    keys = sorted({k for r in rows for k in r})
+    with (out / "metrics.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    plot_curves(rows, out / "curves.png", card.normalised_score(0.0) is not None)
+    result = {
+        "task": card.task, "quality": card.quality, "variant": variant,
+        "dataset": dataset, "dataset_return_mean": card.returns.get("mean"),
+        "final_evaluation": "evaluation after the last update (not the best one)",
+        "score_mean": final.get("eval/score_mean"), "score_std": final.get("eval/score_std"),
+        "return_mean": final.get("eval/return_mean"), "return_std": final.get("eval/return_std"),
+        "eval_episodes": final.get("eval/episodes"),
+        "updates": done, "num_learners": s["num_learners"],
+        "wall_time_s": time.time() - t_start, "train_time_s": train_time,
+        "updates_per_s": (total / train_time) if train_time else None,
+        "ray": mode,
+        "config": {**{k: v for k, v in s.items() if k != "training"},
+                   "training": cfg.core_config().to_dict()},
+    }
+    tmp = out / "result.json.tmp"
+    tmp.write_text(json.dumps(result, indent=2, default=str) + "\n")
+    os.replace(tmp, out / "result.json")
+    algo.stop()
+    score = (f"normalised score {result['score_mean']:.1f} ± {result['score_std']:.1f}"
+             if result["score_mean"] is not None else "normalised score n/a (no expert reference)")
+    print(f"done: {done} updates in {result['wall_time_s']:.0f} s; final return "
+          f"{result['return_mean']:.2f} ± {result['return_std']:.2f} (dataset mean "
+          f"{card.returns.get('mean'):.2f}); {score}")
+    print(f"outputs: {out.resolve()}  (result.json, metrics.jsonl/csv, curves.png, checkpoints/)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,33 @@
+"""Fixtures for the RLlib tests: a small real mpe/spread dataset and a local Ray."""
+
+from __future__ import annotations
+
+import pytest
+
+
+@pytest.fixture(scope="session")
+def spread_dataset(tmp_path_factory):
+    """2000 real mpe/spread transitions from the uniform-random policy (80 episodes)."""
+    from plcql_ray.data.collect import collect
+
+    path = tmp_path_factory.mktemp("data") / "spread-random"
+    collect("mpe/spread", "random", 2000, path, seed=0, progress=False)
+    return path
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    """Local Ray on this 2-core machine with 4 logical CPUs: two learner actors plus the
+    data and evaluation tasks (each asks for a fraction of a CPU)."""
+    import ray
+
+    if ray.is_initialized():
+        ray.shutdown()
+    ray.init(num_cpus=4, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    from ray.data import DataContext
+
+    ctx = DataContext.get_current()
+    ctx.enable_progress_bars = False
+    ctx.print_on_execution_start = False
+    yield ray
+    ray.shutdown()

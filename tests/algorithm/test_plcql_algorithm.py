@@ -1,0 +1,111 @@
+"""PLCQL through RLlib on 2 CPUs with a small real dataset."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from plcql_ray.algorithm import PLCQLConfig
+from plcql_ray.core.config import ConfigError
+
+pytestmark = [pytest.mark.ray, pytest.mark.timeout(600)]
+
+SMALL = dict(critic_hidden=(32, 32), actor_hidden=(32,), par_hidden=(16,), ensemble_size=4,
+             updates_per_iteration=5, train_batch_size_per_learner=64)
+
+
+def _config(path, num_learners=0, **kw):
+    return (PLCQLConfig().dataset(str(path)).training(**{**SMALL, **kw})
+            .learners(num_learners=num_learners).debugging(seed=3)
+            .evaluation_plcql(episodes=2, workers=2, num_cpus=0.25))
+
+
+def _learner_metrics(result):
+    return result["learners"]["default_policy"]
+
+
+@pytest.mark.parametrize("num_learners", [0, 1])
+def test_single_learner_trains_with_finite_losses(spread_dataset, ray_local, num_learners):
+    algo = _config(spread_dataset, num_learners).build_algo()
+    try:
+        for _ in range(2):
+            m = _learner_metrics(algo.train())
+        for key in ("losses/critic_td", "losses/penalty", "losses/actor", "par/policy_loss",
+                    "par/value_loss", "q/mean"):
+            assert math.isfinite(m[key]), key
+        assert m["num_updates"] == 10
+        assert 1.0 <= m["par/mean_k"] <= 3.0
+        ev = algo.evaluate_actors(episodes=2)
+        assert ev.episodes == 2 and math.isfinite(ev.return_mean)
+    finally:
+        algo.stop()
+
+
+def test_two_learners_data_parallel(spread_dataset, ray_local):
+    algo = _config(spread_dataset, num_learners=2).build_algo()
+    try:
+        assert sum(algo.rows_per_learner) == 2000
+        assert all(r == 1000 for r in algo.rows_per_learner)  # each its own split
+        m = _learner_metrics(algo.train())
+        assert math.isfinite(m["losses/critic_td"]) and math.isfinite(m["par/policy_loss"])
+        # gradients are averaged: both learners hold identical networks afterwards
+        states = [r.get() for r in algo.learner_group.foreach_learner(
+            lambda learner: {k: v.detach().cpu().clone() for k, v in
+                             learner.module["default_policy"].nets.state_dict().items()})]
+        assert len(states) == 2
+        for k in states[0]:
+            torch.testing.assert_close(states[0][k], states[1][k], msg=k)
+        # ... but they trained on different data: the update counter and RNGs differ per rank
+        ranks = [r.get() for r in algo.learner_group.foreach_learner(lambda l: l._rank)]
+        assert sorted(ranks) == [0, 1]
+    finally:
+        algo.stop()
+
+
+def test_checkpoint_restore_continues_identically(spread_dataset, ray_local, tmp_path):
+    algo = _config(spread_dataset).build_algo()
+    try:
+        algo.train()
+        algo.train()
+        algo.save_to_path(str(tmp_path / "ck"))
+        expected = _learner_metrics(algo.train())
+    finally:
+        algo.stop()
+    other = _config(spread_dataset).debugging(seed=123).build_algo()
+    try:
+        other.restore_from_path(str(tmp_path / "ck"))
+        got = _learner_metrics(other.train())
+    finally:
+        other.stop()
+    assert got["num_updates"] == expected["num_updates"] == 15
+    for k in ("losses/critic_td", "losses/penalty", "losses/actor", "par/policy_loss",
+              "par/mean_k", "q/mean", "par/r_par"):
+        assert got[k] == pytest.approx(expected[k], rel=1e-6, abs=1e-7), k
+
+
+def test_config_errors_before_ray(tmp_path, spread_dataset):
+    with pytest.raises(ConfigError, match="no such dataset directory"):
+        PLCQLConfig().dataset(str(tmp_path / "missing")).check()
+    with pytest.raises(ConfigError, match="does not match the dataset"):
+        PLCQLConfig().dataset(str(spread_dataset), task="mpe/tag").check()
+    with pytest.raises(ConfigError, match="temperature: must be > 0"):
+        PLCQLConfig().dataset(str(spread_dataset)).training(temperature=0.0).check()
+    with pytest.raises(ConfigError, match=r"k: must be within 1..n \(n = 3\)"):
+        PLCQLConfig().dataset(str(spread_dataset)).training(variant="fixed-k", k=5).check()
+
+
+def test_rl_module_inference_uses_only_local_observations(spread_dataset, ray_local):
+    cfg = _config(spread_dataset)
+    cfg.validate()
+    module = cfg.get_default_rl_module_spec().build()
+    obs = torch.randn(4, 3, 18)
+    a = module.forward_inference({"obs": obs})["actions"]
+    assert a.shape == (4, 3, 5) and (a >= 0).all() and (a <= 1).all()
+    # agent 0's action does not depend on agent 1's observation (decentralised)
+    obs2 = obs.clone()
+    obs2[:, 1] += 1.0
+    a2 = module.forward_inference({"obs": obs2})["actions"]
+    np.testing.assert_allclose(a[:, 0].numpy(), a2[:, 0].numpy())

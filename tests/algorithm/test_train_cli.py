@@ -1,0 +1,85 @@
+"""`python -m plcql_ray.train` end to end, and its fail-fast input checks."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).parents[2]
+pytestmark = [pytest.mark.ray, pytest.mark.timeout(900)]
+
+
+def _run(*args, env_extra=None, timeout=600):
+    import os
+
+    env = {**os.environ, "RAY_DATA_DISABLE_PROGRESS_BARS": "1", "TQDM_DISABLE": "1",
+           **(env_extra or {})}
+    env.pop("RAY_ADDRESS", None)
+    return subprocess.run([sys.executable, "-m", "plcql_ray.train", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=timeout, env=env)
+
+
+SMALL = ["--set", "critic_hidden=[32,32]", "--set", "ensemble_size=4", "--batch-size", "64",
+         "--eval-episodes", "4", "--eval-workers", "2", "--updates-per-iteration", "10",
+         "--quiet"]
+
+
+def test_cli_writes_every_output_and_resumes(spread_dataset, tmp_path):
+    out = tmp_path / "run"
+    r = _run("--dataset", str(spread_dataset), "--num-updates", "20", "--eval-every", "10",
+             "--checkpoint-every", "10", "--output", str(out), *SMALL)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert f"outputs: {out.resolve()}" in r.stdout
+    res = json.loads((out / "result.json").read_text())
+    for key in ("score_mean", "score_std", "return_mean", "updates", "wall_time_s",
+                "updates_per_s", "config", "dataset_return_mean", "final_evaluation"):
+        assert key in res, key
+    assert res["updates"] == 20 and res["config"]["training"]["ensemble_size"] == 4
+    assert res["score_mean"] is None  # no expert reference for mpe/spread yet (returns only)
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r_["num_updates"] for r_ in rows] == [10, 20]
+    assert all("losses/critic_td" in r_ and "par/expected_k" in r_ for r_ in rows)
+    assert (out / "metrics.csv").read_text().count("\n") == 3
+    assert (out / "curves.png").stat().st_size > 1000
+    assert any((out / "tb").iterdir())
+    cks = sorted(p.name for p in (out / "checkpoints").iterdir())
+    assert cks == ["update_00000010", "update_00000020"]
+    # resume continues from the last checkpoint to the new budget
+    r2 = _run("--dataset", str(spread_dataset), "--num-updates", "30", "--eval-every", "10",
+              "--checkpoint-every", "10", "--output", str(out), "--resume", *SMALL)
+    assert r2.returncode == 0, r2.stderr[-3000:]
+    assert "resumed from" in r2.stdout and "at update 20" in r2.stdout
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r_["num_updates"] for r_ in rows] == [10, 20, 30]
+    assert json.loads((out / "result.json").read_text())["updates"] == 30
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["--dataset", "/nonexistent/plcql-data"], "no such dataset directory"),
+    (["--task", "mpe/nope"], "unknown task 'mpe/nope'"),
+    (["--variant", "fixed-k", "--k", "9"], r"k: must be within 1..n \(n = 3\)"),
+    (["--set", "temperature=0"], "temperature: must be > 0"),
+    (["--set", "alhpa=1"], r"training field\(s\) \['alhpa'\] unknown"),
+])
+def test_bad_input_fails_fast_before_ray(args, msg, spread_dataset):
+    if "--dataset" not in args:
+        args = ["--dataset", str(spread_dataset), *args] if args[0] != "--task" else args
+    t0 = time.time()
+    r = _run(*args, "--output", "/tmp/plcql-should-not-exist", timeout=120)
+    assert r.returncode == 2
+    assert msg.replace("\\", "") in r.stderr or __import__("re").search(msg, r.stderr), r.stderr
+    assert "Started a local Ray" not in r.stdout + r.stderr
+    assert time.time() - t0 < 60
+    assert not Path("/tmp/plcql-should-not-exist").exists()
+
+
+def test_task_dataset_mismatch(tmp_path, spread_dataset):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(f"task: mpe/spread-n4\ndataset: {spread_dataset}\n")
+    r = _run("--config", str(cfg), timeout=120)
+    assert r.returncode == 2 and "does not match the dataset" in r.stderr
