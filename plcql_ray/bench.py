@@ -94,7 +94,8 @@ def cmd_core(args) -> int:
                                     low=0.0, high=1.0)
     kw = dict(variant=args.variant, ensemble_size=args.ensemble,
               critic_hidden=(args.hidden, args.hidden), actor_hidden=(args.hidden, args.hidden),
-              cql_samples=args.samples, cql_sampling=args.sampling, share_actor=args.share_actor)
+              cql_samples=args.samples, cql_sampling=args.sampling, share_actor=args.share_actor,
+              penalty_precision=args.precision, compile=args.compile)
     if args.variant == "fixed-k":
         kw["k"] = args.k or 1
     cfg = CoreConfig(**kw).validate(spec.n_agents)
@@ -102,14 +103,18 @@ def cmd_core(args) -> int:
                   hidden=args.hidden, samples=args.samples, sampling=args.sampling,
                   obs=args.obs, act=args.act, discrete=args.discrete,
                   threads=torch.get_num_threads(), device=args.device,
+                  precision=args.precision, compile=args.compile,
                   torch=torch.__version__)
     runs = []
     impls = {"fast": [False], "reference": [True], "both": [False, True]}[args.impl]
     for ref in impls:
         r = time_update(cfg, spec, args.batch, args.iters, args.warmup, args.device, ref)
         runs.append(r)
+        tag = r["impl"] if r["impl"] == "reference" else (
+            f"fast{'+compile' if args.compile else ''}"
+            f"{'+bf16' if args.precision == 'bfloat16' else ''}")
         print(f"{args.variant:9s} n={args.agents:<3d} B={args.batch} E={cfg.ensemble} "
-              f"H={args.hidden} M={args.samples} [{r['impl']:9s}] "
+              f"H={args.hidden} M={args.samples} [{tag:17s}] "
               f"{r['ms_per_update']:8.2f} ms/update (p90 {r['ms_p90']:.2f})  "
               f"{r['updates_per_s']:7.2f} updates/s  target phase {r['target_phase_ms']:.2f} ms  "
               f"target evals/transition {r['target_evals_per_transition']}")
@@ -146,6 +151,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
     c.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     c.add_argument("--impl", choices=["fast", "reference", "both"], default="fast")
+    c.add_argument("--precision", choices=["float32", "bfloat16"], default="float32",
+                   help="penalty matmul precision")
+    c.add_argument("--compile", action="store_true", help="torch.compile the penalty")
     c.add_argument("--json", default=None, help="write the figures to this file")
     c.set_defaults(fn=cmd_core)
     return p

@@ -36,10 +36,13 @@ RUN_KEYS = ("task", "quality", "dataset", "num_updates", "batch_size", "num_lear
             "checkpoint_every", "updates_per_iteration", "training")
 DEFAULTS: dict[str, Any] = {
     "task": DEFAULT_TASK, "quality": DEFAULT_QUALITY, "dataset": None,
-    "num_updates": 1500, "batch_size": 256, "num_learners": 0, "num_gpus_per_learner": 0,
-    "eval_every": 250, "eval_episodes": 50, "eval_workers": 2, "seed": 0,
+    "num_updates": 2500, "batch_size": 1024, "num_learners": 0, "num_gpus_per_learner": 0,
+    "eval_every": 500, "eval_episodes": 50, "eval_workers": 2, "seed": 0,
     "checkpoint_every": 500, "updates_per_iteration": 50,
 }
+# Speed settings of the main job (same math; bf16 matmuls in the penalty only, measured
+# 0.2-0.6% relative gradient error): about 3x more updates in the same wall time on CPU.
+DEFAULT_TRAINING: dict[str, Any] = {"compile": True, "penalty_precision": "bfloat16"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -77,7 +80,7 @@ def _parse_value(v: str) -> Any:
 def resolve_settings(args: argparse.Namespace) -> dict[str, Any]:
     """Defaults <- YAML --config <- command-line flags. Validates names up front."""
     s = dict(DEFAULTS)
-    training: dict[str, Any] = {}
+    training: dict[str, Any] = dict(DEFAULT_TRAINING)
     if args.config:
         path = Path(args.config)
         if not path.exists():

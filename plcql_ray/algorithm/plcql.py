@@ -94,6 +94,8 @@ class PLCQLConfig(AlgorithmConfig):
         par_entropy=NotProvided,
         normalize_advantage=NotProvided,
         penalty_chunk=NotProvided,
+        penalty_precision=NotProvided,
+        compile=NotProvided,
         updates_per_iteration=NotProvided,
         **kwargs,
     ) -> PLCQLConfig:
@@ -131,6 +133,8 @@ class PLCQLConfig(AlgorithmConfig):
             par_entropy: entropy bonus of the PAR policy
             normalize_advantage: batch-normalise the bandit advantage
             penalty_chunk: transitions per penalty chunk; 0 -> auto (CPU: cache-sized)
+            penalty_precision: "bfloat16": autocast the penalty's matmuls (~2x)
+            compile: torch.compile the penalty (fused kernels; 10-30 s to compile)
             updates_per_iteration: PLCQL updates per learner per ``train()`` call.
         """
         if gamma is not NotProvided:
@@ -196,6 +200,10 @@ class PLCQLConfig(AlgorithmConfig):
             self.normalize_advantage = normalize_advantage
         if penalty_chunk is not NotProvided:
             self.penalty_chunk = penalty_chunk
+        if penalty_precision is not NotProvided:
+            self.penalty_precision = penalty_precision
+        if compile is not NotProvided:
+            self.compile = compile
         if updates_per_iteration is not NotProvided:
             self.updates_per_iteration = updates_per_iteration
         return self

@@ -235,6 +235,7 @@ class PLCQLUpdater:
         # input for every counterfactual row, one unchunked pass). Same math and RNG
         # draws; used by tests as an oracle and by the benchmark as the baseline.
         self.reference = reference
+        self._compiled_penalty = None
         self.num_updates = 0
         n = spec.n_agents
         w = torch.full((n,), 1.0 / n) if cfg.cf_weights is None else torch.tensor(cfg.cf_weights)
@@ -374,10 +375,14 @@ class PLCQLUpdater:
             return self.cfg.penalty_chunk
         if self.device.type != "cpu":
             return B  # one large kernel per layer is best on accelerators
-        # keep one chunk's hidden activations (E x rows x H floats) around 4 MiB
+        # keep one chunk's hidden activations (E x rows x H) around 4 MiB (measured best on
+        # a 2-core EPYC); a power of two, so common batch sizes split into equal chunks
+        # (one compiled shape)
         per_transition = self.cfg.ensemble * self.spec.n_agents * max(self.cfg.critic_hidden)
         per_transition *= self._samples_per_agent()
-        return max(16, min(B, (1 << 20) // max(per_transition, 1)))
+        budget = (1 << 21) if self.cfg.penalty_precision == "bfloat16" else (1 << 20)
+        chunk = max(16, budget // max(per_transition, 1))
+        return min(B, 1 << (chunk.bit_length() - 1))
 
     def _samples_per_agent(self) -> int:
         if self.spec.discrete:
@@ -415,35 +420,54 @@ class PLCQLUpdater:
                              - d * (np.log(sig) + 0.5 * np.log(2 * np.pi)))
             return torch.cat(parts, dim=2), torch.cat(logds, dim=2)
 
+    def _penalty_term(self, s: torch.Tensor, a: torch.Tensor, cand: torch.Tensor | None,
+                      logd: torch.Tensor | float, legal: torch.Tensor | None) -> torch.Tensor:
+        """sum over members and rows of the chunk's counterfactual term (a scalar)."""
+        cfg, critic = self.cfg, self.nets.critic
+        with torch.autocast(self.device.type, dtype=torch.bfloat16,
+                            enabled=cfg.penalty_precision == "bfloat16"):
+            if self.spec.discrete:
+                q = critic.counterfactual_onehot(s, a)  # (E, n, b, K)
+            elif self.reference:
+                q = critic.naive_counterfactual(s, a, cand)  # (E, n, b, M')
+            else:
+                q = critic.counterfactual(s, a, cand)
+        q = q.float()
+        if self.spec.discrete:
+            term = L.cf_logsumexp_discrete(q, legal, self.cf_weights, cfg.lse_temperature)
+        elif cfg.penalty_form == "expectation":
+            term = L.cf_expectation(q, self.cf_weights)
+        else:
+            term = L.cf_logsumexp(q, logd, self.cf_weights, cfg.lse_temperature)
+        return term.sum()
+
+    def _penalty_fn(self):
+        if self._compiled_penalty is None:
+            fn = self._penalty_term
+            if self.cfg.compile and not self.reference:
+                fn = torch.compile(fn, dynamic=False)
+            self._compiled_penalty = fn
+        return self._compiled_penalty
+
     def _penalty_backward(self, b: Batch, a_enc: torch.Tensor) -> torch.Tensor:
         """Backward of alpha * sum_j mean_b cf_term, in cache-sized chunks of the batch.
 
         The chunks' gradients add up to the full batch's exactly; returns the detached
         value sum_j mean_b cf_term (alpha not applied).
         """
-        cfg, critic = self.cfg, self.nets.critic
-        B = b.size
+        cfg, B = self.cfg, b.size
         if cfg.alpha == 0:
             return torch.zeros((), device=self.device)
-        if not self.spec.discrete:
-            cand, logd = self._cf_candidates(b)
+        cand, logd = (None, 0.0) if self.spec.discrete else self._cf_candidates(b)
+        legal = b.legal.transpose(0, 1) if self.spec.discrete else None  # (n, B, K)
         chunk = B if self.reference else self._penalty_chunk(B)
+        fn = self._penalty_fn()
         total = torch.zeros((), device=self.device)
         for s0 in range(0, B, chunk):
             sl = slice(s0, min(B, s0 + chunk))
-            if self.spec.discrete:
-                q_all = critic.counterfactual_onehot(b.state[sl], a_enc[sl])  # (E, n, b, K)
-                term = L.cf_logsumexp_discrete(q_all, b.legal[sl].transpose(0, 1),
-                                               self.cf_weights, cfg.lse_temperature)
-            else:
-                cf = critic.naive_counterfactual if self.reference else critic.counterfactual
-                q_cf = cf(b.state[sl], a_enc[sl], cand[:, sl])  # (E, n, b, M')
-                if cfg.penalty_form == "expectation":
-                    term = L.cf_expectation(q_cf, self.cf_weights)
-                else:
-                    ld = logd if isinstance(logd, float) else logd[:, sl]
-                    term = L.cf_logsumexp(q_cf, ld, self.cf_weights, cfg.lse_temperature)
-            part = term.sum() / B  # contributes to sum_j mean_b
+            part = fn(b.state[sl], a_enc[sl], None if cand is None else cand[:, sl],
+                      logd if isinstance(logd, float) else logd[:, sl],
+                      None if legal is None else legal[:, sl]) / B
             (cfg.alpha * part).backward()
             total = total + part.detach()
         return total

@@ -109,3 +109,20 @@ def test_rl_module_inference_uses_only_local_observations(spread_dataset, ray_lo
     obs2[:, 1] += 1.0
     a2 = module.forward_inference({"obs": obs2})["actions"]
     np.testing.assert_allclose(a[:, 0].numpy(), a2[:, 0].numpy())
+
+
+def test_training_builder_covers_every_core_field():
+    """Every CoreConfig field is a keyword of PLCQLConfig.training() and round-trips."""
+    import inspect
+    from dataclasses import fields
+
+    from plcql_ray.core.config import CoreConfig
+
+    params = inspect.signature(PLCQLConfig.training).parameters
+    names = [f.name for f in fields(CoreConfig) if f.name != "extra"]
+    assert [n for n in names if n not in params] == []
+    values = {"variant": "fixed-k", "k": 2, "temperature": 3.5, "alpha": 0.25,
+              "compile": True, "penalty_precision": "bfloat16", "gamma": 0.9}
+    cfg = PLCQLConfig().training(**values)
+    core = cfg.core_config()
+    assert all(getattr(core, k) == v for k, v in values.items())
