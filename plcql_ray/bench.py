@@ -128,6 +128,61 @@ def cmd_core(args) -> int:
     return 0
 
 
+def cmd_algo(args) -> int:
+    """Updates/s through ``algo.train()`` against the bare core update, same shapes, one run."""
+    import os
+    import tempfile
+
+    import ray
+
+    from plcql_ray.algorithm import PLCQLConfig
+    from plcql_ray.data.collect import collect
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    tmp = tempfile.mkdtemp(prefix="plcql-bench-")
+    path = os.path.join(tmp, "spread-random")
+    collect("mpe/spread", "random", args.transitions, path, seed=0, progress=False)
+    training = dict(variant=args.variant, ensemble_size=args.ensemble,
+                    penalty_precision=args.precision, compile=args.compile)
+    ray.init(num_cpus=max(4, args.num_learners + 2), include_dashboard=False,
+             log_to_driver=False)
+    from ray.data import DataContext
+
+    DataContext.get_current().enable_progress_bars = False
+    cfg = (PLCQLConfig().dataset(path)
+           .training(train_batch_size_per_learner=args.batch,
+                     updates_per_iteration=args.updates_per_iteration, **training)
+           .learners(num_learners=args.num_learners).debugging(seed=0))
+    algo = cfg.build_algo()
+    algo.train()  # warm-up (and compilation, if any)
+    t0 = time.perf_counter()
+    learner = []
+    for _ in range(args.iters):
+        r = algo.train()["learners"]["default_policy"]
+        learner.append(r)
+    wall = time.perf_counter() - t0
+    algo_rate = args.iters * args.updates_per_iteration / wall
+    wait = statistics.mean(r["perf/data_wait_frac"] for r in learner)
+    spec = cfg.agent_spec()
+    algo.stop()
+    ray.shutdown()
+    core_cfg = CoreConfig(**training).validate(spec.n_agents)
+    core = time_update(core_cfg, spec, args.batch, max(10, args.updates_per_iteration),
+                       3 if args.compile else 2)
+    out = {"algo_updates_per_s": algo_rate, "core_updates_per_s": core["updates_per_s"],
+           "ratio": algo_rate / core["updates_per_s"], "data_wait_frac": wait,
+           "shapes": {"batch": args.batch, "ensemble": core_cfg.ensemble, "agents": spec.n_agents,
+                      "num_learners": args.num_learners, "compile": args.compile,
+                      "precision": args.precision}}
+    print(f"algo.train(): {algo_rate:.2f} updates/s   core update: {core['updates_per_s']:.2f} "
+          f"updates/s   ratio {out['ratio']:.2f}   data wait {100 * wait:.2f}% of learner time")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m plcql_ray.bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -156,6 +211,20 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--compile", action="store_true", help="torch.compile the penalty")
     c.add_argument("--json", default=None, help="write the figures to this file")
     c.set_defaults(fn=cmd_core)
+
+    g = sub.add_parser("algo", help="updates/s through algo.train() vs the core, same shapes")
+    g.add_argument("--variant", choices=VARIANTS, default="plcql")
+    g.add_argument("--batch", type=int, default=1024)
+    g.add_argument("--ensemble", type=int, default=None)
+    g.add_argument("--transitions", type=int, default=20_000)
+    g.add_argument("--iters", type=int, default=4, help="timed train() iterations")
+    g.add_argument("--updates-per-iteration", type=int, default=25)
+    g.add_argument("--num-learners", type=int, default=0)
+    g.add_argument("--precision", choices=["float32", "bfloat16"], default="float32")
+    g.add_argument("--compile", action="store_true")
+    g.add_argument("--threads", type=int, default=0)
+    g.add_argument("--json", default=None)
+    g.set_defaults(fn=cmd_algo)
     return p
 
 

@@ -133,22 +133,6 @@ def build_config(s: dict[str, Any], dataset: str):
     return cfg
 
 
-def _connect_ray(num_learners: int, eval_workers: int) -> str:
-    import ray
-
-    if ray.is_initialized():
-        return "existing"
-    try:
-        ray.init(address="auto", log_to_driver=False)
-        return "cluster"
-    except (ConnectionError, RuntimeError, ValueError):
-        pass
-    # a local instance: logical CPUs for the learners, evaluation and the data tasks
-    cpus = max(os.cpu_count() or 2, num_learners + eval_workers + 2)
-    ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False)
-    return "local"
-
-
 def _latest_checkpoint(out: Path) -> Path | None:
     ck = sorted((out / "checkpoints").glob("update_*")) if (out / "checkpoints").exists() else []
     ck = [c for c in ck if (c / ".complete").exists()]
@@ -173,15 +157,13 @@ def _save_checkpoint(algo, out: Path, updates: int, keep: int = 3) -> Path:
 
 
 def _flat_metrics(result: dict[str, Any]) -> dict[str, float]:
-    from plcql_ray.algorithm.plcql import EVAL_RESULTS
-
+    """The learner's metrics. Evaluations are added by the caller only on the rows where
+    one ran (the algorithm's result repeats the latest one, for Tune)."""
     out = {}
     learner = result.get("learners", {}).get("default_policy", {})
     for k, v in learner.items():
         if isinstance(v, int | float) and not isinstance(v, bool):
             out[k] = float(v)
-    for k, v in result.get(EVAL_RESULTS, {}).items():
-        out[f"eval/{k}"] = float(v)
     return out
 
 
@@ -247,7 +229,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"dataset: {dataset}")
     print(f"outputs: {out.resolve()}", flush=True)
 
-    mode = _connect_ray(s["num_learners"], s["eval_workers"])
+    from plcql_ray import ray_setup
+
+    mode = ray_setup.connect(local_cpus=s["num_learners"] + s["eval_workers"] + 2)
     from ray.data import DataContext
 
     ctx = DataContext.get_current()

@@ -312,6 +312,21 @@ class PLCQL(Algorithm):
     def get_default_config(cls) -> PLCQLConfig:
         return PLCQLConfig()
 
+    @classmethod
+    @override(Algorithm)
+    def default_resource_request(cls, config):
+        """RLlib's bundles (main process, learners) plus PLCQL's own child tasks: the
+        Ray Data read/pre-learner tasks and the evaluation workers. Tune captures a
+        trial's child tasks in its placement group, so without these bundles they
+        would wait forever for CPUs the group does not have."""
+        from ray.tune.execution.placement_groups import PlacementGroupFactory
+
+        pgf = super().default_resource_request(config)
+        cfg = config if isinstance(config, AlgorithmConfig) else \
+            cls.get_default_config().update_from_dict(config)
+        extra = [{"CPU": cfg.data_num_cpus}] + [{"CPU": cfg.eval_num_cpus}] * cfg.eval_workers
+        return PlacementGroupFactory(bundles=pgf.bundles + extra, strategy=pgf.strategy)
+
     @override(Algorithm)
     def setup(self, config) -> None:
         super().setup(config)

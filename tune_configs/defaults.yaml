@@ -1,0 +1,37 @@
+# Every PLCQL algorithm default, one comment per key.
+# This file and plcql_ray/core/config.py:CoreConfig agree field for field
+# (tests/test_tune_configs.py checks it). Defaults follow CFCQL's MPE spread settings.
+training:
+  variant: plcql  # one of VARIANTS
+  k: null  # fixed-k only: agents replaced per transition (1..n)
+  ensemble_size: null  # Q members E; None -> 10 (2 for cfcql, its twin Q)
+  critic_hidden: [64, 64]  # Q-ensemble hidden widths
+  actor_hidden: [64, 64]  # per-agent actor hidden widths
+  par_hidden: [64, 64]  # PAR policy and value baseline hidden widths
+  share_actor: false  # one actor for all agents with an agent-id input
+  gamma: 0.95  # discount
+  tau: 0.01  # Polyak rate of target critic and target actors
+  critic_lr: 0.01  # Adam learning rate of the Q ensemble
+  actor_lr: 0.01  # Adam learning rate of the actors
+  target_noise: 0.05  # target-policy smoothing sigma (fraction of half-range)
+  target_noise_clip: 0.1  # clip of that noise (same units)
+  policy_delay: 2  # critic updates per actor update
+  actor_reg: 0.001  # weight of the actor's pre-tanh action-magnitude penalty
+  actor_entropy: 0.01  # discrete actors: entropy bonus beta
+  max_grad_norm: null  # clip each optimiser's gradient norm (None: off)
+  alpha: 1.0  # weight of the penalty xi_c
+  cql_samples: 10  # M samples per agent and sampling scheme (continuous)
+  cql_sampling: uniform  # "uniform" (MPE) or "uniform+policy" (MaMuJoCo, 3M samples)
+  cql_policy_noise: 0.2  # std of the Gaussian around policy samples (uniform+policy)
+  penalty_form: logsumexp  # "logsumexp" (CFCQL) or "expectation" (eq. 5)
+  lse_temperature: 1.0  # temperature of the logsumexp
+  cf_weights: null  # lambda_i per agent; None -> uniform 1/n
+  temperature: 1.0  # T in w = sigmoid(-u_Q T) + 0.5
+  par_lr: 0.0003  # Adam learning rate of PAR policy and value baseline
+  ppo_clip: 0.2  # PPO clip epsilon
+  ppo_epochs: 4  # PPO passes over each batch
+  par_entropy: 0.0  # entropy bonus of the PAR policy
+  normalize_advantage: true  # batch-normalise the bandit advantage
+  penalty_chunk: 0  # transitions per penalty chunk; 0 -> auto (CPU: cache-sized)
+  penalty_precision: float32  # "bfloat16": autocast the penalty's matmuls (~2x)
+  compile: false  # torch.compile the penalty (fused kernels; 10-30 s to compile)

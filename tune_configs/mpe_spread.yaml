@@ -1,0 +1,20 @@
+# mpe/spread (cooperative navigation) with CFCQL's published settings (ALGORITHM.md):
+# batch 1024, hidden 64, lr 0.01, tau 0.01, gamma 0.95. CFCQL's alpha per quality:
+# random 0.5, medium-replay 1.0, medium 5.0, expert 2.5 (pick with --set alpha=...).
+# Usage: python -m plcql_ray.train --config tune_configs/mpe_spread.yaml
+task: mpe/spread
+quality: random
+batch_size: 1024              # minibatch per learner
+num_updates: 2500             # the built-in budget (about 5 minutes on 2 CPUs)
+eval_every: 500               # updates between evaluations
+eval_episodes: 50             # episodes per evaluation
+training:
+  alpha: 0.5                  # CFCQL's alpha for random data
+  critic_lr: 0.01             # MPE spread learning rates
+  actor_lr: 0.01
+  tau: 0.01
+  gamma: 0.95
+  critic_hidden: [64, 64]
+  actor_hidden: [64, 64]
+  compile: true               # fused penalty kernels
+  penalty_precision: bfloat16 # bf16 matmuls in the penalty (same math, ~2x)
