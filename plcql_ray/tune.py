@@ -199,8 +199,10 @@ def run_task(sweep: Sweep, entry: TaskEntry, out: Path, resume: bool) -> list[di
 
     if resume and tune.Tuner.can_restore(str(exp_dir.resolve())):
         print(f"[{entry.name}] resuming the interrupted search in {exp_dir}", flush=True)
+        # param_space again: Tune stored object references (module classes) as placeholders
         tuner = tune.Tuner.restore(str(exp_dir.resolve()), trainable=PLCQL,
-                                   resume_errored=True, restart_errored=False)
+                                   param_space=config, resume_errored=True,
+                                   restart_errored=False)
     else:
         scheduler = None
         if sweep.scheduler["type"] == "asha":
@@ -213,7 +215,9 @@ def run_task(sweep: Sweep, entry: TaskEntry, out: Path, resume: bool) -> list[di
             PLCQL,
             param_space=config,
             tune_config=tune.TuneConfig(metric=metric, mode="max", search_alg=search,
-                                        scheduler=scheduler, num_samples=sweep.num_samples),
+                                        scheduler=scheduler, num_samples=sweep.num_samples,
+                                        trial_name_creator=_trial_name,
+                                        trial_dirname_creator=_trial_name),
             run_config=RunConfig(
                 name=entry.name, storage_path=storage,
                 stop={"training_iteration": iters},
@@ -238,6 +242,10 @@ def run_task(sweep: Sweep, entry: TaskEntry, out: Path, resume: bool) -> list[di
             "error": str(r.error) if r.error else "",
         })
     return rows, metric, space_specs, dataset
+
+
+def _trial_name(trial) -> str:
+    return f"plcql_{trial.trial_id}"
 
 
 def _get(d: dict, dotted: str):
@@ -274,8 +282,7 @@ def optuna_plots(rows, space_specs, out_dir: Path, title: str) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import optuna
-    from optuna.distributions import (CategoricalDistribution, FloatDistribution,
-                                      IntDistribution)
+    from optuna.distributions import CategoricalDistribution, FloatDistribution, IntDistribution
 
     def dist(spec):
         t = spec["type"]
@@ -296,7 +303,6 @@ def optuna_plots(rows, space_specs, out_dir: Path, title: str) -> list[Path]:
     written = []
     if len(study.trials) >= 1:
         ax = optuna.visualization.matplotlib.plot_optimization_history(study)
-        ax.set_title(f"{title}: optimisation history")
         p = out_dir / "optuna_history.png"
         ax.figure.savefig(p, dpi=100, bbox_inches="tight")
         plt.close(ax.figure)
@@ -307,7 +313,6 @@ def optuna_plots(rows, space_specs, out_dir: Path, title: str) -> list[Path]:
             ax = optuna.visualization.matplotlib.plot_param_importances(study, evaluator=evaluator)
         except Exception:  # too few trials for PED-ANOVA: fall back to Optuna's default
             ax = optuna.visualization.matplotlib.plot_param_importances(study)
-        ax.set_title(f"{title}: parameter importance")
         p = out_dir / "optuna_importance.png"
         ax.figure.savefig(p, dpi=100, bbox_inches="tight")
         plt.close(ax.figure)
@@ -359,8 +364,11 @@ def main(argv: list[str] | None = None) -> int:
 
     os.environ.setdefault("RAY_DATA_DISABLE_PROGRESS_BARS", "1")
     tr = sweep.trial
-    per_trial = 1 + tr["data_num_cpus"] + tr["eval_workers"] * tr["eval_num_cpus"] + \
-        tr["num_learners"] * tr["num_cpus_per_learner"]
+    # each trial's placement group (trial actor, learners, evaluation workers), plus one
+    # CPU outside every group for its Ray Data tasks, which never run inside a group
+    # (Ray Data's file-listing task asks for a whole CPU)
+    per_trial = 1 + tr["eval_workers"] * tr["eval_num_cpus"] + \
+        tr["num_learners"] * tr["num_cpus_per_learner"] + max(1.0, tr["data_num_cpus"])
     ray_setup.connect(args.address,
                       local_cpus=math.ceil(per_trial * sweep.max_concurrent_trials))
 

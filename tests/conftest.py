@@ -113,3 +113,13 @@ def ray_2cpu():
     ctx.print_on_execution_start = False
     yield ray
     ray.shutdown()
+
+
+@pytest.fixture(scope="session")
+def spread_dataset_for_tune(tmp_path_factory):
+    """A small real mpe/spread random dataset (1000 transitions)."""
+    from plcql_ray.data.collect import collect
+
+    path = tmp_path_factory.mktemp("tune-data") / "spread-random"
+    collect("mpe/spread", "random", 1000, path, seed=0, progress=False)
+    return path

@@ -315,16 +315,20 @@ class PLCQL(Algorithm):
     @classmethod
     @override(Algorithm)
     def default_resource_request(cls, config):
-        """RLlib's bundles (main process, learners) plus PLCQL's own child tasks: the
-        Ray Data read/pre-learner tasks and the evaluation workers. Tune captures a
-        trial's child tasks in its placement group, so without these bundles they
-        would wait forever for CPUs the group does not have."""
+        """RLlib's bundles (main process, learners) plus one per evaluation worker.
+
+        Tune captures a trial's child tasks (the evaluation workers) in its placement
+        group, so they need bundles of their own. Ray Data's read and pre-learner tasks
+        are the exception: Ray Data schedules them with its own strategy, outside any
+        placement group, so they need CPUs left free in the cluster (``plcql_ray.tune``
+        sizes a local instance that way); reserving them here would only strand CPUs.
+        """
         from ray.tune.execution.placement_groups import PlacementGroupFactory
 
         pgf = super().default_resource_request(config)
         cfg = config if isinstance(config, AlgorithmConfig) else \
             cls.get_default_config().update_from_dict(config)
-        extra = [{"CPU": cfg.data_num_cpus}] + [{"CPU": cfg.eval_num_cpus}] * cfg.eval_workers
+        extra = [{"CPU": cfg.eval_num_cpus}] * cfg.eval_workers
         return PlacementGroupFactory(bundles=pgf.bundles + extra, strategy=pgf.strategy)
 
     @override(Algorithm)

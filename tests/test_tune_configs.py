@@ -1,0 +1,60 @@
+"""tune_configs/: the defaults file agrees with the config class; every file loads."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import fields
+from pathlib import Path
+
+import pytest
+import yaml
+
+from plcql_ray.core.config import CoreConfig
+from plcql_ray.tune import load_sweep
+
+CONFIGS = Path(__file__).parents[1] / "tune_configs"
+
+
+def test_defaults_yaml_agrees_with_core_config_field_for_field():
+    text = (CONFIGS / "defaults.yaml").read_text()
+    training = yaml.safe_load(text)["training"]
+    want = {f.name: getattr(CoreConfig(), f.name) for f in fields(CoreConfig) if f.name != "extra"}
+    assert list(training) == list(want)  # same fields, same order
+    for k, v in want.items():
+        got = training[k]
+        assert (tuple(got) if isinstance(got, list) else got) == v, k
+    # a comment on every key
+    keyed = [ln for ln in text.splitlines() if re.match(r"^  \w+:", ln)]
+    assert len(keyed) == len(want) and all("  # " in ln for ln in keyed)
+
+
+@pytest.mark.parametrize("name", ["smoke.yaml", "paper_sweep.yaml"])
+def test_sweep_files_load(name):
+    sweep = load_sweep(CONFIGS / name)
+    assert {"temperature", "alpha", "ensemble_size"} <= set(sweep.search)
+    assert sweep.tasks and sweep.num_samples >= 4
+
+
+def test_task_file_is_accepted_by_train():
+    from plcql_ray.train import build_parser, resolve_settings
+
+    s = resolve_settings(build_parser().parse_args(["--config", str(CONFIGS / "mpe_spread.yaml")]))
+    assert s["task"] == "mpe/spread" and s["training"]["alpha"] == 0.5
+    CoreConfig.from_dict(s["training"]).validate(3)
+
+
+@pytest.mark.parametrize("doc,msg", [
+    ({"tasks": []}, "'tasks' must list at least one task"),
+    ({"tasks": [{"task": "mpe/spread", "quality": "random"}],
+      "search": {"alpha": {"type": "loguniform", "low": 0, "high": 1}}}, "loguniform needs low > 0"),
+    ({"tasks": [{"task": "mpe/spread", "quality": "random"}],
+      "search": {"alfa": {"type": "uniform", "low": 0, "high": 1}}}, "'alfa' is not a PLCQL field"),
+    ({"tasks": [{"task": "mpe/spread", "quality": "random"}], "trail": {}}, r"unknown key\(s\)"),
+])
+def test_bad_sweep_files_fail_clearly(tmp_path, doc, msg):
+    from plcql_ray.core.config import ConfigError
+
+    f = tmp_path / "bad.yaml"
+    f.write_text(yaml.safe_dump(doc))
+    with pytest.raises(ConfigError, match=msg):
+        load_sweep(f)
