@@ -32,12 +32,12 @@ from plcql_ray.data.schema import DatasetError
 DEFAULT_TASK = "mpe/spread"
 DEFAULT_QUALITY = "random"
 RUN_KEYS = ("task", "quality", "dataset", "num_updates", "batch_size", "num_learners",
-            "num_gpus_per_learner", "eval_every", "eval_episodes", "eval_workers", "seed",
-            "checkpoint_every", "updates_per_iteration", "training")
+            "num_gpus_per_learner", "num_cpus_per_learner", "eval_every", "eval_episodes",
+            "eval_workers", "seed", "checkpoint_every", "updates_per_iteration", "training")
 DEFAULTS: dict[str, Any] = {
     "task": DEFAULT_TASK, "quality": DEFAULT_QUALITY, "dataset": None,
     "num_updates": 2500, "batch_size": 1024, "num_learners": 0, "num_gpus_per_learner": 0,
-    "eval_every": 500, "eval_episodes": 50, "eval_workers": 2, "seed": 0,
+    "num_cpus_per_learner": 1, "eval_every": 500, "eval_episodes": 50, "eval_workers": 2, "seed": 0,
     "checkpoint_every": 500, "updates_per_iteration": 50,
 }
 # Speed settings of the main job (same math; bf16 matmuls in the penalty only, measured
@@ -57,6 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     a("--num-updates", type=int, help="total PLCQL updates per learner")
     a("--num-learners", type=int, help="0: learn in this process; N >= 1: N Ray learner actors")
     a("--num-gpus-per-learner", type=float, help="GPUs per learner (0: CPU)")
+    a("--num-cpus-per-learner", type=float, help="CPUs per learner actor (default 1)")
     a("--batch-size", type=int, help="minibatch size per learner")
     a("--eval-every", type=int, help="evaluate every N updates (0: only at the end)")
     a("--eval-episodes", type=int, help="episodes per evaluation")
@@ -126,7 +127,8 @@ def build_config(s: dict[str, Any], dataset: str):
         .training(train_batch_size_per_learner=s["batch_size"],
                   updates_per_iteration=s["updates_per_iteration"], **s["training"])
         .learners(num_learners=s["num_learners"],
-                  num_gpus_per_learner=s["num_gpus_per_learner"])
+                  num_gpus_per_learner=s["num_gpus_per_learner"],
+                  num_cpus_per_learner=s["num_cpus_per_learner"])
         .debugging(seed=s["seed"])
         .evaluation_plcql(interval=0, episodes=s["eval_episodes"], workers=s["eval_workers"])
     )
@@ -231,7 +233,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from plcql_ray import ray_setup
 
-    mode = ray_setup.connect(local_cpus=s["num_learners"] + s["eval_workers"] + 2)
+    mode = ray_setup.connect(local_cpus=math.ceil(
+        s["num_learners"] * s["num_cpus_per_learner"]) + s["eval_workers"] + 2)
     from ray.data import DataContext
 
     ctx = DataContext.get_current()
@@ -325,6 +328,7 @@ def main(argv: list[str] | None = None) -> int:
         "return_mean": final.get("eval/return_mean"), "return_std": final.get("eval/return_std"),
         "eval_episodes": final.get("eval/episodes"),
         "updates": done, "num_learners": s["num_learners"],
+        "learner_nodes": algo.learner_nodes,
         "wall_time_s": time.time() - t_start, "train_time_s": train_time,
         "updates_per_s": (total / train_time) if train_time else None,
         "ray": mode,

@@ -121,7 +121,8 @@ def load_sweep(path: str | Path) -> Sweep:
     trial = {**TRIAL_DEFAULTS, **(y.get("trial") or {})}
     unknown = sorted(set(trial) - set(TRIAL_DEFAULTS))
     if unknown:
-        raise ConfigError(f"{where}: trial key(s) {unknown} unknown; known: {sorted(TRIAL_DEFAULTS)}")
+        raise ConfigError(
+            f"{where}: trial key(s) {unknown} unknown; known: {sorted(TRIAL_DEFAULTS)}")
     if trial["num_updates"] % trial["updates_per_iteration"]:
         raise ConfigError(f"{where}: trial.num_updates must be a multiple of "
                           f"trial.updates_per_iteration")

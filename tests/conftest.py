@@ -98,9 +98,9 @@ def synthetic_dataset(tmp_path):
     return path, card, eps
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def ray_2cpu():
-    """A local Ray instance with 2 CPUs (this project's CI machine), shared per session."""
+    """A local Ray instance with 2 CPUs (this project's CI machine), per test module."""
     import ray
 
     if not ray.is_initialized():
@@ -115,11 +115,12 @@ def ray_2cpu():
     ray.shutdown()
 
 
+
 @pytest.fixture(scope="session")
-def spread_dataset_for_tune(tmp_path_factory):
-    """A small real mpe/spread random dataset (1000 transitions)."""
+def spread_dataset(tmp_path_factory):
+    """2000 real mpe/spread transitions from the uniform-random policy (80 episodes)."""
     from plcql_ray.data.collect import collect
 
-    path = tmp_path_factory.mktemp("tune-data") / "spread-random"
-    collect("mpe/spread", "random", 1000, path, seed=0, progress=False)
+    path = tmp_path_factory.mktemp("data") / "spread-random"
+    collect("mpe/spread", "random", 2000, path, seed=0, progress=False)
     return path

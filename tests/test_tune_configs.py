@@ -46,7 +46,8 @@ def test_task_file_is_accepted_by_train():
 @pytest.mark.parametrize("doc,msg", [
     ({"tasks": []}, "'tasks' must list at least one task"),
     ({"tasks": [{"task": "mpe/spread", "quality": "random"}],
-      "search": {"alpha": {"type": "loguniform", "low": 0, "high": 1}}}, "loguniform needs low > 0"),
+      "search": {"alpha": {"type": "loguniform", "low": 0, "high": 1}}},
+     "loguniform needs low > 0"),
     ({"tasks": [{"task": "mpe/spread", "quality": "random"}],
       "search": {"alfa": {"type": "uniform", "low": 0, "high": 1}}}, "'alfa' is not a PLCQL field"),
     ({"tasks": [{"task": "mpe/spread", "quality": "random"}], "trail": {}}, r"unknown key\(s\)"),

@@ -28,7 +28,7 @@ def _finished_trials(exp: Path, iters: int) -> dict[str, int]:
     return out
 
 
-def test_sweep_resume_after_killed_driver(tmp_path, spread_dataset_for_tune):
+def test_sweep_resume_after_killed_driver(tmp_path, spread_dataset):
     sweep = {
         "name": "resume", "defaults": str(ROOT / "tune_configs" / "defaults.yaml"),
         "num_samples": 3, "max_concurrent_trials": 1, "seed": 1,
@@ -39,7 +39,7 @@ def test_sweep_resume_after_killed_driver(tmp_path, spread_dataset_for_tune):
         "search": {"temperature": {"type": "loguniform", "low": 0.1, "high": 10.0},
                    "ensemble_size": {"type": "choice", "values": [2, 4]}},
         "tasks": [{"task": "mpe/spread", "quality": "random",
-                   "dataset": str(spread_dataset_for_tune)}],
+                   "dataset": str(spread_dataset)}],
     }
     f = tmp_path / "sweep.yaml"
     f.write_text(yaml.safe_dump(sweep))

@@ -339,6 +339,10 @@ class PLCQL(Algorithm):
         rows = [r.get() for r in self.learner_group.foreach_learner(
             lambda learner, splits=splits: learner.load_data(splits))]
         self.rows_per_learner = rows
+        import ray
+
+        self.learner_nodes = [r.get() for r in self.learner_group.foreach_learner(
+            lambda learner: ray.get_runtime_context().get_node_id())]
 
     @override(Algorithm)
     def training_step(self) -> None:

@@ -305,7 +305,8 @@ class PLCQLUpdater:
                 expected_k = mask.sum(-1).float().mean()
                 par_ent = nan
             k_used = mask.sum(-1)  # (B,) agents actually replaced
-            hist = torch.bincount(k_used, minlength=n + 1)[1:].float() / B
+            ks_all = torch.arange(1, n + 1, device=self.device)
+            hist = (k_used[:, None] == ks_all).float().mean(0)  # deterministic on any device
             vals = torch.stack([
                 td.detach(), penalty, td.detach() + penalty, actor_loss.detach(),
                 q.detach().mean(), q.detach().min(), q.detach().max(), y.mean(),

@@ -1,18 +1,8 @@
-"""Fixtures for the RLlib tests: a small real mpe/spread dataset and a local Ray."""
+"""Fixtures for the RLlib tests: a local Ray sized for two learners."""
 
 from __future__ import annotations
 
 import pytest
-
-
-@pytest.fixture(scope="session")
-def spread_dataset(tmp_path_factory):
-    """2000 real mpe/spread transitions from the uniform-random policy (80 episodes)."""
-    from plcql_ray.data.collect import collect
-
-    path = tmp_path_factory.mktemp("data") / "spread-random"
-    collect("mpe/spread", "random", 2000, path, seed=0, progress=False)
-    return path
 
 
 @pytest.fixture(scope="module")
