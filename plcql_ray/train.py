@@ -110,7 +110,7 @@ def resolve_settings(args: argparse.Namespace) -> dict[str, Any]:
             raise ConfigError(f"--set {item!r}: expected FIELD=VALUE")
         k, v = item.split("=", 1)
         training[k.strip()] = _parse_value(v)
-    known = set(CoreConfig.__dataclass_fields__) - {"extra"}
+    known = set(CoreConfig.__dataclass_fields__)
     unknown = sorted(set(training) - known)
     if unknown:
         raise ConfigError(f"training field(s) {unknown} unknown; known: {sorted(known)}")

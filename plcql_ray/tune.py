@@ -64,7 +64,7 @@ SCHEDULER_DEFAULTS = {"type": "asha", "grace_period": 1, "reduction_factor": 2}
 
 
 def _check_space(name: str, spec: Any, where: str) -> None:
-    core_fields = set(CoreConfig.__dataclass_fields__) - {"extra"}
+    core_fields = set(CoreConfig.__dataclass_fields__)
     if name not in core_fields:
         raise ConfigError(f"{where}: search field {name!r} is not a PLCQL field")
     if not isinstance(spec, dict) or spec.get("type") not in SEARCH_TYPES:
@@ -101,7 +101,7 @@ def load_sweep(path: str | Path) -> Sweep:
     if y.get("defaults"):  # a file of base training settings, relative to the sweep file
         base = yaml.safe_load((path.parent / y["defaults"]).read_text()) or {}
         training = {**(base.get("training") or base), **training}
-    core_fields = set(CoreConfig.__dataclass_fields__) - {"extra"}
+    core_fields = set(CoreConfig.__dataclass_fields__)
     bad = sorted(set(training) - core_fields)
     if bad:
         raise ConfigError(f"{where}: training field(s) {bad} unknown")

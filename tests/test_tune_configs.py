@@ -18,7 +18,7 @@ CONFIGS = Path(__file__).parents[1] / "tune_configs"
 def test_defaults_yaml_agrees_with_core_config_field_for_field():
     text = (CONFIGS / "defaults.yaml").read_text()
     training = yaml.safe_load(text)["training"]
-    want = {f.name: getattr(CoreConfig(), f.name) for f in fields(CoreConfig) if f.name != "extra"}
+    want = {f.name: getattr(CoreConfig(), f.name) for f in fields(CoreConfig)}
     assert list(training) == list(want)  # same fields, same order
     for k, v in want.items():
         got = training[k]

@@ -25,7 +25,7 @@ from plcql_ray.core.spec import AgentSpec
 from plcql_ray.data.schema import DatasetCard, DatasetError
 
 EVAL_RESULTS = "plcql_eval"
-_CORE_FIELDS = tuple(f.name for f in fields(CoreConfig) if f.name != "extra")
+_CORE_FIELDS = tuple(f.name for f in fields(CoreConfig))
 
 
 class PLCQLConfig(AlgorithmConfig):

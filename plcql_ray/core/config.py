@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 VARIANTS = ("plcql", "plcql-w1", "fixed-k", "k-n", "spacql", "cfcql")
@@ -56,7 +56,6 @@ class CoreConfig:
     penalty_chunk: int = 0  # transitions per penalty chunk; 0 -> auto (CPU: cache-sized)
     penalty_precision: str = "float32"  # "bfloat16": autocast the penalty's matmuls (~2x)
     compile: bool = False  # torch.compile the penalty (fused kernels; 10-30 s to compile)
-    extra: dict[str, Any] = field(default_factory=dict, compare=False)  # free-form notes
 
     # ---- derived ----------------------------------------------------------------------
     @property
@@ -134,13 +133,11 @@ class CoreConfig:
         return self
 
     def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d.pop("extra")
-        return d
+        return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> CoreConfig:
-        known = {f.name for f in fields(cls)} - {"extra"}
+        known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
             raise ConfigError(f"unknown config field(s): {unknown}; known: {sorted(known)}")

@@ -119,7 +119,7 @@ def test_training_builder_covers_every_core_field():
     from plcql_ray.core.config import CoreConfig
 
     params = inspect.signature(PLCQLConfig.training).parameters
-    names = [f.name for f in fields(CoreConfig) if f.name != "extra"]
+    names = [f.name for f in fields(CoreConfig)]
     assert [n for n in names if n not in params] == []
     values = {"variant": "fixed-k", "k": 2, "temperature": 3.5, "alpha": 0.25,
               "compile": True, "penalty_precision": "bfloat16", "gamma": 0.9}
