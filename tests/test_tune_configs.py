@@ -35,6 +35,16 @@ def test_sweep_files_load(name):
     assert sweep.tasks and sweep.num_samples >= 4
 
 
+@pytest.mark.parametrize("name", ["mpe_spread.yaml", "mpe_tag.yaml", "mpe_world.yaml",
+                                  "mamujoco_halfcheetah_2x3.yaml"])
+def test_task_files_hold_valid_fields(name):
+    doc = yaml.safe_load((CONFIGS / name).read_text())
+    from plcql_ray.train import RUN_KEYS
+
+    assert set(doc) <= set(RUN_KEYS) and doc["task"]
+    CoreConfig.from_dict(doc["training"]).validate()
+
+
 def test_task_file_is_accepted_by_train():
     from plcql_ray.train import build_parser, resolve_settings
 
