@@ -58,7 +58,8 @@ def test_sweep_resume_after_killed_driver(tmp_path, spread_dataset):
     p.wait()
     assert before, "no trial finished before the kill"
     assert not (out / "results.csv").exists()
-    subprocess.run(["ray", "stop", "--force"], capture_output=True)
+    ray_bin = str(Path(sys.executable).parent / "ray")  # the venv's, PATH may not have it
+    subprocess.run([ray_bin, "stop", "--force"], capture_output=True)
 
     r = subprocess.run([*cmd, "--resume"], cwd=ROOT, env=env, capture_output=True, text=True,
                        timeout=600)

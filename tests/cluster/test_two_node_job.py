@@ -55,7 +55,8 @@ def test_job_submit_two_learners_on_two_nodes(two_node_cluster, spread_dataset, 
     # nodes instead, as the cluster launcher's setup_commands do; real multi-machine
     # clusters use --working-dir as cluster/README.md shows.
     cmd = [c["ray"], "job", "submit", "--address", c["dashboard"], "--",
-           "python", "-m", "plcql_ray.train", "--dataset", str(spread_dataset),
+           # this interpreter (the venv's): the job's PATH need not point at it
+           sys.executable, "-m", "plcql_ray.train", "--dataset", str(spread_dataset),
            "--num-learners", "2", "--num-cpus-per-learner", "2", "--num-updates", "20",
            "--updates-per-iteration", "10", "--batch-size", "64", "--eval-every", "0",
            "--eval-episodes", "2", "--eval-workers", "1", "--set", "ensemble_size=4",
