@@ -169,7 +169,8 @@ def _flat_metrics(result: dict[str, Any]) -> dict[str, float]:
     return out
 
 
-def plot_curves(rows: list[dict[str, float]], path: Path, has_score: bool) -> None:
+def plot_curves(rows: list[dict[str, float]], path: Path, has_score: bool,
+                dataset_return: float | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -181,7 +182,10 @@ def plot_curves(rows: list[dict[str, float]], path: Path, has_score: bool) -> No
     if ev:
         xs = [r["num_updates"] for r in ev]
         ys = [r[key] for r in ev]
-        ax1.plot(xs, ys, marker="o")
+        ax1.plot(xs, ys, marker="o", label="decentralised actors")
+    if dataset_return is not None and not has_score:
+        ax1.axhline(dataset_return, color="grey", ls="--", label="dataset mean return")
+        ax1.legend(loc="best", fontsize=8)
     ax1.set_xlabel("updates")
     ax1.set_ylabel("normalised score" if has_score else "episode return")
     ax1.set_title("evaluation (latest, not best)")
@@ -277,10 +281,8 @@ def main(argv: list[str] | None = None) -> int:
     bar = tqdm(total=total, initial=done, unit="upd", disable=args.quiet, dynamic_ncols=True)
     try:
         while done < total:
-            algo.config._is_frozen = False
             n = min(per_iter, total - done)
-            algo.config.updates_per_iteration = n
-            algo.config._is_frozen = True
+            algo.updates_next_iteration = n
             t0 = time.time()
             result = algo.train()
             train_time += time.time() - t0
@@ -319,7 +321,8 @@ def main(argv: list[str] | None = None) -> int:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
         w.writerows(rows)
-    plot_curves(rows, out / "curves.png", card.normalised_score(0.0) is not None)
+    plot_curves(rows, out / "curves.png", card.normalised_score(0.0) is not None,
+                card.returns.get("mean"))
     result = {
         "task": card.task, "quality": card.quality, "variant": variant,
         "dataset": dataset, "dataset_return_mean": card.returns.get("mean"),

@@ -335,6 +335,7 @@ class PLCQL(Algorithm):
     def setup(self, config) -> None:
         super().setup(config)
         self._last_eval = None
+        self.updates_next_iteration: int | None = None
         splits = self.offline_data.splits(max(1, self.config.num_learners))
         rows = [r.get() for r in self.learner_group.foreach_learner(
             lambda learner, splits=splits: learner.load_data(splits))]
@@ -346,7 +347,11 @@ class PLCQL(Algorithm):
 
     @override(Algorithm)
     def training_step(self) -> None:
-        n, B = self.config.updates_per_iteration, self.config.train_batch_size_per_learner
+        # `updates_next_iteration` lets a driver shorten one iteration (e.g. the last one
+        # of a budget) without touching the frozen config
+        n = self.updates_next_iteration or self.config.updates_per_iteration
+        self.updates_next_iteration = None
+        B = self.config.train_batch_size_per_learner
         results = self.learner_group.foreach_learner(
             lambda learner, n=n, B=B: learner.run_updates(n, B))
         self.metrics.aggregate([r.get() for r in results], key=LEARNER_RESULTS)
