@@ -22,9 +22,11 @@ LEARNER_COLUMNS_CONTINUOUS = {
     "next_state": np.float32, "next_obs": np.float32, "next_actions": np.float32,
     "has_next_actions": np.bool_, "terminated": np.bool_,
 }
+# Legal-action masks travel as uint8: Ray Data cannot build bool tensor columns from the
+# pre-learner's NumPy output; ``Batch.from_arrays`` casts them back to bool.
 LEARNER_COLUMNS_DISCRETE = {
     **LEARNER_COLUMNS_CONTINUOUS, "actions": np.int64, "next_actions": np.int64,
-    "legal_actions": np.bool_, "next_legal_actions": np.bool_,
+    "legal_actions": np.uint8, "next_legal_actions": np.uint8,
 }
 
 

@@ -82,12 +82,14 @@ def rollout_episode(
         ep["legal_actions"], ep["next_legal_actions"] = [], []
     state = task.state(env, obs)
     o = _pad_obs(task, obs)
+    discrete = spec.action_kind == "discrete"
+    legal = task.legal_actions(env, obs)
     while True:
-        legal = None
         a = policy(o, legal, rng)
-        act = {
-            ag: a[i, : spec.action_sizes[i]] for i, ag in enumerate(spec.agent_ids)
-        }
+        if discrete:
+            act = {ag: int(a[i]) for i, ag in enumerate(spec.agent_ids)}
+        else:
+            act = {ag: a[i, : spec.action_sizes[i]] for i, ag in enumerate(spec.agent_ids)}
         act.update(task.fixed_actions(env, obs))
         obs2, rew, term, trunc, _ = env.step(act)
         o2 = _pad_obs(task, obs2)
@@ -104,11 +106,15 @@ def rollout_episode(
         ep["next_obs"].append(o2)
         ep["terminated"].append(terminated)
         ep["truncated"].append(truncated)
+        legal2 = task.legal_actions(env, obs2) if discrete else None
+        if discrete:
+            ep["legal_actions"].append(legal)
+            ep["next_legal_actions"].append(legal2)
         if terminated or truncated or not env.agents:
             if not (terminated or truncated):
                 ep["truncated"][-1] = True
             break
-        obs, o, state = obs2, o2, state2
+        obs, o, state, legal = obs2, o2, state2, legal2
     return {k: np.asarray(v) for k, v in ep.items()}
 
 

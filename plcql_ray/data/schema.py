@@ -235,9 +235,11 @@ def columns_for(card: DatasetCard) -> list[Column]:
     if card.has_agent_rewards:
         cols.append(Column("agent_rewards", f32, (n,)))
     if card.discrete:
-        k = card.num_actions_max
-        cols.append(Column("legal_actions", b, (n, k)))
-        cols.append(Column("next_legal_actions", b, (n, k)))
+        # masks as uint8 0/1: Arrow's fixed-shape tensor type (and so Ray Data) has no
+        # bool tensors
+        k, u8 = card.num_actions_max, np.dtype(np.uint8)
+        cols.append(Column("legal_actions", u8, (n, k)))
+        cols.append(Column("next_legal_actions", u8, (n, k)))
     return cols
 
 

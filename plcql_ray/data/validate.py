@@ -173,13 +173,18 @@ def _check_values(cols: dict[str, np.ndarray], card: DatasetCard, expected, wher
                     f"its {size} observation entries"
                 )
     if card.discrete:
+        for name in ("legal_actions", "next_legal_actions"):
+            if np.any(cols[name] > 1):
+                row = int(np.argwhere(cols[name] > 1)[0][0])
+                raise DatasetError(f"{where}: column {name!r}: expected 0/1, found "
+                                   f"another value at row {row}")
         for name, legal in (("actions", "legal_actions"), ("next_actions", "next_legal_actions")):
             a = cols[name]
             k = np.asarray(card.num_actions)[None, :]
             if np.any(a < 0) or np.any(a >= k):
                 raise DatasetError(f"{where}: column {name!r}: action outside 0..num_actions-1")
             if name == "actions":
-                ok = np.take_along_axis(cols[legal], a[..., None], axis=2)[..., 0]
+                ok = np.take_along_axis(cols[legal], a[..., None], axis=2)[..., 0] > 0
                 if not ok.all():
                     row = int(np.argwhere(~ok)[0][0])
                     raise DatasetError(

@@ -89,6 +89,17 @@ class Task:
         """Global state (state_size,) float32 for the current step."""
         raise NotImplementedError
 
+    def legal_actions(self, env, obs: dict[str, np.ndarray]) -> np.ndarray | None:
+        """Discrete tasks: (n, K) bool legal actions now (default: every action of each
+        agent's own count); None for continuous tasks."""
+        spec = self.spec
+        if spec.action_kind != "discrete":
+            return None
+        legal = np.zeros((spec.n_agents, spec.num_actions_max), np.bool_)
+        for i, k in enumerate(spec.num_actions):
+            legal[i, :k] = True
+        return legal
+
     def fixed_actions(self, env, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Actions of agents that do not learn (fixed opponents); none by default."""
         return {}

@@ -126,3 +126,19 @@ def test_training_builder_covers_every_core_field():
     cfg = PLCQLConfig().training(**values)
     core = cfg.core_config()
     assert all(getattr(core, k) == v for k, v in values.items())
+
+
+def test_discrete_task_trains_and_evaluates(tmp_path, ray_local):
+    from plcql_ray.data.collect import collect
+
+    path = tmp_path / "spread-discrete"
+    collect("mpe/spread-discrete", "random", 500, path, seed=0, progress=False)
+    algo = _config(path).build_algo()
+    try:
+        m = _learner_metrics(algo.train())
+        for key in ("losses/critic_td", "losses/penalty", "par/policy_loss", "q/mean"):
+            assert math.isfinite(m[key]), key
+        ev = algo.evaluate_actors(episodes=2)
+        assert ev.episodes == 2 and math.isfinite(ev.return_mean)
+    finally:
+        algo.stop()

@@ -125,8 +125,10 @@ def test_same_seed_same_checksums(tmp_path):
 
 @pytest.mark.ray
 @pytest.mark.timeout(180)
-def test_ray_data_reader_matches_numpy_reader(tmp_path, ray_2cpu):
-    card, _ = write_synthetic(tmp_path / "d", episodes=8, shard_rows=10)
+@pytest.mark.parametrize("discrete", [False, True])
+def test_ray_data_reader_matches_numpy_reader(tmp_path, ray_2cpu, discrete):
+    card, _ = write_synthetic(tmp_path / "d", card=synthetic_card(discrete=discrete),
+                              episodes=8, shard_rows=10)
     ds = read_dataset(tmp_path / "d")
     rows = ds.take_all()
     assert len(rows) == card.transitions

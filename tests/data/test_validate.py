@@ -258,3 +258,18 @@ def test_cli_validate_exit_codes(synthetic_dataset):
     assert bad.returncode == 2
     lines = bad.stderr.strip().splitlines()
     assert len(lines) == 1 and "field 'transitions' is 5" in lines[0]
+
+
+def test_legal_mask_must_be_zero_or_one(tmp_path):
+    from tests.conftest import synthetic_card, write_synthetic
+
+    path = tmp_path / "d"
+    write_synthetic(path, card=synthetic_card(discrete=True))
+
+    def f(t):
+        m = _col(t, "legal_actions").copy()
+        m[4, 0, 0] = 2
+        return _set_column(t, "legal_actions", m, Column("legal_actions", np.dtype("u1"), (2, 5)))
+
+    _rewrite_shard(path, f)
+    _expect(path, r"column 'legal_actions': expected 0/1, found another value at row 4")
