@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from plcql_ray.data.schema import DatasetCard, DatasetError
 
@@ -95,6 +96,35 @@ def _cmd_info(args) -> int:
     return 0
 
 
+def _cmd_list(args) -> int:
+    """Datasets in the cache: task, quality, transitions, episodes, mean return, size."""
+    from plcql_ray.data.validate import read_card
+    from plcql_ray.paths import cache_dir
+
+    root = Path(args.root) if args.root else cache_dir() / "datasets"
+    rows = []
+    for card_path in sorted(root.glob("*/*/card.json")):
+        try:
+            card = read_card(card_path.parent)
+        except DatasetError as e:
+            rows.append((str(card_path.parent), "unreadable", str(e), "", "", "", ""))
+            continue
+        size = sum(p.stat().st_size for p in card_path.parent.glob("part-*.parquet"))
+        score = card.normalised_score(card.returns.get("mean", 0.0))
+        rows.append((card.task, card.quality, str(card.transitions), str(card.episodes),
+                     f"{card.returns.get('mean', float('nan')):.2f}",
+                     "n/a" if score is None else f"{score:.1f}", f"{size / 2**20:.1f} MiB"))
+    if not rows:
+        print(f"no datasets under {root}")
+        return 0
+    head = ("task", "quality", "transitions", "episodes", "mean return", "normalised", "size")
+    widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
+    for r in [head, *rows]:
+        print("  ".join(x.ljust(w) for x, w in zip(r, widths)))
+    print(f"({root})")
+    return 0
+
+
 def _cmd_reference(args) -> int:
     from plcql_ray.data.collect import evaluate_random_returns
 
@@ -147,6 +177,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="collect, validate and describe a small mpe/spread dataset")
     d.set_defaults(fn=_cmd_demo)
+
+    ls = sub.add_parser("list", help="datasets in the cache, with sizes and mean returns")
+    ls.add_argument("--root", help="datasets directory (default: the cache)")
+    ls.set_defaults(fn=_cmd_list)
 
     r = sub.add_parser("reference", help="measure the random policy's reference return")
     r.add_argument("--task", required=True)

@@ -273,3 +273,15 @@ def test_legal_mask_must_be_zero_or_one(tmp_path):
 
     _rewrite_shard(path, f)
     _expect(path, r"column 'legal_actions': expected 0/1, found another value at row 4")
+
+
+def test_cli_list_shows_cached_datasets(tmp_path):
+    from tests.conftest import write_synthetic
+
+    root = tmp_path / "datasets"
+    card, _ = write_synthetic(root / "test-synthetic" / "random")
+    out = subprocess.run([sys.executable, "-m", "plcql_ray.data", "list", "--root", str(root)],
+                         capture_output=True, text=True, check=True).stdout
+    line = next(ln for ln in out.splitlines() if ln.startswith("test/synthetic"))
+    assert "random" in line and " 30 " in f" {line} " and "MiB" in line
+    assert f"{card.returns['mean']:.2f}" in line
