@@ -35,7 +35,8 @@ RUN_KEYS = ("task", "quality", "dataset", "num_updates", "batch_size", "num_lear
             "num_gpus_per_learner", "num_cpus_per_learner", "eval_every", "eval_episodes",
             "eval_workers", "seed", "checkpoint_every", "updates_per_iteration", "training")
 DEFAULTS: dict[str, Any] = {
-    "task": DEFAULT_TASK, "quality": DEFAULT_QUALITY, "dataset": None,
+    # task None: not given; then --dataset's card decides, else DEFAULT_TASK is built
+    "task": None, "quality": DEFAULT_QUALITY, "dataset": None,
     "num_updates": 2500, "batch_size": 1024, "num_learners": 0, "num_gpus_per_learner": 0,
     "num_cpus_per_learner": 1, "eval_every": 500, "eval_episodes": 50, "eval_workers": 2, "seed": 0,
     "checkpoint_every": 500, "updates_per_iteration": 50,
@@ -123,7 +124,7 @@ def build_config(s: dict[str, Any], dataset: str):
 
     cfg = (
         PLCQLConfig()
-        .dataset(dataset, task=s["task"] if s.get("dataset") is None else s.get("task_check"))
+        .dataset(dataset, task=s["task"])  # a task given with --dataset must match its card
         .training(train_batch_size_per_learner=s["batch_size"],
                   updates_per_iteration=s["updates_per_iteration"], **s["training"])
         .learners(num_learners=s["num_learners"],
@@ -205,14 +206,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         s = resolve_settings(args)
         # --- dataset: resolve and check before anything starts ---
-        if s.get("dataset"):
-            dataset = s["dataset"]
-            # a --task given alongside --dataset must match the card
-            s["task_check"] = args.task or (s["task"] if args.config and "task" in (
-                yaml.safe_load(Path(args.config).read_text()) or {}) else None)
-        else:
-            dataset = str(ensure_dataset(s["task"], s["quality"], seed=s["seed"],
-                                         progress=not args.quiet))
+        dataset = s.get("dataset") or str(ensure_dataset(
+            s["task"] or DEFAULT_TASK, s["quality"], seed=s["seed"], progress=not args.quiet))
         cfg = build_config(s, dataset)
         cfg.check()
     except (ConfigError, DatasetError, ValueError, KeyError) as e:

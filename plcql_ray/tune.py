@@ -192,7 +192,7 @@ def run_task(sweep: Sweep, entry: TaskEntry, out: Path, resume: bool) -> list[di
     space_specs = {**sweep.search, **entry.search}
     searched = {k: _space(v) for k, v in space_specs.items()}
     config = trial_config(sweep, entry, dataset, searched)
-    config.check() if not searched else trial_config(sweep, entry, dataset, {}).check()
+    trial_config(sweep, entry, dataset, {}).check()  # fixed fields; spaces are Tune's
     metric, metric_desc = _metric_for(config.dataset_card)
     iters = sweep.trial["num_updates"] // sweep.trial["updates_per_iteration"]
     exp_dir = out / entry.name

@@ -256,12 +256,6 @@ def to_arrow_array(col: Column, values: np.ndarray) -> pa.Array:
     values = np.ascontiguousarray(values, dtype=col.dtype)
     if not col.is_tensor:
         return pa.array(values, type=col.arrow_type())
-    if col.dtype == np.bool_:
-        # pyarrow cannot build bool tensors zero-copy (bit-packed); build the storage.
-        storage = pa.FixedSizeListArray.from_arrays(
-            pa.array(values.reshape(-1)), int(np.prod(col.shape))
-        )
-        return pa.ExtensionArray.from_storage(col.arrow_type(), storage)
     return pa.FixedShapeTensorArray.from_numpy_ndarray(values)
 
 

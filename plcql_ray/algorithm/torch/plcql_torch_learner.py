@@ -130,15 +130,6 @@ class PLCQLTorchLearner(TorchLearner):
         self.metrics.log_value((mid, K.NUM_UPDATES), self._updater.num_updates, window=1)
         return self.metrics.reduce()
 
-    def _update(self, batch: dict[str, Any]) -> tuple[Any, Any, Any]:
-        """RLlib's ``Learner.update`` path (batches pushed by the LearnerGroup)."""
-        mid, module_batch = next(iter(batch.items()))
-        res = self._updater.update(Batch.from_arrays(dict(module_batch), self._device))
-        for k, v in res.metrics().items():
-            if not math.isnan(v):
-                self.metrics.log_value((mid, k), v, window=1)
-        return {}, {mid: torch.tensor(res.critic_loss)}, {}
-
     def compute_loss_for_module(self, *, module_id, config, batch, fwd_out):
         raise NotImplementedError("PLCQL computes its losses in plcql_ray.core.update")
 
