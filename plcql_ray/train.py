@@ -229,6 +229,15 @@ def main(argv: list[str] | None = None) -> int:
           f"({card.transitions} transitions, {card.n_agents} agents)")
     print(f"dataset: {dataset}")
     print(f"outputs: {out.resolve()}", flush=True)
+    from plcql_ray.envs import get_task
+
+    try:
+        get_task(card.task)
+        can_eval = True
+    except KeyError:  # converted external data (e.g. SMAC): no environment to evaluate in
+        can_eval = False
+        print(f"note: task {card.task!r} has no registered environment; training without "
+              "evaluation", flush=True)
 
     from plcql_ray import ray_setup
 
@@ -283,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
             train_time += time.time() - t0
             done += n
             row = {"num_updates": done, **_flat_metrics(result)}
-            if done % eval_every == 0 or done >= total:
+            if can_eval and (done % eval_every == 0 or done >= total):
                 ev = algo.evaluate_actors()
                 row.update({f"eval/{k}": v for k, v in ev.to_dict().items()
                             if k != "returns" and v is not None})
@@ -321,6 +330,8 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "task": card.task, "quality": card.quality, "variant": variant,
         "dataset": dataset, "dataset_return_mean": card.returns.get("mean"),
+        "dataset_score": card.normalised_score(card.returns["mean"]) if card.returns else None,
+        "reference_returns": card.reference_returns,
         "final_evaluation": "evaluation after the last update (not the best one)",
         "score_mean": final.get("eval/score_mean"), "score_std": final.get("eval/score_std"),
         "return_mean": final.get("eval/return_mean"), "return_std": final.get("eval/return_std"),

@@ -36,7 +36,8 @@ def test_sweep_files_load(name):
 
 
 @pytest.mark.parametrize("name", ["mpe_spread.yaml", "mpe_tag.yaml", "mpe_world.yaml",
-                                  "mamujoco_halfcheetah_2x3.yaml"])
+                                  "mamujoco_halfcheetah_2x3.yaml",
+                                  "mamujoco_halfcheetah_6x1.yaml"])
 def test_task_files_hold_valid_fields(name):
     doc = yaml.safe_load((CONFIGS / name).read_text())
     from plcql_ray.train import RUN_KEYS

@@ -1,9 +1,9 @@
 # mpe/world (mpe2 simple_world_comm_v3; the leader and 3 adversaries learn, 2 good agents
 # fixed; heterogeneous action sizes) with CFCQL's settings: batch 1024, hidden 64,
 # lr 0.001, tau 0.01, gamma 0.95. CFCQL's alpha: random 0.5, medium-replay 0.5,
-# medium 0.32, expert 0.3. The task is registered with the datasets issue (#5).
+# medium 0.32, expert 0.3. Datasets: python -m plcql_ray.data build --task mpe/world.
 task: mpe/world
-quality: random
+quality: medium-replay
 batch_size: 1024
 training:
   alpha: 0.5

@@ -25,6 +25,34 @@ def _cmd_collect(args) -> int:
     return 0
 
 
+def _cmd_build(args) -> int:
+    from plcql_ray.data.cache import build
+    from plcql_ray.data.validate import validate_dataset
+
+    paths = build(args.task, args.scale, args.seed, args.quality or None,
+                  progress=not args.quiet)
+    for q, path in paths.items():
+        card = validate_dataset(path)
+        score = card.normalised_score(card.returns["mean"])
+        print(f"{args.task}/{q}: {card.transitions} transitions, {card.episodes} episodes, "
+              f"mean return {card.returns['mean']:.2f}"
+              + ("" if score is None else f", normalised {score:.1f}") + f"  ({path})")
+    return 0
+
+
+def _cmd_convert(args) -> int:
+    from plcql_ray.data.convert import convert_cfcql_smac, convert_omar
+
+    if args.source == "omar":
+        card = convert_omar(args.src, args.out, args.task, args.episode_length,
+                            overwrite=args.overwrite)
+    else:
+        card = convert_cfcql_smac(args.src, args.out, args.task, overwrite=args.overwrite)
+    print(f"converted {args.src} ({args.source}) -> {args.out}: {card.transitions} transitions, "
+          f"{card.episodes} episodes, task {card.task}")
+    return 0
+
+
 def _cmd_validate(args) -> int:
     from plcql_ray.data.validate import validate_dataset
 
@@ -134,6 +162,23 @@ def _cmd_reference(args) -> int:
     return 0
 
 
+def _cmd_train_behaviour(args) -> int:
+    from plcql_ray.behaviour.pipeline import train_behaviour
+    from plcql_ray.behaviour.store import PACKAGE_DIR
+    from plcql_ray.behaviour.trainer import settings_for
+    from plcql_ray.paths import cache_dir
+
+    st = settings_for(args.task)
+    for name in ("steps", "opponent_steps", "start_steps", "seed", "snapshots"):
+        if getattr(args, name) is not None:
+            setattr(st, name, getattr(args, name))
+    out = PACKAGE_DIR if args.ship else Path(args.out or cache_dir() / "behaviour")
+    train_behaviour(args.task, out, st, progress=not args.quiet)
+    if not args.ship:
+        print(f"to build datasets with these weights: export PLCQL_RAY_BEHAVIOUR_DIR={out}")
+    return 0
+
+
 def _cmd_demo(args) -> int:
     """Collect (once, cached) a random mpe/spread dataset, validate it, print its card."""
     from plcql_ray.data.collect import collect
@@ -156,15 +201,38 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("collect", help="roll out a behaviour policy and write a dataset")
     c.add_argument("--task", required=True, help="task id, e.g. mpe/spread")
-    c.add_argument("--quality", required=True, help="behaviour quality (random, ...)")
-    c.add_argument("--transitions", type=int, required=True,
-                   help="at least this many transitions (whole episodes)")
+    c.add_argument("--quality", required=True,
+                   help="random, medium-replay, medium or expert")
+    c.add_argument("--transitions", type=int,
+                   help="at least this many transitions (whole episodes); medium-replay "
+                        "defaults to every step the learner took until medium")
     c.add_argument("--out", required=True, help="output dataset directory (must not exist)")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--shard-rows", type=int, default=100_000, help="target rows per shard")
     c.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(fn=_cmd_collect)
+
+    bd = sub.add_parser("build", help="all four qualities of a task into the cache")
+    bd.add_argument("--task", required=True)
+    bd.add_argument("--scale", default="small", choices=("small", "paper"),
+                    help="small: 50k transitions per quality; paper: OMAR's sizes (1M)")
+    bd.add_argument("--seed", type=int, default=0)
+    bd.add_argument("--quality", action="append",
+                    help="only this quality (repeatable; default: all four)")
+    bd.add_argument("--quiet", action="store_true", help="no progress bars")
+    bd.set_defaults(fn=_cmd_build)
+
+    cv = sub.add_parser("convert", help="convert OMAR or CFCQL-SMAC files into this format")
+    cv.add_argument("--from", dest="source", required=True, choices=("omar", "cfcql-smac"))
+    cv.add_argument("src", help="OMAR directory of .npy files, or CFCQL SMAC .h5 file")
+    cv.add_argument("--out", required=True, help="output dataset directory (must not exist)")
+    cv.add_argument("--task", help="registered task to check against and take the card from "
+                                   "(else the data's own description)")
+    cv.add_argument("--episode-length", type=int,
+                    help="OMAR: steps per episode (default: the task's, else 25 for MPE)")
+    cv.add_argument("--overwrite", action="store_true")
+    cv.set_defaults(fn=_cmd_convert)
 
     v = sub.add_parser("validate", help="check a dataset completely (exit 2 if unsound)")
     v.add_argument("path")
@@ -182,6 +250,20 @@ def build_parser() -> argparse.ArgumentParser:
     ls.add_argument("--root", help="datasets directory (default: the cache)")
     ls.set_defaults(fn=_cmd_list)
 
+    tb = sub.add_parser("train-behaviour",
+                        help="train a task's behaviour policies online (expert/medium/replay)")
+    tb.add_argument("--task", required=True)
+    tb.add_argument("--steps", type=int, help="env steps of the learners (default per task)")
+    tb.add_argument("--opponent-steps", type=int, help="env steps co-training fixed opponents")
+    tb.add_argument("--start-steps", type=int, help="uniform-random warm-up steps")
+    tb.add_argument("--snapshots", type=int, help="evaluated snapshots over training")
+    tb.add_argument("--seed", type=int)
+    tb.add_argument("--out", help="bundle directory (default: <cache>/behaviour)")
+    tb.add_argument("--ship", action="store_true",
+                    help="write into the package's weights directory (maintainers)")
+    tb.add_argument("--quiet", action="store_true")
+    tb.set_defaults(fn=_cmd_train_behaviour)
+
     r = sub.add_parser("reference", help="measure the random policy's reference return")
     r.add_argument("--task", required=True)
     r.add_argument("--episodes", type=int, default=1000)
@@ -194,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.fn(args)
-    except (DatasetError, KeyError, ValueError) as e:
+    except (DatasetError, KeyError, ValueError, FileNotFoundError) as e:
         msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
         print(f"error: {msg}", file=sys.stderr)
         return 2

@@ -1,4 +1,11 @@
-"""Datasets built on first use into the cache directory (see plcql_ray.paths)."""
+"""Datasets built on demand into the cache directory (see plcql_ray.paths).
+
+Two scales: ``small`` (50k transitions per quality, medium-replay capped at 50k, for the
+quickstart, tests and fast sweeps) and ``paper`` (OMAR's sizes: 1M transitions for
+random, medium and expert; medium-replay as collected). A built dataset lives at
+``<cache>/datasets/<task>/<quality>-<scale>[-seed<S>]``; every write is atomic, so a
+build that is interrupted resumes with the first quality that is not complete.
+"""
 
 from __future__ import annotations
 
@@ -6,24 +13,72 @@ from pathlib import Path
 
 from plcql_ray.paths import dataset_cache_path
 
-# transitions collected for each quality when a dataset is built on demand
-DEFAULT_TRANSITIONS = {"random": 50_000}
+SCALES: dict[str, dict[str, int | None]] = {
+    "small": {"random": 50_000, "medium-replay": 50_000, "medium": 50_000, "expert": 50_000},
+    "paper": {"random": 1_000_000, "medium-replay": None, "medium": 1_000_000,
+              "expert": 1_000_000},
+}
+
+
+def scale_transitions(scale: str, quality: str) -> int | None:
+    if scale not in SCALES:
+        raise ValueError(f"unknown scale {scale!r}; known: {', '.join(SCALES)}")
+    return SCALES[scale][quality]
+
+
+def cached_path(task: str, quality: str, scale: str = "small", seed: int = 0) -> Path:
+    return dataset_cache_path(task, quality, scale if seed == 0 else f"{scale}-seed{seed}")
+
+
+def is_complete(path: Path) -> bool:
+    from plcql_ray.data.schema import DatasetError
+    from plcql_ray.data.validate import read_card
+
+    if not (path / "card.json").exists():
+        return False
+    try:
+        card = read_card(path)
+    except DatasetError:
+        return False
+    return all((path / s["file"]).exists() for s in card.shards)
 
 
 def ensure_dataset(task: str, quality: str, transitions: int | None = None,
-                   seed: int = 0, progress: bool = True) -> Path:
-    """Path of the cached (task, quality) dataset, collecting it first if absent."""
+                   seed: int = 0, progress: bool = True, scale: str = "small") -> Path:
+    """Path of the cached (task, quality) dataset, collecting it first if absent.
+
+    ``transitions`` overrides the scale's size (cached under that number instead).
+    """
     from plcql_ray.data.collect import QUALITIES, collect
 
-    n = transitions or DEFAULT_TRANSITIONS.get(quality)
-    path = dataset_cache_path(task, quality, "default" if transitions is None else str(n))
-    if (path / "card.json").exists():
+    if quality not in QUALITIES:
+        raise ValueError(f"unknown quality {quality!r}; available: {', '.join(QUALITIES)}")
+    if transitions is None:
+        n = scale_transitions(scale, quality)
+        path = cached_path(task, quality, scale, seed)
+    else:
+        n, path = transitions, cached_path(task, quality, str(transitions), seed)
+    if is_complete(path):
         return path
-    if quality not in QUALITIES or n is None:
-        raise ValueError(
-            f"no cached {task}/{quality} dataset at {path}, and quality {quality!r} cannot be "
-            f"built here yet (buildable: {', '.join(QUALITIES)}); pass --dataset PATH"
-        )
-    print(f"building the {task}/{quality} dataset ({n} transitions) into {path} ...", flush=True)
+    size = "as collected" if n is None else f"{n} transitions"
+    print(f"building the {task}/{quality} dataset ({size}) into {path} ...", flush=True)
     collect(task, quality, n, path, seed=seed, overwrite=True, progress=progress)
     return path
+
+
+def build(task: str, scale: str = "small", seed: int = 0, qualities=None,
+          progress: bool = True, log=print) -> dict[str, Path]:
+    """All qualities of ``task`` at ``scale`` into the cache; complete ones are kept."""
+    from plcql_ray.data.collect import QUALITIES
+    from plcql_ray.envs import get_task
+
+    get_task(task)  # unknown task: fail before anything is written
+    out = {}
+    for q in qualities or QUALITIES:
+        path = cached_path(task, q, scale, seed)
+        if is_complete(path):
+            log(f"{task}/{q}: complete, kept ({path})")
+        else:
+            ensure_dataset(task, q, seed=seed, progress=progress, scale=scale)
+        out[q] = path
+    return out

@@ -16,7 +16,10 @@ from plcql_ray.envs import Task, get_task
 # policy(obs (n, obs_max) float32, legal (n, K) bool | None, rng) -> actions
 Policy = Callable[[np.ndarray, np.ndarray | None, np.random.Generator], np.ndarray]
 
-QUALITIES = ("random",)  # more come with the behaviour policies
+# OMAR's four qualities: uniform-random actions; the final (expert) policy and the
+# half-normalised-return (medium) snapshot, both with the learner's exploration noise;
+# and medium-replay, what the learner collected until it reached medium.
+QUALITIES = ("random", "medium-replay", "medium", "expert")
 
 
 def random_policy(task: Task) -> Policy:
@@ -100,7 +103,7 @@ def rollout_episode(
         ep["state"].append(state)
         ep["obs"].append(o)
         ep["actions"].append(a)
-        ep["reward"].append(np.float32(r_i.sum()))
+        ep["reward"].append(np.float32(task.team_reward(r_i)))
         ep["agent_rewards"].append(r_i)
         ep["next_state"].append(state2)
         ep["next_obs"].append(o2)
@@ -118,41 +121,102 @@ def rollout_episode(
     return {k: np.asarray(v) for k, v in ep.items()}
 
 
+def _bundle_facts(task_id: str) -> dict:
+    import hashlib
+
+    from plcql_ray.behaviour.store import load_bundle
+
+    b = load_bundle(task_id)
+    digest = hashlib.sha256(b.path.with_suffix(".npz").read_bytes()).hexdigest()
+    return {"bundle": b.path.name, "npz_sha256": digest, "trainer": b.meta.get("trainer"),
+            "noise": b.meta.get("noise"), "reference_returns": b.meta.get("reference_returns")}
+
+
+def behaviour_plan(task: Task, quality: str, transitions: int | None
+                   ) -> tuple[list[tuple[Policy, int]], str, dict]:
+    """[(policy, transitions)] segments, a description and provenance for ``quality``.
+
+    ``transitions=None`` means the quality's natural size: only medium-replay has one
+    (every step the learner took until medium); the others need a count.
+    """
+    if quality not in QUALITIES:
+        raise ValueError(f"unknown quality {quality!r}; available: {', '.join(QUALITIES)}")
+    if transitions is not None and transitions <= 0:
+        raise ValueError(f"transitions must be positive, got {transitions}")
+    if quality == "random":
+        if transitions is None:
+            raise ValueError("quality 'random' needs a number of transitions")
+        return ([(random_policy(task), transitions)],
+                "uniform random over each agent's action space", {})
+    from plcql_ray.behaviour.store import load_bundle
+
+    b = load_bundle(task.spec.task_id)
+    facts = _bundle_facts(task.spec.task_id)
+    if quality in ("expert", "medium"):
+        if transitions is None:
+            raise ValueError(f"quality {quality!r} needs a number of transitions")
+        m = b.meta[quality]
+        desc = (f"{quality} snapshot (env step {m['step']} of online training, return "
+                f"{m['return']:.2f}) with exploration noise {b.meta['noise']}")
+        return [(b.policy(quality, task).act, transitions)], desc, {**facts, "snapshot": m}
+    schedule = b.meta["medium_replay"]["schedule"]
+    total = sum(x["steps"] for x in schedule)
+    want = total if transitions is None else min(transitions, total)
+    segments, done = [], 0
+    cum = 0
+    for x in schedule:
+        cum += x["steps"]
+        target = round(want * cum / total) - done  # cumulative rounding: sums to ``want``
+        done += target
+        if target <= 0:
+            continue
+        pol = random_policy(task) if x["policy"] == "random" else b.policy(x["policy"], task).act
+        segments.append((pol, target))
+    desc = (f"medium-replay: the online learner's behaviour until medium ({total} env steps, "
+            f"{len(schedule)} segments: warm-up then snapshots), {want} transitions")
+    return segments, desc, {**facts, "schedule": schedule, "scale": want / total}
+
+
 def collect(
     task_id: str,
     quality: str,
-    transitions: int,
+    transitions: int | None,
     out: str | os.PathLike,
     seed: int = 0,
     shard_rows: int = 100_000,
     overwrite: bool = False,
     progress: bool = True,
 ) -> DatasetCard:
-    """Collect at least ``transitions`` rows (whole episodes) of ``quality`` data."""
-    if quality not in QUALITIES:
-        raise ValueError(
-            f"quality {quality!r} is not available yet; available: {', '.join(QUALITIES)}"
-        )
-    if transitions <= 0:
-        raise ValueError(f"transitions must be positive, got {transitions}")
+    """Collect ``quality`` data (whole episodes, at least the asked-for transitions of
+    each behaviour segment) from the task's real env into a new dataset at ``out``.
+
+    Deterministic given ``seed``: the same seed gives byte-identical shards.
+    """
     task = get_task(task_id)
-    policy = random_policy(task)
-    card = empty_card(task, quality, "uniform random over each agent's action space", seed)
+    segments, desc, facts = behaviour_plan(task, quality, transitions)
+    card = empty_card(task, quality, desc, seed)
+    if facts:
+        refs = facts.pop("reference_returns", None)
+        card.generator["behaviour"] = facts
+        if refs:  # the references measured with the very bundle that generates the data
+            card.reference_returns = {"random": refs["random"], "expert": refs["expert"]}
     rng = np.random.default_rng(seed)
     env = task.make_env()
-    done = 0
+    total = sum(n for _, n in segments)
     with (
         DatasetWriter(Path(out), card, shard_rows=shard_rows, overwrite=overwrite) as writer,
-        tqdm(total=transitions, unit="step", desc=f"collect {task_id}/{quality}",
+        tqdm(total=total, unit="step", desc=f"collect {task_id}/{quality}",
              disable=not progress) as bar,
     ):
-        first = True
-        while done < transitions:
-            ep = rollout_episode(task, env, policy, rng, seed=seed if first else None)
-            first = False
-            writer.add_episode(**ep)
-            done += len(ep["reward"])
-            bar.update(len(ep["reward"]))
+        first, done, goal = True, 0, 0
+        for policy, n in segments:
+            goal += n
+            while done < goal:
+                ep = rollout_episode(task, env, policy, rng, seed=seed if first else None)
+                first = False
+                writer.add_episode(**ep)
+                done += len(ep["reward"])
+                bar.update(len(ep["reward"]))
     env.close()
     return writer.card
 

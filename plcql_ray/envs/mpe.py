@@ -6,10 +6,42 @@ from importlib.metadata import version
 
 import numpy as np
 
-from plcql_ray.envs.registry import Task, TaskSpec, register_task
+from plcql_ray.envs.registry import Task, TaskSpec, register_task, shipped_references
 
 
-class MPESpread(Task):
+def _action_fields(spaces, discrete: bool) -> dict:
+    if discrete:
+        return dict(action_kind="discrete", action_sizes=(1,) * len(spaces),
+                    num_actions=tuple(int(s.n) for s in spaces))
+    return dict(
+        action_kind="continuous",
+        action_sizes=tuple(int(s.shape[0]) for s in spaces),
+        action_low=tuple(tuple(float(x) for x in s.low) for s in spaces),
+        action_high=tuple(tuple(float(x) for x in s.high) for s in spaces),
+    )
+
+
+class MPETask(Task):
+    """Shared plumbing of the mpe2 tasks (PettingZoo parallel envs, 25-step episodes)."""
+
+    _module = None
+    _kwargs: dict = {}
+
+    def make_env(self, seed: int | None = None):
+        return self._module.parallel_env(**self._kwargs)
+
+    def package_versions(self) -> dict[str, str]:
+        return {p: version(p) for p in ("mpe2", "pettingzoo", "gymnasium")}
+
+    def _references(self, task_id: str, random: float | None = None) -> dict:
+        refs = {"random": random, "expert": None}
+        refs.update(shipped_references(task_id))
+        if random is not None:
+            refs["random"] = random
+        return refs
+
+
+class MPESpread(MPETask):
     """Cooperative navigation: mpe2 ``simple_spread_v3``.
 
     All N agents learn. Continuous actions are mpe2's Box(0, 1, (5,)) (no-op, left,
@@ -34,46 +66,99 @@ class MPESpread(Task):
         task_id = "mpe/spread" if n_agents == 3 else f"mpe/spread-n{n_agents}"
         if discrete:
             task_id += "-discrete"
-            actions = dict(action_kind="discrete", action_sizes=(1,) * len(agents),
-                           num_actions=tuple(int(s.n) for s in spaces))
-        else:
-            actions = dict(
-                action_kind="continuous",
-                action_sizes=tuple(int(s.shape[0]) for s in spaces),
-                action_low=tuple(tuple(float(x) for x in s.low) for s in spaces),
-                action_high=tuple(tuple(float(x) for x in s.high) for s in spaces),
-            )
         self.spec = TaskSpec(
             task_id=task_id,
             agent_ids=agents,
             obs_sizes=obs_sizes,
-            **actions,
+            **_action_fields(spaces, discrete),
             state_size=int(sum(obs_sizes)),
             episode_length=max_cycles,
             env_settings={"env": "mpe2.simple_spread_v3", **self._kwargs},
-            reference_returns={
-                "random": None, "expert": None,
-                **SPREAD_REFERENCE_RETURNS.get((n_agents, discrete), {}),
-            },
+            reference_returns=self._references(
+                task_id, SPREAD_RANDOM_RETURNS.get((n_agents, discrete))),
         )
         env.close()
-
-    def make_env(self, seed: int | None = None):
-        return self._module.parallel_env(**self._kwargs)
 
     def state(self, env, obs: dict[str, np.ndarray]) -> np.ndarray:
         return np.concatenate([obs[a] for a in self.spec.agent_ids]).astype(np.float32)
 
-    def package_versions(self) -> dict[str, str]:
-        return {p: version(p) for p in ("mpe2", "pettingzoo", "gymnasium")}
+
+class MPEWithOpponents(MPETask):
+    """An mpe2 scenario where one side learns and the other side is a frozen policy.
+
+    The global state is the env's own ``state()`` (every agent's observation, fixed
+    agents included); the team reward is the sum of the learning agents' rewards.
+    """
+
+    def __init__(self, task_id: str, module, learner_prefixes: tuple[str, ...], kwargs: dict,
+                 describe: str):
+        self._module = module
+        self._kwargs = dict(kwargs, continuous_actions=True)
+        env = self.make_env()
+        env.reset(seed=0)
+        agents = tuple(env.possible_agents)
+        learn = tuple(a for a in agents if a.startswith(learner_prefixes))
+        self.opponent_ids = tuple(a for a in agents if a not in learn)
+        self.opponent_obs_sizes = tuple(
+            int(env.observation_space(a).shape[0]) for a in self.opponent_ids)
+        self._opp_spaces = [env.action_space(a) for a in self.opponent_ids]
+        spaces = [env.action_space(a) for a in learn]
+        self.spec = TaskSpec(
+            task_id=task_id,
+            agent_ids=learn,
+            obs_sizes=tuple(int(env.observation_space(a).shape[0]) for a in learn),
+            **_action_fields(spaces, False),
+            state_size=int(env.state().shape[0]),
+            episode_length=self._kwargs["max_cycles"],
+            state="the env's state(): every agent's observation, fixed agents included",
+            env_settings={"env": module.__name__, **self._kwargs,
+                          "fixed_agents": list(self.opponent_ids), "describe": describe},
+            reference_returns=self._references(task_id),
+        )
+        env.close()
+
+    def state(self, env, obs: dict[str, np.ndarray]) -> np.ndarray:
+        return np.asarray(env.state(), np.float32)
+
+    def opponent_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        A = max(int(s.shape[0]) for s in self._opp_spaces)
+        low = np.zeros((len(self._opp_spaces), A), np.float32)
+        high = np.zeros_like(low)
+        for i, s in enumerate(self._opp_spaces):
+            low[i, : s.shape[0]], high[i, : s.shape[0]] = s.low, s.high
+        return low, high
+
+    def opponent_env_actions(self, a: np.ndarray) -> dict[str, np.ndarray]:
+        return {ag: a[i, : self._opp_spaces[i].shape[0]].astype(np.float32)
+                for i, ag in enumerate(self.opponent_ids)}
+
+
+def _tag() -> MPEWithOpponents:
+    from mpe2 import simple_tag_v3
+
+    return MPEWithOpponents(
+        "mpe/tag", simple_tag_v3, ("adversary",),
+        dict(num_good=1, num_adversaries=3, num_obstacles=2, max_cycles=25),
+        "3 predators (learn) chase 1 faster prey (fixed pre-trained policy)")
+
+
+def _world() -> MPEWithOpponents:
+    from mpe2 import simple_world_comm_v3
+
+    return MPEWithOpponents(
+        "mpe/world", simple_world_comm_v3, ("leadadversary", "adversary"),
+        dict(num_good=2, num_adversaries=4, num_obstacles=1, num_food=2, num_forests=2,
+             max_cycles=25),
+        "leader (9-dim action: move + say) and 3 adversaries learn; 2 good agents fixed")
 
 
 # Mean episode return (sum over agents, 25 steps) of the uniform-random policy over
-# 1000 episodes, seed 0 (`python -m plcql_ray.data reference --task T`).
-# The expert reference comes with the behaviour policies.
-SPREAD_REFERENCE_RETURNS: dict[tuple[int, bool], dict[str, float | None]] = {
-    (3, False): {"random": -74.868, "expert": None},
-    (3, True): {"random": -78.878, "expert": None},  # discrete actions, same protocol
+# 1000 episodes, seed 0 (`python -m plcql_ray.data reference --task T`). The expert
+# references (and tag/world's random ones, which depend on the frozen opponents) come
+# with the shipped behaviour policies (plcql_ray/behaviour/weights/*.json).
+SPREAD_RANDOM_RETURNS: dict[tuple[int, bool], float] = {
+    (3, False): -74.868,
+    (3, True): -78.878,  # discrete actions, same protocol
 }
 
 
@@ -85,3 +170,5 @@ register_task(r"mpe/spread-discrete", "mpe/spread-discrete",
               lambda m: MPESpread(3, discrete=True))
 register_task(r"mpe/spread-n(?P<n>[1-9][0-9]*)-discrete", "mpe/spread-n6-discrete",
               lambda m: MPESpread(int(m["n"]), discrete=True))
+register_task(r"mpe/tag", "mpe/tag", lambda m: _tag())
+register_task(r"mpe/world", "mpe/world", lambda m: _world())

@@ -100,13 +100,53 @@ class Task:
             legal[i, :k] = True
         return legal
 
+    # Agents in the env that do not learn (fixed pre-trained opponents); none by default.
+    opponent_ids: tuple[str, ...] = ()
+    opponent_obs_sizes: tuple[int, ...] = ()
+
+    def team_reward(self, agent_rewards: np.ndarray) -> float:
+        """The dataset's team reward from the learning agents' rewards (default: the sum)."""
+        return float(np.sum(agent_rewards))
+
+    def opponent_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Padded (n_opp, A) action bounds of the fixed agents."""
+        raise NotImplementedError(f"task {self.spec.task_id!r} has no fixed opponents")
+
+    def opponent_env_actions(self, a: np.ndarray) -> dict[str, np.ndarray]:
+        raise NotImplementedError(f"task {self.spec.task_id!r} has no fixed opponents")
+
+    def opponent_policy(self):
+        """The shipped frozen opponents (``plcql_ray.behaviour``), loaded once."""
+        pol = getattr(self, "_opponent_policy", None)
+        if pol is None:
+            from plcql_ray.behaviour.store import load_bundle
+
+            pol = load_bundle(self.spec.task_id).opponent(self)
+            self._opponent_policy = pol
+        return pol
+
     def fixed_actions(self, env, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """Actions of agents that do not learn (fixed opponents); none by default."""
-        return {}
+        """Actions of the agents that do not learn: the frozen opponents' mean actions."""
+        if not self.opponent_ids:
+            return {}
+        o = np.zeros((len(self.opponent_ids), max(self.opponent_obs_sizes)), np.float32)
+        for i, a in enumerate(self.opponent_ids):
+            o[i, : self.opponent_obs_sizes[i]] = obs[a]
+        return self.opponent_env_actions(self.opponent_policy().mean_action(o))
 
     def package_versions(self) -> dict[str, str]:
         """Versions of the packages that define this task's dynamics (recorded in cards)."""
         return {}
+
+
+def shipped_references(task_id: str) -> dict[str, float]:
+    """Reference returns recorded with the shipped behaviour policies (may be empty)."""
+    from plcql_ray.behaviour.store import has_bundle, load_bundle
+
+    if not has_bundle(task_id):
+        return {}
+    refs = load_bundle(task_id).meta.get("reference_returns", {})
+    return {k: float(v) for k, v in refs.items() if k in ("random", "expert") and v is not None}
 
 
 _Factory = Callable[[re.Match[str]], Task]
@@ -147,4 +187,5 @@ def _ensure_builtin() -> None:
     global _BUILTIN_LOADED
     if not _BUILTIN_LOADED:
         _BUILTIN_LOADED = True
-        from plcql_ray.envs import mpe  # noqa: F401  (registers its tasks)
+        from plcql_ray.envs import mpe  # noqa: F401, I001  (registers its tasks, first)
+        from plcql_ray.envs import mamujoco  # noqa: F401

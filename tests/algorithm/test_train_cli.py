@@ -40,7 +40,9 @@ def test_cli_writes_every_output_and_resumes(spread_dataset, tmp_path):
                 "updates_per_s", "config", "dataset_return_mean", "final_evaluation"):
         assert key in res, key
     assert res["updates"] == 20 and res["config"]["training"]["ensemble_size"] == 4
-    assert res["score_mean"] is None  # no expert reference for mpe/spread yet (returns only)
+    if res["score_mean"] is not None:  # normalised with the shipped expert/random references
+        assert res["score_mean"] == pytest.approx(
+            100 * (res["return_mean"] + 74.868) / (res["reference_returns"]["expert"] + 74.868))
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r_["num_updates"] for r_ in rows] == [10, 20]
     assert all("losses/critic_td" in r_ and "par/expected_k" in r_ for r_ in rows)
@@ -83,3 +85,18 @@ def test_task_dataset_mismatch(tmp_path, spread_dataset):
     cfg.write_text(f"task: mpe/spread-n4\ndataset: {spread_dataset}\n")
     r = _run("--config", str(cfg), timeout=120)
     assert r.returncode == 2 and "does not match the dataset" in r.stderr
+
+
+def test_converted_smac_dataset_trains_without_an_env(tmp_path):
+    from plcql_ray.data.convert import convert_cfcql_smac
+    from tests.data.test_convert import _smac_file
+
+    _smac_file(tmp_path / "3m.h5", lengths=(5, 4, 5, 3, 5, 5, 4, 5), T1=6)
+    convert_cfcql_smac(tmp_path / "3m.h5", tmp_path / "data", task="smac/3m")
+    out = tmp_path / "run"
+    r = _run("--dataset", str(tmp_path / "data"), "--num-updates", "10", "--output", str(out),
+             *SMALL)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "has no registered environment; training without evaluation" in r.stdout
+    res = json.loads((out / "result.json").read_text())
+    assert res["updates"] == 10 and res["return_mean"] is None

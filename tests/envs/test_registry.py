@@ -34,3 +34,62 @@ def test_unknown_task_lists_known_ones():
     with pytest.raises(KeyError, match="unknown task 'mpe/nope'; known tasks: mpe/spread"):
         get_task("mpe/nope")
     assert "mpe/spread-discrete" in list_tasks()
+
+
+def test_tag_predators_learn_prey_is_fixed():
+    task = get_task("mpe/tag")
+    spec = task.spec
+    assert spec.agent_ids == ("adversary_0", "adversary_1", "adversary_2")
+    assert task.opponent_ids == ("agent_0",) and task.opponent_obs_sizes == (14,)
+    assert spec.obs_sizes == (16, 16, 16) and spec.action_sizes == (5, 5, 5)
+    env = task.make_env()
+    obs, _ = env.reset(seed=0)
+    s = task.state(env, obs)
+    # the env's global state holds every agent's observation, the prey's included
+    assert s.shape == (62,) == (spec.state_size,)
+    np.testing.assert_allclose(s[-14:], obs["agent_0"])
+
+
+def test_world_heterogeneous_actions_and_fixed_good_agents():
+    task = get_task("mpe/world")
+    spec = task.spec
+    assert spec.agent_ids == ("leadadversary_0", "adversary_0", "adversary_1", "adversary_2")
+    assert spec.action_sizes == (9, 5, 5, 5) and spec.act_max == 9
+    assert task.opponent_ids == ("agent_0", "agent_1")
+    low, high = spec.padded_bounds()
+    assert high[0].sum() == 9 and high[1].sum() == 5  # padding of the 5-dim agents is 0
+    assert spec.state_size == 192
+
+
+def test_fixed_opponents_act_from_shipped_weights_or_say_how_to_train():
+    from plcql_ray.behaviour.store import has_bundle
+
+    task = get_task("mpe/tag")
+    env = task.make_env()
+    obs, _ = env.reset(seed=0)
+    if has_bundle("mpe/tag"):
+        a = task.fixed_actions(env, obs)
+        assert set(a) == {"agent_0"} and a["agent_0"].shape == (5,)
+        assert (a["agent_0"] >= 0).all() and (a["agent_0"] <= 1).all()
+        assert np.array_equal(a["agent_0"], task.fixed_actions(env, obs)["agent_0"])
+    else:
+        with pytest.raises(FileNotFoundError, match="train-behaviour --task mpe/tag"):
+            task.fixed_actions(env, obs)
+
+
+@pytest.mark.parametrize("task_id,n,obs_sizes,acts", [
+    ("mamujoco/halfcheetah-2x3", 2, (12, 12), (3, 3)),
+    ("mamujoco/halfcheetah-6x1", 6, (9, 9, 8, 9, 9, 8), (1,) * 6),
+])
+def test_mamujoco_specs_state_and_shared_reward(task_id, n, obs_sizes, acts):
+    task = get_task(task_id)
+    spec = task.spec
+    assert spec.n_agents == n and spec.obs_sizes == obs_sizes and spec.action_sizes == acts
+    assert spec.episode_length == 1000 and spec.state_size == 17
+    assert spec.action_low[0][0] == -1.0 and spec.action_high[0][0] == 1.0
+    env = task.make_env()
+    obs, _ = env.reset(seed=0)
+    assert task.state(env, obs).shape == (17,)
+    _, rew, term, trunc, _ = env.step({a: env.action_space(a).sample() for a in env.agents})
+    r = np.array([rew[a] for a in spec.agent_ids])
+    assert np.all(r == r[0]) and task.team_reward(r) == r[0]  # shared, not summed

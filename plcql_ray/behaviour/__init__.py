@@ -1,0 +1,1 @@
+"""Behaviour policies: the compact online trainer, shipped weights, rollouts."""

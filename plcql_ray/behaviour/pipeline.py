@@ -1,0 +1,119 @@
+"""``train-behaviour``: train, pick expert/medium snapshots, measure references, ship.
+
+OMAR's recipe: *expert* is the final policy, *medium* the snapshot whose return is about
+half the expert's normalised return, *medium-replay* every transition the learner
+collected until it reached medium. The bundle keeps the snapshots that acted until
+medium (thinned to ``max_replay_snapshots``) and how many env steps each acted for, so
+the medium-replay dataset regenerates from shipped weights: each snapshot is rolled out
+with the learner's exploration noise for its share of the steps (after the uniform
+warm-up), a faithful reconstruction of the replay buffer at snapshot resolution.
+"""
+
+from __future__ import annotations
+
+import pickle
+import time
+from pathlib import Path
+
+import numpy as np
+
+from plcql_ray.behaviour.rollout import rollout_returns
+from plcql_ray.behaviour.store import save_bundle
+from plcql_ray.behaviour.trainer import BehaviourTrainer, TrainSettings, settings_for
+
+
+def normalised(r: float, lo: float, hi: float) -> float:
+    return 100.0 * (r - lo) / (hi - lo)
+
+
+def train_behaviour(task_id: str, out_dir: Path, settings: TrainSettings | None = None,
+                    progress: bool = True, max_replay_snapshots: int = 10,
+                    medium_candidates: int = 4, log=print) -> Path:
+    from plcql_ray.data.collect import evaluate_random_returns
+    from plcql_ray.envs import get_task
+
+    task = get_task(task_id)
+    st = settings or settings_for(task_id)
+    t0 = time.perf_counter()
+    main, frozen, opp_phase = BehaviourTrainer(task, st, progress=progress).run()
+    train_s = time.perf_counter() - t0
+    from plcql_ray.paths import cache_dir
+
+    raw = cache_dir() / "behaviour" / "raw" / f"{task_id.replace('/', '-')}.raw.pkl"
+    raw.parent.mkdir(parents=True, exist_ok=True)
+    with open(raw, "wb") as f:  # the run itself, should the selection below fail
+        pickle.dump({"main": main, "frozen": frozen, "settings": st, "train_s": train_s}, f)
+    if frozen is not None:
+        task._opponent_policy = frozen  # references and rollouts below use the new opponents
+
+    spec_random = None
+    if task.opponent_ids == () and task.spec.reference_returns.get("random") is not None:
+        spec_random = float(task.spec.reference_returns["random"])
+    n_random = 1000 if task.spec.episode_length <= 100 else 100
+    rand = spec_random if spec_random is not None else float(
+        evaluate_random_returns(task_id, n_random, seed=0).mean())
+
+    final = main.snapshots[-1]
+    n_ref = st.final_eval_episodes
+    expert = float(rollout_returns(task, final.policy, n_ref, seed=1).mean())
+    if expert <= rand:
+        raise RuntimeError(f"{task_id}: the trained policy ({expert:.2f}) is not better than "
+                           f"random ({rand:.2f}); train longer (--steps)")
+    # medium: the snapshots nearest 50 by their training evaluation, re-measured
+    earlier = main.snapshots[:-1]
+    order = sorted(range(len(earlier)),
+                   key=lambda i: abs(normalised(earlier[i].eval_return, rand, expert) - 50))
+    best, best_gap, cand_rows = None, None, []
+    for i in order[:medium_candidates]:
+        r = float(rollout_returns(task, earlier[i].policy, max(50, n_ref // 2), seed=2).mean())
+        gap = abs(normalised(r, rand, expert) - 50)
+        cand_rows.append({"step": earlier[i].step, "return": r,
+                          "normalised": normalised(r, rand, expert)})
+        if best_gap is None or gap < best_gap:
+            best, best_gap, medium_return = i, gap, r
+    medium = earlier[best]
+
+    # medium-replay schedule: warm-up, then snapshots up to the medium one
+    acted = [s for s in earlier if s.step <= medium.step]
+    keep = sorted(set(np.linspace(0, len(acted) - 1, min(max_replay_snapshots, len(acted)))
+                      .round().astype(int).tolist()))
+    schedule = [{"policy": "random", "steps": int(main.start_steps)}]
+    arrays: dict[str, np.ndarray] = {}
+    for j, k in enumerate(keep):
+        end = acted[keep[j + 1]].step if j + 1 < len(keep) else medium.step
+        if end > acted[k].step:
+            schedule.append({"policy": f"r{j}", "steps": int(end - acted[k].step),
+                             "from_step": int(acted[k].step)})
+            arrays.update(acted[k].policy.to_arrays(f"r{j}"))
+    arrays.update(final.policy.to_arrays("expert"))
+    arrays.update(medium.policy.to_arrays("medium"))
+    if frozen is not None:
+        arrays.update(frozen.to_arrays("opponents"))
+
+    meta = {
+        "task": task_id,
+        "trainer": "plcql_ray.behaviour.trainer (TD3, per-agent actors, twin centralised "
+                   "critics" + (", Gumbel-softmax actors" if task.spec.action_kind ==
+                                "discrete" else "") + ")",
+        "settings": st.to_dict(),
+        "noise": st.noise,
+        "train_wall_s": round(train_s, 1),
+        "opponent_phase_wall_s": round(opp_phase.wall_s, 1) if opp_phase else None,
+        "curve": [[int(s), round(float(r), 4)] for s, r in main.curve],
+        "expert": {"step": final.step, "return": expert, "episodes": n_ref},
+        "medium": {"step": medium.step, "return": medium_return,
+                   "normalised": normalised(medium_return, rand, expert),
+                   "candidates": cand_rows},
+        "medium_replay": {"schedule": schedule,
+                          "transitions": int(sum(x["steps"] for x in schedule))},
+        "reference_returns": {"random": rand, "expert": expert,
+                              "random_episodes": n_random if spec_random is None else 1000,
+                              "expert_episodes": n_ref},
+        "packages": task.package_versions(),
+    }
+    path = save_bundle(task_id, meta, arrays, out_dir)
+    log(f"{task_id}: random {rand:.2f}  medium {medium_return:.2f} "
+        f"({meta['medium']['normalised']:.1f})  expert {expert:.2f}  "
+        f"medium-replay {meta['medium_replay']['transitions']} steps  "
+        f"train {train_s:.0f} s -> {path}.npz/.json")
+    return path
