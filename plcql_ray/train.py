@@ -30,7 +30,7 @@ from plcql_ray.data.cache import ensure_dataset
 from plcql_ray.data.schema import DatasetError
 
 DEFAULT_TASK = "mpe/spread"
-DEFAULT_QUALITY = "random"
+DEFAULT_QUALITY = "medium-replay"
 RUN_KEYS = ("task", "quality", "dataset", "num_updates", "batch_size", "num_learners",
             "num_gpus_per_learner", "num_cpus_per_learner", "eval_every", "eval_episodes",
             "eval_workers", "seed", "checkpoint_every", "updates_per_iteration", "training")

@@ -117,3 +117,33 @@ def train_behaviour(task_id: str, out_dir: Path, settings: TrainSettings | None 
         f"medium-replay {meta['medium_replay']['transitions']} steps  "
         f"train {train_s:.0f} s -> {path}.npz/.json")
     return path
+
+
+def remeasure_references(task_id: str, episodes: int, directory: Path | None = None,
+                         seed: int = 1, log=print) -> dict:
+    """Re-measure the expert and medium returns with ``episodes`` episodes each and rewrite
+    the bundle's JSON (weights unchanged). More episodes, smaller reference error."""
+    import json
+
+    from plcql_ray.behaviour.store import _CACHE, load_bundle
+    from plcql_ray.envs import get_task
+
+    b = load_bundle(task_id, directory)
+    task = get_task(task_id)
+    meta = b.meta
+    rand = meta["reference_returns"]["random"]
+    expert = float(rollout_returns(task, b.policy("expert", task), episodes, seed=seed).mean())
+    medium = float(rollout_returns(task, b.policy("medium", task), episodes, seed=seed + 1)
+                   .mean())
+    meta["expert"].update({"return": expert, "episodes": episodes})
+    meta["reference_returns"].update({"expert": expert, "expert_episodes": episodes})
+    meta["medium"].update({"return": medium, "normalised": normalised(medium, rand, expert),
+                           "episodes": episodes})
+    js = b.path.with_suffix(".json")
+    tmp = js.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
+    tmp.replace(js)
+    _CACHE.pop(b.path, None)
+    log(f"{task_id}: random {rand:.2f}  medium {medium:.2f} ({meta['medium']['normalised']:.1f})"
+        f"  expert {expert:.2f}  ({episodes} episodes each) -> {js}")
+    return meta

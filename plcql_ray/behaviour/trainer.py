@@ -1,9 +1,9 @@
 """Compact online trainer for the behaviour policies (TD3 with a centralised critic).
 
 Why not RLlib: measured on this 2-core machine (docs/behaviour-policies.md), RLlib's PPO
-samples ~400 env steps/s on mpe/spread and is still at the random policy's return after
-5 minutes; an on-policy learner needs millions of steps for MPE and MaMuJoCo, i.e. many
-hours here. This off-policy trainer reuses the core's batched networks (per-agent actors
+samples ~360 env steps/s on mpe/spread and after 5 minutes is a third of the way from
+random to the expert level; an on-policy learner needs millions of steps for MPE and
+MaMuJoCo, i.e. many hours per task here. This off-policy trainer reuses the core's batched networks (per-agent actors
 in one matmul, twin critics in one ``QEnsemble``) and reaches the quality levels in
 minutes per task.
 

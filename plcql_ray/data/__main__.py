@@ -154,10 +154,24 @@ def _cmd_list(args) -> int:
 
 
 def _cmd_reference(args) -> int:
-    from plcql_ray.data.collect import evaluate_random_returns
+    if args.update_bundle:
+        from plcql_ray.behaviour.pipeline import remeasure_references
 
-    r = evaluate_random_returns(args.task, args.episodes, args.seed)
-    print(json.dumps({"task": args.task, "policy": "random", "episodes": args.episodes,
+        remeasure_references(args.task, args.episodes)
+        return 0
+    if args.policy == "random":
+        from plcql_ray.data.collect import evaluate_random_returns
+
+        r = evaluate_random_returns(args.task, args.episodes, args.seed)
+    else:
+        from plcql_ray.behaviour.rollout import rollout_returns
+        from plcql_ray.behaviour.store import load_bundle
+        from plcql_ray.envs import get_task
+
+        task = get_task(args.task)
+        pol = load_bundle(args.task).policy(args.policy, task)
+        r = rollout_returns(task, pol, args.episodes, args.seed)
+    print(json.dumps({"task": args.task, "policy": args.policy, "episodes": args.episodes,
                       "mean": float(r.mean()), "std": float(r.std())}))
     return 0
 
@@ -264,8 +278,12 @@ def build_parser() -> argparse.ArgumentParser:
     tb.add_argument("--quiet", action="store_true")
     tb.set_defaults(fn=_cmd_train_behaviour)
 
-    r = sub.add_parser("reference", help="measure the random policy's reference return")
+    r = sub.add_parser("reference", help="measure a reference return (random, medium, expert)")
     r.add_argument("--task", required=True)
+    r.add_argument("--policy", default="random", choices=("random", "medium", "expert"))
+    r.add_argument("--update-bundle", action="store_true",
+                   help="re-measure expert and medium with --episodes and record them in the "
+                        "behaviour bundle's JSON")
     r.add_argument("--episodes", type=int, default=1000)
     r.add_argument("--seed", type=int, default=0)
     r.set_defaults(fn=_cmd_reference)
