@@ -101,3 +101,10 @@ def save_bundle(task_id: str, meta: dict, arrays: dict[str, np.ndarray],
     os.replace(tmp_js, base.with_suffix(".json"))
     _CACHE.pop(base, None)
     return base
+
+
+def shipped_tasks(directory: Path | None = None) -> list[str]:
+    """Task ids with a bundle in ``directory`` (default: ``weights_dir()``), registry order."""
+    from plcql_ray.envs import list_tasks
+
+    return [t for t in list_tasks() if has_bundle(t, directory)]

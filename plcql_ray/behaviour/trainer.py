@@ -3,9 +3,9 @@
 Why not RLlib: measured on this 2-core machine (docs/behaviour-policies.md), RLlib's PPO
 samples ~360 env steps/s on mpe/spread and after 5 minutes is a third of the way from
 random to the expert level; an on-policy learner needs millions of steps for MPE and
-MaMuJoCo, i.e. many hours per task here. This off-policy trainer reuses the core's batched networks (per-agent actors
-in one matmul, twin critics in one ``QEnsemble``) and reaches the quality levels in
-minutes per task.
+MaMuJoCo, i.e. many hours per task here. This off-policy trainer reuses the core's
+batched networks (per-agent actors in one matmul, twin critics in one ``QEnsemble``)
+and reaches the quality levels in minutes per task.
 
 One *team* is a group of agents trained together: per-agent deterministic actors
 (continuous: tanh into the bounds; discrete: Gumbel-softmax straight-through, as in

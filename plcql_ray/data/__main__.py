@@ -29,14 +29,22 @@ def _cmd_build(args) -> int:
     from plcql_ray.data.cache import build
     from plcql_ray.data.validate import validate_dataset
 
-    paths = build(args.task, args.scale, args.seed, args.quality or None,
-                  progress=not args.quiet)
-    for q, path in paths.items():
-        card = validate_dataset(path)
-        score = card.normalised_score(card.returns["mean"])
-        print(f"{args.task}/{q}: {card.transitions} transitions, {card.episodes} episodes, "
-              f"mean return {card.returns['mean']:.2f}"
-              + ("" if score is None else f", normalised {score:.1f}") + f"  ({path})")
+    if args.task == "all":
+        from plcql_ray.behaviour.store import shipped_tasks
+
+        tasks = shipped_tasks()
+    else:
+        tasks = [args.task]
+    for task in tasks:
+        paths = build(task, args.scale, args.seed, args.quality or None,
+                      progress=not args.quiet)
+        for q, path in paths.items():
+            card = validate_dataset(path)
+            score = card.normalised_score(card.returns["mean"])
+            print(f"{task}/{q}: {card.transitions} transitions, {card.episodes} episodes, "
+                  f"mean return {card.returns['mean']:.2f}"
+                  + ("" if score is None else f", normalised {score:.1f}") + f"  ({path})",
+                  flush=True)
     return 0
 
 
@@ -135,17 +143,32 @@ def _cmd_list(args) -> int:
         try:
             card = read_card(card_path.parent)
         except DatasetError as e:
-            rows.append((str(card_path.parent), "unreadable", str(e), "", "", "", ""))
+            rows.append((str(card_path.parent), "unreadable", str(e), "", "", "", "", ""))
             continue
         size = sum(p.stat().st_size for p in card_path.parent.glob("part-*.parquet"))
         score = card.normalised_score(card.returns.get("mean", 0.0))
-        rows.append((card.task, card.quality, str(card.transitions), str(card.episodes),
+        name = card_path.parent.name
+        scale = name[len(card.quality) + 1:] if name.startswith(card.quality + "-") else name
+        rows.append((card.task, card.quality, scale, str(card.transitions), str(card.episodes),
                      f"{card.returns.get('mean', float('nan')):.2f}",
                      "n/a" if score is None else f"{score:.1f}", f"{size / 2**20:.1f} MiB"))
     if not rows:
         print(f"no datasets under {root}")
         return 0
-    head = ("task", "quality", "transitions", "episodes", "mean return", "normalised", "size")
+    from plcql_ray.data.collect import QUALITIES
+    from plcql_ray.envs import list_tasks
+
+    order = {t: i for i, t in enumerate(list_tasks())}
+    rows.sort(key=lambda r: (order.get(r[0], len(order)), r[0],
+                             QUALITIES.index(r[1]) if r[1] in QUALITIES else 9, r[2]))
+    head = ("task", "quality", "scale", "transitions", "episodes", "mean return", "normalised",
+            "size")
+    if args.markdown:
+        print("| " + " | ".join(head) + " |")
+        print("|" + "---|" * len(head))
+        for r in rows:
+            print("| " + " | ".join(r) + " |")
+        return 0
     widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
     for r in [head, *rows]:
         print("  ".join(x.ljust(w) for x, w in zip(r, widths)))
@@ -228,7 +251,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(fn=_cmd_collect)
 
     bd = sub.add_parser("build", help="all four qualities of a task into the cache")
-    bd.add_argument("--task", required=True)
+    bd.add_argument("--task", required=True,
+                    help="task id, or 'all' for every task with shipped behaviour policies")
     bd.add_argument("--scale", default="small", choices=("small", "paper"),
                     help="small: 50k transitions per quality; paper: OMAR's sizes (1M)")
     bd.add_argument("--seed", type=int, default=0)
@@ -262,6 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ls = sub.add_parser("list", help="datasets in the cache, with sizes and mean returns")
     ls.add_argument("--root", help="datasets directory (default: the cache)")
+    ls.add_argument("--markdown", action="store_true", help="print a Markdown table")
     ls.set_defaults(fn=_cmd_list)
 
     tb = sub.add_parser("train-behaviour",
