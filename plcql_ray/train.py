@@ -348,11 +348,15 @@ def main(argv: list[str] | None = None) -> int:
     tmp.write_text(json.dumps(result, indent=2, default=str) + "\n")
     os.replace(tmp, out / "result.json")
     algo.stop()
-    score = (f"normalised score {result['score_mean']:.1f} ± {result['score_std']:.1f}"
-             if result["score_mean"] is not None else "normalised score n/a (no expert reference)")
-    print(f"done: {done} updates in {result['wall_time_s']:.0f} s; final return "
-          f"{result['return_mean']:.2f} ± {result['return_std']:.2f} (dataset mean "
-          f"{card.returns.get('mean'):.2f}); {score}")
+    if result["return_mean"] is None:
+        final_txt = "not evaluated (no registered environment)"
+    else:
+        score = (f"normalised score {result['score_mean']:.1f} ± {result['score_std']:.1f}"
+                 if result["score_mean"] is not None
+                 else "normalised score n/a (no reference returns)")
+        final_txt = (f"final return {result['return_mean']:.2f} ± {result['return_std']:.2f} "
+                     f"(dataset mean {card.returns.get('mean'):.2f}); {score}")
+    print(f"done: {done} updates in {result['wall_time_s']:.0f} s; {final_txt}")
     print(f"outputs: {out.resolve()}  (result.json, metrics.jsonl/csv, curves.png, checkpoints/)")
     return 0
 

@@ -91,7 +91,8 @@ def test_converted_smac_dataset_trains_without_an_env(tmp_path):
     from plcql_ray.data.convert import convert_cfcql_smac
     from tests.data.test_convert import _smac_file
 
-    _smac_file(tmp_path / "3m.h5", lengths=(5, 4, 5, 3, 5, 5, 4, 5), T1=6)
+    _smac_file(tmp_path / "3m.h5", lengths=(5, 4, 5, 3, 5, 5, 4, 5), T1=6, n=3,
+               terminated=(1, 0, 1, 1, 0, 1, 1, 0))
     convert_cfcql_smac(tmp_path / "3m.h5", tmp_path / "data", task="smac/3m")
     out = tmp_path / "run"
     r = _run("--dataset", str(tmp_path / "data"), "--num-updates", "10", "--output", str(out),
