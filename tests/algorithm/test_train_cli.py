@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).parents[2]
@@ -101,3 +102,19 @@ def test_converted_smac_dataset_trains_without_an_env(tmp_path):
     assert "has no registered environment; training without evaluation" in r.stdout
     res = json.loads((out / "result.json").read_text())
     assert res["updates"] == 10 and res["return_mean"] is None
+
+
+def test_world_heterogeneous_actions_train_and_evaluate_against_fixed_opponents(tmp_path):
+    """mpe/world: action sizes 9/5/5/5, the shipped good agents act in every evaluation."""
+    from plcql_ray.data.collect import collect
+
+    card = collect("mpe/world", "medium", 250, tmp_path / "data", progress=False)
+    assert card.action_sizes == [9, 5, 5, 5]
+    out = tmp_path / "run"
+    r = _run("--task", "mpe/world", "--dataset", str(tmp_path / "data"), "--num-updates", "10",
+             "--output", str(out), *SMALL)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads((out / "result.json").read_text())
+    assert res["updates"] == 10 and res["eval_episodes"] == 4
+    # the score is on the task's shipped references (random and expert predators' returns)
+    assert res["score_mean"] is not None and np.isfinite(res["score_mean"])
