@@ -59,7 +59,7 @@ class PLCQLOfflineData(OfflineData):
         # rows arrive in shard order, so a learner's buffer (and a resumed run) is reproducible
         DataContext.get_current().execution_options.preserve_order = True
         self.data = read_dataset(
-            self.path, ray_remote_args={"num_cpus": config.data_num_cpus}
+            self.path, num_cpus=config.data_num_cpus
         ).map_batches(
             prelearn_batch,
             fn_kwargs={"discrete": self.card.discrete},
