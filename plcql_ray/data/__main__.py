@@ -27,7 +27,7 @@ def _cmd_collect(args) -> int:
 
 def _cmd_build(args) -> int:
     from plcql_ray.data.cache import build
-    from plcql_ray.data.validate import validate_dataset
+    from plcql_ray.data.validate import read_card
 
     if args.task == "all":
         from plcql_ray.behaviour.store import shipped_tasks
@@ -39,7 +39,7 @@ def _cmd_build(args) -> int:
         paths = build(task, args.scale, args.seed, args.quality or None,
                       progress=not args.quiet)
         for q, path in paths.items():
-            card = validate_dataset(path)
+            card = read_card(path)  # the writer validated it before moving it into place
             score = card.normalised_score(card.returns["mean"])
             print(f"{task}/{q}: {card.transitions} transitions, {card.episodes} episodes, "
                   f"mean return {card.returns['mean']:.2f}"
@@ -134,6 +134,7 @@ def _cmd_info(args) -> int:
 
 def _cmd_list(args) -> int:
     """Datasets in the cache: task, quality, transitions, episodes, mean return, size."""
+    from plcql_ray.data.cache import scale_label
     from plcql_ray.data.validate import read_card
     from plcql_ray.paths import cache_dir
 
@@ -147,9 +148,8 @@ def _cmd_list(args) -> int:
             continue
         size = sum(p.stat().st_size for p in card_path.parent.glob("part-*.parquet"))
         score = card.normalised_score(card.returns.get("mean", 0.0))
-        name = card_path.parent.name
-        scale = name[len(card.quality) + 1:] if name.startswith(card.quality + "-") else name
-        rows.append((card.task, card.quality, scale, str(card.transitions), str(card.episodes),
+        rows.append((card.task, card.quality, scale_label(card_path.parent, card.quality),
+                     str(card.transitions), str(card.episodes),
                      f"{card.returns.get('mean', float('nan')):.2f}",
                      "n/a" if score is None else f"{score:.1f}", f"{size / 2**20:.1f} MiB"))
     if not rows:

@@ -30,6 +30,13 @@ def cached_path(task: str, quality: str, scale: str = "small", seed: int = 0) ->
     return dataset_cache_path(task, quality, scale if seed == 0 else f"{scale}-seed{seed}")
 
 
+def scale_label(path: Path, quality: str) -> str:
+    """The ``<scale>[-seed<S>]`` part of a cached dataset's directory (the inverse of
+    ``cached_path``); the whole directory name for datasets placed there by hand."""
+    name = Path(path).name
+    return name[len(quality) + 1:] if name.startswith(quality + "-") else name
+
+
 def is_complete(path: Path) -> bool:
     from plcql_ray.data.schema import DatasetError
     from plcql_ray.data.validate import read_card
