@@ -19,32 +19,18 @@ import torch
 
 from plcql_ray.core.config import VARIANTS, CoreConfig
 from plcql_ray.core.spec import AgentSpec
-from plcql_ray.core.update import Batch, PLCQLUpdater
+from plcql_ray.core.update import PLCQLUpdater, random_batch  # noqa: F401 (re-exported)
 
 
-def random_batch(spec: AgentSpec, B: int, device: str = "cpu", seed: int = 0) -> Batch:
-    """A batch of the right shapes and dtypes (values are irrelevant to speed)."""
-    g = torch.Generator().manual_seed(seed)
-    n, O, S = spec.n_agents, spec.obs_dim, spec.state_dim
-
-    def r(*shape):
-        return torch.randn(*shape, generator=g)
-
-    if spec.discrete:
-        K = spec.n_actions_max
-        act = torch.randint(0, K, (B, n), generator=g)
-        nxt = torch.randint(0, K, (B, n), generator=g)
-        legal = torch.ones(B, n, K, dtype=torch.bool)
-        extra = dict(legal=legal, next_legal=legal.clone())
-    else:
-        act = torch.rand(B, n, spec.act_dim, generator=g) * 2 - 1
-        nxt = torch.rand(B, n, spec.act_dim, generator=g) * 2 - 1
-        extra = {}
-    b = Batch(r(B, S), r(B, n, O), act, r(B), r(B, S), r(B, n, O), nxt,
-              torch.rand(B, generator=g) > 0.04, (torch.rand(B, generator=g) < 0.01).float(),
-              **extra)
-    return Batch(**{k: (v.to(device) if isinstance(v, torch.Tensor) else v)
-                    for k, v in b.__dict__.items()})
+def _compile_arg(v: str) -> bool | str:
+    v = v.lower()
+    if v in ("auto",):
+        return "auto"
+    if v in ("1", "true", "on", "yes"):
+        return True
+    if v in ("0", "false", "off", "no"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected auto, true or false, got {v!r}")
 
 
 def _sync(device: str) -> None:
@@ -55,6 +41,11 @@ def _sync(device: str) -> None:
 def time_update(cfg: CoreConfig, spec: AgentSpec, batch: int, iters: int, warmup: int,
                 device: str = "cpu", reference: bool = False) -> dict:
     up = PLCQLUpdater(cfg, spec, device=device, seed=0, reference=reference)
+    t_prep = time.perf_counter()
+    speed = up.prepare(batch)
+    t_prep = time.perf_counter() - t_prep
+    if not reference and ("auto" in (cfg.penalty_precision, cfg.compile) or cfg.compile):
+        print(f"  {speed.summary()}  [set-up {t_prep:.1f} s]")
     b = random_batch(spec, batch, device)
     for _ in range(warmup):
         up.update(b)
@@ -80,6 +71,8 @@ def time_update(cfg: CoreConfig, spec: AgentSpec, batch: int, iters: int, warmup
         "updates_per_s": 1.0 / med,
         "target_phase_ms": 1e3 * statistics.median(tgt),
         "target_evals_per_transition": res.target_evals_per_transition,
+        "speed": speed.to_dict(),
+        "setup_s": t_prep,
     }
 
 
@@ -110,9 +103,10 @@ def cmd_core(args) -> int:
     for ref in impls:
         r = time_update(cfg, spec, args.batch, args.iters, args.warmup, args.device, ref)
         runs.append(r)
+        sp = r["speed"]
         tag = r["impl"] if r["impl"] == "reference" else (
-            f"fast{'+compile' if args.compile else ''}"
-            f"{'+bf16' if args.precision == 'bfloat16' else ''}")
+            f"fast{'+compile' if sp['compile'] else ''}"
+            f"{'+bf16' if sp['penalty_precision'] == 'bfloat16' else ''}")
         print(f"{args.variant:9s} n={args.agents:<3d} B={args.batch} E={cfg.ensemble} "
               f"H={args.hidden} M={args.samples} [{tag:17s}] "
               f"{r['ms_per_update']:8.2f} ms/update (p90 {r['ms_p90']:.2f})  "
@@ -253,9 +247,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
     c.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     c.add_argument("--impl", choices=["fast", "reference", "both"], default="fast")
-    c.add_argument("--precision", choices=["float32", "bfloat16"], default="float32",
-                   help="penalty matmul precision")
-    c.add_argument("--compile", action="store_true", help="torch.compile the penalty")
+    c.add_argument("--precision", choices=["auto", "float32", "bfloat16"], default="float32",
+                   help="penalty matmul precision (auto: bf16 where native and faster)")
+    c.add_argument("--compile", nargs="?", const=True, default=False, type=_compile_arg,
+                   help="torch.compile the penalty (`--compile auto`: where measured faster)")
     c.add_argument("--json", default=None, help="write the figures to this file")
     c.set_defaults(fn=cmd_core)
 
@@ -267,8 +262,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--iters", type=int, default=4, help="timed train() iterations")
     g.add_argument("--updates-per-iteration", type=int, default=25)
     g.add_argument("--num-learners", type=int, default=0)
-    g.add_argument("--precision", choices=["float32", "bfloat16"], default="float32")
-    g.add_argument("--compile", action="store_true")
+    g.add_argument("--precision", choices=["auto", "float32", "bfloat16"], default="float32")
+    g.add_argument("--compile", nargs="?", const=True, default=False, type=_compile_arg)
     g.add_argument("--threads", type=int, default=0)
     g.add_argument("--json", default=None)
     g.set_defaults(fn=cmd_algo)

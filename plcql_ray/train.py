@@ -28,6 +28,7 @@ import yaml
 from plcql_ray.core.config import VARIANTS, ConfigError, CoreConfig
 from plcql_ray.data.cache import ensure_dataset
 from plcql_ray.data.schema import DatasetError
+from plcql_ray.defaults import SPEED_TRAINING
 
 DEFAULT_TASK = "mpe/spread"
 DEFAULT_QUALITY = "medium-replay"
@@ -41,9 +42,8 @@ DEFAULTS: dict[str, Any] = {
     "num_cpus_per_learner": 1, "eval_every": 500, "eval_episodes": 50, "eval_workers": 2, "seed": 0,
     "checkpoint_every": 500, "updates_per_iteration": 50,
 }
-# Speed settings of the main job (same math; bf16 matmuls in the penalty only, measured
-# 0.2-0.6% relative gradient error): about 3x more updates in the same wall time on CPU.
-DEFAULT_TRAINING: dict[str, Any] = {"compile": True, "penalty_precision": "bfloat16"}
+# Speed settings of the main job: resolved for the machine at start-up (core/speed.py).
+DEFAULT_TRAINING: dict[str, Any] = dict(SPEED_TRAINING)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -170,6 +170,17 @@ def _flat_metrics(result: dict[str, Any]) -> dict[str, float]:
     return out
 
 
+def _speed_line(speed: dict[str, Any]) -> str:
+    times = ", ".join(f"{k} {v:.3g}" for k, v in speed.get("measured", {}).items())
+    hw = speed.get("hardware", {})
+    return (f"speed: penalty {speed['penalty_precision']}, "
+            f"{'compiled' if speed['compile'] else 'eager'} on {hw.get('name', '?')} "
+            f"[{hw.get('capability', '?')}] ({speed['reason']})"
+            + (f"; measured (us/transition) {times}" if times else "")
+            + f"; set-up {speed.get('setup_s', 0.0):.1f} s"
+            + "".join(f"\nwarning: {w}" for w in speed.get("warnings", ())))
+
+
 def plot_curves(rows: list[dict[str, float]], path: Path, has_score: bool,
                 dataset_return: float | None = None) -> None:
     import matplotlib
@@ -248,7 +259,11 @@ def main(argv: list[str] | None = None) -> int:
     ctx = DataContext.get_current()
     ctx.enable_progress_bars = False
     ctx.print_on_execution_start = False
+    t_build = time.time()
     algo = cfg.build_algo()
+    setup_s = time.time() - t_build
+    speed = algo.speed_settings()
+    print(_speed_line(speed), flush=True)
     done = 0
     rows: list[dict[str, float]] = []
     metrics_path = out / "metrics.jsonl"
@@ -264,6 +279,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print("no checkpoint to resume from; starting fresh")
     metrics_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    start = done
 
     writer = None
     try:
@@ -339,7 +355,9 @@ def main(argv: list[str] | None = None) -> int:
         "updates": done, "num_learners": s["num_learners"],
         "learner_nodes": algo.learner_nodes,
         "wall_time_s": time.time() - t_start, "train_time_s": train_time,
-        "updates_per_s": (total / train_time) if train_time else None,
+        "updates_per_s": ((done - start) / train_time) if train_time else None,
+        "setup_s": setup_s,
+        "speed": speed,
         "ray": mode,
         "config": {**{k: v for k, v in s.items() if k != "training"},
                    "training": cfg.core_config().to_dict()},

@@ -26,6 +26,7 @@ from typing import Any
 import yaml
 
 from plcql_ray.core.config import ConfigError, CoreConfig
+from plcql_ray.defaults import SPEED_TRAINING
 
 SEARCH_TYPES = ("loguniform", "uniform", "choice", "randint", "quniform")
 DONE_FILE = "SWEEP_TASK_DONE"
@@ -97,10 +98,11 @@ def load_sweep(path: str | Path) -> Sweep:
     unknown = sorted(set(y) - known)
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
-    training = dict(y.get("training") or {})
+    training = {**SPEED_TRAINING, **(y.get("training") or {})}
     if y.get("defaults"):  # a file of base training settings, relative to the sweep file
         base = yaml.safe_load((path.parent / y["defaults"]).read_text()) or {}
-        training = {**(base.get("training") or base), **training}
+        training = {**SPEED_TRAINING, **(base.get("training") or base),
+                    **(y.get("training") or {})}
     core_fields = set(CoreConfig.__dataclass_fields__)
     bad = sorted(set(training) - core_fields)
     if bad:

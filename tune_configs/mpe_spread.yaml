@@ -16,5 +16,5 @@ training:
   gamma: 0.95
   critic_hidden: [64, 64]
   actor_hidden: [64, 64]
-  compile: true               # fused penalty kernels
-  penalty_precision: bfloat16 # bf16 matmuls in the penalty (same math, ~2x)
+  compile: auto               # torch.compile the penalty where it measured faster
+  penalty_precision: auto     # bf16 penalty matmuls only where native and measured faster

@@ -17,8 +17,8 @@ trial:
   num_learners: 0
   num_gpus_per_learner: 0          # 1 on a GPU cluster
 training:
-  compile: true
-  penalty_precision: bfloat16
+  compile: auto                    # where it measured faster (core/speed.py)
+  penalty_precision: auto          # bf16 only where native and measured faster
 search:
   temperature: {type: loguniform, low: 0.05, high: 20.0}
   alpha: {type: loguniform, low: 0.1, high: 10.0}

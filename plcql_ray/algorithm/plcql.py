@@ -133,8 +133,8 @@ class PLCQLConfig(AlgorithmConfig):
             par_entropy: entropy bonus of the PAR policy
             normalize_advantage: batch-normalise the bandit advantage
             penalty_chunk: transitions per penalty chunk; 0 -> auto (CPU: cache-sized)
-            penalty_precision: "bfloat16": autocast the penalty's matmuls (~2x)
-            compile: torch.compile the penalty (fused kernels; 10-30 s to compile)
+            penalty_precision: "auto" (bf16 where native and faster), float32, bfloat16
+            compile: torch.compile the penalty: true, false or "auto" (where faster)
             updates_per_iteration: PLCQL updates per learner per ``train()`` call.
         """
         if gamma is not NotProvided:
@@ -368,6 +368,12 @@ class PLCQL(Algorithm):
         RLlib's version then syncs env runners; PLCQL has none (offline, own evaluation).
         """
         Checkpointable.restore_from_path(self, path, *args, **kwargs)
+
+    def speed_settings(self) -> dict[str, Any]:
+        """The penalty's resolved precision and compile setting, why, and the measured times
+        (``plcql_ray.core.speed.SpeedChoice``, from the first learner; all learners agree)."""
+        return next(iter(self.learner_group.foreach_learner(
+            lambda learner: learner.speed_choice()))).get()
 
     def actor_state(self) -> dict[str, Any]:
         return next(iter(self.learner_group.foreach_learner(

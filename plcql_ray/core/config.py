@@ -54,8 +54,8 @@ class CoreConfig:
     normalize_advantage: bool = True  # batch-normalise the bandit advantage
     # --- performance knobs (no effect on the math) ---
     penalty_chunk: int = 0  # transitions per penalty chunk; 0 -> auto (CPU: cache-sized)
-    penalty_precision: str = "float32"  # "bfloat16": autocast the penalty's matmuls (~2x)
-    compile: bool = False  # torch.compile the penalty (fused kernels; 10-30 s to compile)
+    penalty_precision: str = "float32"  # "auto" (bf16 where native and faster), float32, bfloat16
+    compile: bool | str = False  # torch.compile the penalty: true, false or "auto" (where faster)
 
     # ---- derived ----------------------------------------------------------------------
     @property
@@ -123,11 +123,14 @@ class CoreConfig:
                 raise ConfigError("cf_weights: weights must be >= 0")
         if not self.critic_hidden or not self.actor_hidden or not self.par_hidden:
             raise ConfigError("hidden sizes must list at least one layer")
-        if self.penalty_precision not in ("float32", "bfloat16"):
+        if self.penalty_precision not in ("auto", "float32", "bfloat16"):
             raise ConfigError(
-                f"penalty_precision: expected 'float32' or 'bfloat16', "
+                f"penalty_precision: expected 'auto', 'float32' or 'bfloat16', "
                 f"got {self.penalty_precision!r}"
             )
+        if self.compile not in (True, False, "auto") or isinstance(self.compile, int) and \
+                not isinstance(self.compile, bool):
+            raise ConfigError(f"compile: expected true, false or 'auto', got {self.compile!r}")
         if self.penalty_chunk < 0:
             raise ConfigError(f"penalty_chunk: must be >= 0, got {self.penalty_chunk}")
         return self

@@ -13,6 +13,9 @@ skip (5); ``spacql`` evaluates one subset per k = 1..n and weights by inverse un
 from __future__ import annotations
 
 import copy
+import dataclasses
+import statistics
+import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import asdict, dataclass
 from typing import Any, NamedTuple
@@ -24,6 +27,7 @@ from torch.nn import functional as F
 
 from plcql_ray.core import losses as L
 from plcql_ray.core import par as P
+from plcql_ray.core import speed as SPEED
 from plcql_ray.core.config import CoreConfig
 from plcql_ray.core.networks import ContinuousActors, DiscreteActors, PARPolicy, QEnsemble
 from plcql_ray.core.spec import AgentSpec
@@ -72,6 +76,33 @@ class Batch:
             legal=t("legal_actions", torch.bool) if "legal_actions" in a else None,
             next_legal=t("next_legal_actions", torch.bool) if "next_legal_actions" in a else None,
         )
+
+
+def random_batch(spec: AgentSpec, B: int, device: torch.device | str = "cpu",
+                 seed: int | torch.Generator = 0) -> Batch:
+    """A batch of the right shapes and dtypes with random values (speed measurements)."""
+    g = seed if isinstance(seed, torch.Generator) else torch.Generator().manual_seed(seed)
+    n, O, S = spec.n_agents, spec.obs_dim, spec.state_dim
+
+    def r(*shape):
+        return torch.randn(*shape, generator=g)
+
+    extra = {}
+    if spec.discrete:
+        K = spec.n_actions_max
+        act = torch.randint(0, K, (B, n), generator=g)
+        nxt = torch.randint(0, K, (B, n), generator=g)
+        legal = torch.ones(B, n, K, dtype=torch.bool)
+        extra = dict(legal=legal, next_legal=legal.clone())
+    else:
+        low, high, mask = spec.bounds()
+        act = (low + torch.rand(B, n, spec.act_dim, generator=g) * (high - low)) * mask
+        nxt = (low + torch.rand(B, n, spec.act_dim, generator=g) * (high - low)) * mask
+    b = Batch(r(B, S), r(B, n, O), act, r(B), r(B, S), r(B, n, O), nxt,
+              torch.rand(B, generator=g) > 0.04, (torch.rand(B, generator=g) < 0.01).float(),
+              **extra)
+    return Batch(**{k: (v.to(device) if isinstance(v, torch.Tensor) else v)
+                    for k, v in b.__dict__.items()})
 
 
 @dataclass(frozen=True)
@@ -199,6 +230,11 @@ def _encode(actions: torch.Tensor, spec: AgentSpec) -> torch.Tensor:
     return actions
 
 
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
 def _polyak(target: nn.Module, online: nn.Module, tau: float) -> None:
     t = [p for p in target.parameters()]
     o = [p.detach() for p in online.parameters()]
@@ -235,7 +271,10 @@ class PLCQLUpdater:
         # input for every counterfactual row, one unchunked pass). Same math and RNG
         # draws; used by tests as an oracle and by the benchmark as the baseline.
         self.reference = reference
-        self._compiled_penalty = None
+        self._penalty_fns: dict[tuple[str, bool], Callable[..., torch.Tensor]] = {}
+        self._compile_s = 0.0  # seconds the first compiled penalty call took
+        # resolved speed settings (``prepare``); explicit settings resolve without measuring
+        self.speed: SPEED.SpeedChoice | None = None
         self.num_updates = 0
         n = spec.n_agents
         w = torch.full((n,), 1.0 / n) if cfg.cf_weights is None else torch.tensor(cfg.cf_weights)
@@ -245,6 +284,8 @@ class PLCQLUpdater:
 
     # ---- the update -------------------------------------------------------------------
     def update(self, b: Batch) -> UpdateResult:
+        if self.speed is None:
+            self.prepare(b.size)
         cfg, spec, nets = self.cfg, self.spec, self.nets
         n, B = spec.n_agents, b.size
         a_enc = _encode(b.actions, spec)  # (B, n, A)
@@ -371,7 +412,83 @@ class PLCQLUpdater:
         return P.smoothed_target_actions(act, self.low, self.high, self.act_mask,
                                          cfg.target_noise, cfg.target_noise_clip, self.gen)
 
-    def _penalty_chunk(self, B: int) -> int:
+    # ---- speed settings ------------------------------------------------------------------
+    @property
+    def penalty_precision(self) -> str:
+        """The precision the penalty runs in ("auto" resolved by ``prepare``)."""
+        p = self.speed.penalty_precision if self.speed is not None else self.cfg.penalty_precision
+        return "float32" if p == "auto" else p
+
+    @property
+    def compiled(self) -> bool:
+        c = self.speed.compile if self.speed is not None else self.cfg.compile
+        return c is True and not self.reference
+
+    def prepare(self, batch_size: int, hardware: SPEED.Hardware | None = None) -> SPEED.SpeedChoice:
+        """Resolve ``penalty_precision``/``compile`` ("auto": probe the hardware, then time a
+        few penalty chunks of this batch size in each candidate setting, about a second or
+        two, plus compilation where compiled is tried). Compiles here, not in the first
+        update, so update rates exclude compilation. Never touches the training RNG."""
+        hw = hardware or SPEED.probe_hardware(self.device)
+
+        def measure(precision: str, compiled: bool) -> float:
+            return self.measure_penalty(batch_size, precision, compiled)
+
+        self.speed = SPEED.choose(self.cfg.penalty_precision, self.cfg.compile, hw, measure,
+                                  compile_seconds=lambda: self._compile_s)
+        self.prepare_compiled(batch_size)
+        return self.speed
+
+    def prepare_compiled(self, batch_size: int) -> None:
+        """Compile the penalty now (not in the first update) where it is to run compiled."""
+        if self.compiled and (self.penalty_precision, True) not in self._penalty_fns:
+            self.measure_penalty(batch_size, self.penalty_precision, True, reps=1)
+        if self._compile_s and self.speed is not None:
+            self.speed = dataclasses.replace(self.speed, measured={
+                **self.speed.measured, "compile_s": self._compile_s})
+
+    def set_speed(self, choice: SPEED.SpeedChoice | dict[str, Any]) -> None:
+        """Adopt settings resolved elsewhere (a checkpoint, or rank 0 of several learners),
+        so a resumed run or every data-parallel learner computes with the same numerics."""
+        self.speed = choice if isinstance(choice, SPEED.SpeedChoice) else \
+            SPEED.SpeedChoice.from_dict(choice)
+
+    def measure_penalty(self, batch_size: int, precision: str, compiled: bool,
+                        reps: int = 5) -> float:
+        """Microseconds of penalty forward + backward per transition: the median of ``reps``
+        chunks after two warm-ups (the first compiles, where ``compiled``). The chunks are
+        sliced from a random batch of ``batch_size`` exactly as an update slices its batch,
+        so the compiled kernels are the ones training reuses. Random inputs come from a
+        private generator (the training RNG is untouched); the gradients are cleared."""
+        chunk = self._penalty_chunk(batch_size, precision)
+        g = torch.Generator(device=self.device)
+        g.manual_seed(12345)
+        b = random_batch(self.spec, batch_size, self.device, torch.Generator().manual_seed(1))
+        a_enc = _encode(b.actions, self.spec)
+        fn = self._penalty_fn(precision, compiled)
+        cand, logd = (None, 0.0) if self.spec.discrete else self._cf_candidates(b, g)
+        legal = b.legal.transpose(0, 1) if self.spec.discrete else None
+        n_chunks = max(1, batch_size // chunk)
+        times = []
+        for i in range(reps + 2):
+            s0 = (i % n_chunks) * chunk
+            sl = slice(s0, min(batch_size, s0 + chunk))
+            _sync(self.device)
+            t0 = time.perf_counter()
+            fn(b.state[sl], a_enc[sl], None if cand is None else cand[:, sl],
+               logd if isinstance(logd, float) else logd[:, sl],
+               None if legal is None else legal[:, sl]).backward()
+            _sync(self.device)
+            dt = time.perf_counter() - t0
+            if i == 0 and compiled and not self._compile_s:
+                self._compile_s = dt
+            if i >= 2:
+                times.append(dt / (sl.stop - sl.start))
+        self.nets.critic.zero_grad(set_to_none=True)
+        return 1e6 * statistics.median(times)
+
+    def _penalty_chunk(self, B: int, precision: str | None = None) -> int:
+        precision = precision or self.penalty_precision
         if self.cfg.penalty_chunk:
             return self.cfg.penalty_chunk
         if self.device.type != "cpu":
@@ -381,7 +498,7 @@ class PLCQLUpdater:
         # (one compiled shape)
         per_transition = self.cfg.ensemble * self.spec.n_agents * max(self.cfg.critic_hidden)
         per_transition *= self._samples_per_agent()
-        budget = (1 << 21) if self.cfg.penalty_precision == "bfloat16" else (1 << 20)
+        budget = (1 << 21) if precision == "bfloat16" else (1 << 20)
         chunk = max(16, budget // max(per_transition, 1))
         return min(B, 1 << (chunk.bit_length() - 1))
 
@@ -391,9 +508,10 @@ class PLCQLUpdater:
         mult = 3 if self.cfg.cql_sampling == "uniform+policy" else 1
         return self.cfg.cql_samples * (1 if self.cfg.penalty_form == "expectation" else mult)
 
-    def _cf_candidates(self, b: Batch) -> tuple[torch.Tensor, torch.Tensor | float]:
+    def _cf_candidates(self, b: Batch, gen: torch.Generator | None = None
+                       ) -> tuple[torch.Tensor, torch.Tensor | float]:
         """Continuous penalty samples (n, B, M', A), agent-major, and log densities (n, B, M')."""
-        cfg, g = self.cfg, self.gen
+        cfg, g = self.cfg, (gen or self.gen)
         B, n, A = b.size, self.spec.n_agents, self.spec.act_dim
         M = cfg.cql_samples
         low, high, mask = self.low, self.high, self.act_mask
@@ -422,11 +540,12 @@ class PLCQLUpdater:
             return torch.cat(parts, dim=2), torch.cat(logds, dim=2)
 
     def _penalty_term(self, s: torch.Tensor, a: torch.Tensor, cand: torch.Tensor | None,
-                      logd: torch.Tensor | float, legal: torch.Tensor | None) -> torch.Tensor:
+                      logd: torch.Tensor | float, legal: torch.Tensor | None,
+                      precision: str = "float32") -> torch.Tensor:
         """sum over members and rows of the chunk's counterfactual term (a scalar)."""
         cfg, critic = self.cfg, self.nets.critic
         with torch.autocast(self.device.type, dtype=torch.bfloat16,
-                            enabled=cfg.penalty_precision == "bfloat16"):
+                            enabled=precision == "bfloat16"):
             if self.spec.discrete:
                 q = critic.counterfactual_onehot(s, a)  # (E, n, b, K)
             elif self.reference:
@@ -442,13 +561,16 @@ class PLCQLUpdater:
             term = L.cf_logsumexp(q, logd, self.cf_weights, cfg.lse_temperature)
         return term.sum()
 
-    def _penalty_fn(self):
-        if self._compiled_penalty is None:
-            fn = self._penalty_term
-            if self.cfg.compile and not self.reference:
-                fn = torch.compile(fn, dynamic=False)
-            self._compiled_penalty = fn
-        return self._compiled_penalty
+    def _penalty_fn(self, precision: str, compiled: bool) -> Callable[..., torch.Tensor]:
+        """The chunk penalty in ``precision``, compiled or eager (cached per setting)."""
+        compiled = compiled and not self.reference
+        key = (precision, compiled)
+        if key not in self._penalty_fns:
+            def fn(s, a, cand, logd, legal):
+                return self._penalty_term(s, a, cand, logd, legal, precision)
+
+            self._penalty_fns[key] = torch.compile(fn, dynamic=False) if compiled else fn
+        return self._penalty_fns[key]
 
     def _penalty_backward(self, b: Batch, a_enc: torch.Tensor) -> torch.Tensor:
         """Backward of alpha * sum_j mean_b cf_term, in cache-sized chunks of the batch.
@@ -462,7 +584,7 @@ class PLCQLUpdater:
         cand, logd = (None, 0.0) if self.spec.discrete else self._cf_candidates(b)
         legal = b.legal.transpose(0, 1) if self.spec.discrete else None  # (n, B, K)
         chunk = B if self.reference else self._penalty_chunk(B)
-        fn = self._penalty_fn()
+        fn = self._penalty_fn(self.penalty_precision, self.compiled)
         total = torch.zeros((), device=self.device)
         for s0 in range(0, B, chunk):
             sl = slice(s0, min(B, s0 + chunk))
@@ -499,6 +621,7 @@ class PLCQLUpdater:
             "rng": self.gen.get_state(),
             "num_updates": self.num_updates,
             "config": self.cfg.to_dict(),
+            "speed": self.speed.to_dict() if self.speed is not None else None,
         })
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
@@ -508,6 +631,18 @@ class PLCQLUpdater:
         self.par_opt.load_state_dict(state["par_opt"])
         self.gen.set_state(state["rng"].cpu() if hasattr(state["rng"], "cpu") else state["rng"])
         self.num_updates = int(state["num_updates"])
+        if state.get("speed") and "auto" in (self.cfg.penalty_precision, self.cfg.compile):
+            self.restore_speed(state["speed"])
+
+    def restore_speed(self, stored: dict[str, Any]) -> None:
+        """On resume: keep what "auto" chose before (same numerics as the interrupted run);
+        settings the config gives explicitly win over the stored ones."""
+        choice = SPEED.SpeedChoice.from_dict(stored)
+        if self.cfg.penalty_precision != "auto":
+            choice = dataclasses.replace(choice, penalty_precision=self.cfg.penalty_precision)
+        if self.cfg.compile != "auto":
+            choice = dataclasses.replace(choice, compile=bool(self.cfg.compile))
+        self.set_speed(choice)
 
     def parameters(self) -> Iterable[nn.Parameter]:
         return self.nets.parameters()

@@ -26,6 +26,7 @@ def _run(*args, env_extra=None, timeout=600):
 
 
 SMALL = ["--set", "critic_hidden=[32,32]", "--set", "ensemble_size=4", "--batch-size", "64",
+         "--set", "compile=false", "--set", "penalty_precision=float32",
          "--eval-episodes", "4", "--eval-workers", "2", "--updates-per-iteration", "10",
          "--quiet"]
 

@@ -51,6 +51,18 @@ class PLCQLTorchLearner(TorchLearner):
                              for n in (K.OPTIMIZER_CRITIC, K.OPTIMIZER_ACTOR, K.OPTIMIZER_PAR)),
         )
         self._buffer: dict[str, torch.Tensor] | None = None
+        # speed settings ("auto": probe + a short measurement, compiling where tried) are
+        # resolved here, before training, so update rates exclude compilation; with several
+        # learners rank 0's choice is adopted by all, so every learner computes alike
+        t0 = time.perf_counter()
+        self._updater.prepare(int(self.config.train_batch_size_per_learner))
+        if self._world > 1:
+            choice = [self._updater.speed.to_dict() if self._rank == 0 else None]
+            dist.broadcast_object_list(choice, src=0)
+            if self._rank > 0:
+                self._updater.set_speed(choice[0])
+                self._updater.prepare_compiled(int(self.config.train_batch_size_per_learner))
+        self._speed_setup_s = time.perf_counter() - t0
 
     # ---- optimisers: one per network group, registered so RLlib checkpoints them ----
     def configure_optimizers_for_module(self, module_id, config=None) -> None:
@@ -128,7 +140,18 @@ class PLCQLTorchLearner(TorchLearner):
         self.metrics.log_value((mid, K.PERF_UPDATE_MS), 1e3 * wall / num_updates, window=1)
         self.metrics.log_value((mid, K.PERF_DATA_WAIT_FRAC), t_data / wall, window=1)
         self.metrics.log_value((mid, K.NUM_UPDATES), self._updater.num_updates, window=1)
+        speed = self._updater.speed
+        self.metrics.log_value((mid, K.PERF_PENALTY_BF16),
+                               float(speed.penalty_precision == "bfloat16"), window=1)
+        self.metrics.log_value((mid, K.PERF_COMPILED), float(speed.compile), window=1)
+        self.metrics.log_value((mid, K.PERF_COMPILE_S), speed.measured.get("compile_s", 0.0),
+                               window=1)
+        self.metrics.log_value((mid, K.PERF_SPEED_SETUP_S), self._speed_setup_s, window=1)
         return self.metrics.reduce()
+
+    def speed_choice(self) -> dict[str, Any]:
+        """The resolved speed settings, why, and what was measured (``SpeedChoice``)."""
+        return {**self._updater.speed.to_dict(), "setup_s": self._speed_setup_s}
 
     def compute_loss_for_module(self, *, module_id, config, batch, fwd_out):
         raise NotImplementedError("PLCQL computes its losses in plcql_ray.core.update")
@@ -143,6 +166,7 @@ class PLCQLTorchLearner(TorchLearner):
             state[CORE_STATE] = {
                 "rng": self._updater.gen.get_state().numpy(),
                 "num_updates": self._updater.num_updates,
+                "speed": self._updater.speed.to_dict() if self._updater.speed else None,
             }
         return state
 
@@ -153,6 +177,9 @@ class PLCQLTorchLearner(TorchLearner):
             self._updater.gen.set_state(torch.as_tensor(np.asarray(core["rng"]),
                                                         dtype=torch.uint8))
             self._updater.num_updates = int(core["num_updates"])
+            if core.get("speed"):  # keep what "auto" chose before: the same numerics
+                self._updater.restore_speed(core["speed"])
+                self._updater.prepare_compiled(int(self.config.train_batch_size_per_learner))
             if self._rank > 0:  # the checkpoint holds rank 0's stream; keep ranks distinct
                 self._updater.gen.manual_seed(
                     int(self.config.seed or 0) + 7919 * self._rank + self._updater.num_updates)
