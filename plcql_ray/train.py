@@ -72,6 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
     a("--output", help="output directory (default results/<task>-<quality>-<variant>-<time>)")
     a("--resume", action="store_true", help="continue from the latest checkpoint in --output")
     a("--quiet", action="store_true", help="no progress bar")
+    a("--dry-run", action="store_true",
+      help="print the fully resolved configuration as YAML and exit (no Ray, no data read "
+           "beyond the dataset card, nothing built)")
     return p
 
 
@@ -134,6 +137,51 @@ def build_config(s: dict[str, Any], dataset: str):
         .evaluation_plcql(interval=0, episodes=s["eval_episodes"], workers=s["eval_workers"])
     )
     return cfg
+
+
+def resolved_training(cfg_or_core, n_agents: int | None = None) -> dict[str, Any]:
+    """Every PLCQL field as the run will use it (variant defaults applied)."""
+    core = cfg_or_core if isinstance(cfg_or_core, CoreConfig) else cfg_or_core.core_config()
+    d = core.to_dict()
+    d["ensemble_size"] = core.ensemble
+    for k, v in d.items():
+        if isinstance(v, tuple):
+            d[k] = list(v)
+    return d
+
+
+def dry_run(s: dict[str, Any]) -> dict[str, Any]:
+    """The resolved run: run keys and every PLCQL field. Reads at most the dataset card;
+    a default dataset that is not cached yet is named, not built."""
+    from plcql_ray.data.cache import cached_path, is_complete
+    from plcql_ray.envs.registry import task_training_defaults
+
+    run = {k: v for k, v in s.items() if k != "training"}
+    dataset = s.get("dataset")
+    status = "given"
+    if not dataset:
+        path = cached_path(s["task"] or DEFAULT_TASK, s["quality"], "small", s["seed"])
+        dataset, status = str(path), ("cached" if is_complete(path) else "not built yet "
+                                      "(a real run builds it first)")
+    run.update(dataset=dataset, dataset_status=status)
+    if status != "not built yet (a real run builds it first)":
+        cfg = build_config(s, dataset)
+        cfg.check()
+        card = cfg.dataset_card
+        run.update(task=card.task, quality=card.quality, n_agents=card.n_agents,
+                   transitions=card.transitions)
+        training = resolved_training(cfg)
+    else:
+        task = s["task"] or DEFAULT_TASK
+        run["task"] = task
+        kw = dict(s["training"])
+        for k, v in task_training_defaults(task).items():
+            if kw.get(k) is None:
+                kw[k] = v
+        core = CoreConfig.from_dict(kw)
+        core.validate()
+        training = resolved_training(core)
+    return {"run": run, "training": training}
 
 
 def _latest_checkpoint(out: Path) -> Path | None:
@@ -216,6 +264,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         s = resolve_settings(args)
+        if args.dry_run:
+            print(yaml.safe_dump(dry_run(s), sort_keys=False, default_flow_style=None), end="")
+            return 0
         # --- dataset: resolve and check before anything starts ---
         dataset = s.get("dataset") or str(ensure_dataset(
             s["task"] or DEFAULT_TASK, s["quality"], seed=s["seed"], progress=not args.quiet))
@@ -227,6 +278,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     card = cfg.dataset_card
+    s["task"], s["quality"] = card.task, card.quality  # the data decides, whatever the flags
     variant = cfg.core_config().variant
     out = Path(args.output) if args.output else Path("results") / (
         f"{card.task.replace('/', '-')}-{card.quality}-{variant}-"
@@ -360,7 +412,7 @@ def main(argv: list[str] | None = None) -> int:
         "speed": speed,
         "ray": mode,
         "config": {**{k: v for k, v in s.items() if k != "training"},
-                   "training": cfg.core_config().to_dict()},
+                   "training": resolved_training(cfg)},
     }
     tmp = out / "result.json.tmp"
     tmp.write_text(json.dumps(result, indent=2, default=str) + "\n")

@@ -101,7 +101,9 @@ def load_sweep(path: str | Path) -> Sweep:
     training = {**SPEED_TRAINING, **(y.get("training") or {})}
     if y.get("defaults"):  # a file of base training settings, relative to the sweep file
         base = yaml.safe_load((path.parent / y["defaults"]).read_text()) or {}
-        training = {**SPEED_TRAINING, **(base.get("training") or base),
+        # the jobs' speed settings ("auto") win over the base file's library defaults;
+        # the sweep's own training mapping wins over both
+        training = {**(base.get("training") or base), **SPEED_TRAINING,
                     **(y.get("training") or {})}
     core_fields = set(CoreConfig.__dataclass_fields__)
     bad = sorted(set(training) - core_fields)

@@ -15,10 +15,14 @@ training:
   actor_lr: 0.01  # Adam learning rate of the actors
   target_noise: 0.05  # target-policy smoothing sigma (fraction of half-range)
   target_noise_clip: 0.1  # clip of that noise (same units)
-  policy_delay: 2  # critic updates per actor update
-  actor_reg: 0.001  # weight of the actor's pre-tanh action-magnitude penalty
+  policy_delay: 5  # critic updates per actor update (CFCQL's ca_ratio: a round)
+  target_update: with-actor  # critic targets move "with-actor" (CFCQL) or "every-step"
+  actor_reg: 0.001  # actor regulariser: weight x sum_i mean(tanh output_i^2) (CFCQL)
   actor_entropy: 0.01  # discrete actors: entropy bonus beta
-  max_grad_norm: null  # clip each optimiser's gradient norm (None: off)
+  max_grad_norm: 0.5  # clip critic (ensemble) and each actor's grad norm
+  input_norm: dataset  # "dataset": fixed mean/std of states and obs; "none"
+  reward_scale: null  # training reward x this; None: the task's CFCQL scale
+  state_source: null  # critic state "obs" (concatenated) or "env"; None: task's
   alpha: 1.0  # weight of the penalty xi_c
   cql_samples: 10  # M samples per agent and sampling scheme (continuous)
   cql_sampling: uniform  # "uniform" (MPE) or "uniform+policy" (MaMuJoCo, 3M samples)
@@ -26,12 +30,13 @@ training:
   penalty_form: logsumexp  # "logsumexp" (CFCQL) or "expectation" (eq. 5)
   lse_temperature: 1.0  # temperature of the logsumexp
   cf_weights: null  # lambda_i per agent; None -> uniform 1/n
-  temperature: 1.0  # T in w = sigmoid(-u_Q T) + 0.5
+  temperature: 1.0  # T in w = sigmoid(-u_Q T) + 0.5 (CQL's LSE one: lse_temperature)
+  bandit_reward: paper  # "paper": w Q_1; "sign-aware": Q_1 - |Q_1| (1 - w)
   par_lr: 0.0003  # Adam learning rate of PAR policy and value baseline
   ppo_clip: 0.2  # PPO clip epsilon
   ppo_epochs: 4  # PPO passes over each batch
   par_entropy: 0.0  # entropy bonus of the PAR policy
   normalize_advantage: true  # batch-normalise the bandit advantage
   penalty_chunk: 0  # transitions per penalty chunk; 0 -> auto (CPU: cache-sized)
-  penalty_precision: float32  # "bfloat16": autocast the penalty's matmuls (~2x)
-  compile: false  # torch.compile the penalty (fused kernels; 10-30 s to compile)
+  penalty_precision: float32  # "auto" (bf16 where native and faster), float32, bfloat16
+  compile: false  # torch.compile the penalty: true, false or "auto" (where faster)

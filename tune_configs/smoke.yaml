@@ -17,6 +17,8 @@ trial:
 training:
   critic_hidden: [32, 32]
   actor_hidden: [32, 32]
+  compile: false                   # tiny trials: no compilation, no speed measurement
+  penalty_precision: float32
 search:
   temperature: {type: loguniform, low: 0.1, high: 10.0}
   alpha: {type: loguniform, low: 0.1, high: 5.0}

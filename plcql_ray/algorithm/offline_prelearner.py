@@ -30,14 +30,44 @@ LEARNER_COLUMNS_DISCRETE = {
 }
 
 
-def prelearn_batch(batch: dict[str, Any], discrete: bool) -> dict[str, np.ndarray]:
-    """``map_batches`` function: NumPy batch of dataset rows -> learner columns."""
+def prelearn_batch(batch: dict[str, Any], discrete: bool,
+                   state_source: str = "env") -> dict[str, np.ndarray]:
+    """``map_batches`` function: NumPy batch of dataset rows -> learner columns.
+
+    ``state_source="obs"``: the critic's state is the learning agents' observations
+    concatenated (CFCQL's MPE state), derived here from the obs columns, no rebuild.
+    """
     columns = LEARNER_COLUMNS_DISCRETE if discrete else LEARNER_COLUMNS_CONTINUOUS
     out = {}
     for name, dtype in columns.items():
         if name not in batch:
             raise KeyError(f"dataset batch has no column {name!r} (needed by the learner)")
         out[name] = np.ascontiguousarray(np.asarray(batch[name]), dtype=dtype)
+    if state_source == "obs":
+        for s, o in (("state", "obs"), ("next_state", "next_obs")):
+            out[s] = np.ascontiguousarray(out[o].reshape(out[o].shape[0], -1))
+    return out
+
+
+def moments(batches, keys: tuple[str, ...] = ("state", "obs")) -> dict[str, np.ndarray]:
+    """Mean and (population) standard deviation per feature over every row of
+    ``batches`` (an iterable of column dicts), accumulated in float64:
+    ``{key}_mean`` and ``{key}_std`` with the column's trailing shape."""
+    acc: dict[str, list] = {}
+    for b in batches:
+        for k in keys:
+            x = np.asarray(b[k], np.float64)
+            s = acc.setdefault(k, [0, 0.0, 0.0])
+            s[0] += x.shape[0]
+            s[1] = s[1] + x.sum(0)
+            s[2] = s[2] + np.square(x).sum(0)
+    if not acc:
+        raise ValueError("no rows to compute input statistics from")
+    out = {}
+    for k, (n, s1, s2) in acc.items():
+        mean = s1 / n
+        out[f"{k}_mean"] = mean.astype(np.float32)
+        out[f"{k}_std"] = np.sqrt(np.maximum(s2 / n - mean ** 2, 0.0)).astype(np.float32)
     return out
 
 
@@ -62,7 +92,8 @@ class PLCQLOfflineData(OfflineData):
             self.path, num_cpus=config.data_num_cpus
         ).map_batches(
             prelearn_batch,
-            fn_kwargs={"discrete": self.card.discrete},
+            fn_kwargs={"discrete": self.card.discrete,
+                       "state_source": config.core_config().state_source or "env"},
             batch_format="numpy",
             num_cpus=config.data_num_cpus,
         )
@@ -75,6 +106,12 @@ class PLCQLOfflineData(OfflineData):
         self.iter_batches_kwargs = {}
         self.map_batches_kwargs = {}
         self.materialize_mapped_data = False
+
+    def input_statistics(self) -> dict[str, np.ndarray]:
+        """Mean/std of the learner's states (after ``state_source``) and observations
+        over the whole dataset (not one learner's split): one streaming pass."""
+        return moments(self.data.select_columns(["state", "obs"]).iter_batches(
+            batch_size=65536, batch_format="numpy"))
 
     def splits(self, n: int) -> list:
         """One ``DataIterator`` per learner (``n`` >= 1); each consumes its own rows."""

@@ -8,7 +8,7 @@ fails fast with clear messages before Ray starts anything, and the algorithm's
 
 from __future__ import annotations
 
-from dataclasses import asdict, fields
+from dataclasses import asdict, fields, replace
 from typing import Any
 
 import gymnasium as gym
@@ -77,9 +77,13 @@ class PLCQLConfig(AlgorithmConfig):
         target_noise=NotProvided,
         target_noise_clip=NotProvided,
         policy_delay=NotProvided,
+        target_update=NotProvided,
         actor_reg=NotProvided,
         actor_entropy=NotProvided,
         max_grad_norm=NotProvided,
+        input_norm=NotProvided,
+        reward_scale=NotProvided,
+        state_source=NotProvided,
         alpha=NotProvided,
         cql_samples=NotProvided,
         cql_sampling=NotProvided,
@@ -88,6 +92,7 @@ class PLCQLConfig(AlgorithmConfig):
         lse_temperature=NotProvided,
         cf_weights=NotProvided,
         temperature=NotProvided,
+        bandit_reward=NotProvided,
         par_lr=NotProvided,
         ppo_clip=NotProvided,
         ppo_epochs=NotProvided,
@@ -115,10 +120,14 @@ class PLCQLConfig(AlgorithmConfig):
             actor_lr: Adam learning rate of the actors
             target_noise: target-policy smoothing sigma (fraction of half-range)
             target_noise_clip: clip of that noise (same units)
-            policy_delay: critic updates per actor update
-            actor_reg: weight of the actor's pre-tanh action-magnitude penalty
+            policy_delay: critic updates per actor update (CFCQL's ca_ratio: a round)
+            target_update: critic targets move "with-actor" (CFCQL) or "every-step"
+            actor_reg: actor regulariser: weight x sum_i mean(tanh output_i^2) (CFCQL)
             actor_entropy: discrete actors: entropy bonus beta
-            max_grad_norm: clip each optimiser's gradient norm (None: off)
+            max_grad_norm: clip critic (ensemble) and each actor's grad norm
+            input_norm: "dataset": fixed mean/std of states and obs; "none"
+            reward_scale: training reward x this; None: the task's CFCQL scale
+            state_source: critic state "obs" (concatenated) or "env"; None: task's
             alpha: weight of the penalty xi_c
             cql_samples: M samples per agent and sampling scheme (continuous)
             cql_sampling: "uniform" (MPE) or "uniform+policy" (MaMuJoCo, 3M samples)
@@ -126,7 +135,8 @@ class PLCQLConfig(AlgorithmConfig):
             penalty_form: "logsumexp" (CFCQL) or "expectation" (eq. 5)
             lse_temperature: temperature of the logsumexp
             cf_weights: lambda_i per agent; None -> uniform 1/n
-            temperature: T in w = sigmoid(-u_Q T) + 0.5
+            temperature: T in w = sigmoid(-u_Q T) + 0.5 (CQL's LSE one: lse_temperature)
+            bandit_reward: "paper": w Q_1; "sign-aware": Q_1 - |Q_1| (1 - w)
             par_lr: Adam learning rate of PAR policy and value baseline
             ppo_clip: PPO clip epsilon
             ppo_epochs: PPO passes over each batch
@@ -140,70 +150,10 @@ class PLCQLConfig(AlgorithmConfig):
         if gamma is not NotProvided:
             kwargs["gamma"] = gamma
         super().training(**kwargs)
-        if variant is not NotProvided:
-            self.variant = variant
-        if k is not NotProvided:
-            self.k = k
-        if ensemble_size is not NotProvided:
-            self.ensemble_size = ensemble_size
-        if critic_hidden is not NotProvided:
-            self.critic_hidden = critic_hidden
-        if actor_hidden is not NotProvided:
-            self.actor_hidden = actor_hidden
-        if par_hidden is not NotProvided:
-            self.par_hidden = par_hidden
-        if share_actor is not NotProvided:
-            self.share_actor = share_actor
-        if tau is not NotProvided:
-            self.tau = tau
-        if critic_lr is not NotProvided:
-            self.critic_lr = critic_lr
-        if actor_lr is not NotProvided:
-            self.actor_lr = actor_lr
-        if target_noise is not NotProvided:
-            self.target_noise = target_noise
-        if target_noise_clip is not NotProvided:
-            self.target_noise_clip = target_noise_clip
-        if policy_delay is not NotProvided:
-            self.policy_delay = policy_delay
-        if actor_reg is not NotProvided:
-            self.actor_reg = actor_reg
-        if actor_entropy is not NotProvided:
-            self.actor_entropy = actor_entropy
-        if max_grad_norm is not NotProvided:
-            self.max_grad_norm = max_grad_norm
-        if alpha is not NotProvided:
-            self.alpha = alpha
-        if cql_samples is not NotProvided:
-            self.cql_samples = cql_samples
-        if cql_sampling is not NotProvided:
-            self.cql_sampling = cql_sampling
-        if cql_policy_noise is not NotProvided:
-            self.cql_policy_noise = cql_policy_noise
-        if penalty_form is not NotProvided:
-            self.penalty_form = penalty_form
-        if lse_temperature is not NotProvided:
-            self.lse_temperature = lse_temperature
-        if cf_weights is not NotProvided:
-            self.cf_weights = cf_weights
-        if temperature is not NotProvided:
-            self.temperature = temperature
-        if par_lr is not NotProvided:
-            self.par_lr = par_lr
-        if ppo_clip is not NotProvided:
-            self.ppo_clip = ppo_clip
-        if ppo_epochs is not NotProvided:
-            self.ppo_epochs = ppo_epochs
-        if par_entropy is not NotProvided:
-            self.par_entropy = par_entropy
-        if normalize_advantage is not NotProvided:
-            self.normalize_advantage = normalize_advantage
-        if penalty_chunk is not NotProvided:
-            self.penalty_chunk = penalty_chunk
-        if penalty_precision is not NotProvided:
-            self.penalty_precision = penalty_precision
-        if compile is not NotProvided:
-            self.compile = compile
+        given = locals()
+        for name in _CORE_FIELDS:  # every core field, as RLlib's builders do one by one
+            if name != "gamma" and given[name] is not NotProvided:
+                setattr(self, name, given[name])
         if updates_per_iteration is not NotProvided:
             self.updates_per_iteration = updates_per_iteration
         return self
@@ -244,10 +194,25 @@ class PLCQLConfig(AlgorithmConfig):
         return self._card
 
     def core_config(self) -> CoreConfig:
-        return CoreConfig(**{n: getattr(self, n) for n in _CORE_FIELDS})
+        """The core hyper-parameters, with the task's training defaults filled in where
+        left None (``reward_scale``, ``state_source``: ``Task.training_defaults``)."""
+        kw = {n: getattr(self, n) for n in _CORE_FIELDS}
+        if (kw["reward_scale"] is None or kw["state_source"] is None) and self.dataset_path:
+            from plcql_ray.envs.registry import task_training_defaults
+
+            d = task_training_defaults(self.dataset_card.task)
+            for name in ("reward_scale", "state_source"):
+                if kw[name] is None:
+                    kw[name] = d[name]
+        return CoreConfig(**kw)
 
     def agent_spec(self) -> AgentSpec:
-        return AgentSpec.from_card(self.dataset_card)
+        """Sizes from the card; with ``state_source: obs`` the state is the learning
+        agents' (padded) observations concatenated."""
+        spec = AgentSpec.from_card(self.dataset_card)
+        if self.core_config().state_source == "obs":
+            spec = replace(spec, state_dim=spec.n_agents * spec.obs_dim)
+        return spec
 
     def _spaces(self) -> tuple[gym.Space, gym.Space]:
         spec = self.agent_spec()
@@ -287,7 +252,7 @@ class PLCQLConfig(AlgorithmConfig):
                 f"task: {self.task!r} does not match the dataset, whose card says task "
                 f"{card.task!r} ({self.dataset_path})"
             )
-        self.core_config().validate(card.n_agents)
+        self.core_config().validate(card.n_agents, card.discrete)
         if self.train_batch_size_per_learner < 1:
             raise ConfigError("train_batch_size_per_learner: must be >= 1")
         if self.updates_per_iteration < 1:
@@ -336,6 +301,13 @@ class PLCQL(Algorithm):
         super().setup(config)
         self._last_eval = None
         self.updates_next_iteration: int | None = None
+        if self.config.input_norm == "dataset":
+            # statistics of the whole dataset, computed once here, identical on every learner
+            stats = self.offline_data.input_statistics()
+            for r in self.learner_group.foreach_learner(
+                    lambda learner, stats=stats: learner.set_input_stats(stats)):
+                r.get()
+            self.input_stats = stats
         splits = self.offline_data.splits(max(1, self.config.num_learners))
         rows = [r.get() for r in self.learner_group.foreach_learner(
             lambda learner, splits=splits: learner.load_data(splits))]

@@ -33,10 +33,15 @@ class CoreConfig:
     actor_lr: float = 0.01  # Adam learning rate of the actors
     target_noise: float = 0.05  # target-policy smoothing sigma (fraction of half-range)
     target_noise_clip: float = 0.1  # clip of that noise (same units)
-    policy_delay: int = 2  # critic updates per actor update
-    actor_reg: float = 1e-3  # weight of the actor's pre-tanh action-magnitude penalty
+    policy_delay: int = 5  # critic updates per actor update (CFCQL's ca_ratio: a round)
+    target_update: str = "with-actor"  # critic targets move "with-actor" (CFCQL) or "every-step"
+    actor_reg: float = 1e-3  # actor regulariser: weight x sum_i mean(tanh output_i^2) (CFCQL)
     actor_entropy: float = 0.01  # discrete actors: entropy bonus beta
-    max_grad_norm: float | None = None  # clip each optimiser's gradient norm (None: off)
+    max_grad_norm: float | None = 0.5  # clip critic (ensemble) and each actor's grad norm
+    # --- data and inputs ---
+    input_norm: str = "dataset"  # "dataset": fixed mean/std of states and obs; "none"
+    reward_scale: float | None = None  # training reward x this; None: the task's CFCQL scale
+    state_source: str | None = None  # critic state "obs" (concatenated) or "env"; None: task's
     # --- counterfactual conservative penalty (CFCQL) ---
     alpha: float = 1.0  # weight of the penalty xi_c
     cql_samples: int = 10  # M samples per agent and sampling scheme (continuous)
@@ -46,7 +51,8 @@ class CoreConfig:
     lse_temperature: float = 1.0  # temperature of the logsumexp
     cf_weights: tuple[float, ...] | None = None  # lambda_i per agent; None -> uniform 1/n
     # --- PAR policy (contextual bandit, PPO) ---
-    temperature: float = 1.0  # T in w = sigmoid(-u_Q T) + 0.5
+    temperature: float = 1.0  # T in w = sigmoid(-u_Q T) + 0.5 (CQL's LSE one: lse_temperature)
+    bandit_reward: str = "paper"  # "paper": w Q_1; "sign-aware": Q_1 - |Q_1| (1 - w)
     par_lr: float = 3e-4  # Adam learning rate of PAR policy and value baseline
     ppo_clip: float = 0.2  # PPO clip epsilon
     ppo_epochs: int = 4  # PPO passes over each batch
@@ -68,8 +74,25 @@ class CoreConfig:
     def uses_par_policy(self) -> bool:
         return self.variant in PAR_POLICY_VARIANTS
 
-    def validate(self, n_agents: int | None = None) -> CoreConfig:
+    def validate(self, n_agents: int | None = None, discrete: bool | None = None) -> CoreConfig:
         """Raise ``ConfigError`` naming the field; return self for chaining."""
+        choices = {"target_update": ("with-actor", "every-step"),
+                   "input_norm": ("dataset", "none"),
+                   "bandit_reward": ("paper", "sign-aware"),
+                   "state_source": (None, "obs", "env")}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"{name}: expected one of {allowed}, "
+                                  f"got {getattr(self, name)!r}")
+        if self.max_grad_norm is not None and self.max_grad_norm <= 0:
+            raise ConfigError(f"max_grad_norm: must be > 0 or null (off), "
+                              f"got {self.max_grad_norm}")
+        if self.reward_scale is not None and not self.reward_scale > 0:
+            raise ConfigError(f"reward_scale: must be > 0, got {self.reward_scale}")
+        if discrete and self.penalty_form == "expectation":
+            raise ConfigError("penalty_form: 'expectation' is defined for continuous actions "
+                              "(samples from the actors); discrete tasks use the exact "
+                              "'logsumexp' over legal actions")
         if self.variant not in VARIANTS:
             raise ConfigError(f"variant: unknown {self.variant!r}; expected one of {VARIANTS}")
         if self.variant == "fixed-k":

@@ -85,13 +85,17 @@ def conservative_penalty(cf_term: torch.Tensor, q_data: torch.Tensor, alpha: flo
     return alpha * (cf_term - weights_sum * q_data).mean(dim=1).sum()
 
 
-def actor_loss_continuous(q1_cf: torch.Tensor, pre_tanh: torch.Tensor,
+def actor_loss_continuous(q1_cf: torch.Tensor, pre_tanh: torch.Tensor, act_mask: torch.Tensor,
                           reg: float = 1e-3) -> torch.Tensor:
-    """[PLCQL Alg. 1 l.22] -mean_{b,i} Q_1(s, a_i = pi_i(o_i), a_-i from data) + reg * mean(pre^2).
+    """[PLCQL Alg. 1 l.22; CFCQL's regulariser] -mean_{i,b} Q_1(s, a_i = pi_i(o_i), a_-i)
+    + reg * sum_i mean_{b,d} tanh(pre_i)^2, the mean over agent i's true action dims.
 
-    q1_cf (n, B); pre_tanh (B, n, A) (padded dims are 0).
+    q1_cf (n, B); pre_tanh (B, n, A) (padded dims are 0); act_mask (n, A) 1 on true dims.
     """
-    return -q1_cf.mean() + reg * pre_tanh.pow(2).mean()
+    B = pre_tanh.shape[0]
+    t2 = torch.tanh(pre_tanh).pow(2) * act_mask  # (B, n, A)
+    per_agent = t2.sum(dim=(0, 2)) / (B * act_mask.sum(-1).clamp_min(1.0))  # (n,)
+    return -q1_cf.mean() + reg * per_agent.sum()
 
 
 def actor_loss_discrete(logits: torch.Tensor, q1_all: torch.Tensor,
@@ -114,9 +118,23 @@ def uncertainty_weight(u: torch.Tensor, temperature: float) -> torch.Tensor:
 
 
 def bandit_reward(q1_next: torch.Tensor, u: torch.Tensor, temperature: float,
-                  weighted: bool = True) -> torch.Tensor:
-    """[PLCQL Alg. 1 l.14] r_par = w Q_1(s', a'(k)); ``weighted=False`` is the w = 1 ablation."""
-    r = q1_next * uncertainty_weight(u, temperature) if weighted else q1_next
+                  weighted: bool = True, form: str = "paper") -> torch.Tensor:
+    """[PLCQL Alg. 1 l.14] the PAR policy's reward; ``weighted=False`` is the w = 1 ablation.
+
+    ``paper``: r = w Q_1(s', a'(k)). With w in (0.5, 1.5) this shrinks |Q_1| under
+    uncertainty, which *raises* the reward when Q_1 < 0. ``sign-aware``:
+    r = Q_1 - |Q_1| (1 - w): equal to the paper's for Q_1 >= 0, and uncertainty lowers
+    the reward for Q_1 < 0 too (ALGORITHM.md, "The bandit reward's sign").
+    """
+    if not weighted:
+        return q1_next.detach()
+    w = uncertainty_weight(u, temperature)
+    if form == "paper":
+        r = q1_next * w
+    elif form == "sign-aware":
+        r = q1_next - q1_next.abs() * (1.0 - w)
+    else:
+        raise ValueError(f"bandit_reward: expected 'paper' or 'sign-aware', got {form!r}")
     return r.detach()
 
 

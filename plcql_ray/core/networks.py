@@ -28,6 +28,33 @@ def _uniform_(t: torch.Tensor, fan_in: int) -> torch.Tensor:
         return t.uniform_(-bound, bound)
 
 
+class InputNorm(nn.Module):
+    """Fixed affine input normalisation ``(x - mean) * inv_std`` from dataset statistics.
+
+    Plays the role of CFCQL's input BatchNorm without batch-dependent statistics: the
+    buffers are set once from the whole dataset (``PLCQLNetworks.set_input_stats``) and
+    travel with the networks' state (checkpoints, the RLModule, evaluation workers).
+    Identity until set. ``shape`` is the input's trailing shape.
+    """
+
+    def __init__(self, *shape: int):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(*shape))
+        self.register_buffer("inv_std", torch.ones(*shape))
+
+    def set(self, mean: torch.Tensor, std: torch.Tensor, eps: float = 1e-2) -> None:
+        """Inputs whose std is at most ``eps`` (constant or padded) are centred, not scaled:
+        dividing by a near-zero std would blow up whatever the environment later shows."""
+        with torch.no_grad():
+            self.mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
+            std = torch.as_tensor(std, dtype=torch.float32)
+            self.inv_std.copy_(torch.where(std > eps, 1.0 / std.clamp_min(eps),
+                                           torch.ones_like(std)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) * self.inv_std
+
+
 class EnsembleLinear(nn.Module):
     """G independent linear layers applied as one batched matmul: (G, R, i) -> (G, R, o)."""
 
@@ -55,6 +82,7 @@ class QEnsemble(nn.Module):
         if not hidden:
             raise ValueError("critic needs at least one hidden layer")
         self.ensemble, self.n_agents, self.act_dim = ensemble, n_agents, act_dim
+        self.state_norm = InputNorm(state_dim)
         fan_in = state_dim + n_agents * act_dim
         h1 = hidden[0]
         self.w_s = nn.Parameter(_uniform_(torch.empty(ensemble, state_dim, h1), fan_in))
@@ -75,6 +103,7 @@ class QEnsemble(nn.Module):
         w_s, w_a = self._p(self.w_s, members, detach), self._p(self.w_a, members, detach)
         b1 = self._p(self.b1, members, detach)
         E = w_s.shape[0]
+        s = self.state_norm(s)  # (B, S): once per call, shared by every counterfactual row
         hs = torch.baddbmm(b1, s.unsqueeze(0).expand(E, -1, -1), w_s)  # (E', B, H)
         ha = a.reshape(1, a.shape[0], -1).expand(E, -1, -1).bmm(w_a.reshape(E, -1, w_a.shape[-1]))
         return hs + ha
@@ -136,7 +165,7 @@ class QEnsemble(nn.Module):
         """
         E = self.ensemble
         w1 = torch.cat([self.w_s, self.w_a.reshape(E, -1, self.w_a.shape[-1])], dim=1)
-        x = torch.cat([s, a.reshape(a.shape[0], -1)], dim=1)
+        x = torch.cat([self.state_norm(s), a.reshape(a.shape[0], -1)], dim=1)
         h = torch.baddbmm(self.b1, x.unsqueeze(0).expand(E, -1, -1), w1)
         for layer in self.layers:
             h = layer(F.relu(h))
@@ -166,6 +195,7 @@ class AgentMLP(nn.Module):
                  shared: bool = False):
         super().__init__()
         self.n_agents, self.shared = n_agents, shared
+        self.obs_norm = InputNorm(n_agents, in_dim)
         groups = 1 if shared else n_agents
         dims = [in_dim + (n_agents if shared else 0), *hidden, out_dim]
         self.layers = nn.ModuleList(
@@ -174,6 +204,7 @@ class AgentMLP(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         B, n, _ = obs.shape
+        obs = self.obs_norm(obs)
         if self.shared:
             ids = torch.eye(n, device=obs.device, dtype=obs.dtype).expand(B, n, n)
             x = torch.cat([obs, ids], dim=-1).reshape(1, B * n, -1)
@@ -192,6 +223,8 @@ class ContinuousActors(nn.Module):
     def __init__(self, spec: AgentSpec, hidden: tuple[int, ...] = (64, 64), shared: bool = False):
         super().__init__()
         self.net = AgentMLP(spec.n_agents, spec.obs_dim, hidden, spec.act_dim, shared)
+        with torch.no_grad():  # output layer starts small, tanh unsaturated (CFCQL/DDPG)
+            self.net.layers[-1].weight.uniform_(-3e-3, 3e-3)
         low, high, mask = spec.bounds()
         self.register_buffer("low", low)
         self.register_buffer("high", high)
@@ -253,6 +286,7 @@ class PARPolicy(nn.Module):
     def __init__(self, state_dim: int, n_agents: int, hidden: tuple[int, ...] = (64, 64)):
         super().__init__()
         self.n_agents = n_agents
+        self.state_norm = InputNorm(state_dim)
         self.policy = MLP(state_dim, hidden, n_agents)
         self.value = MLP(state_dim, hidden, 1)
         with torch.no_grad():  # start close to uniform over k
@@ -260,7 +294,7 @@ class PARPolicy(nn.Module):
             self.policy.net[-1].bias.zero_()
 
     def logits(self, s: torch.Tensor) -> torch.Tensor:
-        return self.policy(s)
+        return self.policy(self.state_norm(s))
 
     def v(self, s: torch.Tensor) -> torch.Tensor:
-        return self.value(s).squeeze(-1)
+        return self.value(self.state_norm(s)).squeeze(-1)

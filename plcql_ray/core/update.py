@@ -17,7 +17,7 @@ import dataclasses
 import statistics
 import time
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -64,7 +64,9 @@ class Batch:
             x = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x)
             return x.to(device=device, dtype=dtype, non_blocking=True)
 
-        discrete = not torch.is_floating_point(torch.as_tensor(np.asarray(a["actions"][:1])))
+        x = a["actions"]  # dtype only: never move data to the host to learn it
+        discrete = not (x.is_floating_point() if isinstance(x, torch.Tensor)
+                        else np.issubdtype(np.asarray(x).dtype, np.floating))
         act_dtype = torch.int64 if discrete else torch.float32
         return cls(
             state=t("state", torch.float32), obs=t("obs", torch.float32),
@@ -106,50 +108,129 @@ def random_batch(spec: AgentSpec, B: int, device: torch.device | str = "cpu",
 
 
 @dataclass(frozen=True)
+class CriticPhase:
+    """Critic step: every value a 0-dim tensor on the learner's device."""
+
+    td: torch.Tensor  # sum_j mean_b (Q_j - Y)^2
+    penalty: torch.Tensor  # xi_c (alpha included)
+    q_mean: torch.Tensor  # Q_j(s, a) over members and batch
+    q_min: torch.Tensor
+    q_max: torch.Tensor
+    target_mean: torch.Tensor  # mean Y
+    grad_norm: torch.Tensor  # critic gradient norm before clipping
+
+
+@dataclass(frozen=True)
+class ActorPhase:
+    updated: bool  # whether this update had an actor step (one per policy_delay)
+    loss: torch.Tensor  # NaN on updates without an actor step
+    grad_norm: torch.Tensor  # max over agents of the actor gradient norm before clipping
+
+
+@dataclass(frozen=True)
+class ParPhase:
+    """Bandit reward and PAR policy; the PPO values are NaN without a PAR policy."""
+
+    policy_loss: torch.Tensor  # PPO clipped surrogate (last epoch)
+    value_loss: torch.Tensor
+    entropy: torch.Tensor  # mean entropy of pi_par(. | s')
+    clip_frac: torch.Tensor
+    expected_k: torch.Tensor  # mean over the batch of E[k | s'] (fixed-k: the k used)
+    u_q: torch.Tensor  # mean std_j Q_j(s', a'(k)) over the online ensemble
+    r_par: torch.Tensor  # mean bandit reward
+    w: torch.Tensor  # mean uncertainty weight
+
+
+@dataclass(frozen=True)
+class TargetPhase:
+    mean_k: torch.Tensor  # mean replaced agents per transition
+    k_hist: torch.Tensor  # (n,) fraction of transitions with k = 1..n
+    evals_per_transition: int  # target-ensemble evaluations per transition
+    # SPaCQL only: mean weight w_k and mean target-ensemble uncertainty u_k per k, (n,)
+    k_weights: torch.Tensor | None = None
+    u_per_k: torch.Tensor | None = None
+
+
+@dataclass(frozen=True)
 class UpdateResult:
-    """Everything one update logs (ALGORITHM.md, "Logged per update")."""
+    """Everything one update logs (ALGORITHM.md, "Logged per update"), as device tensors:
+    nothing here forces a host sync. ``metrics()`` reads them (one sync); the learner
+    instead accumulates ``metric_vector()`` on the device over a whole iteration."""
 
     update: int  # index of this update (0-based)
-    critic_td: float  # sum_j mean_b (Q_j - Y)^2
-    penalty: float  # xi_c (alpha included)
-    critic_loss: float  # critic_td + penalty
-    actor_loss: float  # NaN on updates without an actor step
-    actor_updated: bool
-    q_mean: float  # Q_j(s, a) over members and batch
-    q_min: float
-    q_max: float
-    target_mean: float  # mean Y
-    par_policy_loss: float  # PPO clipped surrogate (last epoch); NaN without a PAR policy
-    par_value_loss: float
-    par_entropy: float  # mean entropy of pi_par(. | s')
-    par_clip_frac: float
-    mean_k: float  # mean replaced agents per transition (sampled k)
-    expected_k: float  # mean over the batch of E[k | s'] under pi_par
-    k_hist: tuple[float, ...]  # fraction of transitions with k = 1..n
-    u_q_mean: float  # mean std_j Q_j(s', a'(k)) over the online ensemble
-    r_par_mean: float  # mean bandit reward
-    w_mean: float  # mean uncertainty weight
-    target_evals_per_transition: int  # target-ensemble evaluations per transition
+    critic: CriticPhase
+    actor: ActorPhase
+    par: ParPhase
+    target: TargetPhase
+
+    def metric_names(self) -> list[str]:
+        names = ["losses/critic_td", "losses/penalty", "losses/critic", "losses/actor",
+                 "q/mean", "q/min", "q/max", "q/target_mean", "grad/critic_norm",
+                 "grad/actor_norm_max", "par/policy_loss", "par/value_loss", "par/entropy",
+                 "par/clip_frac", "par/mean_k", "par/expected_k", "par/u_q", "par/r_par",
+                 "par/w"]
+        n = self.target.k_hist.shape[0]
+        names += [f"par/k_frac_{i + 1}" for i in range(n)]
+        if self.target.k_weights is not None:
+            names += [f"spacql/w_k{i + 1}" for i in range(n)]
+            names += [f"spacql/u_k{i + 1}" for i in range(n)]
+        return names
+
+    def metric_vector(self) -> torch.Tensor:
+        """All metrics as one float tensor on the device, in ``metric_names()`` order."""
+        c, a, p, t = self.critic, self.actor, self.par, self.target
+        scalars = torch.stack([
+            c.td, c.penalty, c.td + c.penalty, a.loss, c.q_mean, c.q_min, c.q_max,
+            c.target_mean, c.grad_norm, a.grad_norm, p.policy_loss, p.value_loss, p.entropy,
+            p.clip_frac, t.mean_k, p.expected_k, p.u_q, p.r_par, p.w,
+        ]).float()
+        parts = [scalars, t.k_hist.float()]
+        if t.k_weights is not None:
+            parts += [t.k_weights.float(), t.u_per_k.float()]
+        return torch.cat(parts)
 
     def metrics(self) -> dict[str, float]:
-        """Flat metrics with stable prefixes (losses/, q/, par/, perf/)."""
-        d = {
-            "losses/critic_td": self.critic_td, "losses/penalty": self.penalty,
-            "losses/critic": self.critic_loss, "losses/actor": self.actor_loss,
-            "q/mean": self.q_mean, "q/min": self.q_min, "q/max": self.q_max,
-            "q/target_mean": self.target_mean,
-            "par/policy_loss": self.par_policy_loss, "par/value_loss": self.par_value_loss,
-            "par/entropy": self.par_entropy, "par/clip_frac": self.par_clip_frac,
-            "par/mean_k": self.mean_k, "par/expected_k": self.expected_k,
-            "par/u_q": self.u_q_mean, "par/r_par": self.r_par_mean, "par/w": self.w_mean,
-            "perf/target_evals_per_transition": float(self.target_evals_per_transition),
-        }
-        for i, f in enumerate(self.k_hist):
-            d[f"par/k_frac_{i + 1}"] = f
+        """Flat metrics with stable prefixes (losses/, q/, grad/, par/, spacql/, perf/)."""
+        d = dict(zip(self.metric_names(), self.metric_vector().tolist()))
+        d["perf/target_evals_per_transition"] = float(self.target.evals_per_transition)
         return d
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+    # convenient host views (each one syncs; for tests and interactive use)
+    @property
+    def critic_td(self) -> float:
+        return float(self.critic.td)
+
+    @property
+    def penalty(self) -> float:
+        return float(self.critic.penalty)
+
+    @property
+    def critic_loss(self) -> float:
+        return float(self.critic.td + self.critic.penalty)
+
+    @property
+    def actor_updated(self) -> bool:
+        return self.actor.updated
+
+    @property
+    def actor_loss(self) -> float:
+        return float(self.actor.loss)
+
+    @property
+    def par_policy_loss(self) -> float:
+        return float(self.par.policy_loss)
+
+    @property
+    def expected_k(self) -> float:
+        return float(self.par.expected_k)
+
+    @property
+    def k_hist(self) -> tuple[float, ...]:
+        return tuple(self.target.k_hist.tolist())
+
+    @property
+    def target_evals_per_transition(self) -> int:
+        return self.target.evals_per_transition
 
 
 def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Tensor,
@@ -189,6 +270,8 @@ class ParTarget(NamedTuple):
     a_next: torch.Tensor  # (B, n, A) a'(k), encoded for the critic
     y: torch.Tensor  # (B,) TD target
     target_evals: int  # target-ensemble evaluations per transition
+    spacql_w: torch.Tensor | None = None  # (B, n) SPaCQL's weights w_k
+    spacql_u: torch.Tensor | None = None  # (n, B) SPaCQL's target uncertainty u_k
 
 
 class PLCQLNetworks(nn.Module):
@@ -204,6 +287,23 @@ class PLCQLNetworks(nn.Module):
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.par = PARPolicy(spec.state_dim, spec.n_agents, tuple(cfg.par_hidden))
+
+    def set_input_stats(self, stats: Mapping[str, Any]) -> None:
+        """Dataset statistics for the inputs (``input_norm: dataset``): ``state_mean`` /
+        ``state_std`` (S,) for critic and PAR policy, ``obs_mean`` / ``obs_std`` (n, O)
+        for the actors; targets get the same. Stored as buffers, so they travel with
+        every state dict."""
+        for m in (self.critic, self.critic_target, self.par):
+            m.state_norm.set(stats["state_mean"], stats["state_std"])
+        for m in (self.actor, self.actor_target):
+            m.net.obs_norm.set(stats["obs_mean"], stats["obs_std"])
+
+    def input_stats(self) -> dict[str, torch.Tensor]:
+        """The statistics in use (identity: mean 0, inv_std 1, until set)."""
+        return {"state_mean": self.critic.state_norm.mean.clone(),
+                "state_inv_std": self.critic.state_norm.inv_std.clone(),
+                "obs_mean": self.actor.net.obs_norm.mean.clone(),
+                "obs_inv_std": self.actor.net.obs_norm.inv_std.clone()}
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, legal: torch.Tensor | None = None,
@@ -230,6 +330,24 @@ def _encode(actions: torch.Tensor, spec: AgentSpec) -> torch.Tensor:
     return actions
 
 
+def clip_grad_norm_per_group(params: list[nn.Parameter], max_norm: float | None
+                             ) -> torch.Tensor:
+    """Clip each group's gradient norm separately; groups are the leading dimension every
+    parameter shares (the n per-agent actors run as one batched module, so agent i owns
+    slice i of each parameter; a shared actor has one group). Returns the largest group
+    norm before clipping. Equals ``clip_grad_norm_`` on each agent's own network."""
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return torch.zeros(())
+    sq = torch.stack([g.pow(2).reshape(g.shape[0], -1).sum(1) for g in grads]).sum(0)
+    norms = sq.sqrt()  # (groups,)
+    if max_norm is not None:
+        coef = (max_norm / (norms + 1e-6)).clamp(max=1.0)
+        for g in grads:
+            g.mul_(coef.view(-1, *([1] * (g.dim() - 1))))
+    return norms.max()
+
+
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -254,7 +372,9 @@ class PLCQLUpdater:
                  optimizers: tuple[torch.optim.Optimizer, ...] | None = None):
         """``nets``/``optimizers`` (critic, actor, par) may come from outside, e.g. an
         RLlib RLModule and the optimizers its Learner registered."""
-        self.cfg = cfg.validate(spec.n_agents)
+        self.cfg = cfg.validate(spec.n_agents, spec.discrete)
+        # the TD target's reward scale (None: unscaled; PLCQLConfig fills in the task's)
+        self.reward_scale = 1.0 if cfg.reward_scale is None else float(cfg.reward_scale)
         self.spec = spec
         self.device = torch.device(device)
         if nets is None:
@@ -289,6 +409,10 @@ class PLCQLUpdater:
         cfg, spec, nets = self.cfg, self.spec, self.nets
         n, B = spec.n_agents, b.size
         a_enc = _encode(b.actions, spec)  # (B, n, A)
+        nan = torch.full((), float("nan"), device=self.device)
+        # a round is policy_delay critic updates; its last one also steps the actors and
+        # then moves every target once (CFCQL's ca_ratio schedule)
+        actor_round = (self.num_updates + 1) % cfg.policy_delay == 0
 
         # (1) PAR target ------------------------------------------------------------
         tgt = self.par_target(b)
@@ -298,14 +422,14 @@ class PLCQLUpdater:
         self.critic_opt.zero_grad(set_to_none=True)
         q = nets.critic(b.state, a_enc)  # (E, B)
         td = L.critic_td_loss(q, y)
-        wsum = float(self.cf_weights.sum())
         # the dataset-action half of xi_c, over the whole batch
-        q_data_term = cfg.alpha * wsum * q.mean(dim=1).sum()
+        q_data_term = cfg.alpha * self.cf_weights.sum() * q.mean(dim=1).sum()
         (td - q_data_term).backward()
         cf_value = self._penalty_backward(b, a_enc)  # sum_j mean_b of the cf term (detached)
         penalty = cfg.alpha * cf_value - q_data_term.detach()
-        self._step(self.critic_opt, list(nets.critic.parameters()))
-        _polyak(nets.critic_target, nets.critic, cfg.tau)
+        critic_norm = self._step(self.critic_opt, list(nets.critic.parameters()), "critic")
+        if cfg.target_update == "every-step":
+            _polyak(nets.critic_target, nets.critic, cfg.tau)
 
         # (3) bandit reward with the updated critic ------------------------------------
         with torch.no_grad():
@@ -314,28 +438,28 @@ class PLCQLUpdater:
                 torch.zeros(B, device=self.device)
             w = L.uncertainty_weight(u, cfg.temperature)
             r_par = L.bandit_reward(q_next_online[0], u, cfg.temperature,
-                                    weighted=cfg.variant != "plcql-w1")
+                                    weighted=cfg.variant != "plcql-w1", form=cfg.bandit_reward)
 
-        # (4) delayed actor step ----------------------------------------------------------
-        actor_updated = self.num_updates % cfg.policy_delay == 0
-        actor_loss = torch.tensor(float("nan"), device=self.device)
-        if actor_updated:
+        # (4) delayed actor step; then all targets move once -------------------------------
+        actor_loss, actor_norm = nan, nan
+        if actor_round:
             self.actor_opt.zero_grad(set_to_none=True)
             actor_loss = self._actor_loss(b, a_enc)
             actor_loss.backward()
-            self._step(self.actor_opt, list(nets.actor.parameters()))
+            actor_norm = self._step(self.actor_opt, list(nets.actor.parameters()), "actor")
             _polyak(nets.actor_target, nets.actor, cfg.tau)
+            if cfg.target_update == "with-actor":
+                _polyak(nets.critic_target, nets.critic, cfg.tau)
 
         # (5) PAR policy: PPO on the contextual bandit ------------------------------------
-        nan = torch.tensor(float("nan"), device=self.device)
         pg_loss = v_loss = clip_frac = nan
         if cfg.uses_par_policy:
             pg_loss, v_loss, clip_frac = par_ppo_update(
                 nets.par, self.par_opt, b.next_state, k, logp_old, r_par, b.has_next, cfg,
-                step=lambda: self._step(self.par_opt, list(nets.par.parameters())),
+                step=lambda: self._step(self.par_opt, list(nets.par.parameters()), "par"),
             )
 
-        # (6) metrics (one host sync) ---------------------------------------------------
+        # (6) metrics, left on the device ---------------------------------------------------
         with torch.no_grad():
             if cfg.uses_par_policy:
                 probs = torch.softmax(nets.par.logits(b.next_state), -1)  # (B, n)
@@ -348,17 +472,24 @@ class PLCQLUpdater:
             k_used = mask.sum(-1)  # (B,) agents actually replaced
             ks_all = torch.arange(1, n + 1, device=self.device)
             hist = (k_used[:, None] == ks_all).float().mean(0)  # deterministic on any device
-            vals = torch.stack([
-                td.detach(), penalty, td.detach() + penalty, actor_loss.detach(),
-                q.detach().mean(), q.detach().min(), q.detach().max(), y.mean(),
-                pg_loss.detach(), v_loss.detach(), par_ent, clip_frac.detach(),
-                k_used.float().mean(), expected_k, u.mean(), r_par.mean(), w.mean(),
-            ]).tolist()
-            hist = hist.tolist()
-        res = UpdateResult(
-            self.num_updates, *vals[:4], actor_updated, *vals[4:12], vals[12], vals[13],
-            tuple(hist), vals[14], vals[15], vals[16], tgt.target_evals,
-        )
+            qd = q.detach()
+            res = UpdateResult(
+                update=self.num_updates,
+                critic=CriticPhase(td=td.detach(), penalty=penalty, q_mean=qd.mean(),
+                                   q_min=qd.min(), q_max=qd.max(), target_mean=y.mean(),
+                                   grad_norm=critic_norm),
+                actor=ActorPhase(updated=actor_round, loss=actor_loss.detach(),
+                                 grad_norm=actor_norm),
+                par=ParPhase(policy_loss=pg_loss.detach(), value_loss=v_loss.detach(),
+                             entropy=par_ent, clip_frac=clip_frac.detach(),
+                             expected_k=expected_k, u_q=u.mean(), r_par=r_par.mean(),
+                             w=w.mean()),
+                target=TargetPhase(
+                    mean_k=k_used.float().mean(), k_hist=hist,
+                    evals_per_transition=tgt.target_evals,
+                    k_weights=None if tgt.spacql_w is None else tgt.spacql_w.mean(0),
+                    u_per_k=None if tgt.spacql_u is None else tgt.spacql_u.mean(1)),
+            )
         self.num_updates += 1
         return res
 
@@ -368,6 +499,7 @@ class PLCQLUpdater:
         """[PLCQL Alg. 1 l.6-10] k ~ pi_par(.|s'), a k-subset, a'(k) and Y (or SPaCQL's Y)."""
         cfg, spec, nets, g = self.cfg, self.spec, self.nets, self.gen
         n, B = spec.n_agents, b.size
+        reward = b.reward * self.reward_scale
         logp_old = None
         if cfg.uses_par_policy:
             par_logits = nets.par.logits(b.next_state)  # (B, n)
@@ -385,21 +517,35 @@ class PLCQLUpdater:
             s_rep = b.next_state.repeat(n, 1)
             q_t = nets.critic_target(s_rep, a_next_all.reshape(n * B, n, -1))
             q_t = q_t.reshape(-1, n, B).transpose(0, 1)  # (n, E, B)
-            y, _ = L.spacql_target(b.reward, b.terminated, q_t, cfg.gamma)
+            y, w_k = L.spacql_target(reward, b.terminated, q_t, cfg.gamma)
+            u_k = q_t.std(dim=1, unbiased=False)  # (n, B)
             # the bandit-reward/log path uses the k = n configuration
-            return ParTarget(k, logp_old, masks[-1], a_next_all[-1], y, n)
+            return ParTarget(k, logp_old, masks[-1], a_next_all[-1], y, n, w_k, u_k)
         mask = P.force_full_replacement(P.subset_mask(k, n, g), b.has_next)
         a_next = P.replace_actions(logged_next, pi_next, mask)  # (B, n, A)
         q_t = nets.critic_target(b.next_state, a_next)  # (E, B)
-        y = L.td_target(b.reward, b.terminated, q_t, cfg.gamma)
+        y = L.td_target(reward, b.terminated, q_t, cfg.gamma)
         return ParTarget(k, logp_old, mask, a_next, y, 1)
 
-    def _step(self, opt: torch.optim.Optimizer, params: list[nn.Parameter]) -> None:
+    def _step(self, opt: torch.optim.Optimizer, params: list[nn.Parameter],
+              group: str) -> torch.Tensor:
+        """All-reduce (data-parallel learners), clip, step. Clipping comes after the
+        all-reduce, so every learner applies the same step. Returns the gradient norm
+        before clipping (a device tensor; the largest agent's for the actors)."""
         if self.grad_hook is not None:
             self.grad_hook(params)
-        if self.cfg.max_grad_norm is not None:
-            nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)
+        max_norm = self.cfg.max_grad_norm
+        if group == "critic":
+            # CFCQL clips its twin critic's norm at max_grad_norm; the E-member ensemble
+            # gets the same budget per pair of members (sqrt(E/2) x max_grad_norm)
+            limit = float("inf") if max_norm is None else max_norm * (self.cfg.ensemble / 2) ** 0.5
+            norm = nn.utils.clip_grad_norm_(params, limit, foreach=True)
+        elif group == "actor":
+            norm = clip_grad_norm_per_group(params, max_norm)  # each agent's actor (CFCQL)
+        else:  # the PAR policy and its value baseline: PPO's step, unclipped
+            norm = torch.zeros((), device=self.device)
         opt.step()
+        return norm.detach()
 
     @torch.no_grad()
     def _target_actions(self, b: Batch) -> torch.Tensor:
@@ -608,7 +754,7 @@ class PLCQLUpdater:
         act, pre = nets.actor(b.obs)  # (B, n, A)
         cand = act.transpose(0, 1).unsqueeze(2)  # (n, B, 1, A)
         q1 = nets.critic.counterfactual(b.state, a_enc, cand, first, detach=True)  # (1,n,B,1)
-        return L.actor_loss_continuous(q1[0, :, :, 0], pre, cfg.actor_reg)
+        return L.actor_loss_continuous(q1[0, :, :, 0], pre, self.act_mask, cfg.actor_reg)
 
     # ---- checkpointing -----------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

@@ -67,9 +67,17 @@ def ensure_dataset(task: str, quality: str, transitions: int | None = None,
         n, path = transitions, cached_path(task, quality, str(transitions), seed)
     if is_complete(path):
         return path
-    size = "as collected" if n is None else f"{n} transitions"
+    if n is None:
+        size = "as collected"
+    elif quality == "medium-replay":  # the behaviour learner's own history, capped
+        size = f"the behaviour learner's transitions until medium, at most {n}"
+    else:
+        size = f"{n} transitions"
     print(f"building the {task}/{quality} dataset ({size}) into {path} ...", flush=True)
-    collect(task, quality, n, path, seed=seed, overwrite=True, progress=progress)
+    card = collect(task, quality, n, path, seed=seed, overwrite=True, progress=progress)
+    if card is not None:
+        print(f"built {task}/{quality}: {card.transitions} transitions, "
+              f"{card.episodes} episodes", flush=True)
     return path
 
 

@@ -128,7 +128,8 @@ def convert_omar(src: str | Path, out: str | Path, task: str | None = None,
                 raise DatasetError(
                     f"{src / f'acs_{i}.npy'}: actions in [{a_i.min():.3g}, {a_i.max():.3g}], "
                     f"outside task {reg.spec.task_id!r}'s bounds [{min(lo_i)}, {max(hi_i)}]")
-    L = episode_length or (reg.spec.episode_length if reg else (None if has_states else 25))
+    # time limit: the task's; OMAR's MPE episodes are 25 steps, its MaMuJoCo ones 1000
+    L = episode_length or (reg.spec.episode_length if reg else (1000 if has_states else 25))
     O, A = max(obs_sizes), max(act_sizes)
 
     def pad(parts, width):
@@ -156,13 +157,19 @@ def convert_omar(src: str | Path, out: str | Path, task: str | None = None,
     cont[:-1] = np.all(np.isclose(nobs[:-1], obs[1:], atol=1e-5), axis=(1, 2))
     ends = dones | ~cont
     starts, t_in = [], 0
+    at_limit = np.zeros(N, bool)  # the row is an episode's L-th step
     for r in range(N):
         if t_in == 0:
             starts.append(r)
         t_in += 1
-        if ends[r] or (L is not None and t_in >= L):
+        at_limit[r] = L is not None and t_in >= L
+        if ends[r] or at_limit[r]:
             ends[r], t_in = True, 0
     ends[-1] = True
+    # OMAR's (and CFCQL's) `dones` is also set when an episode hits its time limit; these
+    # tasks have no terminal states, so a done at the limit is a truncation: the row must
+    # still bootstrap. Only a done before the limit is a termination.
+    dones = dones & ~at_limit
     flat = [np.asarray(x, np.float32) for x in d["acs"]]
     lo = min(float(x.min()) for x in flat)
     hi = max(float(x.max()) for x in flat)

@@ -27,6 +27,14 @@ class MPETask(Task):
     _module = None
     _kwargs: dict = {}
 
+    def training_defaults(self) -> dict:
+        """CFCQL (on OMAR's MPE, ``shared_reward=False``) trains on agent 0's own reward;
+        our team reward sums the n learning agents' rewards, so 1/n restores that scale:
+        exactly agent 0's reward on tag and world (mpe2's adversaries share theirs), the
+        agents' mean on spread. The critic's state is the learning agents' observations
+        concatenated, as CFCQL builds it (tag and world store ``env.state()``)."""
+        return {"reward_scale": 1.0 / self.spec.n_agents, "state_source": "obs"}
+
     def make_env(self, seed: int | None = None):
         return self._module.parallel_env(**self._kwargs)
 

@@ -138,6 +138,25 @@ class Task:
         """Versions of the packages that define this task's dynamics (recorded in cards)."""
         return {}
 
+    def training_defaults(self) -> dict[str, Any]:
+        """How CFCQL trains on this task, where it differs from how the data is stored.
+
+        ``reward_scale``: multiplies the dataset's team reward in the TD target to give
+        CFCQL's scale (its target uses one agent's own reward, ``rews[0]``).
+        ``state_source``: the critic's state, "env" (the state column) or "obs" (the
+        learning agents' observations concatenated, derived at load time).
+        """
+        return {"reward_scale": 1.0, "state_source": "env"}
+
+
+def task_training_defaults(task_id: str) -> dict[str, Any]:
+    """``Task.training_defaults`` of a registered task; unscaled env state otherwise
+    (converted external data keeps what it stored)."""
+    try:
+        return get_task(task_id).training_defaults()
+    except KeyError:
+        return {"reward_scale": 1.0, "state_source": "env"}
+
 
 def shipped_references(task_id: str) -> dict[str, float]:
     """Reference returns recorded with the shipped behaviour policies (may be empty)."""

@@ -61,6 +61,27 @@ def test_two_learners_data_parallel(spread_dataset, ray_local):
         # ... but they trained on different data: the update counter and RNGs differ per rank
         ranks = [r.get() for r in algo.learner_group.foreach_learner(lambda l: l._rank)]
         assert sorted(ranks) == [0, 1]
+        # input normalisation: statistics of the WHOLE dataset (not a learner's split),
+        # identical on both learners, equal to NumPy's; spread's state is its obs concatenated
+        from plcql_ray.data.reader import load_arrays
+
+        a = load_arrays(spread_dataset)
+        obs = a["obs"].astype(np.float64)
+        state = obs.reshape(len(obs), -1)
+        got = [r.get() for r in algo.learner_group.foreach_learner(lambda l: l.input_stats())]
+
+        def inv(std):  # constant inputs (std <= 1e-2) are centred, not scaled
+            return np.where(std > 1e-2, 1 / np.maximum(std, 1e-2), 1.0)
+
+        for st in got:
+            np.testing.assert_allclose(st["obs_mean"], obs.mean(0), rtol=1e-4, atol=1e-5)
+            np.testing.assert_allclose(st["obs_inv_std"], inv(obs.std(0)), rtol=1e-3)
+            np.testing.assert_allclose(st["state_mean"], state.mean(0), rtol=1e-4, atol=1e-5)
+            np.testing.assert_allclose(st["state_inv_std"], inv(state.std(0)), rtol=1e-3)
+        for k in got[0]:
+            np.testing.assert_array_equal(got[0][k], got[1][k])
+        cfg = algo.config.core_config()
+        assert cfg.reward_scale == pytest.approx(1 / 3) and cfg.state_source == "obs"
     finally:
         algo.stop()
 

@@ -119,3 +119,40 @@ def test_world_heterogeneous_actions_train_and_evaluate_against_fixed_opponents(
     assert res["updates"] == 10 and res["eval_episodes"] == 4
     # the score is on the task's shipped references (random and expert predators' returns)
     assert res["score_mean"] is not None and np.isfinite(res["score_mean"])
+
+
+def test_auto_speed_on_an_avx2_only_cpu_chooses_float32_and_records_why(spread_dataset,
+                                                                          tmp_path):
+    """The AVX2 limits imitate a CPU without native bf16: 'auto' must not pick bf16."""
+    out = tmp_path / "run"
+    args = ["--dataset", str(spread_dataset), "--num-updates", "10", "--output", str(out),
+            *SMALL, "--set", "penalty_precision=auto", "--set", "compile=false"]
+    r = _run(*args, env_extra={"ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"})
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "speed: penalty float32, eager" in r.stdout
+    res = json.loads((out / "result.json").read_text())
+    sp = res["speed"]
+    assert sp["penalty_precision"] == "float32" and sp["compile"] is False
+    assert sp["requested"] == {"penalty_precision": "auto", "compile": False}
+    assert sp["hardware"]["capability"] == "AVX2" and not sp["hardware"]["native_bf16"]
+    assert "float32" in sp["reason"] and sp["hardware"]["reason"] in sp["reason"]
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert all(r_["perf/penalty_bf16"] == 0.0 and r_["perf/compiled"] == 0.0 for r_ in rows)
+    assert res["config"]["training"]["penalty_precision"] == "auto"  # what was asked
+
+
+def test_dry_run_prints_the_resolved_configuration_without_ray(spread_dataset):
+    r = _run("--dataset", str(spread_dataset), "--variant", "cfcql", "--dry-run",
+             "--set", "bandit_reward=sign-aware", timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "Started a local Ray" not in r.stdout + r.stderr
+    import yaml
+
+    d = yaml.safe_load(r.stdout)
+    t = d["training"]
+    assert t["policy_delay"] == 5 and t["max_grad_norm"] == 0.5
+    assert t["input_norm"] == "dataset" and t["bandit_reward"] == "sign-aware"
+    assert t["variant"] == "cfcql" and t["ensemble_size"] == 2  # variant default resolved
+    assert t["reward_scale"] == pytest.approx(1 / 3) and t["state_source"] == "obs"
+    assert d["run"]["task"] == "mpe/spread" and d["run"]["quality"] == "random"
+    assert d["run"]["dataset"] == str(spread_dataset)

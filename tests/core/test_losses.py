@@ -94,10 +94,18 @@ def test_conservative_penalty_hand_computed():
     assert L.conservative_penalty(cf, qd, 2.0).item() == pytest.approx(4.0)
 
 
-def test_actor_loss_continuous():
-    q1 = t([[1.0, 3.0], [5.0, 7.0]])
-    pre = torch.ones(2, 2, 3)
-    assert L.actor_loss_continuous(q1, pre, reg=0.1).item() == pytest.approx(-4.0 + 0.1)
+def test_actor_loss_continuous_cfcql_regulariser():
+    q1 = t([[1.0, 3.0], [5.0, 7.0]])  # (n=2, B=2): mean 4
+    # (B=2, n=2, A=3); agent 1 has two true dims, its third (padding) must not count
+    pre = t([[[0.5, -1.0, 2.0], [1.0, 0.0, 3.0]],
+             [[0.0, 1.0, -2.0], [-1.0, 2.0, 9.0]]])
+    mask = t([[1.0, 1.0, 1.0], [1.0, 1.0, 0.0]])
+    th2 = np.tanh
+    agent0 = np.mean([th2(0.5) ** 2, th2(-1.0) ** 2, th2(2.0) ** 2,
+                      th2(0.0) ** 2, th2(1.0) ** 2, th2(-2.0) ** 2])
+    agent1 = np.mean([th2(1.0) ** 2, th2(0.0) ** 2, th2(-1.0) ** 2, th2(2.0) ** 2])
+    got = L.actor_loss_continuous(q1, pre, mask, reg=0.1).item()
+    assert got == pytest.approx(-4.0 + 0.1 * (agent0 + agent1), rel=1e-6)
 
 
 def test_actor_loss_discrete_exact_expectation_and_entropy():
@@ -117,6 +125,27 @@ def test_uncertainty_weight_and_bandit_reward():
     q1 = t([2.0, 2.0, 2.0])
     np.testing.assert_allclose(L.bandit_reward(q1, u, 2.0).numpy(), 2.0 * w.numpy(), rtol=1e-6)
     np.testing.assert_allclose(L.bandit_reward(q1, u, 2.0, weighted=False).numpy(), q1.numpy())
+
+
+def test_bandit_reward_sign_under_uncertainty():
+    # T = 1, u = 0 (certain) or 2 (uncertain): w = 1 and sigmoid(-2) + 0.5 = 0.6192
+    u = t([0.0, 2.0])
+    w = 1 / (1 + np.exp(2.0)) + 0.5
+    pos, neg = t([10.0, 10.0]), t([-10.0, -10.0])
+    paper_pos = L.bandit_reward(pos, u, 1.0, form="paper").numpy()
+    paper_neg = L.bandit_reward(neg, u, 1.0, form="paper").numpy()
+    aware_pos = L.bandit_reward(pos, u, 1.0, form="sign-aware").numpy()
+    aware_neg = L.bandit_reward(neg, u, 1.0, form="sign-aware").numpy()
+    np.testing.assert_allclose(paper_pos, [10.0, 10.0 * w], rtol=1e-6)
+    np.testing.assert_allclose(paper_neg, [-10.0, -10.0 * w], rtol=1e-6)  # -6.19 > -10
+    np.testing.assert_allclose(aware_pos, [10.0, 10.0 * w], rtol=1e-6)  # = paper for Q >= 0
+    np.testing.assert_allclose(aware_neg, [-10.0, -10.0 - 10.0 * (1 - w)], rtol=1e-6)  # -13.8
+    # the defect and its fix: for Q_1 < 0, uncertainty raises the paper's reward ...
+    assert paper_neg[1] > paper_neg[0]
+    # ... and lowers the sign-aware one, as it does for Q_1 > 0 under both
+    assert aware_neg[1] < aware_neg[0] and aware_pos[1] < aware_pos[0]
+    with pytest.raises(ValueError, match="bandit_reward"):
+        L.bandit_reward(pos, u, 1.0, form="other")
 
 
 def test_ppo_clip_upper_edge_positive_advantage():

@@ -30,8 +30,10 @@ def test_every_variant_runs_finite(variant, spec):
     b = random_batch(spec, 64)
     for _ in range(3):
         r = up.update(b)
-    for name in ("critic_td", "penalty", "q_mean", "target_mean", "u_q_mean", "r_par_mean"):
-        assert math.isfinite(getattr(r, name)), name
+    m = r.metrics()
+    for name in ("losses/critic_td", "losses/penalty", "q/mean", "q/target_mean", "par/u_q",
+                 "par/r_par", "grad/critic_norm"):
+        assert math.isfinite(m[name]), name
     assert r.target_evals_per_transition == (3 if variant == "spacql" else 1)
     if variant == "cfcql":
         assert up.nets.critic.ensemble == 2
@@ -74,7 +76,9 @@ def test_discrete_target_respects_next_legal_actions():
 @pytest.mark.parametrize("spec", [SPEC, DSPEC], ids=["continuous", "discrete"])
 def test_gradients_only_reach_their_own_optimiser(spec):
     """Each backward pass leaves gradients only on the parameters its optimiser steps."""
-    up = PLCQLUpdater(_cfg(variant="plcql", policy_delay=1), spec, seed=0)
+    # no clipping here: it rescales a finished step's gradients in place, which this
+    # check would mistake for a leak (clipping has its own test)
+    up = PLCQLUpdater(_cfg(variant="plcql", policy_delay=1, max_grad_norm=None), spec, seed=0)
     groups = {"critic": set(map(id, up.nets.critic.parameters())),
               "actor": set(map(id, up.nets.actor.parameters())),
               "par": set(map(id, up.nets.par.parameters()))}
@@ -127,8 +131,10 @@ def test_fast_path_equals_plain_reference_implementation(variant):
     b = random_batch(SPEC, 48)
     for _ in range(3):
         rf, rr = fast.update(b), ref.update(b)
-        for name in ("critic_td", "penalty", "actor_loss", "q_mean", "par_policy_loss"):
-            a, c = getattr(rf, name), getattr(rr, name)
+        mf, mr = rf.metrics(), rr.metrics()
+        for name in ("losses/critic_td", "losses/penalty", "losses/actor", "q/mean",
+                     "par/policy_loss"):
+            a, c = mf[name], mr[name]
             assert (math.isnan(a) and math.isnan(c)) or a == pytest.approx(c, rel=1e-4, abs=1e-4)
 
 
@@ -162,7 +168,8 @@ def test_checkpoint_resume_gives_identical_next_update():
     def nan_safe(d):
         return {k: ("nan" if isinstance(v, float) and math.isnan(v) else v) for k, v in d.items()}
 
-    assert nan_safe(got.to_dict()) == nan_safe(expected.to_dict())
+    assert nan_safe(got.metrics()) == nan_safe(expected.metrics())
+    assert got.update == expected.update and got.actor_updated == expected.actor_updated
 
 
 @pytest.mark.parametrize("kw,msg", [

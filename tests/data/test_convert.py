@@ -76,6 +76,33 @@ def test_omar_mpe_rows_boundaries_and_next_actions(tmp_path):
     assert not a["terminated"].any()
 
 
+def _set_dones(src, n, rows):
+    for i in range(n):
+        d = np.load(src / f"dones_{i}.npy")
+        d[list(rows)] = 1.0
+        np.save(src / f"dones_{i}.npy", d)
+
+
+def test_omar_dones_at_the_time_limit_are_truncations(tmp_path):
+    # OMAR's layout sets dones at the 25th MPE step too; a done before it is a termination
+    src, _ = _omar_dir(tmp_path, lengths=(25, 10, 25))
+    _set_dones(src, 3, [24, 34, 59])  # limit, early done, limit
+    convert_omar(src, tmp_path / "out")
+    a = load_arrays(tmp_path / "out")
+    np.testing.assert_array_equal(np.flatnonzero(a["terminated"]), [34])
+    np.testing.assert_array_equal(np.flatnonzero(a["truncated"]), [24, 59])
+
+
+def test_omar_mamujoco_dones_at_step_1000_are_truncations(tmp_path):
+    src, _ = _omar_dir(tmp_path, obs_dims=(3, 3), lengths=(1000, 1000), states=5)
+    _set_dones(src, 2, [999, 1999])
+    card = convert_omar(src, tmp_path / "out")
+    a = load_arrays(tmp_path / "out")
+    assert card.episode_length == 1000 and card.episodes == 2
+    assert not a["terminated"].any()
+    np.testing.assert_array_equal(np.flatnonzero(a["truncated"]), [999, 1999])
+
+
 def test_omar_short_episode_found_by_continuity(tmp_path):
     src, _ = _omar_dir(tmp_path, lengths=(25, 10, 25))
     card = convert_omar(src, tmp_path / "out")

@@ -10,7 +10,6 @@ after every backward pass, for the critic, the actors and the PAR policy alike.
 
 from __future__ import annotations
 
-import math
 import time
 from collections import defaultdict
 from typing import Any
@@ -22,7 +21,8 @@ from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.learner.torch.torch_learner import TorchLearner
 
 from plcql_ray.algorithm import plcql_learner as K
-from plcql_ray.core.update import Batch, PLCQLUpdater
+from plcql_ray.core.buffer import DeviceBuffer, MetricSums
+from plcql_ray.core.update import PLCQLUpdater
 
 CORE_STATE = "plcql_core"
 
@@ -50,7 +50,7 @@ class PLCQLTorchLearner(TorchLearner):
             optimizers=tuple(self.get_optimizer(DEFAULT_MODULE_ID, n)
                              for n in (K.OPTIMIZER_CRITIC, K.OPTIMIZER_ACTOR, K.OPTIMIZER_PAR)),
         )
-        self._buffer: dict[str, torch.Tensor] | None = None
+        self._buffer: DeviceBuffer | None = None
         # speed settings ("auto": probe + a short measurement, compiling where tried) are
         # resolved here, before training, so update rates exclude compilation; with several
         # learners rank 0's choice is adopted by all, so every learner computes alike
@@ -102,40 +102,36 @@ class PLCQLTorchLearner(TorchLearner):
         if not parts:
             raise ValueError(f"learner {self._rank}: its data split is empty")
         arrays = {k: np.concatenate(v) for k, v in parts.items()}
-        self._buffer = {k: torch.from_numpy(v).to(self._device) for k, v in arrays.items()}
-        return int(len(arrays["reward"]))
+        self._buffer = DeviceBuffer(arrays, self._device)
+        return self._buffer.size
 
-    def _sample(self, batch_size: int) -> Batch:
-        n = self._buffer["reward"].shape[0]
-        idx = torch.randint(0, n, (batch_size,), generator=self._updater.gen,
-                            device=self._device)
-        return Batch.from_arrays({k: v.index_select(0, idx) for k, v in self._buffer.items()},
-                                 self._device)
+    def set_input_stats(self, stats: dict[str, np.ndarray]) -> None:
+        """The whole dataset's input statistics (computed once, by the driver), so every
+        learner normalises identically; they become buffers of the module's networks."""
+        self.module[DEFAULT_MODULE_ID].nets.set_input_stats(stats)
+
+    def input_stats(self) -> dict[str, np.ndarray]:
+        return {k: v.cpu().numpy() for k, v in
+                self.module[DEFAULT_MODULE_ID].nets.input_stats().items()}
 
     # ---- updates ---------------------------------------------------------------------
     def run_updates(self, num_updates: int, batch_size: int) -> dict[str, Any]:
         """``num_updates`` PLCQL updates from the buffer; returns reduced metrics."""
         if self._buffer is None:
             raise RuntimeError("load_data() must run before run_updates()")
-        sums: dict[str, float] = defaultdict(float)
-        counts: dict[str, int] = defaultdict(int)
+        sums = MetricSums()
         t_data = 0.0
         t0 = time.perf_counter()
         for _ in range(num_updates):
             td = time.perf_counter()
-            batch = self._sample(batch_size)
+            batch = self._buffer.sample(batch_size, self._updater.gen)
             t_data += time.perf_counter() - td
-            res = self._updater.update(batch)
-            for k, v in res.metrics().items():
-                if not math.isnan(v):
-                    sums[k] += v
-                    counts[k] += 1
-        if self._device.type == "cuda":
-            torch.cuda.synchronize(self._device)
+            sums.add(self._updater.update(batch))
+        means = sums.means()  # the iteration's one host sync
         wall = time.perf_counter() - t0
         mid = DEFAULT_MODULE_ID
-        for k in sums:
-            self.metrics.log_value((mid, k), sums[k] / counts[k], window=1)
+        for k, v in means.items():
+            self.metrics.log_value((mid, k), v, window=1)
         self.metrics.log_value((mid, K.PERF_UPDATES_PER_S), num_updates / wall, window=1)
         self.metrics.log_value((mid, K.PERF_UPDATE_MS), 1e3 * wall / num_updates, window=1)
         self.metrics.log_value((mid, K.PERF_DATA_WAIT_FRAC), t_data / wall, window=1)

@@ -1,0 +1,67 @@
+"""A learner's data on its device, and per-iteration metrics that stay there.
+
+``DeviceBuffer`` holds one learner's split of the dataset as tensors on the learner's
+device and samples minibatches with the updater's generator (so a restored run draws
+the same minibatches). ``MetricSums`` adds each update's metrics on the device and
+reads them once per iteration: no host round-trip per update, which on a GPU would
+stall the stream every step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+import torch
+
+from plcql_ray.core.update import Batch, UpdateResult
+
+
+class DeviceBuffer:
+    """Dataset columns (name -> (N, ...) array or tensor) kept on ``device``."""
+
+    def __init__(self, arrays: Mapping[str, np.ndarray | torch.Tensor],
+                 device: torch.device | str = "cpu"):
+        self.device = torch.device(device)
+        self.columns = {k: (v if isinstance(v, torch.Tensor) else torch.from_numpy(
+            np.ascontiguousarray(v))).to(self.device) for k, v in arrays.items()}
+        if "reward" not in self.columns:
+            raise ValueError("buffer needs a 'reward' column")
+        self.size = int(self.columns["reward"].shape[0])
+
+    def sample(self, batch_size: int, generator: torch.Generator) -> Batch:
+        """A minibatch drawn uniformly with replacement, entirely on the device."""
+        idx = torch.randint(0, self.size, (batch_size,), generator=generator,
+                            device=self.device)
+        return Batch.from_arrays({k: v.index_select(0, idx) for k, v in self.columns.items()},
+                                 self.device)
+
+
+class MetricSums:
+    """Sums of every metric over an iteration's updates, skipping NaN (e.g. the actor loss
+    of updates without an actor step), on the device until ``means()``."""
+
+    def __init__(self):
+        self.names: list[str] | None = None
+        self.sums: torch.Tensor | None = None
+        self.counts: torch.Tensor | None = None
+        self.evals = 0
+
+    def add(self, res: UpdateResult) -> None:
+        v = res.metric_vector()
+        ok = ~torch.isnan(v)
+        if self.names is None:
+            self.names = res.metric_names()
+            self.sums, self.counts = torch.zeros_like(v), torch.zeros_like(v)
+        self.sums += torch.where(ok, v, torch.zeros_like(v))
+        self.counts += ok.to(v.dtype)
+        self.evals = res.target.evals_per_transition
+
+    def means(self) -> dict[str, float]:
+        """name -> mean over the updates where it was defined (one host sync)."""
+        if self.names is None:
+            return {}
+        sums, counts = self.sums.tolist(), self.counts.tolist()
+        out = {k: s / c for k, s, c in zip(self.names, sums, counts) if c > 0}
+        out["perf/target_evals_per_transition"] = float(self.evals)
+        return out
