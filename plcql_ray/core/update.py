@@ -146,8 +146,8 @@ class TargetPhase:
     mean_k: torch.Tensor  # mean replaced agents per transition
     k_hist: torch.Tensor  # (n,) fraction of transitions with k = 1..n
     evals_per_transition: int  # target-ensemble evaluations per transition
-    # SPaCQL only: mean weight w_k and mean target-ensemble uncertainty u_k per k, (n,)
-    k_weights: torch.Tensor | None = None
+    # SPaCQL only: mean target-ensemble uncertainty u_k per k, (n,); its k_hist holds the
+    # mean weights w_k and mean_k the weighted mean of k
     u_per_k: torch.Tensor | None = None
 
 
@@ -171,8 +171,7 @@ class UpdateResult:
                  "par/w"]
         n = self.target.k_hist.shape[0]
         names += [f"par/k_frac_{i + 1}" for i in range(n)]
-        if self.target.k_weights is not None:
-            names += [f"spacql/w_k{i + 1}" for i in range(n)]
+        if self.target.u_per_k is not None:
             names += [f"spacql/u_k{i + 1}" for i in range(n)]
         return names
 
@@ -185,8 +184,8 @@ class UpdateResult:
             p.clip_frac, t.mean_k, p.expected_k, p.u_q, p.r_par, p.w,
         ]).float()
         parts = [scalars, t.k_hist.float()]
-        if t.k_weights is not None:
-            parts += [t.k_weights.float(), t.u_per_k.float()]
+        if t.u_per_k is not None:
+            parts.append(t.u_per_k.float())
         return torch.cat(parts)
 
     def metrics(self) -> dict[str, float]:
@@ -469,9 +468,16 @@ class PLCQLUpdater:
             else:
                 expected_k = mask.sum(-1).float().mean()
                 par_ent = nan
-            k_used = mask.sum(-1)  # (B,) agents actually replaced
+            k_used = mask.sum(-1).float()  # (B,) agents actually replaced
             ks_all = torch.arange(1, n + 1, device=self.device)
             hist = (k_used[:, None] == ks_all).float().mean(0)  # deterministic on any device
+            u_mean = u.mean()
+            if tgt.spacql_w is not None:
+                # SPaCQL uses every k at once: its "distribution over k" is the weights w_k;
+                # its uncertainty is per k (spacql/u_k*), not that of the k = n subset alone
+                hist = tgt.spacql_w.mean(0)
+                k_used = (tgt.spacql_w * ks_all).sum(-1)
+                expected_k, u_mean = k_used.mean(), nan
             qd = q.detach()
             res = UpdateResult(
                 update=self.num_updates,
@@ -482,12 +488,10 @@ class PLCQLUpdater:
                                  grad_norm=actor_norm),
                 par=ParPhase(policy_loss=pg_loss.detach(), value_loss=v_loss.detach(),
                              entropy=par_ent, clip_frac=clip_frac.detach(),
-                             expected_k=expected_k, u_q=u.mean(), r_par=r_par.mean(),
+                             expected_k=expected_k, u_q=u_mean, r_par=r_par.mean(),
                              w=w.mean()),
                 target=TargetPhase(
-                    mean_k=k_used.float().mean(), k_hist=hist,
-                    evals_per_transition=tgt.target_evals,
-                    k_weights=None if tgt.spacql_w is None else tgt.spacql_w.mean(0),
+                    mean_k=k_used.mean(), k_hist=hist, evals_per_transition=tgt.target_evals,
                     u_per_k=None if tgt.spacql_u is None else tgt.spacql_u.mean(1)),
             )
         self.num_updates += 1

@@ -76,9 +76,11 @@ def test_sampling_and_updates_stay_on_the_device(variant, discrete):
             sums.add(up.update(buf.sample(32, up.gen)))
     means = sums.means()  # the one sync, outside the guard
     assert np.isfinite(means["losses/critic_td"]) and np.isfinite(means["losses/actor"])
-    if variant == "spacql":
-        w = [means[f"spacql/w_k{i}"] for i in (1, 2, 3)]
-        assert sum(w) == pytest.approx(1.0, rel=1e-5)
+    if variant == "spacql":  # its per-k weights and per-k uncertainty, not the k = n subset's
+        w = [means[f"par/k_frac_{i}"] for i in (1, 2, 3)]
+        assert sum(w) == pytest.approx(1.0, rel=1e-5) and min(w) > 0
+        assert all(means[f"spacql/u_k{i}"] >= 0 for i in (1, 2, 3))
+        assert "par/u_q" not in means  # NaN: undefined for SPaCQL, so never averaged in
 
 
 def test_the_guard_catches_the_old_bug():

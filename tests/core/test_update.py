@@ -31,9 +31,10 @@ def test_every_variant_runs_finite(variant, spec):
     for _ in range(3):
         r = up.update(b)
     m = r.metrics()
-    for name in ("losses/critic_td", "losses/penalty", "q/mean", "q/target_mean", "par/u_q",
+    for name in ("losses/critic_td", "losses/penalty", "q/mean", "q/target_mean",
                  "par/r_par", "grad/critic_norm"):
         assert math.isfinite(m[name]), name
+    assert math.isnan(m["par/u_q"]) if variant == "spacql" else math.isfinite(m["par/u_q"])
     assert r.target_evals_per_transition == (3 if variant == "spacql" else 1)
     if variant == "cfcql":
         assert up.nets.critic.ensemble == 2
