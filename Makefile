@@ -1,18 +1,24 @@
 # Two entry points (README quickstart): `make train` and `make test`.
-# Each creates .venv on first use with Python 3.11 and installs the package.
-PYTHON ?= python3.11
-VENV   ?= .venv
-BIN    := $(VENV)/bin
-STAMP  := $(VENV)/.installed
+# Each creates .venv on first use with Python 3.11 and installs the package: torch with
+# pip (a CPU wheel where one is on disk, never an accidental CUDA pull), the rest with uv
+# from the package registry where it installs, plain pip otherwise (INSTALLER=pip forces it).
+PYTHON    ?= python3.11
+VENV      ?= .venv
+INSTALLER ?= uv
+BIN       := $(VENV)/bin
+STAMP     := $(VENV)/.installed
 
-.PHONY: train test test-all lint bench clean
+.PHONY: train test test-fast test-all lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	# torch first and pinned: a CPU wheel where one is on disk, never an accidental CUDA pull
 	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e '.[test]'
+	@if [ "$(INSTALLER)" = uv ] && $(BIN)/python -m pip install -q uv 2>/dev/null; then \
+	  echo "installing with uv"; $(BIN)/uv pip install -q --python $(BIN)/python -e '.[test]'; \
+	else \
+	  echo "installing with pip"; $(BIN)/python -m pip install -q -e '.[test]'; \
+	fi
 	touch $(STAMP)
 
 train: $(STAMP)
@@ -20,6 +26,10 @@ train: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -m "not slow" -q
+
+# the edit loop: unit tests of core, data and envs, no Ray (well under a minute)
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest tests/core tests/envs tests/data tests/test_layering.py -m "not slow and not ray" -q -p no:cacheprovider
 
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -17,6 +17,9 @@ import torch
 from plcql_ray.core.config import CoreConfig
 from plcql_ray.core.networks import ContinuousActors, DiscreteActors
 from plcql_ray.core.spec import AgentSpec
+from plcql_ray.data.collect import task_env
+from plcql_ray.envs import get_task
+from plcql_ray.envs.rollout import episode_returns
 
 
 @dataclass(frozen=True)
@@ -42,9 +45,6 @@ def build_actors(spec: AgentSpec, cfg: CoreConfig, state: dict[str, Any]) -> tor
 def rollout_returns(task_id: str, spec: AgentSpec, cfg: CoreConfig, actor_state: dict,
                     episodes: int, seed: int) -> list[float]:
     """Episode returns of the deterministic decentralised actors (one process)."""
-    from plcql_ray.data.collect import rollout_episode
-    from plcql_ray.envs import get_task
-
     torch.set_num_threads(1)
     task = get_task(task_id)
     actor = build_actors(spec, cfg, actor_state)
@@ -57,12 +57,11 @@ def rollout_returns(task_id: str, spec: AgentSpec, cfg: CoreConfig, actor_state:
             return actor(o, lg).argmax(-1)[0].numpy()
         return actor(o)[0][0].numpy()
 
-    env = task.make_env()
-    rng = np.random.default_rng(seed)
-    out = [float(rollout_episode(task, env, policy, rng, seed=seed if i == 0 else None)
-                 ["reward"].sum()) for i in range(episodes)]
-    env.close()
-    return out
+    tenv = task_env(task)  # the task's shipped frozen agents play the fixed side
+    try:
+        return episode_returns(tenv, policy, episodes, seed).tolist()
+    finally:
+        tenv.close()
 
 
 def evaluate(task_id: str, spec: AgentSpec, cfg: CoreConfig, actor_state: dict,

@@ -25,10 +25,11 @@ from typing import Any
 
 import yaml
 
+from plcql_ray.behaviour.store import MissingBundleError
 from plcql_ray.core.config import VARIANTS, ConfigError, CoreConfig
 from plcql_ray.data.cache import ensure_dataset
 from plcql_ray.data.schema import DatasetError
-from plcql_ray.defaults import SPEED_TRAINING
+from plcql_ray.defaults import SPEED_TRAINING, TRAIN_DEFAULTS
 
 DEFAULT_TASK = "mpe/spread"
 DEFAULT_QUALITY = "medium-replay"
@@ -38,9 +39,7 @@ RUN_KEYS = ("task", "quality", "dataset", "num_updates", "batch_size", "num_lear
 DEFAULTS: dict[str, Any] = {
     # task None: not given; then --dataset's card decides, else DEFAULT_TASK is built
     "task": None, "quality": DEFAULT_QUALITY, "dataset": None,
-    "num_updates": 2500, "batch_size": 1024, "num_learners": 0, "num_gpus_per_learner": 0,
-    "num_cpus_per_learner": 1, "eval_every": 500, "eval_episodes": 50, "eval_workers": 2, "seed": 0,
-    "checkpoint_every": 500, "updates_per_iteration": 50,
+    **{k: v for k, v in TRAIN_DEFAULTS.items() if k in RUN_KEYS},
 }
 # Speed settings of the main job: resolved for the machine at start-up (core/speed.py).
 DEFAULT_TRAINING: dict[str, Any] = dict(SPEED_TRAINING)
@@ -272,9 +271,8 @@ def main(argv: list[str] | None = None) -> int:
             s["task"] or DEFAULT_TASK, s["quality"], seed=s["seed"], progress=not args.quiet))
         cfg = build_config(s, dataset)
         cfg.check()
-    except (ConfigError, DatasetError, ValueError, KeyError) as e:
-        msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
-        print(f"error: {msg}", file=sys.stderr)
+    except (ConfigError, DatasetError, MissingBundleError) as e:  # the user's input: one line
+        print(f"error: {e}", file=sys.stderr)
         return 2
 
     card = cfg.dataset_card
@@ -292,13 +290,10 @@ def main(argv: list[str] | None = None) -> int:
           f"({card.transitions} transitions, {card.n_agents} agents)")
     print(f"dataset: {dataset}")
     print(f"outputs: {out.resolve()}", flush=True)
-    from plcql_ray.envs import get_task
+    from plcql_ray.envs import is_registered
 
-    try:
-        get_task(card.task)
-        can_eval = True
-    except KeyError:  # converted external data (e.g. SMAC): no environment to evaluate in
-        can_eval = False
+    can_eval = is_registered(card.task)
+    if not can_eval:  # converted external data (e.g. SMAC): no environment to evaluate in
         print(f"note: task {card.task!r} has no registered environment; training without "
               "evaluation", flush=True)
 

@@ -27,6 +27,7 @@ import yaml
 
 from plcql_ray.core.config import ConfigError, CoreConfig
 from plcql_ray.defaults import SPEED_TRAINING
+from plcql_ray.defaults import TRIAL_DEFAULTS as _TRIAL_DEFAULTS
 
 SEARCH_TYPES = ("loguniform", "uniform", "choice", "randint", "quniform")
 DONE_FILE = "SWEEP_TASK_DONE"
@@ -57,10 +58,7 @@ class Sweep:
     training: dict[str, Any] = field(default_factory=dict)
 
 
-TRIAL_DEFAULTS = {"num_updates": 2000, "updates_per_iteration": 250, "batch_size": 1024,
-                  "eval_episodes": 20, "eval_workers": 1, "eval_num_cpus": 0.5,
-                  "data_num_cpus": 0.5, "num_learners": 0, "num_gpus_per_learner": 0,
-                  "num_cpus_per_learner": 1, "max_failures": 2}
+TRIAL_DEFAULTS = {k: v for k, v in _TRIAL_DEFAULTS.items() if k != "seed"}  # seed: sweep-wide
 SCHEDULER_DEFAULTS = {"type": "asha", "grace_period": 1, "reduction_factor": 2}
 
 

@@ -1,11 +1,100 @@
-"""The architecture's one hard rule: plcql_ray/core never imports Ray."""
+"""The package's layers: imports point down only, at module level or inside functions.
+
+    core < envs < behaviour (policies, store, rollout) < data < behaviour (trainer,
+    pipeline) < evaluation < algorithm < entry points (train, tune, bench, data CLI)
+
+and plcql_ray/core never imports Ray.
+"""
 
 import ast
 import pathlib
 import subprocess
 import sys
 
-CORE = pathlib.Path(__file__).parents[1] / "plcql_ray" / "core"
+PKG = pathlib.Path(__file__).parents[1] / "plcql_ray"
+CORE = PKG / "core"
+
+# module (dotted, without "plcql_ray.") or package prefix -> layer; the most specific wins
+LAYERS = {
+    "paths": 0, "defaults": 0,
+    "core": 1,
+    "envs": 2,
+    "behaviour.policy": 3, "behaviour.store": 3, "behaviour.rollout": 3,
+    "behaviour": 3,
+    "data": 4,
+    "behaviour.trainer": 5, "behaviour.pipeline": 5,
+    "evaluation": 6,
+    "algorithm": 7,
+    "ray_setup": 7,
+    "train": 8, "tune": 8, "bench": 8, "data.__main__": 8,
+}
+
+
+def layer_of(module: str) -> int:
+    parts = module.split(".")
+    for i in range(len(parts), 0, -1):
+        key = ".".join(parts[:i])
+        if key in LAYERS:
+            return LAYERS[key]
+    raise KeyError(f"no layer for plcql_ray.{module}: add it to LAYERS")
+
+
+def _module_name(path: pathlib.Path) -> str:
+    rel = path.relative_to(PKG).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def _imports(path: pathlib.Path):
+    """(line, imported plcql_ray module) for every import anywhere in the file."""
+    here = _module_name(path).split(".")
+    is_pkg = path.name == "__init__.py"
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name.startswith("plcql_ray."):
+                    yield node.lineno, a.name[len("plcql_ray."):]
+        elif isinstance(node, ast.ImportFrom):
+            mod = node.module or ""
+            if node.level:  # relative import
+                base = here if is_pkg else here[:-1]
+                base = base[: len(base) - (node.level - 1)]
+                mod = ".".join([*base, mod] if mod else base)
+            elif mod.startswith("plcql_ray."):
+                mod = mod[len("plcql_ray."):]
+            elif mod == "plcql_ray":
+                mod = ""
+            else:
+                continue
+            for a in node.names:  # `from plcql_ray.data import collect` imports a module
+                sub = f"{mod}.{a.name}" if mod else a.name
+                yield node.lineno, sub if (PKG / (sub.replace(".", "/") + ".py")).exists() \
+                    or (PKG / sub.replace(".", "/")).is_dir() else mod
+
+
+def test_every_import_points_down_the_layers():
+    offenders = []
+    for f in sorted(PKG.rglob("*.py")):
+        me = _module_name(f)
+        if not me:
+            continue
+        mine = layer_of(me)
+        for line, other in _imports(f):
+            if not other or other == me or me.startswith(other + ".") and f.name == "__init__.py":
+                continue
+            if layer_of(other) > mine:
+                offenders.append(f"plcql_ray/{f.relative_to(PKG)}:{line} imports "
+                                 f"plcql_ray.{other} (layer {layer_of(other)} > {mine})")
+    assert not offenders, "\n".join(offenders)
+
+
+def test_the_layer_table_knows_every_module():
+    for f in PKG.rglob("*.py"):
+        me = _module_name(f)
+        if me:
+            layer_of(me)
 
 
 def test_core_sources_never_import_ray():

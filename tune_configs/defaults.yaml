@@ -20,7 +20,7 @@ training:
   actor_reg: 0.001  # actor regulariser: weight x sum_i mean(tanh output_i^2) (CFCQL)
   actor_entropy: 0.01  # discrete actors: entropy bonus beta
   max_grad_norm: 0.5  # clip critic (ensemble) and each actor's grad norm
-  input_norm: dataset  # "dataset": fixed mean/std of states and obs; "none"
+  input_norm: dataset  # "dataset": fixed mean/std of states, obs, actions; "none"
   reward_scale: null  # training reward x this; None: the task's CFCQL scale
   state_source: null  # critic state "obs" (concatenated) or "env"; None: task's
   alpha: 1.0  # weight of the penalty xi_c

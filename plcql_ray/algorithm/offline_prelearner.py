@@ -108,10 +108,12 @@ class PLCQLOfflineData(OfflineData):
         self.materialize_mapped_data = False
 
     def input_statistics(self) -> dict[str, np.ndarray]:
-        """Mean/std of the learner's states (after ``state_source``) and observations
-        over the whole dataset (not one learner's split): one streaming pass."""
-        return moments(self.data.select_columns(["state", "obs"]).iter_batches(
-            batch_size=65536, batch_format="numpy"))
+        """Mean/std of the learner's states (after ``state_source``), observations and
+        (continuous) actions over the whole dataset, not one learner's split: one
+        streaming pass."""
+        keys = ("state", "obs") if self.card.discrete else ("state", "obs", "actions")
+        return moments(self.data.select_columns(list(keys)).iter_batches(
+            batch_size=65536, batch_format="numpy"), keys)
 
     def splits(self, n: int) -> list:
         """One ``DataIterator`` per learner (``n`` >= 1); each consumes its own rows."""

@@ -23,6 +23,7 @@ from ray.rllib.utils.metrics import LEARNER_RESULTS
 from plcql_ray.core.config import ConfigError, CoreConfig
 from plcql_ray.core.spec import AgentSpec
 from plcql_ray.data.schema import DatasetCard, DatasetError
+from plcql_ray.defaults import RUN_DEFAULTS
 
 EVAL_RESULTS = "plcql_eval"
 _CORE_FIELDS = tuple(f.name for f in fields(CoreConfig))
@@ -44,17 +45,18 @@ class PLCQLConfig(AlgorithmConfig):
         for name in _CORE_FIELDS:
             setattr(self, name, getattr(core, name))
         self.gamma = core.gamma
-        self.train_batch_size_per_learner = 1024
+        d = RUN_DEFAULTS  # the jobs' one table of run defaults
+        self.train_batch_size_per_learner = d["batch_size"]
         # --- data ---
         self.dataset_path: str | None = None  # dataset directory or URI (s3://, gs://, ...)
         self.task: str | None = None  # expected task id; must match the dataset card
-        self.updates_per_iteration = 100  # PLCQL updates per learner per train() call
-        self.data_num_cpus = 0.5  # CPUs per Ray Data read/pre-learner task
+        self.updates_per_iteration = d["updates_per_iteration"]  # updates per train() call
+        self.data_num_cpus = d["data_num_cpus"]  # CPUs per Ray Data read/pre-learner task
         # --- evaluation in the real environment ---
         self.eval_interval = 0  # evaluate every N train() iterations (0: only on request)
-        self.eval_episodes = 20  # episodes per evaluation
-        self.eval_workers = 2  # parallel Ray workers for evaluation
-        self.eval_num_cpus = 0.5  # CPUs per evaluation worker
+        self.eval_episodes = d["eval_episodes"]  # episodes per evaluation
+        self.eval_workers = d["eval_workers"]  # parallel Ray workers for evaluation
+        self.eval_num_cpus = d["eval_num_cpus"]  # CPUs per evaluation worker
         self._card: DatasetCard | None = None
         self._is_online = False  # offline only: no env runners (evaluation is our own)
 
@@ -125,7 +127,7 @@ class PLCQLConfig(AlgorithmConfig):
             actor_reg: actor regulariser: weight x sum_i mean(tanh output_i^2) (CFCQL)
             actor_entropy: discrete actors: entropy bonus beta
             max_grad_norm: clip critic (ensemble) and each actor's grad norm
-            input_norm: "dataset": fixed mean/std of states and obs; "none"
+            input_norm: "dataset": fixed mean/std of states, obs, actions; "none"
             reward_scale: training reward x this; None: the task's CFCQL scale
             state_source: critic state "obs" (concatenated) or "env"; None: task's
             alpha: weight of the penalty xi_c

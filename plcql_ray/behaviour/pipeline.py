@@ -43,19 +43,20 @@ def train_behaviour(task_id: str, out_dir: Path, settings: TrainSettings | None 
     raw.parent.mkdir(parents=True, exist_ok=True)
     with open(raw, "wb") as f:  # the run itself, should the selection below fail
         pickle.dump({"main": main, "frozen": frozen, "settings": st, "train_s": train_s}, f)
-    if frozen is not None:
-        task._opponent_policy = frozen  # references and rollouts below use the new opponents
+    # references and rollouts below play against the newly trained opponents (explicitly:
+    # the registry's task object is shared by the whole process and holds no policy)
+    opponent = frozen
 
     spec_random = None
     if task.opponent_ids == () and task.spec.reference_returns.get("random") is not None:
         spec_random = float(task.spec.reference_returns["random"])
     n_random = 1000 if task.spec.episode_length <= 100 else 100
     rand = spec_random if spec_random is not None else float(
-        evaluate_random_returns(task_id, n_random, seed=0).mean())
+        evaluate_random_returns(task_id, n_random, seed=0, opponent=opponent).mean())
 
     final = main.snapshots[-1]
     n_ref = st.final_eval_episodes
-    expert = float(rollout_returns(task, final.policy, n_ref, seed=1).mean())
+    expert = float(rollout_returns(task, final.policy, n_ref, seed=1, opponent=opponent).mean())
     if expert <= rand:
         raise RuntimeError(f"{task_id}: the trained policy ({expert:.2f}) is not better than "
                            f"random ({rand:.2f}); train longer (--steps)")
@@ -65,7 +66,8 @@ def train_behaviour(task_id: str, out_dir: Path, settings: TrainSettings | None 
                    key=lambda i: abs(normalised(earlier[i].eval_return, rand, expert) - 50))
     best, best_gap, cand_rows = None, None, []
     for i in order[:medium_candidates]:
-        r = float(rollout_returns(task, earlier[i].policy, max(50, n_ref // 2), seed=2).mean())
+        r = float(rollout_returns(task, earlier[i].policy, max(50, n_ref // 2), seed=2,
+                                  opponent=opponent).mean())
         gap = abs(normalised(r, rand, expert) - 50)
         cand_rows.append({"step": earlier[i].step, "return": r,
                           "normalised": normalised(r, rand, expert)})

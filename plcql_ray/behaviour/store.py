@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from plcql_ray.behaviour.policy import TeamPolicy
+from plcql_ray.envs import Task, list_tasks
 
 PACKAGE_DIR = Path(__file__).parent / "weights"
 
@@ -60,12 +61,16 @@ class Bundle:
 _CACHE: dict[Path, Bundle] = {}
 
 
+class MissingBundleError(FileNotFoundError):
+    """No shipped behaviour policies for a task (the message says how to train them)."""
+
+
 def load_bundle(task_id: str, directory: Path | None = None) -> Bundle:
     d = Path(directory) if directory else weights_dir()
     base = d / bundle_name(task_id)
     npz, js = base.with_suffix(".npz"), base.with_suffix(".json")
     if not (npz.exists() and js.exists()):
-        raise FileNotFoundError(
+        raise MissingBundleError(
             f"no behaviour policies for task {task_id!r} in {d} (expected {npz.name} and "
             f"{js.name}); train them with `python -m plcql_ray.data train-behaviour --task "
             f"{task_id}`")
@@ -100,11 +105,39 @@ def save_bundle(task_id: str, meta: dict, arrays: dict[str, np.ndarray],
     os.replace(tmp_npz, base.with_suffix(".npz"))
     os.replace(tmp_js, base.with_suffix(".json"))
     _CACHE.pop(base, None)
+    _OPPONENTS.pop(task_id, None)
     return base
 
 
 def shipped_tasks(directory: Path | None = None) -> list[str]:
     """Task ids with a bundle in ``directory`` (default: ``weights_dir()``), registry order."""
-    from plcql_ray.envs import list_tasks
-
     return [t for t in list_tasks() if has_bundle(t, directory)]
+
+
+def shipped_references(task_id: str) -> dict[str, float]:
+    """Reference returns recorded with the shipped behaviour policies (may be empty)."""
+    if not has_bundle(task_id):
+        return {}
+    refs = load_bundle(task_id).meta.get("reference_returns", {})
+    return {k: float(v) for k, v in refs.items() if k in ("random", "expert") and v is not None}
+
+
+def reference_returns(task: Task) -> dict[str, float | None]:
+    """The task's reference returns: the shipped bundle's, where the registry has no
+    measured value of its own (its uniform-random returns take precedence)."""
+    refs = {"random": None, "expert": None, **shipped_references(task.spec.task_id)}
+    for k, v in task.spec.reference_returns.items():
+        if v is not None:
+            refs[k] = v
+    return refs
+
+
+_OPPONENTS: dict[str, TeamPolicy] = {}
+
+
+def shipped_opponent(task: Task) -> TeamPolicy:
+    """The frozen fixed agents shipped with the task's bundle (loaded once per task)."""
+    tid = task.spec.task_id
+    if tid not in _OPPONENTS:
+        _OPPONENTS[tid] = load_bundle(tid).opponent(task)
+    return _OPPONENTS[tid]

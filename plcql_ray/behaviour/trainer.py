@@ -27,8 +27,11 @@ import torch
 from torch.nn import functional as F
 
 from plcql_ray.behaviour.policy import TeamPolicy
+from plcql_ray.behaviour.rollout import rollout_returns
+from plcql_ray.core.config import ConfigError
 from plcql_ray.core.networks import ContinuousActors, DiscreteActors, QEnsemble
 from plcql_ray.core.spec import AgentSpec
+from plcql_ray.envs.rollout import TaskEnv
 
 
 @dataclass
@@ -83,7 +86,7 @@ def settings_for(task_id: str) -> TrainSettings:
         return copy.deepcopy(SETTINGS[task_id])
     if task_id.startswith("mpe/spread"):
         return copy.deepcopy(SETTINGS["mpe/spread"])
-    raise KeyError(f"no behaviour-training settings for task {task_id!r}; known: "
+    raise ConfigError(f"no behaviour-training settings for task {task_id!r}; known: "
                    + ", ".join(SETTINGS))
 
 
@@ -124,17 +127,6 @@ class Team:
     @property
     def discrete(self) -> bool:
         return self.spec.discrete
-
-    def pad_obs(self, obs: dict) -> np.ndarray:
-        out = np.zeros((len(self.agent_ids), self.spec.obs_dim), np.float32)
-        for i, a in enumerate(self.agent_ids):
-            out[i, : self.obs_sizes[i]] = obs[a]
-        return out
-
-    def env_actions(self, a: np.ndarray) -> dict:
-        if self.discrete:
-            return {ag: int(a[i]) for i, ag in enumerate(self.agent_ids)}
-        return {ag: a[i, : self.spec.act_sizes[i]] for i, ag in enumerate(self.agent_ids)}
 
     def random_action(self, rng: np.random.Generator) -> np.ndarray:
         if self.discrete:
@@ -280,8 +272,6 @@ class PhaseResult:
 def evaluate(task, policy: TeamPolicy, episodes: int, seed: int,
              opponent: TeamPolicy | None = None) -> np.ndarray:
     """Episode team returns of ``policy`` (with its exploration noise) for ``task``."""
-    from plcql_ray.behaviour.rollout import rollout_returns
-
     return rollout_returns(task, policy, episodes, seed, opponent=opponent)
 
 
@@ -312,7 +302,8 @@ class BehaviourTrainer:
         interval = max(1, (steps - st.start_steps) // max(1, snapshots))
         snaps: list[Snapshot] = []
         curve: list[tuple[int, float]] = []
-        obs, _ = env.reset(seed=int(rng.integers(2**31)))
+        tenv = TaskEnv(task, env=env)  # the fixed agents' actions are given each step
+        tenv.reset(seed=int(rng.integers(2**31)))
         t0 = time.perf_counter()
         ep_ret, recent = 0.0, []
         bar = tqdm(total=steps, desc=desc, unit="step", disable=not self.progress,
@@ -325,34 +316,29 @@ class BehaviourTrainer:
                 snaps.append(Snapshot(t, float(r.mean()), pol))
                 curve.append((t, float(r.mean())))
                 bar.set_postfix(eval=f"{r.mean():.1f}", train=f"{np.mean(recent[-20:] or [0]):.1f}")
-            s = task.state(env, obs)
-            o = self.learners.pad_obs(obs)
+            s, o = tenv.state(), tenv.observe()
             a = (self.learners.random_action(rng) if t < st.start_steps else learners.act(o, rng))
-            act = self.learners.env_actions(a)
+            ao = oo = None
             if self.opponents is not None:
-                oo = self.opponents.pad_obs(obs)
+                oo = tenv.observe_opponents()
                 if opp_learner is not None:
                     ao = (self.opponents.random_action(rng) if t < st.start_steps
                           else opp_learner.act(oo, rng))
                 else:
                     ao = frozen.mean_action(oo)
-                act.update(self.opponents.env_actions(ao))
-            obs2, rew, term, trunc, _ = env.step(act)
-            s2 = task.state(env, obs2)
-            r_l = np.array([rew[x] for x in self.learners.agent_ids], np.float32)
-            r_team = float(task.team_reward(r_l))
-            done = float(all(bool(term[x]) for x in self.learners.agent_ids))
-            learners.add(s, o, a, r_team, s2, self.learners.pad_obs(obs2), done)
+            step = tenv.step(a, ao)
+            s2 = tenv.state()
+            r_team = float(step.team_reward)
+            done = float(step.terminated)
+            learners.add(s, o, a, r_team, s2, tenv.observe(), done)
             if opp_learner is not None:
-                r_o = float(sum(rew[x] for x in self.opponents.agent_ids))
-                opp_learner.add(s, oo, ao, r_o, s2, self.opponents.pad_obs(obs2), done)
+                r_o = float(sum(step.rewards[x] for x in self.opponents.agent_ids))
+                opp_learner.add(s, oo, ao, r_o, s2, tenv.observe_opponents(), done)
             ep_ret += r_team
-            end = done or any(bool(trunc[x]) for x in self.learners.agent_ids) or not env.agents
-            obs = obs2
-            if end:
+            if step.done:
                 recent.append(ep_ret)
                 ep_ret = 0.0
-                obs, _ = env.reset()
+                tenv.reset()
             if t >= st.start_steps and t % st.update_every == 0:
                 for _ in range(st.updates_per_round):
                     learners.update()

@@ -39,7 +39,7 @@ class CoreConfig:
     actor_entropy: float = 0.01  # discrete actors: entropy bonus beta
     max_grad_norm: float | None = 0.5  # clip critic (ensemble) and each actor's grad norm
     # --- data and inputs ---
-    input_norm: str = "dataset"  # "dataset": fixed mean/std of states and obs; "none"
+    input_norm: str = "dataset"  # "dataset": fixed mean/std of states, obs, actions; "none"
     reward_scale: float | None = None  # training reward x this; None: the task's CFCQL scale
     state_source: str | None = None  # critic state "obs" (concatenated) or "env"; None: task's
     # --- counterfactual conservative penalty (CFCQL) ---

@@ -83,6 +83,10 @@ class QEnsemble(nn.Module):
             raise ValueError("critic needs at least one hidden layer")
         self.ensemble, self.n_agents, self.act_dim = ensemble, n_agents, act_dim
         self.state_norm = InputNorm(state_dim)
+        # continuous actions: normalised by folding the map into the first layer (the
+        # mean shift enters ``base`` once; the scale multiplies w_a), so counterfactual
+        # candidates cost nothing extra; identity for one-hot discrete actions
+        self.action_norm = InputNorm(n_agents, act_dim)
         fan_in = state_dim + n_agents * act_dim
         h1 = hidden[0]
         self.w_s = nn.Parameter(_uniform_(torch.empty(ensemble, state_dim, h1), fan_in))
@@ -97,10 +101,15 @@ class QEnsemble(nn.Module):
         p = p if members is None else p[members]
         return p.detach() if detach else p
 
+    def _w_a(self, members: slice | None, detach: bool) -> torch.Tensor:
+        """Action weights with the action normalisation's scale folded in: (E', n, A, H)."""
+        return self._p(self.w_a, members, detach) * self.action_norm.inv_std[None, :, :, None]
+
     def base(self, s: torch.Tensor, a: torch.Tensor, members: slice | None = None,
              detach: bool = False) -> torch.Tensor:
         """First-layer pre-activation of the joint (s, a). s (B, S), a (B, n, A) -> (E', B, H)."""
-        w_s, w_a = self._p(self.w_s, members, detach), self._p(self.w_a, members, detach)
+        w_s, w_a = self._p(self.w_s, members, detach), self._w_a(members, detach)
+        a = a - self.action_norm.mean  # (B, n, A); the scale is in w_a
         b1 = self._p(self.b1, members, detach)
         E = w_s.shape[0]
         s = self.state_norm(s)  # (B, S): once per call, shared by every counterfactual row
@@ -115,7 +124,7 @@ class QEnsemble(nn.Module):
         One broadcast matmul over (member, agent) pairs; agent-major rows keep the
         candidates' gradient a plain batched matmul as well (no permute copies).
         """
-        w_a = self._p(self.w_a, members, detach)  # (E', n, A, H)
+        w_a = self._w_a(members, detach)  # (E', n, A, H); shifts cancel in new - own
         n, B, X, A = a.shape
         out = torch.matmul(a.reshape(1, n, B * X, A), w_a)  # (E', n, B*X, H)
         return out.view(out.shape[0], n, B, X, out.shape[-1])
@@ -165,7 +174,7 @@ class QEnsemble(nn.Module):
         """
         E = self.ensemble
         w1 = torch.cat([self.w_s, self.w_a.reshape(E, -1, self.w_a.shape[-1])], dim=1)
-        x = torch.cat([self.state_norm(s), a.reshape(a.shape[0], -1)], dim=1)
+        x = torch.cat([self.state_norm(s), self.action_norm(a).reshape(a.shape[0], -1)], dim=1)
         h = torch.baddbmm(self.b1, x.unsqueeze(0).expand(E, -1, -1), w1)
         for layer in self.layers:
             h = layer(F.relu(h))

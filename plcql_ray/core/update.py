@@ -290,19 +290,26 @@ class PLCQLNetworks(nn.Module):
     def set_input_stats(self, stats: Mapping[str, Any]) -> None:
         """Dataset statistics for the inputs (``input_norm: dataset``): ``state_mean`` /
         ``state_std`` (S,) for critic and PAR policy, ``obs_mean`` / ``obs_std`` (n, O)
-        for the actors; targets get the same. Stored as buffers, so they travel with
-        every state dict."""
+        for the actors, and (continuous tasks, optional) ``actions_mean`` /
+        ``actions_std`` (n, A) for the critic's action input, as CFCQL's input BatchNorm
+        covers the whole critic input; targets get the same. Stored as buffers, so they
+        travel with every state dict."""
         for m in (self.critic, self.critic_target, self.par):
             m.state_norm.set(stats["state_mean"], stats["state_std"])
         for m in (self.actor, self.actor_target):
             m.net.obs_norm.set(stats["obs_mean"], stats["obs_std"])
+        if "actions_mean" in stats and not self.spec.discrete:  # the critic's action input
+            for m in (self.critic, self.critic_target):
+                m.action_norm.set(stats["actions_mean"], stats["actions_std"])
 
     def input_stats(self) -> dict[str, torch.Tensor]:
         """The statistics in use (identity: mean 0, inv_std 1, until set)."""
         return {"state_mean": self.critic.state_norm.mean.clone(),
                 "state_inv_std": self.critic.state_norm.inv_std.clone(),
                 "obs_mean": self.actor.net.obs_norm.mean.clone(),
-                "obs_inv_std": self.actor.net.obs_norm.inv_std.clone()}
+                "obs_inv_std": self.actor.net.obs_norm.inv_std.clone(),
+                "actions_mean": self.critic.action_norm.mean.clone(),
+                "actions_inv_std": self.critic.action_norm.inv_std.clone()}
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, legal: torch.Tensor | None = None,

@@ -11,6 +11,8 @@ import json
 import sys
 from pathlib import Path
 
+from plcql_ray.behaviour.store import MissingBundleError
+from plcql_ray.core.config import ConfigError
 from plcql_ray.data.schema import DatasetCard, DatasetError
 
 
@@ -319,9 +321,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.fn(args)
-    except (DatasetError, KeyError, ValueError, FileNotFoundError) as e:
-        msg = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
-        print(f"error: {msg}", file=sys.stderr)
+    except (ConfigError, DatasetError, MissingBundleError) as e:  # the user's input: one line
+        print(f"error: {e}", file=sys.stderr)
         return 2
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from plcql_ray.core.config import ConfigError
 from plcql_ray.paths import dataset_cache_path
 
 SCALES: dict[str, dict[str, int | None]] = {
@@ -22,7 +23,7 @@ SCALES: dict[str, dict[str, int | None]] = {
 
 def scale_transitions(scale: str, quality: str) -> int | None:
     if scale not in SCALES:
-        raise ValueError(f"unknown scale {scale!r}; known: {', '.join(SCALES)}")
+        raise ConfigError(f"unknown scale {scale!r}; known: {', '.join(SCALES)}")
     return SCALES[scale][quality]
 
 
@@ -59,7 +60,7 @@ def ensure_dataset(task: str, quality: str, transitions: int | None = None,
     from plcql_ray.data.collect import QUALITIES, collect
 
     if quality not in QUALITIES:
-        raise ValueError(f"unknown quality {quality!r}; available: {', '.join(QUALITIES)}")
+        raise ConfigError(f"unknown quality {quality!r}; available: {', '.join(QUALITIES)}")
     if transitions is None:
         n = scale_transitions(scale, quality)
         path = cached_path(task, quality, scale, seed)

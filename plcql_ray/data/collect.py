@@ -3,18 +3,17 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 from tqdm.auto import tqdm
 
+from plcql_ray.behaviour.store import load_bundle, reference_returns, shipped_opponent
+from plcql_ray.core.config import ConfigError
 from plcql_ray.data.schema import DatasetCard
 from plcql_ray.data.writer import DatasetWriter
 from plcql_ray.envs import Task, get_task
-
-# policy(obs (n, obs_max) float32, legal (n, K) bool | None, rng) -> actions
-Policy = Callable[[np.ndarray, np.ndarray | None, np.random.Generator], np.ndarray]
+from plcql_ray.envs.rollout import MeanActor, Policy, TaskEnv, episode_returns, run_episode
 
 # OMAR's four qualities: uniform-random actions; the final (expert) policy and the
 # half-normalised-return (medium) snapshot, both with the learner's exploration noise;
@@ -55,7 +54,7 @@ def empty_card(task: Task, quality: str, behaviour_policy: str, seed: int | None
         quality=quality,
         behaviour_policy=behaviour_policy,
         seed=seed,
-        reference_returns=dict(spec.reference_returns),
+        reference_returns=reference_returns(task),
         reward=spec.reward,
         state=spec.state,
         has_agent_rewards=True,
@@ -64,67 +63,8 @@ def empty_card(task: Task, quality: str, behaviour_policy: str, seed: int | None
     )
 
 
-def _pad_obs(task: Task, obs: dict[str, np.ndarray]) -> np.ndarray:
-    spec = task.spec
-    out = np.zeros((spec.n_agents, spec.obs_max), np.float32)
-    for i, a in enumerate(spec.agent_ids):
-        out[i, : spec.obs_sizes[i]] = obs[a]
-    return out
-
-
-def rollout_episode(
-    task: Task, env, policy: Policy, rng: np.random.Generator, seed: int | None = None
-) -> dict[str, np.ndarray]:
-    """One episode as per-step arrays (the writer's ``add_episode`` keys)."""
-    spec = task.spec
-    obs, _ = env.reset(seed=seed)
-    keys = ("state", "obs", "actions", "reward", "agent_rewards", "next_state", "next_obs",
-            "terminated", "truncated")
-    ep: dict[str, list] = {k: [] for k in keys}
-    if spec.action_kind == "discrete":
-        ep["legal_actions"], ep["next_legal_actions"] = [], []
-    state = task.state(env, obs)
-    o = _pad_obs(task, obs)
-    discrete = spec.action_kind == "discrete"
-    legal = task.legal_actions(env, obs)
-    while True:
-        a = policy(o, legal, rng)
-        if discrete:
-            act = {ag: int(a[i]) for i, ag in enumerate(spec.agent_ids)}
-        else:
-            act = {ag: a[i, : spec.action_sizes[i]] for i, ag in enumerate(spec.agent_ids)}
-        act.update(task.fixed_actions(env, obs))
-        obs2, rew, term, trunc, _ = env.step(act)
-        o2 = _pad_obs(task, obs2)
-        state2 = task.state(env, obs2)
-        r_i = np.array([rew[ag] for ag in spec.agent_ids], np.float32)
-        terminated = all(bool(term[ag]) for ag in spec.agent_ids)
-        truncated = (not terminated) and any(bool(trunc[ag]) for ag in spec.agent_ids)
-        ep["state"].append(state)
-        ep["obs"].append(o)
-        ep["actions"].append(a)
-        ep["reward"].append(np.float32(task.team_reward(r_i)))
-        ep["agent_rewards"].append(r_i)
-        ep["next_state"].append(state2)
-        ep["next_obs"].append(o2)
-        ep["terminated"].append(terminated)
-        ep["truncated"].append(truncated)
-        legal2 = task.legal_actions(env, obs2) if discrete else None
-        if discrete:
-            ep["legal_actions"].append(legal)
-            ep["next_legal_actions"].append(legal2)
-        if terminated or truncated or not env.agents:
-            if not (terminated or truncated):
-                ep["truncated"][-1] = True
-            break
-        obs, o, state, legal = obs2, o2, state2, legal2
-    return {k: np.asarray(v) for k, v in ep.items()}
-
-
 def _bundle_facts(task_id: str) -> dict:
     import hashlib
-
-    from plcql_ray.behaviour.store import load_bundle
 
     b = load_bundle(task_id)
     digest = hashlib.sha256(b.path.with_suffix(".npz").read_bytes()).hexdigest()
@@ -140,21 +80,19 @@ def behaviour_plan(task: Task, quality: str, transitions: int | None
     (every step the learner took until medium); the others need a count.
     """
     if quality not in QUALITIES:
-        raise ValueError(f"unknown quality {quality!r}; available: {', '.join(QUALITIES)}")
+        raise ConfigError(f"unknown quality {quality!r}; available: {', '.join(QUALITIES)}")
     if transitions is not None and transitions <= 0:
-        raise ValueError(f"transitions must be positive, got {transitions}")
+        raise ConfigError(f"transitions must be positive, got {transitions}")
     if quality == "random":
         if transitions is None:
-            raise ValueError("quality 'random' needs a number of transitions")
+            raise ConfigError("quality 'random' needs a number of transitions")
         return ([(random_policy(task), transitions)],
                 "uniform random over each agent's action space", {})
-    from plcql_ray.behaviour.store import load_bundle
-
     b = load_bundle(task.spec.task_id)
     facts = _bundle_facts(task.spec.task_id)
     if quality in ("expert", "medium"):
         if transitions is None:
-            raise ValueError(f"quality {quality!r} needs a number of transitions")
+            raise ConfigError(f"quality {quality!r} needs a number of transitions")
         m = b.meta[quality]
         desc = (f"{quality} snapshot (env step {m['step']} of online training, return "
                 f"{m['return']:.2f}) with exploration noise {b.meta['noise']}")
@@ -201,7 +139,7 @@ def collect(
         if refs:  # the references measured with the very bundle that generates the data
             card.reference_returns = {"random": refs["random"], "expert": refs["expert"]}
     rng = np.random.default_rng(seed)
-    env = task.make_env()
+    tenv = task_env(task)
     total = sum(n for _, n in segments)
     with (
         DatasetWriter(Path(out), card, shard_rows=shard_rows, overwrite=overwrite) as writer,
@@ -212,22 +150,29 @@ def collect(
         for policy, n in segments:
             goal += n
             while done < goal:
-                ep = rollout_episode(task, env, policy, rng, seed=seed if first else None)
+                ep = run_episode(tenv, policy, rng, seed=seed if first else None)
                 first = False
                 writer.add_episode(**ep)
                 done += len(ep["reward"])
                 bar.update(len(ep["reward"]))
-    env.close()
+    tenv.close()
     return writer.card
 
 
-def evaluate_random_returns(task_id: str, episodes: int = 1000, seed: int = 0) -> np.ndarray:
+def task_env(task: Task, opponent: MeanActor | None = None) -> TaskEnv:
+    """The task's environment with its fixed agents played by ``opponent`` (default: the
+    shipped frozen ones, where the task has fixed agents)."""
+    if task.opponent_ids and opponent is None:
+        opponent = shipped_opponent(task)
+    return TaskEnv(task, opponent=opponent)
+
+
+def evaluate_random_returns(task_id: str, episodes: int = 1000, seed: int = 0,
+                            opponent: MeanActor | None = None) -> np.ndarray:
     """Episode returns of the uniform-random policy (the 'random' reference)."""
     task = get_task(task_id)
-    policy, rng, env = random_policy(task), np.random.default_rng(seed), task.make_env()
-    out = [
-        rollout_episode(task, env, policy, rng, seed=seed if i == 0 else None)["reward"].sum()
-        for i in range(episodes)
-    ]
-    env.close()
-    return np.asarray(out)
+    tenv = task_env(task, opponent)
+    try:
+        return episode_returns(tenv, random_policy(task), episodes, seed)
+    finally:
+        tenv.close()

@@ -25,6 +25,7 @@ import numpy as np
 
 from plcql_ray.data.schema import DatasetCard, DatasetError
 from plcql_ray.data.writer import DatasetWriter
+from plcql_ray.envs import UnknownTaskError, get_task
 
 SOURCES = ("omar", "cfcql-smac")
 
@@ -32,11 +33,9 @@ SOURCES = ("omar", "cfcql-smac")
 def _registered(task: str | None):
     if task is None:
         return None
-    from plcql_ray.envs import get_task
-
     try:
         return get_task(task)
-    except KeyError:
+    except UnknownTaskError:  # e.g. smac/3m: converted without an environment
         return None
 
 

@@ -9,7 +9,9 @@ See docs/dataset-format.md for the user-facing description.
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from typing import Any
 
@@ -268,3 +270,11 @@ def to_numpy(array: pa.Array | pa.ChunkedArray, col: Column) -> np.ndarray:
     storage = array.storage if isinstance(array, pa.ExtensionArray) else array
     flat = storage.flatten().to_numpy(zero_copy_only=False)
     return flat.reshape((len(array), *col.shape))
+
+
+def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()

@@ -22,6 +22,7 @@ from plcql_ray.data.schema import (
     DatasetCard,
     DatasetError,
     columns_for,
+    sha256_file,
     to_numpy,
 )
 
@@ -43,7 +44,6 @@ def read_card(path: str | Path) -> DatasetCard:
 
 def validate_dataset(path: str | Path, check_checksums: bool = True) -> DatasetCard:
     """Check a dataset directory completely; return its card or raise ``DatasetError``."""
-    from plcql_ray.data.writer import sha256_file
 
     path = Path(path)
     card = read_card(path)

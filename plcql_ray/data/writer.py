@@ -12,7 +12,6 @@ a ``card.json`` at the final path and is ignored by readers).
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import os
 import shutil
 import tempfile
@@ -31,8 +30,10 @@ from plcql_ray.data.schema import (
     DatasetError,
     arrow_schema,
     columns_for,
+    sha256_file,
     to_arrow_array,
 )
+from plcql_ray.data.validate import validate_dataset
 
 # Per-episode arrays the caller provides (leading dim T); the writer adds the rest.
 EPISODE_KEYS = (
@@ -49,14 +50,6 @@ def package_versions(extra: dict[str, str] | None = None) -> dict[str, str]:
             out[p] = version(p)
     out.update(extra or {})
     return out
-
-
-def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 class DatasetWriter:
@@ -198,8 +191,6 @@ class DatasetWriter:
                 s["sha256"] = sha256_file(path)
             card.shards = self._shards
             (self._tmp / CARD_FILE).write_text(card.to_json() + "\n")
-
-            from plcql_ray.data.validate import validate_dataset
 
             validate_dataset(self._tmp)
             if self.out.exists():

@@ -7,7 +7,7 @@ from importlib.metadata import version
 
 import numpy as np
 
-from plcql_ray.envs.registry import Task, TaskSpec, register_task, shipped_references
+from plcql_ray.envs.registry import Task, TaskSpec, register_task
 
 
 class MaMuJoCoTask(Task):
@@ -40,7 +40,7 @@ class MaMuJoCoTask(Task):
             reward="the shared team reward (every agent receives the same value)",
             state="the env's state(): the full single-agent MuJoCo observation",
             env_settings={"env": "gymnasium_robotics.mamujoco_v1", **self._kwargs},
-            reference_returns={"random": None, "expert": None, **shipped_references(task_id)},
+            reference_returns={"random": None, "expert": None},  # bundles add theirs
         )
         env.close()
 

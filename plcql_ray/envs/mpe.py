@@ -6,7 +6,7 @@ from importlib.metadata import version
 
 import numpy as np
 
-from plcql_ray.envs.registry import Task, TaskSpec, register_task, shipped_references
+from plcql_ray.envs.registry import Task, TaskSpec, register_task
 
 
 def _action_fields(spaces, discrete: bool) -> dict:
@@ -29,10 +29,10 @@ class MPETask(Task):
 
     def training_defaults(self) -> dict:
         """CFCQL (on OMAR's MPE, ``shared_reward=False``) trains on agent 0's own reward;
-        our team reward sums the n learning agents' rewards, so 1/n restores that scale:
-        exactly agent 0's reward on tag and world (mpe2's adversaries share theirs), the
-        agents' mean on spread. The critic's state is the learning agents' observations
-        concatenated, as CFCQL builds it (tag and world store ``env.state()``)."""
+        our team reward sums the n learning agents' rewards, so 1/n restores that scale,
+        exactly agent 0's reward on tag and world (mpe2's adversaries share theirs). The
+        critic's state is the learning agents' observations concatenated, as CFCQL builds
+        it (tag and world store ``env.state()``)."""
         return {"reward_scale": 1.0 / self.spec.n_agents, "state_source": "obs"}
 
     def make_env(self, seed: int | None = None):
@@ -42,11 +42,9 @@ class MPETask(Task):
         return {p: version(p) for p in ("mpe2", "pettingzoo", "gymnasium")}
 
     def _references(self, task_id: str, random: float | None = None) -> dict:
-        refs = {"random": random, "expert": None}
-        refs.update(shipped_references(task_id))
-        if random is not None:
-            refs["random"] = random
-        return refs
+        """What the registry itself knows (the uniform-random return where measured);
+        the shipped behaviour bundles add the rest (``behaviour.store.reference_returns``)."""
+        return {"random": random, "expert": None}
 
 
 class MPESpread(MPETask):
@@ -89,6 +87,15 @@ class MPESpread(MPETask):
 
     def state(self, env, obs: dict[str, np.ndarray]) -> np.ndarray:
         return np.concatenate([obs[a] for a in self.spec.agent_ids]).astype(np.float32)
+
+    def training_defaults(self) -> dict:
+        """mpe2's spread reward (negative distances) is not OMAR's cooperative navigation
+        (positive inverse distances, what CFCQL trained on), so there is no CFCQL scale
+        to restore: the team reward is used as stored. Measured on medium-replay (seed
+        0, 1000 updates, 100 episodes): 1/3 of it let the critic's TD error grow 30x
+        under CFCQL's alpha and scored 13.8, as stored 33.5. ``mpe/spread-omar`` (the
+        results issue) is the task where 1/n gives CFCQL's own scale."""
+        return {"reward_scale": 1.0, "state_source": "obs"}
 
 
 class MPEWithOpponents(MPETask):

@@ -18,7 +18,17 @@ from typing import Any, Literal
 
 import numpy as np
 
+from plcql_ray.core.config import ConfigError
+
 ActionKind = Literal["continuous", "discrete"]
+
+
+class UnknownTaskError(ConfigError, KeyError):
+    """A task id the registry does not know (an input error: the message lists the known
+    ones). A KeyError too, for callers that look tasks up like a mapping."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
 
 
 @dataclass(frozen=True)
@@ -115,25 +125,6 @@ class Task:
     def opponent_env_actions(self, a: np.ndarray) -> dict[str, np.ndarray]:
         raise NotImplementedError(f"task {self.spec.task_id!r} has no fixed opponents")
 
-    def opponent_policy(self):
-        """The shipped frozen opponents (``plcql_ray.behaviour``), loaded once."""
-        pol = getattr(self, "_opponent_policy", None)
-        if pol is None:
-            from plcql_ray.behaviour.store import load_bundle
-
-            pol = load_bundle(self.spec.task_id).opponent(self)
-            self._opponent_policy = pol
-        return pol
-
-    def fixed_actions(self, env, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """Actions of the agents that do not learn: the frozen opponents' mean actions."""
-        if not self.opponent_ids:
-            return {}
-        o = np.zeros((len(self.opponent_ids), max(self.opponent_obs_sizes)), np.float32)
-        for i, a in enumerate(self.opponent_ids):
-            o[i, : self.opponent_obs_sizes[i]] = obs[a]
-        return self.opponent_env_actions(self.opponent_policy().mean_action(o))
-
     def package_versions(self) -> dict[str, str]:
         """Versions of the packages that define this task's dynamics (recorded in cards)."""
         return {}
@@ -154,18 +145,8 @@ def task_training_defaults(task_id: str) -> dict[str, Any]:
     (converted external data keeps what it stored)."""
     try:
         return get_task(task_id).training_defaults()
-    except KeyError:
+    except UnknownTaskError:
         return {"reward_scale": 1.0, "state_source": "env"}
-
-
-def shipped_references(task_id: str) -> dict[str, float]:
-    """Reference returns recorded with the shipped behaviour policies (may be empty)."""
-    from plcql_ray.behaviour.store import has_bundle, load_bundle
-
-    if not has_bundle(task_id):
-        return {}
-    refs = load_bundle(task_id).meta.get("reference_returns", {})
-    return {k: float(v) for k, v in refs.items() if k in ("random", "expert") and v is not None}
 
 
 _Factory = Callable[[re.Match[str]], Task]
@@ -196,7 +177,17 @@ def get_task(task_id: str) -> Task:
             _CACHE[task_id] = task
             return task
     known = ", ".join(list_tasks())
-    raise KeyError(f"unknown task {task_id!r}; known tasks: {known}")
+    raise UnknownTaskError(f"unknown task {task_id!r}; known tasks: {known}")
+
+
+def is_registered(task_id: str) -> bool:
+    """Whether ``task_id`` names a registered task, i.e. has an environment to evaluate in
+    (converted external data, e.g. SMAC files, does not)."""
+    try:
+        get_task(task_id)
+    except UnknownTaskError:
+        return False
+    return True
 
 
 _BUILTIN_LOADED = False

@@ -78,10 +78,13 @@ def test_two_learners_data_parallel(spread_dataset, ray_local):
             np.testing.assert_allclose(st["obs_inv_std"], inv(obs.std(0)), rtol=1e-3)
             np.testing.assert_allclose(st["state_mean"], state.mean(0), rtol=1e-4, atol=1e-5)
             np.testing.assert_allclose(st["state_inv_std"], inv(state.std(0)), rtol=1e-3)
+            acts = a["actions"].astype(np.float64)
+            np.testing.assert_allclose(st["actions_mean"], acts.mean(0), rtol=1e-4, atol=1e-5)
+            np.testing.assert_allclose(st["actions_inv_std"], inv(acts.std(0)), rtol=1e-3)
         for k in got[0]:
             np.testing.assert_array_equal(got[0][k], got[1][k])
         cfg = algo.config.core_config()
-        assert cfg.reward_scale == pytest.approx(1 / 3) and cfg.state_source == "obs"
+        assert cfg.reward_scale == 1.0 and cfg.state_source == "obs"  # spread: as stored
     finally:
         algo.stop()
 

@@ -153,6 +153,6 @@ def test_dry_run_prints_the_resolved_configuration_without_ray(spread_dataset):
     assert t["policy_delay"] == 5 and t["max_grad_norm"] == 0.5
     assert t["input_norm"] == "dataset" and t["bandit_reward"] == "sign-aware"
     assert t["variant"] == "cfcql" and t["ensemble_size"] == 2  # variant default resolved
-    assert t["reward_scale"] == pytest.approx(1 / 3) and t["state_source"] == "obs"
+    assert t["reward_scale"] == 1.0 and t["state_source"] == "obs"
     assert d["run"]["task"] == "mpe/spread" and d["run"]["quality"] == "random"
     assert d["run"]["dataset"] == str(spread_dataset)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from plcql_ray.behaviour.rollout import rollout_returns
-from plcql_ray.behaviour.store import PACKAGE_DIR, has_bundle, load_bundle
+from plcql_ray.behaviour.store import PACKAGE_DIR, has_bundle, load_bundle, reference_returns
 from plcql_ray.envs import get_task
 
 TASKS = ["mpe/spread", "mpe/spread-discrete", "mpe/tag", "mpe/world",
@@ -23,8 +23,9 @@ def test_bundle_ships_and_orders_the_qualities(task_id):
     assert ref["expert_episodes"] >= 100 and ref["random_episodes"] >= 100
     sched = m["medium_replay"]["schedule"]
     assert sched[0]["policy"] == "random" and sum(x["steps"] for x in sched) == m["medium"]["step"]
-    # the registry (and so every card) carries the same references
-    spec_ref = get_task(task_id).spec.reference_returns
+    # every card carries the same references (the registry's own random return, where it
+    # has one, agrees with the bundle's)
+    spec_ref = reference_returns(get_task(task_id))
     assert spec_ref["expert"] == pytest.approx(ref["expert"])
     assert spec_ref["random"] == pytest.approx(ref["random"], abs=1e-3)
 

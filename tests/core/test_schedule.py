@@ -126,6 +126,29 @@ def test_input_norm_statistics_equal_numpy_and_are_applied():
                                up.nets.critic.state_norm.inv_std)
 
 
+def test_action_normalisation_is_folded_into_the_first_layer_exactly():
+    """The fast counterfactual path (scale folded into w_a, shift in the base) equals the
+    plain one that normalises every materialised joint input."""
+    up = PLCQLUpdater(CoreConfig(**SMALL), SPEC, seed=0)
+    g = torch.Generator().manual_seed(0)
+    st = {"state_mean": torch.randn(12, generator=g), "state_std": torch.rand(12, generator=g) + .5,
+          "obs_mean": torch.zeros(3, 4), "obs_std": torch.ones(3, 4),
+          "actions_mean": torch.rand(3, 2, generator=g),
+          "actions_std": torch.rand(3, 2, generator=g) * 0.3 + 0.05}
+    up.nets.set_input_stats(st)
+    b = random_batch(SPEC, 16)
+    cand = torch.rand(3, 16, 5, 2, generator=g)
+    critic = up.nets.critic
+    fast = critic.counterfactual(b.state, b.actions, cand)
+    plain = critic.naive_counterfactual(b.state, b.actions, cand)
+    torch.testing.assert_close(fast, plain, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(critic(b.state, b.actions), critic.naive_forward(b.state, b.actions),
+                               rtol=1e-4, atol=1e-5)
+    # and the normalisation really acts: the same critic without stats differs
+    raw = PLCQLUpdater(CoreConfig(**SMALL), SPEC, seed=0).nets.critic
+    assert not torch.allclose(raw(b.state, b.actions), critic(b.state, b.actions))
+
+
 def test_constant_inputs_are_centred_not_blown_up():
     up = PLCQLUpdater(CoreConfig(**SMALL), SPEC, seed=0)
     st = {"state_mean": np.full(12, 2.0), "state_std": np.r_[np.zeros(2), np.ones(10)],

@@ -12,8 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from plcql_ray.data import DatasetError, validate_dataset
-from plcql_ray.data.schema import CARD_FILE, CARD_METADATA_KEY, Column, to_arrow_array
-from plcql_ray.data.writer import sha256_file
+from plcql_ray.data.schema import CARD_FILE, CARD_METADATA_KEY, Column, sha256_file, to_arrow_array
 
 
 def _rewrite_shard(path, fn, shard=0, fix_checksum=True):

@@ -61,22 +61,6 @@ def test_world_heterogeneous_actions_and_fixed_good_agents():
     assert spec.state_size == 192
 
 
-def test_fixed_opponents_act_from_shipped_weights_or_say_how_to_train():
-    from plcql_ray.behaviour.store import has_bundle
-
-    task = get_task("mpe/tag")
-    env = task.make_env()
-    obs, _ = env.reset(seed=0)
-    if has_bundle("mpe/tag"):
-        a = task.fixed_actions(env, obs)
-        assert set(a) == {"agent_0"} and a["agent_0"].shape == (5,)
-        assert (a["agent_0"] >= 0).all() and (a["agent_0"] <= 1).all()
-        assert np.array_equal(a["agent_0"], task.fixed_actions(env, obs)["agent_0"])
-    else:
-        with pytest.raises(FileNotFoundError, match="train-behaviour --task mpe/tag"):
-            task.fixed_actions(env, obs)
-
-
 @pytest.mark.parametrize("task_id,n,obs_sizes,acts", [
     ("mamujoco/halfcheetah-2x3", 2, (12, 12), (3, 3)),
     ("mamujoco/halfcheetah-6x1", 6, (9, 9, 8, 9, 9, 8), (1,) * 6),
@@ -93,3 +77,33 @@ def test_mamujoco_specs_state_and_shared_reward(task_id, n, obs_sizes, acts):
     _, rew, term, trunc, _ = env.step({a: env.action_space(a).sample() for a in env.agents})
     r = np.array([rew[a] for a in spec.agent_ids])
     assert np.all(r == r[0]) and task.team_reward(r) == r[0]  # shared, not summed
+
+
+@pytest.mark.parametrize("task_id,scale,state", [
+    ("mpe/tag", 1 / 3, "obs"),  # 3 predators share their reward: 1/3 of the sum is agent 0's
+    ("mpe/world", 1 / 4, "obs"),
+    ("mpe/spread", 1.0, "obs"),  # mpe2's spread reward is not CFCQL's: used as stored
+    ("mamujoco/halfcheetah-2x3", 1.0, "env"),
+    ("smac/3m", 1.0, "env"),  # not registered (converted data): stored as is
+])
+def test_training_defaults_give_cfcqls_reward_scale_and_state(task_id, scale, state):
+    from plcql_ray.envs.registry import task_training_defaults
+
+    d = task_training_defaults(task_id)
+    assert d["reward_scale"] == pytest.approx(scale) and d["state_source"] == state
+
+
+def test_tag_team_reward_over_three_is_agent_zeros_own():
+    task = get_task("mpe/tag")
+    env = task.make_env()
+    rng = np.random.default_rng(0)
+    nonzero = 0
+    for ep in range(40):
+        env.reset(seed=ep)
+        while env.agents:
+            _, rew, _, _, _ = env.step({a: rng.uniform(0, 1, 5).astype(np.float32)
+                                        for a in env.agents})
+            r = np.array([rew[a] for a in task.spec.agent_ids], np.float32)
+            assert task.team_reward(r) / 3 == pytest.approx(r[0])
+            nonzero += bool(r[0])
+    assert nonzero > 0  # some collisions happened, so the equality was tested on real rewards

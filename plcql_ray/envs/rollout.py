@@ -1,0 +1,214 @@
+"""The one place that steps environments.
+
+Dataset collection, evaluation of trained actors, reference returns of behaviour
+policies and the online behaviour trainer all see a task's environment the same way:
+
+- observations padded to the widest agent, ``(n, O)`` float32 (``AgentSlots``);
+- legal-action masks from the task (discrete tasks), ``(n, K)`` bool;
+- the fixed agents (frozen opponents) acting through the policy the caller hands over
+  (``TaskEnv(task, opponent=...)``: the task holds no policy of its own);
+- one end-of-episode rule (``episode_end``): *terminated* when every learning agent
+  terminated, *truncated* otherwise when any learning agent was truncated or the env
+  has no agents left;
+- the team reward from the learning agents' rewards (``Task.team_reward``).
+
+``run_episode`` is the episode loop; the behaviour trainer, which steps continuously
+across episodes, uses ``TaskEnv.reset``/``step`` directly.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from plcql_ray.envs.registry import Task
+
+# policy(obs (n, O) float32, legal (n, K) bool | None, rng) -> actions (n, A) or (n,)
+Policy = Callable[[np.ndarray, np.ndarray | None, np.random.Generator], np.ndarray]
+
+
+class MeanActor(Protocol):
+    """What acts for the fixed agents: deterministic actions from padded observations."""
+
+    def mean_action(self, obs: np.ndarray, legal: np.ndarray | None = None) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class AgentSlots:
+    """A group of agents (the learners, or the fixed opponents) and their padded layout."""
+
+    ids: tuple[str, ...]
+    obs_sizes: tuple[int, ...]
+    discrete: bool
+    act_sizes: tuple[int, ...]  # true action dims per agent (continuous)
+
+    @property
+    def obs_width(self) -> int:
+        return max(self.obs_sizes)
+
+    def pad_obs(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
+        """(n, obs_width) float32, zeros beyond each agent's own size."""
+        out = np.zeros((len(self.ids), self.obs_width), np.float32)
+        for i, a in enumerate(self.ids):
+            out[i, : self.obs_sizes[i]] = obs[a]
+        return out
+
+    def env_actions(self, a: np.ndarray) -> dict[str, Any]:
+        """Padded joint actions -> the env's per-agent action dict."""
+        if self.discrete:
+            return {ag: int(a[i]) for i, ag in enumerate(self.ids)}
+        return {ag: a[i, : self.act_sizes[i]] for i, ag in enumerate(self.ids)}
+
+    @classmethod
+    def from_spaces(cls, ids, obs_spaces, act_spaces) -> AgentSlots:
+        import gymnasium as gym
+
+        discrete = all(isinstance(s, gym.spaces.Discrete) for s in act_spaces)
+        return cls(tuple(ids), tuple(int(o.shape[0]) for o in obs_spaces), discrete,
+                   tuple(1 if discrete else int(s.shape[0]) for s in act_spaces))
+
+
+def learner_slots(task: Task) -> AgentSlots:
+    spec = task.spec
+    return AgentSlots(tuple(spec.agent_ids), tuple(spec.obs_sizes),
+                      spec.action_kind == "discrete", tuple(spec.action_sizes))
+
+
+def opponent_slots(task: Task) -> AgentSlots | None:
+    if not task.opponent_ids:
+        return None
+    A = task.opponent_bounds()[0].shape[1]
+    return AgentSlots(tuple(task.opponent_ids), tuple(task.opponent_obs_sizes), False,
+                      (A,) * len(task.opponent_ids))
+
+
+def episode_end(term: Mapping[str, Any], trunc: Mapping[str, Any], agent_ids, env
+                ) -> tuple[bool, bool]:
+    """(terminated, truncated) after a step; at most one is True."""
+    terminated = all(bool(term[a]) for a in agent_ids)
+    truncated = (not terminated) and (any(bool(trunc[a]) for a in agent_ids)
+                                      or not env.agents)
+    return terminated, truncated
+
+
+@dataclass
+class StepResult:
+    obs: dict[str, np.ndarray]  # the env's raw next observations
+    rewards: dict[str, Any]  # the env's raw rewards, every agent
+    agent_rewards: np.ndarray  # (n,) float32, the learning agents'
+    opponent_rewards: np.ndarray | None  # (n_opp,) float32
+    team_reward: np.float32
+    terminated: bool
+    truncated: bool
+
+    @property
+    def done(self) -> bool:
+        return self.terminated or self.truncated
+
+
+class TaskEnv:
+    """A task's environment as the offline pipeline sees it (see the module doc).
+
+    ``opponent``: what acts for the task's fixed agents (its ``mean_action``), required
+    when the task has any; a caller may instead pass the fixed agents' actions to
+    ``step`` (the behaviour trainer, while it trains them).
+    """
+
+    def __init__(self, task: Task, opponent: MeanActor | None = None, env=None):
+        self.task = task
+        self.env = env if env is not None else task.make_env()
+        self.learners = learner_slots(task)
+        self.opponents = opponent_slots(task)
+        self.opponent = opponent
+        self.obs: dict[str, np.ndarray] = {}
+
+    def reset(self, seed: int | None = None) -> dict[str, np.ndarray]:
+        self.obs, _ = self.env.reset(seed=seed)
+        return self.obs
+
+    def observe(self, obs: Mapping[str, np.ndarray] | None = None) -> np.ndarray:
+        """The learners' padded observations (n, O)."""
+        return self.learners.pad_obs(self.obs if obs is None else obs)
+
+    def observe_opponents(self) -> np.ndarray:
+        return self.opponents.pad_obs(self.obs)
+
+    def legal(self) -> np.ndarray | None:
+        return self.task.legal_actions(self.env, self.obs)
+
+    def state(self) -> np.ndarray:
+        return self.task.state(self.env, self.obs)
+
+    def step(self, actions: np.ndarray, opponent_actions: np.ndarray | None = None
+             ) -> StepResult:
+        act = self.learners.env_actions(actions)
+        if self.opponents is not None:
+            if opponent_actions is None:
+                if self.opponent is None:
+                    raise ValueError(f"task {self.task.spec.task_id!r} has fixed agents "
+                                     f"{self.opponents.ids}: give TaskEnv an opponent policy")
+                opponent_actions = self.opponent.mean_action(self.observe_opponents())
+            act.update(self.task.opponent_env_actions(opponent_actions))
+        obs2, rew, term, trunc, _ = self.env.step(act)
+        ids = self.learners.ids
+        r_i = np.array([rew[a] for a in ids], np.float32)
+        r_o = (None if self.opponents is None else
+               np.array([rew[a] for a in self.opponents.ids], np.float32))
+        terminated, truncated = episode_end(term, trunc, ids, self.env)
+        self.obs = obs2
+        return StepResult(obs2, rew, r_i, r_o, np.float32(self.task.team_reward(r_i)),
+                          terminated, truncated)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+EPISODE_KEYS = ("state", "obs", "actions", "reward", "agent_rewards", "next_state",
+                "next_obs", "terminated", "truncated")
+
+
+def run_episode(tenv: TaskEnv, policy: Policy, rng: np.random.Generator,
+                seed: int | None = None, record: bool = True) -> dict[str, np.ndarray]:
+    """One episode. ``record``: every step's arrays (the dataset writer's
+    ``add_episode`` keys, plus legal masks on discrete tasks); otherwise only
+    ``reward`` (the team reward per step, float32), which is all a return needs."""
+    discrete = tenv.learners.discrete
+    tenv.reset(seed=seed)
+    keys = EPISODE_KEYS + (("legal_actions", "next_legal_actions") if discrete else ())
+    ep: dict[str, list] = {k: [] for k in (keys if record else ("reward",))}
+    o, legal = tenv.observe(), tenv.legal()
+    state = tenv.state() if record else None
+    while True:
+        a = policy(o, legal, rng)
+        step = tenv.step(a)
+        o2 = tenv.observe()
+        legal2 = tenv.legal() if discrete else None
+        ep["reward"].append(step.team_reward)
+        if record:
+            state2 = tenv.state()
+            for k, v in (("state", state), ("obs", o), ("actions", a),
+                         ("agent_rewards", step.agent_rewards), ("next_state", state2),
+                         ("next_obs", o2), ("terminated", step.terminated),
+                         ("truncated", step.truncated)):
+                ep[k].append(v)
+            if discrete:
+                ep["legal_actions"].append(legal)
+                ep["next_legal_actions"].append(legal2)
+            state = state2
+        if step.done:
+            break
+        o, legal = o2, legal2
+    return {k: np.asarray(v) for k, v in ep.items()}
+
+
+def episode_returns(tenv: TaskEnv, policy: Policy, episodes: int, seed: int,
+                    rng: np.random.Generator | None = None) -> np.ndarray:
+    """Team return of each of ``episodes`` episodes (float64 array); only the first
+    reset is seeded, with ``seed``; ``rng`` defaults to ``default_rng(seed)``."""
+    rng = np.random.default_rng(seed) if rng is None else rng
+    return np.array([float(run_episode(tenv, policy, rng, seed=seed if i == 0 else None,
+                                       record=False)["reward"].sum())
+                     for i in range(episodes)])
