@@ -17,9 +17,10 @@ import time
 
 import torch
 
+from plcql_ray.core.batch import random_batch  # noqa: F401 (re-exported for callers)
 from plcql_ray.core.config import VARIANTS, CoreConfig
 from plcql_ray.core.spec import AgentSpec
-from plcql_ray.core.update import PLCQLUpdater, random_batch  # noqa: F401 (re-exported)
+from plcql_ray.core.update import PLCQLUpdater
 
 
 def _compile_arg(v: str) -> bool | str:

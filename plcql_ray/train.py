@@ -19,6 +19,7 @@ import os
 import shutil
 import sys
 import time
+from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -30,6 +31,7 @@ from plcql_ray.core.config import VARIANTS, ConfigError, CoreConfig
 from plcql_ray.data.cache import ensure_dataset
 from plcql_ray.data.schema import DatasetError
 from plcql_ray.defaults import SPEED_TRAINING, TRAIN_DEFAULTS
+from plcql_ray.paths import results_dir
 
 DEFAULT_TASK = "mpe/spread"
 DEFAULT_QUALITY = "medium-replay"
@@ -259,170 +261,229 @@ def plot_curves(rows: list[dict[str, float]], path: Path, has_score: bool,
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        s = resolve_settings(args)
-        if args.dry_run:
-            print(yaml.safe_dump(dry_run(s), sort_keys=False, default_flow_style=None), end="")
-            return 0
-        # --- dataset: resolve and check before anything starts ---
-        dataset = s.get("dataset") or str(ensure_dataset(
-            s["task"] or DEFAULT_TASK, s["quality"], seed=s["seed"], progress=not args.quiet))
-        cfg = build_config(s, dataset)
-        cfg.check()
-    except (ConfigError, DatasetError, MissingBundleError) as e:  # the user's input: one line
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+@dataclass
+class Run:
+    """One training run's state, passed through the steps of ``main``."""
 
+    s: dict[str, Any]  # resolved settings (run keys and `training`)
+    cfg: Any  # PLCQLConfig
+    dataset: str
+    out: Path
+    can_eval: bool
+    algo: Any = None
+    mode: str = ""  # how Ray was reached: "local", "cluster" or "existing"
+    setup_s: float = 0.0  # building the algorithm, speed set-up and compilation included
+    speed: dict[str, Any] = field(default_factory=dict)
+    rows: list[dict[str, float]] = field(default_factory=list)
+    done: int = 0  # updates so far
+    start: int = 0  # updates at the start of this process (after a resume)
+    train_time: float = 0.0
+    t_start: float = field(default_factory=time.time)
+
+    @property
+    def card(self):
+        return self.cfg.dataset_card
+
+    @property
+    def metrics_path(self) -> Path:
+        return self.out / "metrics.jsonl"
+
+
+def prepare_run(s: dict[str, Any], args: argparse.Namespace) -> Run:
+    """Settings: the dataset (built on first use), the config, every check, the output
+    directory. Raises ConfigError/DatasetError (exit 2) before Ray starts."""
+    from plcql_ray.envs import is_registered
+
+    dataset = s.get("dataset") or str(ensure_dataset(
+        s["task"] or DEFAULT_TASK, s["quality"], seed=s["seed"], progress=not args.quiet))
+    cfg = build_config(s, dataset)
+    cfg.check()
     card = cfg.dataset_card
     s["task"], s["quality"] = card.task, card.quality  # the data decides, whatever the flags
     variant = cfg.core_config().variant
-    out = Path(args.output) if args.output else Path("results") / (
+    out = Path(args.output) if args.output else results_dir() / (
         f"{card.task.replace('/', '-')}-{card.quality}-{variant}-"
         f"{datetime.now().strftime('%Y%m%d-%H%M%S')}")
     if out.exists() and not args.resume and any(out.iterdir()):
-        print(f"error: --output {out} exists and is not empty (use --resume to continue)",
-              file=sys.stderr)
-        return 2
+        raise ConfigError(f"--output {out} exists and is not empty (use --resume to continue)")
     out.mkdir(parents=True, exist_ok=True)
     print(f"plcql_ray.train: {variant} on {card.task}/{card.quality} "
           f"({card.transitions} transitions, {card.n_agents} agents)")
     print(f"dataset: {dataset}")
     print(f"outputs: {out.resolve()}", flush=True)
-    from plcql_ray.envs import is_registered
-
-    can_eval = is_registered(card.task)
-    if not can_eval:  # converted external data (e.g. SMAC): no environment to evaluate in
+    run = Run(s, cfg, dataset, out, can_eval=is_registered(card.task))
+    if not run.can_eval:  # converted external data (e.g. SMAC): no environment to evaluate in
         print(f"note: task {card.task!r} has no registered environment; training without "
               "evaluation", flush=True)
+    return run
+
+
+def start_algorithm(run: Run) -> None:
+    """Ray (a cluster if there is one, else a local instance sized for the job) and the
+    algorithm, whose learners resolve their speed settings here."""
+    from ray.data import DataContext
 
     from plcql_ray import ray_setup
 
-    mode = ray_setup.connect(local_cpus=math.ceil(
+    s = run.s
+    run.mode = ray_setup.connect(local_cpus=math.ceil(
         s["num_learners"] * s["num_cpus_per_learner"]) + s["eval_workers"] + 2)
-    from ray.data import DataContext
-
     ctx = DataContext.get_current()
     ctx.enable_progress_bars = False
     ctx.print_on_execution_start = False
-    t_build = time.time()
-    algo = cfg.build_algo()
-    setup_s = time.time() - t_build
-    speed = algo.speed_settings()
-    print(_speed_line(speed), flush=True)
-    done = 0
-    rows: list[dict[str, float]] = []
-    metrics_path = out / "metrics.jsonl"
-    if args.resume:
-        ck = _latest_checkpoint(out)
+    t0 = time.time()
+    run.algo = run.cfg.build_algo()
+    run.setup_s = time.time() - t0
+    run.speed = run.algo.speed_settings()
+    print(_speed_line(run.speed), flush=True)
+
+
+def restore(run: Run, resume: bool) -> None:
+    """Continue from the latest complete checkpoint (``--resume``), keeping the metrics
+    rows up to it; start the metrics file afresh otherwise."""
+    if resume:
+        ck = _latest_checkpoint(run.out)
         if ck is not None:
-            algo.restore_from_path(str(ck.resolve()))
-            done = int((ck / ".complete").read_text())
-            if metrics_path.exists():
-                rows = [json.loads(x) for x in metrics_path.read_text().splitlines() if x]
-                rows = [r for r in rows if r.get("num_updates", 0) <= done]
-            print(f"resumed from {ck} at update {done}")
+            run.algo.restore_from_path(str(ck.resolve()))
+            run.done = int((ck / ".complete").read_text())
+            if run.metrics_path.exists():
+                rows = [json.loads(x) for x in run.metrics_path.read_text().splitlines() if x]
+                run.rows = [r for r in rows if r.get("num_updates", 0) <= run.done]
+            print(f"resumed from {ck} at update {run.done}")
         else:
             print("no checkpoint to resume from; starting fresh")
-    metrics_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    start = done
+    run.metrics_path.write_text("".join(json.dumps(r) + "\n" for r in run.rows))
+    run.start = run.done
 
-    writer = None
+
+def _tensorboard(out: Path):
     try:
         from tensorboardX import SummaryWriter
-
-        writer = SummaryWriter(str(out / "tb"))
     except ImportError:  # pragma: no cover
-        pass
+        return None
+    return SummaryWriter(str(out / "tb"))
 
+
+def train_loop(run: Run, quiet: bool = False) -> None:
+    """Iterations until ``num_updates``: evaluation, metrics (JSONL, TensorBoard), the
+    progress line, and checkpoints."""
     from tqdm.auto import tqdm
 
-    total = s["num_updates"]
-    per_iter = s["updates_per_iteration"]
+    s, algo = run.s, run.algo
+    total, per_iter = s["num_updates"], s["updates_per_iteration"]
     eval_every = s["eval_every"] or total
     ck_every = s["checkpoint_every"] or total
-    t_start = time.time()
-    train_time = 0.0
+    run.t_start = time.time()
     last_score = "-"
-    bar = tqdm(total=total, initial=done, unit="upd", disable=args.quiet, dynamic_ncols=True)
+    writer = _tensorboard(run.out)
+    bar = tqdm(total=total, initial=run.done, unit="upd", disable=quiet, dynamic_ncols=True)
     try:
-        while done < total:
-            n = min(per_iter, total - done)
+        while run.done < total:
+            n = min(per_iter, total - run.done)
             algo.updates_next_iteration = n
             t0 = time.time()
             result = algo.train()
-            train_time += time.time() - t0
-            done += n
-            row = {"num_updates": done, **_flat_metrics(result)}
-            if can_eval and (done % eval_every == 0 or done >= total):
+            run.train_time += time.time() - t0
+            run.done += n
+            row = {"num_updates": run.done, **_flat_metrics(result)}
+            if run.can_eval and (run.done % eval_every == 0 or run.done >= total):
                 ev = algo.evaluate_actors()
                 row.update({f"eval/{k}": v for k, v in ev.to_dict().items()
                             if k != "returns" and v is not None})
                 last_score = (f"{ev.score_mean:.1f}" if ev.score_mean is not None
                               else f"R={ev.return_mean:.1f}")
-            row["time/wall_s"] = time.time() - t_start
-            rows.append(row)
-            with metrics_path.open("a") as f:
+            row["time/wall_s"] = time.time() - run.t_start
+            run.rows.append(row)
+            with run.metrics_path.open("a") as f:
                 f.write(json.dumps(row) + "\n")
             if writer is not None:
                 for k, v in row.items():
                     if isinstance(v, float) and math.isfinite(v):
-                        writer.add_scalar(k, v, done)
+                        writer.add_scalar(k, v, run.done)
             bar.update(n)
             bar.set_postfix_str(
                 f"{row.get('perf/updates_per_s', float('nan')):.1f} upd/s "
                 f"td {row.get('losses/critic_td', float('nan')):.3g} "
                 f"pen {row.get('losses/penalty', float('nan')):.3g} "
                 f"k {row.get('par/mean_k', float('nan')):.2f} score {last_score}")
-            if done % ck_every == 0 or done >= total:
-                _save_checkpoint(algo, out, done)
+            if run.done % ck_every == 0 or run.done >= total:
+                _save_checkpoint(algo, run.out, run.done)
     finally:
         bar.close()
         if writer is not None:
             writer.close()
 
+
+def write_outputs(run: Run) -> dict[str, Any]:
+    """metrics.csv, curves.png and result.json (atomically); returns the result."""
+    card, rows, done = run.card, run.rows, run.done
     final = next((r for r in reversed(rows) if "eval/return_mean" in r), {})
     keys = sorted({k for r in rows for k in r})
-    with (out / "metrics.csv").open("w", newline="") as f:
+    with (run.out / "metrics.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
         w.writerows(rows)
-    plot_curves(rows, out / "curves.png", card.normalised_score(0.0) is not None,
+    plot_curves(rows, run.out / "curves.png", card.normalised_score(0.0) is not None,
                 card.returns.get("mean"))
     result = {
-        "task": card.task, "quality": card.quality, "variant": variant,
-        "dataset": dataset, "dataset_return_mean": card.returns.get("mean"),
+        "task": card.task, "quality": card.quality, "variant": run.cfg.core_config().variant,
+        "dataset": run.dataset, "dataset_return_mean": card.returns.get("mean"),
         "dataset_score": card.normalised_score(card.returns["mean"]) if card.returns else None,
         "reference_returns": card.reference_returns,
         "final_evaluation": "evaluation after the last update (not the best one)",
         "score_mean": final.get("eval/score_mean"), "score_std": final.get("eval/score_std"),
         "return_mean": final.get("eval/return_mean"), "return_std": final.get("eval/return_std"),
         "eval_episodes": final.get("eval/episodes"),
-        "updates": done, "num_learners": s["num_learners"],
-        "learner_nodes": algo.learner_nodes,
-        "wall_time_s": time.time() - t_start, "train_time_s": train_time,
-        "updates_per_s": ((done - start) / train_time) if train_time else None,
-        "setup_s": setup_s,
-        "speed": speed,
-        "ray": mode,
-        "config": {**{k: v for k, v in s.items() if k != "training"},
-                   "training": resolved_training(cfg)},
+        "updates": done, "num_learners": run.s["num_learners"],
+        "learner_nodes": run.algo.learner_nodes,
+        "wall_time_s": time.time() - run.t_start, "train_time_s": run.train_time,
+        "updates_per_s": ((done - run.start) / run.train_time) if run.train_time else None,
+        "setup_s": run.setup_s,
+        "speed": run.speed,
+        "ray": run.mode,
+        "config": {**{k: v for k, v in run.s.items() if k != "training"},
+                   "training": resolved_training(run.cfg)},
     }
-    tmp = out / "result.json.tmp"
+    tmp = run.out / "result.json.tmp"
     tmp.write_text(json.dumps(result, indent=2, default=str) + "\n")
-    os.replace(tmp, out / "result.json")
-    algo.stop()
+    os.replace(tmp, run.out / "result.json")
+    return result
+
+
+def _final_line(result: dict[str, Any], card) -> str:
     if result["return_mean"] is None:
-        final_txt = "not evaluated (no registered environment)"
-    else:
-        score = (f"normalised score {result['score_mean']:.1f} ± {result['score_std']:.1f}"
-                 if result["score_mean"] is not None
-                 else "normalised score n/a (no reference returns)")
-        final_txt = (f"final return {result['return_mean']:.2f} ± {result['return_std']:.2f} "
-                     f"(dataset mean {card.returns.get('mean'):.2f}); {score}")
-    print(f"done: {done} updates in {result['wall_time_s']:.0f} s; {final_txt}")
-    print(f"outputs: {out.resolve()}  (result.json, metrics.jsonl/csv, curves.png, checkpoints/)")
+        return "not evaluated (no registered environment)"
+    score = (f"normalised score {result['score_mean']:.1f} ± {result['score_std']:.1f}"
+             if result["score_mean"] is not None
+             else "normalised score n/a (no reference returns)")
+    return (f"final return {result['return_mean']:.2f} ± {result['return_std']:.2f} "
+            f"(dataset mean {card.returns.get('mean'):.2f}); {score}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The run's steps, as they read: settings, Ray and the algorithm, resume, the
+    training loop (logging and checkpoints), outputs."""
+    args = build_parser().parse_args(argv)
+    try:
+        s = resolve_settings(args)
+        if args.dry_run:
+            print(yaml.safe_dump(dry_run(s), sort_keys=False, default_flow_style=None), end="")
+            return 0
+        run = prepare_run(s, args)
+    except (ConfigError, DatasetError, MissingBundleError) as e:  # the user's input: one line
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    start_algorithm(run)
+    try:
+        restore(run, args.resume)
+        train_loop(run, quiet=args.quiet)
+        result = write_outputs(run)
+    finally:
+        run.algo.stop()
+    print(f"done: {run.done} updates in {result['wall_time_s']:.0f} s; "
+          f"{_final_line(result, run.card)}")
+    print(f"outputs: {run.out.resolve()}  (result.json, metrics.jsonl/csv, curves.png, "
+          "checkpoints/)")
     return 0
 
 

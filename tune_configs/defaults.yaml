@@ -18,6 +18,7 @@ training:
   policy_delay: 5  # critic updates per actor update (CFCQL's ca_ratio: a round)
   target_update: with-actor  # critic targets move "with-actor" (CFCQL) or "every-step"
   actor_reg: 0.001  # actor regulariser: weight x sum_i mean(tanh output_i^2) (CFCQL)
+  actor_reg_on: tanh  # "tanh": CFCQL's (bounded); "pre-tanh": unbounded, no saturation
   actor_entropy: 0.01  # discrete actors: entropy bonus beta
   max_grad_norm: 0.5  # clip critic (ensemble) and each actor's grad norm
   input_norm: dataset  # "dataset": fixed mean/std of states, obs, actions; "none"

@@ -25,7 +25,7 @@ from plcql_ray.core.spec import AgentSpec
 from plcql_ray.data.schema import DatasetCard, DatasetError
 from plcql_ray.defaults import RUN_DEFAULTS
 
-EVAL_RESULTS = "plcql_eval"
+EVAL_RESULTS = "eval"  # the same prefix as train's metrics rows: eval/score_mean, ...
 _CORE_FIELDS = tuple(f.name for f in fields(CoreConfig))
 
 
@@ -81,6 +81,7 @@ class PLCQLConfig(AlgorithmConfig):
         policy_delay=NotProvided,
         target_update=NotProvided,
         actor_reg=NotProvided,
+        actor_reg_on=NotProvided,
         actor_entropy=NotProvided,
         max_grad_norm=NotProvided,
         input_norm=NotProvided,
@@ -125,6 +126,7 @@ class PLCQLConfig(AlgorithmConfig):
             policy_delay: critic updates per actor update (CFCQL's ca_ratio: a round)
             target_update: critic targets move "with-actor" (CFCQL) or "every-step"
             actor_reg: actor regulariser: weight x sum_i mean(tanh output_i^2) (CFCQL)
+            actor_reg_on: "tanh": CFCQL's (bounded); "pre-tanh": unbounded, no saturation
             actor_entropy: discrete actors: entropy bonus beta
             max_grad_norm: clip critic (ensemble) and each actor's grad norm
             input_norm: "dataset": fixed mean/std of states, obs, actions; "none"

@@ -14,7 +14,8 @@ from collections.abc import Mapping
 import numpy as np
 import torch
 
-from plcql_ray.core.update import Batch, UpdateResult
+from plcql_ray.core.batch import Batch
+from plcql_ray.core.results import UpdateResult
 
 
 class DeviceBuffer:

@@ -5,8 +5,28 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
-VARIANTS = ("plcql", "plcql-w1", "fixed-k", "k-n", "spacql", "cfcql")
-PAR_POLICY_VARIANTS = ("plcql", "plcql-w1")
+
+@dataclass(frozen=True)
+class Variant:
+    """What one variant does: the one table every module reads (no string comparisons)."""
+
+    target: str  # "par": k ~ pi_par(.|s'); "fixed": k = config k; "full": k = n;
+    #              "every-k": one subset per k = 1..n, weighted (SPaCQL)
+    par_policy: bool  # trains the PAR policy (the contextual bandit over k)
+    uncertainty_weight: bool  # the bandit reward carries w (False: the w = 1 ablation)
+    default_ensemble: int  # E when ensemble_size is None
+    min_ensemble: int  # smallest E the variant is defined for (its uncertainty needs 2)
+
+
+VARIANT_TABLE: dict[str, Variant] = {
+    "plcql": Variant("par", True, True, 10, 2),
+    "plcql-w1": Variant("par", True, False, 10, 1),
+    "fixed-k": Variant("fixed", False, True, 10, 1),
+    "k-n": Variant("full", False, True, 10, 1),
+    "spacql": Variant("every-k", False, True, 10, 2),
+    "cfcql": Variant("full", False, True, 2, 1),  # CFCQL's twin Q
+}
+VARIANTS = tuple(VARIANT_TABLE)
 
 
 class ConfigError(ValueError):
@@ -36,6 +56,7 @@ class CoreConfig:
     policy_delay: int = 5  # critic updates per actor update (CFCQL's ca_ratio: a round)
     target_update: str = "with-actor"  # critic targets move "with-actor" (CFCQL) or "every-step"
     actor_reg: float = 1e-3  # actor regulariser: weight x sum_i mean(tanh output_i^2) (CFCQL)
+    actor_reg_on: str = "tanh"  # "tanh": CFCQL's (bounded); "pre-tanh": unbounded, no saturation
     actor_entropy: float = 0.01  # discrete actors: entropy bonus beta
     max_grad_norm: float | None = 0.5  # clip critic (ensemble) and each actor's grad norm
     # --- data and inputs ---
@@ -65,18 +86,24 @@ class CoreConfig:
 
     # ---- derived ----------------------------------------------------------------------
     @property
+    def spec(self) -> Variant:
+        """This variant's row of ``VARIANT_TABLE``."""
+        return VARIANT_TABLE[self.variant]
+
+    @property
     def ensemble(self) -> int:
         if self.ensemble_size is not None:
             return self.ensemble_size
-        return 2 if self.variant == "cfcql" else 10
+        return self.spec.default_ensemble
 
     @property
     def uses_par_policy(self) -> bool:
-        return self.variant in PAR_POLICY_VARIANTS
+        return self.spec.par_policy
 
     def validate(self, n_agents: int | None = None, discrete: bool | None = None) -> CoreConfig:
         """Raise ``ConfigError`` naming the field; return self for chaining."""
         choices = {"target_update": ("with-actor", "every-step"),
+                   "actor_reg_on": ("tanh", "pre-tanh"),
                    "input_norm": ("dataset", "none"),
                    "bandit_reward": ("paper", "sign-aware"),
                    "state_source": (None, "obs", "env")}
@@ -95,7 +122,7 @@ class CoreConfig:
                               "'logsumexp' over legal actions")
         if self.variant not in VARIANTS:
             raise ConfigError(f"variant: unknown {self.variant!r}; expected one of {VARIANTS}")
-        if self.variant == "fixed-k":
+        if self.spec.target == "fixed":
             if self.k is None:
                 raise ConfigError("k: variant 'fixed-k' needs k (agents replaced, 1..n)")
             if self.k < 1 or (n_agents is not None and self.k > n_agents):
@@ -104,10 +131,10 @@ class CoreConfig:
             raise ConfigError(f"k: only used by variant 'fixed-k', not {self.variant!r}")
         if self.ensemble < 1:
             raise ConfigError(f"ensemble_size: must be >= 1, got {self.ensemble}")
-        if self.variant in ("plcql", "spacql") and self.ensemble < 2:
+        if self.ensemble < self.spec.min_ensemble:
             raise ConfigError(
-                f"ensemble_size: variant {self.variant!r} needs E >= 2 (its uncertainty is the "
-                f"ensemble's standard deviation), got {self.ensemble}"
+                f"ensemble_size: variant {self.variant!r} needs E >= {self.spec.min_ensemble} "
+                f"(its uncertainty is the ensemble's standard deviation), got {self.ensemble}"
             )
         if self.temperature <= 0:
             raise ConfigError(f"temperature: must be > 0, got {self.temperature}")

@@ -76,24 +76,18 @@ def cf_logsumexp_discrete(q_all: torch.Tensor, legal: torch.Tensor, weights: tor
     return (temperature * torch.logsumexp(x, dim=-1) * weights[:, None]).sum(dim=1)
 
 
-def conservative_penalty(cf_term: torch.Tensor, q_data: torch.Tensor, alpha: float,
-                         weights_sum: float = 1.0) -> torch.Tensor:
-    """[CFCQL eq. 4] xi_c = alpha * sum_j mean_b (sum_i lambda_i LSE_i - sum_i lambda_i Q_j(s, a)).
-
-    cf_term, q_data (E, B) -> scalar.
-    """
-    return alpha * (cf_term - weights_sum * q_data).mean(dim=1).sum()
-
-
 def actor_loss_continuous(q1_cf: torch.Tensor, pre_tanh: torch.Tensor, act_mask: torch.Tensor,
-                          reg: float = 1e-3) -> torch.Tensor:
+                          reg: float = 1e-3, on: str = "tanh") -> torch.Tensor:
     """[PLCQL Alg. 1 l.22; CFCQL's regulariser] -mean_{i,b} Q_1(s, a_i = pi_i(o_i), a_-i)
-    + reg * sum_i mean_{b,d} tanh(pre_i)^2, the mean over agent i's true action dims.
+    + reg * sum_i mean_{b,d} x_i^2, the mean over agent i's true action dims, where x is
+    the tanh output (``on="tanh"``, CFCQL's) or its input (``"pre-tanh"``, which grows
+    without bound as the actor saturates and so holds it off the action box's corners).
 
     q1_cf (n, B); pre_tanh (B, n, A) (padded dims are 0); act_mask (n, A) 1 on true dims.
     """
     B = pre_tanh.shape[0]
-    t2 = torch.tanh(pre_tanh).pow(2) * act_mask  # (B, n, A)
+    x = torch.tanh(pre_tanh) if on == "tanh" else pre_tanh
+    t2 = x.pow(2) * act_mask  # (B, n, A)
     per_agent = t2.sum(dim=(0, 2)) / (B * act_mask.sum(-1).clamp_min(1.0))  # (n,)
     return -q1_cf.mean() + reg * per_agent.sum()
 

@@ -13,12 +13,17 @@ counterfactual sample of a transition). All members run in one batched matmul pe
 
 from __future__ import annotations
 
+import copy
 import math
+from collections.abc import Mapping
+from typing import Any
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
+from plcql_ray.core.config import CoreConfig
+from plcql_ray.core.par import sample_categorical
 from plcql_ray.core.spec import AgentSpec
 
 
@@ -307,3 +312,51 @@ class PARPolicy(nn.Module):
 
     def v(self, s: torch.Tensor) -> torch.Tensor:
         return self.value(self.state_norm(s)).squeeze(-1)
+
+
+class PLCQLNetworks(nn.Module):
+    """All networks of one learner (also what the RLModule wraps)."""
+
+    def __init__(self, spec: AgentSpec, cfg: CoreConfig):
+        super().__init__()
+        self.spec = spec
+        self.critic = QEnsemble(cfg.ensemble, spec.state_dim, spec.n_agents,
+                                spec.critic_action_dim, tuple(cfg.critic_hidden))
+        actor_cls = DiscreteActors if spec.discrete else ContinuousActors
+        self.actor = actor_cls(spec, tuple(cfg.actor_hidden), cfg.share_actor)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
+        self.par = PARPolicy(spec.state_dim, spec.n_agents, tuple(cfg.par_hidden))
+
+    def set_input_stats(self, stats: Mapping[str, Any]) -> None:
+        """Dataset statistics for the inputs (``input_norm: dataset``): ``state_mean`` /
+        ``state_std`` (S,) for critic and PAR policy, ``obs_mean`` / ``obs_std`` (n, O)
+        for the actors, and (continuous tasks, optional) ``actions_mean`` /
+        ``actions_std`` (n, A) for the critic's action input, as CFCQL's input BatchNorm
+        covers the whole critic input; targets get the same. Stored as buffers, so they
+        travel with every state dict."""
+        for m in (self.critic, self.critic_target, self.par):
+            m.state_norm.set(stats["state_mean"], stats["state_std"])
+        for m in (self.actor, self.actor_target):
+            m.net.obs_norm.set(stats["obs_mean"], stats["obs_std"])
+        if "actions_mean" in stats and not self.spec.discrete:  # the critic's action input
+            for m in (self.critic, self.critic_target):
+                m.action_norm.set(stats["actions_mean"], stats["actions_std"])
+
+    def input_stats(self) -> dict[str, torch.Tensor]:
+        """The statistics in use (identity: mean 0, inv_std 1, until set)."""
+        return {"state_mean": self.critic.state_norm.mean.clone(),
+                "state_inv_std": self.critic.state_norm.inv_std.clone(),
+                "obs_mean": self.actor.net.obs_norm.mean.clone(),
+                "obs_inv_std": self.actor.net.obs_norm.inv_std.clone(),
+                "actions_mean": self.critic.action_norm.mean.clone(),
+                "actions_inv_std": self.critic.action_norm.inv_std.clone()}
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, legal: torch.Tensor | None = None,
+            explore: bool = False) -> torch.Tensor:
+        """Decentralised actions from each agent's own observation. obs (B, n, O)."""
+        if self.spec.discrete:
+            logits = self.actor(obs, legal)
+            return sample_categorical(logits) if explore else logits.argmax(dim=-1)
+        return self.actor(obs)[0]

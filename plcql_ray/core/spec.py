@@ -7,6 +7,34 @@ from dataclasses import dataclass
 import torch
 
 
+class AgentSizes:
+    """Derived sizes of anything that lists its agents' ``agent_ids``, ``obs_sizes``,
+    ``action_sizes`` and (discrete) ``num_actions``: a task's spec and a dataset card."""
+
+    agent_ids: tuple[str, ...] | list[str]
+    obs_sizes: tuple[int, ...] | list[int]
+    action_sizes: tuple[int, ...] | list[int]
+    num_actions: tuple[int, ...] | list[int] | None
+
+    @property
+    def n_agents(self) -> int:
+        return len(self.agent_ids)
+
+    @property
+    def obs_max(self) -> int:
+        """Width of the padded observation column."""
+        return max(self.obs_sizes)
+
+    @property
+    def act_max(self) -> int:
+        """Width of the padded action column (1 for discrete tasks)."""
+        return max(self.action_sizes)
+
+    @property
+    def num_actions_max(self) -> int:
+        return max(self.num_actions) if self.num_actions else 0
+
+
 @dataclass(frozen=True)
 class AgentSpec:
     """Sizes of one multi-agent problem, padded to the largest agent.

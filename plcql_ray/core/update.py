@@ -17,7 +17,6 @@ import dataclasses
 import statistics
 import time
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -28,208 +27,19 @@ from torch.nn import functional as F
 from plcql_ray.core import losses as L
 from plcql_ray.core import par as P
 from plcql_ray.core import speed as SPEED
+from plcql_ray.core.batch import Batch, random_batch
 from plcql_ray.core.config import CoreConfig
-from plcql_ray.core.networks import ContinuousActors, DiscreteActors, PARPolicy, QEnsemble
+from plcql_ray.core.networks import PARPolicy, PLCQLNetworks
+from plcql_ray.core.results import (
+    ActorPhase,
+    CriticPhase,
+    ParPhase,
+    TargetPhase,
+    UpdateResult,
+)
 from plcql_ray.core.spec import AgentSpec
 
 GradHook = Callable[[list[nn.Parameter]], None]
-
-
-@dataclass(frozen=True)
-class Batch:
-    """A batch of joint transitions as tensors (see docs/dataset-format.md)."""
-
-    state: torch.Tensor  # (B, S)
-    obs: torch.Tensor  # (B, n, O)
-    actions: torch.Tensor  # (B, n, A) float, or (B, n) int64 for discrete
-    reward: torch.Tensor  # (B,)
-    next_state: torch.Tensor  # (B, S)
-    next_obs: torch.Tensor  # (B, n, O)
-    next_actions: torch.Tensor  # like actions; logged a' (zeros where has_next is False)
-    has_next: torch.Tensor  # (B,) bool
-    terminated: torch.Tensor  # (B,) float 0/1
-    legal: torch.Tensor | None = None  # (B, n, K) bool, discrete only
-    next_legal: torch.Tensor | None = None  # (B, n, K) bool, discrete only
-
-    @property
-    def size(self) -> int:
-        return self.reward.shape[0]
-
-    @classmethod
-    def from_arrays(cls, a: Mapping[str, Any], device: torch.device | str = "cpu") -> Batch:
-        """From dataset columns (NumPy or torch), e.g. a Ray Data or ``iter_batches`` batch."""
-
-        def t(name, dtype):
-            x = a[name]
-            x = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x)
-            return x.to(device=device, dtype=dtype, non_blocking=True)
-
-        x = a["actions"]  # dtype only: never move data to the host to learn it
-        discrete = not (x.is_floating_point() if isinstance(x, torch.Tensor)
-                        else np.issubdtype(np.asarray(x).dtype, np.floating))
-        act_dtype = torch.int64 if discrete else torch.float32
-        return cls(
-            state=t("state", torch.float32), obs=t("obs", torch.float32),
-            actions=t("actions", act_dtype), reward=t("reward", torch.float32),
-            next_state=t("next_state", torch.float32), next_obs=t("next_obs", torch.float32),
-            next_actions=t("next_actions", act_dtype),
-            has_next=t("has_next_actions", torch.bool),
-            terminated=t("terminated", torch.float32),
-            legal=t("legal_actions", torch.bool) if "legal_actions" in a else None,
-            next_legal=t("next_legal_actions", torch.bool) if "next_legal_actions" in a else None,
-        )
-
-
-def random_batch(spec: AgentSpec, B: int, device: torch.device | str = "cpu",
-                 seed: int | torch.Generator = 0) -> Batch:
-    """A batch of the right shapes and dtypes with random values (speed measurements)."""
-    g = seed if isinstance(seed, torch.Generator) else torch.Generator().manual_seed(seed)
-    n, O, S = spec.n_agents, spec.obs_dim, spec.state_dim
-
-    def r(*shape):
-        return torch.randn(*shape, generator=g)
-
-    extra = {}
-    if spec.discrete:
-        K = spec.n_actions_max
-        act = torch.randint(0, K, (B, n), generator=g)
-        nxt = torch.randint(0, K, (B, n), generator=g)
-        legal = torch.ones(B, n, K, dtype=torch.bool)
-        extra = dict(legal=legal, next_legal=legal.clone())
-    else:
-        low, high, mask = spec.bounds()
-        act = (low + torch.rand(B, n, spec.act_dim, generator=g) * (high - low)) * mask
-        nxt = (low + torch.rand(B, n, spec.act_dim, generator=g) * (high - low)) * mask
-    b = Batch(r(B, S), r(B, n, O), act, r(B), r(B, S), r(B, n, O), nxt,
-              torch.rand(B, generator=g) > 0.04, (torch.rand(B, generator=g) < 0.01).float(),
-              **extra)
-    return Batch(**{k: (v.to(device) if isinstance(v, torch.Tensor) else v)
-                    for k, v in b.__dict__.items()})
-
-
-@dataclass(frozen=True)
-class CriticPhase:
-    """Critic step: every value a 0-dim tensor on the learner's device."""
-
-    td: torch.Tensor  # sum_j mean_b (Q_j - Y)^2
-    penalty: torch.Tensor  # xi_c (alpha included)
-    q_mean: torch.Tensor  # Q_j(s, a) over members and batch
-    q_min: torch.Tensor
-    q_max: torch.Tensor
-    target_mean: torch.Tensor  # mean Y
-    grad_norm: torch.Tensor  # critic gradient norm before clipping
-
-
-@dataclass(frozen=True)
-class ActorPhase:
-    updated: bool  # whether this update had an actor step (one per policy_delay)
-    loss: torch.Tensor  # NaN on updates without an actor step
-    grad_norm: torch.Tensor  # max over agents of the actor gradient norm before clipping
-
-
-@dataclass(frozen=True)
-class ParPhase:
-    """Bandit reward and PAR policy; the PPO values are NaN without a PAR policy."""
-
-    policy_loss: torch.Tensor  # PPO clipped surrogate (last epoch)
-    value_loss: torch.Tensor
-    entropy: torch.Tensor  # mean entropy of pi_par(. | s')
-    clip_frac: torch.Tensor
-    expected_k: torch.Tensor  # mean over the batch of E[k | s'] (fixed-k: the k used)
-    u_q: torch.Tensor  # mean std_j Q_j(s', a'(k)) over the online ensemble
-    r_par: torch.Tensor  # mean bandit reward
-    w: torch.Tensor  # mean uncertainty weight
-
-
-@dataclass(frozen=True)
-class TargetPhase:
-    mean_k: torch.Tensor  # mean replaced agents per transition
-    k_hist: torch.Tensor  # (n,) fraction of transitions with k = 1..n
-    evals_per_transition: int  # target-ensemble evaluations per transition
-    # SPaCQL only: mean target-ensemble uncertainty u_k per k, (n,); its k_hist holds the
-    # mean weights w_k and mean_k the weighted mean of k
-    u_per_k: torch.Tensor | None = None
-
-
-@dataclass(frozen=True)
-class UpdateResult:
-    """Everything one update logs (ALGORITHM.md, "Logged per update"), as device tensors:
-    nothing here forces a host sync. ``metrics()`` reads them (one sync); the learner
-    instead accumulates ``metric_vector()`` on the device over a whole iteration."""
-
-    update: int  # index of this update (0-based)
-    critic: CriticPhase
-    actor: ActorPhase
-    par: ParPhase
-    target: TargetPhase
-
-    def metric_names(self) -> list[str]:
-        names = ["losses/critic_td", "losses/penalty", "losses/critic", "losses/actor",
-                 "q/mean", "q/min", "q/max", "q/target_mean", "grad/critic_norm",
-                 "grad/actor_norm_max", "par/policy_loss", "par/value_loss", "par/entropy",
-                 "par/clip_frac", "par/mean_k", "par/expected_k", "par/u_q", "par/r_par",
-                 "par/w"]
-        n = self.target.k_hist.shape[0]
-        names += [f"par/k_frac_{i + 1}" for i in range(n)]
-        if self.target.u_per_k is not None:
-            names += [f"spacql/u_k{i + 1}" for i in range(n)]
-        return names
-
-    def metric_vector(self) -> torch.Tensor:
-        """All metrics as one float tensor on the device, in ``metric_names()`` order."""
-        c, a, p, t = self.critic, self.actor, self.par, self.target
-        scalars = torch.stack([
-            c.td, c.penalty, c.td + c.penalty, a.loss, c.q_mean, c.q_min, c.q_max,
-            c.target_mean, c.grad_norm, a.grad_norm, p.policy_loss, p.value_loss, p.entropy,
-            p.clip_frac, t.mean_k, p.expected_k, p.u_q, p.r_par, p.w,
-        ]).float()
-        parts = [scalars, t.k_hist.float()]
-        if t.u_per_k is not None:
-            parts.append(t.u_per_k.float())
-        return torch.cat(parts)
-
-    def metrics(self) -> dict[str, float]:
-        """Flat metrics with stable prefixes (losses/, q/, grad/, par/, spacql/, perf/)."""
-        d = dict(zip(self.metric_names(), self.metric_vector().tolist()))
-        d["perf/target_evals_per_transition"] = float(self.target.evals_per_transition)
-        return d
-
-    # convenient host views (each one syncs; for tests and interactive use)
-    @property
-    def critic_td(self) -> float:
-        return float(self.critic.td)
-
-    @property
-    def penalty(self) -> float:
-        return float(self.critic.penalty)
-
-    @property
-    def critic_loss(self) -> float:
-        return float(self.critic.td + self.critic.penalty)
-
-    @property
-    def actor_updated(self) -> bool:
-        return self.actor.updated
-
-    @property
-    def actor_loss(self) -> float:
-        return float(self.actor.loss)
-
-    @property
-    def par_policy_loss(self) -> float:
-        return float(self.par.policy_loss)
-
-    @property
-    def expected_k(self) -> float:
-        return float(self.par.expected_k)
-
-    @property
-    def k_hist(self) -> tuple[float, ...]:
-        return tuple(self.target.k_hist.tolist())
-
-    @property
-    def target_evals_per_transition(self) -> int:
-        return self.target.evals_per_transition
 
 
 def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Tensor,
@@ -271,54 +81,6 @@ class ParTarget(NamedTuple):
     target_evals: int  # target-ensemble evaluations per transition
     spacql_w: torch.Tensor | None = None  # (B, n) SPaCQL's weights w_k
     spacql_u: torch.Tensor | None = None  # (n, B) SPaCQL's target uncertainty u_k
-
-
-class PLCQLNetworks(nn.Module):
-    """All networks of one learner (also what the RLModule wraps)."""
-
-    def __init__(self, spec: AgentSpec, cfg: CoreConfig):
-        super().__init__()
-        self.spec = spec
-        self.critic = QEnsemble(cfg.ensemble, spec.state_dim, spec.n_agents,
-                                spec.critic_action_dim, tuple(cfg.critic_hidden))
-        actor_cls = DiscreteActors if spec.discrete else ContinuousActors
-        self.actor = actor_cls(spec, tuple(cfg.actor_hidden), cfg.share_actor)
-        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
-        self.par = PARPolicy(spec.state_dim, spec.n_agents, tuple(cfg.par_hidden))
-
-    def set_input_stats(self, stats: Mapping[str, Any]) -> None:
-        """Dataset statistics for the inputs (``input_norm: dataset``): ``state_mean`` /
-        ``state_std`` (S,) for critic and PAR policy, ``obs_mean`` / ``obs_std`` (n, O)
-        for the actors, and (continuous tasks, optional) ``actions_mean`` /
-        ``actions_std`` (n, A) for the critic's action input, as CFCQL's input BatchNorm
-        covers the whole critic input; targets get the same. Stored as buffers, so they
-        travel with every state dict."""
-        for m in (self.critic, self.critic_target, self.par):
-            m.state_norm.set(stats["state_mean"], stats["state_std"])
-        for m in (self.actor, self.actor_target):
-            m.net.obs_norm.set(stats["obs_mean"], stats["obs_std"])
-        if "actions_mean" in stats and not self.spec.discrete:  # the critic's action input
-            for m in (self.critic, self.critic_target):
-                m.action_norm.set(stats["actions_mean"], stats["actions_std"])
-
-    def input_stats(self) -> dict[str, torch.Tensor]:
-        """The statistics in use (identity: mean 0, inv_std 1, until set)."""
-        return {"state_mean": self.critic.state_norm.mean.clone(),
-                "state_inv_std": self.critic.state_norm.inv_std.clone(),
-                "obs_mean": self.actor.net.obs_norm.mean.clone(),
-                "obs_inv_std": self.actor.net.obs_norm.inv_std.clone(),
-                "actions_mean": self.critic.action_norm.mean.clone(),
-                "actions_inv_std": self.critic.action_norm.inv_std.clone()}
-
-    @torch.no_grad()
-    def act(self, obs: torch.Tensor, legal: torch.Tensor | None = None,
-            explore: bool = False) -> torch.Tensor:
-        """Decentralised actions from each agent's own observation. obs (B, n, O)."""
-        if self.spec.discrete:
-            logits = self.actor(obs, legal)
-            return P.sample_categorical(logits) if explore else logits.argmax(dim=-1)
-        return self.actor(obs)[0]
 
 
 def make_optimizers(nets: PLCQLNetworks, cfg: CoreConfig
@@ -444,7 +206,8 @@ class PLCQLUpdater:
                 torch.zeros(B, device=self.device)
             w = L.uncertainty_weight(u, cfg.temperature)
             r_par = L.bandit_reward(q_next_online[0], u, cfg.temperature,
-                                    weighted=cfg.variant != "plcql-w1", form=cfg.bandit_reward)
+                                    weighted=cfg.spec.uncertainty_weight,
+                                    form=cfg.bandit_reward)
 
         # (4) delayed actor step; then all targets move once -------------------------------
         actor_loss, actor_norm = nan, nan
@@ -517,12 +280,12 @@ class PLCQLUpdater:
             k = P.sample_categorical(par_logits, g) + 1  # (B,) in 1..n
             logp_old = torch.log_softmax(par_logits, -1).gather(1, (k - 1)[:, None])[:, 0]
         else:
-            kk = cfg.k if cfg.variant == "fixed-k" else n
+            kk = cfg.k if cfg.spec.target == "fixed" else n  # "full": every agent
             k = torch.full((B,), kk, device=self.device, dtype=torch.int64)
         k = torch.where(b.has_next, k, torch.full_like(k, n))  # no logged a' -> k = n
         pi_next = self._target_actions(b)  # (B, n, A) encoded
         logged_next = _encode(b.next_actions, spec)
-        if cfg.variant == "spacql":
+        if cfg.spec.target == "every-k":
             masks = P.force_full_replacement(P.spacql_masks(B, n, g, self.device), b.has_next)
             a_next_all = P.replace_actions(logged_next, pi_next, masks)  # (n, B, n, A)
             s_rep = b.next_state.repeat(n, 1)
@@ -729,7 +492,8 @@ class PLCQLUpdater:
             self._penalty_fns[key] = torch.compile(fn, dynamic=False) if compiled else fn
         return self._penalty_fns[key]
 
-    def _penalty_backward(self, b: Batch, a_enc: torch.Tensor) -> torch.Tensor:
+    def _penalty_backward(self, b: Batch, a_enc: torch.Tensor,
+                          gen: torch.Generator | None = None) -> torch.Tensor:
         """Backward of alpha * sum_j mean_b cf_term, in cache-sized chunks of the batch.
 
         The chunks' gradients add up to the full batch's exactly; returns the detached
@@ -738,7 +502,7 @@ class PLCQLUpdater:
         cfg, B = self.cfg, b.size
         if cfg.alpha == 0:
             return torch.zeros((), device=self.device)
-        cand, logd = (None, 0.0) if self.spec.discrete else self._cf_candidates(b)
+        cand, logd = (None, 0.0) if self.spec.discrete else self._cf_candidates(b, gen)
         legal = b.legal.transpose(0, 1) if self.spec.discrete else None  # (n, B, K)
         chunk = B if self.reference else self._penalty_chunk(B)
         fn = self._penalty_fn(self.penalty_precision, self.compiled)
@@ -765,7 +529,8 @@ class PLCQLUpdater:
         act, pre = nets.actor(b.obs)  # (B, n, A)
         cand = act.transpose(0, 1).unsqueeze(2)  # (n, B, 1, A)
         q1 = nets.critic.counterfactual(b.state, a_enc, cand, first, detach=True)  # (1,n,B,1)
-        return L.actor_loss_continuous(q1[0, :, :, 0], pre, self.act_mask, cfg.actor_reg)
+        return L.actor_loss_continuous(q1[0, :, :, 0], pre, self.act_mask, cfg.actor_reg,
+                                       cfg.actor_reg_on)
 
     # ---- checkpointing -----------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

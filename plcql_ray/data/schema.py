@@ -18,6 +18,8 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from plcql_ray.core.spec import AgentSizes
+
 FORMAT_VERSION = 1
 CARD_FILE = "card.json"
 CARD_METADATA_KEY = b"plcql_ray.card"
@@ -29,7 +31,7 @@ class DatasetError(ValueError):
 
 
 @dataclass
-class DatasetCard:
+class DatasetCard(AgentSizes):
     """Everything needed to interpret, check and normalise a dataset.
 
     ``shards`` (row counts and SHA-256 per file) lives in ``card.json`` only: a file
@@ -64,26 +66,10 @@ class DatasetCard:
     format_version: int = FORMAT_VERSION
     shards: list[dict[str, Any]] = field(default_factory=list)
 
-    # ---- derived sizes -------------------------------------------------------------
-    @property
-    def n_agents(self) -> int:
-        return len(self.agent_ids)
-
-    @property
-    def obs_max(self) -> int:
-        return max(self.obs_sizes)
-
-    @property
-    def act_max(self) -> int:
-        return max(self.action_sizes)
-
     @property
     def discrete(self) -> bool:
         return self.action_kind == "discrete"
 
-    @property
-    def num_actions_max(self) -> int:
-        return max(self.num_actions) if self.num_actions else 0
 
     def normalised_score(self, episode_return: float) -> float | None:
         """100 (R - R_random) / (R_expert - R_random), or None without both references."""

@@ -19,6 +19,7 @@ from typing import Any, Literal
 import numpy as np
 
 from plcql_ray.core.config import ConfigError
+from plcql_ray.core.spec import AgentSizes
 
 ActionKind = Literal["continuous", "discrete"]
 
@@ -32,7 +33,7 @@ class UnknownTaskError(ConfigError, KeyError):
 
 
 @dataclass(frozen=True)
-class TaskSpec:
+class TaskSpec(AgentSizes):
     """Static description of a task: sizes, bounds, horizon, reference returns."""
 
     task_id: str
@@ -56,23 +57,6 @@ class TaskSpec:
     reference_returns: dict[str, float | None] = field(
         default_factory=lambda: {"random": None, "expert": None}, compare=False
     )
-
-    @property
-    def n_agents(self) -> int:
-        return len(self.agent_ids)
-
-    @property
-    def obs_max(self) -> int:
-        return max(self.obs_sizes)
-
-    @property
-    def act_max(self) -> int:
-        """Width of the padded action column (1 for discrete tasks)."""
-        return max(self.action_sizes)
-
-    @property
-    def num_actions_max(self) -> int:
-        return max(self.num_actions) if self.num_actions else 0
 
     def padded_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-agent action bounds padded to ``act_max`` (zeros in padding). Shapes (n, A)."""

@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from plcql_ray.envs import get_task
+
 ROOT = Path(__file__).parents[2]
 pytestmark = [pytest.mark.ray, pytest.mark.timeout(900)]
 
@@ -43,8 +45,10 @@ def test_cli_writes_every_output_and_resumes(spread_dataset, tmp_path):
         assert key in res, key
     assert res["updates"] == 20 and res["config"]["training"]["ensemble_size"] == 4
     if res["score_mean"] is not None:  # normalised with the shipped expert/random references
+        lo = res["reference_returns"]["random"]
+        assert lo == get_task("mpe/spread").spec.reference_returns["random"]  # the registry's
         assert res["score_mean"] == pytest.approx(
-            100 * (res["return_mean"] + 74.868) / (res["reference_returns"]["expert"] + 74.868))
+            100 * (res["return_mean"] - lo) / (res["reference_returns"]["expert"] - lo))
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r_["num_updates"] for r_ in rows] == [10, 20]
     assert all("losses/critic_td" in r_ and "par/expected_k" in r_ for r_ in rows)
@@ -91,9 +95,9 @@ def test_task_dataset_mismatch(tmp_path, spread_dataset):
 
 def test_converted_smac_dataset_trains_without_an_env(tmp_path):
     from plcql_ray.data.convert import convert_cfcql_smac
-    from tests.data.test_convert import _smac_file
+    from tests.layouts import smac_file
 
-    _smac_file(tmp_path / "3m.h5", lengths=(5, 4, 5, 3, 5, 5, 4, 5), T1=6, n=3,
+    smac_file(tmp_path / "3m.h5", lengths=(5, 4, 5, 3, 5, 5, 4, 5), T1=6, n=3,
                terminated=(1, 0, 1, 1, 0, 1, 1, 0))
     convert_cfcql_smac(tmp_path / "3m.h5", tmp_path / "data", task="smac/3m")
     out = tmp_path / "run"

@@ -15,8 +15,9 @@ from plcql_ray.behaviour.trainer import settings_for
 from plcql_ray.data import validate_dataset
 from plcql_ray.data.collect import collect
 from plcql_ray.data.reader import load_arrays
+from plcql_ray.envs import get_task
 
-RANDOM = -74.868  # mpe/spread random reference (1000 episodes)
+RANDOM = get_task("mpe/spread").spec.reference_returns["random"]  # the registry's (1000 ep.)
 
 
 @pytest.fixture(scope="module")

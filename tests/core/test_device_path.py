@@ -16,10 +16,11 @@ import pytest
 import torch
 from torch.overrides import TorchFunctionMode
 
+from plcql_ray.core.batch import Batch
 from plcql_ray.core.buffer import DeviceBuffer, MetricSums
 from plcql_ray.core.config import CoreConfig
 from plcql_ray.core.spec import AgentSpec
-from plcql_ray.core.update import Batch, PLCQLUpdater
+from plcql_ray.core.update import PLCQLUpdater
 
 HOST = {torch.Tensor.numpy, torch.Tensor.__array__, torch.Tensor.item, torch.Tensor.tolist,
         torch.Tensor.__float__, torch.Tensor.__int__, torch.Tensor.__bool__,

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import torch
 
+from plcql_ray.core.batch import Batch
 from plcql_ray.core.config import CoreConfig
 from plcql_ray.core.networks import PARPolicy
 from plcql_ray.core.par import sample_categorical
 from plcql_ray.core.spec import AgentSpec
-from plcql_ray.core.update import Batch, PLCQLUpdater, par_ppo_update
+from plcql_ray.core.update import PLCQLUpdater, par_ppo_update
 
 
 def test_par_policy_learns_state_dependent_k():

@@ -87,13 +87,6 @@ def test_discrete_logsumexp_respects_legal_mask():
     assert torch.isfinite(L.cf_logsumexp_discrete(q, none_legal, t([1.0]))).all()
 
 
-def test_conservative_penalty_hand_computed():
-    cf = t([[2.0, 4.0], [1.0, 1.0]])
-    qd = t([[1.0, 1.0], [0.0, 2.0]])
-    # alpha * sum_j mean_b (cf - qd) = 2 * ((1 + 3)/2 + (1 - 1)/2) = 4
-    assert L.conservative_penalty(cf, qd, 2.0).item() == pytest.approx(4.0)
-
-
 def test_actor_loss_continuous_cfcql_regulariser():
     q1 = t([[1.0, 3.0], [5.0, 7.0]])  # (n=2, B=2): mean 4
     # (B=2, n=2, A=3); agent 1 has two true dims, its third (padding) must not count
@@ -106,6 +99,11 @@ def test_actor_loss_continuous_cfcql_regulariser():
     agent1 = np.mean([th2(1.0) ** 2, th2(0.0) ** 2, th2(-1.0) ** 2, th2(2.0) ** 2])
     got = L.actor_loss_continuous(q1, pre, mask, reg=0.1).item()
     assert got == pytest.approx(-4.0 + 0.1 * (agent0 + agent1), rel=1e-6)
+    # on the pre-tanh values instead: unbounded, so it holds the actor off saturation
+    pre0 = np.mean([0.25, 1.0, 4.0, 0.0, 1.0, 4.0])
+    pre1 = np.mean([1.0, 0.0, 1.0, 4.0])
+    got = L.actor_loss_continuous(q1, pre, mask, reg=0.1, on="pre-tanh").item()
+    assert got == pytest.approx(-4.0 + 0.1 * (pre0 + pre1), rel=1e-6)
 
 
 def test_actor_loss_discrete_exact_expectation_and_entropy():

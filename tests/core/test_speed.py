@@ -6,9 +6,10 @@ import pytest
 import torch
 
 from plcql_ray.core import speed as S
+from plcql_ray.core.batch import random_batch
 from plcql_ray.core.config import ConfigError, CoreConfig
 from plcql_ray.core.spec import AgentSpec
-from plcql_ray.core.update import PLCQLUpdater, random_batch
+from plcql_ray.core.update import PLCQLUpdater
 
 NATIVE = S.Hardware("cpu", "test CPU", "AVX512", True, "CPU has amx_bf16")
 AVX2 = S.Hardware("cpu", "test CPU", "AVX2", False, "CPU has no avx512_bf16 or amx_bf16")

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from plcql_ray.bench import random_batch
+from plcql_ray.core.batch import random_batch
 from plcql_ray.core.config import ConfigError, CoreConfig
 from plcql_ray.core.spec import AgentSpec
 from plcql_ray.core.update import PLCQLUpdater
@@ -194,3 +194,34 @@ def test_config_validation_errors(kw, msg):
 def test_w1_ensemble_of_one_is_allowed():
     CoreConfig(variant="plcql-w1", ensemble_size=1).validate(3)
     CoreConfig(variant="k-n", ensemble_size=1).validate(3)
+
+
+@pytest.mark.parametrize("sampling", ["uniform", "uniform+policy"])
+def test_penalty_against_an_independent_oracle(sampling):
+    """xi_c recomputed row by row: every counterfactual joint action is built explicitly,
+    evaluated with the plain concatenated-input critic, and the logsumexp with its
+    importance correction assembled here, sharing no loss code with the update."""
+    import numpy as np
+
+    cfg = _cfg(variant="k-n", alpha=0.7, cql_samples=3, cql_sampling=sampling,
+               penalty_chunk=3)
+    up = PLCQLUpdater(cfg, SPEC, seed=0)
+    b = random_batch(SPEC, 8)
+    fast = float(up._penalty_backward(b, b.actions, gen=torch.Generator().manual_seed(5)))
+    cand, logd = up._cf_candidates(b, torch.Generator().manual_seed(5))  # the same draws
+    n, B, X = cand.shape[0], b.size, cand.shape[2]
+    logd = logd.expand(n, B, X) if torch.is_tensor(logd) else torch.zeros(n, B, X)
+    critic, lam = up.nets.critic, np.full(n, 1 / n)
+    total = 0.0
+    with torch.no_grad():
+        for j in range(cfg.ensemble):
+            for t in range(B):
+                for i in range(n):
+                    vals = []
+                    for m in range(X):
+                        joint = b.actions[t].clone()
+                        joint[i] = cand[i, t, m]
+                        q = critic.naive_forward(b.state[t:t + 1], joint[None])[j, 0]
+                        vals.append(float(q) - float(logd[i, t, m]))
+                    total += lam[i] * float(np.log(np.sum(np.exp(vals))))  # LSE_i, T = 1
+    assert fast == pytest.approx(total / B, rel=1e-4)

@@ -12,6 +12,7 @@ import pytest
 from plcql_ray.data import DatasetError, validate_dataset
 from plcql_ray.data.convert import convert_cfcql_smac, convert_omar
 from plcql_ray.data.reader import load_arrays
+from tests.layouts import smac_file
 
 
 def _omar_dir(tmp_path, obs_dims=(4, 4, 6), act_dim=2, lengths=(25, 25, 25), states=0,
@@ -146,33 +147,8 @@ def test_omar_checked_against_registered_task(tmp_path):
     assert card.generator["converted_from"] == "omar"
 
 
-def _smac_file(path, lengths=(5, 3, 4), T1=6, n=2, O=5, S=7, K=4, terminated=(1, 0, 1),
-               seed=0):
-    rng = np.random.default_rng(seed)
-    E = len(lengths)
-    avail = (rng.random((E, T1, n, K)) < 0.7).astype(np.int64)
-    avail[..., 0] = 1  # no-op always available
-    acts = np.zeros((E, T1, n, 1), np.int64)
-    filled = np.zeros((E, T1, 1), np.int64)
-    term = np.zeros((E, T1, 1), np.int64)
-    for e, L in enumerate(lengths):
-        filled[e, :L] = 1
-        term[e, L - 1] = terminated[e]
-        for t in range(L):
-            for i in range(n):
-                acts[e, t, i, 0] = rng.choice(np.flatnonzero(avail[e, t, i]))
-    data = dict(state=rng.normal(size=(E, T1, S)).astype(np.float32),
-                obs=rng.normal(size=(E, T1, n, O)).astype(np.float32), actions=acts,
-                avail_actions=avail, reward=rng.normal(size=(E, T1, 1)).astype(np.float32),
-                terminated=term, filled=filled)
-    with h5py.File(path, "w") as f:
-        for k, v in data.items():
-            f.create_dataset(k, data=v)
-    return data
-
-
 def test_cfcql_smac_rows_next_and_legal(tmp_path):
-    raw = _smac_file(tmp_path / "3m.h5")
+    raw = smac_file(tmp_path / "3m.h5")
     card = convert_cfcql_smac(tmp_path / "3m.h5", tmp_path / "out")
     validate_dataset(tmp_path / "out")
     assert card.task == "external/cfcql-smac-3m" and card.discrete
@@ -195,7 +171,7 @@ def test_cfcql_smac_rows_next_and_legal(tmp_path):
 
 
 def test_cfcql_smac_bad_files(tmp_path):
-    raw = _smac_file(tmp_path / "a.h5")
+    raw = smac_file(tmp_path / "a.h5")
     with h5py.File(tmp_path / "b.h5", "w") as f:
         for k, v in raw.items():
             if k != "avail_actions":
@@ -213,7 +189,7 @@ def test_cfcql_smac_bad_files(tmp_path):
 
 
 def test_convert_cli(tmp_path):
-    _smac_file(tmp_path / "m.h5")
+    smac_file(tmp_path / "m.h5")
     out = subprocess.run([sys.executable, "-m", "plcql_ray.data", "convert", "--from",
                           "cfcql-smac", str(tmp_path / "m.h5"), "--out", str(tmp_path / "o")],
                          capture_output=True, text=True)

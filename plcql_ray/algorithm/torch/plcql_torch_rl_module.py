@@ -8,8 +8,8 @@ from ray.rllib.core.columns import Columns
 from ray.rllib.core.rl_module.torch import TorchRLModule
 
 from plcql_ray.core.config import CoreConfig
+from plcql_ray.core.networks import PLCQLNetworks
 from plcql_ray.core.spec import AgentSpec
-from plcql_ray.core.update import PLCQLNetworks
 
 
 class PLCQLTorchRLModule(TorchRLModule):
