@@ -12,6 +12,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from plcql_ray.core.config import ConfigError
+from plcql_ray.data.collect import QUALITIES, collect
+from plcql_ray.data.schema import DatasetError
+from plcql_ray.data.validate import read_card
+from plcql_ray.envs import get_task
 from plcql_ray.paths import dataset_cache_path
 
 SCALES: dict[str, dict[str, int | None]] = {
@@ -39,9 +43,6 @@ def scale_label(path: Path, quality: str) -> str:
 
 
 def is_complete(path: Path) -> bool:
-    from plcql_ray.data.schema import DatasetError
-    from plcql_ray.data.validate import read_card
-
     if not (path / "card.json").exists():
         return False
     try:
@@ -57,8 +58,6 @@ def ensure_dataset(task: str, quality: str, transitions: int | None = None,
 
     ``transitions`` overrides the scale's size (cached under that number instead).
     """
-    from plcql_ray.data.collect import QUALITIES, collect
-
     if quality not in QUALITIES:
         raise ConfigError(f"unknown quality {quality!r}; available: {', '.join(QUALITIES)}")
     if transitions is None:
@@ -85,8 +84,6 @@ def ensure_dataset(task: str, quality: str, transitions: int | None = None,
 def build(task: str, scale: str = "small", seed: int = 0, qualities=None,
           progress: bool = True, log=print) -> dict[str, Path]:
     """All qualities of ``task`` at ``scale`` into the cache; complete ones are kept."""
-    from plcql_ray.data.collect import QUALITIES
-    from plcql_ray.envs import get_task
 
     get_task(task)  # unknown task: fail before anything is written
     out = {}

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from plcql_ray.data.collect import empty_card
 from plcql_ray.data.schema import DatasetCard, DatasetError
 from plcql_ray.data.writer import DatasetWriter
 from plcql_ray.envs import UnknownTaskError, get_task
@@ -273,7 +274,6 @@ def convert_cfcql_smac(src: str | Path, out: str | Path, task: str | None = None
 def _card(reg, name, n, obs_sizes, state_size, discrete, act_sizes=None, low=None, high=None,
           num_actions=None, episode_length=25, has_agent_rewards=False, source=("", ""),
           state_desc="as stored in the source", reward_desc="team reward as stored in the source"):
-    from plcql_ray.data.collect import empty_card
 
     kind, path = source
     generator = {"converted_from": kind, "source": Path(path).name}

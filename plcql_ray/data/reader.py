@@ -19,6 +19,7 @@ import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
 from plcql_ray.data.schema import CARD_FILE, DatasetCard, DatasetError, columns_for, to_numpy
+from plcql_ray.data.validate import read_card, validate_dataset
 
 
 def _is_uri(path: str | Path) -> bool:
@@ -28,8 +29,6 @@ def _is_uri(path: str | Path) -> bool:
 def load_card(path: str | Path) -> DatasetCard:
     """Read and type-check ``card.json`` from a local directory or a filesystem URI."""
     if not _is_uri(path):
-        from plcql_ray.data.validate import read_card
-
         return read_card(path)
     fs, root = pafs.FileSystem.from_uri(str(path))
     where = f"{str(path).rstrip('/')}/{CARD_FILE}"
@@ -60,12 +59,7 @@ def read_dataset(
     """
     import ray.data
 
-    if validate and not _is_uri(path):
-        from plcql_ray.data.validate import validate_dataset
-
-        card = validate_dataset(path)
-    else:
-        card = load_card(path)
+    card = validate_dataset(path) if validate and not _is_uri(path) else load_card(path)
     if not card.shards:
         raise DatasetError(f"{path}: dataset is empty (no shards in card.json)")
     return ray.data.read_parquet(shard_paths(path, card), columns=columns, **read_parquet_kwargs)
