@@ -1,7 +1,9 @@
 """The package's layers: imports point down only, at module level or inside functions.
 
-    core < envs < behaviour (policies, store, rollout) < data < behaviour (trainer,
-    pipeline) < evaluation < algorithm < entry points (train, tune, bench, data CLI)
+    core < envs < behaviour (policies, store, rollouts, the trainer and pipeline) < data
+    < evaluation < algorithm < entry points (train, tune, bench, data CLI)
+
+checked per module, and per package too (no two packages import each other).
 
 and plcql_ray/core never imports Ray.
 """
@@ -22,7 +24,6 @@ LAYERS = {
     "behaviour.policy": 3, "behaviour.store": 3, "behaviour.rollout": 3,
     "behaviour": 3,
     "data": 4,
-    "behaviour.trainer": 5, "behaviour.pipeline": 5,
     "evaluation": 6,
     "algorithm": 7,
     "ray_setup": 7,
@@ -88,6 +89,21 @@ def test_every_import_points_down_the_layers():
                 offenders.append(f"plcql_ray/{f.relative_to(PKG)}:{line} imports "
                                  f"plcql_ray.{other} (layer {layer_of(other)} > {mine})")
     assert not offenders, "\n".join(offenders)
+
+
+def test_no_two_packages_import_each_other():
+    edges = set()
+    for f in PKG.rglob("*.py"):
+        me = _module_name(f)
+        if not me or f.parent == PKG:
+            continue
+        mine = me.split(".")[0]
+        for _, other in _imports(f):
+            top = other.split(".")[0] if other else ""
+            if top and top != mine and (PKG / top).is_dir():
+                edges.add((mine, top))
+    both = sorted((a, b) for a, b in edges if (b, a) in edges and a < b)
+    assert not both, f"packages importing each other: {both}"
 
 
 def test_the_layer_table_knows_every_module():

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from plcql_ray.behaviour.rollout import rollout_returns
+from plcql_ray.behaviour.rollout import random_returns, rollout_returns
 from plcql_ray.behaviour.store import save_bundle
 from plcql_ray.behaviour.trainer import BehaviourTrainer, TrainSettings, settings_for
 
@@ -29,7 +29,6 @@ def normalised(r: float, lo: float, hi: float) -> float:
 def train_behaviour(task_id: str, out_dir: Path, settings: TrainSettings | None = None,
                     progress: bool = True, max_replay_snapshots: int = 10,
                     medium_candidates: int = 4, log=print) -> Path:
-    from plcql_ray.data.collect import evaluate_random_returns
     from plcql_ray.envs import get_task
 
     task = get_task(task_id)
@@ -52,7 +51,7 @@ def train_behaviour(task_id: str, out_dir: Path, settings: TrainSettings | None 
         spec_random = float(task.spec.reference_returns["random"])
     n_random = 1000 if task.spec.episode_length <= 100 else 100
     rand = spec_random if spec_random is not None else float(
-        evaluate_random_returns(task_id, n_random, seed=0, opponent=opponent).mean())
+        random_returns(task, n_random, seed=0, opponent=opponent).mean())
 
     final = main.snapshots[-1]
     n_ref = st.final_eval_episodes

@@ -7,7 +7,7 @@ import numpy as np
 
 from plcql_ray.behaviour.policy import TeamPolicy
 from plcql_ray.behaviour.store import shipped_opponent
-from plcql_ray.envs.rollout import TaskEnv, episode_returns
+from plcql_ray.envs.rollout import TaskEnv, episode_returns, random_policy
 
 
 def rollout_returns(task, policy: TeamPolicy, episodes: int, seed: int,
@@ -28,5 +28,18 @@ def rollout_returns(task, policy: TeamPolicy, episodes: int, seed: int,
     tenv = TaskEnv(task, opponent=opponent)
     try:
         return episode_returns(tenv, act, episodes, seed)
+    finally:
+        tenv.close()
+
+
+def random_returns(task, episodes: int, seed: int, opponent: TeamPolicy | None = None
+                   ) -> np.ndarray:
+    """Episode returns of the uniform-random policy (the 'random' reference), against
+    ``opponent`` (default: the task's shipped fixed agents, where it has any)."""
+    if task.opponent_ids and opponent is None:
+        opponent = shipped_opponent(task)
+    tenv = TaskEnv(task, opponent=opponent)
+    try:
+        return episode_returns(tenv, random_policy(task), episodes, seed)
     finally:
         tenv.close()

@@ -8,34 +8,18 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from plcql_ray.behaviour.rollout import random_returns
 from plcql_ray.behaviour.store import load_bundle, reference_returns, shipped_opponent
 from plcql_ray.core.config import ConfigError
 from plcql_ray.data.schema import DatasetCard
 from plcql_ray.data.writer import DatasetWriter
 from plcql_ray.envs import Task, get_task
-from plcql_ray.envs.rollout import MeanActor, Policy, TaskEnv, episode_returns, run_episode
+from plcql_ray.envs.rollout import MeanActor, Policy, TaskEnv, random_policy, run_episode
 
 # OMAR's four qualities: uniform-random actions; the final (expert) policy and the
 # half-normalised-return (medium) snapshot, both with the learner's exploration noise;
 # and medium-replay, what the learner collected until it reached medium.
 QUALITIES = ("random", "medium-replay", "medium", "expert")
-
-
-def random_policy(task: Task) -> Policy:
-    """Uniform over each agent's action box (continuous) or legal actions (discrete)."""
-    spec = task.spec
-    if spec.action_kind == "continuous":
-        low, high = spec.padded_bounds()
-
-        def act(obs, legal, rng):
-            return rng.uniform(low, high).astype(np.float32)
-    else:
-
-        def act(obs, legal, rng):
-            p = legal / legal.sum(axis=1, keepdims=True)
-            return np.array([rng.choice(len(pi), p=pi) for pi in p], np.int64)
-
-    return act
 
 
 def empty_card(task: Task, quality: str, behaviour_policy: str, seed: int | None) -> DatasetCard:
@@ -159,20 +143,15 @@ def collect(
     return writer.card
 
 
+def evaluate_random_returns(task_id: str, episodes: int = 1000, seed: int = 0,
+                            opponent: MeanActor | None = None) -> np.ndarray:
+    """Episode returns of the uniform-random policy (the 'random' reference)."""
+    return random_returns(get_task(task_id), episodes, seed, opponent)
+
+
 def task_env(task: Task, opponent: MeanActor | None = None) -> TaskEnv:
     """The task's environment with its fixed agents played by ``opponent`` (default: the
     shipped frozen ones, where the task has fixed agents)."""
     if task.opponent_ids and opponent is None:
         opponent = shipped_opponent(task)
     return TaskEnv(task, opponent=opponent)
-
-
-def evaluate_random_returns(task_id: str, episodes: int = 1000, seed: int = 0,
-                            opponent: MeanActor | None = None) -> np.ndarray:
-    """Episode returns of the uniform-random policy (the 'random' reference)."""
-    task = get_task(task_id)
-    tenv = task_env(task, opponent)
-    try:
-        return episode_returns(tenv, random_policy(task), episodes, seed)
-    finally:
-        tenv.close()

@@ -212,3 +212,20 @@ def episode_returns(tenv: TaskEnv, policy: Policy, episodes: int, seed: int,
     return np.array([float(run_episode(tenv, policy, rng, seed=seed if i == 0 else None,
                                        record=False)["reward"].sum())
                      for i in range(episodes)])
+
+
+def random_policy(task: Task) -> Policy:
+    """Uniform over each agent's action box (continuous) or legal actions (discrete)."""
+    spec = task.spec
+    if spec.action_kind == "continuous":
+        low, high = spec.padded_bounds()
+
+        def act(obs, legal, rng):
+            return rng.uniform(low, high).astype(np.float32)
+    else:
+
+        def act(obs, legal, rng):
+            p = legal / legal.sum(axis=1, keepdims=True)
+            return np.array([rng.choice(len(pi), p=pi) for pi in p], np.int64)
+
+    return act
