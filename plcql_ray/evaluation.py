@@ -14,10 +14,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from plcql_ray.behaviour.rollout import task_env
 from plcql_ray.core.config import CoreConfig
 from plcql_ray.core.networks import ContinuousActors, DiscreteActors
 from plcql_ray.core.spec import AgentSpec
-from plcql_ray.data.collect import task_env
 from plcql_ray.envs import get_task
 from plcql_ray.envs.rollout import episode_returns
 

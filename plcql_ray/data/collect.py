@@ -8,13 +8,13 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from plcql_ray.behaviour.rollout import random_returns
-from plcql_ray.behaviour.store import load_bundle, reference_returns, shipped_opponent
+from plcql_ray.behaviour.rollout import random_returns, task_env
+from plcql_ray.behaviour.store import load_bundle, reference_returns
 from plcql_ray.core.config import ConfigError
 from plcql_ray.data.schema import DatasetCard
 from plcql_ray.data.writer import DatasetWriter
 from plcql_ray.envs import Task, get_task
-from plcql_ray.envs.rollout import MeanActor, Policy, TaskEnv, random_policy, run_episode
+from plcql_ray.envs.rollout import MeanActor, Policy, random_policy, run_episode
 
 # OMAR's four qualities: uniform-random actions; the final (expert) policy and the
 # half-normalised-return (medium) snapshot, both with the learner's exploration noise;
@@ -147,11 +147,3 @@ def evaluate_random_returns(task_id: str, episodes: int = 1000, seed: int = 0,
                             opponent: MeanActor | None = None) -> np.ndarray:
     """Episode returns of the uniform-random policy (the 'random' reference)."""
     return random_returns(get_task(task_id), episodes, seed, opponent)
-
-
-def task_env(task: Task, opponent: MeanActor | None = None) -> TaskEnv:
-    """The task's environment with its fixed agents played by ``opponent`` (default: the
-    shipped frozen ones, where the task has fixed agents)."""
-    if task.opponent_ids and opponent is None:
-        opponent = shipped_opponent(task)
-    return TaskEnv(task, opponent=opponent)
