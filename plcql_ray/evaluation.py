@@ -45,7 +45,15 @@ def build_actors(spec: AgentSpec, cfg: CoreConfig, state: dict[str, Any]) -> tor
 def rollout_returns(task_id: str, spec: AgentSpec, cfg: CoreConfig, actor_state: dict,
                     episodes: int, seed: int) -> list[float]:
     """Episode returns of the deterministic decentralised actors (one process)."""
-    torch.set_num_threads(1)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one env, batch-1 inference: more threads only add overhead
+    try:
+        return _rollout_returns(task_id, spec, cfg, actor_state, episodes, seed)
+    finally:
+        torch.set_num_threads(threads)  # inline in a learner's process: leave it as it was
+
+
+def _rollout_returns(task_id, spec, cfg, actor_state, episodes, seed) -> list[float]:
     task = get_task(task_id)
     actor = build_actors(spec, cfg, actor_state)
 

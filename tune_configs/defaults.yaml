@@ -11,8 +11,8 @@ training:
   share_actor: false  # one actor for all agents with an agent-id input
   gamma: 0.95  # discount
   tau: 0.01  # Polyak rate of target critic and target actors
-  critic_lr: 0.01  # Adam learning rate of the Q ensemble
-  actor_lr: 0.01  # Adam learning rate of the actors
+  critic_lr: 0.001  # Adam learning rate of the Q ensemble (CFCQL: 0.01 on spread)
+  actor_lr: 0.001  # Adam learning rate of the actors (CFCQL: 0.01 on spread)
   target_noise: 0.05  # target-policy smoothing sigma (fraction of half-range)
   target_noise_clip: 0.1  # clip of that noise (same units)
   policy_delay: 5  # critic updates per actor update (CFCQL's ca_ratio: a round)

@@ -57,6 +57,9 @@ class PLCQLConfig(AlgorithmConfig):
         self.eval_episodes = d["eval_episodes"]  # episodes per evaluation
         self.eval_workers = d["eval_workers"]  # parallel Ray workers for evaluation
         self.eval_num_cpus = d["eval_num_cpus"]  # CPUs per evaluation worker
+        # base of the evaluation episodes' seeds; None: the training seed. A fixed value
+        # plays every run (variant, training seed) on the same episodes.
+        self.eval_seed: int | None = None
         self._card: DatasetCard | None = None
         self._is_online = False  # offline only: no env runners (evaluation is our own)
 
@@ -177,11 +180,15 @@ class PLCQLConfig(AlgorithmConfig):
         return self
 
     def evaluation_plcql(self, *, interval: int | None = None, episodes: int | None = None,
-                         workers: int | None = None, num_cpus: float | None = None
-                         ) -> PLCQLConfig:
-        """Evaluation of the decentralised actors in the task's real environment."""
+                         workers: int | None = None, num_cpus: float | None = None,
+                         seed: int | None = None) -> PLCQLConfig:
+        """Evaluation of the decentralised actors in the task's real environment.
+
+        ``seed``: the evaluation episodes' seeds start there (default: the training seed),
+        so runs that share it are scored on the same episodes."""
         for name, v in (("eval_interval", interval), ("eval_episodes", episodes),
-                        ("eval_workers", workers), ("eval_num_cpus", num_cpus)):
+                        ("eval_workers", workers), ("eval_num_cpus", num_cpus),
+                        ("eval_seed", seed)):
             if v is not None:
                 setattr(self, name, v)
         return self
@@ -284,7 +291,8 @@ class PLCQL(Algorithm):
     @classmethod
     @override(Algorithm)
     def default_resource_request(cls, config):
-        """RLlib's bundles (main process, learners) plus one per evaluation worker.
+        """RLlib's bundles (main process, learners) plus one per evaluation worker (none
+        when a single worker plays inline).
 
         Tune captures a trial's child tasks (the evaluation workers) in its placement
         group, so they need bundles of their own. Ray Data's read and pre-learner tasks
@@ -297,7 +305,8 @@ class PLCQL(Algorithm):
         pgf = super().default_resource_request(config)
         cfg = config if isinstance(config, AlgorithmConfig) else \
             cls.get_default_config().update_from_dict(config)
-        extra = [{"CPU": cfg.eval_num_cpus}] * cfg.eval_workers
+        # one worker plays inline in the algorithm's own process: no bundle of its own
+        extra = [{"CPU": cfg.eval_num_cpus}] * cfg.eval_workers if cfg.eval_workers > 1 else []
         return PlacementGroupFactory(bundles=pgf.bundles + extra, strategy=pgf.strategy)
 
     @override(Algorithm)
@@ -362,7 +371,8 @@ class PLCQL(Algorithm):
         cfg = self.config
         res = evaluate(cfg.dataset_card.task, cfg.agent_spec(), cfg.core_config(),
                        self.actor_state(), episodes or cfg.eval_episodes, cfg.eval_workers,
-                       seed=int(cfg.seed or 0) + 100_003 * (self.iteration + 1),
+                       seed=int(cfg.eval_seed if cfg.eval_seed is not None else cfg.seed or 0)
+                       + 100_003 * (self.iteration + 1),
                        card=cfg.dataset_card, num_cpus_per_worker=cfg.eval_num_cpus)
         self._last_eval = res
         self._last_eval_iteration = self.iteration + 1

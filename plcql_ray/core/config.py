@@ -49,8 +49,8 @@ class CoreConfig:
     # --- TD learning ---
     gamma: float = 0.95  # discount
     tau: float = 0.01  # Polyak rate of target critic and target actors
-    critic_lr: float = 0.01  # Adam learning rate of the Q ensemble
-    actor_lr: float = 0.01  # Adam learning rate of the actors
+    critic_lr: float = 1e-3  # Adam learning rate of the Q ensemble (CFCQL: 0.01 on spread)
+    actor_lr: float = 1e-3  # Adam learning rate of the actors (CFCQL: 0.01 on spread)
     target_noise: float = 0.05  # target-policy smoothing sigma (fraction of half-range)
     target_noise_clip: float = 0.1  # clip of that noise (same units)
     policy_delay: int = 5  # critic updates per actor update (CFCQL's ca_ratio: a round)

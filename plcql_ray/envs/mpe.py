@@ -98,6 +98,92 @@ class MPESpread(MPETask):
         return {"reward_scale": 1.0, "state_source": "obs"}
 
 
+# OMAR's cooperative navigation (the paper's CN, through mpe2's scenario API) ------------
+
+OMAR_COVER_CAP = 10.0  # per-landmark cap of 1 / (nearest agent's distance)
+OMAR_COLLISION = 5.0  # penalty per other agent an agent overlaps
+
+
+def _omar_spread_module():
+    """An mpe2 ``simple_spread`` whose reward is OMAR's (and CFCQL's) modified one.
+
+    Built from mpe2's own parts: its ``Scenario`` (world, observations, collisions
+    unchanged) with ``reward`` overridden, and its ``SimpleEnv`` with ``local_ratio=None``
+    so that each agent's reward is exactly the scenario's: the sum over landmarks of
+    ``min(1 / d_min, 10)`` (``d_min`` the nearest agent's distance) minus 5 for each other
+    agent it collides with. Mostly positive, where mpe2's is a negative distance.
+    """
+    from gymnasium.utils import EzPickle
+    from mpe2._mpe_utils.simple_env import SimpleEnv, make_env
+    from mpe2.simple_spread.simple_spread import Scenario
+    from pettingzoo.utils.conversions import parallel_wrapper_fn
+
+    class OmarScenario(Scenario):
+        def reward(self, agent, world) -> float:
+            rew = 0.0
+            for lm in world.landmarks:
+                d = min(float(np.linalg.norm(a.state.p_pos - lm.state.p_pos))
+                        for a in world.agents)
+                rew += OMAR_COVER_CAP if d * OMAR_COVER_CAP <= 1.0 else 1.0 / d
+            if agent.collide:
+                rew -= OMAR_COLLISION * sum(
+                    1 for a in world.agents if a is not agent and self.is_collision(a, agent))
+            return rew
+
+    class raw_env(SimpleEnv, EzPickle):  # noqa: N801  (PettingZoo's naming)
+        def __init__(self, N: int = 3, max_cycles: int = 25, continuous_actions: bool = False,
+                     render_mode: str | None = None):
+            EzPickle.__init__(self, N=N, max_cycles=max_cycles,
+                              continuous_actions=continuous_actions, render_mode=render_mode)
+            scenario = OmarScenario()
+            SimpleEnv.__init__(self, scenario=scenario, world=scenario.make_world(N),
+                               render_mode=render_mode, max_cycles=max_cycles,
+                               continuous_actions=continuous_actions, local_ratio=None)
+            self.metadata["name"] = "simple_spread_omar"
+
+    class module:  # what MPETask expects of an mpe2 module
+        __name__ = "mpe2.simple_spread_v3 (OMAR reward)"
+        parallel_env = staticmethod(parallel_wrapper_fn(make_env(raw_env)))
+
+    return module
+
+
+class MPESpreadOmar(MPESpread):
+    """``mpe/spread-omar``: the paper's cooperative navigation (OMAR's reward).
+
+    Same world, observations, actions and state as ``mpe/spread``; each agent's reward
+    is OMAR's ``sum_l min(1 / d_min(l), 10) - 5 x collisions`` (see
+    ``_omar_spread_module``); the team reward sums the three. CFCQL trains on one
+    agent's reward, so the training scale is 1/n as on tag and world.
+    """
+
+    def __init__(self):
+        self._module = _omar_spread_module()
+        self._kwargs = dict(N=3, max_cycles=25, continuous_actions=True)
+        env = self.make_env()
+        agents = tuple(env.possible_agents)
+        obs_sizes = tuple(int(env.observation_space(a).shape[0]) for a in agents)
+        spaces = [env.action_space(a) for a in agents]
+        self.spec = TaskSpec(
+            task_id="mpe/spread-omar",
+            agent_ids=agents,
+            obs_sizes=obs_sizes,
+            **_action_fields(spaces, False),
+            state_size=int(sum(obs_sizes)),
+            episode_length=25,
+            reward="sum of the agents' OMAR rewards: sum_l min(1/d_min, 10) - 5 per collision",
+            env_settings={"env": "mpe2.simple_spread_v3 scenario, OMAR reward",
+                          "cover_cap": OMAR_COVER_CAP, "collision_penalty": OMAR_COLLISION,
+                          **self._kwargs},
+            reference_returns=self._references("mpe/spread-omar",
+                                               SPREAD_RANDOM_RETURNS.get("omar")),
+        )
+        env.close()
+
+    def training_defaults(self) -> dict:
+        return {"reward_scale": 1.0 / self.spec.n_agents, "state_source": "obs"}
+
+
 class MPEWithOpponents(MPETask):
     """An mpe2 scenario where one side learns and the other side is a frozen policy.
 
@@ -185,5 +271,6 @@ register_task(r"mpe/spread-discrete", "mpe/spread-discrete",
               lambda m: MPESpread(3, discrete=True))
 register_task(r"mpe/spread-n(?P<n>[1-9][0-9]*)-discrete", "mpe/spread-n6-discrete",
               lambda m: MPESpread(int(m["n"]), discrete=True))
+register_task(r"mpe/spread-omar", "mpe/spread-omar", lambda m: MPESpreadOmar())
 register_task(r"mpe/tag", "mpe/tag", lambda m: _tag())
 register_task(r"mpe/world", "mpe/world", lambda m: _world())

@@ -1,0 +1,76 @@
+"""``python -m plcql_ray.experiments``: run an experiment grid, or report on one.
+
+    python -m plcql_ray.experiments run experiments/ablation_spread.yaml [--output DIR]
+        [--address auto] [--resume]
+    python -m plcql_ray.experiments report DIR
+
+``run`` trains every cell of the file as a Ray Tune trial of the RLlib PLCQL algorithm
+(as many at once as the cluster's resources allow, each checkpointed and retried from
+its checkpoint on failure) and then writes the report; ``--resume`` continues an
+interrupted grid without rerunning finished trials. ``report`` (re)writes
+``results.md``, ``results.csv`` and the curves from what the trials recorded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from plcql_ray.core.config import ConfigError
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m plcql_ray.experiments", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run", help="run (or --resume) an experiment grid, then report")
+    r.add_argument("file", help="experiment YAML, e.g. experiments/smoke.yaml")
+    r.add_argument("--output", help="directory or URI (default results/experiments/<name>)")
+    r.add_argument("--address", help="Ray cluster address (default: running cluster or local)")
+    r.add_argument("--resume", action="store_true", help="continue an interrupted grid")
+    r.add_argument("--dry-run", action="store_true", help="list the cells and exit")
+    rep = sub.add_parser("report", help="write results.md/results.csv/curves for DIR")
+    rep.add_argument("dir")
+    args = p.parse_args(argv)
+
+    from plcql_ray.experiments.report import write_report
+
+    if args.cmd == "report":
+        try:
+            md = write_report(args.dir)
+        except ConfigError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        print(f"report: {md}")
+        return 0
+
+    from plcql_ray.experiments.runner import run_experiment
+    from plcql_ray.experiments.spec import load_experiment
+    from plcql_ray.paths import results_dir
+
+    try:
+        exp = load_experiment(args.file)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(exp.describe(), flush=True)
+    if args.dry_run:
+        for c in exp.cells:
+            t = c.trial
+            print(f"  {c.name}: {t['num_updates']} updates, {t['eval_episodes']} episodes "
+                  f"every {t['eval_every']}, batch {t['batch_size']}")
+        return 0
+    out = Path(args.output) if args.output else results_dir() / "experiments" / exp.name
+    try:
+        run_experiment(exp, out, address=args.address, resume=args.resume)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    md = write_report(out)
+    print(f"report: {md}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

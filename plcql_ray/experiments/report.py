@@ -1,0 +1,306 @@
+"""``report DIR``: tables, confidence intervals and curves of an experiment's trials.
+
+Reads only what the runs wrote (Tune's per-trial ``result.json`` and the runner's
+``experiment.json``); no number is typed in. Per cell (task, quality, variant label):
+the run score over seeds as mean ± standard deviation and a 95% percentile-bootstrap CI
+of the mean, the last evaluation alone beside it, and the compute the cell used. Across
+tasks: each variant's IQM with a 95% stratified-bootstrap CI (``stats``). Pictures: per
+task, the evaluation curves (mean and 95% CI over seeds, one line per variant) and the
+PAR policy's ``E[k | s']`` for the variants that learn k.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import math
+import platform
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from plcql_ray.experiments import stats
+from plcql_ray.experiments.runner import GRID_FILE
+from plcql_ray.experiments.spec import Cell
+
+
+@dataclass
+class RunRecord:
+    """One trial as its results say: its evaluations and what it cost."""
+
+    cell: Cell
+    evals: list[tuple[float, float]] = field(default_factory=list)  # (updates, value)
+    expected_k: list[tuple[float, float]] = field(default_factory=list)
+    iterations: int = 0
+    target_iterations: int = 0
+    time_s: float = 0.0
+    cpus: float = 0.0
+    gpus: float = 0.0
+    metric: str = "score"  # "score" (normalised) or "return"
+
+    @property
+    def finished(self) -> bool:
+        return self.target_iterations > 0 and self.iterations >= self.target_iterations
+
+    def score(self, last: int) -> float:
+        vals = [v for _, v in self.evals[-last:]]
+        return float(np.mean(vals)) if vals else float("nan")
+
+    @property
+    def last_eval(self) -> float:
+        return self.evals[-1][1] if self.evals else float("nan")
+
+
+def _learner(row: dict[str, Any]) -> dict[str, Any]:
+    return (row.get("learners") or {}).get("default_policy") or {}
+
+
+def read_trial(trial_dir: Path) -> RunRecord | None:
+    """A trial directory's record (None if it has no result rows yet)."""
+    params = trial_dir / "params.json"
+    results = trial_dir / "result.json"
+    if not params.exists() or not results.exists():
+        return None
+    cell = Cell.from_dict(json.loads(params.read_text())["cell"])
+    rows: dict[int, dict[str, Any]] = {}
+    for line in results.read_text().splitlines():
+        if line.strip():
+            r = json.loads(line)
+            rows[int(r["training_iteration"])] = r  # a retried iteration: its last report
+    if not rows:
+        return None
+    rec = RunRecord(cell=cell)
+    for it in sorted(rows):
+        r = rows[it]
+        ev = r.get("eval") or {}
+        upd = float(_learner(r).get("num_updates", it * cell.trial["eval_every"]))
+        if ev.get("iteration") == it:  # an evaluation that ran in this iteration
+            if ev.get("score_mean") is not None:
+                rec.evals.append((upd, float(ev["score_mean"])))
+            elif ev.get("return_mean") is not None:
+                rec.metric = "return"
+                rec.evals.append((upd, float(ev["return_mean"])))
+        ek = _learner(r).get("par/expected_k")
+        if ek is not None and not (isinstance(ek, float) and math.isnan(ek)):
+            rec.expected_k.append((upd, float(ek)))
+    last = rows[max(rows)]
+    exp = last.get("experiment") or {}
+    rec.iterations = int(last["training_iteration"])
+    rec.target_iterations = int(exp.get("iterations", cell.trial["num_updates"]
+                                        // cell.trial["eval_every"]))
+    # training time, plus the set-up of the process that ran the last iteration
+    rec.time_s = float(last.get("time_total_s", 0.0)) + float(exp.get("setup_s", 0.0))
+    rec.cpus, rec.gpus = float(exp.get("cpus", 0.0)), float(exp.get("gpus", 0.0))
+    return rec
+
+
+def dataset_digest(path: str) -> str | None:
+    """SHA-256 over the dataset's shard checksums (in order), from its card."""
+    card = Path(path) / "card.json"
+    if not card.exists():
+        return None
+    shards = json.loads(card.read_text()).get("shards") or []
+    h = hashlib.sha256()
+    for s in shards:
+        h.update(f"{s['file']}:{s['sha256']}\n".encode())
+    return h.hexdigest()
+
+
+def _fmt(x: float, nd: int = 1) -> str:
+    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
+
+
+def summarise(records: list[RunRecord], cells: list[Cell], last: int) -> list[dict[str, Any]]:
+    """One row per (task, quality, label) in the experiment's order."""
+    by: dict[tuple[str, str, str], list[RunRecord]] = defaultdict(list)
+    for r in records:
+        by[(r.cell.task, r.cell.quality, r.cell.label)].append(r)
+    order: list[tuple[str, str, str]] = []
+    expected: dict[tuple[str, str, str], int] = defaultdict(int)
+    for c in cells:
+        key = (c.task, c.quality, c.label)
+        if key not in expected:
+            order.append(key)
+        expected[key] += 1
+    rows = []
+    for key in order:
+        runs = sorted(by.get(key, []), key=lambda r: r.cell.seed)
+        done = [r for r in runs if r.finished and r.evals]
+        scores = [r.score(last) for r in done]
+        lasts = [r.last_eval for r in done]
+        m, lo, hi = stats.bootstrap_mean_ci(scores) if scores else (math.nan,) * 3
+        rows.append({
+            "task": key[0], "quality": key[1], "variant": key[2],
+            "seeds_done": len(done), "seeds": expected[key],
+            "metric": done[0].metric if done else "",
+            "score_mean": m, "score_std": float(np.std(scores, ddof=1)) if len(scores) > 1
+            else math.nan, "ci_low": lo, "ci_high": hi,
+            "last_mean": float(np.mean(lasts)) if lasts else math.nan,
+            "seed_scores": " ".join(f"{s:.1f}" for s in scores),
+            "cpu_hours": sum(r.time_s * r.cpus for r in runs) / 3600.0,
+            "gpu_hours": sum(r.time_s * r.gpus for r in runs) / 3600.0,
+            "status": ("done" if len(done) == expected[key] else
+                       "not run" if not runs else f"{len(done)}/{expected[key]} seeds done"),
+        })
+    return rows
+
+
+def aggregate(rows_runs: dict[str, list[list[float]]]) -> list[dict[str, Any]]:
+    """Per variant: IQM and mean across tasks with 95% stratified-bootstrap CIs."""
+    out = []
+    for label, groups in rows_runs.items():
+        if not any(groups):
+            continue
+        q, qlo, qhi = stats.stratified_bootstrap_ci(groups, stats.iqm)
+        m, mlo, mhi = stats.stratified_bootstrap_ci(groups, stats.mean)
+        out.append({"variant": label, "tasks": sum(1 for g in groups if g),
+                    "runs": sum(len(g) for g in groups), "iqm": q, "iqm_low": qlo,
+                    "iqm_high": qhi, "mean": m, "mean_low": mlo, "mean_high": mhi})
+    return out
+
+
+def _curve_band(runs: list[list[tuple[float, float]]]):
+    """Updates, mean and 95% bootstrap CI over runs at the updates every run reached."""
+    if not runs:
+        return None
+    common = sorted(set.intersection(*[{u for u, _ in r} for r in runs]))
+    if not common:
+        return None
+    xs, ms, los, his = [], [], [], []
+    for u in common:
+        vals = [dict(r)[u] for r in runs]
+        m, lo, hi = stats.bootstrap_mean_ci(vals, reps=500)
+        xs.append(u), ms.append(m), los.append(lo), his.append(hi)
+    return np.array(xs), np.array(ms), np.array(los), np.array(his)
+
+
+def plot_task(records: list[RunRecord], labels: list[str], path: Path, title: str,
+              par_labels: set[str]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
+    metric = records[0].metric if records else "score"
+    for label in labels:
+        runs = [r for r in records if r.cell.label == label]
+        band = _curve_band([r.evals for r in runs if r.evals])
+        if band is not None:
+            x, m, lo, hi = band
+            (line,) = a1.plot(x, m, marker="o", ms=3, label=f"{label} (n={len(runs)})")
+            a1.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2)
+        if label in par_labels:
+            band = _curve_band([r.expected_k for r in runs if r.expected_k])
+            if band is not None:
+                x, m, lo, hi = band
+                (line,) = a2.plot(x, m, label=label)
+                a2.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2)
+    a1.set_xlabel("critic updates")
+    a1.set_ylabel("normalised score" if metric == "score" else "episode return")
+    a1.set_title(f"{title}: evaluation, mean and 95% CI over seeds")
+    a1.legend(fontsize=7, loc="best")
+    a2.set_xlabel("critic updates")
+    a2.set_ylabel("E[k | s']")
+    a2.set_title("PAR policy: expected agents replaced")
+    if a2.lines:
+        a2.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_report(directory: str | Path) -> Path:
+    """Write results.md, results.csv and the PNGs into ``directory``; returns results.md."""
+    from plcql_ray.core.config import CoreConfig
+
+    d = Path(directory)
+    meta_file = d / GRID_FILE
+    if not meta_file.exists():
+        from plcql_ray.core.config import ConfigError
+
+        raise ConfigError(f"{d}: no {GRID_FILE}; not an experiment directory made by "
+                          "`python -m plcql_ray.experiments run`")
+    meta = json.loads(meta_file.read_text())
+    cells = [Cell.from_dict(c) for c in meta["cells"]]
+    exp_dir = d / meta["name"]
+    records = [r for p in sorted(exp_dir.glob("*/")) if (r := read_trial(p)) is not None]
+    last = cells[0].trial["last_evals"] if cells else 3
+    rows = summarise(records, cells, last)
+
+    labels = list(dict.fromkeys(c.label for c in cells))
+    tasks = list(dict.fromkeys((c.task, c.quality) for c in cells))
+    par_labels = {c.label for c in cells
+                  if CoreConfig.from_dict(c.training).spec.target == "par"}
+    groups: dict[str, list[list[float]]] = {lb: [] for lb in labels}
+    for (task, quality) in tasks:
+        for lb in labels:
+            done = [r for r in records if (r.cell.task, r.cell.quality, r.cell.label)
+                    == (task, quality, lb) and r.finished and r.evals and r.metric == "score"]
+            groups[lb].append([r.score(last) for r in done])
+    agg = aggregate(groups)
+
+    with open(d / "results.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["task"])
+        w.writeheader()
+        w.writerows(rows)
+    pictures = []
+    for (task, quality) in tasks:
+        recs = [r for r in records if (r.cell.task, r.cell.quality) == (task, quality)]
+        if recs:
+            name = f"curves_{task.replace('/', '-')}_{quality}.png"
+            plot_task(recs, labels, d / name, f"{task} {quality}", par_labels)
+            pictures.append(name)
+
+    t0 = cells[0].trial if cells else {}
+    lines = [f"# Experiment `{meta['name']}`", "",
+             f"- file: `{meta['file']}`; protocol `{meta['protocol']}`: "
+             f"{meta.get('protocol_describe', '')}",
+             "- made by: `python -m plcql_ray.experiments run "
+             f"{meta['file']} --output {d}` then `python -m plcql_ray.experiments report {d}`",
+             f"- machine: {meta.get('machine', platform.processor() or platform.machine())}",
+             f"- evaluation: deterministic decentralised actors, {t0.get('eval_episodes')} "
+             f"episodes every {t0.get('eval_every')} updates (episode seeds from "
+             f"{t0.get('eval_seed')}, the same for every variant and seed); a run's score is "
+             f"the mean of its last {last} evaluations; 'last' is the final evaluation alone",
+             "- statistics: mean ± standard deviation over seeds; 95% percentile-bootstrap CI "
+             "of the mean over seeds (2,000 resamples); across tasks the IQM and the mean "
+             "with 95% stratified-bootstrap CIs (rliable's definitions, "
+             "`plcql_ray/experiments/stats.py`)", ""]
+    lines += ["## Datasets", "", "| task | quality | path | SHA-256 of shard checksums |",
+              "|---|---|---|---|"]
+    for key, path in meta.get("datasets", {}).items():
+        t, q = key.split("|")
+        lines.append(f"| {t} | {q} | `{Path(path).name}` | `{dataset_digest(path) or '?'}` |")
+    lines += ["", "## Per task", "",
+              "| task | quality | variant | seeds | score mean ± std | 95% CI | last | "
+              "per-seed scores | CPU-h | GPU-h | status |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(
+            f"| {r['task']} | {r['quality']} | {r['variant']} | {r['seeds_done']}/{r['seeds']} "
+            f"| {_fmt(r['score_mean'])} ± {_fmt(r['score_std'])} | "
+            f"[{_fmt(r['ci_low'])}, {_fmt(r['ci_high'])}] | {_fmt(r['last_mean'])} | "
+            f"{r['seed_scores'] or '—'} | {r['cpu_hours']:.2f} | {r['gpu_hours']:.2f} | "
+            f"{r['status']} |")
+    if agg:
+        lines += ["", "## Across tasks (normalised scores)", "",
+                  "| variant | tasks | runs | IQM | 95% CI | mean | 95% CI |",
+                  "|---|---|---|---|---|---|---|"]
+        for a in agg:
+            lines.append(f"| {a['variant']} | {a['tasks']} | {a['runs']} | {_fmt(a['iqm'])} | "
+                         f"[{_fmt(a['iqm_low'])}, {_fmt(a['iqm_high'])}] | {_fmt(a['mean'])} "
+                         f"| [{_fmt(a['mean_low'])}, {_fmt(a['mean_high'])}] |")
+    total_cpu = sum(r["cpu_hours"] for r in rows)
+    total_gpu = sum(r["gpu_hours"] for r in rows)
+    lines += ["", f"Compute: {total_cpu:.2f} CPU-hours, {total_gpu:.2f} GPU-hours "
+              "(trial wall time x the CPUs/GPUs its placement group held).", ""]
+    for p in pictures:
+        lines += [f"![{p}]({p})", ""]
+    md = d / "results.md"
+    md.write_text("\n".join(lines))
+    return md

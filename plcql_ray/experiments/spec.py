@@ -1,0 +1,238 @@
+"""Experiment files: a grid of (task, quality, variant, seed) cells and their protocol.
+
+An experiment file (``experiments/*.yaml``)::
+
+    name: ablation_spread
+    protocol: small                 # small | paper (budgets and evaluation, below)
+    seeds: [0, 1, 2, 3, 4]
+    tasks:
+      - {task: mpe/spread, quality: medium-replay}
+      - {task: mpe/tag, quality: expert, training: {alpha: 2.0}}   # per-task fields
+      - {task: mpe/world, quality: random, dataset: s3://bucket/world-random}  # own data
+    variants:                       # label -> PLCQL fields of that row
+      plcql: {variant: plcql}
+      fixed-k1: {variant: fixed-k, k: 1}
+    training: {}                    # PLCQL fields for every cell (the variants' win)
+    trial: {}                       # overrides of the protocol's run settings
+
+Every error names the file and the key. The evaluation protocol is the same for every
+cell of a file: the evaluation episodes are seeded from ``eval_seed`` (the same episodes
+for every variant and seed), and a run's score is the mean of its last ``last_evals``
+evaluations (the last one alone is reported beside it).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from plcql_ray.core.config import ConfigError, CoreConfig
+from plcql_ray.defaults import SPEED_TRAINING
+
+# Run settings of a trial and their defaults (a protocol changes the budgets).
+TRIAL_KEYS: dict[str, Any] = {
+    "num_updates": None,  # from the protocol
+    "eval_every": None,  # updates between evaluations (from the protocol)
+    "eval_episodes": None,  # per evaluation (from the protocol)
+    "last_evals": 3,  # the score averages the last N evaluations
+    "eval_seed": 1_000_003,  # base seed of every evaluation's episodes
+    "batch_size": 1024,
+    "num_learners": 0,
+    "num_cpus_per_learner": 1,
+    "num_gpus_per_learner": 0,
+    "eval_workers": 1,  # 1: evaluation plays inline in the trial's process
+    "eval_num_cpus": 0.5,
+    "data_num_cpus": 0.5,
+    "dataset_scale": None,  # from the protocol: "small" or "paper"
+    "dataset_seed": 0,  # every cell of a task reads the same dataset
+    "max_failures": 2,  # retries of a failed trial from its last checkpoint
+}
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """Budgets and evaluation of a protocol; per task family where they differ."""
+
+    name: str
+    scale: str
+    updates: dict[str, int]  # task-id prefix -> critic updates ("" matches every task)
+    evals_per_run: int  # evaluations over the run (eval_every = updates / this)
+    episodes: dict[str, int]  # task-id prefix -> episodes per evaluation
+    describe: str
+
+    def _lookup(self, table: dict[str, int], task: str) -> int:
+        best = max((p for p in table if task.startswith(p)), key=len)
+        return table[best]
+
+    def settings(self, task: str) -> dict[str, Any]:
+        n = self._lookup(self.updates, task)
+        return {"num_updates": n, "eval_every": n // self.evals_per_run,
+                "eval_episodes": self._lookup(self.episodes, task),
+                "dataset_scale": self.scale}
+
+
+PROTOCOLS: dict[str, Protocol] = {
+    # CFCQL's own budgets: spread and tag 200k env steps at one round (5 critic updates)
+    # per 100 steps = 10,000 critic updates; world one round per 20 of 100k = 25,000;
+    # HalfCheetah one round per 10 of 1M = 500,000. Datasets at OMAR's sizes.
+    "paper": Protocol(
+        "paper", "paper", {"": 10_000, "mpe/world": 25_000, "mamujoco/": 500_000}, 10,
+        {"": 100, "mamujoco/": 10},
+        "CFCQL's budgets (10,000 critic updates on spread and tag, 25,000 on world, "
+        "500,000 on HalfCheetah), paper-scale datasets, 10 evaluations per run"),
+    # What the 2-core machine runs: the ablation (2 tasks x 5 variants x 5 seeds) within
+    # 2.5 hours; see docs/results.md for the seed-to-seed spread this gives.
+    "small": Protocol(
+        "small", "small", {"": 1_500, "mamujoco/": 3_000}, 6,
+        {"": 100, "mamujoco/": 10},
+        "1,500 critic updates on MPE (3,000 on MaMuJoCo), small datasets, 6 evaluations "
+        "per run"),
+}
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One trial: a task, a quality, a labelled variant and a seed."""
+
+    task: str
+    quality: str
+    label: str
+    seed: int
+    training: dict[str, Any] = field(default_factory=dict, hash=False)  # PLCQL fields
+    trial: dict[str, Any] = field(default_factory=dict, hash=False)  # run settings
+
+    @property
+    def name(self) -> str:
+        return re.sub(r"[^A-Za-z0-9_.-]+", "-",
+                      f"{self.task}-{self.quality}-{self.label}-s{self.seed}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"task": self.task, "quality": self.quality, "label": self.label,
+                "seed": self.seed, "training": dict(self.training), "trial": dict(self.trial)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Cell:
+        return cls(d["task"], d["quality"], d["label"], int(d["seed"]),
+                   dict(d.get("training") or {}), dict(d.get("trial") or {}))
+
+
+@dataclass
+class Experiment:
+    name: str
+    path: str
+    protocol: Protocol
+    seeds: list[int]
+    tasks: list[tuple[str, str]]
+    variants: dict[str, dict[str, Any]]
+    training: dict[str, Any]
+    trial: dict[str, Any]
+    cells: list[Cell]
+
+    def describe(self) -> str:
+        return (f"experiment {self.name!r} ({self.path}): {len(self.tasks)} task(s) x "
+                f"{len(self.variants)} variant(s) x {len(self.seeds)} seed(s) = "
+                f"{len(self.cells)} trials, protocol {self.protocol.name!r}")
+
+
+KNOWN_KEYS = ("name", "protocol", "seeds", "tasks", "variants", "training", "trial")
+
+
+def _check_training(fields: dict[str, Any], where: str) -> None:
+    core = set(CoreConfig.__dataclass_fields__)
+    if not isinstance(fields, dict):
+        raise ConfigError(f"{where}: expected a mapping of PLCQL fields, found {fields!r}")
+    bad = sorted(set(fields) - core)
+    if bad:
+        raise ConfigError(f"{where}: unknown PLCQL field(s) {bad}")
+
+
+def load_experiment(path: str | Path) -> Experiment:
+    """Parse and validate an experiment file into its cells (no Ray, no data read)."""
+    from plcql_ray.envs import is_registered
+
+    path = Path(path)
+    where = str(path)
+    if not path.exists():
+        raise ConfigError(f"{where}: no such experiment file")
+    try:
+        y = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{where}: not valid YAML ({e})") from None
+    if not isinstance(y, dict):
+        raise ConfigError(f"{where}: expected a mapping at the top level")
+    unknown = sorted(set(y) - set(KNOWN_KEYS))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown}; known: {list(KNOWN_KEYS)}")
+    proto_name = y.get("protocol", "small")
+    if proto_name not in PROTOCOLS:
+        raise ConfigError(f"{where}: protocol: expected one of {sorted(PROTOCOLS)}, "
+                          f"found {proto_name!r}")
+    protocol = PROTOCOLS[proto_name]
+    seeds = y.get("seeds", [0])
+    if (not isinstance(seeds, list) or not seeds
+            or not all(isinstance(s, int) and s >= 0 for s in seeds)):
+        raise ConfigError(f"{where}: seeds: expected a non-empty list of integers >= 0, "
+                          f"found {seeds!r}")
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"{where}: seeds: {seeds} repeats a seed")
+    tasks = []
+    task_training: dict[tuple[str, str], dict[str, Any]] = {}
+    task_datasets: dict[tuple[str, str], str] = {}
+    for i, t in enumerate(y.get("tasks") or []):
+        if (not isinstance(t, dict) or not {"task", "quality"} <= set(t)
+                or not set(t) <= {"task", "quality", "training", "dataset"}):
+            raise ConfigError(f"{where}: tasks[{i}]: expected {{task: ..., quality: ..., "
+                              f"[training: {{PLCQL fields}}], [dataset: PATH]}}, found {t!r}")
+        if not is_registered(t["task"]):
+            raise ConfigError(f"{where}: tasks[{i}].task: unknown task {t['task']!r}")
+        key = (str(t["task"]), str(t["quality"]))
+        if key in task_training:
+            raise ConfigError(f"{where}: tasks[{i}]: {key[0]} {key[1]} is listed twice")
+        task_training[key] = dict(t.get("training") or {})
+        _check_training(task_training[key], f"{where}: tasks[{i}].training")
+        if t.get("dataset"):  # a dataset of one's own instead of the cached build
+            task_datasets[key] = str(t["dataset"])
+        tasks.append(key)
+    if not tasks:
+        raise ConfigError(f"{where}: tasks: list at least one {{task, quality}}")
+    variants = y.get("variants")
+    if not isinstance(variants, dict) or not variants:
+        raise ConfigError(f"{where}: variants: expected a mapping label -> PLCQL fields")
+    for label, fields_ in variants.items():
+        fields_ = fields_ or {}
+        _check_training(fields_, f"{where}: variants.{label}")
+        variants[label] = dict(fields_)
+    training = dict(y.get("training") or {})
+    _check_training(training, f"{where}: training")
+    trial = dict(y.get("trial") or {})
+    bad = sorted(set(trial) - set(TRIAL_KEYS))
+    if bad:
+        raise ConfigError(f"{where}: trial: unknown key(s) {bad}; known: {sorted(TRIAL_KEYS)}")
+
+    cells = []
+    for task, quality in tasks:
+        run = {**TRIAL_KEYS, **protocol.settings(task), **trial,
+               "dataset": task_datasets.get((task, quality))}
+        if run["eval_every"] <= 0 or run["num_updates"] % run["eval_every"]:
+            raise ConfigError(f"{where}: trial: num_updates ({run['num_updates']}) must be a "
+                              f"positive multiple of eval_every ({run['eval_every']})")
+        if run["num_updates"] // run["eval_every"] < run["last_evals"]:
+            raise ConfigError(f"{where}: trial: {run['num_updates'] // run['eval_every']} "
+                              f"evaluations per run, fewer than last_evals "
+                              f"({run['last_evals']})")
+        for label, fields_ in variants.items():
+            # the file's training, then the task's (e.g. CFCQL's alpha), then the variant's
+            train = {**SPEED_TRAINING, **training, **task_training[(task, quality)], **fields_}
+            try:  # the variant's own checks (k in range, ensemble size) before any trial
+                CoreConfig.from_dict(train).validate()
+            except ConfigError as e:
+                raise ConfigError(f"{where}: variants.{label}: {e}") from None
+            for seed in seeds:
+                cells.append(Cell(task, quality, str(label), int(seed), train, dict(run)))
+    return Experiment(name=str(y.get("name", path.stem)), path=where, protocol=protocol,
+                      seeds=list(seeds), tasks=tasks, variants=variants, training=training,
+                      trial=trial, cells=cells)

@@ -1,0 +1,78 @@
+"""The experiment runner end to end: experiments/smoke.yaml as Tune trials of PLCQL,
+its report, and --resume keeping finished trials."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+ROOT = Path(__file__).parents[2]
+pytestmark = [pytest.mark.ray, pytest.mark.timeout(900)]
+
+
+def _run(args, env):
+    return subprocess.run([sys.executable, "-m", "plcql_ray.experiments", *args], cwd=ROOT,
+                          env=env, capture_output=True, text=True, timeout=800)
+
+
+def test_smoke_experiment_runs_reports_and_resumes(tmp_path, spread_dataset):
+    # the shipped smoke file, reading the session's small real spread dataset instead of
+    # building the cached one
+    spec = yaml.safe_load((ROOT / "experiments" / "smoke.yaml").read_text())
+    for t in spec["tasks"]:
+        t["dataset"] = str(spread_dataset)
+    f = tmp_path / "smoke.yaml"
+    f.write_text(yaml.safe_dump(spec))
+    out = tmp_path / "out"
+    env = {**os.environ, "RAY_DATA_DISABLE_PROGRESS_BARS": "1"}
+    env.pop("RAY_ADDRESS", None)
+    p = _run(["run", str(f), "--output", str(out)], env)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+
+    trials = sorted((out / "smoke").glob("mpe-spread-random-*"))
+    assert len(trials) == 2
+    scores = {}
+    for d in trials:
+        rows = [json.loads(x) for x in (d / "result.json").read_text().splitlines() if x]
+        assert [r["training_iteration"] for r in rows] == [1, 2, 3]
+        # one fresh evaluation per iteration, after 20, 40, 60 updates
+        assert [r["eval"]["iteration"] for r in rows] == [1, 2, 3]
+        assert [r["learners"]["default_policy"]["num_updates"] for r in rows] == [20, 40, 60]
+        label = rows[-1]["experiment"]["label"]
+        scores[label] = np.mean([r["eval"]["score_mean"] for r in rows])  # last 3 = all 3
+        assert any(p.name.startswith("checkpoint_") for p in d.iterdir())
+    with open(out / "results.csv") as fh:
+        table = {r["variant"]: r for r in csv.DictReader(fh)}
+    assert set(table) == {"plcql", "cfcql"}
+    for label, s in scores.items():
+        assert float(table[label]["score_mean"]) == pytest.approx(s)
+        assert table[label]["status"] == "done" and table[label]["seeds_done"] == "1"
+        assert float(table[label]["cpu_hours"]) > 0
+    md = (out / "results.md").read_text()
+    assert "mean of its last 3 evaluations" in md and "SHA-256" in md
+    assert (out / "curves_mpe-spread_random.png").stat().st_size > 10_000
+
+    # --resume on a finished grid reruns nothing
+    before = {d.name: (d / "result.json").read_text() for d in trials}
+    p = _run(["run", str(f), "--output", str(out), "--resume"], env)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    assert {d.name: (d / "result.json").read_text() for d in trials} == before
+
+    # a changed file does not resume into the old grid
+    spec["seeds"] = [0, 1]
+    f.write_text(yaml.safe_dump(spec))
+    p = _run(["run", str(f), "--output", str(out), "--resume"], env)
+    assert p.returncode == 2 and "experiment file changed" in p.stderr
+
+    # report alone rewrites the same table
+    (out / "results.csv").unlink()
+    p = _run(["report", str(out)], env)
+    assert p.returncode == 0 and (out / "results.csv").exists()

@@ -1,0 +1,70 @@
+"""Experiment files: the cells they expand to, and clear errors naming file and key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from plcql_ray.core.config import ConfigError
+from plcql_ray.experiments.spec import PROTOCOLS, load_experiment
+
+ROOT = Path(__file__).parents[2]
+
+
+def test_shipped_files_expand_to_their_grids():
+    abl = load_experiment(ROOT / "experiments" / "ablation_spread.yaml")
+    assert len(abl.cells) == 2 * 5 * 5
+    assert len({c.name for c in abl.cells}) == len(abl.cells)
+    by = {(c.task, c.label, c.seed): c for c in abl.cells}
+    assert by[("mpe/spread", "fixed-k1", 0)].training["k"] == 1
+    assert by[("mpe/spread-omar", "plcql-sign-aware", 4)].training["bandit_reward"] == \
+        "sign-aware"
+    c = by[("mpe/spread", "plcql", 0)]
+    small = PROTOCOLS["small"].settings("mpe/spread")
+    assert c.trial["num_updates"] == small["num_updates"]
+    assert c.trial["eval_episodes"] >= 100  # the protocol's floor on MPE
+    assert c.trial["dataset_scale"] == "small"
+    t2 = load_experiment(ROOT / "experiments" / "table2_mpe.yaml")
+    alpha = {(c.task, c.quality): c.training["alpha"] for c in t2.cells}
+    assert alpha[("mpe/world", "medium")] == 0.32 and alpha[("mpe/spread-omar", "medium")] == 5.0
+    hc = load_experiment(ROOT / "experiments" / "table2_halfcheetah.yaml")
+    assert all(c.trial["eval_episodes"] >= 10 for c in hc.cells)
+    assert load_experiment(ROOT / "experiments" / "smoke.yaml").cells[0].trial[
+        "num_updates"] == 60
+
+
+def test_paper_protocol_uses_cfcqls_budgets():
+    p = PROTOCOLS["paper"]
+    assert p.settings("mpe/spread")["num_updates"] == 10_000
+    assert p.settings("mpe/tag")["num_updates"] == 10_000
+    assert p.settings("mpe/world")["num_updates"] == 25_000
+    assert p.settings("mamujoco/halfcheetah-2x3")["eval_episodes"] == 10
+    assert p.settings("mpe/spread")["dataset_scale"] == "paper"
+
+
+BASE = {"name": "t", "seeds": [0], "tasks": [{"task": "mpe/spread", "quality": "random"}],
+        "variants": {"plcql": {"variant": "plcql"}}}
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"protocl": "small"}, r"unknown key\(s\) \['protocl'\]"),
+    ({"protocol": "huge"}, r"protocol: expected one of"),
+    ({"seeds": [0, 0]}, r"seeds: \[0, 0\] repeats a seed"),
+    ({"seeds": "0"}, r"seeds: expected a non-empty list"),
+    ({"tasks": [{"task": "mpe/nope", "quality": "random"}]}, r"tasks\[0\]\.task: unknown task"),
+    ({"tasks": [{"task": "mpe/spread"}]}, r"tasks\[0\]: expected"),
+    ({"variants": {"x": {"alhpa": 1}}}, r"variants\.x: unknown PLCQL field"),
+    ({"variants": {"x": {"variant": "fixed-k"}}}, r"variants\.x: .*k"),
+    ({"training": {"temprature": 1}}, r"training: unknown PLCQL field"),
+    ({"trial": {"num_update": 5}}, r"trial: unknown key"),
+    ({"trial": {"num_updates": 100, "eval_every": 30}}, r"multiple of eval_every"),
+    ({"trial": {"num_updates": 40, "eval_every": 20}}, r"fewer than last_evals"),
+])
+def test_bad_files_are_refused_with_the_key(tmp_path, change, message):
+    f = tmp_path / "exp.yaml"
+    f.write_text(yaml.safe_dump({**BASE, **change}))
+    with pytest.raises(ConfigError, match=message) as e:
+        load_experiment(f)
+    assert str(f) in str(e.value)
