@@ -38,6 +38,8 @@ training:
   ppo_epochs: 4  # PPO passes over each batch
   par_entropy: 0.0  # entropy bonus of the PAR policy
   normalize_advantage: true  # batch-normalise the bandit advantage
+  penalty_agents: all  # penalty over every agent, or m sampled per transition
+  actor_agents: all  # actor loss over every agent, or m sampled per transition
   penalty_chunk: 0  # transitions per penalty chunk; 0 -> auto (CPU: cache-sized)
   penalty_precision: float32  # "auto" (bf16 where native and faster), float32, bfloat16
   compile: false  # torch.compile the penalty: true, false or "auto" (where faster)

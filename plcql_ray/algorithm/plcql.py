@@ -104,6 +104,8 @@ class PLCQLConfig(AlgorithmConfig):
         ppo_epochs=NotProvided,
         par_entropy=NotProvided,
         normalize_advantage=NotProvided,
+        penalty_agents=NotProvided,
+        actor_agents=NotProvided,
         penalty_chunk=NotProvided,
         penalty_precision=NotProvided,
         compile=NotProvided,
@@ -149,6 +151,8 @@ class PLCQLConfig(AlgorithmConfig):
             ppo_epochs: PPO passes over each batch
             par_entropy: entropy bonus of the PAR policy
             normalize_advantage: batch-normalise the bandit advantage
+            penalty_agents: penalty over every agent, or m sampled per transition
+            actor_agents: actor loss over every agent, or m sampled per transition
             penalty_chunk: transitions per penalty chunk; 0 -> auto (CPU: cache-sized)
             penalty_precision: "auto" (bf16 where native and faster), float32, bfloat16
             compile: torch.compile the penalty: true, false or "auto" (where faster)

@@ -80,6 +80,8 @@ class CoreConfig:
     par_entropy: float = 0.0  # entropy bonus of the PAR policy
     normalize_advantage: bool = True  # batch-normalise the bandit advantage
     # --- performance knobs (no effect on the math) ---
+    penalty_agents: str | int = "all"  # penalty over every agent, or m sampled per transition
+    actor_agents: str | int = "all"  # actor loss over every agent, or m sampled per transition
     penalty_chunk: int = 0  # transitions per penalty chunk; 0 -> auto (CPU: cache-sized)
     penalty_precision: str = "float32"  # "auto" (bf16 where native and faster), float32, bfloat16
     compile: bool | str = False  # torch.compile the penalty: true, false or "auto" (where faster)
@@ -183,7 +185,23 @@ class CoreConfig:
             raise ConfigError(f"compile: expected true, false or 'auto', got {self.compile!r}")
         if self.penalty_chunk < 0:
             raise ConfigError(f"penalty_chunk: must be >= 0, got {self.penalty_chunk}")
+        for name in ("penalty_agents", "actor_agents"):
+            v = getattr(self, name)
+            if v == "all":
+                continue
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConfigError(f"{name}: expected 'all' or a number of agents >= 1, "
+                                  f"got {v!r}")
+            if n_agents is not None and v > n_agents:
+                raise ConfigError(f"{name}: {v} sampled agents, but the task has "
+                                  f"{n_agents}")
         return self
+
+    def sampled_agents(self, name: str, n_agents: int) -> int | None:
+        """m for a sampled estimator (``penalty_agents``/``actor_agents``), None for the
+        exact term (also when m = n: sampling every agent is the exact term)."""
+        v = getattr(self, name)
+        return None if v == "all" or v >= n_agents else int(v)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -49,19 +49,33 @@ def cf_logsumexp(q_cf: torch.Tensor, log_density: torch.Tensor | float,
 
     q_cf (E, n, B, M) (agent-major): Q with only agent i's action replaced by sample m;
     log_density: (n, B, M) or scalar, log density of the sampling distribution
-    (importance correction); weights (n,) lambda_i. -> (E, B).
+    (importance correction); weights (n,) lambda_i, or (n, B) per row (the sampled
+    estimator: m chosen agents per transition, lambda_i n / m). -> (E, B).
     """
     x = (q_cf - log_density) / temperature
     lse = temperature * torch.logsumexp(x, dim=-1)  # (E, n, B)
-    return (lse * weights[:, None]).sum(dim=1)
+    return (lse * _rows(weights)).sum(dim=1)
+
+
+def _rows(weights: torch.Tensor) -> torch.Tensor:
+    """lambda as (n, 1) (one weight per agent) or (m, B) (one per sampled row)."""
+    return weights[:, None] if weights.dim() == 1 else weights
+
+
+def sample_agents(n: int, m: int, B: int, generator: torch.Generator | None = None,
+                  device: torch.device | str = "cpu") -> torch.Tensor:
+    """m distinct agents per transition, uniformly: (m, B) long. P(i chosen) = m / n, so
+    ``(n / m) sum over chosen i of f_i`` is unbiased for ``sum_i f_i``."""
+    keys = torch.rand((B, n), generator=generator, device=device)
+    return keys.argsort(dim=1)[:, :m].transpose(0, 1).contiguous()
 
 
 def cf_expectation(q_cf: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """[PLCQL eq. 5, simplified form] sum_i lambda_i E_{a_i ~ pi_i} Q_j(s, a_i, a_-i).
 
-    q_cf (E, n, B, M) with samples from the policy -> (E, B).
+    q_cf (E, n, B, M) with samples from the policy; weights (n,) or (n, B) -> (E, B).
     """
-    return (q_cf.mean(dim=-1) * weights[:, None]).sum(dim=1)
+    return (q_cf.mean(dim=-1) * _rows(weights)).sum(dim=1)
 
 
 def cf_logsumexp_discrete(q_all: torch.Tensor, legal: torch.Tensor, weights: torch.Tensor,
@@ -69,11 +83,12 @@ def cf_logsumexp_discrete(q_all: torch.Tensor, legal: torch.Tensor, weights: tor
     """[CFCQL eq. 6, discrete] sum_i lambda_i logsumexp over agent i's legal actions.
 
     q_all (E, n, B, K): Q for every action of agent i, others from the dataset;
-    legal (n, B, K) bool (rows with none legal count as all legal) -> (E, B).
+    legal (n, B, K) bool (rows with none legal count as all legal); weights (n,) or
+    (n, B) -> (E, B).
     """
     legal = legal | ~legal.any(dim=-1, keepdim=True)
     x = (q_all / temperature).masked_fill(~legal, float("-inf"))
-    return (temperature * torch.logsumexp(x, dim=-1) * weights[:, None]).sum(dim=1)
+    return (temperature * torch.logsumexp(x, dim=-1) * _rows(weights)).sum(dim=1)
 
 
 def actor_loss_continuous(q1_cf: torch.Tensor, pre_tanh: torch.Tensor, act_mask: torch.Tensor,

@@ -160,6 +160,26 @@ class QEnsemble(nn.Module):
         new = self.agent_contrib(cand, members, detach)  # (E', n, B, X, H)
         return self.head(new - own + base[:, None, :, None, :], members, detach)
 
+    def counterfactual_rows(self, s: torch.Tensor, a: torch.Tensor, cand: torch.Tensor | None,
+                            sel: torch.Tensor, members: slice | None = None,
+                            detach: bool = False) -> torch.Tensor:
+        """Q with one chosen agent per row replaced: the sampled estimators' rows.
+
+        Row (r, b) replaces agent ``sel[r, b]`` of transition b by each of its candidates
+        ``cand[r, b]``, all others from ``a``. s (B, S), a (B, n, A), cand (m, B, X, A),
+        sel (m, B) long -> Q (E', m, B, X). ``cand=None`` (discrete, one-hot ``a``): every
+        action of the chosen agent, X = K. The cost grows with m, not with n.
+        """
+        B = a.shape[0]
+        base = self.base(s, a, members, detach)  # (E', B, H)
+        w_raw = self._p(self.w_a, members, detach)[:, sel]  # (E', m, B, A or K, H)
+        w_sel = w_raw * self.action_norm.inv_std[sel][None, ..., None]  # as in _w_a
+        a_sel = a[torch.arange(B, device=a.device)[None], sel]  # (m, B, A)
+        own = torch.einsum("mba,embah->embh", a_sel, w_sel)  # shifts cancel in new - own
+        # one-hot candidates (as counterfactual_onehot): the rows of w_a themselves
+        new = w_raw if cand is None else torch.einsum("mbxa,embah->embxh", cand, w_sel)
+        return self.head(new - own[:, :, :, None] + base[:, None, :, None, :], members, detach)
+
     def counterfactual_onehot(self, s: torch.Tensor, a: torch.Tensor,
                               members: slice | None = None, detach: bool = False) -> torch.Tensor:
         """Discrete: Q for every action of every agent (others from ``a``, one-hot).

@@ -386,8 +386,7 @@ class PLCQLUpdater:
         b = random_batch(self.spec, batch_size, self.device, torch.Generator().manual_seed(1))
         a_enc = _encode(b.actions, self.spec)
         fn = self._penalty_fn(precision, compiled)
-        cand, logd = (None, 0.0) if self.spec.discrete else self._cf_candidates(b, g)
-        legal = b.legal.transpose(0, 1) if self.spec.discrete else None
+        cand, logd, legal, sel, w_rows = self._penalty_inputs(b, g)
         n_chunks = max(1, batch_size // chunk)
         times = []
         for i in range(reps + 2):
@@ -395,9 +394,10 @@ class PLCQLUpdater:
             sl = slice(s0, min(batch_size, s0 + chunk))
             _sync(self.device)
             t0 = time.perf_counter()
+            rows = {} if sel is None else {"sel": sel[:, sl], "w_rows": w_rows[:, sl]}
             fn(b.state[sl], a_enc[sl], None if cand is None else cand[:, sl],
                logd if isinstance(logd, float) else logd[:, sl],
-               None if legal is None else legal[:, sl]).backward()
+               None if legal is None else legal[:, sl], **rows).backward()
             _sync(self.device)
             dt = time.perf_counter() - t0
             if i == 0 and compiled and not self._compile_s:
@@ -461,12 +461,19 @@ class PLCQLUpdater:
 
     def _penalty_term(self, s: torch.Tensor, a: torch.Tensor, cand: torch.Tensor | None,
                       logd: torch.Tensor | float, legal: torch.Tensor | None,
+                      sel: torch.Tensor | None = None, w_rows: torch.Tensor | None = None,
                       precision: str = "float32") -> torch.Tensor:
-        """sum over members and rows of the chunk's counterfactual term (a scalar)."""
+        """sum over members and rows of the chunk's counterfactual term (a scalar).
+
+        ``sel`` (m, b): the sampled estimator's chosen agents, ``w_rows`` (m, b) their
+        weights lambda_i n / m; cand, logd and legal then hold the chosen agents' rows."""
         cfg, critic = self.cfg, self.nets.critic
+        weights = self.cf_weights if sel is None else w_rows
         with torch.autocast(self.device.type, dtype=torch.bfloat16,
                             enabled=precision == "bfloat16"):
-            if self.spec.discrete:
+            if sel is not None:
+                q = critic.counterfactual_rows(s, a, cand, sel)  # (E, m, b, X)
+            elif self.spec.discrete:
                 q = critic.counterfactual_onehot(s, a)  # (E, n, b, K)
             elif self.reference:
                 q = critic.naive_counterfactual(s, a, cand)  # (E, n, b, M')
@@ -474,11 +481,11 @@ class PLCQLUpdater:
                 q = critic.counterfactual(s, a, cand)
         q = q.float()
         if self.spec.discrete:
-            term = L.cf_logsumexp_discrete(q, legal, self.cf_weights, cfg.lse_temperature)
+            term = L.cf_logsumexp_discrete(q, legal, weights, cfg.lse_temperature)
         elif cfg.penalty_form == "expectation":
-            term = L.cf_expectation(q, self.cf_weights)
+            term = L.cf_expectation(q, weights)
         else:
-            term = L.cf_logsumexp(q, logd, self.cf_weights, cfg.lse_temperature)
+            term = L.cf_logsumexp(q, logd, weights, cfg.lse_temperature)
         return term.sum()
 
     def _penalty_fn(self, precision: str, compiled: bool) -> Callable[..., torch.Tensor]:
@@ -486,11 +493,29 @@ class PLCQLUpdater:
         compiled = compiled and not self.reference
         key = (precision, compiled)
         if key not in self._penalty_fns:
-            def fn(s, a, cand, logd, legal):
-                return self._penalty_term(s, a, cand, logd, legal, precision)
+            def fn(s, a, cand, logd, legal, sel=None, w_rows=None):
+                return self._penalty_term(s, a, cand, logd, legal, sel, w_rows, precision)
 
             self._penalty_fns[key] = torch.compile(fn, dynamic=False) if compiled else fn
         return self._penalty_fns[key]
+
+    def _penalty_inputs(self, b: Batch, gen: torch.Generator | None = None):
+        """Candidates (n or m, B, M', A), log densities, legal masks, and for the sampled
+        estimator the chosen agents ``sel`` (m, B) with their weights lambda_i n / m."""
+        cfg, B = self.cfg, b.size
+        cand, logd = (None, 0.0) if self.spec.discrete else self._cf_candidates(b, gen)
+        legal = b.legal.transpose(0, 1) if self.spec.discrete else None  # (n, B, K)
+        sel = w_rows = None
+        m = cfg.sampled_agents("penalty_agents", self.spec.n_agents)
+        if m is not None:  # m agents per transition: only their rows are evaluated
+            n = self.spec.n_agents
+            sel = L.sample_agents(n, m, B, gen or self.gen, self.device)  # (m, B)
+            cols = torch.arange(B, device=self.device)[None]
+            w_rows = self.cf_weights[sel] * (n / m)
+            cand = None if cand is None else cand[sel, cols]  # (m, B, M', A)
+            logd = logd if isinstance(logd, float) else logd[sel, cols]
+            legal = None if legal is None else legal[sel, cols]
+        return cand, logd, legal, sel, w_rows
 
     def _penalty_backward(self, b: Batch, a_enc: torch.Tensor,
                           gen: torch.Generator | None = None) -> torch.Tensor:
@@ -502,16 +527,16 @@ class PLCQLUpdater:
         cfg, B = self.cfg, b.size
         if cfg.alpha == 0:
             return torch.zeros((), device=self.device)
-        cand, logd = (None, 0.0) if self.spec.discrete else self._cf_candidates(b, gen)
-        legal = b.legal.transpose(0, 1) if self.spec.discrete else None  # (n, B, K)
+        cand, logd, legal, sel, w_rows = self._penalty_inputs(b, gen)
         chunk = B if self.reference else self._penalty_chunk(B)
         fn = self._penalty_fn(self.penalty_precision, self.compiled)
         total = torch.zeros((), device=self.device)
         for s0 in range(0, B, chunk):
             sl = slice(s0, min(B, s0 + chunk))
+            rows = {} if sel is None else {"sel": sel[:, sl], "w_rows": w_rows[:, sl]}
             part = fn(b.state[sl], a_enc[sl], None if cand is None else cand[:, sl],
                       logd if isinstance(logd, float) else logd[:, sl],
-                      None if legal is None else legal[:, sl]) / B
+                      None if legal is None else legal[:, sl], **rows) / B
             (cfg.alpha * part).backward()
             total = total + part.detach()
         return total
@@ -520,6 +545,9 @@ class PLCQLUpdater:
         """Each agent maximises Q_1(s, a_i = pi_i(o_i), a_-i from the dataset)."""
         nets, cfg = self.nets, self.cfg
         first = slice(0, 1)
+        m = cfg.sampled_agents("actor_agents", self.spec.n_agents)
+        if m is not None:
+            return self._actor_loss_sampled(b, a_enc, m)
         if self.spec.discrete:
             logits = nets.actor(b.obs, b.legal)
             with torch.no_grad():
@@ -529,6 +557,27 @@ class PLCQLUpdater:
         act, pre = nets.actor(b.obs)  # (B, n, A)
         cand = act.transpose(0, 1).unsqueeze(2)  # (n, B, 1, A)
         q1 = nets.critic.counterfactual(b.state, a_enc, cand, first, detach=True)  # (1,n,B,1)
+        return L.actor_loss_continuous(q1[0, :, :, 0], pre, self.act_mask, cfg.actor_reg,
+                                       cfg.actor_reg_on)
+
+    def _actor_loss_sampled(self, b: Batch, a_enc: torch.Tensor, m: int) -> torch.Tensor:
+        """The actor loss over m agents drawn per transition: unbiased for the mean over
+        agents, with m critic rows per transition instead of n. Each agent's actor gets
+        the rows where it was drawn (about m B / n per update, so every actor is stepped
+        at every actor update whenever m B >= n)."""
+        nets, cfg, n, B = self.nets, self.cfg, self.spec.n_agents, b.size
+        first = slice(0, 1)
+        sel = L.sample_agents(n, m, B, self.gen, self.device)  # (m, B)
+        cols = torch.arange(B, device=self.device)[None]
+        if self.spec.discrete:
+            logits = nets.actor(b.obs, b.legal)[cols, sel]  # (m, B, K)
+            with torch.no_grad():
+                q1 = nets.critic.counterfactual_rows(b.state, a_enc, None, sel, first)[0]
+            loss, _ = L.actor_loss_discrete(logits, q1, cfg.actor_entropy)
+            return loss
+        act, pre = nets.actor(b.obs)  # (B, n, A)
+        cand = act[cols, sel].unsqueeze(2)  # (m, B, 1, A)
+        q1 = nets.critic.counterfactual_rows(b.state, a_enc, cand, sel, first, detach=True)
         return L.actor_loss_continuous(q1[0, :, :, 0], pre, self.act_mask, cfg.actor_reg,
                                        cfg.actor_reg_on)
 

@@ -29,6 +29,8 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--output", help="directory or URI (default results/experiments/<name>)")
     r.add_argument("--address", help="Ray cluster address (default: running cluster or local)")
     r.add_argument("--resume", action="store_true", help="continue an interrupted grid")
+    r.add_argument("--max-concurrent", type=int,
+                   help="at most this many trials at once (default: as many as fit)")
     r.add_argument("--dry-run", action="store_true", help="list the cells and exit")
     rep = sub.add_parser("report", help="write results.md/results.csv/curves for DIR")
     rep.add_argument("dir")
@@ -63,7 +65,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     out = Path(args.output) if args.output else results_dir() / "experiments" / exp.name
     try:
-        run_experiment(exp, out, address=args.address, resume=args.resume)
+        run_experiment(exp, out, address=args.address, resume=args.resume,
+                       max_concurrent=args.max_concurrent)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

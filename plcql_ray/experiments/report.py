@@ -41,6 +41,7 @@ class RunRecord:
     cpus: float = 0.0
     gpus: float = 0.0
     metric: str = "score"  # "score" (normalised) or "return"
+    final: dict[str, float] = field(default_factory=dict)  # learner metrics, last iteration
 
     @property
     def finished(self) -> bool:
@@ -88,6 +89,14 @@ def read_trial(trial_dir: Path) -> RunRecord | None:
         if ek is not None and not (isinstance(ek, float) and math.isnan(ek)):
             rec.expected_k.append((upd, float(ek)))
     last = rows[max(rows)]
+    lm = _learner(last)
+    for k in DIAGNOSTICS:
+        v = lm.get(k)
+        if isinstance(v, int | float) and not (isinstance(v, float) and math.isnan(v)):
+            rec.final[k] = float(v)
+    ev = last.get("eval") or {}
+    if ev.get("return_mean") is not None:
+        rec.final["eval/return_mean"] = float(ev["return_mean"])
     exp = last.get("experiment") or {}
     rec.iterations = int(last["training_iteration"])
     rec.target_iterations = int(exp.get("iterations", cell.trial["num_updates"]
@@ -96,6 +105,37 @@ def read_trial(trial_dir: Path) -> RunRecord | None:
     rec.time_s = float(last.get("time_total_s", 0.0)) + float(exp.get("setup_s", 0.0))
     rec.cpus, rec.gpus = float(exp.get("cpus", 0.0)), float(exp.get("gpus", 0.0))
     return rec
+
+
+# learner metrics whose end-of-run values explain a score: the PAR policy's k, the
+# critic's values against the evaluated return, the penalty's share of the critic loss
+DIAGNOSTICS = ("par/expected_k", "q/mean", "q/target_mean", "losses/critic_td",
+               "losses/penalty", "losses/critic")
+
+
+def diagnostics(records: list[RunRecord], cells: list[Cell]) -> list[dict[str, Any]]:
+    """Per (task, quality, label): the mean over finished seeds of each run's final
+    E[k|s'], Q mean, TD loss, penalty and the penalty's share of the critic loss."""
+    order = list(dict.fromkeys((c.task, c.quality, c.label) for c in cells))
+    out = []
+    for key in order:
+        runs = [r for r in records if (r.cell.task, r.cell.quality, r.cell.label) == key
+                and r.finished]
+        if not runs:
+            continue
+
+        def avg(name, runs=runs):
+            v = [r.final[name] for r in runs if name in r.final]
+            return float(np.mean(v)) if v else math.nan
+
+        share = [r.final["losses/penalty"] / r.final["losses/critic"] for r in runs
+                 if r.final.get("losses/critic") and "losses/penalty" in r.final]
+        out.append({"task": key[0], "quality": key[1], "variant": key[2],
+                    "expected_k": avg("par/expected_k"), "q_mean": avg("q/mean"),
+                    "eval_return": avg("eval/return_mean"), "td": avg("losses/critic_td"),
+                    "penalty": avg("losses/penalty"),
+                    "penalty_share": float(np.mean(share)) if share else math.nan})
+    return out
 
 
 def dataset_digest(path: str) -> str | None:
@@ -295,6 +335,20 @@ def write_report(directory: str | Path) -> Path:
             lines.append(f"| {a['variant']} | {a['tasks']} | {a['runs']} | {_fmt(a['iqm'])} | "
                          f"[{_fmt(a['iqm_low'])}, {_fmt(a['iqm_high'])}] | {_fmt(a['mean'])} "
                          f"| [{_fmt(a['mean_low'])}, {_fmt(a['mean_high'])}] |")
+    diag = diagnostics(records, cells)
+    if diag:
+        lines += ["", "## Diagnostics at the end of training (means over finished seeds)", "",
+                  "E[k | s']: the PAR policy's expected agents replaced (fixed for the "
+                  "other variants); Q mean: the critic on dataset (s, a) (training reward "
+                  "scale, per step discounted) beside the evaluated episode return; penalty "
+                  "share: the conservative penalty's part of the critic loss.", "",
+                  "| task | quality | variant | E[k \\| s'] | Q mean | eval return | TD loss | "
+                  "penalty | penalty share |", "|---|---|---|---|---|---|---|---|---|"]
+        for g in diag:
+            lines.append(f"| {g['task']} | {g['quality']} | {g['variant']} | "
+                         f"{_fmt(g['expected_k'], 2)} | {_fmt(g['q_mean'], 2)} | "
+                         f"{_fmt(g['eval_return'], 2)} | {_fmt(g['td'], 3)} | "
+                         f"{_fmt(g['penalty'], 3)} | {_fmt(g['penalty_share'], 2)} |")
     total_cpu = sum(r["cpu_hours"] for r in rows)
     total_gpu = sum(r["gpu_hours"] for r in rows)
     lines += ["", f"Compute: {total_cpu:.2f} CPU-hours, {total_gpu:.2f} GPU-hours "

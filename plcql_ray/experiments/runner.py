@@ -117,11 +117,30 @@ def local_cpus_for(cells: list[Cell], datasets: dict[tuple[str, str], str]) -> i
     never run inside a trial's group, and the file listing asks for a whole CPU)."""
     per_trial = max(footprint(cell_config(c, datasets[(c.task, c.quality)]))["cpus"]
                     for c in cells)
-    return int(math.ceil(max(os.cpu_count() or 2, per_trial))) + 1
+    return int(math.ceil(max(os.cpu_count() or 2, per_trial) + DATA_CPUS))
+
+
+DATA_CPUS = 1.0  # kept free outside every trial: Ray Data's tasks (file listing asks for 1)
+
+
+def concurrent_trials(cluster_cpus: float, per_trial_cpus: float) -> int:
+    """Trials at once on a cluster of ``cluster_cpus``: every trial's placement group fits
+    and one CPU stays outside them all, or Ray Data's read tasks (which never run inside a
+    trial's group) wait forever and every trial hangs at its start."""
+    n = int((cluster_cpus - DATA_CPUS) // per_trial_cpus) if per_trial_cpus > 0 else 1
+    if n < 1:
+        from plcql_ray.core.config import ConfigError
+
+        raise ConfigError(
+            f"resources: one trial needs {per_trial_cpus:g} CPUs plus {DATA_CPUS:g} for its "
+            f"data tasks; the cluster has {cluster_cpus:g} CPUs. Use fewer learners or "
+            "evaluation workers per trial (trial: num_learners, eval_workers)")
+    return n
 
 
 def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
-                   resume: bool = False, verbose: int = 1) -> Path:
+                   resume: bool = False, verbose: int = 1,
+                   max_concurrent: int | None = None) -> Path:
     """Run (or continue) the grid; returns Tune's experiment directory."""
     from ray import tune
     from ray.tune import CheckpointConfig, FailureConfig, RunConfig
@@ -165,6 +184,14 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
     # a checkpoint per evaluation is the point here, not a bottleneck worth a warning
     os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
     ray_setup.connect(address, local_cpus=local_cpus_for(exp.cells, datasets))
+    import ray
+
+    per_trial = max(footprint(cell_config(c, datasets[(c.task, c.quality)]))["cpus"]
+                    for c in exp.cells)
+    fits = concurrent_trials(float(ray.cluster_resources().get("CPU", 0.0)), per_trial)
+    at_once = min(fits, max_concurrent) if max_concurrent else fits
+    print(f"{len(exp.cells)} trials, {at_once} at once ({per_trial:g} CPUs each, "
+          f"{DATA_CPUS:g} kept for data tasks)", flush=True)
     param_space = {"cell": tune.grid_search(
         [{**c.to_dict(), "dataset": datasets[(c.task, c.quality)]} for c in exp.cells])}
     max_failures = max(c.trial["max_failures"] for c in exp.cells)
@@ -183,7 +210,8 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
         tuner = tune.Tuner(
             ExperimentTrial,
             param_space=param_space,
-            tune_config=tune.TuneConfig(trial_name_creator=_trial_name,
+            tune_config=tune.TuneConfig(max_concurrent_trials=at_once,
+                                        trial_name_creator=_trial_name,
                                         trial_dirname_creator=_trial_name),
             run_config=RunConfig(
                 name=exp.name, storage_path=str(out.resolve()), stop=_stop,
