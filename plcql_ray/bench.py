@@ -123,6 +123,182 @@ def cmd_core(args) -> int:
     return 0
 
 
+# ---- scaling with the number of agents ----------------------------------------------------
+def _median_ms(fn, reps: int, device: str) -> float:
+    ts = []
+    for _ in range(reps):
+        _sync(device)
+        t0 = time.perf_counter()
+        fn()
+        _sync(device)
+        ts.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(ts)
+
+
+def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
+    """One (n, variant, estimator) point, run in a fresh process: ms per update and its
+    phases, peak memory, target evaluations per transition."""
+    import resource
+
+    from plcql_ray.core import update as U
+
+    if a["threads"]:
+        torch.set_num_threads(a["threads"])
+    device = a["device"]
+    spec = AgentSpec.continuous(n, n * a["obs"], a["obs"], a["act"], low=0.0, high=1.0)
+    m = "all" if penalty == "exact" else a["sampled_m"]
+    cfg = CoreConfig(variant=variant, ensemble_size=a["ensemble"],
+                     critic_hidden=(a["hidden"],) * 2, actor_hidden=(a["hidden"],) * 2,
+                     cql_samples=a["samples"], penalty_precision=a["precision"],
+                     compile=a["compile"], penalty_agents=m, actor_agents=m).validate(n)
+    up = PLCQLUpdater(cfg, spec, device=device, seed=0)
+    B = a["batch"]
+    speed = up.prepare(B)
+    b = random_batch(spec, B, device)
+    a_enc = U._encode(b.actions, spec)
+    if device.startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats()
+    for _ in range(a["warmup"]):
+        up.update(b)
+    res = None
+
+    def full():
+        nonlocal res
+        res = up.update(b)
+
+    reps = a["iters"]
+    ms = _median_ms(full, reps, device)
+    target = _median_ms(lambda: up.par_target(b), max(3, reps // 2), device)
+
+    def penalty_phase():
+        up._penalty_backward(b, a_enc)
+        up.nets.critic.zero_grad(set_to_none=True)
+
+    pen = _median_ms(penalty_phase, max(3, reps // 2), device)
+
+    def actor_phase():
+        up._actor_loss(b, a_enc).backward()
+        up.nets.zero_grad(set_to_none=True)
+
+    act = _median_ms(actor_phase, max(3, reps // 2), device)
+    par = float("nan")
+    if cfg.uses_par_policy:
+        tgt = up.par_target(b)
+        r = torch.randn(B, device=device)
+        par = _median_ms(lambda: U.par_ppo_update(up.nets.par, up.par_opt, b.next_state,
+                                                  tgt.k, tgt.logp_old, r, b.has_next, cfg),
+                         max(3, reps // 2), device)
+    if device.startswith("cuda"):
+        peak_mb = torch.cuda.max_memory_allocated() / 2**20
+    else:  # the process's peak resident set (this point ran in a fresh process)
+        peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {"agents": n, "variant": variant, "penalty": penalty,
+            "ms_per_update": ms, "target_ms": target, "penalty_ms": pen,
+            "actor_ms": act, "actor_ms_per_update": act / cfg.policy_delay, "par_ms": par,
+            "peak_mb": peak_mb, "target_evals_per_transition": res.target_evals_per_transition,
+            "speed": f"{speed.penalty_precision}{'+compiled' if speed.compile else ''}"}
+
+
+def cmd_scaling(args) -> int:
+    """Cost of an update against the number of agents: every (n, variant, estimator)
+    combination in its own fresh process (so peak memory is that point's), one run."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    agents = [int(x) for x in args.agents.split(",")]
+    variants = args.variants.split(",")
+    penalties = args.penalty.split(",")
+    for v in variants:
+        if v not in VARIANTS:
+            print(f"error: --variants: unknown variant {v!r}; known: {', '.join(VARIANTS)}",
+                  file=sys.stderr)
+            return 2
+    for p in penalties:
+        if p not in ("exact", "sampled"):
+            print(f"error: --penalty: expected exact and/or sampled, got {p!r}", file=sys.stderr)
+            return 2
+    a = {k: getattr(args, k) for k in ("threads", "device", "obs", "act", "ensemble",
+                                       "hidden", "samples", "precision", "compile", "batch",
+                                       "warmup", "iters", "sampled_m")}
+    rows = []
+    print(f"{'n':>3} {'variant':8} {'penalty':8} {'ms/upd':>8} {'target':>7} {'penalty':>8} "
+          f"{'actor':>7} {'PAR':>6} {'peak MB':>8} {'evals':>5}  speed")
+    ctx = mp.get_context("spawn")
+    for n in agents:
+        for v in variants:
+            for p in penalties:
+                with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as ex:
+                    r = ex.submit(scaling_point, n, v, p, a).result()
+                rows.append(r)
+                print(f"{n:>3} {v:8} {p:8} {r['ms_per_update']:8.1f} {r['target_ms']:7.1f} "
+                      f"{r['penalty_ms']:8.1f} {r['actor_ms']:7.1f} {r['par_ms']:6.1f} "
+                      f"{r['peak_mb']:8.0f} {r['target_evals_per_transition']:>5}  {r['speed']}",
+                      flush=True)
+    goals = scaling_goals(rows)
+    for line in goals["lines"]:
+        print(line)
+    out = {"shapes": {**a, "torch": torch.__version__}, "rows": rows,
+           "goals": {k: v for k, v in goals.items() if k != "lines"}}
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2)
+    if args.plot:
+        plot_scaling(rows, args.plot)
+    return 0
+
+
+def scaling_goals(rows: list[dict]) -> dict:
+    """The scale issue's ratios, from one run's rows."""
+    def ms(n, v, p):
+        for r in rows:
+            if (r["agents"], r["variant"], r["penalty"]) == (n, v, p):
+                return r["ms_per_update"]
+        return None
+
+    ns = sorted({r["agents"] for r in rows})
+    out: dict = {"lines": []}
+    lo, hi = ns[0], ns[-1]
+    for p in ("exact", "sampled"):
+        a, b = ms(lo, "plcql", p), ms(hi, "plcql", p)
+        if a and b:
+            out[f"plcql_{p}_n{hi}_over_n{lo}"] = b / a
+            out["lines"].append(f"plcql ({p}): n = {hi} costs {b / a:.2f}x n = {lo}"
+                                + (" (goal <= 3x)" if p == "sampled" else ""))
+        if 12 in ns:
+            s, q = ms(12, "spacql", p), ms(12, "plcql", p)
+            if s and q:
+                out[f"spacql_over_plcql_n12_{p}"] = s / q
+                out["lines"].append(f"n = 12 ({p}): spacql / plcql = {s / q:.2f}x"
+                                    + (" (goal >= 3x)" if p == "sampled" else ""))
+    return out
+
+
+def plot_scaling(rows: list[dict], path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    for v in dict.fromkeys(r["variant"] for r in rows):
+        for p, ls in (("exact", "-"), ("sampled", "--")):
+            pts = sorted((r["agents"], r["ms_per_update"]) for r in rows
+                         if r["variant"] == v and r["penalty"] == p)
+            if pts:
+                ax.plot(*zip(*pts), ls, marker="o", label=f"{v} ({p})")
+    ax.set_xscale("log", base=2)
+    ax.set_yscale("log")
+    ns = sorted({r["agents"] for r in rows})
+    ax.set_xticks(ns, [str(n) for n in ns])
+    ax.set_xlabel("agents n")
+    ax.set_ylabel("ms per update")
+    ax.set_title("update cost against the number of agents")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def cmd_algo(args) -> int:
     """Updates/s through ``algo.train()`` against the bare core update, same shapes, one run."""
     import os
@@ -255,6 +431,27 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--json", default=None, help="write the figures to this file")
     c.set_defaults(fn=cmd_core)
 
+    sc = sub.add_parser("scaling", help="update cost against the number of agents")
+    sc.add_argument("--agents", default="3,6,12,24")
+    sc.add_argument("--variants", default="plcql,spacql,k-n")
+    sc.add_argument("--penalty", default="exact,sampled",
+                    help="exact and/or sampled (penalty_agents = actor_agents = --sampled-m)")
+    sc.add_argument("--sampled-m", type=int, default=1)
+    sc.add_argument("--batch", type=int, default=1024)
+    sc.add_argument("--ensemble", type=int, default=10)
+    sc.add_argument("--hidden", type=int, default=64)
+    sc.add_argument("--samples", type=int, default=10)
+    sc.add_argument("--obs", type=int, default=18)
+    sc.add_argument("--act", type=int, default=5)
+    sc.add_argument("--iters", type=int, default=10)
+    sc.add_argument("--warmup", type=int, default=3)
+    sc.add_argument("--threads", type=int, default=0)
+    sc.add_argument("--device", default="cpu")
+    sc.add_argument("--precision", default="auto", choices=("auto", "float32", "bfloat16"))
+    sc.add_argument("--compile", type=_compile_arg, default="auto")
+    sc.add_argument("--json")
+    sc.add_argument("--plot")
+    sc.set_defaults(fn=cmd_scaling)
     g = sub.add_parser("algo", help="updates/s through algo.train() vs the core, same shapes")
     g.add_argument("--variant", choices=VARIANTS, default="plcql")
     g.add_argument("--batch", type=int, default=1024)

@@ -1,0 +1,34 @@
+"""The benchmark commands run and report what they promise (their figures are not
+asserted: speed belongs in `python -m plcql_ray.bench`, not in timed tests)."""
+
+from __future__ import annotations
+
+import json
+
+from plcql_ray import bench
+
+
+def test_scaling_reports_every_combination_phases_and_goals(tmp_path):
+    out = tmp_path / "scaling.json"
+    rc = bench.main(["scaling", "--agents", "2,4", "--variants", "plcql,spacql",
+                     "--penalty", "exact,sampled", "--batch", "32", "--ensemble", "2",
+                     "--hidden", "8", "--samples", "2", "--iters", "2", "--warmup", "1",
+                     "--precision", "float32", "--compile", "false", "--threads", "1",
+                     "--json", str(out), "--plot", str(tmp_path / "s.png")])
+    assert rc == 0
+    d = json.loads(out.read_text())
+    combos = {(r["agents"], r["variant"], r["penalty"]) for r in d["rows"]}
+    assert combos == {(n, v, p) for n in (2, 4) for v in ("plcql", "spacql")
+                      for p in ("exact", "sampled")}
+    for r in d["rows"]:
+        assert r["ms_per_update"] > 0 and r["penalty_ms"] > 0 and r["peak_mb"] > 0
+        # the target's evaluations per transition: 1 for PLCQL, n for SPaCQL
+        assert r["target_evals_per_transition"] == (1 if r["variant"] == "plcql"
+                                                    else r["agents"])
+    assert "plcql_sampled_n4_over_n2" in d["goals"]
+    assert (tmp_path / "s.png").stat().st_size > 5000
+
+
+def test_scaling_refuses_unknown_variants(capsys):
+    assert bench.main(["scaling", "--variants", "plcql,nope"]) == 2
+    assert "unknown variant 'nope'" in capsys.readouterr().err
