@@ -16,7 +16,6 @@ import csv
 import json
 import math
 import os
-import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -26,6 +25,7 @@ from typing import Any
 
 import yaml
 
+from plcql_ray import runstate
 from plcql_ray.behaviour.store import MissingBundleError
 from plcql_ray.core.config import VARIANTS, ConfigError, CoreConfig
 from plcql_ray.data.cache import ensure_dataset
@@ -73,6 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
     a("--output", help="output directory (default results/<task>-<quality>-<variant>-<time>)")
     a("--resume", action="store_true", help="continue from the latest checkpoint in --output")
     a("--quiet", action="store_true", help="no progress bar")
+    a("--autoscaling", action="store_true",
+      help="the cluster autoscales: wait for resources it lacks now instead of refusing")
     a("--dry-run", action="store_true",
       help="print the fully resolved configuration as YAML and exit (no Ray, no data read "
            "beyond the dataset card, nothing built)")
@@ -80,7 +82,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _parse_value(v: str) -> Any:
-    return yaml.safe_load(v)
+    """YAML, plus the numbers YAML 1.1 leaves as strings (``1e-3``, ``1e39``)."""
+    x = yaml.safe_load(v)
+    if isinstance(x, str):
+        try:
+            return float(x)
+        except ValueError:
+            return x
+    return x
 
 
 def resolve_settings(args: argparse.Namespace) -> dict[str, Any]:
@@ -186,26 +195,13 @@ def dry_run(s: dict[str, Any]) -> dict[str, Any]:
 
 
 def _latest_checkpoint(out: Path) -> Path | None:
-    ck = sorted((out / "checkpoints").glob("update_*")) if (out / "checkpoints").exists() else []
-    ck = [c for c in ck if (c / ".complete").exists()]
-    return ck[-1] if ck else None
+    """The newest intact checkpoint (damaged newer ones are skipped with a warning)."""
+    found = runstate.latest_intact(out)
+    return None if found is None else found[0]
 
 
 def _save_checkpoint(algo, out: Path, updates: int, keep: int = 3) -> Path:
-    """Atomic: written to a temporary directory, marked complete, then renamed."""
-    root = out / "checkpoints"
-    root.mkdir(parents=True, exist_ok=True)
-    final = root / f"update_{updates:08d}"
-    tmp = root / f".tmp-update_{updates:08d}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    algo.save_to_path(str(tmp.resolve()))
-    (tmp / ".complete").write_text(str(updates))
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-    for old in sorted(p for p in root.glob("update_*") if p != final)[:-keep or None]:
-        shutil.rmtree(old, ignore_errors=True)
-    return final
+    return runstate.save_checkpoint(algo, out, updates, keep)
 
 
 def _flat_metrics(result: dict[str, Any]) -> dict[str, float]:
@@ -275,6 +271,8 @@ class Run:
     setup_s: float = 0.0  # building the algorithm, speed set-up and compilation included
     speed: dict[str, Any] = field(default_factory=dict)
     rows: list[dict[str, float]] = field(default_factory=list)
+    autoscaling: bool = False  # wait for resources instead of refusing
+    stop_signal: int | None = None  # SIGTERM/SIGINT received: checkpoint and stop
     done: int = 0  # updates so far
     start: int = 0  # updates at the start of this process (after a resume)
     train_time: float = 0.0
@@ -306,12 +304,20 @@ def prepare_run(s: dict[str, Any], args: argparse.Namespace) -> Run:
         f"{datetime.now().strftime('%Y%m%d-%H%M%S')}")
     if out.exists() and not args.resume and any(out.iterdir()):
         raise ConfigError(f"--output {out} exists and is not empty (use --resume to continue)")
+    ident = runstate.run_identity({**s, "dataset": dataset}, card, resolved_training(cfg))
+    changes = runstate.check_resume(out, ident) if args.resume else []
+    if args.resume and (out / "checkpoints").exists():
+        runstate.latest_intact(out, warn=lambda m: None)  # none intact: refuse now, not later
     out.mkdir(parents=True, exist_ok=True)
+    runstate.write_identity(out, ident, changes)
+    for c in changes:
+        print(f"resume: {c} (recorded in {runstate.RUN_FILE})")
     print(f"plcql_ray.train: {variant} on {card.task}/{card.quality} "
           f"({card.transitions} transitions, {card.n_agents} agents)")
     print(f"dataset: {dataset}")
     print(f"outputs: {out.resolve()}", flush=True)
-    run = Run(s, cfg, dataset, out, can_eval=is_registered(card.task))
+    run = Run(s, cfg, dataset, out, can_eval=is_registered(card.task),
+              autoscaling=bool(getattr(args, "autoscaling", False)))
     if not run.can_eval:  # converted external data (e.g. SMAC): no environment to evaluate in
         print(f"note: task {card.task!r} has no registered environment; training without "
               "evaluation", flush=True)
@@ -328,6 +334,15 @@ def start_algorithm(run: Run) -> None:
     s = run.s
     run.mode = ray_setup.connect(local_cpus=math.ceil(
         s["num_learners"] * s["num_cpus_per_learner"]) + s["eval_workers"] + 2)
+    import ray
+
+    nodes = [n["Resources"] for n in ray.nodes() if n.get("Alive")]
+    try:
+        runstate.check_resources(s, nodes)
+    except ConfigError as e:
+        if not run.autoscaling:
+            raise
+        print(f"waiting for the autoscaler: {e}", flush=True)
     ctx = DataContext.get_current()
     ctx.enable_progress_bars = False
     ctx.print_on_execution_start = False
@@ -342,10 +357,11 @@ def restore(run: Run, resume: bool) -> None:
     """Continue from the latest complete checkpoint (``--resume``), keeping the metrics
     rows up to it; start the metrics file afresh otherwise."""
     if resume:
-        ck = _latest_checkpoint(run.out)
+        found = runstate.latest_intact(run.out)
+        ck = None if found is None else found[0]
         if ck is not None:
             run.algo.restore_from_path(str(ck.resolve()))
-            run.done = int((ck / ".complete").read_text())
+            run.done = found[1]
             if run.metrics_path.exists():
                 rows = [json.loads(x) for x in run.metrics_path.read_text().splitlines() if x]
                 run.rows = [r for r in rows if r.get("num_updates", 0) <= run.done]
@@ -362,6 +378,43 @@ def _tensorboard(out: Path):
     except ImportError:  # pragma: no cover
         return None
     return SummaryWriter(str(out / "tb"))
+
+
+class Stopped(Exception):
+    """SIGTERM / SIGINT (``ray job stop``, Ctrl-C): stopped after a checkpoint."""
+
+    def __init__(self, signum: int, updates: int, checkpoint: Path):
+        self.signum, self.updates, self.checkpoint = signum, updates, checkpoint
+        super().__init__(f"stopped at update {updates}")
+
+
+def _install_stop_handlers(run: Run) -> None:
+    """The first SIGTERM/SIGINT asks the loop to checkpoint and stop at the end of the
+    current iteration; a second one stops at once."""
+    import signal
+
+    def handler(signum, frame):
+        if run.stop_signal is not None:
+            raise KeyboardInterrupt
+        run.stop_signal = signum
+        print(f"\nsignal {signal.Signals(signum).name}: stopping after this iteration "
+              "(with a checkpoint)", file=sys.stderr, flush=True)
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, handler)
+
+
+def _nonfinite(e: BaseException):
+    """The NonFiniteError inside ``e`` (directly, as a cause, or in a Ray task error)."""
+    from plcql_ray.core.results import NonFiniteError
+
+    seen = set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if isinstance(e, NonFiniteError):
+            return e
+        e = getattr(e, "cause", None) or e.__cause__ or e.__context__
+    return None
 
 
 def train_loop(run: Run, quiet: bool = False) -> None:
@@ -406,8 +459,10 @@ def train_loop(run: Run, quiet: bool = False) -> None:
                 f"td {row.get('losses/critic_td', float('nan')):.3g} "
                 f"pen {row.get('losses/penalty', float('nan')):.3g} "
                 f"k {row.get('par/mean_k', float('nan')):.2f} score {last_score}")
-            if run.done % ck_every == 0 or run.done >= total:
-                _save_checkpoint(algo, run.out, run.done)
+            if run.done % ck_every == 0 or run.done >= total or run.stop_signal:
+                ck = _save_checkpoint(algo, run.out, run.done)
+            if run.stop_signal:
+                raise Stopped(run.stop_signal, run.done, ck)
     finally:
         bar.close()
         if writer is not None:
@@ -473,11 +528,28 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, DatasetError, MissingBundleError) as e:  # the user's input: one line
         print(f"error: {e}", file=sys.stderr)
         return 2
-    start_algorithm(run)
+    try:
+        start_algorithm(run)
+    except ConfigError as e:  # resources the cluster cannot give: one line, nothing runs
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    _install_stop_handlers(run)
     try:
         restore(run, args.resume)
         train_loop(run, quiet=args.quiet)
         result = write_outputs(run)
+    except Stopped as st:
+        print(f"stopped at update {st.updates}: checkpoint {st.checkpoint}; continue with "
+              f"--resume --output {run.out}", file=sys.stderr, flush=True)
+        return 128 + st.signum
+    except Exception as e:
+        bad = _nonfinite(e)
+        if bad is None:
+            raise
+        last = runstate.latest_intact(run.out, warn=lambda m: None)
+        print(f"error: {bad} (no checkpoint written for it); last good checkpoint: "
+              f"{last[0] if last else 'none'}", file=sys.stderr, flush=True)
+        return 3
     finally:
         run.algo.stop()
     print(f"done: {run.done} updates in {result['wall_time_s']:.0f} s; "

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from plcql_ray.core.batch import Batch
-from plcql_ray.core.results import UpdateResult
+from plcql_ray.core.results import CHECKED, NonFiniteError, UpdateResult
 
 
 class DeviceBuffer:
@@ -47,6 +47,9 @@ class MetricSums:
         self.sums: torch.Tensor | None = None
         self.counts: torch.Tensor | None = None
         self.evals = 0
+        # non-finite guard, on the device: which CHECKED quantity went bad, and first where
+        self.bad: torch.Tensor | None = None
+        self.first_bad: torch.Tensor | None = None
 
     def add(self, res: UpdateResult) -> None:
         v = res.metric_vector()
@@ -57,6 +60,27 @@ class MetricSums:
         self.sums += torch.where(ok, v, torch.zeros_like(v))
         self.counts += ok.to(v.dtype)
         self.evals = res.target.evals_per_transition
+        bad = ~torch.isfinite(res.checked_vector())
+        if self.bad is None:
+            self.bad = torch.zeros_like(bad)
+            self.first_bad = torch.full((), -1, dtype=torch.long, device=bad.device)
+        fresh = bad.any() & (self.first_bad < 0)
+        self.bad = torch.where(fresh, bad, self.bad)  # the first bad update's quantities
+        self.first_bad = torch.where(fresh, torch.full_like(self.first_bad, res.update),
+                                     self.first_bad)
+
+    def check_finite(self, params_finite: torch.Tensor | None = None,
+                     last_update: int = -1) -> None:
+        """Raise ``NonFiniteError`` naming the first bad update and its quantities (or the
+        parameters); call after ``means()`` or on its own (one host sync)."""
+        if self.bad is None:
+            return
+        first = int(self.first_bad)
+        if first >= 0:
+            raise NonFiniteError(first + 1, [n for n, b in zip(CHECKED, self.bad.tolist())
+                                             if b])
+        if params_finite is not None and not bool(params_finite):
+            raise NonFiniteError(last_update, ["parameters"])
 
     def means(self) -> dict[str, float]:
         """name -> mean over the updates where it was defined (one host sync)."""

@@ -40,6 +40,7 @@ class ParPhase:
     u_q: torch.Tensor  # mean std_j Q_j(s', a'(k)) over the online ensemble
     r_par: torch.Tensor  # mean bandit reward
     w: torch.Tensor  # mean uncertainty weight
+    used: bool = False  # whether a PAR policy was trained (its PPO values are defined)
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,20 @@ class TargetPhase:
     # SPaCQL only: mean target-ensemble uncertainty u_k per k, (n,); its k_hist holds the
     # mean weights w_k and mean_k the weighted mean of k
     u_per_k: torch.Tensor | None = None
+
+
+class NonFiniteError(FloatingPointError):
+    """A loss, gradient norm or parameter became NaN or infinite."""
+
+    def __init__(self, update: int, quantities: list[str]):
+        self.update, self.quantities = update, quantities
+        super().__init__(f"non-finite {', '.join(quantities)} at update {update}")
+
+
+# what must be finite wherever it is defined (the others may be NaN by design: the actor
+# loss of updates without an actor step, the PAR losses of variants without a PAR policy)
+CHECKED = ("losses/critic_td", "losses/penalty", "grad/critic_norm", "losses/actor",
+           "grad/actor_norm_max", "par/policy_loss", "par/value_loss")
 
 
 @dataclass(frozen=True)
@@ -88,6 +103,16 @@ class UpdateResult:
         if t.u_per_k is not None:
             parts.append(t.u_per_k.float())
         return torch.cat(parts)
+
+    def checked_vector(self) -> torch.Tensor:
+        """``CHECKED`` as one device tensor; undefined entries are 0 (finite)."""
+        c, a, p = self.critic, self.actor, self.par
+        zero = torch.zeros((), device=c.td.device)
+        return torch.stack([
+            c.td, c.penalty, c.grad_norm,
+            a.loss if a.updated else zero, a.grad_norm if a.updated else zero,
+            p.policy_loss if p.used else zero, p.value_loss if p.used else zero,
+        ]).float()
 
     def metrics(self) -> dict[str, float]:
         """Flat metrics with stable prefixes (losses/, q/, grad/, par/, spacql/, perf/)."""

@@ -259,7 +259,7 @@ class PLCQLUpdater:
                 par=ParPhase(policy_loss=pg_loss.detach(), value_loss=v_loss.detach(),
                              entropy=par_ent, clip_frac=clip_frac.detach(),
                              expected_k=expected_k, u_q=u_mean, r_par=r_par.mean(),
-                             w=w.mean()),
+                             w=w.mean(), used=cfg.uses_par_policy),
                 target=TargetPhase(
                     mean_k=k_used.mean(), k_hist=hist, evals_per_transition=tgt.target_evals,
                     u_per_k=None if tgt.spacql_u is None else tgt.spacql_u.mean(1)),

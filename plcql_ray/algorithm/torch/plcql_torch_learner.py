@@ -127,7 +127,12 @@ class PLCQLTorchLearner(TorchLearner):
             batch = self._buffer.sample(batch_size, self._updater.gen)
             t_data += time.perf_counter() - td
             sums.add(self._updater.update(batch))
+        params_ok = torch.stack([torch.isfinite(p).all() for p in
+                                 self.module[DEFAULT_MODULE_ID].nets.parameters()]).all()
         means = sums.means()  # the iteration's one host sync
+        # a NaN or inf in a loss, gradient norm or parameter ends the run here, before any
+        # checkpoint of this iteration is written (NonFiniteError names update and quantity)
+        sums.check_finite(params_ok, last_update=self._updater.num_updates)
         wall = time.perf_counter() - t0
         mid = DEFAULT_MODULE_ID
         for k, v in means.items():
