@@ -9,6 +9,8 @@ build that is interrupted resumes with the first quality that is not complete.
 
 from __future__ import annotations
 
+import contextlib
+
 from pathlib import Path
 
 from plcql_ray.core.config import ConfigError
@@ -67,6 +69,40 @@ def ensure_dataset(task: str, quality: str, transitions: int | None = None,
         n, path = transitions, cached_path(task, quality, str(transitions), seed)
     if is_complete(path):
         return path
+    with build_lock(path):
+        if is_complete(path):  # another process built it while this one waited
+            print(f"{task}/{quality}: built by another process meanwhile ({path})", flush=True)
+            return path
+        return _build_locked(task, quality, n, path, seed, progress)
+
+
+@contextlib.contextmanager
+def build_lock(path: Path):
+    """One builder per dataset directory across processes (an advisory ``flock`` on
+    ``<path>.lock``); others wait, then find it complete. A cache that cannot be written
+    is a clear error, not a traceback."""
+    import fcntl
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        f = open(path.parent / f".{path.name}.lock", "a+")
+    except OSError as e:
+        raise ConfigError(f"dataset cache {path.parent}: cannot write ({e.strerror}); set "
+                          "PLCQL_RAY_CACHE to a writable directory") from None
+    with f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"waiting: another process is building {path} ...", flush=True)
+            fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _build_locked(task: str, quality: str, n: int | None, path: Path, seed: int,
+                  progress: bool) -> Path:
     if n is None:
         size = "as collected"
     elif quality == "medium-replay":  # the behaviour learner's own history, capped
