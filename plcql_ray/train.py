@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import errno
 import json
 import math
 import os
@@ -500,7 +501,11 @@ def write_outputs(run: Run) -> dict[str, Any]:
                    "training": resolved_training(run.cfg)},
     }
     tmp = run.out / "result.json.tmp"
-    tmp.write_text(json.dumps(result, indent=2, default=str) + "\n")
+    try:
+        tmp.write_text(json.dumps(result, indent=2, default=str) + "\n")
+    except OSError:
+        tmp.unlink(missing_ok=True)  # never a partial result.json (or its temporary)
+        raise
     os.replace(tmp, run.out / "result.json")
     return result
 
@@ -542,6 +547,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"stopped at update {st.updates}: checkpoint {st.checkpoint}; continue with "
               f"--resume --output {run.out}", file=sys.stderr, flush=True)
         return 128 + st.signum
+    except OSError as e:
+        if e.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EROFS):
+            raise
+        last = runstate.latest_intact(run.out, warn=lambda m: None)
+        print(f"error: {run.out}: cannot write ({os.strerror(e.errno)}); the partial "
+              f"checkpoint or file was removed; last good checkpoint: "
+              f"{last[0] if last else 'none'}",
+              file=sys.stderr, flush=True)
+        return 2
     except Exception as e:
         bad = _nonfinite(e)
         if bad is None:

@@ -10,7 +10,8 @@ build that is interrupted resumes with the first quality that is not complete.
 from __future__ import annotations
 
 import contextlib
-
+import errno
+import os
 from pathlib import Path
 
 from plcql_ray.core.config import ConfigError
@@ -110,7 +111,14 @@ def _build_locked(task: str, quality: str, n: int | None, path: Path, seed: int,
     else:
         size = f"{n} transitions"
     print(f"building the {task}/{quality} dataset ({size}) into {path} ...", flush=True)
-    card = collect(task, quality, n, path, seed=seed, overwrite=True, progress=progress)
+    try:
+        card = collect(task, quality, n, path, seed=seed, overwrite=True, progress=progress)
+    except OSError as e:  # the writer removed its temporary directory: nothing is kept
+        if e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES):
+            why = os.strerror(e.errno)
+            raise DatasetError(f"{path}: cannot write the dataset ({why}); nothing was "
+                               "kept. Free space or set PLCQL_RAY_CACHE elsewhere") from None
+        raise
     if card is not None:
         print(f"built {task}/{quality}: {card.transitions} transitions, "
               f"{card.episodes} episodes", flush=True)

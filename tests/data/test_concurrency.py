@@ -50,3 +50,35 @@ def test_unwritable_cache_from_the_cli_is_one_line(cmd):
                        text=True, timeout=120)
     assert p.returncode == 2, p.stderr[-1500:]
     assert p.stderr.strip().startswith("error:") and "cannot write" in p.stderr
+
+
+def _small_tmpfs(path: Path, size: str) -> bool:
+    """A tmpfs of ``size`` at ``path`` (a real filesystem that fills up), where allowed."""
+    path.mkdir(parents=True, exist_ok=True)
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+                       capture_output=True)
+    return r.returncode == 0
+
+
+@pytest.fixture
+def full_disk(tmp_path):
+    mnt = tmp_path / "small"
+    if not _small_tmpfs(mnt, "256k"):
+        pytest.skip("mounting a tmpfs needs root (CI and the dev machine have it)")
+    yield mnt
+    subprocess.run(["umount", str(mnt)], capture_output=True)
+
+
+def test_full_disk_dataset_build_is_a_clear_error_and_keeps_nothing(full_disk):
+    env = {**os.environ, "PLCQL_RAY_CACHE": str(full_disk / "cache")}
+    build = BUILD.replace("transitions=3000", "transitions=20000")
+    p = subprocess.run([sys.executable, "-c", build], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode != 0
+    assert "cannot write the dataset (No space left on device)" in p.stderr
+    assert "nothing was kept" in p.stderr
+    from plcql_ray.data.cache import is_complete
+
+    data = full_disk / "cache" / "datasets" / "mpe-spread"
+    assert not any(is_complete(d) for d in data.iterdir()) if data.exists() else True
+    assert not any(".tmp-" in d.name for d in data.iterdir()) if data.exists() else True
