@@ -86,7 +86,7 @@ def build_lock(path: Path):
 
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        f = open(path.parent / f".{path.name}.lock", "a+")
+        f = open(path.parent / f".{path.name}.lock", "a+")  # noqa: SIM115 (held below)
     except OSError as e:
         raise ConfigError(f"dataset cache {path.parent}: cannot write ({e.strerror}); set "
                           "PLCQL_RAY_CACHE to a writable directory") from None
