@@ -12,6 +12,7 @@ the end, written atomically) and curves.png (score/return and E[k|s'] against up
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import errno
 import json
@@ -74,6 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
     a("--output", help="output directory (default results/<task>-<quality>-<variant>-<time>)")
     a("--resume", action="store_true", help="continue from the latest checkpoint in --output")
     a("--quiet", action="store_true", help="no progress bar")
+    a("--max-failures", type=int, default=3,
+      help="restart dead learners from the last checkpoint up to this many times")
     a("--autoscaling", action="store_true",
       help="the cluster autoscales: wait for resources it lacks now instead of refusing")
     a("--dry-run", action="store_true",
@@ -273,6 +276,8 @@ class Run:
     speed: dict[str, Any] = field(default_factory=dict)
     rows: list[dict[str, float]] = field(default_factory=list)
     autoscaling: bool = False  # wait for resources instead of refusing
+    max_failures: int = 3  # learner restarts from the last checkpoint before giving up
+    failures: int = 0
     stop_signal: int | None = None  # SIGTERM/SIGINT received: checkpoint and stop
     done: int = 0  # updates so far
     start: int = 0  # updates at the start of this process (after a resume)
@@ -318,7 +323,8 @@ def prepare_run(s: dict[str, Any], args: argparse.Namespace) -> Run:
     print(f"dataset: {dataset}")
     print(f"outputs: {out.resolve()}", flush=True)
     run = Run(s, cfg, dataset, out, can_eval=is_registered(card.task),
-              autoscaling=bool(getattr(args, "autoscaling", False)))
+              autoscaling=bool(getattr(args, "autoscaling", False)),
+              max_failures=int(getattr(args, "max_failures", 3)))
     if not run.can_eval:  # converted external data (e.g. SMAC): no environment to evaluate in
         print(f"note: task {card.task!r} has no registered environment; training without "
               "evaluation", flush=True)
@@ -418,6 +424,40 @@ def _nonfinite(e: BaseException):
     return None
 
 
+def _learner_died(e: BaseException) -> bool:
+    """Whether ``e`` is (or wraps) a Ray actor's death: a learner process that is gone."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        names = {c.__name__ for c in type(e).__mro__}
+        if names & {"RayActorError", "ActorDiedError", "ActorUnavailableError",
+                    "ActorUnschedulableError"}:
+            return True
+        e = getattr(e, "cause", None) or e.__cause__ or e.__context__
+    return False
+
+
+def recover_learners(run: Run, err: BaseException) -> None:
+    """A learner died: rebuild the algorithm (fresh learner actors), restore the newest
+    intact checkpoint and drop the metrics rows after it, so the run goes on as if the
+    lost updates had never happened (same RNG state, same data order)."""
+    print(f"\nlearner failure ({type(err).__name__}); restarting the learners from the last "
+          f"checkpoint ({run.failures} of at most {run.max_failures})", file=sys.stderr,
+          flush=True)
+    with contextlib.suppress(Exception):  # the dead actor's group may not stop cleanly
+        run.algo.stop()
+    run.algo = run.cfg.build_algo()
+    found = runstate.latest_intact(run.out)
+    if found is not None:
+        run.algo.restore_from_path(str(found[0].resolve()))
+        run.done = found[1]
+    else:  # no checkpoint yet: from the start, as a fresh run would
+        run.done = 0
+    run.rows = [r for r in run.rows if r.get("num_updates", 0) <= run.done]
+    run.metrics_path.write_text("".join(json.dumps(r) + "\n" for r in run.rows))
+    print(f"restarted at update {run.done}", file=sys.stderr, flush=True)
+
+
 def train_loop(run: Run, quiet: bool = False) -> None:
     """Iterations until ``num_updates``: evaluation, metrics (JSONL, TensorBoard), the
     progress line, and checkpoints."""
@@ -436,7 +476,17 @@ def train_loop(run: Run, quiet: bool = False) -> None:
             n = min(per_iter, total - run.done)
             algo.updates_next_iteration = n
             t0 = time.time()
-            result = algo.train()
+            try:
+                result = algo.train()
+            except Exception as e:
+                if not _learner_died(e) or run.failures >= run.max_failures:
+                    raise
+                run.failures += 1
+                recover_learners(run, e)
+                algo = run.algo
+                bar.n = run.done
+                bar.refresh()
+                continue
             run.train_time += time.time() - t0
             run.done += n
             row = {"num_updates": run.done, **_flat_metrics(result)}

@@ -284,6 +284,18 @@ class PLCQLConfig(AlgorithmConfig):
         super().validate()
 
 
+def _values(results) -> list:
+    """The learners' return values; a learner's error (RLlib hands it back as a value,
+    e.g. ``ActorDiedError`` when its process is gone) is raised here instead."""
+    out = []
+    for r in results:
+        if not r.ok:
+            err = r.get()
+            raise err if isinstance(err, BaseException) else RuntimeError(str(err))
+        out.append(r.get())
+    return out
+
+
 class PLCQL(Algorithm):
     """PLCQL: a Q ensemble trained with a learned partial-action-replacement target."""
 
@@ -321,18 +333,17 @@ class PLCQL(Algorithm):
         if self.config.input_norm == "dataset":
             # statistics of the whole dataset, computed once here, identical on every learner
             stats = self.offline_data.input_statistics()
-            for r in self.learner_group.foreach_learner(
-                    lambda learner, stats=stats: learner.set_input_stats(stats)):
-                r.get()
+            _values(self.learner_group.foreach_learner(
+                lambda learner, stats=stats: learner.set_input_stats(stats)))
             self.input_stats = stats
         splits = self.offline_data.splits(max(1, self.config.num_learners))
-        rows = [r.get() for r in self.learner_group.foreach_learner(
-            lambda learner, splits=splits: learner.load_data(splits))]
+        rows = _values(self.learner_group.foreach_learner(
+            lambda learner, splits=splits: learner.load_data(splits)))
         self.rows_per_learner = rows
         import ray
 
-        self.learner_nodes = [r.get() for r in self.learner_group.foreach_learner(
-            lambda learner: ray.get_runtime_context().get_node_id())]
+        self.learner_nodes = _values(self.learner_group.foreach_learner(
+            lambda learner: ray.get_runtime_context().get_node_id()))
 
     @override(Algorithm)
     def training_step(self) -> None:
@@ -343,7 +354,7 @@ class PLCQL(Algorithm):
         B = self.config.train_batch_size_per_learner
         results = self.learner_group.foreach_learner(
             lambda learner, n=n, B=B: learner.run_updates(n, B))
-        self.metrics.aggregate([r.get() for r in results], key=LEARNER_RESULTS)
+        self.metrics.aggregate(_values(results), key=LEARNER_RESULTS)
         every = self.config.eval_interval
         if every and (self.iteration + 1) % every == 0:
             self.evaluate_actors()
@@ -361,12 +372,12 @@ class PLCQL(Algorithm):
     def speed_settings(self) -> dict[str, Any]:
         """The penalty's resolved precision and compile setting, why, and the measured times
         (``plcql_ray.core.speed.SpeedChoice``, from the first learner; all learners agree)."""
-        return next(iter(self.learner_group.foreach_learner(
-            lambda learner: learner.speed_choice()))).get()
+        return _values(self.learner_group.foreach_learner(
+            lambda learner: learner.speed_choice()))[0]
 
     def actor_state(self) -> dict[str, Any]:
-        return next(iter(self.learner_group.foreach_learner(
-            lambda learner: learner.actor_state()))).get()
+        return _values(self.learner_group.foreach_learner(
+            lambda learner: learner.actor_state()))[0]
 
     def evaluate_actors(self, episodes: int | None = None):
         """Run the decentralised actors in the real environment; logs and returns the result."""

@@ -164,3 +164,48 @@ def test_sigterm_checkpoints_and_resume_refuses_another_run(spread_dataset, tmp_
     assert [x["num_updates"] for x in rows] == list(range(10, stopped + 20, 10))
     ident = json.loads((out / "run.json").read_text())
     assert any("num_updates: 5000" in c for c in ident["resumes"][-1])
+
+
+def _learner_pids() -> set[int]:
+    # RLlib runs remote learners in its "_WrappedExecutable" actors
+    r = subprocess.run(["pgrep", "-f", "ray::_WrappedExecutable"], capture_output=True,
+                       text=True)
+    return {int(x) for x in r.stdout.split()}
+
+
+@pytest.mark.ray
+@pytest.mark.timeout(900)
+def test_a_killed_learner_is_restarted_from_the_checkpoint_and_ends_identical(
+        spread_dataset, tmp_path):
+    common = ["--dataset", str(spread_dataset), "--num-updates", "200", "--num-learners",
+              "1", "--checkpoint-every", "30", "--eval-every", "200"]
+    ref = tmp_path / "ref"
+    r = _train(*common, "--output", str(ref))
+    assert r.returncode == 0, r.stderr[-2000:]
+
+    out = tmp_path / "faulty"
+    before = _learner_pids()
+    p = subprocess.Popen([sys.executable, "-m", "plcql_ray.train", *common, "--output",
+                          str(out), *SMALL], cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    metrics = out / "metrics.jsonl"
+    t0 = time.time()
+    while time.time() - t0 < 300 and not (metrics.exists() and metrics.read_text().count("\n")
+                                          >= 4):  # past the first checkpoint (30)
+        time.sleep(0.2)
+    pids = _learner_pids() - before
+    assert pids, "no learner process found"
+    for pid in pids:
+        os.kill(pid, signal.SIGKILL)  # the learner dies mid-run
+    _, err = p.communicate(timeout=600)
+    assert p.returncode == 0, err[-3000:]
+    assert "learner failure" in err and "restarted at update" in err
+
+    rows = [json.loads(x) for x in metrics.read_text().splitlines()]
+    ref_rows = [json.loads(x) for x in (ref / "metrics.jsonl").read_text().splitlines()]
+    assert [x["num_updates"] for x in rows] == list(range(10, 210, 10))  # none twice or lost
+    for a, b in zip(rows, ref_rows):
+        for k in ("losses/critic_td", "losses/penalty", "q/mean", "par/expected_k"):
+            assert a[k] == b[k], (a["num_updates"], k)
+    res, ref_res = (json.loads((d / "result.json").read_text()) for d in (out, ref))
+    assert res["updates"] == 200 and res["return_mean"] == ref_res["return_mean"]
