@@ -76,3 +76,67 @@ def test_smoke_experiment_runs_reports_and_resumes(tmp_path, spread_dataset):
     (out / "results.csv").unlink()
     p = _run(["report", str(out)], env)
     assert p.returncode == 0 and (out / "results.csv").exists()
+
+
+def _descendants_named(pid: int, name: str) -> list[int]:
+    import psutil
+
+    try:
+        procs = psutil.Process(pid).children(recursive=True)
+    except psutil.NoSuchProcess:
+        return []
+    out = []
+    for c in procs:
+        try:
+            if name in " ".join(c.cmdline()):
+                out.append(c.pid)
+        except psutil.Error:
+            pass
+    return out
+
+
+def test_a_trial_killed_mid_training_is_retried_from_its_checkpoint(tmp_path,
+                                                                     spread_dataset):
+    import signal
+    import time
+
+    spec = yaml.safe_load((ROOT / "experiments" / "smoke.yaml").read_text())
+    spec["name"] = "retry"
+    spec["variants"] = {"plcql": {"variant": "plcql"}}
+    spec["trial"].update(num_updates=200, eval_every=20)  # 10 iterations
+    for t in spec["tasks"]:
+        t["dataset"] = str(spread_dataset)
+    f = tmp_path / "retry.yaml"
+    f.write_text(yaml.safe_dump(spec))
+    out = tmp_path / "out"
+    env = {**os.environ, "RAY_DATA_DISABLE_PROGRESS_BARS": "1"}
+    env.pop("RAY_ADDRESS", None)
+    p = subprocess.Popen([sys.executable, "-m", "plcql_ray.experiments", "run", str(f),
+                          "--output", str(out)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    results = None
+    t0 = time.time()
+    while time.time() - t0 < 400:
+        found = list((out / "retry").glob("*/result.json"))
+        if found and found[0].read_text().count("\n") >= 3:
+            results = found[0]
+            break
+        time.sleep(0.5)
+    assert results is not None, "the trial never reached its third iteration"
+    victims = _descendants_named(p.pid, "ray::ExperimentTrial")
+    assert victims
+    for pid in victims:
+        os.kill(pid, signal.SIGKILL)  # the trial's process dies mid-training
+    log, _ = p.communicate(timeout=600)
+    assert p.returncode == 0, log[-3000:]
+    rows = [json.loads(x) for x in results.read_text().splitlines() if x]
+    its = [r["training_iteration"] for r in rows]
+    assert max(its) == 10 and sorted(set(its)) == list(range(1, 11))
+    # restored, not restarted: the first iteration after the failure continues the count
+    resumed = [r for r in rows if r.get("iterations_since_restore") == 1
+               and r["training_iteration"] > 1]
+    assert resumed, "the trial was rerun from scratch instead of from its checkpoint"
+    assert rows[-1]["learners"]["default_policy"]["num_updates"] == 200
+    with open(out / "results.csv") as fh:
+        table = list(csv.DictReader(fh))
+    assert len(table) == 1 and table[0]["seeds_done"] == "1" and table[0]["status"] == "done"
