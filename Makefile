@@ -7,6 +7,7 @@ VENV      ?= .venv
 INSTALLER ?= uv
 BIN       := $(VENV)/bin
 STAMP     := $(VENV)/.installed
+SMAX      := $(VENV)/.installed-smax
 
 .PHONY: train test test-fast test-all lint bench clean
 
@@ -21,17 +22,23 @@ $(STAMP): pyproject.toml
 	fi
 	touch $(STAMP)
 
+# the optional SMAX tasks (jaxmarl + CPU jax): installed for the tests, not for `make train`
+$(SMAX): $(STAMP)
+	@if [ -x $(BIN)/uv ]; then $(BIN)/uv pip install -q --python $(BIN)/python -e '.[test,smax]'; \
+	else $(BIN)/python -m pip install -q -e '.[test,smax]'; fi
+	touch $(SMAX)
+
 train: $(STAMP)
 	$(BIN)/python -m plcql_ray.train
 
-test: $(STAMP)
+test: $(SMAX)
 	$(BIN)/python -m pytest -m "not slow" -q
 
 # the edit loop: unit tests of core, data and envs, no Ray (well under a minute)
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest tests/core tests/envs tests/data tests/test_layering.py -m "not slow and not ray" -q -p no:cacheprovider
 
-test-all: $(STAMP)
+test-all: $(SMAX)
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)

@@ -27,7 +27,8 @@ LAYERS = {
     "evaluation": 6,
     "algorithm": 7,
     "ray_setup": 7,
-    "train": 8, "tune": 8, "bench": 8, "data.__main__": 8,
+    "runstate": 7,
+    "train": 8, "tune": 8, "bench": 8, "data.__main__": 8, "experiments": 8,
 }
 
 

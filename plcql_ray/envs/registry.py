@@ -135,12 +135,28 @@ def task_training_defaults(task_id: str) -> dict[str, Any]:
 
 _Factory = Callable[[re.Match[str]], Task]
 _REGISTRY: list[tuple[re.Pattern[str], str, _Factory]] = []
+_UNAVAILABLE: dict[str, Callable[[], str | None]] = {}  # example -> why not (or None)
 _CACHE: dict[str, Task] = {}
 
 
-def register_task(pattern: str, example: str, factory: _Factory) -> None:
-    """Register a task family: ``pattern`` is a full-match regex over task ids."""
+def register_task(pattern: str, example: str, factory: _Factory,
+                  unavailable: Callable[[], str | None] | None = None) -> None:
+    """Register a task family: ``pattern`` is a full-match regex over task ids.
+    ``unavailable``: for a family behind an optional extra, says how to install it
+    (None when it is installed)."""
     _REGISTRY.append((re.compile(pattern), example, factory))
+    if unavailable is not None:
+        _UNAVAILABLE[example] = unavailable
+
+
+def describe_tasks() -> list[str]:
+    """Every family's example id, the unavailable ones with how to install them."""
+    _ensure_builtin()
+    out = []
+    for _, example, _ in _REGISTRY:
+        why = _UNAVAILABLE[example]() if example in _UNAVAILABLE else None
+        out.append(f"{example} (unavailable: {why})" if why else example)
+    return out
 
 
 def list_tasks() -> list[str]:
@@ -160,7 +176,7 @@ def get_task(task_id: str) -> Task:
             task = factory(m)
             _CACHE[task_id] = task
             return task
-    known = ", ".join(list_tasks())
+    known = ", ".join(describe_tasks())
     raise UnknownTaskError(f"unknown task {task_id!r}; known tasks: {known}")
 
 
@@ -170,6 +186,8 @@ def is_registered(task_id: str) -> bool:
     try:
         get_task(task_id)
     except UnknownTaskError:
+        return False
+    except ImportError:  # a family whose optional extra is not installed (e.g. SMAX)
         return False
     return True
 
@@ -183,3 +201,4 @@ def _ensure_builtin() -> None:
         _BUILTIN_LOADED = True
         from plcql_ray.envs import mpe  # noqa: F401, I001  (registers its tasks, first)
         from plcql_ray.envs import mamujoco  # noqa: F401
+        from plcql_ray.envs import smax  # noqa: F401  (optional extra; builds lazily)

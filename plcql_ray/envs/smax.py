@@ -1,0 +1,206 @@
+"""SMAX tasks: JaxMARL's re-implementation of SMAC's unit micromanagement (optional extra).
+
+``pip install -e '.[smax]'`` brings ``jaxmarl`` and a CPU build of ``jax``. SMAX is not
+StarCraft II: its units, ranges and damage follow SMAC's unit types in JAX, the enemy is
+JaxMARL's heuristic AI (``HeuristicEnemySMAX``: it shoots the closest ally), and episodes
+end when one side is eliminated or at the time limit (``max_steps`` = 100 by default,
+which JaxMARL counts so that an episode has at most 101 steps; SMAC's maps have their
+own limits). What the pipeline sees through ``SMAXParallelEnv``:
+
+- per-agent observations (JaxMARL's unit lists), the global state (``world_state``),
+- legal-action masks from ``get_avail_actions`` (dead allies can only no-op),
+- the team reward (every ally receives the same value: damage dealt, plus the win bonus),
+- terminated at a win or a loss, truncated at the time limit, and the win flag of the
+  last episode (``env.won``).
+
+JAX stays inside this module: it is imported only when a SMAX environment is built, and
+its CPU backend is held to one thread, so a learner's torch threads are not shared.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from importlib.metadata import PackageNotFoundError, version
+from importlib.util import find_spec
+
+import numpy as np
+
+from plcql_ray.core.config import ConfigError
+from plcql_ray.envs.registry import Task, TaskSpec, register_task
+
+SMAX_MAPS = ("2s3z", "3s_vs_5z", "5m_vs_6m", "6h_vs_8z")
+INSTALL = "pip install -e '.[smax]'"
+
+
+def smax_available() -> bool:
+    return find_spec("jaxmarl") is not None and find_spec("jax") is not None
+
+
+class SMAXUnavailable(ConfigError, ImportError):
+    """The SMAX extra is not installed (the message says how to install it)."""
+
+
+def _import_jax():
+    if not smax_available():
+        raise SMAXUnavailable(f"SMAX tasks need the optional extra: {INSTALL}")
+    # one XLA CPU thread: the environment is small, and the learners' threads are torch's
+    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false "
+                                       "intra_op_parallelism_threads=1")
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    import jax
+    import jax.numpy as jnp
+
+    return jax, jnp
+
+
+class SMAXParallelEnv:
+    """A PettingZoo-style parallel env over JaxMARL's ``HeuristicEnemySMAX`` (no
+    auto-reset: the terminal step is returned as such)."""
+
+    def __init__(self, map_name: str, max_steps: int = 100):
+        jax, jnp = _import_jax()
+        from jaxmarl import make
+        from jaxmarl.environments.smax import map_name_to_scenario
+
+        self._jax, self._jnp = jax, jnp
+        self._env = make("HeuristicEnemySMAX", scenario=map_name_to_scenario(map_name),
+                         max_steps=max_steps)
+        self.map_name = map_name
+        self.possible_agents = list(self._env.agents)
+        self.agents: list[str] = []
+        self.num_allies = len(self.possible_agents)
+        self._reset = jax.jit(self._env.reset)
+        self._step = jax.jit(self._env.step_env)
+        self._avail = jax.jit(self._env.get_avail_actions)
+        self._key = jax.random.PRNGKey(0)
+        self._state = None
+        self._world_state: np.ndarray | None = None
+        self.won: bool | None = None  # the last finished episode's outcome
+        self.steps = 0
+
+    # spaces, as gymnasium objects so the pipeline's slot logic reads them like mpe2's
+    def observation_space(self, agent: str):
+        from gymnasium import spaces
+
+        n = int(self._env.observation_space(agent).shape[0])
+        return spaces.Box(-np.inf, np.inf, (n,), np.float32)
+
+    def action_space(self, agent: str):
+        from gymnasium import spaces
+
+        return spaces.Discrete(int(self._env.action_space(agent).n))
+
+    @property
+    def num_enemies(self) -> int:
+        return int(self._env.num_enemies)
+
+    def _obs(self, obs) -> dict[str, np.ndarray]:
+        self._world_state = np.asarray(obs["world_state"], np.float32)
+        return {a: np.asarray(obs[a], np.float32) for a in self.possible_agents}
+
+    def reset(self, seed: int | None = None, options=None):
+        if seed is not None:
+            self._key = self._jax.random.PRNGKey(int(seed))
+        self._key, k = self._jax.random.split(self._key)
+        obs, self._state = self._reset(k)
+        self.agents = list(self.possible_agents)
+        self.steps = 0
+        return self._obs(obs), {a: {} for a in self.possible_agents}
+
+    def state(self) -> np.ndarray:
+        return self._world_state
+
+    def avail_actions(self) -> np.ndarray:
+        """(n_allies, n_actions) bool: JaxMARL's available actions for the current state."""
+        av = self._avail(self._state)
+        return np.stack([np.asarray(av[a]) > 0 for a in self.possible_agents])
+
+    def step(self, actions: dict[str, int]):
+        jnp = self._jnp
+        self._key, k = self._jax.random.split(self._key)
+        acts = {a: jnp.int32(int(actions[a])) for a in self.possible_agents}
+        obs, self._state, rew, dones, _ = self._step(k, self._state, acts)
+        self.steps += 1
+        alive = np.asarray(self._state.state.unit_alive)
+        won = not alive[self.num_allies:].any()
+        lost = not alive[: self.num_allies].any()
+        over = bool(dones["__all__"])
+        terminated = over and (won or lost)
+        truncated = over and not terminated
+        if over:
+            self.won = bool(won and not lost)
+            self.agents = []
+        info = {"won": bool(won and not lost)} if over else {}
+        return (self._obs(obs), {a: float(rew[a]) for a in self.possible_agents},
+                {a: terminated for a in self.possible_agents},
+                {a: truncated for a in self.possible_agents},
+                {a: dict(info) for a in self.possible_agents})
+
+    def close(self) -> None:
+        self._state = None
+
+
+class SMAXTask(Task):
+    """``smax/<map>``: all allies learn; the enemy is JaxMARL's heuristic AI."""
+
+    def __init__(self, map_name: str, max_steps: int = 100):
+        self.map_name, self.max_steps = map_name, max_steps
+        env = self.make_env()
+        obs, _ = env.reset(seed=0)
+        agents = tuple(env.possible_agents)
+        n_act = tuple(int(env.action_space(a).n) for a in agents)
+        self.spec = TaskSpec(
+            task_id=f"smax/{map_name}",
+            agent_ids=agents,
+            obs_sizes=tuple(int(env.observation_space(a).shape[0]) for a in agents),
+            action_kind="discrete",
+            action_sizes=(1,) * len(agents),
+            num_actions=n_act,
+            state_size=int(env.state().shape[0]),
+            # JaxMARL checks the limit before counting the step: max_steps + 1 steps
+            episode_length=max_steps + 1,
+            reward="the allies' shared reward (damage dealt to the enemy, plus 1 for a win)",
+            state="JaxMARL's world_state (every unit's features)",
+            env_settings={"env": "jaxmarl HeuristicEnemySMAX", "map": map_name,
+                          "max_steps": max_steps, "enemies": env.num_enemies},
+            reference_returns={"random": None, "expert": None},
+        )
+        env.close()
+
+    def make_env(self, seed: int | None = None) -> SMAXParallelEnv:
+        return SMAXParallelEnv(self.map_name, self.max_steps)
+
+    def state(self, env, obs) -> np.ndarray:
+        return env.state()
+
+    def legal_actions(self, env, obs) -> np.ndarray:
+        return env.avail_actions()
+
+    def team_reward(self, agent_rewards: np.ndarray) -> float:
+        """Every ally receives the team's reward: one copy, not the sum of n."""
+        return float(agent_rewards[0]) if len(agent_rewards) else 0.0
+
+    def training_defaults(self) -> dict:
+        return {"reward_scale": 1.0, "state_source": "env"}
+
+    def package_versions(self) -> dict[str, str]:
+        out = {}
+        for p in ("jaxmarl", "jax", "jaxlib"):
+            with contextlib.suppress(PackageNotFoundError):
+                out[p] = version(p)
+        return out
+
+
+def _factory(m):
+    if m["map"] not in SMAX_MAPS:
+        from plcql_ray.envs.registry import UnknownTaskError
+
+        raise UnknownTaskError(f"unknown SMAX map {m['map']!r}; known: {', '.join(SMAX_MAPS)}")
+    if not smax_available():
+        raise SMAXUnavailable(f"task smax/{m['map']} needs the optional extra: {INSTALL}")
+    return SMAXTask(m["map"])
+
+
+register_task(r"smax/(?P<map>[A-Za-z0-9_]+)", "smax/2s3z", _factory,
+              unavailable=lambda: None if smax_available() else INSTALL)
