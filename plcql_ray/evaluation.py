@@ -13,13 +13,14 @@ from typing import Any
 
 import numpy as np
 import torch
+from scipy import stats as _sps
 
 from plcql_ray.behaviour.rollout import task_env
 from plcql_ray.core.config import CoreConfig
 from plcql_ray.core.networks import ContinuousActors, DiscreteActors
 from plcql_ray.core.spec import AgentSpec
 from plcql_ray.envs import get_task
-from plcql_ray.envs.rollout import episode_returns
+from plcql_ray.envs.rollout import episode_outcomes
 
 
 @dataclass(frozen=True)
@@ -30,9 +31,26 @@ class EvalResult:
     score_mean: float | None  # normalised (0 random, 100 expert); None without references
     score_std: float | None
     returns: tuple[float, ...]
+    # tasks with a win flag (SMAX): the fraction of episodes won and its 95% Wilson CI
+    win_rate: float | None = None
+    win_ci: tuple[float, float] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def binomial_ci(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of a success rate (the report's statistics use the same)."""
+    if trials <= 0:
+        return float("nan"), float("nan")
+    z = float(_sps.norm.ppf(0.5 + confidence / 2))
+    p = successes / trials
+    den = 1 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / den
+    half = z * np.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / den
+    lo = 0.0 if successes == 0 else max(0.0, centre - half)  # exact at the ends
+    hi = 1.0 if successes == trials else min(1.0, centre + half)
+    return float(lo), float(hi)
 
 
 def build_actors(spec: AgentSpec, cfg: CoreConfig, state: dict[str, Any]) -> torch.nn.Module:
@@ -43,8 +61,9 @@ def build_actors(spec: AgentSpec, cfg: CoreConfig, state: dict[str, Any]) -> tor
 
 
 def rollout_returns(task_id: str, spec: AgentSpec, cfg: CoreConfig, actor_state: dict,
-                    episodes: int, seed: int) -> list[float]:
-    """Episode returns of the deterministic decentralised actors (one process)."""
+                    episodes: int, seed: int) -> tuple[list[float], list[bool] | None]:
+    """Episode returns (and win flags where the task has them) of the deterministic
+    decentralised actors (one process)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one env, batch-1 inference: more threads only add overhead
     try:
@@ -67,7 +86,8 @@ def _rollout_returns(task_id, spec, cfg, actor_state, episodes, seed) -> list[fl
 
     tenv = task_env(task)  # the task's shipped frozen agents play the fixed side
     try:
-        return episode_returns(tenv, policy, episodes, seed).tolist()
+        returns, wins = episode_outcomes(tenv, policy, episodes, seed)
+        return returns.tolist(), (None if wins is None else wins.tolist())
     finally:
         tenv.close()
 
@@ -85,9 +105,11 @@ def evaluate(task_id: str, spec: AgentSpec, cfg: CoreConfig, actor_state: dict,
         state_ref = ray.put(actor_state)
         refs = [fn.remote(task_id, spec, cfg, state_ref, m, seed + 1000 * i)
                 for i, m in enumerate(per) if m > 0]
-        returns = [r for part in ray.get(refs) for r in part]
+        parts = ray.get(refs)
     else:
-        returns = rollout_returns(task_id, spec, cfg, actor_state, episodes, seed)
+        parts = [rollout_returns(task_id, spec, cfg, actor_state, episodes, seed)]
+    returns = [r for part, _ in parts for r in part]
+    wins = None if any(w is None for _, w in parts) else [w for _, ws in parts for w in ws]
     r = np.asarray(returns)
     scores = None
     if card is not None and card.normalised_score(0.0) is not None:
@@ -97,4 +119,6 @@ def evaluate(task_id: str, spec: AgentSpec, cfg: CoreConfig, actor_state: dict,
         score_mean=None if scores is None else float(scores.mean()),
         score_std=None if scores is None else float(scores.std()),
         returns=tuple(float(x) for x in r),
+        **({} if wins is None else {"win_rate": float(np.mean(wins)),
+                                    "win_ci": binomial_ci(int(np.sum(wins)), len(wins))}),
     )

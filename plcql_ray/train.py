@@ -540,6 +540,8 @@ def write_outputs(run: Run) -> dict[str, Any]:
         "score_mean": final.get("eval/score_mean"), "score_std": final.get("eval/score_std"),
         "return_mean": final.get("eval/return_mean"), "return_std": final.get("eval/return_std"),
         "eval_episodes": final.get("eval/episodes"),
+        # tasks with a win flag (SMAX): the fraction of evaluation episodes won, 95% CI
+        "win_rate": final.get("eval/win_rate"), "win_ci": final.get("eval/win_ci"),
         "updates": done, "num_learners": run.s["num_learners"],
         "learner_nodes": run.algo.learner_nodes,
         "wall_time_s": time.time() - run.t_start, "train_time_s": run.train_time,
@@ -566,8 +568,11 @@ def _final_line(result: dict[str, Any], card) -> str:
     score = (f"normalised score {result['score_mean']:.1f} ± {result['score_std']:.1f}"
              if result["score_mean"] is not None
              else "normalised score n/a (no reference returns)")
+    wins = "" if result.get("win_rate") is None else (
+        f"; win rate {result['win_rate']:.2f} (95% CI {result['win_ci'][0]:.2f}-"
+        f"{result['win_ci'][1]:.2f})")
     return (f"final return {result['return_mean']:.2f} ± {result['return_std']:.2f} "
-            f"(dataset mean {card.returns.get('mean'):.2f}); {score}")
+            f"(dataset mean {card.returns.get('mean'):.2f}); {score}{wins}")
 
 
 def main(argv: list[str] | None = None) -> int:

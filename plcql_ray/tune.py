@@ -174,6 +174,8 @@ def trial_config(sweep: Sweep, entry: TaskEntry, dataset: str, searched: dict[st
 def _metric_for(card) -> tuple[str, str]:
     from plcql_ray.algorithm.plcql import EVAL_RESULTS
 
+    if card.task.startswith("smax/"):  # SMAC's measure: the fraction of battles won
+        return f"{EVAL_RESULTS}/win_rate", "win rate"
     if card.normalised_score(0.0) is not None:
         return f"{EVAL_RESULTS}/score_mean", "normalised score"
     return f"{EVAL_RESULTS}/return_mean", "mean return (no reference returns in the card)"

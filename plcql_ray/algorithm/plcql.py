@@ -396,10 +396,13 @@ class PLCQL(Algorithm):
 
     def _log_eval(self) -> None:
         res = self._last_eval
-        for k in ("return_mean", "return_std", "score_mean", "score_std"):
+        for k in ("return_mean", "return_std", "score_mean", "score_std", "win_rate"):
             v = getattr(res, k)
             if v is not None:
                 self.metrics.log_value((EVAL_RESULTS, k), v, window=1)
+        if res.win_ci is not None:
+            self.metrics.log_value((EVAL_RESULTS, "win_ci_low"), res.win_ci[0], window=1)
+            self.metrics.log_value((EVAL_RESULTS, "win_ci_high"), res.win_ci[1], window=1)
         self.metrics.log_value((EVAL_RESULTS, "episodes"), res.episodes, window=1)
         # which train() iteration the numbers come from (they are the latest, not the best)
         self.metrics.log_value((EVAL_RESULTS, "iteration"), self._last_eval_iteration, window=1)

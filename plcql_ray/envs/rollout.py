@@ -214,6 +214,21 @@ def episode_returns(tenv: TaskEnv, policy: Policy, episodes: int, seed: int,
                      for i in range(episodes)])
 
 
+def episode_outcomes(tenv: TaskEnv, policy: Policy, episodes: int, seed: int,
+                     rng: np.random.Generator | None = None
+                     ) -> tuple[np.ndarray, np.ndarray | None]:
+    """Team returns as ``episode_returns``, plus each episode's win flag on tasks whose
+    environment reports one (``env.won``, e.g. SMAX); None elsewhere."""
+    rng = np.random.default_rng(seed) if rng is None else rng
+    returns, wins = [], []
+    for i in range(episodes):
+        ep = run_episode(tenv, policy, rng, seed=seed if i == 0 else None, record=False)
+        returns.append(float(ep["reward"].sum()))
+        wins.append(getattr(tenv.env, "won", None))
+    has = all(w is not None for w in wins)
+    return np.array(returns), (np.array(wins, dtype=bool) if has else None)
+
+
 def random_policy(task: Task) -> Policy:
     """Uniform over each agent's action box (continuous) or legal actions (discrete)."""
     spec = task.spec

@@ -65,12 +65,8 @@ def bootstrap_mean_ci(scores: Sequence[float], reps: int = 2000, confidence: flo
 
 
 def binomial_ci(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
-    """Wilson score interval of a success rate (e.g. a win rate over episodes)."""
-    if trials <= 0:
-        return float("nan"), float("nan")
-    z = float(_sps.norm.ppf(0.5 + confidence / 2))
-    p = successes / trials
-    den = 1 + z * z / trials
-    centre = (p + z * z / (2 * trials)) / den
-    half = z * np.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / den
-    return float(centre - half), float(centre + half)
+    """Wilson score interval of a success rate (e.g. a win rate over episodes); the one
+    evaluation reports with."""
+    from plcql_ray.evaluation import binomial_ci as wilson
+
+    return wilson(successes, trials, confidence)

@@ -63,3 +63,21 @@ def test_the_win_flag_when_every_enemy_falls(task):
     assert all(term.values()) and not any(trunc.values())
     assert env.won is True and info[env.possible_agents[0]]["won"] is True
     assert rew[env.possible_agents[0]] >= 1.0  # the win bonus
+
+
+def test_evaluation_reports_the_win_rate_with_its_interval(task):
+    import torch
+
+    from plcql_ray.core.config import CoreConfig
+    from plcql_ray.core.networks import DiscreteActors
+    from plcql_ray.core.spec import AgentSpec
+    from plcql_ray.evaluation import evaluate
+
+    spec = AgentSpec.discrete_agents(5, 120, 127, 10)  # smax/2s3z's sizes
+    cfg = CoreConfig(actor_hidden=(8,))
+    torch.manual_seed(0)
+    state = DiscreteActors(spec, (8,), False).state_dict()
+    res = evaluate("smax/2s3z", spec, cfg, state, episodes=3, workers=1, seed=0)
+    assert res.win_rate is not None and 0.0 <= res.win_rate <= 1.0
+    lo, hi = res.win_ci
+    assert 0.0 <= lo <= res.win_rate <= hi <= 1.0
