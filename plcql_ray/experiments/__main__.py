@@ -34,6 +34,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--dry-run", action="store_true", help="list the cells and exit")
     rep = sub.add_parser("report", help="write results.md/results.csv/curves for DIR")
     rep.add_argument("dir")
+    rep.add_argument("--publish", metavar="DOCS_DIR",
+                     help="also copy the report and its pictures to DOCS_DIR/<name>.md "
+                          "(e.g. docs/results), links rewritten")
     args = p.parse_args(argv)
 
     from plcql_ray.experiments.report import write_report
@@ -45,6 +48,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {e}", file=sys.stderr)
             return 2
         print(f"report: {md}")
+        if args.publish:
+            from plcql_ray.experiments.report import publish
+
+            print(f"published: {publish(args.dir, args.publish)}")
         return 0
 
     from plcql_ray.experiments.runner import run_experiment

@@ -72,10 +72,14 @@ def test_smoke_experiment_runs_reports_and_resumes(tmp_path, spread_dataset):
     p = _run(["run", str(f), "--output", str(out), "--resume"], env)
     assert p.returncode == 2 and "experiment file changed" in p.stderr
 
-    # report alone rewrites the same table
+    # report alone rewrites the same table, and publishes it for the docs
     (out / "results.csv").unlink()
-    p = _run(["report", str(out)], env)
+    docs = tmp_path / "docs"
+    p = _run(["report", str(out), "--publish", str(docs)], env)
     assert p.returncode == 0 and (out / "results.csv").exists()
+    pub = (docs / "smoke.md").read_text()
+    assert "(smoke/curves_mpe-spread_random.png)" in pub and "do not edit" in pub
+    assert (docs / "smoke" / "curves_mpe-spread_random.png").exists()
 
 
 def _descendants_named(pid: int, name: str) -> list[int]:
