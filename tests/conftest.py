@@ -124,3 +124,36 @@ def spread_dataset(tmp_path_factory):
     path = tmp_path_factory.mktemp("data") / "spread-random"
     collect("mpe/spread", "random", 2000, path, seed=0, progress=False)
     return path
+
+
+def kill_processes(match) -> int:
+    """SIGKILL the processes ``match(proc)`` selects (psutil processes), never this one.
+    Tests stop their own Ray processes this way: ``ray stop --force`` would also kill any
+    other Ray instance on the machine (a user's training run, a background experiment)."""
+    import psutil
+
+    me, n = os.getpid(), 0
+    for p in psutil.process_iter():
+        try:
+            if p.pid != me and match(p):
+                p.kill()
+                n += 1
+        except psutil.Error:
+            pass
+    return n
+
+
+def in_session(sid: int):
+    """Selects the processes of session ``sid`` (a subprocess started with
+    ``start_new_session=True`` and everything it spawned, Ray's daemons included)."""
+    def match(p):
+        return os.getsid(p.pid) == sid
+
+    return match
+
+
+def cmdline_contains(token: str):
+    def match(p):
+        return token in " ".join(p.cmdline())
+
+    return match

@@ -59,6 +59,9 @@ def test_sweep_resume_after_killed_driver(tmp_path, spread_dataset):
     p.wait()
     assert before, "no trial finished before the kill"
     assert not (out / "results.csv").exists()
+    # what is left of the killed driver's local Ray instance. `ray stop` also stops any
+    # other Ray instance on this machine (README, Development: not beside a training run);
+    # killing only the driver's session left the resumed sweep failing, not yet understood
     ray_bin = str(Path(sys.executable).parent / "ray")  # the venv's, PATH may not have it
     subprocess.run([ray_bin, "stop", "--force"], capture_output=True)
 

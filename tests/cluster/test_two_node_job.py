@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import cmdline_contains, kill_processes
+
 ROOT = Path(__file__).parents[2]
 pytestmark = [pytest.mark.ray, pytest.mark.timeout(900)]
 
@@ -29,21 +31,30 @@ def two_node_cluster(tmp_path):
     port, dash = _free_port(), _free_port()
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
     env.pop("RAY_ADDRESS", None)
-    subprocess.run([ray_bin, "stop", "--force"], capture_output=True, env=env)
+    def agent_ports():  # each node's agents on free ports: another Ray instance on this
+        # machine (a user's run) holds the default ones, and its agents must not be hit
+        return [f"--dashboard-agent-listen-port={_free_port()}",
+                f"--dashboard-agent-grpc-port={_free_port()}",
+                f"--runtime-env-agent-port={_free_port()}",
+                f"--metrics-export-port={_free_port()}"]
+
     head = subprocess.run(
-        [ray_bin, "start", "--head", f"--port={port}", "--num-cpus=3",
+        [ray_bin, "start", "--head", f"--port={port}", "--num-cpus=3", *agent_ports(),
          f"--dashboard-port={dash}", "--dashboard-host=127.0.0.1", "--disable-usage-stats"],
         capture_output=True, text=True, env=env, timeout=180)
     assert head.returncode == 0, head.stdout + head.stderr
     env_token = {**env, "RAY_AUTH_MODE": "token"}  # Ray 2.60: token auth is on for --head
     worker = subprocess.run(
-        [ray_bin, "start", f"--address=127.0.0.1:{port}", "--num-cpus=2"],
+        [ray_bin, "start", f"--address=127.0.0.1:{port}", "--num-cpus=2", *agent_ports()],
         capture_output=True, text=True, env=env_token, timeout=180)
     assert worker.returncode == 0, worker.stdout + worker.stderr
     try:
         yield {"ray": ray_bin, "dashboard": f"http://127.0.0.1:{dash}", "env": env_token}
     finally:
-        subprocess.run([ray_bin, "stop", "--force"], capture_output=True, env=env)
+        # this cluster's processes only (every one names its GCS port): `ray stop` would
+        # stop every Ray instance on the machine, a user's training run included
+        kill_processes(cmdline_contains(f"127.0.0.1:{port}"))
+        kill_processes(cmdline_contains(f"gcs_server_port={port}"))
 
 
 def test_job_submit_two_learners_on_two_nodes(two_node_cluster, spread_dataset, tmp_path):
@@ -61,7 +72,13 @@ def test_job_submit_two_learners_on_two_nodes(two_node_cluster, spread_dataset, 
            "--updates-per-iteration", "10", "--batch-size", "64", "--eval-every", "0",
            "--eval-episodes", "2", "--eval-workers", "1", "--set", "ensemble_size=4",
            "--set", "critic_hidden=[32,32]", "--output", str(out), "--quiet"]
-    r = subprocess.run(cmd, capture_output=True, text=True, env=c["env"], timeout=800)
+    import time
+
+    for _ in range(10):  # the head's job agent registers a few seconds after `ray start`
+        r = subprocess.run(cmd, capture_output=True, text=True, env=c["env"], timeout=800)
+        if "No available agent to submit job" not in r.stderr:
+            break
+        time.sleep(2)
     assert r.returncode == 0, (r.stdout + r.stderr)[-4000:]
     assert "succeeded" in (r.stdout + r.stderr)
     # logs are retrievable through the jobs API
