@@ -18,9 +18,28 @@ def _ray_start_cluster_address() -> str | None:
     try:
         from ray._private.utils import read_ray_address
 
-        return read_ray_address()
+        addr = read_ray_address()
     except Exception:  # private API; absent means no `ray start` cluster
         return None
+    if addr and not _reachable(addr):
+        # `ray start` leaves its address behind when its processes are killed rather
+        # than stopped; joining it would wait forever
+        print(f"warning: the `ray start` cluster recorded at {addr} does not answer; "
+              "starting a local instance instead", flush=True)
+        return None
+    return addr
+
+
+def _reachable(addr: str, timeout: float = 2.0) -> bool:
+    """Whether something listens at ``host:port`` (the cluster's GCS)."""
+    import socket
+
+    host, _, port = addr.rpartition(":")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout):
+            return True
+    except (OSError, ValueError):
+        return False
 
 
 def connect(address: str | None = None, *, local_cpus: int = 2) -> str:

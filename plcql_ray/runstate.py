@@ -151,27 +151,25 @@ def check_resume(out: Path, now: dict[str, Any]) -> list[str]:
     if not f.exists():
         return []
     before = json.loads(f.read_text())
-    changed = []
-    for key in sorted(set(before) | set(now)):
-        if key in ("training", "dataset", "resumes"):
-            continue
-        if before.get(key) != now.get(key):
-            if key in SAFE_TO_CHANGE:
-                changed.append(f"{key}: {before.get(key)} -> {now.get(key)}")
-                continue
-            raise ConfigError(
-                f"--resume {out}: {key} was {before.get(key)!r}, now {now.get(key)!r}; "
-                "a checkpoint only continues the run that wrote it (use a new --output)")
-    tb, tn = before.get("training", {}), now.get("training", {})
-    for key in sorted(set(tb) | set(tn)):
-        if tb.get(key) != tn.get(key):
-            if key in SAFE_TRAINING:
-                changed.append(f"training.{key}: {tb.get(key)} -> {tn.get(key)}")
-                continue
-            raise ConfigError(
-                f"--resume {out}: training.{key} was {tb.get(key)!r}, now {tn.get(key)!r}; "
-                "a checkpoint only continues the run that wrote it (use a new --output)")
+    changed: list[str] = []
+    run_keys = (set(before) | set(now)) - {"training", "dataset", "resumes"}
+    _compare(out, {k: before.get(k) for k in run_keys}, {k: now.get(k) for k in run_keys},
+             SAFE_TO_CHANGE, "", changed)
+    _compare(out, before.get("training", {}), now.get("training", {}), SAFE_TRAINING,
+             "training.", changed)
     return changed
+
+
+def _compare(out: Path, before: dict, now: dict, safe, prefix: str, changed: list) -> None:
+    for key in sorted(set(before) | set(now)):
+        if before.get(key) == now.get(key):
+            continue
+        if key in safe:
+            changed.append(f"{prefix}{key}: {before.get(key)} -> {now.get(key)}")
+            continue
+        raise ConfigError(
+            f"--resume {out}: {prefix}{key} was {before.get(key)!r}, now {now.get(key)!r}; "
+            "a checkpoint only continues the run that wrote it (use a new --output)")
 
 
 def write_identity(out: Path, ident: dict[str, Any], changes: list[str]) -> None:

@@ -29,7 +29,7 @@ import yaml
 
 from plcql_ray import runstate
 from plcql_ray.behaviour.store import MissingBundleError
-from plcql_ray.core.config import VARIANTS, ConfigError, CoreConfig
+from plcql_ray.core.config import VARIANTS, ConfigError, CoreConfig, read_yaml_mapping
 from plcql_ray.data.cache import ensure_dataset
 from plcql_ray.data.schema import DatasetError
 from plcql_ray.defaults import SPEED_TRAINING, TRAIN_DEFAULTS
@@ -101,18 +101,7 @@ def resolve_settings(args: argparse.Namespace) -> dict[str, Any]:
     s = dict(DEFAULTS)
     training: dict[str, Any] = dict(DEFAULT_TRAINING)
     if args.config:
-        path = Path(args.config)
-        if not path.exists():
-            raise ConfigError(f"--config {path}: no such file")
-        try:
-            y = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as e:
-            raise ConfigError(f"--config {path}: not valid YAML ({e})") from None
-        if not isinstance(y, dict):
-            raise ConfigError(f"--config {path}: expected a mapping at the top level")
-        unknown = sorted(set(y) - set(RUN_KEYS))
-        if unknown:
-            raise ConfigError(f"--config {path}: unknown key(s) {unknown}; known: {list(RUN_KEYS)}")
+        y = read_yaml_mapping(args.config, f"--config {args.config}", known=list(RUN_KEYS))
         training.update(y.pop("training", None) or {})
         s.update(y)
     for key in RUN_KEYS:
@@ -411,30 +400,33 @@ def _install_stop_handlers(run: Run) -> None:
         signal.signal(sig, handler)
 
 
-def _nonfinite(e: BaseException):
-    """The NonFiniteError inside ``e`` (directly, as a cause, or in a Ray task error)."""
-    from plcql_ray.core.results import NonFiniteError
-
+def _in_chain(e: BaseException | None, match) -> BaseException | None:
+    """The first exception in ``e``'s chain (itself, causes, contexts, a Ray task error's
+    ``cause``) that ``match`` accepts."""
     seen = set()
     while e is not None and id(e) not in seen:
         seen.add(id(e))
-        if isinstance(e, NonFiniteError):
+        if match(e):
             return e
         e = getattr(e, "cause", None) or e.__cause__ or e.__context__
     return None
 
 
+def _nonfinite(e: BaseException):
+    """The NonFiniteError inside ``e`` (directly, as a cause, or in a Ray task error)."""
+    from plcql_ray.core.results import NonFiniteError
+
+    return _in_chain(e, lambda x: isinstance(x, NonFiniteError))
+
+
+_ACTOR_DEATH = {"RayActorError", "ActorDiedError", "ActorUnavailableError",
+                "ActorUnschedulableError"}
+
+
 def _learner_died(e: BaseException) -> bool:
     """Whether ``e`` is (or wraps) a Ray actor's death: a learner process that is gone."""
-    seen = set()
-    while e is not None and id(e) not in seen:
-        seen.add(id(e))
-        names = {c.__name__ for c in type(e).__mro__}
-        if names & {"RayActorError", "ActorDiedError", "ActorUnavailableError",
-                    "ActorUnschedulableError"}:
-            return True
-        e = getattr(e, "cause", None) or e.__cause__ or e.__context__
-    return False
+    return _in_chain(e, lambda x: bool({c.__name__ for c in type(x).__mro__}
+                                       & _ACTOR_DEATH)) is not None
 
 
 def recover_learners(run: Run, err: BaseException) -> None:

@@ -25,7 +25,7 @@ from typing import Any
 
 import yaml
 
-from plcql_ray.core.config import ConfigError, CoreConfig
+from plcql_ray.core.config import ConfigError, CoreConfig, read_yaml_mapping
 from plcql_ray.defaults import SPEED_TRAINING
 from plcql_ray.defaults import TRIAL_DEFAULTS as _TRIAL_DEFAULTS
 
@@ -85,17 +85,9 @@ def load_sweep(path: str | Path) -> Sweep:
     """Parse and validate a sweep YAML; every error names the file and the key."""
     path = Path(path)
     where = str(path)
-    if not path.exists():
-        raise ConfigError(f"{where}: no such sweep file")
-    try:
-        y = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{where}: not valid YAML ({e})") from None
-    known = {"name", "tasks", "search", "num_samples", "max_concurrent_trials", "seed",
-             "scheduler", "trial", "training", "defaults"}
-    unknown = sorted(set(y) - known)
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
+    known = sorted({"name", "tasks", "search", "num_samples", "max_concurrent_trials", "seed",
+                    "scheduler", "trial", "training", "defaults"})
+    y = read_yaml_mapping(path, where, "no such sweep file", known)
     training = {**SPEED_TRAINING, **(y.get("training") or {})}
     if y.get("defaults"):  # a file of base training settings, relative to the sweep file
         base = yaml.safe_load((path.parent / y["defaults"]).read_text()) or {}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
 from typing import Any
 
 
@@ -232,3 +233,27 @@ def field_docs() -> dict[str, str]:
     for m in re.finditer(r"^\s+(\w+): [^=]+= [^#\n]+#\s*(.+)$", src, re.M):
         out[m.group(1)] = m.group(2).strip()
     return out
+
+
+def read_yaml_mapping(path, where: str, missing: str = "no such file",
+                      known: list[str] | None = None) -> dict[str, Any]:
+    """A YAML file whose top level is a mapping (settings, sweeps, experiments); every
+    error names ``where``. ``known``: the keys allowed at the top level, in the order the
+    message lists them."""
+    import yaml
+
+    path = Path(path)
+    if not path.exists():
+        raise ConfigError(f"{where}: {missing}")
+    try:
+        y = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{where}: not valid YAML ({e})") from None
+    if not isinstance(y, dict):
+        raise ConfigError(f"{where}: expected a mapping at the top level")
+    if known is not None:
+        unknown = sorted(set(y) - set(known))
+        if unknown:
+            raise ConfigError(f"{where}: unknown key(s) {unknown}; known: {known}")
+    return y
+

@@ -65,25 +65,32 @@ class MPESpread(MPETask):
             N=n_agents, max_cycles=max_cycles, local_ratio=local_ratio,
             continuous_actions=not discrete,
         )
+        task_id = "mpe/spread" if n_agents == 3 else f"mpe/spread-n{n_agents}"
+        if discrete:
+            task_id += "-discrete"
+        self.spec = self._spread_spec(task_id, discrete, {"env": "mpe2.simple_spread_v3"},
+                                      SPREAD_RANDOM_RETURNS.get((n_agents, discrete)))
+
+    def _spread_spec(self, task_id: str, discrete: bool, settings: dict,
+                     random_return: float | None, **fields) -> TaskSpec:
+        """The spec of a spread world (every agent learns; the state is the agents'
+        observations concatenated), read from the env ``make_env`` builds."""
         env = self.make_env()
         agents = tuple(env.possible_agents)
         obs_sizes = tuple(int(env.observation_space(a).shape[0]) for a in agents)
         spaces = [env.action_space(a) for a in agents]
-        task_id = "mpe/spread" if n_agents == 3 else f"mpe/spread-n{n_agents}"
-        if discrete:
-            task_id += "-discrete"
-        self.spec = TaskSpec(
+        env.close()
+        return TaskSpec(
             task_id=task_id,
             agent_ids=agents,
             obs_sizes=obs_sizes,
             **_action_fields(spaces, discrete),
             state_size=int(sum(obs_sizes)),
-            episode_length=max_cycles,
-            env_settings={"env": "mpe2.simple_spread_v3", **self._kwargs},
-            reference_returns=self._references(
-                task_id, SPREAD_RANDOM_RETURNS.get((n_agents, discrete))),
+            episode_length=self._kwargs["max_cycles"],
+            env_settings={**settings, **self._kwargs},
+            reference_returns=self._references(task_id, random_return),
+            **fields,
         )
-        env.close()
 
     def state(self, env, obs: dict[str, np.ndarray]) -> np.ndarray:
         return np.concatenate([obs[a] for a in self.spec.agent_ids]).astype(np.float32)
@@ -160,25 +167,12 @@ class MPESpreadOmar(MPESpread):
     def __init__(self):
         self._module = _omar_spread_module()
         self._kwargs = dict(N=3, max_cycles=25, continuous_actions=True)
-        env = self.make_env()
-        agents = tuple(env.possible_agents)
-        obs_sizes = tuple(int(env.observation_space(a).shape[0]) for a in agents)
-        spaces = [env.action_space(a) for a in agents]
-        self.spec = TaskSpec(
-            task_id="mpe/spread-omar",
-            agent_ids=agents,
-            obs_sizes=obs_sizes,
-            **_action_fields(spaces, False),
-            state_size=int(sum(obs_sizes)),
-            episode_length=25,
-            reward="sum of the agents' OMAR rewards: sum_l min(1/d_min, 10) - 5 per collision",
-            env_settings={"env": "mpe2.simple_spread_v3 scenario, OMAR reward",
-                          "cover_cap": OMAR_COVER_CAP, "collision_penalty": OMAR_COLLISION,
-                          **self._kwargs},
-            reference_returns=self._references("mpe/spread-omar",
-                                               SPREAD_RANDOM_RETURNS.get("omar")),
-        )
-        env.close()
+        self.spec = self._spread_spec(
+            "mpe/spread-omar", False,
+            {"env": "mpe2.simple_spread_v3 scenario, OMAR reward",
+             "cover_cap": OMAR_COVER_CAP, "collision_penalty": OMAR_COLLISION},
+            None,  # measured with the shipped behaviour bundle (1000 episodes)
+            reward="sum of the agents' OMAR rewards: sum_l min(1/d_min, 10) - 5 per collision")
 
     def training_defaults(self) -> dict:
         return {"reward_scale": 1.0 / self.spec.n_agents, "state_source": "obs"}

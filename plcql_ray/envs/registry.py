@@ -136,15 +136,21 @@ def task_training_defaults(task_id: str) -> dict[str, Any]:
 _Factory = Callable[[re.Match[str]], Task]
 _REGISTRY: list[tuple[re.Pattern[str], str, _Factory]] = []
 _UNAVAILABLE: dict[str, Callable[[], str | None]] = {}  # example -> why not (or None)
+_RANKS: dict[str, int] = {}
 _CACHE: dict[str, Task] = {}
 
 
 def register_task(pattern: str, example: str, factory: _Factory,
-                  unavailable: Callable[[], str | None] | None = None) -> None:
+                  unavailable: Callable[[], str | None] | None = None,
+                  rank: int | None = None) -> None:
     """Register a task family: ``pattern`` is a full-match regex over task ids.
     ``unavailable``: for a family behind an optional extra, says how to install it
-    (None when it is installed)."""
-    _REGISTRY.append((re.compile(pattern), example, factory))
+    (None when it is installed). ``rank``: its place in listings (the built-in families
+    keep theirs whichever module is imported first); later registrations follow."""
+    entry = (re.compile(pattern), example, factory)
+    _RANKS[example] = rank if rank is not None else len(_REGISTRY)
+    _REGISTRY.append(entry)
+    _REGISTRY.sort(key=lambda e: _RANKS[e[1]])
     if unavailable is not None:
         _UNAVAILABLE[example] = unavailable
 

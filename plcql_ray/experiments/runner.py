@@ -21,6 +21,10 @@ from typing import Any
 from plcql_ray.algorithm.plcql import PLCQL
 from plcql_ray.experiments.spec import Cell, Experiment
 
+# DATA_CPUS: kept free outside every trial. Ray Data's tasks never run inside a trial's
+# placement group, and the file listing asks for a whole CPU (the reserve `train` checks)
+from plcql_ray.runstate import DATA_CPUS
+
 GRID_FILE = "experiment.json"  # the experiment as run (cells, protocol), beside Tune's state
 
 
@@ -111,16 +115,6 @@ def _stop(trial_id: str, result: dict[str, Any]) -> bool:
     return result.get("training_iteration", 0) >= exp.get("iterations", math.inf)
 
 
-def local_cpus_for(cells: list[Cell], datasets: dict[tuple[str, str], str]) -> int:
-    """Logical CPUs of a local Ray instance: the physical cores for trials (at least one
-    trial's placement group) plus one CPU outside every group for Ray Data's tasks (they
-    never run inside a trial's group, and the file listing asks for a whole CPU)."""
-    per_trial = max(footprint(cell_config(c, datasets[(c.task, c.quality)]))["cpus"]
-                    for c in cells)
-    return int(math.ceil(max(os.cpu_count() or 2, per_trial) + DATA_CPUS))
-
-
-DATA_CPUS = 1.0  # kept free outside every trial: Ray Data's tasks (file listing asks for 1)
 
 
 def concurrent_trials(cluster_cpus: float, per_trial_cpus: float) -> int:
@@ -171,8 +165,10 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
             datasets[key] = str(ensure_dataset(
                 c.task, c.quality, seed=c.trial["dataset_seed"],
                 scale=c.trial["dataset_scale"], progress=verbose > 0))
-    for c in exp.cells:  # every cell's own checks (variant against the data's agents)
-        cell_config(c, datasets[(c.task, c.quality)]).check()
+    configs = [cell_config(c, datasets[(c.task, c.quality)]) for c in exp.cells]
+    for cfg in configs:  # every cell's own checks (variant against the data's agents)
+        cfg.check()
+    per_trial = max(footprint(cfg)["cpus"] for cfg in configs)
     grid_file.write_text(json.dumps({
         "name": exp.name, "file": exp.path, "protocol": exp.protocol.name,
         "protocol_describe": exp.protocol.describe, "started": time.time(),
@@ -183,11 +179,12 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
     os.environ.setdefault("RAY_DATA_DISABLE_PROGRESS_BARS", "1")
     # a checkpoint per evaluation is the point here, not a bottleneck worth a warning
     os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
-    ray_setup.connect(address, local_cpus=local_cpus_for(exp.cells, datasets))
+    # a local instance: the physical cores for trials (at least one trial's group), plus
+    # the CPU outside every group for Ray Data's tasks
+    ray_setup.connect(address, local_cpus=int(math.ceil(
+        max(os.cpu_count() or 2, per_trial) + DATA_CPUS)))
     import ray
 
-    per_trial = max(footprint(cell_config(c, datasets[(c.task, c.quality)]))["cpus"]
-                    for c in exp.cells)
     fits = concurrent_trials(float(ray.cluster_resources().get("CPU", 0.0)), per_trial)
     at_once = min(fits, max_concurrent) if max_concurrent else fits
     print(f"{len(exp.cells)} trials, {at_once} at once ({per_trial:g} CPUs each, "

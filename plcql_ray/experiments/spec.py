@@ -28,9 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
-from plcql_ray.core.config import ConfigError, CoreConfig
+from plcql_ray.core.config import ConfigError, CoreConfig, read_yaml_mapping
 from plcql_ray.defaults import SPEED_TRAINING
 
 # Run settings of a trial and their defaults (a protocol changes the budgets).
@@ -156,17 +154,7 @@ def load_experiment(path: str | Path) -> Experiment:
 
     path = Path(path)
     where = str(path)
-    if not path.exists():
-        raise ConfigError(f"{where}: no such experiment file")
-    try:
-        y = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{where}: not valid YAML ({e})") from None
-    if not isinstance(y, dict):
-        raise ConfigError(f"{where}: expected a mapping at the top level")
-    unknown = sorted(set(y) - set(KNOWN_KEYS))
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {unknown}; known: {list(KNOWN_KEYS)}")
+    y = read_yaml_mapping(path, where, "no such experiment file", list(KNOWN_KEYS))
     proto_name = y.get("protocol", "small")
     if proto_name not in PROTOCOLS:
         raise ConfigError(f"{where}: protocol: expected one of {sorted(PROTOCOLS)}, "

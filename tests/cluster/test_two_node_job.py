@@ -55,10 +55,7 @@ def two_node_cluster(tmp_path):
         # stop every Ray instance on the machine, a user's training run included
         kill_processes(cmdline_contains(f"127.0.0.1:{port}"))
         kill_processes(cmdline_contains(f"gcs_server_port={port}"))
-        # `ray start` left its address for later jobs to find; this cluster is gone
-        addr = Path("/tmp/ray/ray_current_cluster")
-        if addr.exists() and str(port) in addr.read_text():
-            addr.unlink()
+
 
 
 def test_job_submit_two_learners_on_two_nodes(two_node_cluster, spread_dataset, tmp_path):

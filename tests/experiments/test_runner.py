@@ -23,17 +23,23 @@ def _run(args, env):
                           env=env, capture_output=True, text=True, timeout=800)
 
 
-def test_smoke_experiment_runs_reports_and_resumes(tmp_path, spread_dataset):
-    # the shipped smoke file, reading the session's small real spread dataset instead of
-    # building the cached one
+def _smoke_file(tmp_path, dataset, **changes):
+    """The shipped smoke file reading the session's small real spread dataset (instead
+    of building the cached one), with ``changes``; returns (spec, its path, env)."""
     spec = yaml.safe_load((ROOT / "experiments" / "smoke.yaml").read_text())
+    spec.update(changes)
     for t in spec["tasks"]:
-        t["dataset"] = str(spread_dataset)
-    f = tmp_path / "smoke.yaml"
+        t["dataset"] = str(dataset)
+    f = tmp_path / f"{spec['name']}.yaml"
     f.write_text(yaml.safe_dump(spec))
-    out = tmp_path / "out"
     env = {**os.environ, "RAY_DATA_DISABLE_PROGRESS_BARS": "1"}
     env.pop("RAY_ADDRESS", None)
+    return spec, f, env
+
+
+def test_smoke_experiment_runs_reports_and_resumes(tmp_path, spread_dataset):
+    spec, f, env = _smoke_file(tmp_path, spread_dataset)
+    out = tmp_path / "out"
     p = _run(["run", str(f), "--output", str(out)], env)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
 
@@ -104,17 +110,11 @@ def test_a_trial_killed_mid_training_is_retried_from_its_checkpoint(tmp_path,
     import signal
     import time
 
-    spec = yaml.safe_load((ROOT / "experiments" / "smoke.yaml").read_text())
-    spec["name"] = "retry"
-    spec["variants"] = {"plcql": {"variant": "plcql"}}
-    spec["trial"].update(num_updates=200, eval_every=20)  # 10 iterations
-    for t in spec["tasks"]:
-        t["dataset"] = str(spread_dataset)
-    f = tmp_path / "retry.yaml"
-    f.write_text(yaml.safe_dump(spec))
+    trial = yaml.safe_load((ROOT / "experiments" / "smoke.yaml").read_text())["trial"]
+    _, f, env = _smoke_file(tmp_path, spread_dataset, name="retry",
+                            variants={"plcql": {"variant": "plcql"}},
+                            trial={**trial, "num_updates": 200, "eval_every": 20})  # 10 its
     out = tmp_path / "out"
-    env = {**os.environ, "RAY_DATA_DISABLE_PROGRESS_BARS": "1"}
-    env.pop("RAY_ADDRESS", None)
     p = subprocess.Popen([sys.executable, "-m", "plcql_ray.experiments", "run", str(f),
                           "--output", str(out)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
                          stderr=subprocess.STDOUT, text=True, start_new_session=True)
