@@ -32,7 +32,7 @@ train: $(STAMP)
 	$(BIN)/python -m plcql_ray.train
 
 test: $(SMAX)
-	$(BIN)/python -m pytest -m "not slow" -q
+	$(BIN)/python -m pytest -m "not slow" -q --durations=25
 
 # the edit loop: unit tests of core, data and envs, no Ray (well under a minute)
 test-fast: $(STAMP)

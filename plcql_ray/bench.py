@@ -316,8 +316,8 @@ def cmd_algo(args) -> int:
     collect("mpe/spread", "random", args.transitions, path, seed=0, progress=False)
     training = dict(variant=args.variant, ensemble_size=args.ensemble,
                     penalty_precision=args.precision, compile=args.compile)
-    ray.init(num_cpus=max(4, args.num_learners + 2), include_dashboard=False,
-             log_to_driver=False)
+    ray.init(address="local", num_cpus=max(4, args.num_learners + 2),
+             include_dashboard=False, log_to_driver=False)
     from ray.data import DataContext
 
     DataContext.get_current().enable_progress_bars = False
@@ -371,7 +371,7 @@ def cmd_behaviour_rllib(args) -> int:
     task = get_task(args.task)
     learners = set(task.spec.agent_ids)
     register_env("plcql-bench-env", lambda _: ParallelPettingZooEnv(task.make_env()))
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     cfg = (PPOConfig().environment("plcql-bench-env")
            .env_runners(num_env_runners=1, num_envs_per_env_runner=4)
            .multi_agent(policies={"learn", "other"},

@@ -52,6 +52,8 @@ def connect(address: str | None = None, *, local_cpus: int = 2) -> str:
     if addr:
         ray.init(address=addr, log_to_driver=False)
         return "cluster"
-    ray.init(num_cpus=max(os.cpu_count() or 2, local_cpus), include_dashboard=False,
-             log_to_driver=False)
+    # address="local": without it ray.init reads the recorded `ray start` address itself
+    # and, finding one (even the dead one skipped above), refuses num_cpus
+    ray.init(address="local", num_cpus=max(os.cpu_count() or 2, local_cpus),
+             include_dashboard=False, log_to_driver=False)
     return "local"

@@ -104,7 +104,7 @@ def ray_2cpu():
     import ray
 
     if not ray.is_initialized():
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+        ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
                  configure_logging=False)
     from ray.data import DataContext
 
@@ -155,5 +155,17 @@ def in_session(sid: int):
 def cmdline_contains(token: str):
     def match(p):
         return token in " ".join(p.cmdline())
+
+    return match
+
+
+def cmdline_matches(pattern: str):
+    """Selects processes whose command line matches the regular expression ``pattern``."""
+    import re
+
+    rx = re.compile(pattern)
+
+    def match(p):
+        return rx.search(" ".join(p.cmdline())) is not None
 
     return match

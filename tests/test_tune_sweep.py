@@ -13,6 +13,8 @@ from pathlib import Path
 import pytest
 import yaml
 
+from tests.conftest import cmdline_matches, in_session, kill_processes
+
 ROOT = Path(__file__).parents[1]
 pytestmark = [pytest.mark.ray, pytest.mark.timeout(900)]
 
@@ -59,11 +61,11 @@ def test_sweep_resume_after_killed_driver(tmp_path, spread_dataset):
     p.wait()
     assert before, "no trial finished before the kill"
     assert not (out / "results.csv").exists()
-    # what is left of the killed driver's local Ray instance. `ray stop` also stops any
-    # other Ray instance on this machine (README, Development: not beside a training run);
-    # killing only the driver's session left the resumed sweep failing, not yet understood
-    ray_bin = str(Path(sys.executable).parent / "ray")  # the venv's, PATH may not have it
-    subprocess.run([ray_bin, "stop", "--force"], capture_output=True)
+    # what is left of the killed driver's local Ray instance: its daemons, by session and
+    # by session directory (named after the driver's pid); never `ray stop`, which would
+    # stop every Ray instance on this machine, a user's training run included
+    kill_processes(in_session(p.pid))
+    kill_processes(cmdline_matches(rf"session_[0-9_-]+_{p.pid}\b"))
 
     r = subprocess.run([*cmd, "--resume"], cwd=ROOT, env=env, capture_output=True, text=True,
                        timeout=600)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import cmdline_contains, kill_processes
+from tests.conftest import cmdline_matches, kill_processes
 
 ROOT = Path(__file__).parents[2]
 pytestmark = [pytest.mark.ray, pytest.mark.timeout(900)]
@@ -53,8 +53,17 @@ def two_node_cluster(tmp_path):
     finally:
         # this cluster's processes only (every one names its GCS port): `ray stop` would
         # stop every Ray instance on the machine, a user's training run included
-        kill_processes(cmdline_contains(f"127.0.0.1:{port}"))
-        kill_processes(cmdline_contains(f"gcs_server_port={port}"))
+        # (the node IP Ray records may be the machine's, not 127.0.0.1: match the port)
+        kill_processes(cmdline_matches(rf"(:|gcs_server_port=){port}\b"))
+        # and the address `ray start` recorded, so later jobs do not try to join it
+        from ray._private.utils import get_ray_address_file
+
+        rec = Path(get_ray_address_file(None))
+        try:
+            if rec.read_text().strip().endswith(f":{port}"):
+                rec.unlink()
+        except OSError:
+            pass
 
 
 
