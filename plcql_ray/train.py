@@ -18,6 +18,7 @@ import errno
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -27,7 +28,7 @@ from typing import Any
 
 import yaml
 
-from plcql_ray import runstate
+from plcql_ray import runstate, storage
 from plcql_ray.behaviour.store import MissingBundleError
 from plcql_ray.core.config import VARIANTS, ConfigError, CoreConfig, read_yaml_mapping
 from plcql_ray.data.cache import ensure_dataset
@@ -264,6 +265,7 @@ class Run:
     setup_s: float = 0.0  # building the algorithm, speed set-up and compilation included
     speed: dict[str, Any] = field(default_factory=dict)
     rows: list[dict[str, float]] = field(default_factory=list)
+    remote: str | None = None  # --output on object storage (out is its local staging copy)
     autoscaling: bool = False  # wait for resources instead of refusing
     max_failures: int = 3  # learner restarts from the last checkpoint before giving up
     failures: int = 0
@@ -282,6 +284,35 @@ class Run:
         return self.out / "metrics.jsonl"
 
 
+def _remote_output(output: str | None, resume: bool) -> str | None:
+    """``--output s3://...``: check the bucket, refuse a used prefix unless resuming, and
+    set up the local staging directory (a fresh download of the prefix on --resume)."""
+    if not storage.is_uri(output):
+        return None
+    remote = str(output).rstrip("/")
+    storage.require_bucket(remote)
+    present = storage.listing(remote)
+    if present and not resume:
+        raise ConfigError(f"--output {remote} exists and is not empty ({len(present)} files; "
+                          "use --resume to continue)")
+    staging = storage.staging_dir(remote)
+    if resume and present:
+        storage.download_dir(remote, staging)
+    elif staging.exists():
+        shutil.rmtree(staging)
+    return remote
+
+
+# files rewritten in place (their size may not change): always uploaded by a sync
+_REWRITTEN = ("run.json", "result.json", "metrics.csv", "curves.png")
+
+
+def sync_outputs(run: Run) -> None:
+    """Mirror the staging directory to ``--output s3://...`` (no-op for local outputs)."""
+    if run.remote is not None:
+        storage.sync_up(run.out, run.remote, always=_REWRITTEN)
+
+
 def prepare_run(s: dict[str, Any], args: argparse.Namespace) -> Run:
     """Settings: the dataset (built on first use), the config, every check, the output
     directory. Raises ConfigError/DatasetError (exit 2) before Ray starts."""
@@ -294,9 +325,13 @@ def prepare_run(s: dict[str, Any], args: argparse.Namespace) -> Run:
     card = cfg.dataset_card
     s["task"], s["quality"] = card.task, card.quality  # the data decides, whatever the flags
     variant = cfg.core_config().variant
-    out = Path(args.output) if args.output else results_dir() / (
-        f"{card.task.replace('/', '-')}-{card.quality}-{variant}-"
-        f"{datetime.now().strftime('%Y%m%d-%H%M%S')}")
+    remote = _remote_output(args.output, args.resume)
+    if remote is not None:  # object storage: work in a local staging copy, mirrored up
+        out = storage.staging_dir(remote)
+    else:
+        out = Path(args.output) if args.output else results_dir() / (
+            f"{card.task.replace('/', '-')}-{card.quality}-{variant}-"
+            f"{datetime.now().strftime('%Y%m%d-%H%M%S')}")
     if out.exists() and not args.resume and any(out.iterdir()):
         raise ConfigError(f"--output {out} exists and is not empty (use --resume to continue)")
     ident = runstate.run_identity({**s, "dataset": dataset}, card, resolved_training(cfg))
@@ -310,8 +345,9 @@ def prepare_run(s: dict[str, Any], args: argparse.Namespace) -> Run:
     print(f"plcql_ray.train: {variant} on {card.task}/{card.quality} "
           f"({card.transitions} transitions, {card.n_agents} agents)")
     print(f"dataset: {dataset}")
-    print(f"outputs: {out.resolve()}", flush=True)
-    run = Run(s, cfg, dataset, out, can_eval=is_registered(card.task),
+    print(f"outputs: {remote or out.resolve()}"
+          + (f" (staged in {out})" if remote else ""), flush=True)
+    run = Run(s, cfg, dataset, out, remote=remote, can_eval=is_registered(card.task),
               autoscaling=bool(getattr(args, "autoscaling", False)),
               max_failures=int(getattr(args, "max_failures", 3)))
     if not run.can_eval:  # converted external data (e.g. SMAC): no environment to evaluate in
@@ -504,6 +540,7 @@ def train_loop(run: Run, quiet: bool = False) -> None:
                 f"k {row.get('par/mean_k', float('nan')):.2f} score {last_score}")
             if run.done % ck_every == 0 or run.done >= total or run.stop_signal:
                 ck = _save_checkpoint(algo, run.out, run.done)
+                sync_outputs(run)
             if run.stop_signal:
                 raise Stopped(run.stop_signal, run.done, ck)
     finally:
@@ -590,9 +627,10 @@ def main(argv: list[str] | None = None) -> int:
         restore(run, args.resume)
         train_loop(run, quiet=args.quiet)
         result = write_outputs(run)
+        sync_outputs(run)
     except Stopped as st:
         print(f"stopped at update {st.updates}: checkpoint {st.checkpoint}; continue with "
-              f"--resume --output {run.out}", file=sys.stderr, flush=True)
+              f"--resume --output {run.remote or run.out}", file=sys.stderr, flush=True)
         return 128 + st.signum
     except OSError as e:
         if e.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EROFS):
@@ -615,7 +653,8 @@ def main(argv: list[str] | None = None) -> int:
         run.algo.stop()
     print(f"done: {run.done} updates in {result['wall_time_s']:.0f} s; "
           f"{_final_line(result, run.card)}")
-    print(f"outputs: {run.out.resolve()}  (result.json, metrics.jsonl/csv, curves.png, "
+    print(f"outputs: {run.remote or run.out.resolve()}  (result.json, metrics.jsonl/csv, "
+          "curves.png, "
           "checkpoints/)")
     return 0
 

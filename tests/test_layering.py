@@ -1,6 +1,6 @@
 """The package's layers: imports point down only, at module level or inside functions.
 
-    core < envs < behaviour (policies, store, rollouts, the trainer and pipeline) < data
+    core < envs, storage (object storage) < behaviour (policies, store, rollouts, the trainer and pipeline) < data
     < evaluation < algorithm < entry points (train, tune, bench, data CLI)
 
 checked per module, and per package too (no two packages import each other).
@@ -20,7 +20,7 @@ CORE = PKG / "core"
 LAYERS = {
     "paths": 0, "defaults": 0,
     "core": 1,
-    "envs": 2,
+    "envs": 2, "storage": 2,
     "behaviour.policy": 3, "behaviour.store": 3, "behaviour.rollout": 3,
     "behaviour": 3,
     "data": 4,

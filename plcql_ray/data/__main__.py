@@ -11,6 +11,7 @@ import json
 import sys
 from pathlib import Path
 
+from plcql_ray import storage
 from plcql_ray.behaviour.store import MissingBundleError
 from plcql_ray.core.config import ConfigError
 from plcql_ray.data.schema import DatasetCard, DatasetError
@@ -66,7 +67,21 @@ def _cmd_convert(args) -> int:
 def _cmd_validate(args) -> int:
     from plcql_ray.data.validate import validate_dataset
 
-    card = validate_dataset(args.path)
+    if storage.is_uri(args.path):  # every shard and checksum, on a local copy
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="plcql-validate-") as tmp:
+            try:
+                storage.require_file(f"{args.path.rstrip('/')}/card.json", "dataset card")
+                storage.download_dir(args.path, tmp)
+            except storage.StorageError as e:
+                raise DatasetError(str(e)) from None
+            try:
+                card = validate_dataset(tmp)
+            except DatasetError as e:  # name the remote files, not the local copy
+                raise DatasetError(str(e).replace(tmp, args.path.rstrip("/"))) from None
+    else:
+        card = validate_dataset(args.path)
     print(f"{args.path}: OK ({card.transitions} transitions, {card.episodes} episodes, "
           f"{len(card.shards)} shard(s))")
     return 0

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -126,7 +125,7 @@ def collect(
     tenv = task_env(task)
     total = sum(n for _, n in segments)
     with (
-        DatasetWriter(Path(out), card, shard_rows=shard_rows, overwrite=overwrite) as writer,
+        DatasetWriter(out, card, shard_rows=shard_rows, overwrite=overwrite) as writer,
         tqdm(total=total, unit="step", desc=f"collect {task_id}/{quality}",
              disable=not progress) as bar,
     ):

@@ -182,7 +182,7 @@ def convert_omar(src: str | Path, out: str | Path, task: str | None = None,
                  "concatenation of the agents' observations",
                  reward_desc="shared reward (rews_0)" if has_states else
                  "sum of the agents' rewards")
-    with DatasetWriter(Path(out), card, shard_rows=shard_rows, overwrite=overwrite) as w:
+    with DatasetWriter(out, card, shard_rows=shard_rows, overwrite=overwrite) as w:
         for s, e in zip(starts, [*starts[1:], N]):
             T = e - s
             w.add_episode(
@@ -240,7 +240,7 @@ def convert_cfcql_smac(src: str | Path, out: str | Path, task: str | None = None
                  episode_length=int(max(1, T1 - 1)), has_agent_rewards=False,
                  source=("cfcql-smac", src))
     acts = a["actions"][..., 0].astype(np.int64)
-    with DatasetWriter(Path(out), card, shard_rows=shard_rows, overwrite=overwrite) as w:
+    with DatasetWriter(out, card, shard_rows=shard_rows, overwrite=overwrite) as w:
         for e in range(E):
             T = int(lengths[e])
             if T == 0:

@@ -18,6 +18,7 @@ import numpy as np
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
+from plcql_ray import storage
 from plcql_ray.data.schema import CARD_FILE, DatasetCard, DatasetError, columns_for, to_numpy
 from plcql_ray.data.validate import read_card, validate_dataset
 
@@ -30,8 +31,13 @@ def load_card(path: str | Path) -> DatasetCard:
     """Read and type-check ``card.json`` from a local directory or a filesystem URI."""
     if not _is_uri(path):
         return read_card(path)
-    fs, root = pafs.FileSystem.from_uri(str(path))
     where = f"{str(path).rstrip('/')}/{CARD_FILE}"
+    try:  # a missing bucket or key, said as such
+        storage.require_file(where, "dataset card (not a dataset, or its upload never "
+                             "finished)")
+    except storage.StorageError as e:
+        raise DatasetError(str(e)) from None
+    fs, root = pafs.FileSystem.from_uri(str(path))
     try:
         with fs.open_input_stream(f"{root.rstrip('/')}/{CARD_FILE}") as f:
             text = f.read().decode()

@@ -23,6 +23,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 import plcql_ray
+from plcql_ray import storage
 from plcql_ray.data.schema import (
     CARD_FILE,
     SHARD_PATTERN,
@@ -70,12 +71,27 @@ class DatasetWriter:
         overwrite: bool = False,
         compression: str = "zstd",
     ):
-        self.out = Path(out)
         self.card = card
         self.shard_rows = int(shard_rows)
         self.overwrite = overwrite
         self.compression = compression
         self.columns = columns_for(card)
+        # object storage (s3://...): built in a local staging directory, uploaded on close
+        self.remote: str | None = str(out).rstrip("/") if storage.is_uri(out) else None
+        self._staging: Path | None = None
+        if self.remote is not None:
+            try:
+                storage.require_bucket(self.remote)
+                present = storage.listing(self.remote)
+            except storage.StorageError as e:
+                raise DatasetError(str(e)) from None
+            if present and not overwrite:
+                raise DatasetError(
+                    f"{self.remote}: output location exists and is not empty "
+                    f"({len(present)} files; pass overwrite=True / --overwrite to replace it)")
+            self._staging = Path(tempfile.mkdtemp(prefix="plcql-upload-"))
+            out = self._staging / Path(self.remote.split("://", 1)[1]).name
+        self.out = Path(out)
         if self.out.exists() and not overwrite and any(self.out.iterdir()):
             raise DatasetError(
                 f"{self.out}: output directory exists and is not empty "
@@ -200,13 +216,33 @@ class DatasetWriter:
                 shutil.rmtree(trash, ignore_errors=True)
             else:
                 os.replace(self._tmp, self.out)
+            if self.remote is not None:
+                self._upload()
+                shutil.rmtree(self._staging, ignore_errors=True)
             self._closed = True
             return card
         except BaseException:
             self.abort()
             raise
 
+    def _upload(self) -> None:
+        """The validated local dataset to its remote location, ``card.json`` last (an
+        overwritten dataset stops being one, card first, before the new shards go up)."""
+        try:
+            if storage.listing(self.remote):
+                storage.delete_prefix(self.remote)
+            storage.upload_dir(self.out, self.remote)
+        except storage.StorageError as e:
+            raise DatasetError(str(e)) from None
+
     def abort(self) -> None:
         """Discard everything written so far."""
         self._closed = True
         shutil.rmtree(self._tmp, ignore_errors=True)
+        if self._staging is not None:
+            shutil.rmtree(self._staging, ignore_errors=True)
+
+    @property
+    def location(self) -> str:
+        """Where the dataset is (the remote URI for object storage)."""
+        return self.remote or str(self.out)

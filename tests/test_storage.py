@@ -1,0 +1,191 @@
+"""Object storage through a real S3 API: moto's server on 127.0.0.1.
+
+A dataset is built there, validated, trained on with 2 learners writing the run's
+outputs there, resumed from there, and a missing bucket or key is refused clearly."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from plcql_ray import storage
+
+ROOT = Path(__file__).parents[1]
+moto_server = pytest.importorskip("moto.server", reason="moto[server] (the test extra)")
+
+
+@pytest.fixture(scope="module")
+def s3():
+    """A moto S3 server on a free port; the environment every child process inherits
+    (pyarrow reads AWS_ENDPOINT_URL), and one bucket, ``plcql``."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    env = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing",
+           "AWS_DEFAULT_REGION": "us-east-1", "AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}",
+           "AWS_EC2_METADATA_DISABLED": "true"}
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    import boto3
+
+    client = boto3.client("s3")
+    client.create_bucket(Bucket="plcql")
+    try:
+        yield client
+    finally:
+        server.stop()
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _keys(client, prefix: str) -> list[str]:
+    """The objects under ``prefix`` (not the empty "dir/" markers pyarrow keeps)."""
+    r = client.list_objects_v2(Bucket="plcql", Prefix=prefix)
+    return sorted(o["Key"][len(prefix):] for o in r.get("Contents", [])
+                  if not o["Key"].endswith("/"))
+
+
+def test_upload_sync_download_round_trip_keeps_markers_last(s3, tmp_path, monkeypatch):
+    local = tmp_path / "run"
+    (local / "checkpoints" / "update_1").mkdir(parents=True)
+    (local / "checkpoints" / "update_1" / "w.bin").write_bytes(b"x" * 10)
+    (local / "checkpoints" / "update_1" / ".complete").write_text("{}")
+    (local / "metrics.jsonl").write_text("a\n")
+    order = []
+    real = storage._upload
+    monkeypatch.setattr(storage, "_upload",
+                        lambda fs, lo, rel, root: (order.append(rel), real(fs, lo, rel, root)))
+    assert storage.sync_up(local, "s3://plcql/u/run") == 3
+    assert order[-1] == "checkpoints/update_1/.complete"  # the marker after its files
+    assert _keys(s3, "u/run/") == ["checkpoints/update_1/.complete",
+                                   "checkpoints/update_1/w.bin", "metrics.jsonl"]
+    # unchanged files are not sent again; grown or rewritten ones are; pruned ones go
+    order.clear()
+    (local / "metrics.jsonl").write_text("a\nb\n")
+    (local / "checkpoints" / "update_2").mkdir()
+    (local / "checkpoints" / "update_2" / "w.bin").write_bytes(b"y" * 10)
+    (local / "checkpoints" / "update_2" / ".complete").write_text("{}")
+    import shutil
+
+    shutil.rmtree(local / "checkpoints" / "update_1")
+    assert storage.sync_up(local, "s3://plcql/u/run") == 3
+    assert sorted(order) == ["checkpoints/update_2/.complete", "checkpoints/update_2/w.bin",
+                             "metrics.jsonl"]
+    assert _keys(s3, "u/run/") == ["checkpoints/update_2/.complete",
+                                   "checkpoints/update_2/w.bin", "metrics.jsonl"]
+    back = tmp_path / "back"
+    assert storage.download_dir("s3://plcql/u/run", back) == 3
+    assert (back / "metrics.jsonl").read_text() == "a\nb\n"
+    assert (back / "checkpoints" / "update_2" / "w.bin").read_bytes() == b"y" * 10
+
+
+def test_a_failed_upload_leaves_nothing_behind(s3, tmp_path, monkeypatch):
+    local = tmp_path / "ds"
+    local.mkdir()
+    for name in ("part-00000.parquet", "part-00001.parquet", "card.json"):
+        (local / name).write_text(name)
+    real, sent = storage._upload, []
+
+    def flaky(fs, lo, rel, root):
+        if len(sent) == 2:
+            raise OSError("connection reset")
+        sent.append(rel)
+        real(fs, lo, rel, root)
+
+    monkeypatch.setattr(storage, "_upload", flaky)
+    with pytest.raises(storage.StorageError, match=r"s3://plcql/f/ds/card.json: upload failed"):
+        storage.upload_dir(local, "s3://plcql/f/ds")
+    assert sent == ["part-00000.parquet", "part-00001.parquet"]  # the card would be last
+    assert _keys(s3, "f/ds/") == []
+
+
+def test_missing_bucket_and_key_are_named(s3):
+    with pytest.raises(storage.StorageError, match="bucket 'nobucket' does not exist"):
+        storage.require_bucket("s3://nobucket/x")
+    with pytest.raises(storage.StorageError, match="the bucket exists; the key does not"):
+        storage.require_file("s3://plcql/none/card.json")
+
+
+def _py(*args, timeout=600):
+    env = {**os.environ, "RAY_DATA_DISABLE_PROGRESS_BARS": "1", "TQDM_DISABLE": "1"}
+    env.pop("RAY_ADDRESS", None)
+    return subprocess.run([sys.executable, "-m", *args], cwd=ROOT, capture_output=True,
+                          text=True, timeout=timeout, env=env)
+
+
+SMALL = ["--set", "critic_hidden=[16,16]", "--set", "actor_hidden=[16]", "--set",
+         "par_hidden=[16]", "--set", "ensemble_size=2", "--batch-size", "64",
+         "--set", "compile=false", "--set", "penalty_precision=float32",
+         "--eval-episodes", "2", "--eval-workers", "1", "--updates-per-iteration", "10",
+         "--eval-every", "20", "--checkpoint-every", "10", "--quiet"]
+
+
+@pytest.mark.ray
+@pytest.mark.timeout(900)
+def test_build_train_with_two_learners_and_resume_on_s3(s3, monkeypatch, tmp_path):
+    monkeypatch.setenv("PLCQL_RAY_CACHE", str(tmp_path / "cache"))  # the staging copies
+    ds = "s3://plcql/datasets/spread-random"
+    r = _py("plcql_ray.data", "collect", "--task", "mpe/spread", "--quality", "random",
+            "--transitions", "600", "--out", ds, "--quiet")
+    assert r.returncode == 0, r.stderr[-3000:]
+    keys = _keys(s3, "datasets/spread-random/")
+    assert "card.json" in keys and any(k.endswith(".parquet") for k in keys)
+    assert not list(Path(tmp_path).glob("plcql-upload-*"))
+    r = _py("plcql_ray.data", "validate", ds)
+    assert r.returncode == 0 and "OK (" in r.stdout, r.stderr[-2000:]
+    # the same location again is refused, as a local directory would be
+    r = _py("plcql_ray.data", "collect", "--task", "mpe/spread", "--quality", "random",
+            "--transitions", "100", "--out", ds, "--quiet")
+    assert r.returncode == 2 and "exists and is not empty" in r.stderr
+
+    out = "s3://plcql/runs/r1"
+    r = _py("plcql_ray.train", "--dataset", ds, "--num-learners", "2", "--num-updates", "20",
+            "--output", out, *SMALL)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert f"outputs: {out}" in r.stdout
+    keys = _keys(s3, "runs/r1/")
+    for k in ("result.json", "metrics.jsonl", "metrics.csv", "curves.png", "run.json",
+              "checkpoints/update_00000020/.complete"):
+        assert k in keys, k
+    res = json.loads(s3.get_object(Bucket="plcql", Key="runs/r1/result.json")["Body"].read())
+    assert res["updates"] == 20 and res["num_learners"] == 2 and res["dataset"] == ds
+
+    # resume from the bucket alone: the local staging copy is gone
+    import shutil
+
+    shutil.rmtree(storage.staging_dir(out))
+    r = _py("plcql_ray.train", "--dataset", ds, "--num-learners", "2", "--num-updates", "30",
+            "--output", out, "--resume", *SMALL)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "at update 20" in r.stdout
+    body = s3.get_object(Bucket="plcql", Key="runs/r1/metrics.jsonl")["Body"].read().decode()
+    assert [json.loads(x)["num_updates"] for x in body.splitlines()] == [10, 20, 30]
+    # a new run into a used prefix is refused, as a non-empty local directory is
+    r = _py("plcql_ray.train", "--dataset", ds, "--num-updates", "10", "--output", out, *SMALL)
+    assert r.returncode == 2 and "exists and is not empty" in r.stderr
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["plcql_ray.train", "--dataset", "s3://nobucket/ds"], "bucket 'nobucket' does not exist"),
+    (["plcql_ray.train", "--dataset", "s3://plcql/no/such/ds"],
+     "s3://plcql/no/such/ds/card.json: no such dataset card"),
+    (["plcql_ray.data", "collect", "--task", "mpe/spread", "--quality", "random",
+      "--transitions", "100", "--out", "s3://nobucket/ds"], "bucket 'nobucket' does not exist"),
+    (["plcql_ray.data", "validate", "s3://plcql/no/such/ds"], "no such dataset card"),
+])
+def test_bad_remote_locations_fail_fast_with_one_line(s3, args, msg):
+    r = _py(*args, timeout=300)
+    assert r.returncode == 2, r.stderr[-2000:]
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and msg in err[0], r.stderr[-2000:]
