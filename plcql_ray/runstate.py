@@ -92,7 +92,7 @@ def save_checkpoint(algo, out: Path, updates: int, keep: int = 3) -> Path:
     tmp = root / f".tmp-update_{updates:08d}"
     shutil.rmtree(tmp, ignore_errors=True)
     try:
-        algo.save_to_path(str(tmp.resolve()))
+        algo.save_to_path(str(tmp.resolve()), use_msgpack=True)
         write_marker(tmp, updates)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)  # never a half-written checkpoint
@@ -103,6 +103,32 @@ def save_checkpoint(algo, out: Path, updates: int, keep: int = 3) -> Path:
     for old in sorted(p for p in root.glob("update_*") if p != final)[:-keep or None]:
         shutil.rmtree(old, ignore_errors=True)
     return final
+
+
+# RLlib writes this pickle in every checkpoint directory; only ``from_checkpoint`` reads
+# it (to construct the object), never ``restore_from_path``, which is all we call
+_CTOR_FILE = "class_and_ctor_args.pkl"
+
+
+def refuse_pickled_state(path) -> None:
+    """Checkpoints are loaded from msgpack state only. RLlib reads a ``*.pkl`` state file
+    with pickle when no ``.msgpack`` one is beside it, and unpickling runs whatever the
+    file says: refuse such a checkpoint (from an older plcql_ray, or made by hand)
+    before reading anything from it."""
+    from plcql_ray import storage
+
+    if storage.is_uri(path):
+        files = list(storage.listing(str(path)))
+    else:
+        root = Path(path)
+        files = [str(p.relative_to(root)) for p in root.rglob("*.pkl")]
+    pickled = sorted(f for f in files if f.endswith(".pkl") and Path(f).name != _CTOR_FILE)
+    if pickled:
+        raise CheckpointError(
+            f"{str(path).rstrip('/')}/{pickled[0]}: pickled checkpoint state; plcql_ray "
+            "only loads msgpack state (unpickling can run arbitrary code); this version "
+            "writes msgpack checkpoints: retrain, or convert a checkpoint you trust with "
+            "RLlib's convert_to_msgpack_checkpoint")
 
 
 def latest_intact(out: Path, warn=None) -> tuple[Path, int] | None:

@@ -1,7 +1,8 @@
 """The package's layers: imports point down only, at module level or inside functions.
 
-    core < envs, storage (object storage) < behaviour (policies, store, rollouts, the trainer and pipeline) < data
-    < evaluation < algorithm < entry points (train, tune, bench, data CLI)
+    core < envs, storage (object storage) < behaviour (policies, store, rollouts, the
+    trainer and pipeline) < data < evaluation < algorithm < entry points (train, tune,
+    bench, data CLI)
 
 checked per module, and per package too (no two packages import each other).
 

@@ -45,6 +45,9 @@ class PLCQLConfig(AlgorithmConfig):
         for name in _CORE_FIELDS:
             setattr(self, name, getattr(core, name))
         self.gamma = core.gamma
+        # checkpoint state files in msgpack, never pickle: loading one cannot run code
+        # (train's checkpoints and Tune's, which Algorithm.save_checkpoint writes)
+        self._use_msgpack_checkpoints = True
         d = RUN_DEFAULTS  # the jobs' one table of run defaults
         self.train_batch_size_per_learner = d["batch_size"]
         # --- data ---
@@ -362,11 +365,24 @@ class PLCQL(Algorithm):
             self._log_eval()  # keep the latest evaluation visible in every result
 
     @override(Algorithm)
+    def save_to_path(self, path=None, *, state=None, filesystem=None,
+                     use_msgpack: bool = True) -> str:
+        """RLlib's, with msgpack state files by default (``restore_from_path`` loads
+        nothing else)."""
+        return super().save_to_path(path, state=state, filesystem=filesystem,
+                                    use_msgpack=use_msgpack)
+
+    @override(Algorithm)
     def restore_from_path(self, path, *args, **kwargs) -> None:
         """Restore learners (networks, targets, optimisers, RNG, counters) and counters.
 
         RLlib's version then syncs env runners; PLCQL has none (offline, own evaluation).
+        Only msgpack state is loaded: a checkpoint with pickled state files is refused
+        before any file is read (unpickling a file can run arbitrary code).
         """
+        from plcql_ray.runstate import refuse_pickled_state
+
+        refuse_pickled_state(path)
         Checkpointable.restore_from_path(self, path, *args, **kwargs)
 
     def speed_settings(self) -> dict[str, Any]:

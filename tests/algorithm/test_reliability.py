@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -173,35 +174,32 @@ def _learner_pids() -> set[int]:
     return {int(x) for x in r.stdout.split()}
 
 
-@pytest.mark.ray
-@pytest.mark.timeout(900)
-def test_a_killed_learner_is_restarted_from_the_checkpoint_and_ends_identical(
-        spread_dataset, tmp_path):
-    common = ["--dataset", str(spread_dataset), "--num-updates", "200", "--num-learners",
-              "1", "--checkpoint-every", "30", "--eval-every", "200"]
-    ref = tmp_path / "ref"
-    r = _train(*common, "--output", str(ref))
-    assert r.returncode == 0, r.stderr[-2000:]
+def _final_params(out: Path) -> dict:
+    """The final checkpoint's module state (msgpack), flattened to name -> array."""
+    import msgpack
+    import msgpack_numpy
 
-    out = tmp_path / "faulty"
-    before = _learner_pids()
-    p = subprocess.Popen([sys.executable, "-m", "plcql_ray.train", *common, "--output",
-                          str(out), *SMALL], cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
-    metrics = out / "metrics.jsonl"
-    t0 = time.time()
-    while time.time() - t0 < 300 and not (metrics.exists() and metrics.read_text().count("\n")
-                                          >= 4):  # past the first checkpoint (30)
-        time.sleep(0.2)
-    pids = _learner_pids() - before
-    assert pids, "no learner process found"
-    for pid in pids:
-        os.kill(pid, signal.SIGKILL)  # the learner dies mid-run
-    _, err = p.communicate(timeout=600)
-    assert p.returncode == 0, err[-3000:]
-    assert "learner failure" in err and "restarted at update" in err
+    ck = sorted((out / "checkpoints").glob("update_*"))[-1]
+    f = next(ck.rglob("default_policy/module_state.msgpack"))
+    state = msgpack.unpackb(f.read_bytes(), object_hook=msgpack_numpy.decode,
+                            strict_map_key=False)
+    flat = {}
 
-    rows = [json.loads(x) for x in metrics.read_text().splitlines()]
+    def walk(prefix, v):
+        if isinstance(v, dict):
+            for k, x in v.items():
+                walk(f"{prefix}/{k}", x)
+        else:
+            flat[prefix] = v
+
+    walk("", state)
+    return flat
+
+
+def _same_run(out: Path, ref: Path) -> None:
+    """Every iteration once, the same losses, the same final evaluation and parameters
+    as the uninterrupted reference run."""
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     ref_rows = [json.loads(x) for x in (ref / "metrics.jsonl").read_text().splitlines()]
     assert [x["num_updates"] for x in rows] == list(range(10, 210, 10))  # none twice or lost
     for a, b in zip(rows, ref_rows):
@@ -209,3 +207,76 @@ def test_a_killed_learner_is_restarted_from_the_checkpoint_and_ends_identical(
             assert a[k] == b[k], (a["num_updates"], k)
     res, ref_res = (json.loads((d / "result.json").read_text()) for d in (out, ref))
     assert res["updates"] == 200 and res["return_mean"] == ref_res["return_mean"]
+    got, want = _final_params(out), _final_params(ref)
+    assert got.keys() == want.keys() and len(got) > 4
+    for k in want:  # bit for bit
+        assert np.array_equal(np.asarray(got[k]), np.asarray(want[k])), k
+
+
+COMMON = ["--num-updates", "200", "--num-learners", "1", "--checkpoint-every", "30",
+          "--eval-every", "200"]
+
+
+@pytest.fixture(scope="module")
+def reference_run(spread_dataset, tmp_path_factory):
+    """The uninterrupted run the faulty ones must end identical to."""
+    ref = tmp_path_factory.mktemp("ref") / "run"
+    r = _train("--dataset", str(spread_dataset), *COMMON, "--output", str(ref))
+    assert r.returncode == 0, r.stderr[-2000:]
+    return ref
+
+
+def _start(spread_dataset, out: Path, **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "plcql_ray.train", "--dataset",
+                             str(spread_dataset), *COMMON, "--output", str(out), *SMALL],
+                            cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kw)
+
+
+def _wait_rows(out: Path, n: int, timeout: float = 300) -> None:
+    metrics = out / "metrics.jsonl"
+    t0 = time.time()
+    while time.time() - t0 < timeout and not (metrics.exists()
+                                              and metrics.read_text().count("\n") >= n):
+        time.sleep(0.2)
+
+
+@pytest.mark.ray
+@pytest.mark.timeout(900)
+def test_a_killed_learner_is_restarted_from_the_checkpoint_and_ends_identical(
+        spread_dataset, reference_run, tmp_path):
+    out = tmp_path / "faulty"
+    before = _learner_pids()
+    p = _start(spread_dataset, out)
+    _wait_rows(out, 4)  # past the first checkpoint (30)
+    pids = _learner_pids() - before
+    assert pids, "no learner process found"
+    for pid in pids:
+        os.kill(pid, signal.SIGKILL)  # the learner dies mid-run
+    _, err = p.communicate(timeout=600)
+    assert p.returncode == 0, err[-3000:]
+    assert "learner failure" in err and "restarted at update" in err
+    _same_run(out, reference_run)
+
+
+@pytest.mark.ray
+@pytest.mark.timeout(900)
+def test_a_killed_driver_resumes_to_the_same_final_state(spread_dataset, reference_run,
+                                                         tmp_path):
+    from tests.conftest import cmdline_matches, in_session, kill_processes
+
+    out = tmp_path / "killed"
+    p = _start(spread_dataset, out, start_new_session=True)
+    _wait_rows(out, 7)  # past the checkpoint at 60, before the next at 90
+    os.killpg(p.pid, signal.SIGKILL)  # the driver and its process group, no warning
+    p.communicate(timeout=60)
+    # its local Ray instance's daemons (in its session, or named by its session dir)
+    kill_processes(in_session(p.pid))
+    kill_processes(cmdline_matches(rf"session_[0-9_-]+_{p.pid}\b"))
+    assert not (out / "result.json").exists()
+    done = runstate.latest_intact(out)[1]
+    assert 30 <= done < 200
+    r = _train("--dataset", str(spread_dataset), *COMMON, "--output", str(out), "--resume")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert f"at update {done}" in r.stdout
+    _same_run(out, reference_run)
