@@ -4,7 +4,8 @@
 median over iterations after warm-up, with the PAR-target phase timed on its own and
 the target-ensemble evaluations per transition. ``--impl both`` also times the plain
 vectorised reference (full concatenated critic input, unchunked) in the same run and
-reports the ratio.
+reports the ratio. ``soak``: training under random learner and driver kills, each run
+checked against an uninterrupted one (``plcql_ray/soak.py``).
 """
 
 from __future__ import annotations
@@ -472,7 +473,40 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--json", help="write the rows here")
     b.set_defaults(fn=cmd_behaviour_rllib)
+    k = sub.add_parser("soak", help="train while killing learners and the driver at random "
+                       "moments; check every run ends identical to an uninterrupted one")
+    k.add_argument("--minutes", type=float, default=30.0, help="keep starting rounds until")
+    k.add_argument("--seed", type=int, default=0, help="seeds the fault schedule and runs")
+    k.add_argument("--output", help="working directory (default: <results>/soak)")
+    k.add_argument("--num-updates", type=int, default=600, help="updates per round")
+    k.add_argument("--updates-per-iteration", type=int, default=10)
+    k.add_argument("--checkpoint-every", type=int, default=50)
+    k.add_argument("--delay", type=float, nargs=2, default=(15.0, 60.0),
+                   metavar=("MIN", "MAX"), help="seconds between faults, uniform")
+    k.set_defaults(fn=cmd_soak)
     return p
+
+
+def cmd_soak(args) -> int:
+    from pathlib import Path
+
+    from plcql_ray.paths import results_dir
+    from plcql_ray.soak import soak
+
+    if args.num_updates % args.updates_per_iteration or \
+            args.checkpoint_every % args.updates_per_iteration:
+        print("error: --num-updates and --checkpoint-every must be multiples of "
+              "--updates-per-iteration", file=sys.stderr)
+        return 2
+    out = Path(args.output) if args.output else results_dir() / "soak"
+    rep = soak(args.minutes, args.seed, out, args.num_updates, args.updates_per_iteration,
+               args.checkpoint_every, tuple(args.delay),
+               log=lambda m: print(m, flush=True))
+    print(f"soak: {rep['rounds']} rounds in {rep['wall_s'] / 60:.1f} min, {rep['faults']} "
+          f"faults ({rep['learner_kills']} learner kills, {rep['driver_kills']} driver "
+          f"kills); {rep['rounds_identical']} of {rep['rounds']} rounds identical to the "
+          f"uninterrupted run ({out / 'soak.json'})")
+    return 0 if rep["ok"] else 1
 
 
 def main(argv: list[str] | None = None) -> int:

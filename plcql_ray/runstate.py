@@ -15,9 +15,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
+import pickle
 import shutil
 import sys
 from pathlib import Path
@@ -92,7 +94,7 @@ def save_checkpoint(algo, out: Path, updates: int, keep: int = 3) -> Path:
     tmp = root / f".tmp-update_{updates:08d}"
     shutil.rmtree(tmp, ignore_errors=True)
     try:
-        algo.save_to_path(str(tmp.resolve()), use_msgpack=True)
+        algo.save_to_path(str(tmp.resolve()))
         write_marker(tmp, updates)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)  # never a half-written checkpoint
@@ -105,30 +107,78 @@ def save_checkpoint(algo, out: Path, updates: int, keep: int = 3) -> Path:
     return final
 
 
-# RLlib writes this pickle in every checkpoint directory; only ``from_checkpoint`` reads
-# it (to construct the object), never ``restore_from_path``, which is all we call
-_CTOR_FILE = "class_and_ctor_args.pkl"
+# ---- loading state without running code ------------------------------------------------
+# What RLlib's state files of this package's checkpoints are made of: containers, NumPy
+# arrays, dtypes and scalars (torch tensors are converted to NumPy before saving). Every
+# other global a pickle asks for (a function, a class to construct) is refused, so a
+# tampered or foreign checkpoint cannot run code when it is loaded: the same guarantee as
+# torch.load(weights_only=True), for RLlib's files.
+_PLAIN_DATA = {
+    ("collections", "OrderedDict"),
+    ("builtins", "set"), ("builtins", "frozenset"), ("builtins", "complex"),
+    ("builtins", "bytearray"), ("builtins", "slice"), ("builtins", "range"),
+    ("numpy", "dtype"), ("numpy", "ndarray"),
+    *((m, n) for m in ("numpy._core.multiarray", "numpy.core.multiarray")
+      for n in ("scalar", "_reconstruct")),
+    *((m, "_frombuffer") for m in ("numpy._core.numeric", "numpy.core.numeric")),
+}
 
 
-def refuse_pickled_state(path) -> None:
-    """Checkpoints are loaded from msgpack state only. RLlib reads a ``*.pkl`` state file
-    with pickle when no ``.msgpack`` one is beside it, and unpickling runs whatever the
-    file says: refuse such a checkpoint (from an older plcql_ray, or made by hand)
-    before reading anything from it."""
-    from plcql_ray import storage
+class UnsafeCheckpointError(CheckpointError):
+    """A checkpoint state file asked for something other than plain data."""
 
-    if storage.is_uri(path):
-        files = list(storage.listing(str(path)))
-    else:
-        root = Path(path)
-        files = [str(p.relative_to(root)) for p in root.rglob("*.pkl")]
-    pickled = sorted(f for f in files if f.endswith(".pkl") and Path(f).name != _CTOR_FILE)
-    if pickled:
-        raise CheckpointError(
-            f"{str(path).rstrip('/')}/{pickled[0]}: pickled checkpoint state; plcql_ray "
-            "only loads msgpack state (unpickling can run arbitrary code); this version "
-            "writes msgpack checkpoints: retrain, or convert a checkpoint you trust with "
-            "RLlib's convert_to_msgpack_checkpoint")
+
+class _StateUnpickler(pickle.Unpickler):
+    def find_class(self, module: str, name: str):
+        if (module, name) in _PLAIN_DATA:
+            return super().find_class(module, name)
+        raise UnsafeCheckpointError(
+            f"needs {module}.{name}, which is not plain data (unpickling it could run "
+            "code); refused")
+
+
+def load_state(f) -> Any:
+    """Unpickle a state file (an open binary file) as plain data only."""
+    return _StateUnpickler(f).load()
+
+
+class _StatePickle:
+    """Stands in for RLlib's ``pickle`` module while a checkpoint is restored: loads
+    go through ``load_state``, everything else is the real module."""
+
+    def __init__(self, real):
+        self._real = real
+
+    def load(self, f, *a, **k):
+        return load_state(f)
+
+    def loads(self, data, *a, **k):
+        import io
+
+        return load_state(io.BytesIO(data))
+
+    def __getattr__(self, name):
+        return getattr(self._real, name)
+
+
+@contextlib.contextmanager
+def state_unpickling(path):
+    """While restoring from ``path``: RLlib's checkpoint code reads its state files as
+    plain data only; a refusal names the checkpoint."""
+    import ray.rllib.utils.checkpoints as rllib_ckpt
+
+    real = rllib_ckpt.pickle
+    rllib_ckpt.pickle = _StatePickle(real)
+    try:
+        yield
+    except UnsafeCheckpointError as e:
+        if getattr(e, "located", False):  # already named by an inner (sub-component) restore
+            raise
+        err = UnsafeCheckpointError(f"{path}: a checkpoint state file {e}")
+        err.located = True
+        raise err from None
+    finally:
+        rllib_ckpt.pickle = real
 
 
 def latest_intact(out: Path, warn=None) -> tuple[Path, int] | None:
@@ -151,6 +201,49 @@ def latest_intact(out: Path, warn=None) -> tuple[Path, int] | None:
             f"{root}: no intact checkpoint to resume from ("
             + "; ".join(f"{b.name}: {r}" for b, r in bad) + ")")
     return None
+
+
+def read_metrics(path: Path) -> list[dict[str, Any]]:
+    """The rows of ``metrics.jsonl``. A driver killed while appending leaves a truncated
+    last line: it is dropped (its iteration is redone after the resume); a bad line
+    anywhere else is an error naming it."""
+    if not path.exists():
+        return []
+    lines = path.read_text().splitlines()
+    rows = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i == len(lines) - 1:
+                print(f"warning: {path}: dropped a truncated last line", file=sys.stderr)
+                break
+            raise CheckpointError(f"{path}:{i + 1}: not a JSON line") from None
+    return rows
+
+
+def module_state(ckpt: Path) -> dict[str, Any]:
+    """A checkpoint's RLModule parameters (read as plain data, never running code),
+    flattened to ``"/module/key/..." -> array``: to compare runs or read weights without
+    Ray."""
+    files = sorted(ckpt.rglob("rl_module/*/module_state.pkl"))
+    if not files:
+        raise CheckpointError(f"{ckpt}: no rl_module/*/module_state.pkl")
+    flat: dict[str, Any] = {}
+
+    def walk(prefix: str, v: Any) -> None:
+        if isinstance(v, dict):
+            for k, x in v.items():
+                walk(f"{prefix}/{k}", x)
+        else:
+            flat[prefix] = v
+
+    for f in files:
+        with open(f, "rb") as fh:
+            walk(f"/{f.parent.name}", load_state(fh))
+    return flat
 
 
 # ---- run identity ---------------------------------------------------------------------

@@ -394,9 +394,8 @@ def restore(run: Run, resume: bool) -> None:
         if ck is not None:
             run.algo.restore_from_path(str(ck.resolve()))
             run.done = found[1]
-            if run.metrics_path.exists():
-                rows = [json.loads(x) for x in run.metrics_path.read_text().splitlines() if x]
-                run.rows = [r for r in rows if r.get("num_updates", 0) <= run.done]
+            rows = runstate.read_metrics(run.metrics_path)
+            run.rows = [r for r in rows if r.get("num_updates", 0) <= run.done]
             print(f"resumed from {ck} at update {run.done}")
         else:
             print("no checkpoint to resume from; starting fresh")

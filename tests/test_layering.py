@@ -29,7 +29,7 @@ LAYERS = {
     "algorithm": 7,
     "ray_setup": 7,
     "runstate": 7,
-    "train": 8, "tune": 8, "bench": 8, "data.__main__": 8, "experiments": 8,
+    "train": 8, "tune": 8, "bench": 8, "soak": 8, "data.__main__": 8, "experiments": 8,
 }
 
 

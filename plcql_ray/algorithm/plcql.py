@@ -45,9 +45,6 @@ class PLCQLConfig(AlgorithmConfig):
         for name in _CORE_FIELDS:
             setattr(self, name, getattr(core, name))
         self.gamma = core.gamma
-        # checkpoint state files in msgpack, never pickle: loading one cannot run code
-        # (train's checkpoints and Tune's, which Algorithm.save_checkpoint writes)
-        self._use_msgpack_checkpoints = True
         d = RUN_DEFAULTS  # the jobs' one table of run defaults
         self.train_batch_size_per_learner = d["batch_size"]
         # --- data ---
@@ -365,25 +362,18 @@ class PLCQL(Algorithm):
             self._log_eval()  # keep the latest evaluation visible in every result
 
     @override(Algorithm)
-    def save_to_path(self, path=None, *, state=None, filesystem=None,
-                     use_msgpack: bool = True) -> str:
-        """RLlib's, with msgpack state files by default (``restore_from_path`` loads
-        nothing else)."""
-        return super().save_to_path(path, state=state, filesystem=filesystem,
-                                    use_msgpack=use_msgpack)
-
-    @override(Algorithm)
     def restore_from_path(self, path, *args, **kwargs) -> None:
         """Restore learners (networks, targets, optimisers, RNG, counters) and counters.
 
         RLlib's version then syncs env runners; PLCQL has none (offline, own evaluation).
-        Only msgpack state is loaded: a checkpoint with pickled state files is refused
-        before any file is read (unpickling a file can run arbitrary code).
+        State files are read as plain data only (``runstate.state_unpickling``): a file
+        that would construct any other object is refused, naming it, so loading a
+        checkpoint cannot run code. Remote learners do the same in their processes.
         """
-        from plcql_ray.runstate import refuse_pickled_state
+        from plcql_ray.runstate import state_unpickling
 
-        refuse_pickled_state(path)
-        Checkpointable.restore_from_path(self, path, *args, **kwargs)
+        with state_unpickling(path):
+            Checkpointable.restore_from_path(self, path, *args, **kwargs)
 
     def speed_settings(self) -> dict[str, Any]:
         """The penalty's resolved precision and compile setting, why, and the measured times

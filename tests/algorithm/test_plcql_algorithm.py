@@ -10,7 +10,7 @@ import torch
 
 from plcql_ray.algorithm import PLCQLConfig
 from plcql_ray.core.config import ConfigError
-from plcql_ray.runstate import CheckpointError
+from plcql_ray.runstate import UnsafeCheckpointError
 
 pytestmark = [pytest.mark.ray, pytest.mark.timeout(600)]
 
@@ -90,39 +90,30 @@ def test_two_learners_data_parallel(spread_dataset, ray_local):
         algo.stop()
 
 
-def _no_unpickling(monkeypatch):
-    """Make every unpickle in RLlib's checkpoint code fail loudly."""
-    import ray.rllib.utils.checkpoints as ckpt
-
-    def forbidden(*a, **k):
-        raise AssertionError("a checkpoint file was unpickled")
-
-    monkeypatch.setattr(ckpt.pickle, "load", forbidden)
-    monkeypatch.setattr(ckpt.pickle, "loads", forbidden)
-
-
-def test_checkpoint_restore_continues_identically(spread_dataset, ray_local, tmp_path,
-                                                  monkeypatch):
+def test_checkpoint_restore_continues_identically(spread_dataset, ray_local, tmp_path):
     algo = _config(spread_dataset).build_algo()
     try:
         algo.train()
         algo.train()
         algo.save_to_path(str(tmp_path / "ck"))
-        algo.save_to_path(str(tmp_path / "pickled"), use_msgpack=False)
         expected = _learner_metrics(algo.train())
     finally:
         algo.stop()
-    states = sorted(p.name for p in (tmp_path / "ck").rglob("*state*"))
-    assert states and all(n.endswith(".msgpack") for n in states), states
+    # a copy whose learner state asks for a function when unpickled (any code could run)
+    import pickle
+    import shutil
+
+    bad = tmp_path / "tampered"
+    shutil.copytree(tmp_path / "ck", bad)
+    (bad / "learner_group" / "learner" / "state.pkl").write_bytes(
+        pickle.dumps({"x": print}))
     other = _config(spread_dataset).debugging(seed=123).build_algo()
     try:
-        _no_unpickling(monkeypatch)  # loading runs no pickle at all
         other.restore_from_path(str(tmp_path / "ck"))
         got = _learner_metrics(other.train())
-        # a checkpoint with pickled state is refused before any file is read
-        with pytest.raises(CheckpointError, match=r"pickled/algorithm_state.pkl: pickled "
-                           r"checkpoint state; plcql_ray only loads msgpack"):
-            other.restore_from_path(str(tmp_path / "pickled"))
+        with pytest.raises(UnsafeCheckpointError, match=r"tampered/learner_group/learner: a checkpoint state file "
+                           r"needs builtins.print, which is not plain data"):
+            other.restore_from_path(str(bad))
     finally:
         other.stop()
     assert got["num_updates"] == expected["num_updates"] == 15

@@ -80,6 +80,16 @@ def test_resource_check_names_what_was_asked_and_what_fits():
                                  [{"CPU": 2.0}, {"CPU": 2.0}, {"CPU": 2.0}])
 
 
+def test_a_truncated_last_metrics_line_is_dropped_and_others_are_errors(tmp_path):
+    f = tmp_path / "metrics.jsonl"
+    f.write_text('{"num_updates": 10}\n{"num_updates": 20}\n{"num_upd')  # killed mid-write
+    assert runstate.read_metrics(f) == [{"num_updates": 10}, {"num_updates": 20}]
+    f.write_text('{"num_updates": 10}\n{"num_upd\n{"num_updates": 30}\n')
+    with pytest.raises(ConfigError, match=r"metrics.jsonl:2: not a JSON line"):
+        runstate.read_metrics(f)
+    assert runstate.read_metrics(tmp_path / "none.jsonl") == []
+
+
 def test_checkpoint_checksums_catch_truncation_and_fall_back(tmp_path):
     class FakeAlgo:
         def __init__(self, payload):
@@ -175,25 +185,8 @@ def _learner_pids() -> set[int]:
 
 
 def _final_params(out: Path) -> dict:
-    """The final checkpoint's module state (msgpack), flattened to name -> array."""
-    import msgpack
-    import msgpack_numpy
-
-    ck = sorted((out / "checkpoints").glob("update_*"))[-1]
-    f = next(ck.rglob("default_policy/module_state.msgpack"))
-    state = msgpack.unpackb(f.read_bytes(), object_hook=msgpack_numpy.decode,
-                            strict_map_key=False)
-    flat = {}
-
-    def walk(prefix, v):
-        if isinstance(v, dict):
-            for k, x in v.items():
-                walk(f"{prefix}/{k}", x)
-        else:
-            flat[prefix] = v
-
-    walk("", state)
-    return flat
+    """The final checkpoint's module parameters (msgpack), flattened to name -> array."""
+    return runstate.module_state(sorted((out / "checkpoints").glob("update_*"))[-1])
 
 
 def _same_run(out: Path, ref: Path) -> None:

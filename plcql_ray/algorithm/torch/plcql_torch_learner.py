@@ -171,6 +171,14 @@ class PLCQLTorchLearner(TorchLearner):
             }
         return state
 
+    def restore_from_path(self, path, *args, **kwargs) -> None:
+        """RLlib's, reading state files as plain data only (this process's side of
+        ``PLCQL.restore_from_path``: remote learners load their own files)."""
+        from plcql_ray.runstate import state_unpickling
+
+        with state_unpickling(path):
+            super().restore_from_path(path, *args, **kwargs)
+
     def set_state(self, state) -> None:
         super().set_state(state)
         if CORE_STATE in state:
