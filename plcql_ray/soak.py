@@ -12,6 +12,7 @@ run came through it and the verdict. Exit status 1 if any round differs or fails
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import random
@@ -86,51 +87,69 @@ class Round:
                  float], log):
         self.cmd, self.out, self.rng, self.delays, self.log = cmd, out, rng, delays, log
         self.faults: list[dict[str, Any]] = []
+        self.logfile: Any = None
 
     def _start(self, resume: bool) -> subprocess.Popen:
         args = [*self.cmd, "--output", str(self.out)] + (["--resume"] if resume else [])
-        return subprocess.Popen(args, env=_env(), stdout=subprocess.PIPE,
-                                stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        self.logfile.write(f"$ {' '.join(args[1:])}\n")
+        self.logfile.flush()
+        # output to a file, never a pipe: a pipe nobody reads while we wait would fill up
+        # and stall the run
+        return subprocess.Popen(args, env=_env(), stdout=self.logfile, stderr=subprocess.STDOUT,
+                                start_new_session=True)
 
     def _done_updates(self) -> int:
-        rows = runstate.read_metrics(self.out / "metrics.jsonl")
-        return rows[-1]["num_updates"] if rows else 0
+        rows = runstate.read_metrics(self.out / "metrics.jsonl") if self.out.exists() else []
+        return int(rows[-1]["num_updates"]) if rows else 0
 
-    def run(self, max_restarts: int = 50) -> tuple[int, str]:
-        p, restarts = self._start(False), 0
+    def _tail(self) -> str:
+        self.logfile.flush()
+        return Path(self.logfile.name).read_text()[-1500:]
+
+    def run(self, max_restarts: int = 50) -> int:
+        """Returns the run's final exit status (0: it finished)."""
+        self.logfile = open(self.out.parent / f"{self.out.name}.log", "w")  # noqa: SIM115
+        try:
+            return self._run(max_restarts)
+        finally:
+            self.logfile.close()
+
+    def _run(self, max_restarts: int) -> int:
+        p, restarts, last_fault_at = self._start(False), 0, -1
         while True:
-            wait = self.rng.uniform(*self.delays)
-            try:
-                text, _ = p.communicate(timeout=wait)
-                if p.returncode == 0:
-                    return 0, text
-                if restarts >= max_restarts:
-                    return p.returncode, text
-                # a run that died of its own accord (not a fault we injected): resume too,
-                # and record it: the verdict counts it as a failure
+            # the fault clock starts once the run has got past the last fault's update
+            # (after a restart it first redoes what was lost), so every fault finds it
+            # making progress and the round ends
+            while p.poll() is None and self._done_updates() <= last_fault_at:
+                time.sleep(0.5)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(timeout=self.rng.uniform(*self.delays))
+            if p.returncode is not None:
+                if p.returncode == 0 or restarts >= max_restarts:
+                    return p.returncode
+                # a run that died of its own accord (not a fault we injected): resumed
+                # too, and recorded: the verdict counts it as a failure
                 self.faults.append({"kind": "unplanned exit", "rc": p.returncode,
-                                    "tail": text[-1500:]})
+                                    "tail": self._tail()})
                 p, restarts = self._start(True), restarts + 1
                 continue
-            except subprocess.TimeoutExpired:
-                pass
             kind = self.rng.choice(("learner", "driver"))
-            at = self._done_updates()
+            last_fault_at = self._done_updates()
             if kind == "learner":
                 pids = _learners(p.pid)
-                if not pids:  # still starting (no learner yet): a driver fault instead
+                if not pids:  # rebuilding its learners right now: a driver fault instead
                     kind = "driver"
                 else:
                     for pid in pids:
                         os.kill(pid, signal.SIGKILL)
-                    self.faults.append({"kind": "learner", "after_updates": at})
-                    self.log(f"  killed learner(s) {pids} after update {at}")
+                    self.faults.append({"kind": "learner", "after_updates": last_fault_at})
+                    self.log(f"  killed learner(s) {pids} after update {last_fault_at}")
                     continue
             os.killpg(p.pid, signal.SIGKILL)
-            p.communicate()
+            p.wait()
             _kill_session(p.pid)
-            self.faults.append({"kind": "driver", "after_updates": at})
-            self.log(f"  killed the driver after update {at}; resuming")
+            self.faults.append({"kind": "driver", "after_updates": last_fault_at})
+            self.log(f"  killed the driver after update {last_fault_at}; resuming")
             p, restarts = self._start(True), restarts + 1
 
 
@@ -191,9 +210,9 @@ def soak(minutes: float, seed: int, output: Path, num_updates: int, per_iter: in
         log(f"round {i}")
         rd = Round(cmd, out, rng, delays, log)
         t1 = time.time()
-        rc, text = rd.run()
+        rc = rd.run()
         diff = compare(out, ref, num_updates, per_iter) if rc == 0 else [
-            f"exit {rc}: {text[-1500:]}"]
+            f"exit {rc}: {rd._tail()}"]
         unplanned = [f for f in rd.faults if f["kind"] == "unplanned exit"]
         ok = not diff and not unplanned
         rounds.append({"round": i, "ok": ok, "wall_s": round(time.time() - t1, 1),
