@@ -37,12 +37,17 @@ def test_sweep_files_load(name):
 
 @pytest.mark.parametrize("name", ["mpe_spread.yaml", "mpe_tag.yaml", "mpe_world.yaml",
                                   "mamujoco_halfcheetah_2x3.yaml",
-                                  "mamujoco_halfcheetah_6x1.yaml"])
+                                  "mamujoco_halfcheetah_6x1.yaml", "smax_2s3z.yaml",
+                                  "smax_3s_vs_5z.yaml", "smax_5m_vs_6m.yaml",
+                                  "smax_6h_vs_8z.yaml"])
 def test_task_files_hold_valid_fields(name):
     doc = yaml.safe_load((CONFIGS / name).read_text())
     from plcql_ray.train import RUN_KEYS
 
     assert set(doc) <= set(RUN_KEYS) and doc["task"]
+    from plcql_ray.envs import is_registered
+
+    assert is_registered(doc["task"]), doc["task"]  # a task of the registry, spelled right
     CoreConfig.from_dict(doc["training"]).validate()
 
 
