@@ -481,7 +481,7 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--num-updates", type=int, default=600, help="updates per round")
     k.add_argument("--updates-per-iteration", type=int, default=10)
     k.add_argument("--checkpoint-every", type=int, default=50)
-    k.add_argument("--delay", type=float, nargs=2, default=(15.0, 60.0),
+    k.add_argument("--delay", type=float, nargs=2, default=(10.0, 40.0),
                    metavar=("MIN", "MAX"), help="seconds between faults, uniform")
     k.set_defaults(fn=cmd_soak)
     return p

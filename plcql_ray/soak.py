@@ -115,7 +115,9 @@ class Round:
             self.logfile.close()
 
     def _run(self, max_restarts: int) -> int:
-        p, restarts, last_fault_at = self._start(False), 0, -1
+        # the first fault comes after the first iteration: faults at start-up (before Ray
+        # is up) would mostly test Ray's start, and could never hit a learner
+        p, restarts, last_fault_at = self._start(False), 0, 0
         while True:
             # the fault clock starts once the run has got past the last fault's update
             # (after a restart it first redoes what was lost), so every fault finds it
