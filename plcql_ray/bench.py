@@ -478,9 +478,9 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--minutes", type=float, default=30.0, help="keep starting rounds until")
     k.add_argument("--seed", type=int, default=0, help="seeds the fault schedule and runs")
     k.add_argument("--output", help="working directory (default: <results>/soak)")
-    k.add_argument("--num-updates", type=int, default=600, help="updates per round")
+    k.add_argument("--num-updates", type=int, default=3000, help="updates per round")
     k.add_argument("--updates-per-iteration", type=int, default=10)
-    k.add_argument("--checkpoint-every", type=int, default=50)
+    k.add_argument("--checkpoint-every", type=int, default=100)
     k.add_argument("--delay", type=float, nargs=2, default=(10.0, 40.0),
                    metavar=("MIN", "MAX"), help="seconds between faults, uniform")
     k.set_defaults(fn=cmd_soak)
