@@ -111,7 +111,8 @@ def test_checkpoint_restore_continues_identically(spread_dataset, ray_local, tmp
     try:
         other.restore_from_path(str(tmp_path / "ck"))
         got = _learner_metrics(other.train())
-        with pytest.raises(UnsafeCheckpointError, match=r"tampered/learner_group/learner: a checkpoint state file "
+        with pytest.raises(UnsafeCheckpointError,
+                           match=r"tampered/learner_group/learner: a checkpoint state file "
                            r"needs builtins.print, which is not plain data"):
             other.restore_from_path(str(bad))
     finally:
