@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -106,14 +107,14 @@ def test_checkpoint_restore_continues_identically(spread_dataset, ray_local, tmp
     bad = tmp_path / "tampered"
     shutil.copytree(tmp_path / "ck", bad)
     (bad / "learner_group" / "learner" / "state.pkl").write_bytes(
-        pickle.dumps({"x": print}))
+        pickle.dumps({"x": os.system}))  # (not print: Ray may have replaced it)
     other = _config(spread_dataset).debugging(seed=123).build_algo()
     try:
         other.restore_from_path(str(tmp_path / "ck"))
         got = _learner_metrics(other.train())
         with pytest.raises(UnsafeCheckpointError,
                            match=r"tampered/learner_group/learner: a checkpoint state file "
-                           r"needs builtins.print, which is not plain data"):
+                           r"needs (posix|os).system, which is not plain data"):
             other.restore_from_path(str(bad))
     finally:
         other.stop()
