@@ -101,3 +101,16 @@ def test_job_submit_two_learners_on_two_nodes(two_node_cluster, spread_dataset, 
     assert res["ray"] == "cluster" and res["updates"] == 20 and res["num_learners"] == 2
     assert len(set(res["learner_nodes"])) == 2  # one learner on each node
     shutil.rmtree(out, ignore_errors=True)
+
+    # a job the cluster cannot hold (3 learners x 2 CPUs + data > 5 CPUs) fails at once
+    # with one line naming the resource and what fits, instead of waiting forever
+    big = [a if a != "2" or cmd[i - 1] != "--num-learners" else "3"
+           for i, a in enumerate(cmd)]
+    import time as _t
+
+    t0 = _t.time()
+    r = subprocess.run(big, capture_output=True, text=True, env=c["env"], timeout=300)
+    assert r.returncode != 0 and _t.time() - t0 < 120, (r.stdout + r.stderr)[-3000:]
+    said = r.stdout + r.stderr
+    assert ("resources: 3 learners x 2 CPU + 1 for the data tasks = 7 CPUs asked, the "
+            "cluster has 5; fits: --num-learners 2" in said), said[-3000:]
