@@ -46,13 +46,13 @@ def _procs():
     return psutil.process_iter(["pid", "cmdline"])
 
 
-def _session_processes(sid: int) -> list[int]:
+def _session_processes(sid: int) -> list:
     """The processes of the driver's session: its Ray daemons and workers included."""
     out = []
     for p in _procs():
         try:
             if p.pid != os.getpid() and os.getsid(p.pid) == sid:
-                out.append(p.pid)
+                out.append(p)
         except (OSError, ProcessLookupError):
             pass
     return out
@@ -60,9 +60,8 @@ def _session_processes(sid: int) -> list[int]:
 
 def _learners(sid: int) -> list[int]:
     """The driver's remote learner processes (RLlib's ``_WrappedExecutable`` actors)."""
-    pids = set(_session_processes(sid))
-    return [p.pid for p in _procs()
-            if p.pid in pids and "_WrappedExecutable" in " ".join(p.info["cmdline"] or [])]
+    return [p.pid for p in _session_processes(sid)
+            if "_WrappedExecutable" in " ".join(p.info["cmdline"] or [])]
 
 
 def _kill_session(sid: int) -> None:
@@ -99,7 +98,7 @@ class Round:
                                 start_new_session=True)
 
     def _done_updates(self) -> int:
-        rows = runstate.read_metrics(self.out / "metrics.jsonl") if self.out.exists() else []
+        rows = runstate.read_metrics(self.out / "metrics.jsonl")
         return int(rows[-1]["num_updates"]) if rows else 0
 
     def _tail(self) -> str:

@@ -241,8 +241,3 @@ class DatasetWriter:
         shutil.rmtree(self._tmp, ignore_errors=True)
         if self._staging is not None:
             shutil.rmtree(self._staging, ignore_errors=True)
-
-    @property
-    def location(self) -> str:
-        """Where the dataset is (the remote URI for object storage)."""
-        return self.remote or str(self.out)
