@@ -402,6 +402,62 @@ def cmd_behaviour_rllib(args) -> int:
     return 0
 
 
+def cmd_smax_eval(args) -> int:
+    """Evaluation throughput on a SMAX map: episodes/s of the one-env loop against the
+    vectorised one at several batch sizes, with the same decentralised torch actors the
+    learners evaluate (random weights: the cost of a battle does not depend on them).
+    Compilation is excluded (one warm-up episode batch per setting)."""
+    import torch
+
+    from plcql_ray.behaviour.rollout import task_env
+    from plcql_ray.core.networks import DiscreteActors
+    from plcql_ray.core.spec import AgentSpec
+    from plcql_ray.envs import get_task
+    from plcql_ray.envs.rollout import episode_outcomes, vector_outcomes
+
+    torch.set_num_threads(1)
+    task = get_task(f"smax/{args.map}")
+    sp = task.spec
+    spec = AgentSpec.discrete_agents(sp.n_agents, sp.state_size, max(sp.obs_sizes),
+                                     max(sp.num_actions))
+    actor = DiscreteActors(spec, (64, 64)).eval()
+
+    @torch.no_grad()
+    def one(o, legal, rng):
+        return actor(torch.as_tensor(o)[None], torch.as_tensor(legal)[None]).argmax(-1)[0].numpy()
+
+    @torch.no_grad()
+    def batch(o, legal, rng):
+        return actor(torch.as_tensor(o), torch.as_tensor(legal)).argmax(-1).numpy()
+
+    rows = []
+    tenv = task_env(task)
+    episode_outcomes(tenv, one, 2, seed=0)
+    t = time.perf_counter()
+    r, _ = episode_outcomes(tenv, one, args.episodes_single, seed=1)
+    dt = time.perf_counter() - t
+    rows.append({"envs": 1, "loop": "one env", "episodes": len(r),
+                 "episodes_per_s": round(len(r) / dt, 2)})
+    for b in args.envs:
+        vec = task.make_vec_env(b, seed=0)
+        vector_outcomes(vec, batch, b, seed=0)
+        t = time.perf_counter()
+        r, _, steps = vector_outcomes(vec, batch, args.episodes, seed=1)
+        dt = time.perf_counter() - t
+        rows.append({"envs": b, "loop": "vectorised", "episodes": len(r),
+                     "episodes_per_s": round(len(r) / dt, 2),
+                     "env_steps_per_s": round(steps / dt)})
+    base = rows[0]["episodes_per_s"]
+    print(f"{'loop':<11} {'envs':>5} {'episodes':>9} {'episodes/s':>11} {'vs one env':>11}")
+    for x in rows:
+        print(f"{x['loop']:<11} {x['envs']:>5} {x['episodes']:>9} {x['episodes_per_s']:>11} "
+              f"{x['episodes_per_s'] / base:>10.1f}x")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"map": args.map, "rows": rows}, f, indent=2)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m plcql_ray.bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -473,6 +529,15 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--json", help="write the rows here")
     b.set_defaults(fn=cmd_behaviour_rllib)
+    se = sub.add_parser("smax-eval", help="SMAX evaluation episodes/s: one env against "
+                        "vectorised battles")
+    se.add_argument("--map", default="2s3z")
+    se.add_argument("--envs", type=lambda v: [int(x) for x in v.split(",")],
+                    default=[16, 64, 128], help="batch sizes, comma-separated")
+    se.add_argument("--episodes", type=int, default=256, help="per vectorised setting")
+    se.add_argument("--episodes-single", type=int, default=32)
+    se.add_argument("--json", help="write the rows here")
+    se.set_defaults(fn=cmd_smax_eval)
     k = sub.add_parser("soak", help="train while killing learners and the driver at random "
                        "moments; check every run ends identical to an uninterrupted one")
     k.add_argument("--minutes", type=float, default=30.0, help="keep starting rounds until")

@@ -15,12 +15,12 @@ import numpy as np
 import torch
 from scipy import stats as _sps
 
-from plcql_ray.behaviour.rollout import task_env
+from plcql_ray.behaviour.rollout import VECTOR_ENVS, task_env
 from plcql_ray.core.config import CoreConfig
 from plcql_ray.core.networks import ContinuousActors, DiscreteActors
 from plcql_ray.core.spec import AgentSpec
 from plcql_ray.envs import get_task
-from plcql_ray.envs.rollout import episode_outcomes
+from plcql_ray.envs.rollout import episode_outcomes, vector_outcomes
 
 
 @dataclass(frozen=True)
@@ -84,6 +84,15 @@ def _rollout_returns(task_id, spec, cfg, actor_state, episodes, seed) -> list[fl
             return actor(o, lg).argmax(-1)[0].numpy()
         return actor(o)[0][0].numpy()
 
+    if hasattr(task, "make_vec_env") and not task.opponent_ids:
+        # vectorised battles (SMAX): up to 64 episodes step together, one actor call each
+        @torch.no_grad()
+        def batch_policy(obs, legal, rng):
+            return actor(torch.as_tensor(obs), torch.as_tensor(legal)).argmax(-1).numpy()
+
+        vec = task.make_vec_env(min(episodes, VECTOR_ENVS), seed=seed)
+        returns, wins, _ = vector_outcomes(vec, batch_policy, episodes, seed)
+        return returns.tolist(), wins.tolist()
     tenv = task_env(task)  # the task's shipped frozen agents play the fixed side
     try:
         returns, wins = episode_outcomes(tenv, policy, episodes, seed)

@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from plcql_ray.behaviour.rollout import random_returns, rollout_returns
+from plcql_ray.behaviour.ppo import PPOSettings, PPOTrainer
+from plcql_ray.behaviour.rollout import rollout_outcomes
 from plcql_ray.behaviour.store import save_bundle
 from plcql_ray.behaviour.trainer import BehaviourTrainer, TrainSettings, settings_for
 
@@ -34,7 +35,10 @@ def train_behaviour(task_id: str, out_dir: Path, settings: TrainSettings | None 
     task = get_task(task_id)
     st = settings or settings_for(task_id)
     t0 = time.perf_counter()
-    main, frozen, opp_phase = BehaviourTrainer(task, st, progress=progress).run()
+    if isinstance(st, PPOSettings):  # vectorised discrete tasks (SMAX), no fixed agents
+        main, frozen, opp_phase = PPOTrainer(task, st, progress=progress).run(), None, None
+    else:
+        main, frozen, opp_phase = BehaviourTrainer(task, st, progress=progress).run()
     train_s = time.perf_counter() - t0
     from plcql_ray.paths import cache_dir
 
@@ -49,13 +53,21 @@ def train_behaviour(task_id: str, out_dir: Path, settings: TrainSettings | None 
     spec_random = None
     if task.opponent_ids == () and task.spec.reference_returns.get("random") is not None:
         spec_random = float(task.spec.reference_returns["random"])
-    n_random = 1000 if task.spec.episode_length <= 100 else 100
-    rand = spec_random if spec_random is not None else float(
-        random_returns(task, n_random, seed=0, opponent=opponent).mean())
+    n_random = 1000 if task.spec.episode_length <= 101 else 100
+    wins: dict[str, dict] = {}  # tasks with a win flag: win rates of the references
+
+    def measure(name, policy, episodes, seed):
+        r, w = rollout_outcomes(task, policy, episodes, seed, opponent=opponent)
+        if w is not None:
+            wins[name] = {"win_rate": float(w.mean()), "episodes": int(len(w))}
+        return float(r.mean())
+
+    rand = (spec_random if spec_random is not None
+            else measure("random", None, n_random, seed=0))
 
     final = main.snapshots[-1]
     n_ref = st.final_eval_episodes
-    expert = float(rollout_returns(task, final.policy, n_ref, seed=1, opponent=opponent).mean())
+    expert = measure("expert", final.policy, n_ref, seed=1)
     if expert <= rand:
         raise RuntimeError(f"{task_id}: the trained policy ({expert:.2f}) is not better than "
                            f"random ({rand:.2f}); train longer (--steps)")
@@ -65,14 +77,19 @@ def train_behaviour(task_id: str, out_dir: Path, settings: TrainSettings | None 
                    key=lambda i: abs(normalised(earlier[i].eval_return, rand, expert) - 50))
     best, best_gap, cand_rows = None, None, []
     for i in order[:medium_candidates]:
-        r = float(rollout_returns(task, earlier[i].policy, max(50, n_ref // 2), seed=2,
-                                  opponent=opponent).mean())
+        r = measure(f"candidate{i}", earlier[i].policy, max(50, n_ref // 2), seed=2)
         gap = abs(normalised(r, rand, expert) - 50)
         cand_rows.append({"step": earlier[i].step, "return": r,
-                          "normalised": normalised(r, rand, expert)})
+                          "normalised": normalised(r, rand, expert),
+                          **({"win_rate": wins[f"candidate{i}"]["win_rate"]}
+                             if f"candidate{i}" in wins else {})})
         if best_gap is None or gap < best_gap:
             best, best_gap, medium_return = i, gap, r
     medium = earlier[best]
+    if wins:
+        wins["medium"] = wins.pop(f"candidate{best}")
+        for k in [k for k in wins if k.startswith("candidate")]:
+            del wins[k]
 
     # medium-replay schedule: warm-up, then snapshots up to the medium one
     acted = [s for s in earlier if s.step <= medium.step]
@@ -91,16 +108,24 @@ def train_behaviour(task_id: str, out_dir: Path, settings: TrainSettings | None 
     if frozen is not None:
         arrays.update(frozen.to_arrays("opponents"))
 
+    if isinstance(st, PPOSettings):
+        trainer = ("plcql_ray.behaviour.ppo (PPO over vectorised battles, per-agent "
+                   "categorical actors on legal actions, centralised value)")
+    else:
+        trainer = ("plcql_ray.behaviour.trainer (TD3, per-agent actors, twin centralised "
+                   "critics" + (", Gumbel-softmax actors" if task.spec.action_kind ==
+                                "discrete" else "") + ")")
     meta = {
         "task": task_id,
-        "trainer": "plcql_ray.behaviour.trainer (TD3, per-agent actors, twin centralised "
-                   "critics" + (", Gumbel-softmax actors" if task.spec.action_kind ==
-                                "discrete" else "") + ")",
+        "trainer": trainer,
         "settings": st.to_dict(),
         "noise": st.noise,
         "train_wall_s": round(train_s, 1),
         "opponent_phase_wall_s": round(opp_phase.wall_s, 1) if opp_phase else None,
         "curve": [[int(s), round(float(r), 4)] for s, r in main.curve],
+        **({"win_curve": [[int(s), round(float(w), 4)] for s, w in main.win_curve]}
+           if main.win_curve else {}),
+        **({"win_rates": wins} if wins else {}),
         "expert": {"step": final.step, "return": expert, "episodes": n_ref},
         "medium": {"step": medium.step, "return": medium_return,
                    "normalised": normalised(medium_return, rand, expert),
@@ -113,8 +138,10 @@ def train_behaviour(task_id: str, out_dir: Path, settings: TrainSettings | None 
         "packages": task.package_versions(),
     }
     path = save_bundle(task_id, meta, arrays, out_dir)
+    won = ("  win rates " + "/".join(f"{k} {v['win_rate']:.2f}" for k, v in wins.items())
+           if wins else "")
     log(f"{task_id}: random {rand:.2f}  medium {medium_return:.2f} "
-        f"({meta['medium']['normalised']:.1f})  expert {expert:.2f}  "
+        f"({meta['medium']['normalised']:.1f})  expert {expert:.2f}{won}  "
         f"medium-replay {meta['medium_replay']['transitions']} steps  "
         f"train {train_s:.0f} s -> {path}.npz/.json")
     return path
@@ -133,8 +160,8 @@ def remeasure_references(task_id: str, episodes: int, directory: Path | None = N
     task = get_task(task_id)
     meta = b.meta
     rand = meta["reference_returns"]["random"]
-    expert = float(rollout_returns(task, b.policy("expert", task), episodes, seed=seed).mean())
-    medium = float(rollout_returns(task, b.policy("medium", task), episodes, seed=seed + 1)
+    expert = float(rollout_outcomes(task, b.policy("expert", task), episodes, seed)[0].mean())
+    medium = float(rollout_outcomes(task, b.policy("medium", task), episodes, seed + 1)[0]
                    .mean())
     meta["expert"].update({"return": expert, "episodes": episodes})
     meta["reference_returns"].update({"expert": expert, "expert_episodes": episodes})

@@ -33,25 +33,28 @@ class TeamPolicy:
         return self.weights[0].shape[0]
 
     def _forward(self, obs: np.ndarray) -> np.ndarray:
-        x = obs.astype(np.float32)[:, None, :]  # (n, 1, O)
+        """(n, O) -> (n, out), or a batch (B, n, O) -> (B, n, out)."""
+        batched = obs.ndim == 3
+        x = (obs.astype(np.float32).transpose(1, 0, 2) if batched  # (n, B, O)
+             else obs.astype(np.float32)[:, None, :])  # (n, 1, O)
         for j, (w, b) in enumerate(zip(self.weights, self.biases)):
             if j:
                 x = np.maximum(x, 0.0)
             x = np.matmul(x, w) + b
-        return x[:, 0, :]
+        return x.transpose(1, 0, 2) if batched else x[:, 0, :]
 
     def mean_action(self, obs: np.ndarray, legal: np.ndarray | None = None) -> np.ndarray:
         """Deterministic action: bounded tanh output, or the most likely legal action."""
         out = self._forward(obs)
-        if self.kind == "continuous":
+        if self.kind == "continuous":  # (single observations only)
             mask = (self.high > self.low).astype(np.float32)
             return ((self.low + 0.5 * (np.tanh(out) + 1.0) * (self.high - self.low)) * mask
                     ).astype(np.float32)
-        return np.argmax(self._masked(out, legal), axis=1).astype(np.int64)
+        return np.argmax(self._masked(out, legal), axis=-1).astype(np.int64)
 
     def _masked(self, logits: np.ndarray, legal: np.ndarray | None) -> np.ndarray:
         ok = self.valid if legal is None else (legal.astype(bool) & self.valid)
-        ok = ok | ~ok.any(axis=1, keepdims=True)
+        ok = ok | ~ok.any(axis=-1, keepdims=True)
         return np.where(ok, logits, -np.inf)
 
     def act(self, obs: np.ndarray, legal: np.ndarray | None, rng: np.random.Generator,
@@ -64,11 +67,20 @@ class TeamPolicy:
             a = a + noise * half * rng.standard_normal(a.shape).astype(np.float32)
             return np.clip(a, self.low, self.high).astype(np.float32)
         logits = self._masked(self._forward(obs), legal)
-        z = logits - logits.max(axis=1, keepdims=True)
+        z = logits - logits.max(axis=-1, keepdims=True)
         p = np.exp(z)
-        p /= p.sum(axis=1, keepdims=True)
-        u = rng.random((p.shape[0], 1))
-        return np.minimum((np.cumsum(p, axis=1) < u).sum(axis=1), p.shape[1] - 1).astype(np.int64)
+        p /= p.sum(axis=-1, keepdims=True)
+        u = rng.random((*p.shape[:-1], 1))
+        return np.minimum((np.cumsum(p, axis=-1) < u).sum(axis=-1),
+                          p.shape[-1] - 1).astype(np.int64)
+
+    def act_batch(self, obs: np.ndarray, legal: np.ndarray | None,
+                  rng: np.random.Generator) -> np.ndarray:
+        """Discrete actions of a batch of teams: obs (B, n, O), legal (B, n, K) -> (B, n),
+        the same draws as ``act`` would make team by team."""
+        if self.kind != "discrete":
+            raise ValueError("act_batch is for discrete teams")
+        return self.act(obs, legal, rng)
 
     # -- storage ------------------------------------------------------------------------
     def to_arrays(self, prefix: str) -> dict[str, np.ndarray]:

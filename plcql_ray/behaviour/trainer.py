@@ -81,13 +81,22 @@ SETTINGS: dict[str, TrainSettings] = {
 }
 
 
-def settings_for(task_id: str) -> TrainSettings:
+def settings_for(task_id: str):
+    """The task's behaviour-training settings: ``TrainSettings`` (TD3), or
+    ``PPOSettings`` for the vectorised SMAX maps."""
+    if task_id.startswith("smax/"):
+        from plcql_ray.behaviour.ppo import SETTINGS as PPO_SETTINGS
+
+        if task_id in PPO_SETTINGS:
+            return copy.deepcopy(PPO_SETTINGS[task_id])
     if task_id in SETTINGS:
         return copy.deepcopy(SETTINGS[task_id])
     if task_id.startswith("mpe/spread"):
         return copy.deepcopy(SETTINGS["mpe/spread"])
+    from plcql_ray.behaviour.ppo import SETTINGS as PPO_SETTINGS
+
     raise ConfigError(f"no behaviour-training settings for task {task_id!r}; known: "
-                   + ", ".join(SETTINGS))
+                      + ", ".join([*SETTINGS, *PPO_SETTINGS]))
 
 
 @dataclass
@@ -267,6 +276,7 @@ class PhaseResult:
     curve: list[tuple[int, float]]
     opponent: TeamPolicy | None = None
     wall_s: float = 0.0
+    win_curve: list[tuple[int, float]] | None = None  # tasks with a win flag (SMAX)
 
 
 def evaluate(task, policy: TeamPolicy, episodes: int, seed: int,

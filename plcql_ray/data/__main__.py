@@ -172,7 +172,7 @@ def _cmd_list(args) -> int:
     if not rows:
         print(f"no datasets under {root}")
         return 0
-    from plcql_ray.data.collect import QUALITIES
+    from plcql_ray.data.collect import ALL_QUALITIES as QUALITIES
     from plcql_ray.envs import list_tasks
 
     order = {t: i for i, t in enumerate(list_tasks())}
@@ -224,7 +224,7 @@ def _cmd_train_behaviour(args) -> int:
 
     st = settings_for(args.task)
     for name in ("steps", "opponent_steps", "start_steps", "seed", "snapshots"):
-        if getattr(args, name) is not None:
+        if getattr(args, name) is not None and hasattr(st, name):
             setattr(st, name, getattr(args, name))
     out = PACKAGE_DIR if args.ship else Path(args.out or cache_dir() / "behaviour")
     train_behaviour(args.task, out, st, progress=not args.quiet)
@@ -256,7 +256,8 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("collect", help="roll out a behaviour policy and write a dataset")
     c.add_argument("--task", required=True, help="task id, e.g. mpe/spread")
     c.add_argument("--quality", required=True,
-                   help="random, medium-replay, medium or expert")
+                   help="random, medium-replay, medium, expert or mixed (medium and expert "
+                        "in equal parts, CFCQL's SMAC recipe)")
     c.add_argument("--transitions", type=int,
                    help="at least this many transitions (whole episodes); medium-replay "
                         "defaults to every step the learner took until medium")
@@ -267,7 +268,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(fn=_cmd_collect)
 
-    bd = sub.add_parser("build", help="all four qualities of a task into the cache")
+    bd = sub.add_parser("build", help="the four qualities of a task into the cache (random, "
+                                      "medium-replay, medium, expert; SMAX: medium-replay, "
+                                      "medium, expert, mixed)")
     bd.add_argument("--task", required=True,
                     help="task id, or 'all' for every task with shipped behaviour policies")
     bd.add_argument("--scale", default="small", choices=("small", "paper"),

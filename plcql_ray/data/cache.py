@@ -15,16 +15,17 @@ import os
 from pathlib import Path
 
 from plcql_ray.core.config import ConfigError
-from plcql_ray.data.collect import QUALITIES, collect
+from plcql_ray.data.collect import ALL_QUALITIES, collect
 from plcql_ray.data.schema import DatasetError
 from plcql_ray.data.validate import read_card
 from plcql_ray.envs import get_task
 from plcql_ray.paths import dataset_cache_path
 
 SCALES: dict[str, dict[str, int | None]] = {
-    "small": {"random": 50_000, "medium-replay": 50_000, "medium": 50_000, "expert": 50_000},
+    "small": {"random": 50_000, "medium-replay": 50_000, "medium": 50_000, "expert": 50_000,
+              "mixed": 50_000},
     "paper": {"random": 1_000_000, "medium-replay": None, "medium": 1_000_000,
-              "expert": 1_000_000},
+              "expert": 1_000_000, "mixed": 1_000_000},
 }
 
 
@@ -61,8 +62,8 @@ def ensure_dataset(task: str, quality: str, transitions: int | None = None,
 
     ``transitions`` overrides the scale's size (cached under that number instead).
     """
-    if quality not in QUALITIES:
-        raise ConfigError(f"unknown quality {quality!r}; available: {', '.join(QUALITIES)}")
+    if quality not in ALL_QUALITIES:
+        raise ConfigError(f"unknown quality {quality!r}; available: {', '.join(ALL_QUALITIES)}")
     if transitions is None:
         n = scale_transitions(scale, quality)
         path = cached_path(task, quality, scale, seed)
@@ -129,9 +130,9 @@ def build(task: str, scale: str = "small", seed: int = 0, qualities=None,
           progress: bool = True, log=print) -> dict[str, Path]:
     """All qualities of ``task`` at ``scale`` into the cache; complete ones are kept."""
 
-    get_task(task)  # unknown task: fail before anything is written
+    t = get_task(task)  # unknown task: fail before anything is written
     out = {}
-    for q in qualities or QUALITIES:
+    for q in qualities or t.qualities:
         path = cached_path(task, q, scale, seed)
         if is_complete(path):
             log(f"{task}/{q}: complete, kept ({path})")

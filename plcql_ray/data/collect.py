@@ -19,6 +19,10 @@ from plcql_ray.envs.rollout import MeanActor, Policy, random_policy, run_episode
 # half-normalised-return (medium) snapshot, both with the learner's exploration noise;
 # and medium-replay, what the learner collected until it reached medium.
 QUALITIES = ("random", "medium-replay", "medium", "expert")
+# CFCQL's SMAC recipe adds *mixed*: medium and expert data in equal parts (CFCQL draws
+# 2,500 episodes of each from its medium and expert files; here half the transitions are
+# collected with each policy). Which qualities a task builds by default: ``Task.qualities``.
+ALL_QUALITIES = (*QUALITIES, "mixed")
 
 
 def empty_card(task: Task, quality: str, behaviour_policy: str, seed: int | None) -> DatasetCard:
@@ -62,8 +66,8 @@ def behaviour_plan(task: Task, quality: str, transitions: int | None
     ``transitions=None`` means the quality's natural size: only medium-replay has one
     (every step the learner took until medium); the others need a count.
     """
-    if quality not in QUALITIES:
-        raise ConfigError(f"unknown quality {quality!r}; available: {', '.join(QUALITIES)}")
+    if quality not in ALL_QUALITIES:
+        raise ConfigError(f"unknown quality {quality!r}; available: {', '.join(ALL_QUALITIES)}")
     if transitions is not None and transitions <= 0:
         raise ConfigError(f"transitions must be positive, got {transitions}")
     if quality == "random":
@@ -80,6 +84,15 @@ def behaviour_plan(task: Task, quality: str, transitions: int | None
         desc = (f"{quality} snapshot (env step {m['step']} of online training, return "
                 f"{m['return']:.2f}) with exploration noise {b.meta['noise']}")
         return [(b.policy(quality, task).act, transitions)], desc, {**facts, "snapshot": m}
+    if quality == "mixed":
+        if transitions is None:
+            raise ConfigError("quality 'mixed' needs a number of transitions")
+        half = transitions // 2
+        desc = (f"mixed: medium and expert in equal parts ({half} and {transitions - half} "
+                f"transitions), each with exploration noise {b.meta['noise']}")
+        return ([(b.policy("medium", task).act, half),
+                 (b.policy("expert", task).act, transitions - half)], desc,
+                {**facts, "snapshots": {k: b.meta[k] for k in ("medium", "expert")}})
     schedule = b.meta["medium_replay"]["schedule"]
     total = sum(x["steps"] for x in schedule)
     want = total if transitions is None else min(transitions, total)
@@ -135,7 +148,7 @@ def collect(
             while done < goal:
                 ep = run_episode(tenv, policy, rng, seed=seed if first else None)
                 first = False
-                writer.add_episode(**ep)
+                writer.add_episode(won=getattr(tenv.env, "won", None), **ep)
                 done += len(ep["reward"])
                 bar.update(len(ep["reward"]))
     tenv.close()

@@ -103,6 +103,7 @@ class DatasetWriter:
         self._buffer_rows = 0
         self._shards: list[dict] = []
         self._returns: list[float] = []
+        self._wins: list[bool | None] = []
         self._next_episode = 0
         self._closed = False
 
@@ -117,8 +118,9 @@ class DatasetWriter:
             self.abort()
 
     # ---- writing ----------------------------------------------------------------------
-    def add_episode(self, **arrays: np.ndarray) -> int:
-        """Add one episode; returns its ``episode_id``.
+    def add_episode(self, won: bool | None = None, **arrays: np.ndarray) -> int:
+        """Add one episode; returns its ``episode_id``. ``won``: the episode's outcome on
+        tasks that have one (SMAX); the card then records the win rate.
 
         Required keys: ``EPISODE_KEYS``; discrete tasks add ``legal_actions`` and
         ``next_legal_actions``; ``agent_rewards`` when the card says so. ``next_actions``
@@ -158,6 +160,7 @@ class DatasetWriter:
         self._buffer.append({c.name: rows[c.name] for c in self.columns})
         self._buffer_rows += T
         self._returns.append(float(np.sum(arrays["reward"], dtype=np.float64)))
+        self._wins.append(won)
         if self._buffer_rows >= self.shard_rows:
             self._flush()
         return ep
@@ -194,6 +197,8 @@ class DatasetWriter:
                 "mean": float(r.mean()), "std": float(r.std()),
                 "min": float(r.min()), "max": float(r.max()),
             }
+            if self._wins and all(w is not None for w in self._wins):
+                card.returns["win_rate"] = float(np.mean(self._wins))  # of the behaviour
             card.generator = {
                 "plcql_ray": plcql_ray.__version__,
                 **card.generator,

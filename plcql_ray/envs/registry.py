@@ -94,6 +94,9 @@ class Task:
             legal[i, :k] = True
         return legal
 
+    # The dataset qualities ``data build`` makes by default (OMAR's four; SMAX: CFCQL's).
+    qualities: tuple[str, ...] = ("random", "medium-replay", "medium", "expert")
+
     # Agents in the env that do not learn (fixed pre-trained opponents); none by default.
     opponent_ids: tuple[str, ...] = ()
     opponent_obs_sizes: tuple[int, ...] = ()

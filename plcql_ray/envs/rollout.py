@@ -229,6 +229,51 @@ def episode_outcomes(tenv: TaskEnv, policy: Policy, episodes: int, seed: int,
     return np.array(returns), (np.array(wins, dtype=bool) if has else None)
 
 
+def vector_outcomes(vec, policy, episodes: int, seed: int,
+                    rng: np.random.Generator | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, int]:
+    """Returns and win flags of ``episodes`` episodes played ``vec.num_envs`` at a time on
+    a vectorised env (``task.make_vec_env``, e.g. ``SMAXVecEnv``: ``reset(seed)`` ->
+    (obs, state, legal); ``step(actions)`` -> (obs, state, legal, reward, terminated,
+    truncated, won), resetting finished episodes itself).
+
+    ``policy(obs (B, n, O), avail (B, n, K), rng) -> (B, n)`` actions. Each env plays a
+    fixed share of the episodes (so short battles are not over-represented); envs that
+    have played theirs keep stepping, unrecorded, until all are done. Returns
+    (returns, wins, env steps taken).
+    """
+    B = vec.num_envs
+    rng = np.random.default_rng(seed) if rng is None else rng
+    quota = np.array([episodes // B + (1 if i < episodes % B else 0) for i in range(B)])
+    per_env: list[list[tuple[float, bool]]] = [[] for _ in range(B)]
+    o, _, av = vec.reset(seed)
+    ret = np.zeros(B)
+    steps = 0
+    while any(len(per_env[i]) < quota[i] for i in range(B)):
+        o, _, av, r, term, trunc, won = vec.step(policy(o, av, rng))
+        steps += B
+        ret += r
+        for i in np.flatnonzero(term | trunc):
+            if len(per_env[i]) < quota[i]:
+                per_env[i].append((float(ret[i]), bool(won[i])))
+            ret[i] = 0.0
+    rows = [x for env_rows in per_env for x in env_rows]
+    return (np.array([x[0] for x in rows]), np.array([x[1] for x in rows], bool), steps)
+
+
+def random_policy_batch(task: Task) -> Policy:
+    """``random_policy`` for a batch of teams (discrete): legal (B, n, K) -> (B, n)."""
+    if task.spec.action_kind != "discrete":
+        raise ValueError("random_policy_batch is for discrete tasks")
+
+    def act(obs, legal, rng):
+        c = np.cumsum(legal / legal.sum(axis=-1, keepdims=True), axis=-1)
+        u = rng.random((*legal.shape[:-1], 1))
+        return np.minimum((c < u).sum(axis=-1), legal.shape[-1] - 1).astype(np.int64)
+
+    return act
+
+
 def random_policy(task: Task) -> Policy:
     """Uniform over each agent's action box (continuous) or legal actions (discrete)."""
     spec = task.spec

@@ -51,7 +51,27 @@ def _import_jax():
     import jax
     import jax.numpy as jnp
 
+    if not getattr(_import_jax, "configured", False):
+        # compiled steps persist across processes (each evaluation worker would otherwise
+        # compile the same battle step again, 10-20 s on 2 cores)
+        from plcql_ray.paths import cache_dir
+
+        with contextlib.suppress(Exception):  # an unwritable cache only costs time
+            jax.config.update("jax_compilation_cache_dir", str(cache_dir() / "jax"))
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        _import_jax.configured = True
     return jax, jnp
+
+
+def _jaxmarl():
+    """JaxMARL's ``make`` and ``map_name_to_scenario`` (its import prints a line about
+    optional submodules on stdout, which is not ours to show)."""
+    import io
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        from jaxmarl import make
+        from jaxmarl.environments.smax import map_name_to_scenario
+    return make, map_name_to_scenario
 
 
 class SMAXParallelEnv:
@@ -60,8 +80,7 @@ class SMAXParallelEnv:
 
     def __init__(self, map_name: str, max_steps: int = 100):
         jax, jnp = _import_jax()
-        from jaxmarl import make
-        from jaxmarl.environments.smax import map_name_to_scenario
+        make, map_name_to_scenario = _jaxmarl()
 
         self._jax, self._jnp = jax, jnp
         self._env = make("HeuristicEnemySMAX", scenario=map_name_to_scenario(map_name),
@@ -141,8 +160,93 @@ class SMAXParallelEnv:
         self._state = None
 
 
+class SMAXVecEnv:
+    """``num_envs`` SMAX battles stepped together: one jitted, vmapped call per step.
+
+    Measured on the 2-core machine (2s3z): one env steps at about 700 steps/s through
+    ``SMAXParallelEnv`` (1.4 ms a step, mostly dispatch); 64 envs step together in about
+    4 ms, about 17,000 env steps/s. Finished battles reset inside the same call (the
+    outcome of the one that ended is returned with the step), so ``step`` always returns
+    the observations the next actions are chosen on.
+
+    Arrays: obs (B, n, O) float32, state (B, S) float32, avail (B, n, K) bool,
+    reward (B,) float32 (the team reward), terminated / truncated / won (B,) bool.
+    """
+
+    def __init__(self, map_name: str, num_envs: int, max_steps: int = 100, seed: int = 0):
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be positive, got {num_envs}")
+        jax, jnp = _import_jax()
+        make, map_name_to_scenario = _jaxmarl()
+
+        self._jax = jax
+        env = make("HeuristicEnemySMAX", scenario=map_name_to_scenario(map_name),
+                   max_steps=max_steps)
+        self.map_name, self.num_envs = map_name, num_envs
+        agents = list(env.agents)
+        self.agent_ids = tuple(agents)
+        n = self.num_allies = len(agents)
+
+        def observe(obs, state):
+            o = jnp.stack([obs[a] for a in agents]).astype(jnp.float32)
+            av = env.get_avail_actions(state)
+            return o, obs["world_state"].astype(jnp.float32), jnp.stack(
+                [av[a] > 0 for a in agents])
+
+        def reset_one(key):
+            obs, state = env.reset(key)
+            # reset leaves one leaf weakly typed, a step does not: strong types throughout,
+            # so the step compiles once, not once per kind of state
+            state = jax.tree_util.tree_map(
+                lambda x: jax.lax.convert_element_type(x, x.dtype), state)
+            return (state, *observe(obs, state))
+
+        def step_one(key, state, act):
+            k_step, k_reset = jax.random.split(key)
+            obs, st, rew, dones, _ = env.step_env(
+                k_step, state, {a: act[i] for i, a in enumerate(agents)})
+            alive = st.state.unit_alive
+            lost = ~alive[:n].any()
+            won = ~alive[n:].any() & ~lost
+            over = dones["__all__"]
+            terminated = over & (won | lost)
+            obs_r, st_r = env.reset(k_reset)
+            st = jax.tree_util.tree_map(lambda a, b: jnp.where(over, a, b), st_r, st)
+            obs = jax.tree_util.tree_map(lambda a, b: jnp.where(over, a, b), obs_r, obs)
+            return (st, *observe(obs, st), rew[agents[0]].astype(jnp.float32), terminated,
+                    over & ~terminated, over & won)
+
+        self._reset = jax.jit(jax.vmap(reset_one))
+        self._step = jax.jit(jax.vmap(step_one))
+        self._key = jax.random.PRNGKey(seed)
+        self._state = None
+        self.reset(seed)
+
+    def _keys(self):
+        self._key, k = self._jax.random.split(self._key)
+        return self._jax.random.split(k, self.num_envs)
+
+    def reset(self, seed: int | None = None):
+        """(obs, state, avail) of ``num_envs`` fresh battles."""
+        if seed is not None:
+            self._key = self._jax.random.PRNGKey(int(seed))
+        self._state, o, s, av = self._reset(self._keys())
+        return np.array(o), np.array(s), np.array(av)  # writable copies (torch reads them)
+
+    def step(self, actions: np.ndarray):
+        """actions (B, n) int -> (obs, state, avail, reward, terminated, truncated, won);
+        where a battle ended, obs/state/avail are already the next battle's first."""
+        a = self._jax.numpy.asarray(np.asarray(actions, np.int32))
+        self._state, *out = self._step(self._keys(), self._state, a)
+        return tuple(np.array(x) for x in out)
+
+
 class SMAXTask(Task):
     """``smax/<map>``: all allies learn; the enemy is JaxMARL's heuristic AI."""
+
+    # CFCQL's SMAC datasets (mixed: medium and expert in equal parts); random is also
+    # collectable, but not built by default
+    qualities = ("medium-replay", "medium", "expert", "mixed")
 
     def __init__(self, map_name: str, max_steps: int = 100):
         self.map_name, self.max_steps = map_name, max_steps
@@ -170,6 +274,10 @@ class SMAXTask(Task):
 
     def make_env(self, seed: int | None = None) -> SMAXParallelEnv:
         return SMAXParallelEnv(self.map_name, self.max_steps)
+
+    def make_vec_env(self, num_envs: int, seed: int = 0) -> SMAXVecEnv:
+        """``num_envs`` battles stepped together (evaluation, behaviour training)."""
+        return SMAXVecEnv(self.map_name, num_envs, self.max_steps, seed)
 
     def state(self, env, obs) -> np.ndarray:
         return env.state()

@@ -40,7 +40,7 @@ class RunRecord:
     time_s: float = 0.0
     cpus: float = 0.0
     gpus: float = 0.0
-    metric: str = "score"  # "score" (normalised) or "return"
+    metric: str = "score"  # "score" (normalised), "win_rate" (SMAX) or "return"
     final: dict[str, float] = field(default_factory=dict)  # learner metrics, last iteration
 
     @property
@@ -80,7 +80,10 @@ def read_trial(trial_dir: Path) -> RunRecord | None:
         ev = r.get("eval") or {}
         upd = float(_learner(r).get("num_updates", it * cell.trial["eval_every"]))
         if ev.get("iteration") == it:  # an evaluation that ran in this iteration
-            if ev.get("score_mean") is not None:
+            if ev.get("win_rate") is not None:  # SMAC's measure on the SMAX maps
+                rec.metric = "win_rate"
+                rec.evals.append((upd, float(ev["win_rate"])))
+            elif ev.get("score_mean") is not None:
                 rec.evals.append((upd, float(ev["score_mean"])))
             elif ev.get("return_mean") is not None:
                 rec.metric = "return"
@@ -180,7 +183,8 @@ def summarise(records: list[RunRecord], cells: list[Cell], last: int) -> list[di
             "score_mean": m, "score_std": float(np.std(scores, ddof=1)) if len(scores) > 1
             else math.nan, "ci_low": lo, "ci_high": hi,
             "last_mean": float(np.mean(lasts)) if lasts else math.nan,
-            "seed_scores": " ".join(f"{s:.1f}" for s in scores),
+            "seed_scores": " ".join(
+                f"{s:.{2 if done and done[0].metric == 'win_rate' else 1}f}" for s in scores),
             "cpu_hours": sum(r.time_s * r.cpus for r in runs) / 3600.0,
             "gpu_hours": sum(r.time_s * r.gpus for r in runs) / 3600.0,
             "status": ("done" if len(done) == expected[key] else
@@ -241,7 +245,8 @@ def plot_task(records: list[RunRecord], labels: list[str], path: Path, title: st
                 (line,) = a2.plot(x, m, label=label)
                 a2.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2)
     a1.set_xlabel("critic updates")
-    a1.set_ylabel("normalised score" if metric == "score" else "episode return")
+    a1.set_ylabel({"score": "normalised score", "win_rate": "win rate"}.get(
+        metric, "episode return"))
     a1.set_title(f"{title}: evaluation, mean and 95% CI over seeds")
     a1.legend(fontsize=7, loc="best")
     a2.set_xlabel("critic updates")
@@ -306,7 +311,9 @@ def write_report(directory: str | Path) -> Path:
              f"- evaluation: deterministic decentralised actors, {t0.get('eval_episodes')} "
              f"episodes every {t0.get('eval_every')} updates (episode seeds from "
              f"{t0.get('eval_seed')}, the same for every variant and seed); a run's score is "
-             f"the mean of its last {last} evaluations; 'last' is the final evaluation alone",
+             f"the mean of its last {last} evaluations (on SMAX maps: the win rate, the "
+             "fraction of evaluation battles won, SMAC's measure); 'last' is the final "
+             "evaluation alone",
              "- statistics: mean ± standard deviation over seeds; 95% percentile-bootstrap CI "
              "of the mean over seeds (2,000 resamples); across tasks the IQM and the mean "
              "with 95% stratified-bootstrap CIs (rliable's definitions, "
@@ -321,10 +328,11 @@ def write_report(directory: str | Path) -> Path:
               "per-seed scores | CPU-h | GPU-h | status |",
               "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
+        nd = 2 if r["metric"] == "win_rate" else 1  # win rates are fractions
         lines.append(
             f"| {r['task']} | {r['quality']} | {r['variant']} | {r['seeds_done']}/{r['seeds']} "
-            f"| {_fmt(r['score_mean'])} ± {_fmt(r['score_std'])} | "
-            f"[{_fmt(r['ci_low'])}, {_fmt(r['ci_high'])}] | {_fmt(r['last_mean'])} | "
+            f"| {_fmt(r['score_mean'], nd)} ± {_fmt(r['score_std'], nd)} | "
+            f"[{_fmt(r['ci_low'], nd)}, {_fmt(r['ci_high'], nd)}] | {_fmt(r['last_mean'], nd)} | "
             f"{r['seed_scores'] or '—'} | {r['cpu_hours']:.2f} | {r['gpu_hours']:.2f} | "
             f"{r['status']} |")
     if agg:

@@ -78,10 +78,12 @@ PROTOCOLS: dict[str, Protocol] = {
     # per 100 steps = 10,000 critic updates; world one round per 20 of 100k = 25,000;
     # HalfCheetah one round per 10 of 1M = 500,000. Datasets at OMAR's sizes.
     "paper": Protocol(
-        "paper", "paper", {"": 10_000, "mpe/world": 25_000, "mamujoco/": 500_000}, 10,
+        "paper", "paper", {"": 10_000, "mpe/world": 25_000, "mamujoco/": 500_000,
+                           "smax/": 10_000}, 10,
         {"": 100, "mamujoco/": 10},
         "CFCQL's budgets (10,000 critic updates on spread and tag, 25,000 on world, "
-        "500,000 on HalfCheetah), paper-scale datasets, 10 evaluations per run"),
+        "500,000 on HalfCheetah; SMAX: 10,000, ours, CFCQL's QMIX learners count episodes "
+        "not updates), paper-scale datasets, 10 evaluations per run"),
     # What the 2-core machine runs: the ablation (2 tasks x 5 variants x 5 seeds) within
     # 2.5 hours; see docs/results.md for the seed-to-seed spread this gives.
     "small": Protocol(

@@ -81,3 +81,114 @@ def test_evaluation_reports_the_win_rate_with_its_interval(task):
     assert res.win_rate is not None and 0.0 <= res.win_rate <= 1.0
     lo, hi = res.win_ci
     assert 0.0 <= lo <= res.win_rate <= hi <= 1.0
+
+
+# ---- the vectorised battles (evaluation and behaviour training) -------------------------
+
+@pytest.fixture(scope="module")
+def vec(task):
+    return task.make_vec_env(4, seed=0)
+
+
+def test_vector_env_shapes_and_auto_reset(vec):
+    o, s, av = vec.reset(0)
+    assert o.shape == (4, 5, 127) and s.shape == (4, 120) and av.shape == (4, 5, 10)
+    assert av.dtype == np.bool_ and av.any(axis=-1).all()
+    rng = np.random.default_rng(0)
+    from plcql_ray.envs.rollout import random_policy_batch
+
+    act = random_policy_batch(get_task("smax/2s3z"))
+    ended = np.zeros(4, bool)
+    for _ in range(102):  # every battle ends within the time limit (101 steps)
+        o, s, av, r, term, trunc, won = vec.step(act(o, av, rng))
+        assert r.shape == (4,) and r.dtype == np.float32
+        assert not (term & trunc).any()
+        ended |= term | trunc
+        # a battle that ended has been replaced: every ally of the new one can act
+        assert av[term | trunc].any(axis=-1).all()
+    assert ended.all()
+
+
+def test_vector_env_reports_a_win(vec):
+    vec.reset(3)
+    n = vec.num_allies
+    inner = vec._state.state
+    health = inner.unit_health.at[1, n:].set(0.0)  # battle 1: every enemy at zero health
+    vec._state = vec._state.replace(state=inner.replace(unit_health=health))
+    *_, r, term, trunc, won = vec.step(np.zeros((4, n), np.int64))
+    assert term[1] and won[1] and not trunc[1] and r[1] >= 1.0  # the win bonus
+    assert not won[[0, 2, 3]].any()
+
+
+def test_vector_and_single_battles_are_the_same_game(task):
+    """Random allies' returns from the vectorised loop and from the one-env loop agree
+    within four standard errors (128 episodes each): the same battles, batched."""
+    from plcql_ray.envs.rollout import (
+        episode_outcomes,
+        random_policy_batch,
+        vector_outcomes,
+    )
+
+    rv, wv, steps = vector_outcomes(task.make_vec_env(32, seed=1), random_policy_batch(task),
+                                    128, seed=1)
+    assert len(rv) == 128 and wv.dtype == np.bool_ and steps >= 128 * 20
+    rs, ws = episode_outcomes(TaskEnv(task), random_policy(task), 128, seed=2)
+    se = np.sqrt(rv.var() / 128 + rs.var() / 128)
+    assert abs(rv.mean() - rs.mean()) < 4 * se, (rv.mean(), rs.mean(), se)
+    assert not wv.any() and not ws.any()  # random allies never beat the heuristic enemy
+
+
+def test_vector_outcomes_gives_each_env_its_share():
+    from plcql_ray.envs.rollout import vector_outcomes
+
+    class Fake:  # env i ends an episode every i + 1 steps with return i + 1
+        num_envs = 3
+
+        def reset(self, seed):
+            self.t = np.zeros(3, int)
+            return np.zeros((3, 1, 1)), np.zeros((3, 1)), np.ones((3, 1, 1), bool)
+
+        def step(self, a):
+            self.t += 1
+            done = self.t % np.arange(1, 4) == 0
+            z = np.zeros(3, bool)
+            return (np.zeros((3, 1, 1)), np.zeros((3, 1)), np.ones((3, 1, 1), bool),
+                    np.ones(3, np.float32), done, z, z)
+
+    r, w, steps = vector_outcomes(Fake(), lambda o, l, g: np.zeros((3, 1)), 7, seed=0)
+    # quotas 3, 2, 2: the fast env does not crowd out the slow ones
+    assert sorted(r.tolist()) == [1, 1, 1, 2, 2, 3, 3] and steps == 3 * 6
+
+
+def test_team_policy_batches_as_team_by_team():
+    from plcql_ray.behaviour.policy import TeamPolicy
+
+    g = np.random.default_rng(0)
+    ws = [g.normal(size=(3, 4, 8)).astype(np.float32), g.normal(size=(3, 8, 5)).astype(np.float32)]
+    bs = [g.normal(size=(3, 1, 8)).astype(np.float32), g.normal(size=(3, 1, 5)).astype(np.float32)]
+    valid = np.ones((3, 5), bool)
+    valid[2, 4] = False
+    pol = TeamPolicy("discrete", ws, bs, valid=valid)
+    obs = g.normal(size=(6, 3, 4)).astype(np.float32)
+    legal = g.random((6, 3, 5)) < 0.7
+    legal[..., 0] = True
+    one = [pol.act(obs[b], legal[b], r) for r in [np.random.default_rng(1)] for b in range(6)]
+    both = pol.act_batch(obs, legal, np.random.default_rng(1))
+    assert np.array_equal(np.stack(one), both)
+    assert (legal & valid)[np.arange(6)[:, None], np.arange(3), both].all()
+    assert np.array_equal(pol.mean_action(obs, legal),
+                          np.stack([pol.mean_action(obs[b], legal[b]) for b in range(6)]))
+
+
+def test_ppo_behaviour_training_learns_on_2s3z(task):
+    """A short PPO run raises the team return of its own snapshots (seeded)."""
+    from plcql_ray.behaviour.ppo import PPOSettings, PPOTrainer
+
+    st = PPOSettings(steps=40_960, num_envs=32, rollout_steps=32, snapshots=1,
+                     eval_episodes=64, seed=0)
+    res = PPOTrainer(task, st, progress=False).run()
+    first, last = res.snapshots[0], res.snapshots[-1]
+    assert first.step == 0 and last.step == 40_960
+    assert last.eval_return > first.eval_return + 0.08, (first.eval_return, last.eval_return)
+    assert len(res.win_curve) == len(res.snapshots)
+    assert last.policy.kind == "discrete" and last.policy.n_agents == 5
