@@ -50,6 +50,10 @@ class PPOSettings:
     max_grad_norm: float = 10.0
     actor_hidden: tuple[int, ...] = (64, 64)
     critic_hidden: tuple[int, ...] = (128, 128)
+    # one actor for all agents with an agent-id one-hot input (MAPPO's parameter sharing;
+    # learns faster on maps of many alike units). Shipped as per-agent weights: the
+    # one-hot's first-layer rows fold into each agent's first bias, the same function.
+    share_actor: bool = False
     snapshots: int = 40
     eval_episodes: int = 64  # per snapshot
     final_eval_episodes: int = 200  # expert reference and medium candidates
@@ -97,7 +101,7 @@ class PPOTrainer:
         self.valid = np.zeros((spec.n_agents, max(spec.num_actions)), bool)
         for i, k in enumerate(spec.num_actions):
             self.valid[i, :k] = True
-        self.actors = DiscreteActors(self.spec, settings.actor_hidden)
+        self.actors = DiscreteActors(self.spec, settings.actor_hidden, settings.share_actor)
         self.critic = MLP(spec.state_size, settings.critic_hidden, 1)
         self._eval_env = None
         self.opt = torch.optim.Adam([*self.actors.parameters(), *self.critic.parameters()],
@@ -107,6 +111,13 @@ class PPOTrainer:
         layers = self.actors.net.layers
         ws = [layer.weight.detach().numpy().copy() for layer in layers]
         bs = [layer.bias.detach().numpy().copy() for layer in layers]
+        if self.st.share_actor:  # (1, O + n, H) -> per agent (n, O, H), id rows into biases
+            n, O = self.spec.n_agents, self.spec.obs_dim
+            w0, b0 = ws[0][0], bs[0][0]  # (O + n, H), (1, H)
+            bs[0] = np.stack([b0 + w0[O + i][None] for i in range(n)])
+            ws[0] = np.repeat(w0[None, :O], n, axis=0)
+            ws[1:] = [np.repeat(w, n, axis=0) for w in ws[1:]]
+            bs[1:] = [np.repeat(b, n, axis=0) for b in bs[1:]]
         return TeamPolicy("discrete", ws, bs, valid=self.valid, noise=0.0)
 
     def evaluate(self, policy: TeamPolicy, episodes: int, seed: int) -> tuple[float, float]:

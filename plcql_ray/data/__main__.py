@@ -150,7 +150,8 @@ def _cmd_info(args) -> int:
 
 
 def _cmd_list(args) -> int:
-    """Datasets in the cache: task, quality, transitions, episodes, mean return, size."""
+    """Datasets in the cache: task, quality, transitions, episodes, mean return, normalised
+    score, the behaviour's win rate (SMAX), size."""
     from plcql_ray.data.cache import scale_label
     from plcql_ray.data.validate import read_card
     from plcql_ray.paths import cache_dir
@@ -161,14 +162,16 @@ def _cmd_list(args) -> int:
         try:
             card = read_card(card_path.parent)
         except DatasetError as e:
-            rows.append((str(card_path.parent), "unreadable", str(e), "", "", "", "", ""))
+            rows.append((str(card_path.parent), "unreadable", str(e), "", "", "", "", "", ""))
             continue
         size = sum(p.stat().st_size for p in card_path.parent.glob("part-*.parquet"))
         score = card.normalised_score(card.returns.get("mean", 0.0))
         rows.append((card.task, card.quality, scale_label(card_path.parent, card.quality),
                      str(card.transitions), str(card.episodes),
                      f"{card.returns.get('mean', float('nan')):.2f}",
-                     "n/a" if score is None else f"{score:.1f}", f"{size / 2**20:.1f} MiB"))
+                     "n/a" if score is None else f"{score:.1f}",
+                     f"{card.returns['win_rate']:.2f}" if "win_rate" in card.returns else "-",
+                     f"{size / 2**20:.1f} MiB"))
     if not rows:
         print(f"no datasets under {root}")
         return 0
@@ -179,7 +182,7 @@ def _cmd_list(args) -> int:
     rows.sort(key=lambda r: (order.get(r[0], len(order)), r[0],
                              QUALITIES.index(r[1]) if r[1] in QUALITIES else 9, r[2]))
     head = ("task", "quality", "scale", "transitions", "episodes", "mean return", "normalised",
-            "size")
+            "win rate", "size")
     if args.markdown:
         print("| " + " | ".join(head) + " |")
         print("|" + "---|" * len(head))

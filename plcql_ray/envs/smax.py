@@ -52,6 +52,12 @@ def _import_jax():
     import jax.numpy as jnp
 
     if not getattr(_import_jax, "configured", False):
+        # JAX warns at every os.fork() once it is loaded; the forks that follow here are
+        # subprocess's fork-and-exec (Ray's daemons and workers), which run no JAX code
+        import warnings
+
+        warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called",
+                                category=RuntimeWarning)
         # compiled steps persist across processes (each evaluation worker would otherwise
         # compile the same battle step again, 10-20 s on 2 cores)
         from plcql_ray.paths import cache_dir
@@ -63,12 +69,32 @@ def _import_jax():
     return jax, jnp
 
 
-def _jaxmarl():
-    """JaxMARL's ``make`` and ``map_name_to_scenario`` (its import prints a line about
-    optional submodules on stdout, which is not ours to show)."""
-    import io
+@contextlib.contextmanager
+def _quiet_stdout():
+    """Silence file descriptor 1 (JaxMARL's import prints two lines about optional
+    submodules, below Python's ``sys.stdout``, so ``redirect_stdout`` cannot catch them)."""
+    import sys
 
-    with contextlib.redirect_stdout(io.StringIO()):
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # no real stdout (captured): nothing to do
+        yield
+        return
+    sys.stdout.flush()
+    saved, null = os.dup(fd), os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, fd)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, fd)
+        os.close(saved)
+        os.close(null)
+
+
+def _jaxmarl():
+    """JaxMARL's ``make`` and ``map_name_to_scenario``, imported quietly."""
+    with _quiet_stdout():
         from jaxmarl import make
         from jaxmarl.environments.smax import map_name_to_scenario
     return make, map_name_to_scenario

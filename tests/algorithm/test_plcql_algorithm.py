@@ -180,3 +180,26 @@ def test_discrete_task_trains_and_evaluates(tmp_path, ray_local):
         assert ev.episodes == 2 and math.isfinite(ev.return_mean)
     finally:
         algo.stop()
+
+
+def test_smax_map_trains_and_reports_a_win_rate(tmp_path, ray_local):
+    """SMAX through the algorithm: the medium data of the shipped 2s3z policies, one
+    training iteration with finite losses, and an evaluation that reports the win rate
+    and its interval (vectorised battles)."""
+    pytest.importorskip("jaxmarl")
+    from plcql_ray.data.collect import collect
+
+    path = tmp_path / "2s3z"
+    card = collect("smax/2s3z", "medium", 300, path, seed=0, progress=False)
+    assert 0.0 <= card.returns["win_rate"] <= 1.0
+    algo = _config(path).build_algo()
+    try:
+        m = _learner_metrics(algo.train())
+        for key in ("losses/critic_td", "losses/penalty", "par/policy_loss", "q/mean"):
+            assert math.isfinite(m[key]), key
+        ev = algo.evaluate_actors(episodes=8)
+        assert ev.episodes == 8 and 0.0 <= ev.win_rate <= 1.0
+        lo, hi = ev.win_ci
+        assert lo <= ev.win_rate <= hi
+    finally:
+        algo.stop()

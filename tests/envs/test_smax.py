@@ -192,3 +192,47 @@ def test_ppo_behaviour_training_learns_on_2s3z(task):
     assert last.eval_return > first.eval_return + 0.08, (first.eval_return, last.eval_return)
     assert len(res.win_curve) == len(res.snapshots)
     assert last.policy.kind == "discrete" and last.policy.n_agents == 5
+
+
+def test_build_collects_cfcqls_qualities_with_win_rates(monkeypatch, tmp_path):
+    """`data build` on a SMAX map: CFCQL's four qualities from the shipped behaviour
+    policies, each card with the behaviour's mean return and win rate; mixed is half
+    medium, half expert; everything validates."""
+    from plcql_ray.data import cache, validate_dataset
+
+    monkeypatch.setenv("PLCQL_RAY_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setitem(cache.SCALES, "tiny", {"medium-replay": 400, "medium": 300,
+                                               "expert": 300, "mixed": 400})
+    paths = cache.build("smax/2s3z", "tiny", progress=False, log=lambda *a: None)
+    assert list(paths) == ["medium-replay", "medium", "expert", "mixed"]
+    cards = {q: validate_dataset(p) for q, p in paths.items()}
+    for q, c in cards.items():
+        assert c.quality == q and c.discrete and c.transitions >= 300
+        assert 0.0 <= c.returns["win_rate"] <= 1.0
+        assert c.reference_returns["expert"] > c.reference_returns["random"]
+    assert cards["expert"].returns["mean"] > cards["medium"].returns["mean"]
+    assert cards["expert"].returns["win_rate"] > 0.5  # the shipped expert wins most battles
+    seg = cards["mixed"].generator["behaviour"]["snapshots"]
+    assert set(seg) == {"medium", "expert"}
+    assert "medium and expert in equal parts" in cards["mixed"].behaviour_policy
+
+
+def test_a_shared_ppo_actor_ships_as_the_same_per_agent_function(task):
+    import torch
+
+    from plcql_ray.behaviour.ppo import PPOSettings, PPOTrainer
+
+    tr = PPOTrainer(task, PPOSettings(share_actor=True, num_envs=4), progress=False)
+    with torch.no_grad():
+        for p in tr.actors.parameters():
+            p.normal_()
+    g = np.random.default_rng(0)
+    obs = g.normal(size=(6, 5, 127)).astype(np.float32)
+    legal = g.random((6, 5, 10)) < 0.8
+    legal[..., 0] = True
+    with torch.no_grad():
+        want = tr.actors(torch.from_numpy(obs), torch.from_numpy(legal)).numpy()
+    pol = tr.policy()
+    got = pol._masked(pol._forward(obs), legal)
+    assert pol.n_agents == 5
+    np.testing.assert_allclose(got[legal], want[legal], rtol=1e-4, atol=1e-4)
