@@ -72,6 +72,8 @@ class PPOSettings:
 SETTINGS: dict[str, PPOSettings] = {
     "smax/2s3z": PPOSettings(steps=2_000_000),
     "smax/3s_vs_5z": PPOSettings(steps=2_000_000),
+    # reaches 1% won (expert return 0.66). Also tried: one shared actor for the five
+    # alike marines and 4M steps: 1% won, expert return 0.65 (docs/behaviour-policies.md)
     "smax/5m_vs_6m": PPOSettings(steps=2_000_000),
     "smax/6h_vs_8z": PPOSettings(steps=2_000_000),
 }
