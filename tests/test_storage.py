@@ -131,6 +131,7 @@ SMALL = ["--set", "critic_hidden=[16,16]", "--set", "actor_hidden=[16]", "--set"
          "--eval-every", "20", "--checkpoint-every", "10", "--quiet"]
 
 
+@pytest.mark.slow  # two learners and a resume against the S3 server, ~2 min: make test-all
 @pytest.mark.ray
 @pytest.mark.timeout(900)
 def test_build_train_with_two_learners_and_resume_on_s3(s3, monkeypatch, tmp_path):

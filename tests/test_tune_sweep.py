@@ -30,6 +30,7 @@ def _finished_trials(exp: Path, iters: int) -> dict[str, int]:
     return out
 
 
+@pytest.mark.slow  # fault injection end to end: make test-all
 def test_sweep_resume_after_killed_driver(tmp_path, spread_dataset):
     sweep = {
         "name": "resume", "defaults": str(ROOT / "tune_configs" / "defaults.yaml"),

@@ -137,6 +137,7 @@ def test_non_finite_loss_stops_with_one_line_and_no_checkpoint(spread_dataset, t
     assert not (out / "checkpoints").exists() or not any((out / "checkpoints").iterdir())
 
 
+@pytest.mark.slow  # fault injection end to end: make test-all
 @pytest.mark.ray
 @pytest.mark.timeout(900)
 def test_sigterm_checkpoints_and_resume_refuses_another_run(spread_dataset, tmp_path):
@@ -234,6 +235,7 @@ def _wait_rows(out: Path, n: int, timeout: float = 300) -> None:
         time.sleep(0.2)
 
 
+@pytest.mark.slow  # fault injection end to end: make test-all
 @pytest.mark.ray
 @pytest.mark.timeout(900)
 def test_a_killed_learner_is_restarted_from_the_checkpoint_and_ends_identical(
@@ -252,6 +254,7 @@ def test_a_killed_learner_is_restarted_from_the_checkpoint_and_ends_identical(
     _same_run(out, reference_run)
 
 
+@pytest.mark.slow  # fault injection end to end: make test-all
 @pytest.mark.ray
 @pytest.mark.timeout(900)
 def test_a_killed_driver_resumes_to_the_same_final_state(spread_dataset, reference_run,

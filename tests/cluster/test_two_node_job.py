@@ -67,6 +67,7 @@ def two_node_cluster(tmp_path):
 
 
 
+@pytest.mark.slow  # a real two-node cluster and ray job submit, ~80 s: make test-all
 def test_job_submit_two_learners_on_two_nodes(two_node_cluster, spread_dataset, tmp_path):
     c = two_node_cluster
     out = tmp_path / "job-out"

@@ -105,6 +105,7 @@ def _descendants_named(pid: int, name: str) -> list[int]:
     return out
 
 
+@pytest.mark.slow  # fault injection end to end: make test-all
 def test_a_trial_killed_mid_training_is_retried_from_its_checkpoint(tmp_path,
                                                                      spread_dataset):
     import signal
