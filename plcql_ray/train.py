@@ -240,6 +240,17 @@ def plot_curves(rows: list[dict[str, float]], path: Path, has_score: bool,
     ax1.set_xlabel("updates")
     ax1.set_ylabel("normalised score" if has_score else "episode return")
     ax1.set_title("evaluation (latest, not best)")
+    won = [r for r in ev if r.get("eval/win_rate") is not None]
+    if won:  # SMAX: the win rate with its 95% Wilson interval, on its own axis
+        ax3 = ax1.twinx()
+        p = [r["eval/win_rate"] for r in won]
+        ci = [r.get("eval/win_ci") or (w, w) for r, w in zip(won, p)]
+        ax3.errorbar([r["num_updates"] for r in won], p,
+                     yerr=[[w - c[0] for w, c in zip(p, ci)], [c[1] - w for w, c in zip(p, ci)]],
+                     color="tab:red", marker="s", capsize=3, label="win rate (95% CI)")
+        ax3.set_ylim(0, 1)
+        ax3.set_ylabel("win rate", color="tab:red")
+        ax3.legend(loc="lower right", fontsize=8)
     kk = [r for r in rows if "par/expected_k" in r]
     if kk:
         ax2.plot([r["num_updates"] for r in kk], [r["par/expected_k"] for r in kk])
