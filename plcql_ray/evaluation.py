@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from scipy import stats as _sps
 
-from plcql_ray.behaviour.rollout import VECTOR_ENVS, task_env
+from plcql_ray.behaviour.rollout import VECTOR_ENVS, task_env, vectorised
 from plcql_ray.core.config import CoreConfig
 from plcql_ray.core.networks import ContinuousActors, DiscreteActors
 from plcql_ray.core.spec import AgentSpec
@@ -84,7 +84,7 @@ def _rollout_returns(task_id, spec, cfg, actor_state, episodes, seed) -> list[fl
             return actor(o, lg).argmax(-1)[0].numpy()
         return actor(o)[0][0].numpy()
 
-    if hasattr(task, "make_vec_env") and not task.opponent_ids:
+    if vectorised(task):
         # vectorised battles (SMAX): up to 64 episodes step together, one actor call each
         @torch.no_grad()
         def batch_policy(obs, legal, rng):

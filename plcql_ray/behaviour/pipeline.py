@@ -56,18 +56,24 @@ def train_behaviour(task_id: str, out_dir: Path, settings: TrainSettings | None 
     n_random = 1000 if task.spec.episode_length <= 101 else 100
     wins: dict[str, dict] = {}  # tasks with a win flag: win rates of the references
 
-    def measure(name, policy, episodes, seed):
+    def measure(policy, episodes, seed):
+        """(mean return, {win_rate, episodes} or None where the task has no win flag)"""
         r, w = rollout_outcomes(task, policy, episodes, seed, opponent=opponent)
-        if w is not None:
-            wins[name] = {"win_rate": float(w.mean()), "episodes": int(len(w))}
-        return float(r.mean())
+        return float(r.mean()), (None if w is None else
+                                 {"win_rate": float(w.mean()), "episodes": int(len(w))})
 
-    rand = (spec_random if spec_random is not None
-            else measure("random", None, n_random, seed=0))
+    if spec_random is not None:
+        rand = spec_random
+    else:
+        rand, won = measure(None, n_random, seed=0)
+        if won:
+            wins["random"] = won
 
     final = main.snapshots[-1]
     n_ref = st.final_eval_episodes
-    expert = measure("expert", final.policy, n_ref, seed=1)
+    expert, won = measure(final.policy, n_ref, seed=1)
+    if won:
+        wins["expert"] = won
     if expert <= rand:
         raise RuntimeError(f"{task_id}: the trained policy ({expert:.2f}) is not better than "
                            f"random ({rand:.2f}); train longer (--steps)")
@@ -77,19 +83,16 @@ def train_behaviour(task_id: str, out_dir: Path, settings: TrainSettings | None 
                    key=lambda i: abs(normalised(earlier[i].eval_return, rand, expert) - 50))
     best, best_gap, cand_rows = None, None, []
     for i in order[:medium_candidates]:
-        r = measure(f"candidate{i}", earlier[i].policy, max(50, n_ref // 2), seed=2)
+        r, won = measure(earlier[i].policy, max(50, n_ref // 2), seed=2)
         gap = abs(normalised(r, rand, expert) - 50)
         cand_rows.append({"step": earlier[i].step, "return": r,
                           "normalised": normalised(r, rand, expert),
-                          **({"win_rate": wins[f"candidate{i}"]["win_rate"]}
-                             if f"candidate{i}" in wins else {})})
+                          **({"win_rate": won["win_rate"]} if won else {})})
         if best_gap is None or gap < best_gap:
-            best, best_gap, medium_return = i, gap, r
+            best, best_gap, medium_return, medium_won = i, gap, r, won
     medium = earlier[best]
-    if wins:
-        wins["medium"] = wins.pop(f"candidate{best}")
-        for k in [k for k in wins if k.startswith("candidate")]:
-            del wins[k]
+    if medium_won:
+        wins["medium"] = medium_won
 
     # medium-replay schedule: warm-up, then snapshots up to the medium one
     acted = [s for s in earlier if s.step <= medium.step]

@@ -89,21 +89,19 @@ def _sample(logits: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
 class PPOTrainer:
     """Trains one team on a task that has ``make_vec_env`` (see the module doc)."""
 
-    def __init__(self, task, settings: PPOSettings, progress: bool = True, log=print):
+    def __init__(self, task, settings: PPOSettings, progress: bool = True):
         if not hasattr(task, "make_vec_env"):
             raise ValueError(f"task {task.spec.task_id} has no vectorised environment; "
                              "PPO behaviour training needs one")
-        self.task, self.st, self.progress, self.log = task, settings, progress, log
+        self.task, self.st, self.progress = task, settings, progress
         torch.set_num_threads(settings.threads)
         torch.manual_seed(settings.seed)
         self.gen = torch.Generator().manual_seed(settings.seed)
         spec = task.spec
         self.spec = AgentSpec.discrete_agents(spec.n_agents, spec.state_size,
                                               max(spec.obs_sizes), max(spec.num_actions))
-        self.valid = np.zeros((spec.n_agents, max(spec.num_actions)), bool)
-        for i, k in enumerate(spec.num_actions):
-            self.valid[i, :k] = True
         self.actors = DiscreteActors(self.spec, settings.actor_hidden, settings.share_actor)
+        self.valid = self.actors.valid.numpy()  # (n, K): each agent's own actions
         self.critic = MLP(spec.state_size, settings.critic_hidden, 1)
         self._eval_env = None
         self.opt = torch.optim.Adam([*self.actors.parameters(), *self.critic.parameters()],

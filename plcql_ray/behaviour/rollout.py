@@ -26,7 +26,8 @@ def task_env(task, opponent: TeamPolicy | None = None) -> TaskEnv:
     return TaskEnv(task, opponent=opponent)
 
 
-def _vectorised(task) -> bool:
+def vectorised(task) -> bool:
+    """Whether ``task`` plays its episodes batched (``make_vec_env``, no fixed agents)."""
     return hasattr(task, "make_vec_env") and not task.opponent_ids
 
 
@@ -42,13 +43,13 @@ def rollout_outcomes(task, policy: TeamPolicy | None, episodes: int, seed: int,
     is seeded with ``seed`` either way.
     """
     if policy is None:
-        act = random_policy_batch(task) if _vectorised(task) else random_policy(task)
+        act = random_policy_batch(task) if vectorised(task) else random_policy(task)
     elif deterministic:
         def act(o, legal, rng):
             return policy.mean_action(o, legal)
     else:
         act = policy.act
-    if _vectorised(task):
+    if vectorised(task):
         vec = task.make_vec_env(min(episodes, VECTOR_ENVS), seed=seed)
         returns, wins, _ = vector_outcomes(vec, act, episodes, seed)
         return returns, wins

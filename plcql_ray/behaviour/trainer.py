@@ -84,17 +84,14 @@ SETTINGS: dict[str, TrainSettings] = {
 def settings_for(task_id: str):
     """The task's behaviour-training settings: ``TrainSettings`` (TD3), or
     ``PPOSettings`` for the vectorised SMAX maps."""
-    if task_id.startswith("smax/"):
-        from plcql_ray.behaviour.ppo import SETTINGS as PPO_SETTINGS
+    from plcql_ray.behaviour.ppo import SETTINGS as PPO_SETTINGS
 
-        if task_id in PPO_SETTINGS:
-            return copy.deepcopy(PPO_SETTINGS[task_id])
+    if task_id in PPO_SETTINGS:
+        return copy.deepcopy(PPO_SETTINGS[task_id])
     if task_id in SETTINGS:
         return copy.deepcopy(SETTINGS[task_id])
     if task_id.startswith("mpe/spread"):
         return copy.deepcopy(SETTINGS["mpe/spread"])
-    from plcql_ray.behaviour.ppo import SETTINGS as PPO_SETTINGS
-
     raise ConfigError(f"no behaviour-training settings for task {task_id!r}; known: "
                       + ", ".join([*SETTINGS, *PPO_SETTINGS]))
 

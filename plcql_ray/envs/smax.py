@@ -245,8 +245,7 @@ class SMAXVecEnv:
         self._reset = jax.jit(jax.vmap(reset_one))
         self._step = jax.jit(jax.vmap(step_one))
         self._key = jax.random.PRNGKey(seed)
-        self._state = None
-        self.reset(seed)
+        self._state = None  # ``reset`` starts the battles
 
     def _keys(self):
         self._key, k = self._jax.random.split(self._key)
@@ -262,6 +261,8 @@ class SMAXVecEnv:
     def step(self, actions: np.ndarray):
         """actions (B, n) int -> (obs, state, avail, reward, terminated, truncated, won);
         where a battle ended, obs/state/avail are already the next battle's first."""
+        if self._state is None:
+            raise RuntimeError("SMAXVecEnv.step before reset")
         a = self._jax.numpy.asarray(np.asarray(actions, np.int32))
         self._state, *out = self._step(self._keys(), self._state, a)
         return tuple(np.array(x) for x in out)

@@ -166,6 +166,12 @@ def test_training_builder_covers_every_core_field():
     assert all(getattr(core, k) == v for k, v in values.items())
 
 
+def _train_one_iteration_with_finite_losses(algo) -> None:
+    m = _learner_metrics(algo.train())
+    for key in ("losses/critic_td", "losses/penalty", "par/policy_loss", "q/mean"):
+        assert math.isfinite(m[key]), key
+
+
 def test_discrete_task_trains_and_evaluates(tmp_path, ray_local):
     from plcql_ray.data.collect import collect
 
@@ -173,9 +179,7 @@ def test_discrete_task_trains_and_evaluates(tmp_path, ray_local):
     collect("mpe/spread-discrete", "random", 500, path, seed=0, progress=False)
     algo = _config(path).build_algo()
     try:
-        m = _learner_metrics(algo.train())
-        for key in ("losses/critic_td", "losses/penalty", "par/policy_loss", "q/mean"):
-            assert math.isfinite(m[key]), key
+        _train_one_iteration_with_finite_losses(algo)
         ev = algo.evaluate_actors(episodes=2)
         assert ev.episodes == 2 and math.isfinite(ev.return_mean)
     finally:
@@ -194,9 +198,7 @@ def test_smax_map_trains_and_reports_a_win_rate(tmp_path, ray_local):
     assert 0.0 <= card.returns["win_rate"] <= 1.0
     algo = _config(path).build_algo()
     try:
-        m = _learner_metrics(algo.train())
-        for key in ("losses/critic_td", "losses/penalty", "par/policy_loss", "q/mean"):
-            assert math.isfinite(m[key]), key
+        _train_one_iteration_with_finite_losses(algo)
         ev = algo.evaluate_actors(episodes=8)
         assert ev.episodes == 8 and 0.0 <= ev.win_rate <= 1.0
         lo, hi = ev.win_ci
