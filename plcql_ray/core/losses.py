@@ -10,6 +10,8 @@ The restatement the project implements is ALGORITHM.md (shared/).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 from torch.nn import functional as F
 
@@ -62,12 +64,48 @@ def _rows(weights: torch.Tensor) -> torch.Tensor:
     return weights[:, None] if weights.dim() == 1 else weights
 
 
-def sample_agents(n: int, m: int, B: int, generator: torch.Generator | None = None,
-                  device: torch.device | str = "cpu") -> torch.Tensor:
-    """m distinct agents per transition, uniformly: (m, B) long. P(i chosen) = m / n, so
-    ``(n / m) sum over chosen i of f_i`` is unbiased for ``sum_i f_i``."""
-    keys = torch.rand((B, n), generator=generator, device=device)
-    return keys.argsort(dim=1)[:, :m].transpose(0, 1).contiguous()
+class AgentRows(NamedTuple):
+    """The sampled estimators' rows, grouped by agent: row (i, r) is agent i at transition
+    ``idx[i, r]``; ``weight[i, r]`` is n / m on real rows (1 / P(i drawn for a
+    transition)), 0 on padding."""
+
+    idx: torch.Tensor  # (n, R) long
+    weight: torch.Tensor  # (n, R) float
+
+
+def agent_rows(n: int, m: int, B: int, generator: torch.Generator | None = None,
+               device: torch.device | str = "cpu", slots: int | None = None) -> AgentRows:
+    """m distinct agents per transition, each agent drawn for m B / n transitions of the
+    batch (give or take m where n does not divide B), grouped by agent so that each
+    agent's rows go through its own first-layer block in one batched matmul (no per-row
+    weight gather).
+
+    The draw: a random permutation ranks the transitions and a random permutation sigma
+    labels the agents; rank r takes agents sigma((r + j) mod n) for j < m (distinct since
+    m <= n). Every agent is drawn for a transition with probability exactly m / n, so
+    ``(n / m) sum over drawn i of f_i`` is unbiased for ``sum_i f_i`` (as uniform m-subsets
+    are); unlike independent draws, no agent goes a batch with far fewer rows than its
+    share (stratified sampling). ``slots``: pad R to this many columns (>= m ceil(B/n));
+    padding points at transition 0 with weight 0."""
+    per = -(-B // n)  # ceil(B / n): ranks per residue class
+    R = m * per if slots is None else slots
+    if m * per > R:
+        raise ValueError(f"slots={R} < m ceil(B/n) = {m * per}")
+    perm = torch.randperm(B, generator=generator, device=device)
+    sigma = torch.randperm(n, generator=generator, device=device)
+    ranks = torch.arange(n * per, device=device).view(per, n).transpose(0, 1)  # (n, per)
+    pos = torch.arange(n, device=device)
+    # slot j: position p holds the ranks r with (r + j) mod n = p
+    r_pos = torch.cat([ranks[(pos - j).remainder(n)] for j in range(m)], dim=1)  # (n, m per)
+    r_agent = r_pos[torch.argsort(sigma)]  # agent sigma(p) holds position p's ranks
+    valid = r_agent < B
+    idx = torch.where(valid, perm[r_agent.clamp_max(B - 1)], torch.zeros_like(r_agent))
+    weight = valid.to(torch.float32) * (n / m)
+    if idx.shape[1] < R:
+        pad = R - idx.shape[1]
+        idx = torch.cat([idx, idx.new_zeros(n, pad)], dim=1)
+        weight = torch.cat([weight, weight.new_zeros(n, pad)], dim=1)
+    return AgentRows(idx, weight)
 
 
 def cf_expectation(q_cf: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -91,34 +129,44 @@ def cf_logsumexp_discrete(q_all: torch.Tensor, legal: torch.Tensor, weights: tor
     return (temperature * torch.logsumexp(x, dim=-1) * _rows(weights)).sum(dim=1)
 
 
+def weighted_mean(x: torch.Tensor, weights: torch.Tensor | None) -> torch.Tensor:
+    """mean of x, or sum(w x) / sum(w) (the sampled rows: n / m each, so sum(w) = n B)."""
+    return x.mean() if weights is None else (x * weights).sum() / weights.sum()
+
+
 def actor_loss_continuous(q1_cf: torch.Tensor, pre_tanh: torch.Tensor, act_mask: torch.Tensor,
-                          reg: float = 1e-3, on: str = "tanh") -> torch.Tensor:
+                          reg: float = 1e-3, on: str = "tanh",
+                          row_weights: torch.Tensor | None = None) -> torch.Tensor:
     """[PLCQL Alg. 1 l.22; CFCQL's regulariser] -mean_{i,b} Q_1(s, a_i = pi_i(o_i), a_-i)
     + reg * sum_i mean_{b,d} x_i^2, the mean over agent i's true action dims, where x is
     the tanh output (``on="tanh"``, CFCQL's) or its input (``"pre-tanh"``, which grows
     without bound as the actor saturates and so holds it off the action box's corners).
 
     q1_cf (n, B); pre_tanh (B, n, A) (padded dims are 0); act_mask (n, A) 1 on true dims.
+    Sampled actor step: q1_cf (n, R) agent-grouped rows with ``row_weights`` (n, R).
     """
     B = pre_tanh.shape[0]
     x = torch.tanh(pre_tanh) if on == "tanh" else pre_tanh
     t2 = x.pow(2) * act_mask  # (B, n, A)
     per_agent = t2.sum(dim=(0, 2)) / (B * act_mask.sum(-1).clamp_min(1.0))  # (n,)
-    return -q1_cf.mean() + reg * per_agent.sum()
+    return -weighted_mean(q1_cf, row_weights) + reg * per_agent.sum()
 
 
 def actor_loss_discrete(logits: torch.Tensor, q1_all: torch.Tensor,
-                        entropy_coef: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+                        entropy_coef: float = 0.0, row_weights: torch.Tensor | None = None
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
     """Exact expectation over legal actions: -mean_{b,i} sum_a pi_i(a|o_i) Q_1(s, a, a_-i) - beta H.
 
-    logits, q1_all: same shape, (..., K); logits masked (-inf illegal). -> (loss, entropy).
+    logits, q1_all: same shape, (..., K); logits masked (-inf illegal); ``row_weights``
+    (the leading dims) weight the mean (sampled rows). -> (loss, entropy).
     """
     logp = torch.log_softmax(logits, dim=-1)
     p = logp.exp()
     finite = torch.isfinite(logits)
     ev = (p * q1_all.masked_fill(~finite, 0.0)).sum(dim=-1)
     ent = -(p * logp.masked_fill(~finite, 0.0)).sum(dim=-1)
-    return -ev.mean() - entropy_coef * ent.mean(), ent.mean()
+    ent_mean = weighted_mean(ent, row_weights)
+    return -weighted_mean(ev, row_weights) - entropy_coef * ent_mean, ent_mean
 
 
 def uncertainty_weight(u: torch.Tensor, temperature: float) -> torch.Tensor:

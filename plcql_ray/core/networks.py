@@ -160,25 +160,30 @@ class QEnsemble(nn.Module):
         new = self.agent_contrib(cand, members, detach)  # (E', n, B, X, H)
         return self.head(new - own + base[:, None, :, None, :], members, detach)
 
-    def counterfactual_rows(self, s: torch.Tensor, a: torch.Tensor, cand: torch.Tensor | None,
-                            sel: torch.Tensor, members: slice | None = None,
+    def counterfactual_rows(self, s_rows: torch.Tensor, a_rows: torch.Tensor,
+                            cand: torch.Tensor | None, members: slice | None = None,
                             detach: bool = False) -> torch.Tensor:
-        """Q with one chosen agent per row replaced: the sampled estimators' rows.
+        """Q with one agent replaced per row: the sampled estimators' rows, grouped by agent.
 
-        Row (r, b) replaces agent ``sel[r, b]`` of transition b by each of its candidates
-        ``cand[r, b]``, all others from ``a``. s (B, S), a (B, n, A), cand (m, B, X, A),
-        sel (m, B) long -> Q (E', m, B, X). ``cand=None`` (discrete, one-hot ``a``): every
-        action of the chosen agent, X = K. The cost grows with m, not with n.
+        Row (i, r) replaces agent i of the transition (s_rows[i, r], a_rows[i, r]) by each
+        of its candidates ``cand[i, r]``, the other agents from ``a_rows``. s_rows (n, R, S),
+        a_rows (n, R, n, A), cand (n, R, X, A) -> Q (E', n, R, X). ``cand=None`` (discrete,
+        one-hot actions): every action of agent i, X = K. Agent i's rows meet only its own
+        first-layer block (one batched matmul over agents, as ``counterfactual``), so the
+        cost follows the number of rows (m B), not n B.
         """
-        B = a.shape[0]
-        base = self.base(s, a, members, detach)  # (E', B, H)
-        w_raw = self._p(self.w_a, members, detach)[:, sel]  # (E', m, B, A or K, H)
-        w_sel = w_raw * self.action_norm.inv_std[sel][None, ..., None]  # as in _w_a
-        a_sel = a[torch.arange(B, device=a.device)[None], sel]  # (m, B, A)
-        own = torch.einsum("mba,embah->embh", a_sel, w_sel)  # shifts cancel in new - own
-        # one-hot candidates (as counterfactual_onehot): the rows of w_a themselves
-        new = w_raw if cand is None else torch.einsum("mbxa,embah->embxh", cand, w_sel)
-        return self.head(new - own[:, :, :, None] + base[:, None, :, None, :], members, detach)
+        n, R = s_rows.shape[:2]
+        base = self.base(s_rows.reshape(n * R, -1), a_rows.reshape(n * R, n, -1),
+                         members, detach)
+        base = base.view(base.shape[0], n, R, 1, base.shape[-1])  # (E', n, R, 1, H)
+        agents = torch.arange(n, device=a_rows.device)
+        a_own = a_rows[agents, :, agents]  # (n, R, A): agent i's own logged action
+        own = self.agent_contrib(a_own.unsqueeze(2), members, detach)  # (E', n, R, 1, H)
+        if cand is None:  # one-hot candidates: the rows of w_a themselves
+            new = self._p(self.w_a, members, detach)[:, :, None]  # (E', n, 1, K, H)
+        else:
+            new = self.agent_contrib(cand, members, detach)  # (E', n, R, X, H)
+        return self.head(new - own + base, members, detach)
 
     def counterfactual_onehot(self, s: torch.Tensor, a: torch.Tensor,
                               members: slice | None = None, detach: bool = False) -> torch.Tensor:

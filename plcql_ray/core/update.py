@@ -16,7 +16,7 @@ import copy
 import dataclasses
 import statistics
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -68,6 +68,18 @@ def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Te
         (pg_loss + v_loss - cfg.par_entropy * ent).backward()
         step() if step is not None else opt.step()
     return pg_loss.detach(), v_loss.detach(), clip_frac.detach()
+
+
+class PenaltyInputs(NamedTuple):
+    """What the counterfactual penalty consumes, chunked along its row axis (``_chunks``)."""
+
+    s: torch.Tensor
+    a: torch.Tensor
+    cand: torch.Tensor | None
+    logd: torch.Tensor | float
+    legal: torch.Tensor | None
+    w_rows: torch.Tensor | None  # sampled rows' weights (n, R); None: the exact term
+    chunk: int
 
 
 class ParTarget(NamedTuple):
@@ -380,30 +392,26 @@ class PLCQLUpdater:
         sliced from a random batch of ``batch_size`` exactly as an update slices its batch,
         so the compiled kernels are the ones training reuses. Random inputs come from a
         private generator (the training RNG is untouched); the gradients are cleared."""
-        chunk = self._penalty_chunk(batch_size, precision)
         g = torch.Generator(device=self.device)
         g.manual_seed(12345)
         b = random_batch(self.spec, batch_size, self.device, torch.Generator().manual_seed(1))
         a_enc = _encode(b.actions, self.spec)
         fn = self._penalty_fn(precision, compiled)
-        cand, logd, legal, sel, w_rows = self._penalty_inputs(b, g)
-        n_chunks = max(1, batch_size // chunk)
+        inputs = self._penalty_inputs(b, a_enc, g, precision)
+        chunks = list(self._chunks(inputs))
+        per_chunk = batch_size / len(chunks)  # transitions a chunk stands for
         times = []
         for i in range(reps + 2):
-            s0 = (i % n_chunks) * chunk
-            sl = slice(s0, min(batch_size, s0 + chunk))
+            args, rows = chunks[i % len(chunks)]
             _sync(self.device)
             t0 = time.perf_counter()
-            rows = {} if sel is None else {"sel": sel[:, sl], "w_rows": w_rows[:, sl]}
-            fn(b.state[sl], a_enc[sl], None if cand is None else cand[:, sl],
-               logd if isinstance(logd, float) else logd[:, sl],
-               None if legal is None else legal[:, sl], **rows).backward()
+            fn(*args, **rows).backward()
             _sync(self.device)
             dt = time.perf_counter() - t0
             if i == 0 and compiled and not self._compile_s:
                 self._compile_s = dt
             if i >= 2:
-                times.append(dt / (sl.stop - sl.start))
+                times.append(dt / per_chunk)
         self.nets.critic.zero_grad(set_to_none=True)
         return 1e6 * statistics.median(times)
 
@@ -461,18 +469,19 @@ class PLCQLUpdater:
 
     def _penalty_term(self, s: torch.Tensor, a: torch.Tensor, cand: torch.Tensor | None,
                       logd: torch.Tensor | float, legal: torch.Tensor | None,
-                      sel: torch.Tensor | None = None, w_rows: torch.Tensor | None = None,
+                      w_rows: torch.Tensor | None = None,
                       precision: str = "float32") -> torch.Tensor:
         """sum over members and rows of the chunk's counterfactual term (a scalar).
 
-        ``sel`` (m, b): the sampled estimator's chosen agents, ``w_rows`` (m, b) their
-        weights lambda_i n / m; cand, logd and legal then hold the chosen agents' rows."""
+        Exact: s (b, S), a (b, n, A), cand (n, b, X, A). Sampled (``w_rows`` (n, r) given,
+        the rows' weights lambda_i n / m, 0 on padding): s (n, r, S) and a (n, r, n, A)
+        are agent i's rows (``AgentRows``), cand, logd and legal hold those rows."""
         cfg, critic = self.cfg, self.nets.critic
-        weights = self.cf_weights if sel is None else w_rows
+        weights = self.cf_weights if w_rows is None else w_rows
         with torch.autocast(self.device.type, dtype=torch.bfloat16,
                             enabled=precision == "bfloat16"):
-            if sel is not None:
-                q = critic.counterfactual_rows(s, a, cand, sel)  # (E, m, b, X)
+            if w_rows is not None:
+                q = critic.counterfactual_rows(s, a, cand)  # (E, n, r, X)
             elif self.spec.discrete:
                 q = critic.counterfactual_onehot(s, a)  # (E, n, b, K)
             elif self.reference:
@@ -493,29 +502,61 @@ class PLCQLUpdater:
         compiled = compiled and not self.reference
         key = (precision, compiled)
         if key not in self._penalty_fns:
-            def fn(s, a, cand, logd, legal, sel=None, w_rows=None):
-                return self._penalty_term(s, a, cand, logd, legal, sel, w_rows, precision)
+            def fn(s, a, cand, logd, legal, w_rows=None):
+                return self._penalty_term(s, a, cand, logd, legal, w_rows, precision)
 
             self._penalty_fns[key] = torch.compile(fn, dynamic=False) if compiled else fn
         return self._penalty_fns[key]
 
-    def _penalty_inputs(self, b: Batch, gen: torch.Generator | None = None):
-        """Candidates (n or m, B, M', A), log densities, legal masks, and for the sampled
-        estimator the chosen agents ``sel`` (m, B) with their weights lambda_i n / m."""
-        cfg, B = self.cfg, b.size
+    def _penalty_inputs(self, b: Batch, a_enc: torch.Tensor, gen: torch.Generator | None = None,
+                        precision: str | None = None) -> PenaltyInputs:
+        """The penalty's inputs with a leading row axis the chunks slice (dim 0 of s and a
+        for the exact term, dim 1 of everything else). Exact: s (B, S), a (B, n, A),
+        candidates (n, B, M', A), log densities, legal masks (n, B, K). Sampled (m agents
+        per transition): agent-grouped rows (``L.agent_rows``), s (n, R, S), a (n, R, n, A),
+        the chosen agents' candidates (n, R, M', A) and row weights lambda_i n / m."""
+        cfg, B, n = self.cfg, b.size, self.spec.n_agents
         cand, logd = (None, 0.0) if self.spec.discrete else self._cf_candidates(b, gen)
         legal = b.legal.transpose(0, 1) if self.spec.discrete else None  # (n, B, K)
-        sel = w_rows = None
-        m = cfg.sampled_agents("penalty_agents", self.spec.n_agents)
-        if m is not None:  # m agents per transition: only their rows are evaluated
-            n = self.spec.n_agents
-            sel = L.sample_agents(n, m, B, gen or self.gen, self.device)  # (m, B)
-            cols = torch.arange(B, device=self.device)[None]
-            w_rows = self.cf_weights[sel] * (n / m)
-            cand = None if cand is None else cand[sel, cols]  # (m, B, M', A)
-            logd = logd if isinstance(logd, float) else logd[sel, cols]
-            legal = None if legal is None else legal[sel, cols]
-        return cand, logd, legal, sel, w_rows
+        m = cfg.sampled_agents("penalty_agents", n)
+        if m is None:
+            return PenaltyInputs(b.state, a_enc, cand, logd, legal, None,
+                                 self._penalty_chunk(B, precision))
+        slots, chunk = self._row_layout(B, m, precision)
+        rows = L.agent_rows(n, m, B, gen or self.gen, self.device, slots=slots)
+        agents = torch.arange(n, device=self.device)[:, None]
+        idx = rows.idx
+        return PenaltyInputs(
+            b.state[idx], a_enc[idx],
+            None if cand is None else cand[agents, idx],  # (n, R, M', A)
+            logd if isinstance(logd, float) else logd[agents, idx],
+            None if legal is None else legal[agents, idx],
+            self.cf_weights[:, None] * rows.weight, chunk)
+
+    def _row_layout(self, B: int, m: int, precision: str | None = None) -> tuple[int, int]:
+        """Slots R per agent and the chunk (in slots) for the sampled penalty: R the least
+        multiple of equal chunks >= m ceil(B / n), so every chunk has one shape (one
+        compilation) and the chunks stay cache-sized as the exact path's do."""
+        R = m * -(-B // self.spec.n_agents)
+        if self.reference or self.device.type != "cpu":
+            return R, R
+        target = self._penalty_chunk(B, precision)
+        n_chunks = -(-R // target)
+        chunk = -(-R // n_chunks)
+        return chunk * n_chunks, chunk
+
+    def _chunks(self, p: PenaltyInputs) -> Iterator[tuple]:
+        """The penalty's arguments chunk by chunk (exact: transitions; sampled: slots)."""
+        total = p.s.shape[0] if p.w_rows is None else p.s.shape[1]
+        for s0 in range(0, total, p.chunk):
+            sl = slice(s0, min(total, s0 + p.chunk))
+            if p.w_rows is None:
+                s, a, w = p.s[sl], p.a[sl], {}
+            else:
+                s, a, w = p.s[:, sl], p.a[:, sl], {"w_rows": p.w_rows[:, sl]}
+            yield (s, a, None if p.cand is None else p.cand[:, sl],
+                   p.logd if isinstance(p.logd, float) else p.logd[:, sl],
+                   None if p.legal is None else p.legal[:, sl]), w
 
     def _penalty_backward(self, b: Batch, a_enc: torch.Tensor,
                           gen: torch.Generator | None = None) -> torch.Tensor:
@@ -527,16 +568,13 @@ class PLCQLUpdater:
         cfg, B = self.cfg, b.size
         if cfg.alpha == 0:
             return torch.zeros((), device=self.device)
-        cand, logd, legal, sel, w_rows = self._penalty_inputs(b, gen)
-        chunk = B if self.reference else self._penalty_chunk(B)
+        inputs = self._penalty_inputs(b, a_enc, gen)
+        if self.reference:
+            inputs = inputs._replace(chunk=inputs.s.shape[0 if inputs.w_rows is None else 1])
         fn = self._penalty_fn(self.penalty_precision, self.compiled)
         total = torch.zeros((), device=self.device)
-        for s0 in range(0, B, chunk):
-            sl = slice(s0, min(B, s0 + chunk))
-            rows = {} if sel is None else {"sel": sel[:, sl], "w_rows": w_rows[:, sl]}
-            part = fn(b.state[sl], a_enc[sl], None if cand is None else cand[:, sl],
-                      logd if isinstance(logd, float) else logd[:, sl],
-                      None if legal is None else legal[:, sl], **rows) / B
+        for args, rows in self._chunks(inputs):
+            part = fn(*args, **rows) / B
             (cfg.alpha * part).backward()
             total = total + part.detach()
         return total
@@ -562,24 +600,25 @@ class PLCQLUpdater:
 
     def _actor_loss_sampled(self, b: Batch, a_enc: torch.Tensor, m: int) -> torch.Tensor:
         """The actor loss over m agents drawn per transition: unbiased for the mean over
-        agents, with m critic rows per transition instead of n. Each agent's actor gets
-        the rows where it was drawn (about m B / n per update, so every actor is stepped
-        at every actor update whenever m B >= n)."""
+        agents, with m critic rows per transition instead of n. The rows are grouped by
+        agent as the sampled penalty's are (``L.agent_rows``): every actor gets about
+        m B / n rows at every actor update (none missed while B >= n)."""
         nets, cfg, n, B = self.nets, self.cfg, self.spec.n_agents, b.size
         first = slice(0, 1)
-        sel = L.sample_agents(n, m, B, self.gen, self.device)  # (m, B)
-        cols = torch.arange(B, device=self.device)[None]
+        rows = L.agent_rows(n, m, B, self.gen, self.device)
+        idx, agents = rows.idx, torch.arange(n, device=self.device)[:, None]
+        s_rows, a_rows = b.state[idx], a_enc[idx]  # (n, R, S), (n, R, n, A)
         if self.spec.discrete:
-            logits = nets.actor(b.obs, b.legal)[cols, sel]  # (m, B, K)
+            logits = nets.actor(b.obs, b.legal)[idx, agents]  # (n, R, K)
             with torch.no_grad():
-                q1 = nets.critic.counterfactual_rows(b.state, a_enc, None, sel, first)[0]
-            loss, _ = L.actor_loss_discrete(logits, q1, cfg.actor_entropy)
+                q1 = nets.critic.counterfactual_rows(s_rows, a_rows, None, first)[0]
+            loss, _ = L.actor_loss_discrete(logits, q1, cfg.actor_entropy, rows.weight)
             return loss
         act, pre = nets.actor(b.obs)  # (B, n, A)
-        cand = act[cols, sel].unsqueeze(2)  # (m, B, 1, A)
-        q1 = nets.critic.counterfactual_rows(b.state, a_enc, cand, sel, first, detach=True)
+        cand = act[idx, agents].unsqueeze(2)  # (n, R, 1, A)
+        q1 = nets.critic.counterfactual_rows(s_rows, a_rows, cand, first, detach=True)
         return L.actor_loss_continuous(q1[0, :, :, 0], pre, self.act_mask, cfg.actor_reg,
-                                       cfg.actor_reg_on)
+                                       cfg.actor_reg_on, rows.weight)
 
     # ---- checkpointing -----------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

@@ -39,23 +39,63 @@ def _updater(spec, **kw):
     return up
 
 
+@pytest.mark.parametrize("n,m,B", [(5, 1, 32), (5, 2, 32), (3, 1, 1024), (4, 3, 6), (5, 5, 7)])
+def test_agent_rows_draw_m_distinct_agents_per_transition_in_equal_shares(n, m, B):
+    rows = L.agent_rows(n, m, B, torch.Generator().manual_seed(0))
+    valid = rows.weight > 0
+    assert rows.idx.shape == (n, m * -(-B // n))
+    drawn = torch.zeros(n, B, dtype=torch.long)  # how often (agent, transition) appears
+    for i in range(n):
+        drawn[i].index_add_(0, rows.idx[i][valid[i]], torch.ones(int(valid[i].sum()),
+                                                                  dtype=torch.long))
+    assert drawn.max() <= 1  # no agent twice in a transition
+    assert (drawn.sum(0) == m).all()  # exactly m agents per transition
+    share = valid.sum(1)  # each agent's rows: m B / n, give or take m
+    assert int(share.max() - share.min()) <= m and int(share.sum()) == m * B
+    assert torch.all(rows.weight[valid] == n / m) and torch.all(rows.weight[~valid] == 0)
+    padded = L.agent_rows(n, m, B, torch.Generator().manual_seed(0), slots=rows.idx.shape[1] + 3)
+    assert torch.equal(padded.idx[:, :-3], rows.idx) and float(padded.weight[:, -3:].sum()) == 0
+    with pytest.raises(ValueError, match="slots"):
+        L.agent_rows(n, m, B, slots=rows.idx.shape[1] - 1)
+
+
+@pytest.mark.parametrize("n,m,B", [(5, 1, 32), (5, 2, 12), (3, 2, 4)])
+def test_agent_rows_draw_each_agent_with_probability_m_over_n(n, m, B):
+    # B not a multiple of n: the agents' labels are permuted, so no agent is favoured
+    draws, g = 4000, torch.Generator().manual_seed(1)
+    freq = torch.zeros(n, B)
+    for _ in range(draws):
+        rows = L.agent_rows(n, m, B, g)
+        v = rows.weight > 0
+        for i in range(n):
+            freq[i, rows.idx[i][v[i]]] += 1
+    p, se = freq / draws, math.sqrt(m / n * (1 - m / n) / draws)
+    assert float((p - m / n).abs().max()) < 4.5 * se  # max of n B cells
+
+
+def _rows_of(x, rows):
+    """Agent-major (n, B, ...) tensor at the rows' transitions: (n, R, ...)."""
+    return x[torch.arange(x.shape[0])[:, None], rows.idx]
+
+
 @pytest.mark.parametrize("spec", [SPEC, DSPEC], ids=["continuous", "discrete"])
 def test_rows_equal_the_full_counterfactual_at_the_chosen_agents(spec):
     up = _updater(spec)
     b = random_batch(spec, 6)
     a = _encode(b.actions, spec)
-    sel = L.sample_agents(N, 2, 6, torch.Generator().manual_seed(1))
-    cols = torch.arange(6)[None]
+    rows = L.agent_rows(N, 2, 6, torch.Generator().manual_seed(1))
     critic = up.nets.critic
     with torch.no_grad():
         if spec.discrete:
             full = critic.counterfactual_onehot(b.state, a)  # (E, n, B, K)
-            rows = critic.counterfactual_rows(b.state, a, None, sel)
+            q = critic.counterfactual_rows(b.state[rows.idx], a[rows.idx], None)
         else:
             cand, _ = up._cf_candidates(b, torch.Generator().manual_seed(2))
             full = critic.counterfactual(b.state, a, cand)
-            rows = critic.counterfactual_rows(b.state, a, cand[sel, cols], sel)
-    torch.testing.assert_close(rows, full[:, sel, cols], rtol=1e-5, atol=1e-5)
+            q = critic.counterfactual_rows(b.state[rows.idx], a[rows.idx], _rows_of(cand, rows))
+    E = full.shape[0]
+    ref = torch.stack([_rows_of(full[e], rows) for e in range(E)])
+    torch.testing.assert_close(q, ref, rtol=1e-5, atol=1e-5)
 
 
 def _gen(seed):
@@ -63,25 +103,23 @@ def _gen(seed):
 
 
 @pytest.mark.parametrize("spec", [SPEC, DSPEC], ids=["continuous", "discrete"])
-def test_sampled_penalty_averages_to_the_exact_term_over_agents(spec):
-    # m = 1: each agent's row weighted n lambda_i; the average over the n choices is the
-    # exact sum_i lambda_i LSE_i, row by row (the same candidates)
-    exact_up = _updater(spec)
+def test_sampled_penalty_with_every_row_at_weight_lambda_is_the_exact_term(spec):
+    # every agent at every transition, weight lambda_i: the rows' term is the exact sum
+    # sum_i lambda_i LSE_i, so the rows, their weighting and the reduction are the same
+    up = _updater(spec)
     b = random_batch(spec, 16)
     a = _encode(b.actions, spec)
+    every = L.AgentRows(torch.arange(16).repeat(N, 1), torch.ones(N, 16))
     with torch.no_grad():
-        c0, l0 = (None, 0.0) if spec.discrete else exact_up._cf_candidates(b, _gen(9))
+        c0, l0 = (None, 0.0) if spec.discrete else up._cf_candidates(b, _gen(9))
         lg = b.legal.transpose(0, 1) if spec.discrete else None
-        exact = float(exact_up._penalty_term(b.state, a, c0, l0, lg))
-        cols = torch.arange(16)[None]
-        vals = []
-        for i in range(N):
-            sel = torch.full((1, 16), i, dtype=torch.long)
-            vals.append(float(exact_up._penalty_term(
-                b.state, a, None if c0 is None else c0[sel, cols],
-                l0 if isinstance(l0, float) else l0[sel, cols],
-                None if lg is None else lg[sel, cols], sel, exact_up.cf_weights[sel] * N)))
-    assert sum(vals) / N == pytest.approx(exact, rel=1e-5)
+        exact = float(up._penalty_term(b.state, a, c0, l0, lg))
+        rows = float(up._penalty_term(
+            b.state[every.idx], a[every.idx], None if c0 is None else _rows_of(c0, every),
+            l0 if isinstance(l0, float) else _rows_of(l0, every),
+            None if lg is None else _rows_of(lg, every),
+            up.cf_weights[:, None] * every.weight))
+    assert rows == pytest.approx(exact, rel=1e-5)
 
 
 @pytest.mark.parametrize("m", [1, 2])
@@ -97,37 +135,50 @@ def test_sampled_penalty_is_unbiased_over_random_draws(m):
     s_vals, e_vals = [], []
     with torch.no_grad():
         for d in range(draws):
-            cand, logd, legal, sel, w = up_s._penalty_inputs(b, _gen(d))
-            s_vals.append(float(up_s._penalty_term(b.state, a, cand, logd, legal, sel, w)))
-            cand, logd, legal, _, _ = up_e._penalty_inputs(b, _gen(d))
-            e_vals.append(float(up_e._penalty_term(b.state, a, cand, logd, legal)))
+            p = up_s._penalty_inputs(b, a, _gen(d))
+            assert p.w_rows is not None and p.s.shape[:2] == p.w_rows.shape
+            s_vals.append(float(up_s._penalty_term(*p[:5], p.w_rows)))
+            p = up_e._penalty_inputs(b, a, _gen(d))
+            e_vals.append(float(up_e._penalty_term(*p[:5])))
     s, e = torch.tensor(s_vals), torch.tensor(e_vals)
     se = math.sqrt(float(s.var()) / draws + float(e.var()) / draws)
     assert float(s.var()) > 0  # it is a random estimator
     assert abs(float(s.mean()) - float(e.mean())) < 4 * se
 
 
-def test_sampled_actor_loss_is_unbiased_and_routes_gradients_to_chosen_agents():
-    up = _updater(SPEC, actor_agents=1)
-    b = random_batch(SPEC, 4)
+def test_sampled_penalty_gradient_sums_its_chunks_exactly():
+    # the sampled rows run in chunks of slots as the exact term's run in chunks of
+    # transitions: the chunked backward equals one unchunked pass, bit for bit up to fp
+    b = random_batch(SPEC, 64)
     a = _encode(b.actions, SPEC)
-    # the exact loss equals the average of the per-agent losses over every choice of agent
+    grads = []
+    for chunk in (7, 0):  # 0: the whole batch in one chunk
+        up = _updater(SPEC, penalty_agents=2, penalty_chunk=chunk or 10_000)
+        up.nets.critic.zero_grad(set_to_none=True)
+        up._penalty_backward(b, a, _gen(3))
+        grads.append(torch.cat([p.grad.flatten() for p in up.nets.critic.parameters()
+                                if p.grad is not None]))
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-5, atol=1e-6)
+
+
+def test_sampled_actor_loss_is_unbiased_and_routes_gradients_to_chosen_agents():
+    b = random_batch(SPEC, 8)
+    a = _encode(b.actions, SPEC)
     exact = float(_updater(SPEC)._actor_loss(b, a).detach())
-    # (the regulariser is over all agents in both; only the Q term is sampled)
-    losses = []
-    for i in range(N):
-        sel_i = torch.full((1, 4), i, dtype=torch.long)
-        act, pre = up.nets.actor(b.obs)
-        cand = act[torch.arange(4)[None], sel_i].unsqueeze(2)
-        q1 = up.nets.critic.counterfactual_rows(b.state, a, cand, sel_i, slice(0, 1), True)
-        losses.append(float(L.actor_loss_continuous(q1[0, :, :, 0], pre, up.act_mask,
-                                                    up.cfg.actor_reg, up.cfg.actor_reg_on
-                                                    ).detach()))
-    assert sum(losses) / N == pytest.approx(exact, rel=1e-5, abs=1e-6)
+    # many draws of the update's sampler average to the exact loss (the regulariser is
+    # over all agents in both; only the Q term is sampled)
+    up = _updater(SPEC, actor_agents=1)
+    with torch.no_grad():
+        vals = torch.tensor([float(up._actor_loss(b, a)) for _ in range(600)])
+    se = float(vals.std()) / math.sqrt(len(vals))
+    assert float(vals.std()) > 0 and abs(float(vals.mean()) - exact) < 4 * se
     # gradients (regulariser off, it reaches every actor): exactly the drawn agents'
-    # actors move, and the critic gets nothing
+    # actors move, and the critic gets nothing; B < n, so some agents are not drawn
+    b = random_batch(SPEC, 3)
+    a = _encode(b.actions, SPEC)
     up = _updater(SPEC, actor_agents=1, actor_reg=0.0)
-    chosen = set(L.sample_agents(N, 1, 4, _gen(7)).flatten().tolist())
+    rows = L.agent_rows(N, 1, 3, _gen(7))
+    chosen = {i for i in range(N) if float(rows.weight[i].sum()) > 0}
     up.gen.manual_seed(7)  # the update's sampler makes the same draw
     up.nets.zero_grad(set_to_none=True)
     up._actor_loss(b, a).backward()
@@ -135,7 +186,7 @@ def test_sampled_actor_loss_is_unbiased_and_routes_gradients_to_chosen_agents():
                for p in up.nets.critic.parameters())
     w_first = up.nets.actor.net.layers[0].weight.grad  # one block per agent
     moved = {i for i in range(N) if float(w_first[i].abs().sum()) > 0}
-    assert moved == chosen and len(chosen) < N
+    assert moved == chosen and len(chosen) == 3
 
 
 def test_exact_default_and_validation():
