@@ -101,3 +101,22 @@ class TeamPolicy:
         if not ws:
             raise KeyError(f"no actor weights under {prefix!r}")
         return cls(kind, ws, bs, low, high, valid, noise)
+
+
+def per_agent_weights(net) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """An ``AgentMLP``'s weights as n per-agent MLPs, the layout ``TeamPolicy`` runs.
+
+    A shared actor (one MLP with an agent-id one-hot input) becomes the identical
+    per-agent function: the one-hot's first-layer rows fold into each agent's first bias
+    and the other layers repeat for every agent."""
+    ws = [layer.weight.detach().cpu().numpy().copy() for layer in net.layers]
+    bs = [layer.bias.detach().cpu().numpy().copy() for layer in net.layers]
+    if net.shared:  # (1, O + n, H) -> per agent (n, O, H)
+        n = net.n_agents
+        w0, b0 = ws[0][0], bs[0][0]  # (O + n, H), (1, H)
+        O = w0.shape[0] - n
+        bs[0] = np.stack([b0 + w0[O + i][None] for i in range(n)])
+        ws[0] = np.repeat(w0[None, :O], n, axis=0)
+        ws[1:] = [np.repeat(w, n, axis=0) for w in ws[1:]]
+        bs[1:] = [np.repeat(b, n, axis=0) for b in bs[1:]]
+    return ws, bs

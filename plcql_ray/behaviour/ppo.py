@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from plcql_ray.behaviour.policy import TeamPolicy
+from plcql_ray.behaviour.policy import TeamPolicy, per_agent_weights
 from plcql_ray.core.networks import MLP, DiscreteActors
 from plcql_ray.core.spec import AgentSpec
 
@@ -108,16 +108,7 @@ class PPOTrainer:
                                     lr=settings.lr, eps=1e-5)
 
     def policy(self) -> TeamPolicy:
-        layers = self.actors.net.layers
-        ws = [layer.weight.detach().numpy().copy() for layer in layers]
-        bs = [layer.bias.detach().numpy().copy() for layer in layers]
-        if self.st.share_actor:  # (1, O + n, H) -> per agent (n, O, H), id rows into biases
-            n, O = self.spec.n_agents, self.spec.obs_dim
-            w0, b0 = ws[0][0], bs[0][0]  # (O + n, H), (1, H)
-            bs[0] = np.stack([b0 + w0[O + i][None] for i in range(n)])
-            ws[0] = np.repeat(w0[None, :O], n, axis=0)
-            ws[1:] = [np.repeat(w, n, axis=0) for w in ws[1:]]
-            bs[1:] = [np.repeat(b, n, axis=0) for b in bs[1:]]
+        ws, bs = per_agent_weights(self.actors.net)
         return TeamPolicy("discrete", ws, bs, valid=self.valid, noise=0.0)
 
     def evaluate(self, policy: TeamPolicy, episodes: int, seed: int) -> tuple[float, float]:

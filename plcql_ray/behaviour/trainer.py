@@ -19,6 +19,8 @@ medium/medium-replay/expert snapshots, so every dataset sees the same fixed oppo
 from __future__ import annotations
 
 import copy
+import dataclasses
+import re
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -26,7 +28,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from plcql_ray.behaviour.policy import TeamPolicy
+from plcql_ray.behaviour.policy import TeamPolicy, per_agent_weights
 from plcql_ray.behaviour.rollout import rollout_returns
 from plcql_ray.core.config import ConfigError
 from plcql_ray.core.networks import ContinuousActors, DiscreteActors, QEnsemble
@@ -48,6 +50,9 @@ class TrainSettings:
     lr_critic: float = 1e-3
     actor_hidden: tuple[int, ...] = (64, 64)
     critic_hidden: tuple[int, ...] = (128, 128)
+    # one actor for all agents with an agent-id input (parameter sharing: every agent's
+    # experience trains it; what makes many alike agents learnable); shipped per agent
+    share_actor: bool = False
     noise: float = 0.1  # exploration noise, fraction of half the action range
     target_noise: float = 0.2
     noise_clip: float = 0.5
@@ -90,6 +95,12 @@ def settings_for(task_id: str):
         return copy.deepcopy(PPO_SETTINGS[task_id])
     if task_id in SETTINGS:
         return copy.deepcopy(SETTINGS[task_id])
+    many = re.fullmatch(r"mpe/spread-n(\d+)", task_id)
+    if many and int(many[1]) >= 6:
+        # independent per-agent actors did not learn spread-n12 in 100k steps (evaluated
+        # return -642 after the warm-up, -696 at 78k steps); one shared actor sees every
+        # agent's experience
+        return dataclasses.replace(SETTINGS["mpe/spread"], share_actor=True)
     if task_id.startswith("mpe/spread"):
         return copy.deepcopy(SETTINGS["mpe/spread"])
     raise ConfigError(f"no behaviour-training settings for task {task_id!r}; known: "
@@ -147,16 +158,16 @@ class TeamLearner:
         self.team, self.st, self.gen = team, st, generator
         spec = team.spec
         if team.discrete:
-            self.actors = DiscreteActors(spec, st.actor_hidden)
+            self.actors = DiscreteActors(spec, st.actor_hidden, st.share_actor)
         else:
-            self.actors = ContinuousActors(spec, st.actor_hidden)
+            self.actors = ContinuousActors(spec, st.actor_hidden, st.share_actor)
         self.critic = QEnsemble(2, spec.state_dim, spec.n_agents, spec.critic_action_dim,
                                 st.critic_hidden)
         self.actors_t, self.critic_t = copy.deepcopy(self.actors), copy.deepcopy(self.critic)
         for p in [*self.actors_t.parameters(), *self.critic_t.parameters()]:
             p.requires_grad_(False)
-        self.opt_a = torch.optim.Adam(self.actors.parameters(), lr=st.lr_actor)
-        self.opt_c = torch.optim.Adam(self.critic.parameters(), lr=st.lr_critic)
+        self.opt_a = torch.optim.Adam(self.actors.parameters(), lr=st.lr_actor, foreach=True)
+        self.opt_c = torch.optim.Adam(self.critic.parameters(), lr=st.lr_critic, foreach=True)
         n, O, S = spec.n_agents, spec.obs_dim, spec.state_dim
         A = 1 if team.discrete else spec.act_dim
         adt = np.int64 if team.discrete else np.float32
@@ -197,9 +208,7 @@ class TeamLearner:
 
     def policy(self) -> TeamPolicy:
         """The current actors as a NumPy behaviour policy."""
-        layers = self.actors.net.layers
-        ws = [layer.weight.detach().numpy().copy() for layer in layers]
-        bs = [layer.bias.detach().numpy().copy() for layer in layers]
+        ws, bs = per_agent_weights(self.actors.net)
         if self.team.discrete:
             return TeamPolicy("discrete", ws, bs, valid=self.team.valid)
         return TeamPolicy("continuous", ws, bs, self.team.low, self.team.high,

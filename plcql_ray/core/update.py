@@ -97,10 +97,15 @@ class ParTarget(NamedTuple):
 
 def make_optimizers(nets: PLCQLNetworks, cfg: CoreConfig
                     ) -> tuple[torch.optim.Optimizer, torch.optim.Optimizer, torch.optim.Optimizer]:
-    """One Adam per network group: critic ensemble, actors, PAR policy + value."""
-    return (torch.optim.Adam(nets.critic.parameters(), lr=cfg.critic_lr),
-            torch.optim.Adam(nets.actor.parameters(), lr=cfg.actor_lr),
-            torch.optim.Adam(nets.par.parameters(), lr=cfg.par_lr))
+    """One Adam per network group: critic ensemble, actors, PAR policy + value.
+
+    ``foreach=True``: one multi-tensor kernel per Adam step instead of a loop over the
+    parameters (torch's default on CPU); measured at n = 12, B = 1024, E = 10 on the
+    2-core machine, an update 121 -> 95 ms and the PAR policy's 4 PPO epochs 19 -> 13 ms.
+    """
+    return (torch.optim.Adam(nets.critic.parameters(), lr=cfg.critic_lr, foreach=True),
+            torch.optim.Adam(nets.actor.parameters(), lr=cfg.actor_lr, foreach=True),
+            torch.optim.Adam(nets.par.parameters(), lr=cfg.par_lr, foreach=True))
 
 
 def _encode(actions: torch.Tensor, spec: AgentSpec) -> torch.Tensor:

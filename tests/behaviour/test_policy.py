@@ -6,16 +6,17 @@ import numpy as np
 import torch
 
 from plcql_ray.behaviour.policy import TeamPolicy
-from plcql_ray.behaviour.trainer import Team, TeamLearner, TrainSettings
+from plcql_ray.behaviour.trainer import Team, TeamLearner, TrainSettings, settings_for
 from plcql_ray.envs import get_task
 
 
-def _learner(task_id, seed=0):
+def _learner(task_id, seed=0, **settings):
     task = get_task(task_id)
     env = task.make_env()
     env.reset(seed=0)
     team = Team.from_env(env, task.spec.agent_ids, task.spec.state_size)
-    return task, team, TeamLearner(team, TrainSettings(), 10, torch.Generator().manual_seed(seed))
+    return task, team, TeamLearner(team, TrainSettings(**settings), 10,
+                                   torch.Generator().manual_seed(seed))
 
 
 def test_numpy_forward_matches_torch_continuous():
@@ -26,6 +27,25 @@ def test_numpy_forward_matches_torch_continuous():
         ref = lrn.actors(torch.from_numpy(obs)[None])[0][0].numpy()
     np.testing.assert_allclose(pol.mean_action(obs), ref, rtol=1e-5, atol=1e-6)
     assert not pol.mean_action(obs)[1:, 5:].any()  # padding of the 5-dim agents
+
+
+def test_shared_td3_actor_ships_as_the_same_per_agent_function():
+    # many-agent spread trains one actor with an agent-id input; the bundle's per-agent
+    # NumPy weights must compute the same actions for every agent
+    task, team, lrn = _learner("mpe/spread-n6", share_actor=True)
+    assert settings_for("mpe/spread-n12").share_actor and not settings_for("mpe/spread").share_actor
+    with torch.no_grad():
+        for p in lrn.actors.parameters():
+            p.normal_(0, 0.5)
+    obs = np.random.default_rng(0).normal(size=(6, task.spec.obs_sizes[0])).astype(np.float32)
+    with torch.no_grad():
+        ref = lrn.actors(torch.from_numpy(obs)[None])[0][0].numpy()
+    pol = lrn.policy()
+    assert pol.n_agents == 6
+    np.testing.assert_allclose(pol.mean_action(obs), ref, rtol=1e-5, atol=1e-5)
+    # agents differ only through the id input: the same observation, different actions
+    same = np.repeat(obs[:1], 6, axis=0)
+    assert np.ptp(pol.mean_action(same), axis=0).max() > 1e-3
 
 
 def test_exploration_stays_in_bounds_and_has_the_set_scale():

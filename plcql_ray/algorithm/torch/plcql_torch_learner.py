@@ -73,7 +73,7 @@ class PLCQLTorchLearner(TorchLearner):
                               (K.OPTIMIZER_PAR, nets.par, cfg.par_lr)):
             params = list(net.parameters())
             self.register_optimizer(module_id=module_id, optimizer_name=name,
-                                    optimizer=torch.optim.Adam(params, lr=lr), params=params,
+                                    optimizer=torch.optim.Adam(params, lr=lr, foreach=True), params=params,
                                     lr_or_lr_schedule=lr)
 
     def _make_modules_ddp_if_necessary(self) -> None:
