@@ -73,8 +73,8 @@ class PLCQLTorchLearner(TorchLearner):
                               (K.OPTIMIZER_PAR, nets.par, cfg.par_lr)):
             params = list(net.parameters())
             self.register_optimizer(module_id=module_id, optimizer_name=name,
-                                    optimizer=torch.optim.Adam(params, lr=lr, foreach=True), params=params,
-                                    lr_or_lr_schedule=lr)
+                                    optimizer=torch.optim.Adam(params, lr=lr, foreach=True),
+                                    params=params, lr_or_lr_schedule=lr)
 
     def _make_modules_ddp_if_necessary(self) -> None:
         """No DDP wrapper: core.update has several backward passes per step (critic,
