@@ -49,10 +49,10 @@ def prelearn_batch(batch: dict[str, Any], discrete: bool,
     return out
 
 
-def moments(batches, keys: tuple[str, ...] = ("state", "obs")) -> dict[str, np.ndarray]:
-    """Mean and (population) standard deviation per feature over every row of
-    ``batches`` (an iterable of column dicts), accumulated in float64:
-    ``{key}_mean`` and ``{key}_std`` with the column's trailing shape."""
+def moment_sums(batches, keys: tuple[str, ...]) -> dict[str, list]:
+    """Row count, sum and sum of squares per feature of ``keys`` over every row of
+    ``batches`` (an iterable of column dicts), in float64: ``{key: [n, s1, s2]}``.
+    Sums from disjoint parts of a dataset add up (``moments_from_sums``)."""
     acc: dict[str, list] = {}
     for b in batches:
         for k in keys:
@@ -61,14 +61,32 @@ def moments(batches, keys: tuple[str, ...] = ("state", "obs")) -> dict[str, np.n
             s[0] += x.shape[0]
             s[1] = s[1] + x.sum(0)
             s[2] = s[2] + np.square(x).sum(0)
-    if not acc:
+    return acc
+
+
+def moments_from_sums(parts: list[dict[str, list]]) -> dict[str, np.ndarray]:
+    """Mean and (population) standard deviation per feature from the ``moment_sums`` of
+    one or several disjoint parts: ``{key}_mean`` and ``{key}_std`` (float32) with the
+    column's trailing shape."""
+    total: dict[str, list] = {}
+    for part in parts:
+        for k, (n, s1, s2) in part.items():
+            t = total.setdefault(k, [0, 0.0, 0.0])
+            t[0], t[1], t[2] = t[0] + n, t[1] + s1, t[2] + s2
+    if not total or any(n == 0 for n, _, _ in total.values()):
         raise ValueError("no rows to compute input statistics from")
     out = {}
-    for k, (n, s1, s2) in acc.items():
+    for k, (n, s1, s2) in total.items():
         mean = s1 / n
         out[f"{k}_mean"] = mean.astype(np.float32)
         out[f"{k}_std"] = np.sqrt(np.maximum(s2 / n - mean ** 2, 0.0)).astype(np.float32)
     return out
+
+
+def moments(batches, keys: tuple[str, ...] = ("state", "obs")) -> dict[str, np.ndarray]:
+    """Mean and (population) standard deviation per feature over every row of
+    ``batches``, accumulated in float64 (``moment_sums`` then ``moments_from_sums``)."""
+    return moments_from_sums([moment_sums(batches, keys)])
 
 
 class PLCQLOfflineData(OfflineData):
@@ -107,13 +125,10 @@ class PLCQLOfflineData(OfflineData):
         self.map_batches_kwargs = {}
         self.materialize_mapped_data = False
 
-    def input_statistics(self) -> dict[str, np.ndarray]:
-        """Mean/std of the learner's states (after ``state_source``), observations and
-        (continuous) actions over the whole dataset, not one learner's split: one
-        streaming pass."""
-        keys = ("state", "obs") if self.card.discrete else ("state", "obs", "actions")
-        return moments(self.data.select_columns(list(keys)).iter_batches(
-            batch_size=65536, batch_format="numpy"), keys)
+    @property
+    def stats_keys(self) -> tuple[str, ...]:
+        """The columns input normalisation takes statistics of (after ``state_source``)."""
+        return ("state", "obs") if self.card.discrete else ("state", "obs", "actions")
 
     def splits(self, n: int) -> list:
         """One ``DataIterator`` per learner (``n`` >= 1); each consumes its own rows."""

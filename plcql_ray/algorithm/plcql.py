@@ -330,16 +330,23 @@ class PLCQL(Algorithm):
         super().setup(config)
         self._last_eval = None
         self.updates_next_iteration: int | None = None
-        if self.config.input_norm == "dataset":
-            # statistics of the whole dataset, computed once here, identical on every learner
-            stats = self.offline_data.input_statistics()
+        splits = self.offline_data.splits(max(1, self.config.num_learners))
+        keys = self.offline_data.stats_keys if self.config.input_norm == "dataset" else ()
+        # one pass over the data: each learner loads its split and sums its rows' moments
+        rows = _values(self.learner_group.foreach_learner(
+            lambda learner, splits=splits, keys=keys: learner.load_data(splits, keys)))
+        self.rows_per_learner = rows
+        if keys:
+            # statistics of every learner's rows together (the whole dataset, less the few
+            # rows an equal split of several learners drops), identical on every learner
+            sums = _values(self.learner_group.foreach_learner(
+                lambda learner: learner.moment_sums()))
+            from plcql_ray.algorithm.offline_prelearner import moments_from_sums
+
+            stats = moments_from_sums(sums)
             _values(self.learner_group.foreach_learner(
                 lambda learner, stats=stats: learner.set_input_stats(stats)))
             self.input_stats = stats
-        splits = self.offline_data.splits(max(1, self.config.num_learners))
-        rows = _values(self.learner_group.foreach_learner(
-            lambda learner, splits=splits: learner.load_data(splits)))
-        self.rows_per_learner = rows
         import ray
 
         self.learner_nodes = _values(self.learner_group.foreach_learner(
