@@ -185,8 +185,13 @@ def test_build_train_with_two_learners_and_resume_on_s3(s3, monkeypatch, tmp_pat
       "--transitions", "100", "--out", "s3://nobucket/ds"], "bucket 'nobucket' does not exist"),
     (["plcql_ray.data", "validate", "s3://plcql/no/such/ds"], "no such dataset card"),
 ])
-def test_bad_remote_locations_fail_fast_with_one_line(s3, args, msg):
-    r = _py(*args, timeout=300)
-    assert r.returncode == 2, r.stderr[-2000:]
-    err = r.stderr.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error: ") and msg in err[0], r.stderr[-2000:]
+def test_bad_remote_locations_fail_fast_with_one_line(s3, args, msg, capsys):
+    # in this process (each entry point's own subprocess start-up is tested elsewhere)
+    import importlib
+
+    module = "plcql_ray.data.__main__" if args[0] == "plcql_ray.data" else args[0]
+    rc = importlib.import_module(module).main(args[1:])
+    stderr = capsys.readouterr().err
+    assert rc == 2, stderr[-2000:]
+    err = stderr.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and msg in err[0], stderr[-2000:]

@@ -67,30 +67,56 @@ def test_cli_writes_every_output_and_resumes(spread_dataset, tmp_path):
     assert json.loads((out / "result.json").read_text())["updates"] == 30
 
 
-@pytest.mark.parametrize("args,msg", [
+BAD_INPUT = [
     (["--dataset", "/nonexistent/plcql-data"], "no such dataset directory"),
     (["--task", "mpe/nope"], "unknown task 'mpe/nope'"),
     (["--variant", "fixed-k", "--k", "9"], r"k: must be within 1..n \(n = 3\)"),
     (["--set", "temperature=0"], "temperature: must be > 0"),
     (["--set", "alhpa=1"], r"training field\(s\) \['alhpa'\] unknown"),
-])
-def test_bad_input_fails_fast_before_ray(args, msg, spread_dataset):
+]
+
+
+def _bad_args(args, spread_dataset):
     if "--dataset" not in args:
         args = ["--dataset", str(spread_dataset), *args] if args[0] != "--task" else args
+    return [*args, "--output", "/tmp/plcql-should-not-exist"]
+
+
+@pytest.mark.parametrize("args,msg", BAD_INPUT)
+def test_bad_input_fails_fast_before_ray(args, msg, spread_dataset, capsys):
+    # in this process (the entry point itself is run as a subprocess below): the error is
+    # one line naming the field, exit status 2, no Ray started, no output directory
+    import ray
+
+    from plcql_ray import train
+
+    assert not ray.is_initialized()
+    rc = train.main(_bad_args(args, spread_dataset))
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert msg.replace("\\", "") in err or __import__("re").search(msg, err), err
+    assert not ray.is_initialized()
+    assert not Path("/tmp/plcql-should-not-exist").exists()
+
+
+def test_bad_input_through_the_entry_point_fails_fast(spread_dataset):
+    args, msg = BAD_INPUT[2]
     t0 = time.time()
-    r = _run(*args, "--output", "/tmp/plcql-should-not-exist", timeout=120)
+    r = _run(*_bad_args(args, spread_dataset), timeout=120)
     assert r.returncode == 2
-    assert msg.replace("\\", "") in r.stderr or __import__("re").search(msg, r.stderr), r.stderr
+    assert __import__("re").search(msg, r.stderr), r.stderr
     assert "Started a local Ray" not in r.stdout + r.stderr
     assert time.time() - t0 < 60
     assert not Path("/tmp/plcql-should-not-exist").exists()
 
 
-def test_task_dataset_mismatch(tmp_path, spread_dataset):
+def test_task_dataset_mismatch(tmp_path, spread_dataset, capsys):
+    from plcql_ray import train
+
     cfg = tmp_path / "c.yaml"
     cfg.write_text(f"task: mpe/spread-n4\ndataset: {spread_dataset}\n")
-    r = _run("--config", str(cfg), timeout=120)
-    assert r.returncode == 2 and "does not match the dataset" in r.stderr
+    assert train.main(["--config", str(cfg)]) == 2
+    assert "does not match the dataset" in capsys.readouterr().err
 
 
 def test_converted_smac_dataset_trains_without_an_env(tmp_path):
