@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -82,8 +80,9 @@ def test_collect_each_quality_and_determinism(use_bundle, tmp_path):
         "std"] / np.sqrt(a.episodes) + 2.0
 
 
-def test_train_behaviour_cli_rejects_unknown_task(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "plcql_ray.data", "train-behaviour", "--task",
-                          "mpe/nope", "--out", str(tmp_path)], capture_output=True, text=True)
-    assert out.returncode == 2 and "mpe/nope" in out.stderr
+def test_train_behaviour_cli_rejects_unknown_task(tmp_path, capsys):
+    from plcql_ray.data.__main__ import main
+
+    assert main(["train-behaviour", "--task", "mpe/nope", "--out", str(tmp_path)]) == 2
+    assert "mpe/nope" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())

@@ -188,14 +188,15 @@ def test_cfcql_smac_bad_files(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
-def test_convert_cli(tmp_path):
+def test_convert_cli(tmp_path, capsys):
     smac_file(tmp_path / "m.h5")
     out = subprocess.run([sys.executable, "-m", "plcql_ray.data", "convert", "--from",
                           "cfcql-smac", str(tmp_path / "m.h5"), "--out", str(tmp_path / "o")],
                          capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert "12 transitions, 3 episodes" in out.stdout
-    bad = subprocess.run([sys.executable, "-m", "plcql_ray.data", "convert", "--from", "omar",
-                          str(tmp_path / "nope"), "--out", str(tmp_path / "o2")],
-                         capture_output=True, text=True)
-    assert bad.returncode == 2 and "nope: not a directory" in bad.stderr
+    from plcql_ray.data.__main__ import main  # the error path in-process (no start-up)
+
+    assert main(["convert", "--from", "omar", str(tmp_path / "nope"),
+                 "--out", str(tmp_path / "o2")]) == 2
+    assert "nope: not a directory" in capsys.readouterr().err

@@ -246,16 +246,17 @@ def test_card_field_wrong_type(synthetic_dataset):
     _expect(path, r"card\.json: field 'obs_sizes': expected a list of int")
 
 
-def test_cli_validate_exit_codes(synthetic_dataset):
+def test_cli_validate_exit_codes(synthetic_dataset, capsys):
     path, _, _ = synthetic_dataset
     ok = subprocess.run([sys.executable, "-m", "plcql_ray.data", "validate", str(path)],
                         capture_output=True, text=True)
     assert ok.returncode == 0 and "OK" in ok.stdout
     _edit_card(path, lambda c: c.update(transitions=5))
-    bad = subprocess.run([sys.executable, "-m", "plcql_ray.data", "validate", str(path)],
-                         capture_output=True, text=True)
-    assert bad.returncode == 2
-    lines = bad.stderr.strip().splitlines()
+    from plcql_ray.data.__main__ import main  # the error path in-process (no start-up)
+
+    capsys.readouterr()
+    assert main(["validate", str(path)]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and "field 'transitions' is 5" in lines[0]
 
 
