@@ -10,8 +10,8 @@ import pytest
 # One torch/OpenMP thread per test process (inherited by the CLI subprocesses and Ray's
 # workers): the tests' tensors are small, and a process spinning 2 OpenMP threads while
 # any other process (a Ray worker, an evaluation, a Ray Data task) wants a core is
-# measured 10-60x slower on the 2-core machine (20 tiny updates: 23.7 s at 2 threads
-# beside one busy process, 0.4 s at 1).
+# measured 10-60x slower on the 2-core machine (20 tiny updates: 24-25 s at 2 threads
+# beside one busy process, 0.4-1.9 s at 1).
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("RAY_DATA_DISABLE_PROGRESS_BARS", "1")
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
