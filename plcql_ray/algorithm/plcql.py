@@ -333,15 +333,15 @@ class PLCQL(Algorithm):
         splits = self.offline_data.splits(max(1, self.config.num_learners))
         keys = self.offline_data.stats_keys if self.config.input_norm == "dataset" else ()
         # one pass over the data: each learner loads its split and sums its rows' moments
-        rows = _values(self.learner_group.foreach_learner(
+        loaded = _values(self.learner_group.foreach_learner(
             lambda learner, splits=splits, keys=keys: learner.load_data(splits, keys)))
-        self.rows_per_learner = rows
+        self.rows_per_learner = [rows for rows, _ in loaded]
         if keys:
             # statistics of every learner's rows together (the whole dataset, less the few
             # rows an equal split of several learners drops), identical on every learner
-            sums = _values(self.learner_group.foreach_learner(
-                lambda learner: learner.moment_sums()))
             from plcql_ray.algorithm.offline_prelearner import moments_from_sums
+
+            sums = [s for _, s in loaded]
 
             stats = moments_from_sums(sums)
             _values(self.learner_group.foreach_learner(

@@ -73,6 +73,11 @@ class AgentRows(NamedTuple):
     weight: torch.Tensor  # (n, R) float
 
 
+def agent_slots(n: int, m: int, B: int) -> int:
+    """Rows per agent that ``agent_rows`` needs before padding: m ceil(B / n)."""
+    return m * -(-B // n)
+
+
 def agent_rows(n: int, m: int, B: int, generator: torch.Generator | None = None,
                device: torch.device | str = "cpu", slots: int | None = None) -> AgentRows:
     """m distinct agents per transition, each agent drawn for m B / n transitions of the
@@ -88,9 +93,9 @@ def agent_rows(n: int, m: int, B: int, generator: torch.Generator | None = None,
     share (stratified sampling). ``slots``: pad R to this many columns (>= m ceil(B/n));
     padding points at transition 0 with weight 0."""
     per = -(-B // n)  # ceil(B / n): ranks per residue class
-    R = m * per if slots is None else slots
-    if m * per > R:
-        raise ValueError(f"slots={R} < m ceil(B/n) = {m * per}")
+    R = agent_slots(n, m, B) if slots is None else slots
+    if agent_slots(n, m, B) > R:
+        raise ValueError(f"slots={R} < m ceil(B/n) = {agent_slots(n, m, B)}")
     perm = torch.randperm(B, generator=generator, device=device)
     sigma = torch.randperm(n, generator=generator, device=device)
     ranks = torch.arange(n * per, device=device).view(per, n).transpose(0, 1)  # (n, per)

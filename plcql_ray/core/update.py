@@ -422,6 +422,8 @@ class PLCQLUpdater:
 
     def _penalty_chunk(self, B: int, precision: str | None = None) -> int:
         precision = precision or self.penalty_precision
+        if self.reference:
+            return B  # the plain implementation: one unchunked pass
         if self.cfg.penalty_chunk:
             return self.cfg.penalty_chunk
         if self.device.type != "cpu":
@@ -542,10 +544,8 @@ class PLCQLUpdater:
         """Slots R per agent and the chunk (in slots) for the sampled penalty: R the least
         multiple of equal chunks >= m ceil(B / n), so every chunk has one shape (one
         compilation) and the chunks stay cache-sized as the exact path's do."""
-        R = m * -(-B // self.spec.n_agents)
-        if self.reference or self.device.type != "cpu":
-            return R, R
-        target = self._penalty_chunk(B, precision)
+        R = L.agent_slots(self.spec.n_agents, m, B)
+        target = self._penalty_chunk(B, precision)  # >= R (one chunk) off the CPU path
         n_chunks = -(-R // target)
         chunk = -(-R // n_chunks)
         return chunk * n_chunks, chunk
@@ -574,8 +574,6 @@ class PLCQLUpdater:
         if cfg.alpha == 0:
             return torch.zeros((), device=self.device)
         inputs = self._penalty_inputs(b, a_enc, gen)
-        if self.reference:
-            inputs = inputs._replace(chunk=inputs.s.shape[0 if inputs.w_rows is None else 1])
         fn = self._penalty_fn(self.penalty_precision, self.compiled)
         total = torch.zeros((), device=self.device)
         for args, rows in self._chunks(inputs):

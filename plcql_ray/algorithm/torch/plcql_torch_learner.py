@@ -51,7 +51,6 @@ class PLCQLTorchLearner(TorchLearner):
             optimizers=tuple(self.get_optimizer(DEFAULT_MODULE_ID, n)
                              for n in (K.OPTIMIZER_CRITIC, K.OPTIMIZER_ACTOR, K.OPTIMIZER_PAR)),
         )
-        self._moment_sums: dict[str, list] = {}
         self._buffer: DeviceBuffer | None = None
         # speed settings ("auto": probe + a short measurement, compiling where tried) are
         # resolved here, before training, so update rates exclude compilation; with several
@@ -94,10 +93,12 @@ class PLCQLTorchLearner(TorchLearner):
             offset += numel
 
     # ---- data ------------------------------------------------------------------------
-    def load_data(self, splits: list, stats_keys: tuple[str, ...] = ()) -> int:
+    def load_data(self, splits: list, stats_keys: tuple[str, ...] = ()
+                  ) -> tuple[int, dict[str, list]]:
         """Consume this learner's split of the Ray Data stream into a device buffer, and
-        sum its rows' moments of ``stats_keys`` on the way (``moment_sums``): input
-        normalisation then needs no second pass over the data."""
+        sum its rows' moments of ``stats_keys`` on the way (``moment_sums``; the driver
+        adds every learner's up), so input normalisation needs no second pass over the
+        data. Returns (rows, moment sums)."""
         split = splits[self._rank] if len(splits) > 1 else splits[0]
         parts: dict[str, list[np.ndarray]] = defaultdict(list)
         for b in split.iter_batches(batch_size=65536, batch_format="numpy"):
@@ -106,13 +107,9 @@ class PLCQLTorchLearner(TorchLearner):
         if not parts:
             raise ValueError(f"learner {self._rank}: its data split is empty")
         arrays = {k: np.concatenate(v) for k, v in parts.items()}
-        self._moment_sums = moment_sums([arrays], stats_keys)
+        sums = moment_sums([arrays], stats_keys)
         self._buffer = DeviceBuffer(arrays, self._device)
-        return self._buffer.size
-
-    def moment_sums(self) -> dict[str, list]:
-        """This learner's rows' moment sums from ``load_data`` (the driver adds them up)."""
-        return self._moment_sums
+        return self._buffer.size, sums
 
     def set_input_stats(self, stats: dict[str, np.ndarray]) -> None:
         """The whole dataset's input statistics (computed once, by the driver), so every
