@@ -34,6 +34,10 @@ def train_behaviour(task_id: str, out_dir: Path, settings: TrainSettings | None 
 
     task = get_task(task_id)
     st = settings or settings_for(task_id)
+    from plcql_ray.behaviour.scripted import ScriptedSettings, scripted_behaviour
+
+    if isinstance(st, ScriptedSettings):  # no training: a controller at graded gains
+        return scripted_behaviour(task_id, out_dir, st, log=log)
     t0 = time.perf_counter()
     if isinstance(st, PPOSettings):  # vectorised discrete tasks (SMAX), no fixed agents
         main, frozen, opp_phase = PPOTrainer(task, st, progress=progress).run(), None, None

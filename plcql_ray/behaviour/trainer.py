@@ -86,9 +86,13 @@ SETTINGS: dict[str, TrainSettings] = {
 }
 
 
+SCRIPTED_SPREAD_AGENTS = 12  # spread with this many agents or more: scripted behaviour
+
+
 def settings_for(task_id: str):
-    """The task's behaviour-training settings: ``TrainSettings`` (TD3), or
-    ``PPOSettings`` for the vectorised SMAX maps."""
+    """The task's behaviour-training settings: ``TrainSettings`` (TD3), ``PPOSettings``
+    for the vectorised SMAX maps, or ``ScriptedSettings`` for spread with 12 or more
+    agents."""
     from plcql_ray.behaviour.ppo import SETTINGS as PPO_SETTINGS
 
     if task_id in PPO_SETTINGS:
@@ -96,6 +100,12 @@ def settings_for(task_id: str):
     if task_id in SETTINGS:
         return copy.deepcopy(SETTINGS[task_id])
     many = re.fullmatch(r"mpe/spread-n(\d+)", task_id)
+    if many and int(many[1]) >= SCRIPTED_SPREAD_AGENTS:
+        # neither TD3 layout below learned spread-n12 (docs/behaviour-policies.md): a
+        # scripted controller whose gain sets the quality (behaviour.scripted)
+        from plcql_ray.behaviour.scripted import ScriptedSettings
+
+        return ScriptedSettings()
     if many and int(many[1]) >= 6:
         # independent per-agent actors did not learn spread-n12 in 100k steps (evaluated
         # return -642 after the warm-up, -696 at 78k steps); one shared actor sees every

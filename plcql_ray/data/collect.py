@@ -81,8 +81,12 @@ def behaviour_plan(task: Task, quality: str, transitions: int | None
         if transitions is None:
             raise ConfigError(f"quality {quality!r} needs a number of transitions")
         m = b.meta[quality]
-        desc = (f"{quality} snapshot (env step {m['step']} of online training, return "
-                f"{m['return']:.2f}) with exploration noise {b.meta['noise']}")
+        if b.meta.get("scripted"):
+            desc = (f"{quality}: the scripted controller at gain {m['gain']:.3f} (return "
+                    f"{m['return']:.2f}) with exploration noise {b.meta['noise']}")
+        else:
+            desc = (f"{quality} snapshot (env step {m['step']} of online training, return "
+                    f"{m['return']:.2f}) with exploration noise {b.meta['noise']}")
         return [(b.policy(quality, task).act, transitions)], desc, {**facts, "snapshot": m}
     if quality == "mixed":
         if transitions is None:
@@ -106,8 +110,14 @@ def behaviour_plan(task: Task, quality: str, transitions: int | None
             continue
         pol = random_policy(task) if x["policy"] == "random" else b.policy(x["policy"], task).act
         segments.append((pol, target))
-    desc = (f"medium-replay: the online learner's behaviour until medium ({total} env steps, "
-            f"{len(schedule)} segments: warm-up then snapshots), {want} transitions")
+    if b.meta.get("scripted"):
+        desc = (f"medium-replay: uniform warm-up, then the scripted controller at gains "
+                f"rising to medium's ({total} env steps, {len(schedule)} segments), "
+                f"{want} transitions")
+    else:
+        desc = (f"medium-replay: the online learner's behaviour until medium ({total} env "
+                f"steps, {len(schedule)} segments: warm-up then snapshots), {want} "
+                "transitions")
     return segments, desc, {**facts, "schedule": schedule, "scale": want / total}
 
 

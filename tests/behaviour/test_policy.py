@@ -33,7 +33,7 @@ def test_shared_td3_actor_ships_as_the_same_per_agent_function():
     # many-agent spread trains one actor with an agent-id input; the bundle's per-agent
     # NumPy weights must compute the same actions for every agent
     task, team, lrn = _learner("mpe/spread-n6", share_actor=True)
-    assert settings_for("mpe/spread-n12").share_actor and not settings_for("mpe/spread").share_actor
+    assert settings_for("mpe/spread-n6").share_actor and not settings_for("mpe/spread").share_actor
     with torch.no_grad():
         for p in lrn.actors.parameters():
             p.normal_(0, 0.5)
