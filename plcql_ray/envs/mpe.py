@@ -119,7 +119,17 @@ def _omar_spread_module():
     so that each agent's reward is exactly the scenario's: the sum over landmarks of
     ``min(1 / d_min, 10)`` (``d_min`` the nearest agent's distance) minus 5 for each other
     agent it collides with. Mostly positive, where mpe2's is a negative distance.
+
+    Actions are OMAR's too: the original MPE's continuous action, a 2-D force u in
+    [-1, 1]^2 (times the agent's sensitivity, 5). mpe2's five components (no-op, left,
+    right, down, up) move the agent by (right - left, up - down) only, so three of their
+    five directions do nothing; u enters mpe2's own ``_set_action`` as the five
+    components (0, max(-u_x, 0), max(u_x, 0), max(-u_y, 0), max(u_y, 0)), which give
+    exactly that force. (With the five, a critic trained on OMAR's reward extrapolated
+    along the directions that do nothing and drove the actors to all-ones, no force:
+    README, Results.)
     """
+    from gymnasium import spaces
     from gymnasium.utils import EzPickle
     from mpe2._mpe_utils.simple_env import SimpleEnv, make_env
     from mpe2.simple_spread.simple_spread import Scenario
@@ -147,6 +157,18 @@ def _omar_spread_module():
                                render_mode=render_mode, max_cycles=max_cycles,
                                continuous_actions=continuous_actions, local_ratio=None)
             self.metadata["name"] = "simple_spread_omar"
+            if continuous_actions:  # OMAR's 2-D force (spread's agents are silent)
+                for a in self.world.agents:
+                    self.action_spaces[a.name] = spaces.Box(-1.0, 1.0, (self.world.dim_p,),
+                                                            np.float32)
+
+        def _set_action(self, action, agent, action_space, time=None):
+            if self.continuous_actions and agent.movable:
+                u = np.clip(np.asarray(action[0], np.float64), -1.0, 1.0)
+                five = np.array([0.0, max(-u[0], 0.0), max(u[0], 0.0),
+                                 max(-u[1], 0.0), max(u[1], 0.0)])
+                action = [five, *action[1:]]
+            super()._set_action(action, agent, action_space, time)
 
     class module:  # what MPETask expects of an mpe2 module
         __name__ = "mpe2.simple_spread_v3 (OMAR reward)"
@@ -158,10 +180,11 @@ def _omar_spread_module():
 class MPESpreadOmar(MPESpread):
     """``mpe/spread-omar``: the paper's cooperative navigation (OMAR's reward).
 
-    Same world, observations, actions and state as ``mpe/spread``; each agent's reward
-    is OMAR's ``sum_l min(1 / d_min(l), 10) - 5 x collisions`` (see
-    ``_omar_spread_module``); the team reward sums the three. CFCQL trains on one
-    agent's reward, so the training scale is 1/n as on tag and world.
+    Same world, observations and state as ``mpe/spread``; OMAR's actions, a 2-D force
+    in [-1, 1]^2 per agent, and OMAR's reward ``sum_l min(1 / d_min(l), 10) - 5 x
+    collisions`` per agent (see ``_omar_spread_module``); the team reward sums the
+    three. CFCQL trains on one agent's reward, so the training scale is 1/n as on tag
+    and world.
     """
 
     def __init__(self):
@@ -169,7 +192,7 @@ class MPESpreadOmar(MPESpread):
         self._kwargs = dict(N=3, max_cycles=25, continuous_actions=True)
         self.spec = self._spread_spec(
             "mpe/spread-omar", False,
-            {"env": "mpe2.simple_spread_v3 scenario, OMAR reward",
+            {"env": "mpe2.simple_spread_v3 scenario, OMAR reward and 2-D force actions",
              "cover_cap": OMAR_COVER_CAP, "collision_penalty": OMAR_COLLISION},
             None,  # measured with the shipped behaviour bundle (1000 episodes)
             reward="sum of the agents' OMAR rewards: sum_l min(1/d_min, 10) - 5 per collision")

@@ -38,12 +38,15 @@ def test_step_rewards_are_the_scenarios_alone_and_the_spec_matches_spread():
     task = get_task("mpe/spread-omar")
     spread = get_task("mpe/spread")
     assert task.spec.obs_sizes == spread.spec.obs_sizes
-    assert task.spec.action_low == spread.spec.action_low
+    # OMAR's action: a 2-D force in [-1, 1]^2 (mpe2's spread: five components in [0, 1])
+    assert task.spec.action_sizes == (2, 2, 2)
+    assert task.spec.action_low == ((-1.0, -1.0),) * 3
+    assert task.spec.action_high == ((1.0, 1.0),) * 3
     assert task.training_defaults() == {"reward_scale": pytest.approx(1 / 3),
                                         "state_source": "obs"}
     env = task.make_env()
     env.reset(seed=3)
-    obs, rew, term, trunc, _ = env.step({a: np.full(5, 0.5, np.float32) for a in env.agents})
+    obs, rew, term, trunc, _ = env.step({a: np.full(2, 0.5, np.float32) for a in env.agents})
     sc, world = env.unwrapped.scenario, env.unwrapped.world
     # no mixing with a global reward (mpe2's local_ratio): exactly the scenario's value
     for name, agent in zip(env.possible_agents, world.agents):
@@ -57,3 +60,22 @@ def test_reference_returns_come_with_the_shipped_behaviour_policy():
     refs = reference_returns(get_task("mpe/spread-omar"))
     assert refs["random"] is not None and refs["expert"] is not None
     assert refs["expert"] > refs["random"] > 0  # OMAR's reward is mostly positive
+
+
+def test_the_2d_force_moves_agents_as_mpe2s_five_components_do():
+    # the same start (same seed), u = (0.7, -0.4) against mpe2 spread's (0, 0, 0.7, 0.4, 0),
+    # and u = (-1.5, 0.2), clipped to (-1, 0.2), against (0, 1, 0, 0, 0.2): same world
+    omar, spread = get_task("mpe/spread-omar").make_env(), get_task("mpe/spread").make_env()
+    o1, _ = omar.reset(seed=7)
+    o2, _ = spread.reset(seed=7)
+    for u, five in (((0.7, -0.4), (0, 0, 0.7, 0.4, 0)), ((-1.5, 0.2), (0, 1, 0, 0, 0.2))):
+        o1, *_ = omar.step({a: np.array(u, np.float32) for a in omar.agents})
+        o2, *_ = spread.step({a: np.array(five, np.float32) for a in spread.agents})
+        for a in omar.possible_agents:
+            np.testing.assert_allclose(o1[a], o2[a], rtol=1e-6, atol=1e-6)
+    vel = omar.unwrapped.world.agents[0].state.p_vel
+    # damping 0.25, dt 0.1, sensitivity 5: v1 = 5 u1 dt, v2 = 0.75 v1 + 5 u2 dt
+    np.testing.assert_allclose(vel, 0.75 * 0.5 * np.array([0.7, -0.4])
+                               + 0.5 * np.array([-1.0, 0.2]), atol=1e-9)
+    omar.close()
+    spread.close()
