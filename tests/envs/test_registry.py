@@ -83,6 +83,8 @@ def test_mamujoco_specs_state_and_shared_reward(task_id, n, obs_sizes, acts):
     ("mpe/tag", 1 / 3, "obs"),  # 3 predators share their reward: 1/3 of the sum is agent 0's
     ("mpe/world", 1 / 4, "obs"),
     ("mpe/spread", 1.0, "obs"),  # mpe2's spread reward is not CFCQL's: used as stored
+    ("mpe/spread-n12", 3 / 12, "obs"),  # ... and kept at three agents' worth with more
+    ("mpe/spread-discrete", 1.0, "obs"),
     ("mamujoco/halfcheetah-2x3", 1.0, "env"),
     ("smac/3m", 1.0, "env"),  # not registered (converted data): stored as is
 ])
