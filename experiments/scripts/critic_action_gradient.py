@@ -27,7 +27,8 @@ from plcql_ray.data.reader import load_arrays
 from plcql_ray.runstate import module_state
 
 
-def main(trial: str, data: str) -> None:
+def load_critic(trial: str) -> QEnsemble:
+    """The online Q ensemble of a trial's last checkpoint (read as plain data)."""
     ckpts = sorted(Path(trial).glob("checkpoint_*"))
     if not ckpts:
         sys.exit(f"{trial}: no checkpoint_* directory")
@@ -36,12 +37,18 @@ def main(trial: str, data: str) -> None:
          if "nets.critic." in k and "critic_target" not in k}
     E, S, H = c["w_s"].shape
     n, A = c["w_a"].shape[1:3]
-    if A != 5:
-        sys.exit(f"{trial}: the critic takes {A} action components per agent, not mpe2's 5")
     hidden = tuple(c[f"layers.{i}.weight"].shape[1] for i in range(len(
         [k for k in c if k.startswith("layers.") and k.endswith(".weight")])))
     q = QEnsemble(E, S, n, A, hidden)
     q.load_state_dict(c)
+    return q
+
+
+def main(trial: str, data: str) -> None:
+    q = load_critic(trial)
+    A = q.act_dim
+    if A != 5:
+        sys.exit(f"{trial}: the critic takes {A} action components per agent, not mpe2's 5")
     arr = load_arrays(data, columns=["state", "actions"])
     rng = np.random.default_rng(0)
     idx = rng.choice(len(arr["state"]), min(4096, len(arr["state"])), replace=False)

@@ -17,26 +17,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from critic_action_gradient import load_critic  # this folder's sibling script
 
-from plcql_ray.core.networks import QEnsemble
 from plcql_ray.data.reader import load_arrays
-from plcql_ray.runstate import module_state
 
 
 def main(trial: str, data: str) -> None:
-    ckpts = sorted(Path(trial).glob("checkpoint_*"))
-    if not ckpts:
-        sys.exit(f"{trial}: no checkpoint_* directory")
-    st = module_state(ckpts[-1])
-    c = {k.split("nets.critic.", 1)[1]: torch.as_tensor(np.asarray(v)) for k, v in st.items()
-         if "nets.critic." in k and "critic_target" not in k}
-    E, S, H = c["w_s"].shape
-    n, A = c["w_a"].shape[1:3]
+    q = load_critic(trial)
+    n, A = q.n_agents, q.act_dim
     if A not in (2, 5):
         sys.exit(f"{trial}: {A} action components per agent; expected 2 (OMAR) or 5 (mpe2)")
-    n_layers = len([k for k in c if k.startswith("layers.") and k.endswith(".weight")])
-    q = QEnsemble(E, S, n, A, tuple(c[f"layers.{i}.weight"].shape[1] for i in range(n_layers)))
-    q.load_state_dict(c)
     arr = load_arrays(data, columns=["state", "actions"])
     idx = np.random.default_rng(0).choice(len(arr["state"]), min(4096, len(arr["state"])),
                                           replace=False)
