@@ -2,7 +2,10 @@
 # actions (the paper's CN). With mpe2's five action components the critic extrapolated
 # along the three directions the env ignores and every variant's actors ended at
 # all-ones, no force (README, Results; experiments/scripts/critic_action_gradient.py);
-# that column of experiments/ablation_spread.yaml is kept as the record of it.
+# that column of experiments/ablation_spread.yaml is kept as the record of it. Then the
+# task took OMAR's physics too (the original MPE's integration order: with mpe2's, an
+# action reaches the reward a step late, and CFCQL's own code failed on our data as ours
+# did); this grid was rerun from scratch on the rebuilt datasets.
 name: ablation_spread_omar
 protocol: small
 seeds: [0, 1, 2, 3, 4]

@@ -136,12 +136,35 @@ def _omar_spread_module():
     exactly that force. (With the five, a critic trained on OMAR's reward extrapolated
     along the directions that do nothing and drove the actors to all-ones, no force:
     README, Results.)
+
+    And OMAR's physics: the original MPE's ``World.integrate_state`` updates an agent's
+    velocity (damping, then force / mass x dt) and *then* moves it with the new velocity.
+    mpe2 moves the position with the old velocity first, so there an action reaches the
+    position, and this reward, one step later: the reward of step t does not depend on
+    the action of step t at all. ``OmarWorld`` restores the original order; forces,
+    damping, contacts and observations are mpe2's.
     """
     from gymnasium import spaces
     from gymnasium.utils import EzPickle
+    from mpe2._mpe_utils.core import World
     from mpe2._mpe_utils.simple_env import SimpleEnv, make_env
     from mpe2.simple_spread.simple_spread import Scenario
     from pettingzoo.utils.conversions import parallel_wrapper_fn
+
+    class OmarWorld(World):
+        def integrate_state(self, p_force) -> None:
+            for i, entity in enumerate(self.entities):
+                if not entity.movable:
+                    continue
+                st = entity.state
+                st.p_vel = st.p_vel * (1 - self.damping)
+                if p_force[i] is not None:
+                    st.p_vel = st.p_vel + (p_force[i] / entity.mass) * self.dt
+                if entity.max_speed is not None:
+                    speed = float(np.sqrt(np.square(st.p_vel[0]) + np.square(st.p_vel[1])))
+                    if speed > entity.max_speed:
+                        st.p_vel = st.p_vel / speed * entity.max_speed
+                st.p_pos = st.p_pos + st.p_vel * self.dt
 
     class OmarScenario(Scenario):
         def reward(self, agent, world) -> float:
@@ -161,7 +184,9 @@ def _omar_spread_module():
             EzPickle.__init__(self, N=N, max_cycles=max_cycles,
                               continuous_actions=continuous_actions, render_mode=render_mode)
             scenario = OmarScenario()
-            SimpleEnv.__init__(self, scenario=scenario, world=scenario.make_world(N),
+            world = scenario.make_world(N)
+            world.__class__ = OmarWorld  # same state, OMAR's integration order
+            SimpleEnv.__init__(self, scenario=scenario, world=world,
                                render_mode=render_mode, max_cycles=max_cycles,
                                continuous_actions=continuous_actions, local_ratio=None)
             self.metadata["name"] = "simple_spread_omar"
@@ -189,7 +214,8 @@ class MPESpreadOmar(MPESpread):
     """``mpe/spread-omar``: the paper's cooperative navigation (OMAR's reward).
 
     Same world, observations and state as ``mpe/spread``; OMAR's actions, a 2-D force
-    in [-1, 1]^2 per agent, and OMAR's reward ``sum_l min(1 / d_min(l), 10) - 5 x
+    in [-1, 1]^2 per agent, OMAR's physics (the original MPE's integration order), and
+    OMAR's reward ``sum_l min(1 / d_min(l), 10) - 5 x
     collisions`` per agent (see ``_omar_spread_module``); the team reward sums the
     three. CFCQL trains on one agent's reward, so the training scale is 1/n as on tag
     and world.
@@ -200,7 +226,8 @@ class MPESpreadOmar(MPESpread):
         self._kwargs = dict(N=3, max_cycles=25, continuous_actions=True)
         self.spec = self._spread_spec(
             "mpe/spread-omar", False,
-            {"env": "mpe2.simple_spread_v3 scenario, OMAR reward and 2-D force actions",
+            {"env": "mpe2.simple_spread_v3 scenario, OMAR reward, 2-D force actions and "
+                    "the original MPE's integration order (velocity, then position)",
              "cover_cap": OMAR_COVER_CAP, "collision_penalty": OMAR_COLLISION},
             None,  # measured with the shipped behaviour bundle (1000 episodes)
             reward="sum of the agents' OMAR rewards: sum_l min(1/d_min, 10) - 5 per collision")

@@ -62,20 +62,53 @@ def test_reference_returns_come_with_the_shipped_behaviour_policy():
     assert refs["expert"] > refs["random"] > 0  # OMAR's reward is mostly positive
 
 
-def test_the_2d_force_moves_agents_as_mpe2s_five_components_do():
+def test_the_2d_force_gives_mpe2s_velocity_and_omars_integration_order():
     # the same start (same seed), u = (0.7, -0.4) against mpe2 spread's (0, 0, 0.7, 0.4, 0),
-    # and u = (-1.5, 0.2), clipped to (-1, 0.2), against (0, 1, 0, 0, 0.2): same world
+    # and u = (-1.5, 0.2), clipped to (-1, 0.2), against (0, 1, 0, 0, 0.2): the same force,
+    # so the same velocities; the position then moves with the *new* velocity (the
+    # original MPE's order, OMAR's data), where mpe2 moves it with the old one first
     omar, spread = get_task("mpe/spread-omar").make_env(), get_task("mpe/spread").make_env()
-    o1, _ = omar.reset(seed=7)
-    o2, _ = spread.reset(seed=7)
-    for u, five in (((0.7, -0.4), (0, 0, 0.7, 0.4, 0)), ((-1.5, 0.2), (0, 1, 0, 0, 0.2))):
+    omar.reset(seed=7)
+    spread.reset(seed=7)
+    wo, ws = omar.unwrapped.world, spread.unwrapped.world
+    start = [a.state.p_pos.copy() for a in wo.agents]
+    np.testing.assert_array_equal(start, [a.state.p_pos for a in ws.agents])
+    moves = (((0.7, -0.4), (0, 0, 0.7, 0.4, 0)), ((-1.5, 0.2), (0, 1, 0, 0, 0.2)))
+    pos_omar, pos_mpe2, v_prev = [p.copy() for p in start], [p.copy() for p in start], 0.0
+    for u, five in moves:
         o1, *_ = omar.step({a: np.array(u, np.float32) for a in omar.agents})
         o2, *_ = spread.step({a: np.array(five, np.float32) for a in spread.agents})
-        for a in omar.possible_agents:
-            np.testing.assert_allclose(o1[a], o2[a], rtol=1e-6, atol=1e-6)
-    vel = omar.unwrapped.world.agents[0].state.p_vel
-    # damping 0.25, dt 0.1, sensitivity 5: v1 = 5 u1 dt, v2 = 0.75 v1 + 5 u2 dt
-    np.testing.assert_allclose(vel, 0.75 * 0.5 * np.array([0.7, -0.4])
-                               + 0.5 * np.array([-1.0, 0.2]), atol=1e-9)
+        # damping 0.25, dt 0.1, sensitivity 5, mass 1: v' = 0.75 v + 5 clip(u) dt
+        v = 0.75 * v_prev + 0.5 * np.clip(np.array(u), -1, 1)
+        for i, (ao, am) in enumerate(zip(wo.agents, ws.agents)):
+            np.testing.assert_allclose(ao.state.p_vel, v, atol=1e-9)
+            np.testing.assert_allclose(am.state.p_vel, v, atol=1e-9)
+            pos_omar[i] = pos_omar[i] + 0.1 * v  # velocity first, then position
+            pos_mpe2[i] = pos_mpe2[i] + 0.1 * v_prev  # mpe2: position with the old one
+            np.testing.assert_allclose(ao.state.p_pos, pos_omar[i], atol=1e-9)
+            np.testing.assert_allclose(am.state.p_pos, pos_mpe2[i], atol=1e-9)
+            # the observation carries them: (own velocity, own position, ...)
+            name = omar.possible_agents[i]
+            np.testing.assert_allclose(o1[name][:4], np.r_[v, pos_omar[i]], atol=1e-6)
+            np.testing.assert_allclose(o2[name][:4], np.r_[v, pos_mpe2[i]], atol=1e-6)
+        v_prev = v
     omar.close()
     spread.close()
+
+
+def test_the_first_steps_reward_depends_on_its_action():
+    # OMAR's order: the action of step t moves the agent within step t, so the reward of
+    # step t differs between pushing toward a landmark and pushing away from it
+    env = get_task("mpe/spread-omar").make_env()
+    rewards = []
+    for sign in (1.0, -1.0):
+        env.reset(seed=1)
+        world = env.unwrapped.world
+        acts = {}
+        for name, agent in zip(env.possible_agents, world.agents):
+            d = world.landmarks[0].state.p_pos - agent.state.p_pos
+            acts[name] = (sign * d / np.linalg.norm(d)).astype(np.float32)
+        _, rew, *_ = env.step(acts)
+        rewards.append(rew[env.possible_agents[0]])
+    assert rewards[0] > rewards[1]
+    env.close()
