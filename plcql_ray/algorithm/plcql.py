@@ -134,7 +134,8 @@ class PLCQLConfig(AlgorithmConfig):
             actor_reg_on: "tanh": CFCQL's (bounded); "pre-tanh": unbounded, no saturation
             actor_entropy: discrete actors: entropy bonus beta
             max_grad_norm: clip critic (ensemble) and each actor's grad norm
-            input_norm: "dataset": fixed mean/std of states, obs, actions; "none"
+            input_norm: "dataset": fixed mean/std of states, obs, actions; "batch": the
+                critic's per call (CFCQL's BatchNorm in training mode); "none"
             reward_scale: training reward x this; None: the task's CFCQL scale
             state_source: critic state "obs" (concatenated) or "env"; None: task's
             alpha: weight of the penalty xi_c
@@ -331,7 +332,10 @@ class PLCQL(Algorithm):
         self._last_eval = None
         self.updates_next_iteration: int | None = None
         splits = self.offline_data.splits(max(1, self.config.num_learners))
-        keys = self.offline_data.stats_keys if self.config.input_norm == "dataset" else ()
+        # "batch" normalises the critic per call, but the actors, the PAR policy and the
+        # critic in eval mode use the dataset's statistics
+        keys = self.offline_data.stats_keys if self.config.input_norm in ("dataset", "batch") \
+            else ()
         # one pass over the data: each learner loads its split and sums its rows' moments
         loaded = _values(self.learner_group.foreach_learner(
             lambda learner, splits=splits, keys=keys: learner.load_data(splits, keys)))

@@ -61,7 +61,10 @@ class CoreConfig:
     actor_entropy: float = 0.01  # discrete actors: entropy bonus beta
     max_grad_norm: float | None = 0.5  # clip critic (ensemble) and each actor's grad norm
     # --- data and inputs ---
-    input_norm: str = "dataset"  # "dataset": fixed mean/std of states, obs, actions; "none"
+    # "dataset": fixed mean/std of states, obs, actions; "batch": the critic normalises
+    # each call's rows with their own statistics (CFCQL's input BatchNorm in training
+    # mode), actors and PAR policy with the dataset's; "none"
+    input_norm: str = "dataset"
     reward_scale: float | None = None  # training reward x this; None: the task's CFCQL scale
     state_source: str | None = None  # critic state "obs" (concatenated) or "env"; None: task's
     # --- counterfactual conservative penalty (CFCQL) ---
@@ -107,7 +110,7 @@ class CoreConfig:
         """Raise ``ConfigError`` naming the field; return self for chaining."""
         choices = {"target_update": ("with-actor", "every-step"),
                    "actor_reg_on": ("tanh", "pre-tanh"),
-                   "input_norm": ("dataset", "none"),
+                   "input_norm": ("dataset", "batch", "none"),
                    "bandit_reward": ("paper", "sign-aware"),
                    "state_source": (None, "obs", "env")}
         for name, allowed in choices.items():

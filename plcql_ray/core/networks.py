@@ -16,7 +16,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import nn
@@ -60,6 +60,29 @@ class InputNorm(nn.Module):
         return (x - self.mean) * self.inv_std
 
 
+BN_EPS = 1e-5  # torch.nn.BatchNorm1d's
+
+
+class NormStats(NamedTuple):
+    """The critic input's normalisation for one call: state mean / inverse std (S,) and,
+    for continuous actions, action mean / inverse std (n, A) (None: the fixed buffers)."""
+
+    s_mean: torch.Tensor
+    s_istd: torch.Tensor
+    a_mean: torch.Tensor | None = None
+    a_istd: torch.Tensor | None = None
+
+
+def _inv_std(mean: torch.Tensor, sq: torch.Tensor) -> torch.Tensor:
+    """1 / sqrt(biased variance + eps) from a column's mean and mean square (BatchNorm's)."""
+    return torch.rsqrt((sq - mean * mean).clamp_min(0.0) + BN_EPS)
+
+
+def _moments(x: torch.Tensor, dims: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+    x = x.float()
+    return x.mean(dims), (x * x).mean(dims)
+
+
 class EnsembleLinear(nn.Module):
     """G independent linear layers applied as one batched matmul: (G, R, i) -> (G, R, o)."""
 
@@ -92,6 +115,14 @@ class QEnsemble(nn.Module):
         # mean shift enters ``base`` once; the scale multiplies w_a), so counterfactual
         # candidates cost nothing extra; identity for one-hot discrete actions
         self.action_norm = InputNorm(n_agents, act_dim)
+        # ``input_norm: batch`` (CFCQL's input BatchNorm1d in training mode): while
+        # training, every call normalises the critic input with the statistics of the
+        # rows *that call* evaluates (the data batch, the penalty's counterfactual rows,
+        # the actor step's rows, the target's), computed here without materialising the
+        # rows; gradients flow through the statistics as through BatchNorm's. In eval
+        # mode (diagnostics) the dataset buffers above stand in for the running averages.
+        self.batch_stats = False
+        self.batch_action_stats = True  # False for one-hot (discrete) actions: identity
         fan_in = state_dim + n_agents * act_dim
         h1 = hidden[0]
         self.w_s = nn.Parameter(_uniform_(torch.empty(ensemble, state_dim, h1), fan_in))
@@ -106,30 +137,96 @@ class QEnsemble(nn.Module):
         p = p if members is None else p[members]
         return p.detach() if detach else p
 
-    def _w_a(self, members: slice | None, detach: bool) -> torch.Tensor:
+    # ---- normalisation -------------------------------------------------------------------
+    @property
+    def uses_batch_stats(self) -> bool:
+        return self.batch_stats and self.training
+
+    def _with_actions(self, s_mean, s_sq, a_mean=None, a_sq=None) -> NormStats:
+        if a_mean is None or not self.batch_action_stats:
+            return NormStats(s_mean, _inv_std(s_mean, s_sq))
+        return NormStats(s_mean, _inv_std(s_mean, s_sq), a_mean, _inv_std(a_mean, a_sq))
+
+    def stats_joint(self, s: torch.Tensor, a: torch.Tensor) -> NormStats:
+        """Batch statistics of the rows (s, a): s (R, S), a (R, n, A)."""
+        return self._with_actions(*_moments(s, (0,)), *_moments(a, (0,)))
+
+    def stats_counterfactual(self, s: torch.Tensor, a: torch.Tensor,
+                             cand: torch.Tensor | None) -> NormStats:
+        """Batch statistics of ``counterfactual``'s n B X rows: agent j's column holds its
+        candidates in block j (B X rows) and its logged action in the n - 1 others; the
+        state is each transition's, repeated. ``cand=None``: one-hot, state only."""
+        s_stats = _moments(s, (0,))
+        if cand is None:
+            return self._with_actions(*s_stats)
+        n = cand.shape[0]
+        c_mean, c_sq = _moments(cand, (1, 2))  # (n, A)
+        d_mean, d_sq = _moments(a, (0,))  # (n, A)
+        return self._with_actions(*s_stats, (c_mean + (n - 1) * d_mean) / n,
+                                  (c_sq + (n - 1) * d_sq) / n)
+
+    def stats_rows(self, s_rows: torch.Tensor, a_rows: torch.Tensor,
+                   cand: torch.Tensor | None, valid: torch.Tensor | None = None) -> NormStats:
+        """Batch statistics of ``counterfactual_rows``' n R X rows (block i: agent i's
+        rows, agent i replaced by its X candidates). ``valid`` (n, R): the rows that count
+        (padding slots excluded); None: all."""
+        n, R = s_rows.shape[:2]
+        v = torch.ones(n, R, device=s_rows.device) if valid is None else valid.float()
+        total = v.sum()
+
+        def wmean(x: torch.Tensor, w: torch.Tensor, dims) -> tuple[torch.Tensor, torch.Tensor]:
+            x = x.float()
+            return (x * w).sum(dims), (x * x * w).sum(dims)
+
+        s_sum, s_sq = wmean(s_rows, v[:, :, None], (0, 1))
+        s_stats = (s_sum / total, s_sq / total)
+        if cand is None:
+            return self._with_actions(*s_stats)
+        X = cand.shape[2]
+        c_sum, c_sq = wmean(cand, v[:, :, None, None], (1, 2))  # (n, A): block j, column j
+        d_sum, d_sq = wmean(a_rows, v[:, :, None, None], (1,))  # (n, n, A): block i, col j
+        agents = torch.arange(n, device=a_rows.device)
+        others = lambda d: d.sum(0) - d[agents, agents]  # noqa: E731  (blocks i != j)
+        rows = X * total
+        return self._with_actions(*s_stats, (c_sum + X * others(d_sum)) / rows,
+                                  (c_sq + X * others(d_sq)) / rows)
+
+    def _resolve(self, stats: NormStats | None, make) -> NormStats | None:
+        if stats is not None or not self.uses_batch_stats:
+            return stats
+        return make()
+
+    def _w_a(self, members: slice | None, detach: bool,
+             stats: NormStats | None = None) -> torch.Tensor:
         """Action weights with the action normalisation's scale folded in: (E', n, A, H)."""
-        return self._p(self.w_a, members, detach) * self.action_norm.inv_std[None, :, :, None]
+        istd = self.action_norm.inv_std if stats is None or stats.a_istd is None \
+            else stats.a_istd
+        return self._p(self.w_a, members, detach) * istd[None, :, :, None]
 
     def base(self, s: torch.Tensor, a: torch.Tensor, members: slice | None = None,
-             detach: bool = False) -> torch.Tensor:
-        """First-layer pre-activation of the joint (s, a). s (B, S), a (B, n, A) -> (E', B, H)."""
-        w_s, w_a = self._p(self.w_s, members, detach), self._w_a(members, detach)
-        a = a - self.action_norm.mean  # (B, n, A); the scale is in w_a
+             detach: bool = False, stats: NormStats | None = None) -> torch.Tensor:
+        """First-layer pre-activation of the joint (s, a). s (B, S), a (B, n, A) -> (E', B, H).
+        ``stats``: this call's normalisation (None: the fixed buffers)."""
+        w_s, w_a = self._p(self.w_s, members, detach), self._w_a(members, detach, stats)
+        a_mean = self.action_norm.mean if stats is None or stats.a_mean is None \
+            else stats.a_mean
+        a = a - a_mean  # (B, n, A); the scale is in w_a
         b1 = self._p(self.b1, members, detach)
         E = w_s.shape[0]
-        s = self.state_norm(s)  # (B, S): once per call, shared by every counterfactual row
+        # (B, S): once per call, shared by every counterfactual row
+        s = self.state_norm(s) if stats is None else (s - stats.s_mean) * stats.s_istd
         hs = torch.baddbmm(b1, s.unsqueeze(0).expand(E, -1, -1), w_s)  # (E', B, H)
         ha = a.reshape(1, a.shape[0], -1).expand(E, -1, -1).bmm(w_a.reshape(E, -1, w_a.shape[-1]))
         return hs + ha
 
     def agent_contrib(self, a: torch.Tensor, members: slice | None = None,
-                      detach: bool = False) -> torch.Tensor:
+                      detach: bool = False, stats: NormStats | None = None) -> torch.Tensor:
         """Each agent's own first-layer term, agent-major. a (n, B, X, A) -> (E', n, B, X, H).
 
         One broadcast matmul over (member, agent) pairs; agent-major rows keep the
         candidates' gradient a plain batched matmul as well (no permute copies).
         """
-        w_a = self._w_a(members, detach)  # (E', n, A, H); shifts cancel in new - own
+        w_a = self._w_a(members, detach, stats)  # (E', n, A, H); shifts cancel in new - own
         n, B, X, A = a.shape
         out = torch.matmul(a.reshape(1, n, B * X, A), w_a)  # (E', n, B*X, H)
         return out.view(out.shape[0], n, B, X, out.shape[-1])
@@ -144,25 +241,28 @@ class QEnsemble(nn.Module):
         return x.reshape(E, *mid)
 
     def forward(self, s: torch.Tensor, a: torch.Tensor, members: slice | None = None,
-                detach: bool = False) -> torch.Tensor:
+                detach: bool = False, stats: NormStats | None = None) -> torch.Tensor:
         """Q (E', B) of joint actions a (B, n, A)."""
-        return self.head(self.base(s, a, members, detach), members, detach)
+        stats = self._resolve(stats, lambda: self.stats_joint(s, a))
+        return self.head(self.base(s, a, members, detach, stats), members, detach)
 
     def counterfactual(self, s: torch.Tensor, a: torch.Tensor, cand: torch.Tensor,
-                       members: slice | None = None, detach: bool = False) -> torch.Tensor:
+                       members: slice | None = None, detach: bool = False,
+                       stats: NormStats | None = None) -> torch.Tensor:
         """Q with agent i's action replaced by each candidate, all others from ``a``.
 
         s (B, S), a (B, n, A), cand (n, B, X, A) agent-major -> Q (E', n, B, X).
         """
-        base = self.base(s, a, members, detach)  # (E', B, H)
+        stats = self._resolve(stats, lambda: self.stats_counterfactual(s, a, cand))
+        base = self.base(s, a, members, detach, stats)  # (E', B, H)
         a_t = a.transpose(0, 1).unsqueeze(2)  # (n, B, 1, A)
-        own = self.agent_contrib(a_t, members, detach)  # (E', n, B, 1, H)
-        new = self.agent_contrib(cand, members, detach)  # (E', n, B, X, H)
+        own = self.agent_contrib(a_t, members, detach, stats)  # (E', n, B, 1, H)
+        new = self.agent_contrib(cand, members, detach, stats)  # (E', n, B, X, H)
         return self.head(new - own + base[:, None, :, None, :], members, detach)
 
     def counterfactual_rows(self, s_rows: torch.Tensor, a_rows: torch.Tensor,
                             cand: torch.Tensor | None, members: slice | None = None,
-                            detach: bool = False) -> torch.Tensor:
+                            detach: bool = False, stats: NormStats | None = None) -> torch.Tensor:
         """Q with one agent replaced per row: the sampled estimators' rows, grouped by agent.
 
         Row (i, r) replaces agent i of the transition (s_rows[i, r], a_rows[i, r]) by each
@@ -172,54 +272,76 @@ class QEnsemble(nn.Module):
         first-layer block (one batched matmul over agents, as ``counterfactual``), so the
         cost follows the number of rows (m B), not n B.
         """
+        stats = self._resolve(stats, lambda: self.stats_rows(s_rows, a_rows, cand))
         n, R = s_rows.shape[:2]
         base = self.base(s_rows.reshape(n * R, -1), a_rows.reshape(n * R, n, -1),
-                         members, detach)
+                         members, detach, stats)
         base = base.view(base.shape[0], n, R, 1, base.shape[-1])  # (E', n, R, 1, H)
         agents = torch.arange(n, device=a_rows.device)
         a_own = a_rows[agents, :, agents]  # (n, R, A): agent i's own logged action
-        own = self.agent_contrib(a_own.unsqueeze(2), members, detach)  # (E', n, R, 1, H)
+        own = self.agent_contrib(a_own.unsqueeze(2), members, detach, stats)  # (E', n, R, 1, H)
         if cand is None:  # one-hot candidates: the rows of w_a themselves
             new = self._p(self.w_a, members, detach)[:, :, None]  # (E', n, 1, K, H)
         else:
-            new = self.agent_contrib(cand, members, detach)  # (E', n, R, X, H)
+            new = self.agent_contrib(cand, members, detach, stats)  # (E', n, R, X, H)
         return self.head(new - own + base, members, detach)
 
     def counterfactual_onehot(self, s: torch.Tensor, a: torch.Tensor,
-                              members: slice | None = None, detach: bool = False) -> torch.Tensor:
+                              members: slice | None = None, detach: bool = False,
+                              stats: NormStats | None = None) -> torch.Tensor:
         """Discrete: Q for every action of every agent (others from ``a``, one-hot).
 
         s (B, S), a (B, n, K) one-hot -> Q (E', n, B, K). A one-hot candidate's first-layer
         term is a row of ``w_a``, so the candidates need no matmul.
         """
-        base = self.base(s, a, members, detach)  # (E', B, H)
-        own = self.agent_contrib(a.transpose(0, 1).unsqueeze(2), members, detach)  # (E',n,B,1,H)
+        stats = self._resolve(stats, lambda: self.stats_counterfactual(s, a, None))
+        base = self.base(s, a, members, detach, stats)  # (E', B, H)
+        own = self.agent_contrib(a.transpose(0, 1).unsqueeze(2), members, detach,
+                                 stats)  # (E', n, B, 1, H)
         w_a = self._p(self.w_a, members, detach)  # (E', n, K, H)
         return self.head(w_a[:, :, None] - own + base[:, None, :, None, :], members, detach)
 
-    def naive_forward(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+    def naive_forward(self, s: torch.Tensor, a: torch.Tensor,
+                      stats: NormStats | None = None) -> torch.Tensor:
         """Reference path: concatenated input, full first layer. (B, S), (B, n, A) -> (E, B).
 
         Same parameters, independent arithmetic; used by tests and ``bench --impl naive``.
+        With batch statistics it normalises the concatenated rows it is given, as
+        ``torch.nn.BatchNorm1d`` in training mode would.
         """
         E = self.ensemble
         w1 = torch.cat([self.w_s, self.w_a.reshape(E, -1, self.w_a.shape[-1])], dim=1)
-        x = torch.cat([self.state_norm(s), self.action_norm(a).reshape(a.shape[0], -1)], dim=1)
+        if stats is not None:
+            xs = (s - stats.s_mean) * stats.s_istd
+            xa = self.action_norm(a) if stats.a_mean is None else \
+                (a - stats.a_mean) * stats.a_istd
+            x = torch.cat([xs, xa.reshape(a.shape[0], -1)], dim=1)
+        elif self.uses_batch_stats:
+            xs = s.float()
+            xs = (xs - xs.mean(0)) * _inv_std(xs.mean(0), (xs * xs).mean(0))
+            xa = a.reshape(a.shape[0], -1).float()
+            if self.batch_action_stats:
+                xa = (xa - xa.mean(0)) * _inv_std(xa.mean(0), (xa * xa).mean(0))
+            else:
+                xa = self.action_norm(a).reshape(a.shape[0], -1)
+            x = torch.cat([xs, xa], dim=1)
+        else:
+            x = torch.cat([self.state_norm(s), self.action_norm(a).reshape(a.shape[0], -1)],
+                          dim=1)
         h = torch.baddbmm(self.b1, x.unsqueeze(0).expand(E, -1, -1), w1)
         for layer in self.layers:
             h = layer(F.relu(h))
         return h.squeeze(-1)
 
-
     def naive_counterfactual(self, s: torch.Tensor, a: torch.Tensor,
-                             cand: torch.Tensor) -> torch.Tensor:
+                             cand: torch.Tensor, stats: NormStats | None = None) -> torch.Tensor:
         """Reference for ``counterfactual``: materialise every joint input. -> (E, n, B, X)."""
         n, B, X, A = cand.shape
         joint = a[None, :, None].expand(n, B, X, n, A).clone()  # (n, B, X, n, A)
         idx = torch.arange(n)
         joint[idx, :, :, idx] = cand  # agent i's slot <- its candidates
         s_rep = s[None, :, None].expand(n, B, X, s.shape[-1]).reshape(-1, s.shape[-1])
-        q = self.naive_forward(s_rep, joint.reshape(-1, n, A))
+        q = self.naive_forward(s_rep, joint.reshape(-1, n, A), stats)
         return q.reshape(self.ensemble, n, B, X)
 
 
@@ -347,6 +469,8 @@ class PLCQLNetworks(nn.Module):
         self.spec = spec
         self.critic = QEnsemble(cfg.ensemble, spec.state_dim, spec.n_agents,
                                 spec.critic_action_dim, tuple(cfg.critic_hidden))
+        self.critic.batch_stats = cfg.input_norm == "batch"
+        self.critic.batch_action_stats = not spec.discrete
         actor_cls = DiscreteActors if spec.discrete else ContinuousActors
         self.actor = actor_cls(spec, tuple(cfg.actor_hidden), cfg.share_actor)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)

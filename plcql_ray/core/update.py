@@ -403,7 +403,9 @@ class PLCQLUpdater:
         a_enc = _encode(b.actions, self.spec)
         fn = self._penalty_fn(precision, compiled)
         inputs = self._penalty_inputs(b, a_enc, g, precision)
-        chunks = list(self._chunks(inputs))
+        stats = self._penalty_stats(inputs)  # as the update passes them (one compilation)
+        chunks = [(args, rows if stats is None else {**rows, "stats": stats})
+                  for args, rows in self._chunks(inputs)]
         per_chunk = batch_size / len(chunks)  # transitions a chunk stands for
         times = []
         for i in range(reps + 2):
@@ -477,24 +479,26 @@ class PLCQLUpdater:
     def _penalty_term(self, s: torch.Tensor, a: torch.Tensor, cand: torch.Tensor | None,
                       logd: torch.Tensor | float, legal: torch.Tensor | None,
                       w_rows: torch.Tensor | None = None,
-                      precision: str = "float32") -> torch.Tensor:
+                      precision: str = "float32", stats=None) -> torch.Tensor:
         """sum over members and rows of the chunk's counterfactual term (a scalar).
 
         Exact: s (b, S), a (b, n, A), cand (n, b, X, A). Sampled (``w_rows`` (n, r) given,
         the rows' weights lambda_i n / m, 0 on padding): s (n, r, S) and a (n, r, n, A)
-        are agent i's rows (``AgentRows``), cand, logd and legal hold those rows."""
+        are agent i's rows (``AgentRows``), cand, logd and legal hold those rows.
+        ``stats``: the whole call's batch normalisation (``input_norm: batch``), so that
+        chunks see the statistics of every row, not their own."""
         cfg, critic = self.cfg, self.nets.critic
         weights = self.cf_weights if w_rows is None else w_rows
         with torch.autocast(self.device.type, dtype=torch.bfloat16,
                             enabled=precision == "bfloat16"):
             if w_rows is not None:
-                q = critic.counterfactual_rows(s, a, cand)  # (E, n, r, X)
+                q = critic.counterfactual_rows(s, a, cand, stats=stats)  # (E, n, r, X)
             elif self.spec.discrete:
-                q = critic.counterfactual_onehot(s, a)  # (E, n, b, K)
+                q = critic.counterfactual_onehot(s, a, stats=stats)  # (E, n, b, K)
             elif self.reference:
-                q = critic.naive_counterfactual(s, a, cand)  # (E, n, b, M')
+                q = critic.naive_counterfactual(s, a, cand, stats)  # (E, n, b, M')
             else:
-                q = critic.counterfactual(s, a, cand)
+                q = critic.counterfactual(s, a, cand, stats=stats)
         q = q.float()
         if self.spec.discrete:
             term = L.cf_logsumexp_discrete(q, legal, weights, cfg.lse_temperature)
@@ -509,8 +513,8 @@ class PLCQLUpdater:
         compiled = compiled and not self.reference
         key = (precision, compiled)
         if key not in self._penalty_fns:
-            def fn(s, a, cand, logd, legal, w_rows=None):
-                return self._penalty_term(s, a, cand, logd, legal, w_rows, precision)
+            def fn(s, a, cand, logd, legal, w_rows=None, stats=None):
+                return self._penalty_term(s, a, cand, logd, legal, w_rows, precision, stats)
 
             self._penalty_fns[key] = torch.compile(fn, dynamic=False) if compiled else fn
         return self._penalty_fns[key]
@@ -563,6 +567,17 @@ class PLCQLUpdater:
                    p.logd if isinstance(p.logd, float) else p.logd[:, sl],
                    None if p.legal is None else p.legal[:, sl]), w
 
+    def _penalty_stats(self, p: PenaltyInputs):
+        """``input_norm: batch``: the statistics of all the penalty's rows (one call in
+        CFCQL), computed before chunking; None otherwise."""
+        critic = self.nets.critic
+        if not critic.uses_batch_stats:
+            return None
+        with torch.no_grad():
+            if p.w_rows is None:
+                return critic.stats_counterfactual(p.s, p.a, p.cand)
+            return critic.stats_rows(p.s, p.a, p.cand, valid=p.w_rows > 0)
+
     def _penalty_backward(self, b: Batch, a_enc: torch.Tensor,
                           gen: torch.Generator | None = None) -> torch.Tensor:
         """Backward of alpha * sum_j mean_b cf_term, in cache-sized chunks of the batch.
@@ -575,8 +590,11 @@ class PLCQLUpdater:
             return torch.zeros((), device=self.device)
         inputs = self._penalty_inputs(b, a_enc, gen)
         fn = self._penalty_fn(self.penalty_precision, self.compiled)
+        stats = self._penalty_stats(inputs)
         total = torch.zeros((), device=self.device)
         for args, rows in self._chunks(inputs):
+            if stats is not None:
+                rows = {**rows, "stats": stats}
             part = fn(*args, **rows) / B
             (cfg.alpha * part).backward()
             total = total + part.detach()
@@ -614,12 +632,18 @@ class PLCQLUpdater:
         if self.spec.discrete:
             logits = nets.actor(b.obs, b.legal)[idx, agents]  # (n, R, K)
             with torch.no_grad():
-                q1 = nets.critic.counterfactual_rows(s_rows, a_rows, None, first)[0]
+                stats = nets.critic.stats_rows(s_rows, a_rows, None, valid=rows.weight > 0) \
+                    if nets.critic.uses_batch_stats else None
+                q1 = nets.critic.counterfactual_rows(s_rows, a_rows, None, first,
+                                                     stats=stats)[0]
             loss, _ = L.actor_loss_discrete(logits, q1, cfg.actor_entropy, rows.weight)
             return loss
         act, pre = nets.actor(b.obs)  # (B, n, A)
         cand = act[idx, agents].unsqueeze(2)  # (n, R, 1, A)
-        q1 = nets.critic.counterfactual_rows(s_rows, a_rows, cand, first, detach=True)
+        stats = nets.critic.stats_rows(s_rows, a_rows, cand, valid=rows.weight > 0) \
+            if nets.critic.uses_batch_stats else None  # padding slots excluded
+        q1 = nets.critic.counterfactual_rows(s_rows, a_rows, cand, first, detach=True,
+                                             stats=stats)
         return L.actor_loss_continuous(q1[0, :, :, 0], pre, self.act_mask, cfg.actor_reg,
                                        cfg.actor_reg_on, rows.weight)
 

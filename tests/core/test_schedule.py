@@ -196,7 +196,7 @@ def test_new_fields_validate():
         CoreConfig(penalty_form="expectation").validate(3, discrete=True)
     CoreConfig(penalty_form="expectation").validate(3, discrete=False)
     for kw, msg in ((dict(target_update="sometimes"), "target_update"),
-                    (dict(input_norm="batch"), "input_norm"),
+                    (dict(input_norm="batchnorm"), "input_norm"),
                     (dict(bandit_reward="other"), "bandit_reward"),
                     (dict(state_source="both"), "state_source"),
                     (dict(max_grad_norm=0.0), "max_grad_norm"),
