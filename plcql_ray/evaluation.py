@@ -55,7 +55,8 @@ def binomial_ci(successes: int, trials: int, confidence: float = 0.95) -> tuple[
 
 def build_actors(spec: AgentSpec, cfg: CoreConfig, state: dict[str, Any]) -> torch.nn.Module:
     cls = DiscreteActors if spec.discrete else ContinuousActors
-    actor = cls(spec, tuple(cfg.actor_hidden), cfg.share_actor)
+    actor = cls(spec, tuple(cfg.actor_hidden), cfg.share_actor,
+                batch_norm=cfg.input_norm == "batch")
     actor.load_state_dict({k: torch.as_tensor(v) for k, v in state.items()})
     return actor.eval()
 

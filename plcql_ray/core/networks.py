@@ -63,6 +63,27 @@ class InputNorm(nn.Module):
 BN_EPS = 1e-5  # torch.nn.BatchNorm1d's
 
 
+class BatchInputNorm(InputNorm):
+    """``input_norm: batch`` for the actors: CFCQL's input BatchNorm1d. In training mode
+    the statistics of the call's own rows (every leading dim), in eval mode the dataset
+    buffers (in place of BatchNorm's running averages), then BatchNorm's learned scale
+    and shift (``weight`` 1, ``bias`` 0 at first)."""
+
+    def __init__(self, *shape: int):
+        super().__init__(*shape)
+        self.weight = nn.Parameter(torch.ones(*shape))
+        self.bias = nn.Parameter(torch.zeros(*shape))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.training and x[..., 0, 0].numel() > 1:
+            dims = tuple(range(x.dim() - self.mean.dim()))
+            mean, sq = _moments(x, dims)
+            x = (x - mean) * _inv_std(mean, sq)
+        else:
+            x = super().forward(x)
+        return x * self.weight + self.bias
+
+
 class NormStats(NamedTuple):
     """The critic input's normalisation for one call: state mean / inverse std (S,) and,
     for continuous actions, action mean / inverse std (n, A) (None: the fixed buffers)."""
@@ -105,7 +126,8 @@ class QEnsemble(nn.Module):
     """E centralised critics Q_j(s, a) with a split first layer (see module doc)."""
 
     def __init__(self, ensemble: int, state_dim: int, n_agents: int, act_dim: int,
-                 hidden: tuple[int, ...] = (64, 64)):
+                 hidden: tuple[int, ...] = (64, 64), batch_norm: bool = False,
+                 continuous: bool = True):
         super().__init__()
         if not hidden:
             raise ValueError("critic needs at least one hidden layer")
@@ -121,8 +143,16 @@ class QEnsemble(nn.Module):
         # the actor step's rows, the target's), computed here without materialising the
         # rows; gradients flow through the statistics as through BatchNorm's. In eval
         # mode (diagnostics) the dataset buffers above stand in for the running averages.
-        self.batch_stats = False
-        self.batch_action_stats = True  # False for one-hot (discrete) actions: identity
+        # BatchNorm's learned scale and shift of every input column, shared by the members
+        # (CFCQL's twin critic shares one BatchNorm); one-hot actions are not normalised.
+        self.batch_stats = batch_norm
+        self.batch_action_stats = continuous
+        if batch_norm:
+            self.bn_s_weight = nn.Parameter(torch.ones(state_dim))
+            self.bn_s_bias = nn.Parameter(torch.zeros(state_dim))
+            if continuous:
+                self.bn_a_weight = nn.Parameter(torch.ones(n_agents, act_dim))
+                self.bn_a_bias = nn.Parameter(torch.zeros(n_agents, act_dim))
         fan_in = state_dim + n_agents * act_dim
         h1 = hidden[0]
         self.w_s = nn.Parameter(_uniform_(torch.empty(ensemble, state_dim, h1), fan_in))
@@ -201,7 +231,13 @@ class QEnsemble(nn.Module):
         """Action weights with the action normalisation's scale folded in: (E', n, A, H)."""
         istd = self.action_norm.inv_std if stats is None or stats.a_istd is None \
             else stats.a_istd
+        if self._a_affine:
+            istd = istd * self.bn_a_weight
         return self._p(self.w_a, members, detach) * istd[None, :, :, None]
+
+    @property
+    def _a_affine(self) -> bool:
+        return self.batch_stats and self.batch_action_stats
 
     def base(self, s: torch.Tensor, a: torch.Tensor, members: slice | None = None,
              detach: bool = False, stats: NormStats | None = None) -> torch.Tensor:
@@ -215,6 +251,11 @@ class QEnsemble(nn.Module):
         E = w_s.shape[0]
         # (B, S): once per call, shared by every counterfactual row
         s = self.state_norm(s) if stats is None else (s - stats.s_mean) * stats.s_istd
+        if self.batch_stats:  # BatchNorm's scale and shift
+            s = s * self.bn_s_weight + self.bn_s_bias
+        if self._a_affine:  # the action shift: sum_j beta_j w_a[j] (the scale is in w_a)
+            b1 = b1 + torch.einsum("na,enah->eh", self.bn_a_bias,
+                                   self._p(self.w_a, members, detach))[:, None]
         hs = torch.baddbmm(b1, s.unsqueeze(0).expand(E, -1, -1), w_s)  # (E', B, H)
         ha = a.reshape(1, a.shape[0], -1).expand(E, -1, -1).bmm(w_a.reshape(E, -1, w_a.shape[-1]))
         return hs + ha
@@ -328,6 +369,12 @@ class QEnsemble(nn.Module):
         else:
             x = torch.cat([self.state_norm(s), self.action_norm(a).reshape(a.shape[0], -1)],
                           dim=1)
+        if self.batch_stats:  # BatchNorm's scale and shift
+            g = [self.bn_s_weight] + ([self.bn_a_weight.reshape(-1)] if self._a_affine else
+                                      [torch.ones_like(x[0, self.w_s.shape[1]:])])
+            bt = [self.bn_s_bias] + ([self.bn_a_bias.reshape(-1)] if self._a_affine else
+                                     [torch.zeros_like(x[0, self.w_s.shape[1]:])])
+            x = x * torch.cat(g) + torch.cat(bt)
         h = torch.baddbmm(self.b1, x.unsqueeze(0).expand(E, -1, -1), w1)
         for layer in self.layers:
             h = layer(F.relu(h))
@@ -353,10 +400,10 @@ class AgentMLP(nn.Module):
     """
 
     def __init__(self, n_agents: int, in_dim: int, hidden: tuple[int, ...], out_dim: int,
-                 shared: bool = False):
+                 shared: bool = False, batch_norm: bool = False):
         super().__init__()
         self.n_agents, self.shared = n_agents, shared
-        self.obs_norm = InputNorm(n_agents, in_dim)
+        self.obs_norm = (BatchInputNorm if batch_norm else InputNorm)(n_agents, in_dim)
         groups = 1 if shared else n_agents
         dims = [in_dim + (n_agents if shared else 0), *hidden, out_dim]
         self.layers = nn.ModuleList(
@@ -381,9 +428,11 @@ class AgentMLP(nn.Module):
 class ContinuousActors(nn.Module):
     """Deterministic tanh actors scaled to each agent's bounds; padded dims are 0."""
 
-    def __init__(self, spec: AgentSpec, hidden: tuple[int, ...] = (64, 64), shared: bool = False):
+    def __init__(self, spec: AgentSpec, hidden: tuple[int, ...] = (64, 64), shared: bool = False,
+                 batch_norm: bool = False):
         super().__init__()
-        self.net = AgentMLP(spec.n_agents, spec.obs_dim, hidden, spec.act_dim, shared)
+        self.net = AgentMLP(spec.n_agents, spec.obs_dim, hidden, spec.act_dim, shared,
+                            batch_norm)
         with torch.no_grad():  # output layer starts small, tanh unsaturated (CFCQL/DDPG)
             self.net.layers[-1].weight.uniform_(-3e-3, 3e-3)
         low, high, mask = spec.bounds()
@@ -410,10 +459,11 @@ def masked_logits(logits: torch.Tensor, legal: torch.Tensor | None) -> torch.Ten
 class DiscreteActors(nn.Module):
     """Categorical actors over each agent's legal actions."""
 
-    def __init__(self, spec: AgentSpec, hidden: tuple[int, ...] = (64, 64), shared: bool = False):
+    def __init__(self, spec: AgentSpec, hidden: tuple[int, ...] = (64, 64), shared: bool = False,
+                 batch_norm: bool = False):
         super().__init__()
         K = spec.n_actions_max
-        self.net = AgentMLP(spec.n_agents, spec.obs_dim, hidden, K, shared)
+        self.net = AgentMLP(spec.n_agents, spec.obs_dim, hidden, K, shared, batch_norm)
         valid = torch.zeros(spec.n_agents, K, dtype=torch.bool)
         for i, k in enumerate(spec.num_actions):
             valid[i, :k] = True
@@ -467,12 +517,12 @@ class PLCQLNetworks(nn.Module):
     def __init__(self, spec: AgentSpec, cfg: CoreConfig):
         super().__init__()
         self.spec = spec
+        bn = cfg.input_norm == "batch"
         self.critic = QEnsemble(cfg.ensemble, spec.state_dim, spec.n_agents,
-                                spec.critic_action_dim, tuple(cfg.critic_hidden))
-        self.critic.batch_stats = cfg.input_norm == "batch"
-        self.critic.batch_action_stats = not spec.discrete
+                                spec.critic_action_dim, tuple(cfg.critic_hidden),
+                                batch_norm=bn, continuous=not spec.discrete)
         actor_cls = DiscreteActors if spec.discrete else ContinuousActors
-        self.actor = actor_cls(spec, tuple(cfg.actor_hidden), cfg.share_actor)
+        self.actor = actor_cls(spec, tuple(cfg.actor_hidden), cfg.share_actor, batch_norm=bn)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.par = PARPolicy(spec.state_dim, spec.n_agents, tuple(cfg.par_hidden))
@@ -504,7 +554,16 @@ class PLCQLNetworks(nn.Module):
     @torch.no_grad()
     def act(self, obs: torch.Tensor, legal: torch.Tensor | None = None,
             explore: bool = False) -> torch.Tensor:
-        """Decentralised actions from each agent's own observation. obs (B, n, O)."""
+        """Decentralised actions from each agent's own observation. obs (B, n, O).
+        Acting normalises as in eval mode (the dataset's statistics), whatever the mode."""
+        was = self.actor.training
+        self.actor.eval()
+        try:
+            return self._act(obs, legal, explore)
+        finally:
+            self.actor.train(was)
+
+    def _act(self, obs: torch.Tensor, legal: torch.Tensor | None, explore: bool) -> torch.Tensor:
         if self.spec.discrete:
             logits = self.actor(obs, legal)
             return sample_categorical(logits) if explore else logits.argmax(dim=-1)

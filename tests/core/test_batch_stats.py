@@ -19,8 +19,13 @@ E, S, n, A, H = 3, 7, 3, 2, (16, 8)
 
 def _q(batch: bool = True) -> QEnsemble:
     torch.manual_seed(0)
-    q = QEnsemble(E, S, n, A, H)
-    q.batch_stats = batch
+    q = QEnsemble(E, S, n, A, H, batch_norm=batch)
+    if batch:  # BatchNorm's learned scale and shift, away from their initial 1 and 0
+        with torch.no_grad():
+            for p in (q.bn_s_weight, q.bn_a_weight):
+                p.uniform_(0.5, 1.5)
+            for p in (q.bn_s_bias, q.bn_a_bias):
+                p.uniform_(-0.5, 0.5)
     # dataset statistics far from the batches', so using the wrong ones shows
     q.state_norm.set(torch.full((S,), 3.0), torch.full((S,), 0.2))
     q.action_norm.set(torch.full((n, A), -2.0), torch.full((n, A), 0.3))
@@ -31,7 +36,10 @@ def _bn_reference(q: QEnsemble, s: torch.Tensor, a: torch.Tensor) -> torch.Tenso
     """torch's own BatchNorm1d (training mode, no affine) on the concatenated input, then
     the critic's layers: what CFCQL's critic computes for one call. -> (E, R)."""
     x = torch.cat([s, a.reshape(a.shape[0], -1)], dim=1)
-    bn = nn.BatchNorm1d(x.shape[1], affine=False, eps=1e-5).train()
+    bn = nn.BatchNorm1d(x.shape[1], eps=1e-5).train()
+    with torch.no_grad():
+        bn.weight.copy_(torch.cat([q.bn_s_weight, q.bn_a_weight.reshape(-1)]))
+        bn.bias.copy_(torch.cat([q.bn_s_bias, q.bn_a_bias.reshape(-1)]))
     x = bn(x)
     w1 = torch.cat([q.w_s, q.w_a.reshape(E, -1, q.w_a.shape[-1])], dim=1)
     h = torch.baddbmm(q.b1, x.unsqueeze(0).expand(E, -1, -1), w1)
@@ -94,25 +102,34 @@ def test_counterfactual_rows_statistics_are_those_of_every_row():
     torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
 
 
-def test_eval_mode_and_dataset_mode_use_the_dataset_statistics():
+def test_eval_mode_uses_the_dataset_statistics_then_the_learned_affine():
     s, a = torch.randn(6, S), torch.rand(6, n, A)
-    fixed = _q(batch=False)(s, a)
     q = _q()
-    assert not torch.allclose(q(s, a), fixed)
+    train_q = q(s, a)
     q.eval()
-    torch.testing.assert_close(q(s, a), fixed)
+    ref = _q(batch=False)  # the same weights, the dataset normalisation...
+    ref.load_state_dict({k: v for k, v in q.state_dict().items() if not k.startswith("bn_")})
+    xs = ref.state_norm(s) * q.bn_s_weight + q.bn_s_bias  # ...then the affine
+    xa = ref.action_norm(a) * q.bn_a_weight + q.bn_a_bias
+    w1 = torch.cat([q.w_s, q.w_a.reshape(E, -1, q.w_a.shape[-1])], dim=1)
+    h = torch.baddbmm(q.b1, torch.cat([xs, xa.reshape(6, -1)], 1).unsqueeze(0).expand(E, -1, -1),
+                      w1)
+    for layer in q.layers:
+        h = layer(F.relu(h))
+    torch.testing.assert_close(q(s, a), h.squeeze(-1), rtol=1e-4, atol=1e-4)
+    assert not torch.allclose(q(s, a), train_q, atol=1e-3)
 
 
 def test_one_hot_actions_keep_the_identity_and_states_use_batch_statistics():
     torch.manual_seed(0)
     K = 4
-    q = QEnsemble(E, S, n, K, H)
-    q.batch_stats, q.batch_action_stats = True, False
+    q = QEnsemble(E, S, n, K, H, batch_norm=True, continuous=False)
+    assert not hasattr(q, "bn_a_weight")  # one-hot actions: no normalisation at all
     s = torch.randn(8, S) * 2 + 1
     a = F.one_hot(torch.randint(0, K, (8, n)), K).float()
     x_s = nn.BatchNorm1d(S, affine=False).train()(s)  # states: batch statistics
     q_ref = QEnsemble(E, S, n, K, H)  # fixed identity normalisation on pre-normed states
-    q_ref.load_state_dict(q.state_dict())
+    q_ref.load_state_dict({k: v for k, v in q.state_dict().items() if not k.startswith("bn_")})
     torch.testing.assert_close(q(s, a), q_ref(x_s, a), rtol=1e-4, atol=1e-4)
     got = q.counterfactual_onehot(s, a)
     torch.testing.assert_close(got, q_ref.counterfactual_onehot(x_s, a), rtol=1e-4, atol=1e-4)
@@ -159,3 +176,27 @@ def test_row_statistics_leave_out_padding_slots():
     want = q.stats_joint(s_all, a_all)  # plain statistics of the real rows only
     for got_t, want_t in zip(st, want):
         torch.testing.assert_close(got_t, want_t, rtol=1e-5, atol=1e-5)
+
+
+def test_actor_input_norm_is_batchnorm_in_training_and_dataset_stats_in_eval():
+    from plcql_ray.core.networks import ContinuousActors
+
+    spec = AgentSpec.continuous(3, 15, 5, 2, low=-1.0, high=1.0)
+    torch.manual_seed(0)
+    actors = ContinuousActors(spec, (8,), batch_norm=True)
+    norm = actors.net.obs_norm
+    norm.set(torch.full((3, 5), 2.0), torch.full((3, 5), 0.5))
+    with torch.no_grad():
+        norm.weight.uniform_(0.5, 1.5)
+        norm.bias.uniform_(-0.5, 0.5)
+    obs = torch.randn(16, 3, 5)
+    bn = nn.BatchNorm1d(5).train()
+    for i in range(3):  # each agent's inputs over the call's rows
+        with torch.no_grad():
+            bn.weight.copy_(norm.weight[i])
+            bn.bias.copy_(norm.bias[i])
+        torch.testing.assert_close(norm(obs)[:, i], bn(obs[:, i]), rtol=1e-5, atol=1e-5)
+    norm.eval()
+    torch.testing.assert_close(norm(obs), (obs - 2.0) / 0.5 * norm.weight + norm.bias)
+    norm.train()  # one row (a rollout in training mode) falls back to the dataset's
+    torch.testing.assert_close(norm(obs[:1]), (obs[:1] - 2.0) / 0.5 * norm.weight + norm.bias)
