@@ -5,10 +5,14 @@
 # that column of experiments/ablation_spread.yaml is kept as the record of it. Then the
 # task took OMAR's physics too (the original MPE's integration order: with mpe2's, an
 # action reaches the reward a step late, and CFCQL's own code failed on our data as ours
-# did); this grid was rerun from scratch on the rebuilt datasets.
+# did); this grid was rerun from scratch on the rebuilt datasets. And it trains as
+# CFCQL's code does on MPE: the whole input BatchNorm with batch statistics
+# (input_norm: batch; with the dataset's fixed statistics CFCQL's own code collapses
+# here as ours did), CFCQL's learning rate 0.01, the penalty in float32.
 name: ablation_spread_omar
 protocol: small
 seeds: [0, 1, 2, 3, 4]
+training: {input_norm: batch, critic_lr: 0.01, actor_lr: 0.01, penalty_precision: float32}
 tasks:
   - {task: mpe/spread-omar, quality: medium-replay}
 variants:

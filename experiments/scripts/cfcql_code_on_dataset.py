@@ -51,6 +51,13 @@ def main() -> None:
                    help="agent0: agent 0's own reward, what CFCQL trains on; "
                         "team: the sum of the agents' rewards")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--bn", choices=("batch", "fixed", "fixed-actors"), default="batch",
+                   help="batch: their input BatchNorm as published (batch statistics in "
+                        "every training call); fixed: frozen at the dataset's mean/var, "
+                        "what our input_norm=dataset does; fixed-actors: only the actors' "
+                        "(what our input_norm=batch does)")
+    p.add_argument("--bn-affine", choices=("learned", "frozen"), default="learned",
+                   help="frozen: BatchNorm's scale and shift stay 1 and 0 (ours has none)")
     p.add_argument("--json", help="write the evaluations here")
     a = p.parse_args()
 
@@ -81,6 +88,27 @@ def main() -> None:
         action_noise_scale=0.05, cf_omar=True, cf_tau=1.0, no_action_reg=False, bc_tau=0.0,
         sample_action_class="1-1-1", beta_action_noise=1e-5, cf_pol=True, cf_target=False)
     agent.prep_training(device="cpu")
+    if a.bn_affine == "frozen":
+        nets = [agent.agent.critic, agent.agent.target_critic, *agent.agent.policys,
+                *agent.agent.target_policys]
+        for net in nets:
+            net.in_fn.weight.requires_grad_(False)
+            net.in_fn.bias.requires_grad_(False)
+    if a.bn in ("fixed", "fixed-actors"):
+        def freeze(net, x: np.ndarray) -> None:
+            bn = net.in_fn
+            bn.running_mean.copy_(torch.as_tensor(x.mean(0)))
+            bn.running_var.copy_(torch.as_tensor(x.var(0)))
+            bn.eval()
+            bn.train = lambda mode=True: bn  # stays on the dataset's statistics
+
+        crit_in = np.concatenate([arr["obs"].reshape(N, -1), arr["actions"].reshape(N, -1)], 1)
+        if a.bn == "fixed":
+            for net in (agent.agent.critic, agent.agent.target_critic):
+                freeze(net, crit_in)
+        for j in range(n):
+            for net in (agent.agent.policys[j], agent.agent.target_policys[j]):
+                freeze(net, arr["obs"][:, j])
 
     t = {k: torch.as_tensor(arr[k]) for k in ("obs", "actions", "next_obs", "next_actions")}
     rew = torch.as_tensor(arr["reward"] if a.reward == "team" else arr["agent_rewards"][:, 0])
