@@ -205,3 +205,37 @@ def test_smax_map_trains_and_reports_a_win_rate(tmp_path, ray_local):
         assert lo <= ev.win_rate <= hi
     finally:
         algo.stop()
+
+
+def test_batch_input_norm_trains_evaluates_and_restores(spread_dataset, ray_local, tmp_path):
+    # CFCQL's input BatchNorm (input_norm: batch) through the whole stack: a remote
+    # learner, evaluation workers rebuilding the actors with BatchNorm's parameters, and
+    # a checkpoint that restores them
+    algo = _config(spread_dataset, num_learners=1, input_norm="batch").build_algo()
+    try:
+        for _ in range(2):
+            m = _learner_metrics(algo.train())
+        assert math.isfinite(m["losses/critic_td"]) and math.isfinite(m["losses/actor"])
+        state = [r.get() for r in algo.learner_group.foreach_learner(
+            lambda learner: {k: v.detach().cpu().clone() for k, v in
+                             learner.module["default_policy"].nets.state_dict().items()})][0]
+        # the learned scale moved off 1 (it is trained with the critic), and the dataset's
+        # statistics are set for eval mode
+        assert not torch.allclose(state["critic.bn_s_weight"], torch.ones(1))
+        assert not torch.allclose(state["actor.net.obs_norm.weight"], torch.ones(1))
+        assert not torch.allclose(state["critic.state_norm.mean"], torch.zeros(1))
+        ev = algo.evaluate_actors(episodes=2)
+        assert ev.episodes == 2 and math.isfinite(ev.return_mean)
+        algo.save_to_path(str(tmp_path / "ck"))
+        expected = _learner_metrics(algo.train())
+    finally:
+        algo.stop()
+    other = _config(spread_dataset, num_learners=1, input_norm="batch").debugging(
+        seed=123).build_algo()
+    try:
+        other.restore_from_path(str(tmp_path / "ck"))
+        got = _learner_metrics(other.train())
+    finally:
+        other.stop()
+    for k in ("losses/critic_td", "losses/penalty", "losses/actor", "q/mean"):
+        assert got[k] == pytest.approx(expected[k], rel=1e-5, abs=1e-6), k
