@@ -90,7 +90,8 @@ def cmd_core(args) -> int:
     kw = dict(variant=args.variant, ensemble_size=args.ensemble,
               critic_hidden=(args.hidden, args.hidden), actor_hidden=(args.hidden, args.hidden),
               cql_samples=args.samples, cql_sampling=args.sampling, share_actor=args.share_actor,
-              penalty_precision=args.precision, compile=args.compile)
+              penalty_precision=args.precision, compile=args.compile,
+              input_norm=args.input_norm)
     if args.variant == "fixed-k":
         kw["k"] = args.k or 1
     cfg = CoreConfig(**kw).validate(spec.n_agents)
@@ -99,7 +100,7 @@ def cmd_core(args) -> int:
                   obs=args.obs, act=args.act, discrete=args.discrete,
                   threads=torch.get_num_threads(), device=args.device,
                   precision=args.precision, compile=args.compile,
-                  torch=torch.__version__)
+                  input_norm=args.input_norm, torch=torch.__version__)
     runs = []
     impls = {"fast": [False], "reference": [True], "both": [False, True]}[args.impl]
     for ref in impls:
@@ -476,6 +477,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--discrete", action="store_true")
     c.add_argument("--num-actions", type=int, default=10)
     c.add_argument("--share-actor", action="store_true")
+    c.add_argument("--input-norm", choices=["dataset", "batch", "none"], default="dataset",
+                   help="critic/actor input normalisation (batch: CFCQL's BatchNorm)")
     c.add_argument("--iters", type=int, default=20)
     c.add_argument("--warmup", type=int, default=3)
     c.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")

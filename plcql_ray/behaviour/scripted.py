@@ -66,28 +66,34 @@ class ScriptedSettings:
 
 def spread_n_agents(task) -> int:
     """The spread task's agent count, or a clear error for any other task."""
-    m = re.fullmatch(r"mpe/spread(?:-n(\d+))?", task.spec.task_id)
+    m = re.fullmatch(r"mpe/spread(?:-omar)?(?:-n(\d+))?", task.spec.task_id)
     if not m:
-        raise ConfigError(f"the scripted behaviour is for mpe/spread[-nN] (continuous), "
+        raise ConfigError(f"the scripted behaviour is for mpe/spread[-omar][-nN] (continuous), "
                           f"not {task.spec.task_id!r}")
     return int(m[1]) if m[1] else 3
 
 
 def spread_controller(task, gain: float, st: ScriptedSettings) -> TeamPolicy:
-    """Agent i steers to landmark i with gain ``gain`` x (kp, kd): one linear tanh layer,
-    weights (n, O, 5), biases (n, 1, 5)."""
+    """Agent i steers to landmark i with gain ``gain`` x (kp, kd): one linear tanh layer.
+
+    mpe2's five components: weights (n, O, 5), biases (n, 1, 5) at -bias, each axis's
+    force split over its two pushing components. OMAR's 2-D force in [-1, 1]^2
+    (``mpe/spread-omar[-nN]``): weights (n, O, 2), biases 0, the force per axis
+    ``tanh(gain (kp rel - kd vel))`` directly (odd, saturating, 0 at rest)."""
     n = spread_n_agents(task)
     spec = task.spec
-    O = max(spec.obs_sizes)
-    if O < _LANDMARKS + 2 * n or max(spec.action_sizes) != 5:
+    O, A = max(spec.obs_sizes), max(spec.action_sizes)
+    if O < _LANDMARKS + 2 * n or A not in (2, 5):
         raise ConfigError(f"{spec.task_id}: expected mpe2 spread's observation layout "
-                          f"(at least {_LANDMARKS + 2 * n} entries) and 5 action components")
-    W = np.zeros((n, O, 5), np.float32)
-    B = np.full((n, 1, 5), -st.bias, np.float32)
+                          f"(at least {_LANDMARKS + 2 * n} entries) and 5 action components "
+                          f"or a 2-D force, got {O} entries and {A} components")
+    W = np.zeros((n, O, A), np.float32)
+    B = np.full((n, 1, A), -st.bias if A == 5 else 0.0, np.float32)
     for i in range(n):
         for ax, (neg, pos) in enumerate(_AXES):
             rel, vel = _LANDMARKS + 2 * i + ax, _VEL + ax
-            for comp, sign in ((pos, 1.0), (neg, -1.0)):
+            pushes = ((pos, 1.0), (neg, -1.0)) if A == 5 else ((ax, 1.0),)
+            for comp, sign in pushes:
                 W[i, rel, comp] = sign * gain * st.kp
                 W[i, vel, comp] = -sign * gain * st.kd
     low, high = spec.padded_bounds()

@@ -91,15 +91,15 @@ SCRIPTED_SPREAD_AGENTS = 12  # spread with this many agents or more: scripted be
 
 def settings_for(task_id: str):
     """The task's behaviour-training settings: ``TrainSettings`` (TD3), ``PPOSettings``
-    for the vectorised SMAX maps, or ``ScriptedSettings`` for spread with 12 or more
-    agents."""
+    for the vectorised SMAX maps, or ``ScriptedSettings`` for spread (mpe2's or OMAR's)
+    with 12 or more agents."""
     from plcql_ray.behaviour.ppo import SETTINGS as PPO_SETTINGS
 
     if task_id in PPO_SETTINGS:
         return copy.deepcopy(PPO_SETTINGS[task_id])
     if task_id in SETTINGS:
         return copy.deepcopy(SETTINGS[task_id])
-    many = re.fullmatch(r"mpe/spread-n(\d+)", task_id)
+    many = re.fullmatch(r"mpe/spread(?:-omar)?-n(\d+)", task_id)
     if many and int(many[1]) >= SCRIPTED_SPREAD_AGENTS:
         # neither TD3 layout below learned spread-n12 (docs/behaviour-policies.md): a
         # scripted controller whose gain sets the quality (behaviour.scripted)

@@ -211,21 +211,23 @@ def _omar_spread_module():
 
 
 class MPESpreadOmar(MPESpread):
-    """``mpe/spread-omar``: the paper's cooperative navigation (OMAR's reward).
+    """``mpe/spread-omar`` (``-nN``: N agents and N landmarks): the paper's cooperative
+    navigation (OMAR's reward).
 
     Same world, observations and state as ``mpe/spread``; OMAR's actions, a 2-D force
     in [-1, 1]^2 per agent, OMAR's physics (the original MPE's integration order), and
     OMAR's reward ``sum_l min(1 / d_min(l), 10) - 5 x
     collisions`` per agent (see ``_omar_spread_module``); the team reward sums the
-    three. CFCQL trains on one agent's reward, so the training scale is 1/n as on tag
-    and world.
+    agents'. CFCQL trains on one agent's reward, so the training scale is 1/n as on tag
+    and world (with N agents, see ``training_defaults``).
     """
 
-    def __init__(self):
+    def __init__(self, n_agents: int = 3):
         self._module = _omar_spread_module()
-        self._kwargs = dict(N=3, max_cycles=25, continuous_actions=True)
+        self._kwargs = dict(N=n_agents, max_cycles=25, continuous_actions=True)
+        task_id = "mpe/spread-omar" if n_agents == 3 else f"mpe/spread-omar-n{n_agents}"
         self.spec = self._spread_spec(
-            "mpe/spread-omar", False,
+            task_id, False,
             {"env": "mpe2.simple_spread_v3 scenario, OMAR reward, 2-D force actions and "
                     "the original MPE's integration order (velocity, then position)",
              "cover_cap": OMAR_COVER_CAP, "collision_penalty": OMAR_COLLISION},
@@ -233,7 +235,11 @@ class MPESpreadOmar(MPESpread):
             reward="sum of the agents' OMAR rewards: sum_l min(1/d_min, 10) - 5 per collision")
 
     def training_defaults(self) -> dict:
-        return {"reward_scale": 1.0 / self.spec.n_agents, "state_source": "obs"}
+        """1/n of the team reward is one agent's OMAR reward (CFCQL's ``rews[0]``), whose
+        cover term sums N landmarks; a further 3/N keeps it at three landmarks' worth,
+        the scale CFCQL's alpha was set for (as ``mpe/spread-nN``'s 3/N). 1/3 at N = 3."""
+        n = self.spec.n_agents
+        return {"reward_scale": 3.0 / (n * n), "state_source": "obs"}
 
 
 class MPEWithOpponents(MPETask):
@@ -323,6 +329,8 @@ register_task(r"mpe/spread-discrete", "mpe/spread-discrete",
               lambda m: MPESpread(3, discrete=True))
 register_task(r"mpe/spread-n(?P<n>[1-9][0-9]*)-discrete", "mpe/spread-n6-discrete",
               lambda m: MPESpread(int(m["n"]), discrete=True))
-register_task(r"mpe/spread-omar", "mpe/spread-omar", lambda m: MPESpreadOmar())
+register_task(r"mpe/spread-omar", "mpe/spread-omar", lambda m: MPESpreadOmar(3))
+register_task(r"mpe/spread-omar-n(?P<n>[1-9][0-9]*)", "mpe/spread-omar-n12",
+              lambda m: MPESpreadOmar(int(m["n"])))
 register_task(r"mpe/tag", "mpe/tag", lambda m: _tag())
 register_task(r"mpe/world", "mpe/world", lambda m: _world())

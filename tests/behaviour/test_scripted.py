@@ -45,12 +45,42 @@ def test_controller_is_the_pd_law_on_each_agents_own_landmark():
     assert (b[:, 2] - b[:, 1] > 0.4).all() and (b[:, 4] - b[:, 3] < -0.2).all()
 
 
+def test_controller_on_omar_force_actions():
+    """OMAR's 2-D force: tanh(gain (kp rel - kd vel)) per axis, no bias, in [-1, 1]."""
+    task = get_task("mpe/spread-omar-n6")
+    assert task.spec.n_agents == 6 and max(task.spec.action_sizes) == 2
+    st = ScriptedSettings()
+    pol = spread_controller(task, 0.5, st)
+    rng = np.random.default_rng(1)
+    obs = rng.normal(scale=0.3, size=(6, task.spec.obs_sizes[0])).astype(np.float32)
+    a = pol.mean_action(obs)
+    for i in range(6):
+        rel, vel = obs[i, 4 + 2 * i: 6 + 2 * i], obs[i, 0:2]
+        np.testing.assert_allclose(a[i], np.tanh(0.5 * (st.kp * rel - st.kd * vel)),
+                                   rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(pol.mean_action(np.zeros_like(obs)), 0.0, atol=1e-7)
+
+
+def test_controller_moves_omar_agents_onto_their_landmarks():
+    """In the env (OMAR's physics): at gain 1 every agent ends near its own landmark, so
+    the cover term is far above the uniform-random policy's."""
+    from plcql_ray.behaviour.rollout import rollout_returns
+
+    task = get_task("mpe/spread-omar-n6")
+    pol = spread_controller(task, 1.0, ScriptedSettings(noise=0.0))
+    scripted = rollout_returns(task, pol, 5, 0).mean()
+    rand = rollout_returns(task, None, 5, 0).mean()
+    assert scripted > rand + 100.0, (scripted, rand)
+
+
 def test_only_continuous_spread_gets_the_controller():
     with pytest.raises(ConfigError, match="mpe/tag"):
         spread_controller(get_task("mpe/tag"), 1.0, ScriptedSettings())
     assert isinstance(settings_for("mpe/spread-n12"), ScriptedSettings)
     assert isinstance(settings_for("mpe/spread-n24"), ScriptedSettings)
     assert not isinstance(settings_for("mpe/spread-n6"), ScriptedSettings)
+    assert isinstance(settings_for("mpe/spread-omar-n12"), ScriptedSettings)
+    assert not isinstance(settings_for("mpe/spread-omar"), ScriptedSettings)
 
 
 @pytest.fixture(scope="module")

@@ -112,3 +112,22 @@ def test_the_first_steps_reward_depends_on_its_action():
         rewards.append(rew[env.possible_agents[0]])
     assert rewards[0] > rewards[1]
     env.close()
+
+
+def test_many_agent_omar_spread():
+    """mpe/spread-omar-nN: N agents and N landmarks, OMAR's reward, force and physics;
+    trained on 3/N of one agent's reward (three landmarks' worth, as spread-nN)."""
+    task = get_task("mpe/spread-omar-n12")
+    spec = task.spec
+    assert spec.n_agents == 12 and spec.action_sizes == (2,) * 12
+    assert spec.obs_sizes == get_task("mpe/spread-n12").spec.obs_sizes
+    assert spec.state_size == sum(spec.obs_sizes)
+    assert task.training_defaults()["reward_scale"] == pytest.approx(3 / 144)
+    env = task.make_env()
+    env.reset(seed=0)
+    world = env.unwrapped.world
+    assert len(world.agents) == 12 and len(world.landmarks) == 12
+    # every landmark covered at the cap, no collisions: each agent gets 12 x 10
+    sc, world = _place(env, [(i, 0) for i in range(12)], [(i, 0.05) for i in range(12)])
+    assert sc.reward(world.agents[5], world) == pytest.approx(120.0)
+    env.close()
