@@ -83,7 +83,7 @@ def spread_controller(task, gain: float, st: ScriptedSettings) -> TeamPolicy:
     n = spread_n_agents(task)
     spec = task.spec
     O, A = max(spec.obs_sizes), max(spec.action_sizes)
-    if O < _LANDMARKS + 2 * n or A not in (2, 5):
+    if _LANDMARKS + 2 * n > O or A not in (2, 5):
         raise ConfigError(f"{spec.task_id}: expected mpe2 spread's observation layout "
                           f"(at least {_LANDMARKS + 2 * n} entries) and 5 action components "
                           f"or a 2-D force, got {O} entries and {A} components")
