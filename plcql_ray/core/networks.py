@@ -104,6 +104,11 @@ def _moments(x: torch.Tensor, dims: tuple[int, ...]) -> tuple[torch.Tensor, torc
     return x.mean(dims), (x * x).mean(dims)
 
 
+# ``agent_contrib(fused=True)`` writes the first layer's action term elementwise up to this
+# many action entries per agent (MPE 2-5, HalfCheetah 3); larger ones keep the matmul
+FUSED_MAX_ACTION = 8
+
+
 class EnsembleLinear(nn.Module):
     """G independent linear layers applied as one batched matmul: (G, R, i) -> (G, R, o)."""
 
@@ -261,24 +266,43 @@ class QEnsemble(nn.Module):
         return hs + ha
 
     def agent_contrib(self, a: torch.Tensor, members: slice | None = None,
-                      detach: bool = False, stats: NormStats | None = None) -> torch.Tensor:
+                      detach: bool = False, stats: NormStats | None = None,
+                      fused: bool = False) -> torch.Tensor:
         """Each agent's own first-layer term, agent-major. a (n, B, X, A) -> (E', n, B, X, H).
 
         One broadcast matmul over (member, agent) pairs; agent-major rows keep the
         candidates' gradient a plain batched matmul as well (no permute copies).
+        ``fused`` (for ``torch.compile``): the same sum over the A action entries written
+        elementwise, which the compiler fuses with the first layer's ReLU instead of
+        running a matmul with inner dimension A (2 to 6 on MPE) and writing its output.
         """
         w_a = self._w_a(members, detach, stats)  # (E', n, A, H); shifts cancel in new - own
         n, B, X, A = a.shape
+        if fused and A <= FUSED_MAX_ACTION:
+            w = w_a[:, :, None, None]  # (E', n, 1, 1, A, H)
+            out = a[None, ..., 0, None] * w[..., 0, :]
+            for k in range(1, A):
+                out = out + a[None, ..., k, None] * w[..., k, :]
+            return out
         out = torch.matmul(a.reshape(1, n, B * X, A), w_a)  # (E', n, B*X, H)
         return out.view(out.shape[0], n, B, X, out.shape[-1])
 
     def head(self, h1: torch.Tensor, members: slice | None = None,
-             detach: bool = False) -> torch.Tensor:
-        """ReLU and the remaining layers. h1 (E', *mid, H) -> Q (E', *mid)."""
+             detach: bool = False, fused: bool = False) -> torch.Tensor:
+        """ReLU and the remaining layers. h1 (E', *mid, H) -> Q (E', *mid).
+
+        ``fused`` (for ``torch.compile``): the output layer (one unit) as a product and a
+        sum over the hidden units, which the compiler fuses with the ReLU before it; a
+        batched matmul with one output column runs as a slow matrix-vector product."""
         E, mid = h1.shape[0], h1.shape[1:-1]
         x = h1.reshape(E, -1, h1.shape[-1])
-        for layer in self.layers:
-            x = layer(F.relu(x), members, detach)
+        last = len(self.layers) - 1
+        for i, layer in enumerate(self.layers):
+            if fused and i == last and layer.weight.shape[-1] == 1:
+                w, b = self._p(layer.weight, members, detach), self._p(layer.bias, members, detach)
+                x = (F.relu(x) * w[:, None, :, 0]).sum(-1, keepdim=True) + b
+            else:
+                x = layer(F.relu(x), members, detach)
         return x.reshape(E, *mid)
 
     def forward(self, s: torch.Tensor, a: torch.Tensor, members: slice | None = None,
@@ -289,21 +313,23 @@ class QEnsemble(nn.Module):
 
     def counterfactual(self, s: torch.Tensor, a: torch.Tensor, cand: torch.Tensor,
                        members: slice | None = None, detach: bool = False,
-                       stats: NormStats | None = None) -> torch.Tensor:
+                       stats: NormStats | None = None, fused: bool = False) -> torch.Tensor:
         """Q with agent i's action replaced by each candidate, all others from ``a``.
 
         s (B, S), a (B, n, A), cand (n, B, X, A) agent-major -> Q (E', n, B, X).
+        ``fused``: the formulation for ``torch.compile`` (``agent_contrib``, ``head``).
         """
         stats = self._resolve(stats, lambda: self.stats_counterfactual(s, a, cand))
         base = self.base(s, a, members, detach, stats)  # (E', B, H)
         a_t = a.transpose(0, 1).unsqueeze(2)  # (n, B, 1, A)
         own = self.agent_contrib(a_t, members, detach, stats)  # (E', n, B, 1, H)
-        new = self.agent_contrib(cand, members, detach, stats)  # (E', n, B, X, H)
-        return self.head(new - own + base[:, None, :, None, :], members, detach)
+        new = self.agent_contrib(cand, members, detach, stats, fused)  # (E', n, B, X, H)
+        return self.head(new - own + base[:, None, :, None, :], members, detach, fused)
 
     def counterfactual_rows(self, s_rows: torch.Tensor, a_rows: torch.Tensor,
                             cand: torch.Tensor | None, members: slice | None = None,
-                            detach: bool = False, stats: NormStats | None = None) -> torch.Tensor:
+                            detach: bool = False, stats: NormStats | None = None,
+                            fused: bool = False) -> torch.Tensor:
         """Q with one agent replaced per row: the sampled estimators' rows, grouped by agent.
 
         Row (i, r) replaces agent i of the transition (s_rows[i, r], a_rows[i, r]) by each
@@ -324,8 +350,8 @@ class QEnsemble(nn.Module):
         if cand is None:  # one-hot candidates: the rows of w_a themselves
             new = self._p(self.w_a, members, detach)[:, :, None]  # (E', n, 1, K, H)
         else:
-            new = self.agent_contrib(cand, members, detach, stats)  # (E', n, R, X, H)
-        return self.head(new - own + base, members, detach)
+            new = self.agent_contrib(cand, members, detach, stats, fused)  # (E', n, R, X, H)
+        return self.head(new - own + base, members, detach, fused)
 
     def counterfactual_onehot(self, s: torch.Tensor, a: torch.Tensor,
                               members: slice | None = None, detach: bool = False,

@@ -479,26 +479,29 @@ class PLCQLUpdater:
     def _penalty_term(self, s: torch.Tensor, a: torch.Tensor, cand: torch.Tensor | None,
                       logd: torch.Tensor | float, legal: torch.Tensor | None,
                       w_rows: torch.Tensor | None = None,
-                      precision: str = "float32", stats=None) -> torch.Tensor:
+                      precision: str = "float32", stats=None,
+                      fused: bool = False) -> torch.Tensor:
         """sum over members and rows of the chunk's counterfactual term (a scalar).
 
         Exact: s (b, S), a (b, n, A), cand (n, b, X, A). Sampled (``w_rows`` (n, r) given,
         the rows' weights lambda_i n / m, 0 on padding): s (n, r, S) and a (n, r, n, A)
         are agent i's rows (``AgentRows``), cand, logd and legal hold those rows.
         ``stats``: the whole call's batch normalisation (``input_norm: batch``), so that
-        chunks see the statistics of every row, not their own."""
+        chunks see the statistics of every row, not their own. ``fused``: the critic's
+        formulation for ``torch.compile`` (``QEnsemble.agent_contrib``/``head``)."""
         cfg, critic = self.cfg, self.nets.critic
         weights = self.cf_weights if w_rows is None else w_rows
         with torch.autocast(self.device.type, dtype=torch.bfloat16,
                             enabled=precision == "bfloat16"):
             if w_rows is not None:
-                q = critic.counterfactual_rows(s, a, cand, stats=stats)  # (E, n, r, X)
+                q = critic.counterfactual_rows(s, a, cand, stats=stats,
+                                               fused=fused)  # (E, n, r, X)
             elif self.spec.discrete:
                 q = critic.counterfactual_onehot(s, a, stats=stats)  # (E, n, b, K)
             elif self.reference:
                 q = critic.naive_counterfactual(s, a, cand, stats)  # (E, n, b, M')
             else:
-                q = critic.counterfactual(s, a, cand, stats=stats)
+                q = critic.counterfactual(s, a, cand, stats=stats, fused=fused)
         q = q.float()
         if self.spec.discrete:
             term = L.cf_logsumexp_discrete(q, legal, weights, cfg.lse_temperature)
@@ -514,7 +517,8 @@ class PLCQLUpdater:
         key = (precision, compiled)
         if key not in self._penalty_fns:
             def fn(s, a, cand, logd, legal, w_rows=None, stats=None):
-                return self._penalty_term(s, a, cand, logd, legal, w_rows, precision, stats)
+                return self._penalty_term(s, a, cand, logd, legal, w_rows, precision, stats,
+                                          fused=compiled)
 
             self._penalty_fns[key] = torch.compile(fn, dynamic=False) if compiled else fn
         return self._penalty_fns[key]

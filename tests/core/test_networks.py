@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from plcql_ray.core.networks import ContinuousActors, DiscreteActors, QEnsemble
@@ -66,6 +67,30 @@ def test_gradients_of_split_layer_match_reference():
     q.naive_counterfactual(s, a, cand).logsumexp(-1).sum().backward()
     for gf, p in zip(g_fast, q.parameters()):
         torch.testing.assert_close(gf, p.grad, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("A", [2, 5, 9])  # 9: above FUSED_MAX_ACTION, the matmul path
+@pytest.mark.parametrize("batch_norm", [False, True])
+def test_fused_formulation_equals_the_matmul_one(A, batch_norm):
+    """``fused=True`` (what the compiled penalty runs) computes the same Q and gradients:
+    elementwise first-layer action term and a product-sum output unit."""
+    torch.manual_seed(1)
+    q = QEnsemble(4, 7, 3, A, (16, 8), batch_norm=batch_norm)
+    s, a, cand = torch.randn(6, 7), torch.randn(6, 3, A), torch.randn(3, 6, 5, A)
+    grads, outs = [], []
+    for fused in (False, True):
+        q.zero_grad()
+        out = q.counterfactual(s, a, cand, fused=fused)
+        out.logsumexp(-1).sum().backward()
+        outs.append(out.detach())
+        grads.append([p.grad.clone() for p in q.parameters()])
+        rows = q.counterfactual_rows(s.expand(3, 6, 7), a.expand(3, 6, 3, A), cand,
+                                     fused=fused)
+        outs.append(rows.detach())
+    torch.testing.assert_close(outs[2], outs[0], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(outs[3], outs[1], rtol=1e-5, atol=1e-5)
+    for g0, g1 in zip(*grads):
+        torch.testing.assert_close(g1, g0, rtol=1e-4, atol=1e-5)
 
 
 def test_continuous_actors_respect_heterogeneous_bounds():
