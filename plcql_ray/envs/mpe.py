@@ -119,6 +119,48 @@ OMAR_COVER_CAP = 10.0  # per-landmark cap of 1 / (nearest agent's distance)
 OMAR_COLLISION = 5.0  # penalty per other agent an agent overlaps
 
 
+def _omar_world_class():
+    """mpe2's ``World`` with the original MPE's integration order (see
+    ``_omar_spread_module``): velocity (damping, then force / mass x dt), then position
+    with the new velocity. Forces, contacts and observations are mpe2's."""
+    from mpe2._mpe_utils.core import World
+
+    class OmarWorld(World):
+        def integrate_state(self, p_force) -> None:
+            for i, entity in enumerate(self.entities):
+                if not entity.movable:
+                    continue
+                st = entity.state
+                st.p_vel = st.p_vel * (1 - self.damping)
+                if p_force[i] is not None:
+                    st.p_vel = st.p_vel + (p_force[i] / entity.mass) * self.dt
+                if entity.max_speed is not None:
+                    speed = float(np.sqrt(np.square(st.p_vel[0]) + np.square(st.p_vel[1])))
+                    if speed > entity.max_speed:
+                        st.p_vel = st.p_vel / speed * entity.max_speed
+                st.p_pos = st.p_pos + st.p_vel * self.dt
+
+    return OmarWorld
+
+
+def _force_spaces(env) -> None:
+    """OMAR's continuous action: a 2-D force in [-1, 1]^2 for every silent agent."""
+    from gymnasium import spaces
+
+    for a in env.world.agents:
+        if not a.silent:
+            raise ValueError(f"{a.name} speaks: OMAR's 2-D force is for silent agents")
+        env.action_spaces[a.name] = spaces.Box(-1.0, 1.0, (env.world.dim_p,), np.float32)
+
+
+def _force_as_five(action):
+    """OMAR's force u enters mpe2's ``_set_action`` as its five components (0, max(-u_x,
+    0), max(u_x, 0), max(-u_y, 0), max(u_y, 0)), which give exactly the force u."""
+    u = np.clip(np.asarray(action[0], np.float64), -1.0, 1.0)
+    five = np.array([0.0, max(-u[0], 0.0), max(u[0], 0.0), max(-u[1], 0.0), max(u[1], 0.0)])
+    return [five, *action[1:]]
+
+
 def _omar_spread_module():
     """An mpe2 ``simple_spread`` whose reward is OMAR's (and CFCQL's) modified one.
 
@@ -144,27 +186,12 @@ def _omar_spread_module():
     the action of step t at all. ``OmarWorld`` restores the original order; forces,
     damping, contacts and observations are mpe2's.
     """
-    from gymnasium import spaces
     from gymnasium.utils import EzPickle
-    from mpe2._mpe_utils.core import World
     from mpe2._mpe_utils.simple_env import SimpleEnv, make_env
     from mpe2.simple_spread.simple_spread import Scenario
     from pettingzoo.utils.conversions import parallel_wrapper_fn
 
-    class OmarWorld(World):
-        def integrate_state(self, p_force) -> None:
-            for i, entity in enumerate(self.entities):
-                if not entity.movable:
-                    continue
-                st = entity.state
-                st.p_vel = st.p_vel * (1 - self.damping)
-                if p_force[i] is not None:
-                    st.p_vel = st.p_vel + (p_force[i] / entity.mass) * self.dt
-                if entity.max_speed is not None:
-                    speed = float(np.sqrt(np.square(st.p_vel[0]) + np.square(st.p_vel[1])))
-                    if speed > entity.max_speed:
-                        st.p_vel = st.p_vel / speed * entity.max_speed
-                st.p_pos = st.p_pos + st.p_vel * self.dt
+    OmarWorld = _omar_world_class()
 
     class OmarScenario(Scenario):
         def reward(self, agent, world) -> float:
@@ -191,20 +218,46 @@ def _omar_spread_module():
                                continuous_actions=continuous_actions, local_ratio=None)
             self.metadata["name"] = "simple_spread_omar"
             if continuous_actions:  # OMAR's 2-D force (spread's agents are silent)
-                for a in self.world.agents:
-                    self.action_spaces[a.name] = spaces.Box(-1.0, 1.0, (self.world.dim_p,),
-                                                            np.float32)
+                _force_spaces(self)
 
         def _set_action(self, action, agent, action_space, time=None):
             if self.continuous_actions and agent.movable:
-                u = np.clip(np.asarray(action[0], np.float64), -1.0, 1.0)
-                five = np.array([0.0, max(-u[0], 0.0), max(u[0], 0.0),
-                                 max(-u[1], 0.0), max(u[1], 0.0)])
-                action = [five, *action[1:]]
+                action = _force_as_five(action)
             super()._set_action(action, agent, action_space, time)
 
     class module:  # what MPETask expects of an mpe2 module
         __name__ = "mpe2.simple_spread_v3 (OMAR reward)"
+        parallel_env = staticmethod(parallel_wrapper_fn(make_env(raw_env)))
+
+    return module
+
+
+def _omar_tag_module():
+    """mpe2's ``simple_tag`` (world, reward, observations unchanged) with OMAR's 2-D
+    force actions and the original MPE's integration order, as ``mpe/spread-omar`` has:
+    the predator-prey task CFCQL trained on (3 predators, 1 faster prey, 2 obstacles;
+    every agent silent)."""
+    from mpe2._mpe_utils.simple_env import make_env
+    from mpe2.simple_tag.simple_tag import raw_env as TagEnv
+    from pettingzoo.utils.conversions import parallel_wrapper_fn
+
+    OmarWorld = _omar_world_class()
+
+    class raw_env(TagEnv):  # noqa: N801  (PettingZoo's naming)
+        def __init__(self, **kwargs):
+            super().__init__(**kwargs)
+            self.world.__class__ = OmarWorld  # same state, OMAR's integration order
+            self.metadata["name"] = "simple_tag_omar"
+            if self.continuous_actions:
+                _force_spaces(self)
+
+        def _set_action(self, action, agent, action_space, time=None):
+            if self.continuous_actions and agent.movable:
+                action = _force_as_five(action)
+            super()._set_action(action, agent, action_space, time)
+
+    class module:  # what MPETask expects of an mpe2 module
+        __name__ = "mpe2.simple_tag_v3 (OMAR actions and physics)"
         parallel_env = staticmethod(parallel_wrapper_fn(make_env(raw_env)))
 
     return module
@@ -301,6 +354,14 @@ def _tag() -> MPEWithOpponents:
         "3 predators (learn) chase 1 faster prey (fixed pre-trained policy)")
 
 
+def _tag_omar() -> MPEWithOpponents:
+    return MPEWithOpponents(
+        "mpe/tag-omar", _omar_tag_module(), ("adversary",),
+        dict(num_good=1, num_adversaries=3, num_obstacles=2, max_cycles=25),
+        "3 predators (learn) chase 1 faster prey (fixed pre-trained policy); OMAR's 2-D "
+        "force actions and the original MPE's integration order (CFCQL's tag)")
+
+
 def _world() -> MPEWithOpponents:
     from mpe2 import simple_world_comm_v3
 
@@ -333,4 +394,5 @@ register_task(r"mpe/spread-omar", "mpe/spread-omar", lambda m: MPESpreadOmar(3))
 register_task(r"mpe/spread-omar-n(?P<n>[1-9][0-9]*)", "mpe/spread-omar-n12",
               lambda m: MPESpreadOmar(int(m["n"])))
 register_task(r"mpe/tag", "mpe/tag", lambda m: _tag())
+register_task(r"mpe/tag-omar", "mpe/tag-omar", lambda m: _tag_omar())
 register_task(r"mpe/world", "mpe/world", lambda m: _world())

@@ -131,3 +131,37 @@ def test_many_agent_omar_spread():
     sc, world = _place(env, [(i, 0) for i in range(12)], [(i, 0.05) for i in range(12)])
     assert sc.reward(world.agents[5], world) == pytest.approx(120.0)
     env.close()
+
+
+def test_tag_omar_has_omars_force_and_integration_order():
+    """mpe/tag-omar: mpe2's simple_tag with a 2-D force per agent (predators and the fixed
+    prey) and the original MPE's order, so a force moves its agent in the same step."""
+    task = get_task("mpe/tag-omar")
+    spec = task.spec
+    assert spec.n_agents == 3 and spec.action_sizes == (2, 2, 2)
+    assert spec.action_low == ((-1.0, -1.0),) * 3 and spec.action_high == ((1.0, 1.0),) * 3
+    assert task.opponent_ids == ("agent_0",)
+    low, high = task.opponent_bounds()
+    np.testing.assert_array_equal(low, [[-1.0, -1.0]])
+    np.testing.assert_array_equal(high, [[1.0, 1.0]])
+    assert spec.obs_sizes == get_task("mpe/tag").spec.obs_sizes
+    env = task.make_env()
+    env.reset(seed=0)
+    world = env.unwrapped.world
+    # far apart: no contact forces
+    spots = [(-2.0, -2.0), (2.0, -2.0), (-2.0, 2.0), (2.0, 2.0)]
+    for a, p in zip(world.agents, spots):
+        a.state.p_pos, a.state.p_vel = np.asarray(p, float), np.zeros(2)
+    for i, lm in enumerate(world.landmarks):
+        lm.state.p_pos = np.asarray((0.0, 0.5 * i), float)
+    acts = {a: np.zeros(2, np.float32) for a in env.agents}
+    acts["adversary_0"] = np.array([1.0, -0.5], np.float32)
+    env.step(acts)
+    pred = world.agents[0]
+    assert pred.adversary and pred.accel == 3.0
+    # velocity first: v = u x accel / mass x dt, then p += v dt (mpe2's order: p unchanged)
+    v = np.array([1.0, -0.5]) * pred.accel / pred.mass * world.dt
+    np.testing.assert_allclose(pred.state.p_vel, v, atol=1e-12)
+    np.testing.assert_allclose(pred.state.p_pos, np.array(spots[0]) + v * world.dt, atol=1e-12)
+    np.testing.assert_allclose(world.agents[1].state.p_pos, spots[1], atol=1e-12)
+    env.close()
