@@ -76,6 +76,7 @@ SETTINGS: dict[str, TrainSettings] = {
     "mpe/tag": TrainSettings(steps=100_000, opponent_steps=60_000),
     "mpe/tag-omar": TrainSettings(steps=100_000, opponent_steps=60_000),
     "mpe/world": TrainSettings(steps=100_000, opponent_steps=50_000),
+    "mpe/world-omar": TrainSettings(steps=100_000, opponent_steps=50_000),
     "mamujoco/halfcheetah-2x3": TrainSettings(
         steps=150_000, start_steps=10_000, gamma=0.99, tau=0.005, lr_actor=3e-4,
         lr_critic=3e-4, critic_hidden=(256, 256), update_every=1, snapshots=40,

@@ -263,6 +263,97 @@ def _omar_tag_module():
     return module
 
 
+def _omar_world_module():
+    """OMAR's and CFCQL's ``simple_world`` on mpe2's API: mpe2's ``simple_world_comm``
+    world (its agents, obstacle, food and forests, sizes and speeds) with OMAR's cast and
+    rules, written here from OMAR's scenario:
+
+    - 3 predators and 1 prey, every agent silent and with the leader's view (each sees
+      every other agent, in a forest or not): no communication actions;
+    - a predator's observation: its velocity and position, the obstacle, food and
+      forests relative to it, the other agents relative to it, the prey's velocity, and
+      whether it is in each forest (+1 / -1): 24 entries (the prey's: 22);
+    - the predators' reward, shared: -0.1 x the sum over predators of the distance to
+      the nearest prey, +5 for every (prey, predator) pair in contact;
+    - the prey's: +0.1 x its distance to each predator, -5 per predator touching it, the
+      boundary penalty, +2 per food it touches, +0.05 x its distance to the nearest food;
+    - OMAR's 2-D force actions and the original MPE's integration order, as
+      ``mpe/spread-omar`` and ``mpe/tag-omar`` have.
+    """
+    from gymnasium.utils import EzPickle
+    from mpe2._mpe_utils.simple_env import SimpleEnv, make_env
+    from mpe2.simple_world_comm.simple_world_comm import ExtendedWorld, Scenario
+    from pettingzoo.utils.conversions import parallel_wrapper_fn
+
+    class OmarExtendedWorld(_omar_world_class(), ExtendedWorld):
+        """simple_world_comm's world (food, forests) with OMAR's integration order."""
+
+    def dist(a, b) -> float:
+        return float(np.sqrt(np.sum(np.square(a.state.p_pos - b.state.p_pos))))
+
+    class OmarWorldScenario(Scenario):
+        def make_world(self):
+            world = super().make_world(num_good_agents=1, num_adversaries=3, num_landmarks=1,
+                                       num_food=2, num_forests=2)
+            for agent in world.agents:
+                agent.leader, agent.silent = True, True
+            return world
+
+        def adversary_reward(self, agent, world) -> float:
+            prey, preds = self.good_agents(world), self.adversaries(world)
+            rew = -0.1 * sum(min(dist(p, adv) for p in prey) for adv in preds)
+            if agent.collide:
+                rew += 5.0 * sum(1 for p in prey for adv in preds if self.is_collision(p, adv))
+            return rew
+
+        def agent_reward(self, agent, world) -> float:
+            preds = self.adversaries(world)
+            rew = 0.1 * sum(dist(agent, adv) for adv in preds)
+            if agent.collide:
+                rew -= 5.0 * sum(1 for adv in preds if self.is_collision(adv, agent))
+            for x in np.abs(agent.state.p_pos):
+                rew -= 2.0 * (0.0 if x < 0.9 else (x - 0.9) * 10 if x < 1.0
+                              else min(np.exp(2 * x - 2), 10))
+            rew += 2.0 * sum(1 for f in world.food if self.is_collision(agent, f))
+            return rew + 0.05 * min(dist(f, agent) for f in world.food)
+
+        def observation(self, agent, world) -> np.ndarray:
+            pos = agent.state.p_pos
+            parts = [agent.state.p_vel, pos]
+            parts += [lm.state.p_pos - pos for lm in world.landmarks if not lm.boundary]
+            others = [o for o in world.agents if o is not agent]
+            parts += [o.state.p_pos - pos for o in others]  # every agent sees all (leader)
+            parts += [o.state.p_vel for o in others if not o.adversary]
+            parts += [np.array([1.0 if self.is_collision(agent, f) else -1.0])
+                      for f in world.forests]
+            return np.concatenate(parts)
+
+    class raw_env(SimpleEnv, EzPickle):  # noqa: N801  (PettingZoo's naming)
+        def __init__(self, max_cycles: int = 25, continuous_actions: bool = False,
+                     render_mode: str | None = None):
+            EzPickle.__init__(self, max_cycles=max_cycles,
+                              continuous_actions=continuous_actions, render_mode=render_mode)
+            scenario = OmarWorldScenario()
+            world = scenario.make_world()
+            world.__class__ = OmarExtendedWorld  # same state, OMAR's integration order
+            SimpleEnv.__init__(self, scenario=scenario, world=world, render_mode=render_mode,
+                               max_cycles=max_cycles, continuous_actions=continuous_actions)
+            self.metadata["name"] = "simple_world_omar"
+            if continuous_actions:
+                _force_spaces(self)
+
+        def _set_action(self, action, agent, action_space, time=None):
+            if self.continuous_actions and agent.movable:
+                action = _force_as_five(action)
+            super()._set_action(action, agent, action_space, time)
+
+    class module:  # what MPETask expects of an mpe2 module
+        __name__ = "mpe2.simple_world_comm_v3 world, OMAR's simple_world cast and rules"
+        parallel_env = staticmethod(parallel_wrapper_fn(make_env(raw_env)))
+
+    return module
+
+
 class MPESpreadOmar(MPESpread):
     """``mpe/spread-omar`` (``-nN``: N agents and N landmarks): the paper's cooperative
     navigation (OMAR's reward).
@@ -362,6 +453,14 @@ def _tag_omar() -> MPEWithOpponents:
         "force actions and the original MPE's integration order (CFCQL's tag)")
 
 
+def _world_omar() -> MPEWithOpponents:
+    return MPEWithOpponents(
+        "mpe/world-omar", _omar_world_module(), ("leadadversary", "adversary"),
+        dict(max_cycles=25),
+        "3 predators (learn) chase 1 faster prey (fixed pre-trained policy) among an "
+        "obstacle, 2 food and 2 forests; OMAR's simple_world (CFCQL's world)")
+
+
 def _world() -> MPEWithOpponents:
     from mpe2 import simple_world_comm_v3
 
@@ -396,3 +495,4 @@ register_task(r"mpe/spread-omar-n(?P<n>[1-9][0-9]*)", "mpe/spread-omar-n12",
 register_task(r"mpe/tag", "mpe/tag", lambda m: _tag())
 register_task(r"mpe/tag-omar", "mpe/tag-omar", lambda m: _tag_omar())
 register_task(r"mpe/world", "mpe/world", lambda m: _world())
+register_task(r"mpe/world-omar", "mpe/world-omar", lambda m: _world_omar())

@@ -165,3 +165,45 @@ def test_tag_omar_has_omars_force_and_integration_order():
     np.testing.assert_allclose(pred.state.p_pos, np.array(spots[0]) + v * world.dt, atol=1e-12)
     np.testing.assert_allclose(world.agents[1].state.p_pos, spots[1], atol=1e-12)
     env.close()
+
+
+def test_world_omar_is_omars_simple_world():
+    """mpe/world-omar: 3 silent predators that see everything, 1 prey; OMAR's shared
+    predator reward and observation layout, checked on a placed configuration."""
+    task = get_task("mpe/world-omar")
+    spec = task.spec
+    assert spec.agent_ids == ("leadadversary_0", "adversary_0", "adversary_1")
+    assert task.opponent_ids == ("agent_0",)
+    assert spec.obs_sizes == (24, 24, 24) and task.opponent_obs_sizes == (22,)
+    assert spec.action_sizes == (2, 2, 2) and spec.state_size == 3 * 24 + 22
+    env = task.make_env()
+    env.reset(seed=0)
+    u = env.unwrapped
+    sc, world = u.scenario, u.world
+    assert all(a.silent and a.leader for a in world.agents)
+    assert "OmarWorld" in type(world).integrate_state.__qualname__  # OMAR's order
+    preds, prey = world.agents[:3], world.agents[3]
+    for a, p in zip(world.agents, [(0.0, 0.0), (0.5, 0.0), (-0.5, -0.5), (0.05, 0.0)]):
+        a.state.p_pos, a.state.p_vel = np.asarray(p, float), np.zeros(2)
+    prey.state.p_vel = np.array([0.3, -0.1])
+    obstacle, food0, food1, forest0, forest1 = world.landmarks
+    for lm, p in zip(world.landmarks, [(0.9, 0.9), (0.0, 0.6), (-0.8, 0.0), (0.0, 0.0),
+                                       (-0.9, -0.9)]):
+        lm.state.p_pos = np.asarray(p, float)
+    # prey distances to the predators: 0.05, 0.45, sqrt(0.55^2 + 0.5^2); only predator 0
+    # touches it (0.05 < 0.075 + 0.045)
+    d = [0.05, 0.45, float(np.hypot(0.55, 0.5))]
+    for pred in preds:
+        assert sc.reward(pred, world) == pytest.approx(-0.1 * sum(d) + 5.0)
+    # prey: +0.1 x distances, -5 for the touch, no boundary, no food, +0.05 x nearest food
+    assert sc.reward(prey, world) == pytest.approx(0.1 * sum(d) - 5.0
+                                                   + 0.05 * float(np.hypot(0.05, 0.6)))
+    obs = sc.observation(preds[1], world)  # predator at (0.5, 0)
+    np.testing.assert_allclose(obs[:4], [0, 0, 0.5, 0])
+    np.testing.assert_allclose(obs[4:14], [0.4, 0.9, -0.5, 0.6, -1.3, 0, -0.5, 0, -1.4, -0.9])
+    np.testing.assert_allclose(obs[14:20], [-0.5, 0, -1.0, -0.5, -0.45, 0])  # others
+    np.testing.assert_allclose(obs[20:22], [0.3, -0.1])  # the prey's velocity
+    np.testing.assert_allclose(obs[22:], [-1.0, -1.0])  # 0.5 from forest 0: outside
+    # predator 0 at forest 0's centre is in it (0.3 + 0.075), not in forest 1
+    np.testing.assert_allclose(sc.observation(preds[0], world)[22:], [1.0, -1.0])
+    env.close()
