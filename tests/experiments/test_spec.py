@@ -35,6 +35,21 @@ def test_shipped_files_expand_to_their_grids():
         "num_updates"] == 60
 
 
+@pytest.mark.parametrize("path", sorted((ROOT / "experiments").glob("*.yaml")),
+                         ids=lambda p: p.name)
+def test_every_shipped_file_loads(path):
+    exp = load_experiment(path)
+    assert exp.cells and len({c.name for c in exp.cells}) == len(exp.cells)
+
+
+def test_table2_spread_omar_file_is_table2s_spread_omar_rows():
+    """The file that runs Table 2's spread-omar rows alone trains exactly those cells."""
+    full = load_experiment(ROOT / "experiments" / "table2_mpe.yaml")
+    part = load_experiment(ROOT / "experiments" / "table2_mpe_spread_omar.yaml")
+    want = {c.name: (c.training, c.trial) for c in full.cells if c.task == "mpe/spread-omar"}
+    assert {c.name: (c.training, c.trial) for c in part.cells} == want
+
+
 def test_paper_protocol_uses_cfcqls_budgets():
     p = PROTOCOLS["paper"]
     assert p.settings("mpe/spread")["num_updates"] == 10_000
