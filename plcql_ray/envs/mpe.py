@@ -194,12 +194,25 @@ def _omar_spread_module():
     OmarWorld = _omar_world_class()
 
     class OmarScenario(Scenario):
+        _cover_key: tuple = ()
+        _cover = 0.0
+
+        def cover(self, world) -> float:
+            """The landmarks' cover term, the same for every agent: computed once per
+            world state (N^2 distances instead of N^3 for the N agents' rewards; the
+            same arithmetic, so the same value to the bit)."""
+            key = tuple(e.state.p_pos.tobytes() for e in (*world.agents, *world.landmarks))
+            if key != self._cover_key:
+                rew = 0.0
+                for lm in world.landmarks:
+                    d = min(float(np.linalg.norm(a.state.p_pos - lm.state.p_pos))
+                            for a in world.agents)
+                    rew += OMAR_COVER_CAP if d * OMAR_COVER_CAP <= 1.0 else 1.0 / d
+                self._cover_key, self._cover = key, rew
+            return self._cover
+
         def reward(self, agent, world) -> float:
-            rew = 0.0
-            for lm in world.landmarks:
-                d = min(float(np.linalg.norm(a.state.p_pos - lm.state.p_pos))
-                        for a in world.agents)
-                rew += OMAR_COVER_CAP if d * OMAR_COVER_CAP <= 1.0 else 1.0 / d
+            rew = self.cover(world)
             if agent.collide:
                 rew -= OMAR_COLLISION * sum(
                     1 for a in world.agents if a is not agent and self.is_collision(a, agent))
