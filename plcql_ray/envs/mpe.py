@@ -161,6 +161,25 @@ def _force_as_five(action):
     return [five, *action[1:]]
 
 
+class OmarForceActions:
+    """Mixin for an mpe2 env whose continuous actions are OMAR's 2-D force (``_force_spaces``
+    sets the spaces): each action enters mpe2's own ``_set_action`` as its five components."""
+
+    def _set_action(self, action, agent, action_space, time=None):
+        if self.continuous_actions and agent.movable:
+            action = _force_as_five(action)
+        super()._set_action(action, agent, action_space, time)
+
+
+def _as_module(raw_env, name: str):
+    """What ``MPETask`` expects of an mpe2 module: a ``parallel_env`` factory (and a name)."""
+    from mpe2._mpe_utils.simple_env import make_env
+    from pettingzoo.utils.conversions import parallel_wrapper_fn
+
+    factory = parallel_wrapper_fn(make_env(raw_env))
+    return type("module", (), {"__name__": name, "parallel_env": staticmethod(factory)})
+
+
 def _omar_spread_module():
     """An mpe2 ``simple_spread`` whose reward is OMAR's (and CFCQL's) modified one.
 
@@ -187,9 +206,8 @@ def _omar_spread_module():
     damping, contacts and observations are mpe2's.
     """
     from gymnasium.utils import EzPickle
-    from mpe2._mpe_utils.simple_env import SimpleEnv, make_env
+    from mpe2._mpe_utils.simple_env import SimpleEnv
     from mpe2.simple_spread.simple_spread import Scenario
-    from pettingzoo.utils.conversions import parallel_wrapper_fn
 
     OmarWorld = _omar_world_class()
 
@@ -218,7 +236,7 @@ def _omar_spread_module():
                     1 for a in world.agents if a is not agent and self.is_collision(a, agent))
             return rew
 
-    class raw_env(SimpleEnv, EzPickle):  # noqa: N801  (PettingZoo's naming)
+    class raw_env(OmarForceActions, SimpleEnv, EzPickle):  # noqa: N801  (PettingZoo's naming)
         def __init__(self, N: int = 3, max_cycles: int = 25, continuous_actions: bool = False,
                      render_mode: str | None = None):
             EzPickle.__init__(self, N=N, max_cycles=max_cycles,
@@ -233,16 +251,7 @@ def _omar_spread_module():
             if continuous_actions:  # OMAR's 2-D force (spread's agents are silent)
                 _force_spaces(self)
 
-        def _set_action(self, action, agent, action_space, time=None):
-            if self.continuous_actions and agent.movable:
-                action = _force_as_five(action)
-            super()._set_action(action, agent, action_space, time)
-
-    class module:  # what MPETask expects of an mpe2 module
-        __name__ = "mpe2.simple_spread_v3 (OMAR reward)"
-        parallel_env = staticmethod(parallel_wrapper_fn(make_env(raw_env)))
-
-    return module
+    return _as_module(raw_env, "mpe2.simple_spread_v3 (OMAR reward)")
 
 
 def _omar_tag_module():
@@ -250,13 +259,11 @@ def _omar_tag_module():
     force actions and the original MPE's integration order, as ``mpe/spread-omar`` has:
     the predator-prey task CFCQL trained on (3 predators, 1 faster prey, 2 obstacles;
     every agent silent)."""
-    from mpe2._mpe_utils.simple_env import make_env
     from mpe2.simple_tag.simple_tag import raw_env as TagEnv
-    from pettingzoo.utils.conversions import parallel_wrapper_fn
 
     OmarWorld = _omar_world_class()
 
-    class raw_env(TagEnv):  # noqa: N801  (PettingZoo's naming)
+    class raw_env(OmarForceActions, TagEnv):  # noqa: N801  (PettingZoo's naming)
         def __init__(self, **kwargs):
             super().__init__(**kwargs)
             self.world.__class__ = OmarWorld  # same state, OMAR's integration order
@@ -264,16 +271,7 @@ def _omar_tag_module():
             if self.continuous_actions:
                 _force_spaces(self)
 
-        def _set_action(self, action, agent, action_space, time=None):
-            if self.continuous_actions and agent.movable:
-                action = _force_as_five(action)
-            super()._set_action(action, agent, action_space, time)
-
-    class module:  # what MPETask expects of an mpe2 module
-        __name__ = "mpe2.simple_tag_v3 (OMAR actions and physics)"
-        parallel_env = staticmethod(parallel_wrapper_fn(make_env(raw_env)))
-
-    return module
+    return _as_module(raw_env, "mpe2.simple_tag_v3 (OMAR actions and physics)")
 
 
 def _omar_world_module():
@@ -294,9 +292,8 @@ def _omar_world_module():
       ``mpe/spread-omar`` and ``mpe/tag-omar`` have.
     """
     from gymnasium.utils import EzPickle
-    from mpe2._mpe_utils.simple_env import SimpleEnv, make_env
+    from mpe2._mpe_utils.simple_env import SimpleEnv
     from mpe2.simple_world_comm.simple_world_comm import ExtendedWorld, Scenario
-    from pettingzoo.utils.conversions import parallel_wrapper_fn
 
     class OmarExtendedWorld(_omar_world_class(), ExtendedWorld):
         """simple_world_comm's world (food, forests) with OMAR's integration order."""
@@ -341,7 +338,7 @@ def _omar_world_module():
                       for f in world.forests]
             return np.concatenate(parts)
 
-    class raw_env(SimpleEnv, EzPickle):  # noqa: N801  (PettingZoo's naming)
+    class raw_env(OmarForceActions, SimpleEnv, EzPickle):  # noqa: N801  (PettingZoo's naming)
         def __init__(self, max_cycles: int = 25, continuous_actions: bool = False,
                      render_mode: str | None = None):
             EzPickle.__init__(self, max_cycles=max_cycles,
@@ -355,16 +352,8 @@ def _omar_world_module():
             if continuous_actions:
                 _force_spaces(self)
 
-        def _set_action(self, action, agent, action_space, time=None):
-            if self.continuous_actions and agent.movable:
-                action = _force_as_five(action)
-            super()._set_action(action, agent, action_space, time)
-
-    class module:  # what MPETask expects of an mpe2 module
-        __name__ = "mpe2.simple_world_comm_v3 world, OMAR's simple_world cast and rules"
-        parallel_env = staticmethod(parallel_wrapper_fn(make_env(raw_env)))
-
-    return module
+    return _as_module(raw_env,
+                      "mpe2.simple_world_comm_v3 world, OMAR's simple_world cast and rules")
 
 
 class MPESpreadOmar(MPESpread):
