@@ -1,4 +1,5 @@
-"""mpe/spread-omar: mpe2's spread world with OMAR's cooperative-navigation reward."""
+"""OMAR's MPE tasks on mpe2: spread-omar[-nN] (OMAR's cooperative-navigation reward),
+tag-omar and world-omar (CFCQL's tag and world), with OMAR's 2-D force and physics."""
 
 from __future__ import annotations
 
