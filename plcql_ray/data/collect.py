@@ -25,6 +25,9 @@ QUALITIES = ("random", "medium-replay", "medium", "expert")
 ALL_QUALITIES = (*QUALITIES, "mixed")
 
 
+BEHAVIOUR_STREAM = 1  # spawn key of the behaviour policy's RNG stream in `collect`
+
+
 def empty_card(task: Task, quality: str, behaviour_policy: str, seed: int | None) -> DatasetCard:
     spec = task.spec
     return DatasetCard(
@@ -144,7 +147,10 @@ def collect(
         card.generator["behaviour"] = facts
         if refs:  # the references measured with the very bundle that generates the data
             card.reference_returns = {"random": refs["random"], "expert": refs["expert"]}
-    rng = np.random.default_rng(seed)
+    # the behaviour's own stream, apart from the env's: one generator seeded with `seed`
+    # for both drew the first episode's first random actions equal to the agents' and
+    # landmarks' start positions (the env's reset draws them from default_rng(seed) too)
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(BEHAVIOUR_STREAM,)))
     tenv = task_env(task)
     total = sum(n for _, n in segments)
     with (

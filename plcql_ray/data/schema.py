@@ -12,6 +12,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
+from collections.abc import Sequence
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from typing import Any
 
@@ -256,6 +258,22 @@ def to_numpy(array: pa.Array | pa.ChunkedArray, col: Column) -> np.ndarray:
     storage = array.storage if isinstance(array, pa.ExtensionArray) else array
     flat = storage.flatten().to_numpy(zero_copy_only=False)
     return flat.reshape((len(array), *col.shape))
+
+
+def content_sha256(cols: dict[str, np.ndarray], columns: Sequence[Column]) -> str:
+    """SHA-256 of a shard's decoded values: per column (in ``columns``' order) its name,
+    little-endian dtype and shape, then its bytes. Independent of the Parquet encoding
+    (pyarrow version, compression, page layout), so two builds with different file
+    checksums can still be shown to hold the same numbers."""
+    h = hashlib.sha256()
+    for c in columns:
+        a = np.asarray(cols[c.name])
+        if a.dtype.byteorder == ">" or (a.dtype.byteorder == "=" and sys.byteorder == "big"):
+            a = a.astype(a.dtype.newbyteorder("<"))
+        a = np.ascontiguousarray(a)
+        h.update(f"{c.name}|{a.dtype.str}|{a.shape}\n".encode())
+        h.update(a.tobytes() if a.dtype != object else repr(a.tolist()).encode())
+    return h.hexdigest()
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:

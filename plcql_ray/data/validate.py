@@ -22,6 +22,7 @@ from plcql_ray.data.schema import (
     DatasetCard,
     DatasetError,
     columns_for,
+    content_sha256,
     sha256_file,
     to_numpy,
 )
@@ -91,6 +92,10 @@ def validate_dataset(path: str | Path, check_checksums: bool = True) -> DatasetC
         cols = {c.name: to_numpy(table.column(c.name), c) for c in expected}
         _check_values(cols, card, expected, where)
         shard_eps, shard_returns = _check_episodes(cols, card, where)
+        if (check_checksums and "content_sha256" in s
+                and content_sha256(cols, expected) != s["content_sha256"]):
+            raise DatasetError(f"{where}: content digest mismatch (values valid but not the "
+                               "ones card.json records: edited after writing?)")
         dup = episodes & shard_eps
         if dup:
             raise DatasetError(f"{where}: column 'episode_id': episode {min(dup)} spans shards")

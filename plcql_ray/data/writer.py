@@ -31,8 +31,10 @@ from plcql_ray.data.schema import (
     DatasetError,
     arrow_schema,
     columns_for,
+    content_sha256,
     sha256_file,
     to_arrow_array,
+    to_numpy,
 )
 from plcql_ray.data.validate import validate_dataset
 
@@ -210,6 +212,9 @@ class DatasetWriter:
                 table = pq.read_table(path).replace_schema_metadata(schema.metadata)
                 pq.write_table(table, path, compression=self.compression)
                 s["sha256"] = sha256_file(path)
+                s["content_sha256"] = content_sha256(
+                    {c.name: to_numpy(table.column(c.name), c) for c in self.columns},
+                    self.columns)
             card.shards = self._shards
             (self._tmp / CARD_FILE).write_text(card.to_json() + "\n")
 

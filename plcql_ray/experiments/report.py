@@ -141,15 +141,19 @@ def diagnostics(records: list[RunRecord], cells: list[Cell]) -> list[dict[str, A
     return out
 
 
-def dataset_digest(path: str) -> str | None:
-    """SHA-256 over the dataset's shard checksums (in order), from its card."""
+def dataset_digest(path: str, key: str = "sha256") -> str | None:
+    """SHA-256 over the dataset's shard checksums (in order), from its card; ``key``
+    "content_sha256": over the shards' decoded-value digests instead (None for cards
+    written before those were recorded)."""
     card = Path(path) / "card.json"
     if not card.exists():
         return None
     shards = json.loads(card.read_text()).get("shards") or []
+    if not shards or any(key not in s for s in shards):
+        return None
     h = hashlib.sha256()
     for s in shards:
-        h.update(f"{s['file']}:{s['sha256']}\n".encode())
+        h.update(f"{s['file']}:{s[key]}\n".encode())
     return h.hexdigest()
 
 
@@ -318,11 +322,13 @@ def write_report(directory: str | Path) -> Path:
              "of the mean over seeds (2,000 resamples); across tasks the IQM and the mean "
              "with 95% stratified-bootstrap CIs (rliable's definitions, "
              "`plcql_ray/experiments/stats.py`)", ""]
-    lines += ["## Datasets", "", "| task | quality | path | SHA-256 of shard checksums |",
-              "|---|---|---|---|"]
+    lines += ["## Datasets", "", "| task | quality | path | SHA-256 of shard checksums | "
+              "SHA-256 of the decoded values |", "|---|---|---|---|---|"]
     for key, path in meta.get("datasets", {}).items():
         t, q = key.split("|")
-        lines.append(f"| {t} | {q} | `{Path(path).name}` | `{dataset_digest(path) or '?'}` |")
+        content = dataset_digest(path, "content_sha256")
+        lines.append(f"| {t} | {q} | `{Path(path).name}` | `{dataset_digest(path) or '?'}` | "
+                     + (f"`{content}` |" if content else "— (card predates it) |"))
     lines += ["", "## Per task", "",
               "| task | quality | variant | seeds | score mean ± std | 95% CI | last | "
               "per-seed scores | CPU-h | GPU-h | status |",

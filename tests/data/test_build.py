@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from plcql_ray.data import cache, validate_dataset
@@ -84,3 +85,17 @@ def test_build_small_spread_meets_the_quality_order(tmp_path):
     assert score["expert"] > score["medium"] > score["random"]
     assert 30 <= score["medium"] <= 70
     assert score["random"] < score["medium-replay"] < score["medium"]
+
+
+def test_collect_draws_actions_apart_from_the_env_reset(tmp_path):
+    """The behaviour's RNG is its own stream: one generator seeded like the env's reset
+    made the first random actions equal the agents' start positions (obs[..., 2:4])."""
+    from plcql_ray.data.collect import collect
+    from plcql_ray.data.reader import load_arrays
+
+    collect("mpe/spread-omar", "random", 50, tmp_path / "r", seed=0, progress=False)
+    a = load_arrays(tmp_path / "r", columns=["actions", "obs"])
+    first, start = a["actions"][0], a["obs"][0][:, 2:4]
+    assert first.shape == start.shape == (3, 2)
+    assert np.abs(first - start).min() > 1e-3, (first, start)
+    assert np.abs(a["actions"]).max() <= 1.0

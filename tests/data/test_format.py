@@ -13,6 +13,7 @@ import pytest
 from plcql_ray.data import DatasetError, load_arrays, validate_dataset
 from plcql_ray.data.reader import iter_batches, read_dataset
 from plcql_ray.data.schema import CARD_METADATA_KEY, columns_for
+from plcql_ray.data.writer import DatasetWriter
 from tests.conftest import synthetic_card, synthetic_episode, write_synthetic
 
 
@@ -140,3 +141,31 @@ def test_ray_data_reader_matches_numpy_reader(tmp_path, ray_2cpu, discrete):
         assert got.shape == want[c.name].shape, c.name
         assert got.dtype == c.dtype, c.name
         np.testing.assert_array_equal(got, want[c.name], err_msg=c.name)
+
+
+def test_content_digest_ignores_the_encoding_and_sees_values(tmp_path):
+    """The decoded-value digest is the same for two encodings of the same numbers (the
+    file checksums differ), and differs when one value does."""
+    from plcql_ray.data.schema import columns_for, content_sha256, to_numpy
+
+    card = synthetic_card(episode_length=5)
+    rng = np.random.default_rng(3)
+    eps = [synthetic_episode(card, 5, rng, truncated=False) for _ in range(4)]
+    cards = []
+    for name, comp in (("z", "zstd"), ("s", "snappy")):
+        with DatasetWriter(tmp_path / name, synthetic_card(episode_length=5),
+                           shard_rows=8, compression=comp) as w:
+            for ep in eps:
+                w.add_episode(**ep)
+        cards.append(w.card)
+    z, s = cards
+    assert [x["sha256"] for x in z.shards] != [x["sha256"] for x in s.shards]
+    assert [x["content_sha256"] for x in z.shards] == [x["content_sha256"] for x in s.shards]
+    # the digest of the shard's arrays as the reader decodes them
+    cols = columns_for(z)
+    table = pq.read_table(tmp_path / "z" / z.shards[0]["file"])
+    arrays = {c.name: to_numpy(table.column(c.name), c) for c in cols}
+    assert content_sha256(arrays, cols) == z.shards[0]["content_sha256"]
+    arrays["reward"] = arrays["reward"].copy()
+    arrays["reward"][0] = np.nextafter(arrays["reward"][0], np.float32(np.inf))
+    assert content_sha256(arrays, cols) != z.shards[0]["content_sha256"]

@@ -285,3 +285,25 @@ def test_cli_list_shows_cached_datasets(tmp_path):
     line = next(ln for ln in out.splitlines() if ln.startswith("test/synthetic"))
     assert "random" in line and " 30 " in f" {line} " and "MiB" in line
     assert f"{card.returns['mean']:.2f}" in line
+
+
+def test_edited_value_with_a_mended_checksum(synthetic_dataset):
+    """A valid-looking edit (first state of an episode, nothing else depends on it) with
+    the file checksum recomputed is still caught: the decoded values' digest."""
+    path, _, _ = synthetic_dataset
+
+    def f(t):
+        s = _col(t, "state").copy()
+        s[0, 0] += 0.5
+        return _set_column(t, "state", s, Column("state", np.dtype("f4"), (10,)))
+
+    _rewrite_shard(path, f)
+    _expect(path, r"part-00000\.parquet: content digest mismatch")
+
+
+def test_card_without_content_digests_still_validates(synthetic_dataset):
+    """Cards written before the decoded-value digests existed."""
+    path, card, _ = synthetic_dataset
+    assert all(len(s["content_sha256"]) == 64 for s in card.shards)
+    _edit_card(path, lambda c: [s.pop("content_sha256") for s in c["shards"]])
+    assert validate_dataset(path).transitions == card.transitions

@@ -64,6 +64,11 @@ def test_smoke_experiment_runs_reports_and_resumes(tmp_path, spread_dataset):
         assert float(table[label]["cpu_hours"]) > 0
     md = (out / "results.md").read_text()
     assert "mean of its last 3 evaluations" in md and "SHA-256" in md
+    from plcql_ray.experiments.report import dataset_digest
+
+    digests = dataset_digest(spread_dataset), dataset_digest(spread_dataset, "content_sha256")
+    assert all(d and len(d) == 64 for d in digests)
+    assert f"`{digests[0]}` | `{digests[1]}` |" in md  # both digests in the datasets table
     assert (out / "curves_mpe-spread_random.png").stat().st_size > 10_000
 
     # --resume on a finished grid reruns nothing
