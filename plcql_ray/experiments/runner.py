@@ -148,8 +148,12 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
     grid_file = out / GRID_FILE
     if resume and grid_file.exists():
         before = json.loads(grid_file.read_text())
+        def key(c: dict) -> str:
+            return json.dumps(c, sort_keys=True)
+
         now = [c.to_dict() for c in exp.cells]
-        if before.get("cells") != now:
+        # as sets: grids started before the seed-major cell order resume unchanged
+        if sorted(map(key, before.get("cells") or [])) != sorted(map(key, now)):
             from plcql_ray.core.config import ConfigError
 
             raise ConfigError(f"{grid_file}: the experiment file changed since this grid "

@@ -35,6 +35,22 @@ def test_shipped_files_expand_to_their_grids():
         "num_updates"] == 60
 
 
+def test_grid_is_seed_major():
+    """Every (task, quality, variant) at seed 0 before any at seed 1: a grid stopped part
+    way holds whole comparisons at the seeds it reached."""
+    t2 = load_experiment(ROOT / "experiments" / "table2_mpe.yaml")
+    per_seed = len(t2.tasks) * len(t2.variants)
+    seeds = [c.seed for c in t2.cells]
+    assert seeds == sorted(seeds) and len(t2.cells) == per_seed * len(t2.seeds)
+    first = t2.cells[:per_seed]
+    assert {c.seed for c in first} == {t2.seeds[0]}
+    assert len({(c.task, c.quality, c.label) for c in first}) == per_seed
+    # within a seed: the file's task order, then its variants
+    assert [(c.task, c.quality) for c in first[:len(t2.variants)]] == [t2.tasks[0]] * len(
+        t2.variants)
+    assert [c.label for c in first[:len(t2.variants)]] == list(t2.variants)
+
+
 @pytest.mark.parametrize("path", sorted((ROOT / "experiments").glob("*.yaml")),
                          ids=lambda p: p.name)
 def test_every_shipped_file_loads(path):
