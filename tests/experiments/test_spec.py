@@ -28,7 +28,7 @@ def test_shipped_files_expand_to_their_grids():
     assert c.trial["dataset_scale"] == "small"
     t2 = load_experiment(ROOT / "experiments" / "table2_mpe.yaml")
     alpha = {(c.task, c.quality): c.training["alpha"] for c in t2.cells}
-    assert alpha[("mpe/world", "medium")] == 0.32 and alpha[("mpe/spread-omar", "medium")] == 5.0
+    assert alpha[("mpe/world-omar", "medium")] == 0.32 and alpha[("mpe/spread-omar", "medium")] == 5.0
     hc = load_experiment(ROOT / "experiments" / "table2_halfcheetah.yaml")
     assert all(c.trial["eval_episodes"] >= 10 for c in hc.cells)
     assert load_experiment(ROOT / "experiments" / "smoke.yaml").cells[0].trial[
@@ -64,6 +64,15 @@ def test_table2_spread_omar_file_is_table2s_spread_omar_rows():
     part = load_experiment(ROOT / "experiments" / "table2_mpe_spread_omar.yaml")
     want = {c.name: (c.training, c.trial) for c in full.cells if c.task == "mpe/spread-omar"}
     assert {c.name: (c.training, c.trial) for c in part.cells} == want
+
+
+def test_table2_tag_world_file_is_table2s_tag_and_world_rows():
+    full = load_experiment(ROOT / "experiments" / "table2_mpe.yaml")
+    part = load_experiment(ROOT / "experiments" / "table2_mpe_tag_world_omar.yaml")
+    want = {c.name: (c.training, c.trial) for c in full.cells
+            if c.task in ("mpe/tag-omar", "mpe/world-omar")}
+    assert {c.name: (c.training, c.trial) for c in part.cells} == want
+    assert len(want) == 2 * 4 * 3 * 5
 
 
 def test_paper_protocol_uses_cfcqls_budgets():
