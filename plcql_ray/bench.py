@@ -179,7 +179,7 @@ def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
     pen = _median_ms(penalty_phase, max(3, reps // 2), device)
 
     def actor_phase():
-        up._actor_loss(b, a_enc).backward()
+        up._actor_loss(b, a_enc)[0].backward()
         up.nets.zero_grad(set_to_none=True)
 
     act = _median_ms(actor_phase, max(3, reps // 2), device)

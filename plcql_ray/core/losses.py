@@ -157,6 +157,21 @@ def actor_loss_continuous(q1_cf: torch.Tensor, pre_tanh: torch.Tensor, act_mask:
     return -weighted_mean(q1_cf, row_weights) + reg * per_agent.sum()
 
 
+SATURATION_MARGIN = 0.01  # within 1% of the action range from a bound: |tanh| >= 0.98
+
+
+def action_saturation(pre_tanh: torch.Tensor, act_mask: torch.Tensor,
+                      margin: float = SATURATION_MARGIN) -> torch.Tensor:
+    """Fraction of the agents' true action components within ``margin`` of the action
+    range from a bound (a diagnostic, no gradient): the action is
+    low + (tanh(x) + 1) / 2 (high - low), so that is |tanh(x)| >= 1 - 2 margin, where
+    tanh's gradient has all but vanished. pre_tanh (..., n, A); act_mask (n, A)."""
+    with torch.no_grad():
+        at = (torch.tanh(pre_tanh).abs() >= 1.0 - 2.0 * margin).to(pre_tanh.dtype)
+        m = act_mask.to(pre_tanh.dtype).expand_as(at)
+        return (at * m).sum() / m.sum().clamp_min(1.0)
+
+
 def actor_loss_discrete(logits: torch.Tensor, q1_all: torch.Tensor,
                         entropy_coef: float = 0.0, row_weights: torch.Tensor | None = None
                         ) -> tuple[torch.Tensor, torch.Tensor]:

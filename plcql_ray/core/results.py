@@ -26,6 +26,9 @@ class ActorPhase:
     updated: bool  # whether this update had an actor step (one per policy_delay)
     loss: torch.Tensor  # NaN on updates without an actor step
     grad_norm: torch.Tensor  # max over agents of the actor gradient norm before clipping
+    # fraction of the actors' action components within 1% of the range from a bound on
+    # the batch (losses.action_saturation); NaN without an actor step and on discrete tasks
+    saturation: torch.Tensor | float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -84,7 +87,7 @@ class UpdateResult:
                  "q/mean", "q/min", "q/max", "q/target_mean", "grad/critic_norm",
                  "grad/actor_norm_max", "par/policy_loss", "par/value_loss", "par/entropy",
                  "par/clip_frac", "par/mean_k", "par/expected_k", "par/u_q", "par/r_par",
-                 "par/w"]
+                 "par/w", "actor/saturation"]
         n = self.target.k_hist.shape[0]
         names += [f"par/k_frac_{i + 1}" for i in range(n)]
         if self.target.u_per_k is not None:
@@ -98,6 +101,7 @@ class UpdateResult:
             c.td, c.penalty, c.td + c.penalty, a.loss, c.q_mean, c.q_min, c.q_max,
             c.target_mean, c.grad_norm, a.grad_norm, p.policy_loss, p.value_loss, p.entropy,
             p.clip_frac, t.mean_k, p.expected_k, p.u_q, p.r_par, p.w,
+            torch.as_tensor(a.saturation, device=c.td.device),
         ]).float()
         parts = [scalars, t.k_hist.float()]
         if t.u_per_k is not None:
@@ -115,7 +119,8 @@ class UpdateResult:
         ]).float()
 
     def metrics(self) -> dict[str, float]:
-        """Flat metrics with stable prefixes (losses/, q/, grad/, par/, spacql/, perf/)."""
+        """Flat metrics with stable prefixes (losses/, q/, grad/, actor/, par/, spacql/,
+        perf/)."""
         d = dict(zip(self.metric_names(), self.metric_vector().tolist()))
         d["perf/target_evals_per_transition"] = float(self.target.evals_per_transition)
         return d

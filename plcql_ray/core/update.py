@@ -227,10 +227,10 @@ class PLCQLUpdater:
                                     form=cfg.bandit_reward)
 
         # (4) delayed actor step; then all targets move once -------------------------------
-        actor_loss, actor_norm = nan, nan
+        actor_loss, actor_norm, saturation = nan, nan, nan
         if actor_round:
             self.actor_opt.zero_grad(set_to_none=True)
-            actor_loss = self._actor_loss(b, a_enc)
+            actor_loss, saturation = self._actor_loss(b, a_enc)
             actor_loss.backward()
             actor_norm = self._step(self.actor_opt, list(nets.actor.parameters()), "actor")
             _polyak(nets.actor_target, nets.actor, cfg.tau)
@@ -272,7 +272,7 @@ class PLCQLUpdater:
                                    q_min=qd.min(), q_max=qd.max(), target_mean=y.mean(),
                                    grad_norm=critic_norm),
                 actor=ActorPhase(updated=actor_round, loss=actor_loss.detach(),
-                                 grad_norm=actor_norm),
+                                 grad_norm=actor_norm, saturation=saturation),
                 par=ParPhase(policy_loss=pg_loss.detach(), value_loss=v_loss.detach(),
                              entropy=par_ent, clip_frac=clip_frac.detach(),
                              expected_k=expected_k, u_q=u_mean, r_par=r_par.mean(),
@@ -604,8 +604,10 @@ class PLCQLUpdater:
             total = total + part.detach()
         return total
 
-    def _actor_loss(self, b: Batch, a_enc: torch.Tensor) -> torch.Tensor:
-        """Each agent maximises Q_1(s, a_i = pi_i(o_i), a_-i from the dataset)."""
+    def _actor_loss(self, b: Batch, a_enc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each agent maximises Q_1(s, a_i = pi_i(o_i), a_-i from the dataset). -> (loss,
+        the fraction of the actors' action components at a bound on this batch; NaN on
+        discrete tasks)."""
         nets, cfg = self.nets, self.cfg
         first = slice(0, 1)
         m = cfg.sampled_agents("actor_agents", self.spec.n_agents)
@@ -616,14 +618,16 @@ class PLCQLUpdater:
             with torch.no_grad():
                 q1 = nets.critic.counterfactual_onehot(b.state, a_enc, first)[0]  # (n, B, K)
             loss, _ = L.actor_loss_discrete(logits, q1.transpose(0, 1), cfg.actor_entropy)
-            return loss
+            return loss, torch.full((), float("nan"), device=self.device)
         act, pre = nets.actor(b.obs)  # (B, n, A)
         cand = act.transpose(0, 1).unsqueeze(2)  # (n, B, 1, A)
         q1 = nets.critic.counterfactual(b.state, a_enc, cand, first, detach=True)  # (1,n,B,1)
-        return L.actor_loss_continuous(q1[0, :, :, 0], pre, self.act_mask, cfg.actor_reg,
-                                       cfg.actor_reg_on)
+        return (L.actor_loss_continuous(q1[0, :, :, 0], pre, self.act_mask, cfg.actor_reg,
+                                        cfg.actor_reg_on),
+                L.action_saturation(pre, self.act_mask))
 
-    def _actor_loss_sampled(self, b: Batch, a_enc: torch.Tensor, m: int) -> torch.Tensor:
+    def _actor_loss_sampled(self, b: Batch, a_enc: torch.Tensor, m: int
+                            ) -> tuple[torch.Tensor, torch.Tensor]:
         """The actor loss over m agents drawn per transition: unbiased for the mean over
         agents, with m critic rows per transition instead of n. The rows are grouped by
         agent as the sampled penalty's are (``L.agent_rows``): every actor gets about
@@ -641,15 +645,16 @@ class PLCQLUpdater:
                 q1 = nets.critic.counterfactual_rows(s_rows, a_rows, None, first,
                                                      stats=stats)[0]
             loss, _ = L.actor_loss_discrete(logits, q1, cfg.actor_entropy, rows.weight)
-            return loss
+            return loss, torch.full((), float("nan"), device=self.device)
         act, pre = nets.actor(b.obs)  # (B, n, A)
         cand = act[idx, agents].unsqueeze(2)  # (n, R, 1, A)
         stats = nets.critic.stats_rows(s_rows, a_rows, cand, valid=rows.weight > 0) \
             if nets.critic.uses_batch_stats else None  # padding slots excluded
         q1 = nets.critic.counterfactual_rows(s_rows, a_rows, cand, first, detach=True,
                                              stats=stats)
-        return L.actor_loss_continuous(q1[0, :, :, 0], pre, self.act_mask, cfg.actor_reg,
-                                       cfg.actor_reg_on, rows.weight)
+        return (L.actor_loss_continuous(q1[0, :, :, 0], pre, self.act_mask, cfg.actor_reg,
+                                        cfg.actor_reg_on, rows.weight),
+                L.action_saturation(pre, self.act_mask))  # every agent's, on the batch
 
     # ---- checkpointing -----------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

@@ -113,12 +113,13 @@ def read_trial(trial_dir: Path) -> RunRecord | None:
 # learner metrics whose end-of-run values explain a score: the PAR policy's k, the
 # critic's values against the evaluated return, the penalty's share of the critic loss
 DIAGNOSTICS = ("par/expected_k", "q/mean", "q/target_mean", "losses/critic_td",
-               "losses/penalty", "losses/critic")
+               "losses/penalty", "losses/critic", "actor/saturation")
 
 
 def diagnostics(records: list[RunRecord], cells: list[Cell]) -> list[dict[str, Any]]:
     """Per (task, quality, label): the mean over finished seeds of each run's final
-    E[k|s'], Q mean, TD loss, penalty and the penalty's share of the critic loss."""
+    E[k|s'], Q mean, TD loss, penalty, the penalty's share of the critic loss and the
+    fraction of the actors' action components at a bound."""
     order = list(dict.fromkeys((c.task, c.quality, c.label) for c in cells))
     out = []
     for key in order:
@@ -137,7 +138,8 @@ def diagnostics(records: list[RunRecord], cells: list[Cell]) -> list[dict[str, A
                     "expected_k": avg("par/expected_k"), "q_mean": avg("q/mean"),
                     "eval_return": avg("eval/return_mean"), "td": avg("losses/critic_td"),
                     "penalty": avg("losses/penalty"),
-                    "penalty_share": float(np.mean(share)) if share else math.nan})
+                    "penalty_share": float(np.mean(share)) if share else math.nan,
+                    "saturation": avg("actor/saturation")})
     return out
 
 
@@ -355,14 +357,19 @@ def write_report(directory: str | Path) -> Path:
                   "E[k | s']: the PAR policy's expected agents replaced (fixed for the "
                   "other variants); Q mean: the critic on dataset (s, a) (training reward "
                   "scale, per step discounted) beside the evaluated episode return; penalty "
-                  "share: the conservative penalty's part of the critic loss.", "",
+                  "share: the conservative penalty's part of the critic loss; at a bound: the "
+                  "fraction of the actors' action components within 1% of the range from a "
+                  "bound on the training batches (continuous tasks; where tanh's gradient "
+                  "has vanished).", "",
                   "| task | quality | variant | E[k \\| s'] | Q mean | eval return | TD loss | "
-                  "penalty | penalty share |", "|---|---|---|---|---|---|---|---|---|"]
+                  "penalty | penalty share | at a bound |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for g in diag:
             lines.append(f"| {g['task']} | {g['quality']} | {g['variant']} | "
                          f"{_fmt(g['expected_k'], 2)} | {_fmt(g['q_mean'], 2)} | "
                          f"{_fmt(g['eval_return'], 2)} | {_fmt(g['td'], 3)} | "
-                         f"{_fmt(g['penalty'], 3)} | {_fmt(g['penalty_share'], 2)} |")
+                         f"{_fmt(g['penalty'], 3)} | {_fmt(g['penalty_share'], 2)} | "
+                         f"{_fmt(g['saturation'], 3)} |")
     total_cpu = sum(r["cpu_hours"] for r in rows)
     total_gpu = sum(r["gpu_hours"] for r in rows)
     lines += ["", f"Compute: {total_cpu:.2f} CPU-hours, {total_gpu:.2f} GPU-hours "

@@ -79,7 +79,7 @@ def test_full_replacement_overestimates_ood_joint_action_par_does_not():
         _additive_critic(up)
         for _ in range(60):  # the real actor loss, critic frozen
             up.actor_opt.zero_grad()
-            up._actor_loss(b, torch.nn.functional.one_hot(b.actions, 2).float()).backward()
+            up._actor_loss(b, torch.nn.functional.one_hot(b.actions, 2).float())[0].backward()
             up.actor_opt.step()
         up.nets.actor_target.load_state_dict(up.nets.actor.state_dict())
         greedy = up.nets.act(torch.zeros(1, 2, 2))

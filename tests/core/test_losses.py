@@ -185,3 +185,14 @@ def test_value_loss_and_advantage_normalisation():
     a = L.normalise_advantage(t([1.0, 2.0, 3.0, 100.0]), torch.tensor([True, True, True, False]))
     np.testing.assert_allclose(a[:3].numpy(), (np.array([1, 2, 3]) - 2) / np.std([1, 2, 3]),
                                rtol=1e-5)
+
+
+def test_action_saturation_hand_values():
+    """Components with |tanh(x)| >= 0.98 (within 1% of the range from a bound) over true
+    dims only: agent 0 has 2 true dims, agent 1 one (its second is padding)."""
+    x = torch.tensor([[[3.0, -0.1], [-5.0, 9.0]],
+                      [[0.0, -2.4], [2.2, 9.0]]])  # (B=2, n=2, A=2)
+    mask = torch.tensor([[1.0, 1.0], [1.0, 0.0]])
+    # tanh: 3 -> 0.995 (at), -0.1 (no), -5 (at), 0 (no), -2.4 -> 0.984 (at), 2.2 -> 0.976 (no)
+    assert float(L.action_saturation(x, mask)) == pytest.approx(3 / 6)
+    assert float(L.action_saturation(x, mask, margin=0.02)) == pytest.approx(4 / 6)

@@ -164,12 +164,12 @@ def test_sampled_penalty_gradient_sums_its_chunks_exactly():
 def test_sampled_actor_loss_is_unbiased_and_routes_gradients_to_chosen_agents():
     b = random_batch(SPEC, 8)
     a = _encode(b.actions, SPEC)
-    exact = float(_updater(SPEC)._actor_loss(b, a).detach())
+    exact = float(_updater(SPEC)._actor_loss(b, a)[0].detach())
     # many draws of the update's sampler average to the exact loss (the regulariser is
     # over all agents in both; only the Q term is sampled)
     up = _updater(SPEC, actor_agents=1)
     with torch.no_grad():
-        vals = torch.tensor([float(up._actor_loss(b, a)) for _ in range(600)])
+        vals = torch.tensor([float(up._actor_loss(b, a)[0]) for _ in range(600)])
     se = float(vals.std()) / math.sqrt(len(vals))
     assert float(vals.std()) > 0 and abs(float(vals.mean()) - exact) < 4 * se
     # gradients (regulariser off, it reaches every actor): exactly the drawn agents'
@@ -181,7 +181,7 @@ def test_sampled_actor_loss_is_unbiased_and_routes_gradients_to_chosen_agents():
     chosen = {i for i in range(N) if float(rows.weight[i].sum()) > 0}
     up.gen.manual_seed(7)  # the update's sampler makes the same draw
     up.nets.zero_grad(set_to_none=True)
-    up._actor_loss(b, a).backward()
+    up._actor_loss(b, a)[0].backward()
     assert all(p.grad is None or float(p.grad.abs().sum()) == 0
                for p in up.nets.critic.parameters())
     w_first = up.nets.actor.net.layers[0].weight.grad  # one block per agent

@@ -225,3 +225,26 @@ def test_penalty_against_an_independent_oracle(sampling):
                         vals.append(float(q) - float(logd[i, t, m]))
                     total += lam[i] * float(np.log(np.sum(np.exp(vals))))  # LSE_i, T = 1
     assert fast == pytest.approx(total / B, rel=1e-4)
+
+
+@pytest.mark.parametrize("actor_agents", ["all", 1])
+def test_actor_saturation_metric_counts_components_at_a_bound(actor_agents):
+    """actor/saturation: the fraction of the actors' true action components with
+    |tanh| >= 0.98 on the update's batch (before the actor step), against NumPy; NaN on
+    updates without an actor step."""
+    import numpy as np
+
+    up = PLCQLUpdater(_cfg(variant="k-n", policy_delay=2, actor_agents=actor_agents), SPEC,
+                      seed=3)
+    with torch.no_grad():  # a wide output layer: some components at the bounds, not all
+        up.nets.actor.net.layers[-1].weight.mul_(2000.0)
+    b = random_batch(SPEC, 64)
+    assert math.isnan(up.update(b).metrics()["actor/saturation"])  # no actor step
+    with torch.no_grad():
+        _, pre = up.nets.actor(b.obs)
+    t = np.abs(np.tanh(pre.numpy()))
+    mask = up.act_mask.numpy().astype(bool)  # (n, A) true dims
+    want = float((t >= 0.98)[:, mask].mean())
+    assert 0.05 < want < 0.95
+    got = up.update(b).metrics()["actor/saturation"]
+    assert got == pytest.approx(want, abs=1e-6)

@@ -28,7 +28,8 @@ def test_shipped_files_expand_to_their_grids():
     assert c.trial["dataset_scale"] == "small"
     t2 = load_experiment(ROOT / "experiments" / "table2_mpe.yaml")
     alpha = {(c.task, c.quality): c.training["alpha"] for c in t2.cells}
-    assert alpha[("mpe/world-omar", "medium")] == 0.32 and alpha[("mpe/spread-omar", "medium")] == 5.0
+    assert alpha[("mpe/world-omar", "medium")] == 0.32
+    assert alpha[("mpe/spread-omar", "medium")] == 5.0
     hc = load_experiment(ROOT / "experiments" / "table2_halfcheetah.yaml")
     assert all(c.trial["eval_episodes"] >= 10 for c in hc.cells)
     assert load_experiment(ROOT / "experiments" / "smoke.yaml").cells[0].trial[
