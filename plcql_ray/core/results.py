@@ -28,7 +28,7 @@ class ActorPhase:
     grad_norm: torch.Tensor  # max over agents of the actor gradient norm before clipping
     # fraction of the actors' action components within 1% of the range from a bound on
     # the batch (losses.action_saturation); NaN without an actor step and on discrete tasks
-    saturation: torch.Tensor | float = float("nan")
+    saturation: torch.Tensor
 
 
 @dataclass(frozen=True)
@@ -101,7 +101,7 @@ class UpdateResult:
             c.td, c.penalty, c.td + c.penalty, a.loss, c.q_mean, c.q_min, c.q_max,
             c.target_mean, c.grad_norm, a.grad_norm, p.policy_loss, p.value_loss, p.entropy,
             p.clip_frac, t.mean_k, p.expected_k, p.u_q, p.r_par, p.w,
-            torch.as_tensor(a.saturation, device=c.td.device),
+            a.saturation,
         ]).float()
         parts = [scalars, t.k_hist.float()]
         if t.u_per_k is not None:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import sys
 from collections.abc import Sequence
 from dataclasses import MISSING, asdict, dataclass, field, fields
 from typing import Any
@@ -266,13 +265,10 @@ def content_sha256(cols: dict[str, np.ndarray], columns: Sequence[Column]) -> st
     (pyarrow version, compression, page layout), so two builds with different file
     checksums can still be shown to hold the same numbers."""
     h = hashlib.sha256()
-    for c in columns:
-        a = np.asarray(cols[c.name])
-        if a.dtype.byteorder == ">" or (a.dtype.byteorder == "=" and sys.byteorder == "big"):
-            a = a.astype(a.dtype.newbyteorder("<"))
-        a = np.ascontiguousarray(a)
+    for c in columns:  # every column is numeric or bool (columns_for)
+        a = np.ascontiguousarray(cols[c.name], dtype=c.dtype.newbyteorder("<"))
         h.update(f"{c.name}|{a.dtype.str}|{a.shape}\n".encode())
-        h.update(a.tobytes() if a.dtype != object else repr(a.tolist()).encode())
+        h.update(a.tobytes())
     return h.hexdigest()
 
 

@@ -203,7 +203,7 @@ def load_experiment(path: str | Path) -> Experiment:
     if bad:
         raise ConfigError(f"{where}: trial: unknown key(s) {bad}; known: {sorted(TRIAL_KEYS)}")
 
-    cells = []
+    grid = []  # (task, quality, label, training, trial) per task and variant
     for task, quality in tasks:
         run = {**TRIAL_KEYS, **protocol.settings(task), **trial,
                "dataset": task_datasets.get((task, quality))}
@@ -221,12 +221,12 @@ def load_experiment(path: str | Path) -> Experiment:
                 CoreConfig.from_dict(train).validate()
             except ConfigError as e:
                 raise ConfigError(f"{where}: variants.{label}: {e}") from None
-            cells.append((task, quality, str(label), train, run))
+            grid.append((task, quality, str(label), train, run))
     # seed-major: the whole grid at seed 0 first, then at seed 1, ...: a grid stopped
     # part way (a session's time, a cluster's budget) holds every cell's comparison at the
     # seeds it reached, not all seeds of its first variants only
     cells = [Cell(task, quality, label, int(seed), train, dict(run))
-             for seed in seeds for task, quality, label, train, run in cells]
+             for seed in seeds for task, quality, label, train, run in grid]
     return Experiment(name=str(y.get("name", path.stem)), path=where, protocol=protocol,
                       seeds=list(seeds), tasks=tasks, variants=variants, training=training,
                       trial=trial, cells=cells)
