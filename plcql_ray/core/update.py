@@ -42,30 +42,48 @@ from plcql_ray.core.spec import AgentSpec
 GradHook = Callable[[list[nn.Parameter]], None]
 
 
+def ppo_epoch_loss(par: PARPolicy, context: torch.Tensor, k: torch.Tensor,
+                   logp_old: torch.Tensor, adv: torch.Tensor, r_par: torch.Tensor,
+                   valid: torch.Tensor | None, clip: float, entropy: float
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One PPO pass's loss: clipped surrogate + value loss - entropy bonus.
+
+    Returns (total, policy loss, value loss, clip fraction). A function of its tensors
+    alone, so ``torch.compile`` can fuse its elementwise work (``PLCQLUpdater``)."""
+    logits = par.logits(context)
+    logp = torch.log_softmax(logits, -1).gather(1, (k - 1)[:, None])[:, 0]
+    pg_loss, clip_frac = L.ppo_clip_loss(logp, logp_old, adv, clip, valid)
+    v_loss = L.value_loss(par.v(context), r_par, valid)
+    ent = L.masked_mean(L.categorical_entropy(logits), valid)
+    return pg_loss + v_loss - entropy * ent, pg_loss, v_loss, clip_frac
+
+
+PPOLoss = Callable[..., tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
+
+
 def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Tensor,
                    k: torch.Tensor, logp_old: torch.Tensor, r_par: torch.Tensor,
                    valid: torch.Tensor | None, cfg: CoreConfig,
-                   step: Callable[[], None] | None = None
+                   step: Callable[[], None] | None = None,
+                   loss_fn: PPOLoss = ppo_epoch_loss,
                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """[PLCQL Alg. 1 l.19, 26-27] PPO on the contextual bandit over k, plus the value baseline.
 
     context (B, S) = s'; k (B,) in 1..n; logp_old (B,); r_par (B,) bandit reward; valid
     (B,) rows whose k was drawn from pi_par. No transitions, so no GAE or discounting:
-    A = r_par - V_par(s'), normalised over the batch. Returns the last epoch's
-    (policy loss, value loss, clip fraction), detached.
+    A = r_par - V_par(s'), normalised over the batch. ``loss_fn``: ``ppo_epoch_loss`` or
+    its compiled form. Returns the last epoch's (policy loss, value loss, clip fraction),
+    detached.
     """
     with torch.no_grad():
         adv = r_par - par.v(context)
         if cfg.normalize_advantage:
             adv = L.normalise_advantage(adv, valid)
     for _ in range(cfg.ppo_epochs):
-        logits = par.logits(context)
-        logp = torch.log_softmax(logits, -1).gather(1, (k - 1)[:, None])[:, 0]
-        pg_loss, clip_frac = L.ppo_clip_loss(logp, logp_old, adv, cfg.ppo_clip, valid)
-        v_loss = L.value_loss(par.v(context), r_par, valid)
-        ent = L.masked_mean(L.categorical_entropy(logits), valid)
+        total, pg_loss, v_loss, clip_frac = loss_fn(par, context, k, logp_old, adv, r_par,
+                                                    valid, cfg.ppo_clip, cfg.par_entropy)
         opt.zero_grad(set_to_none=True)
-        (pg_loss + v_loss - cfg.par_entropy * ent).backward()
+        total.backward()
         step() if step is not None else opt.step()
     return pg_loss.detach(), v_loss.detach(), clip_frac.detach()
 
@@ -178,6 +196,8 @@ class PLCQLUpdater:
         self.reference = reference
         self._penalty_fns: dict[tuple[str, bool], Callable[..., torch.Tensor]] = {}
         self._compile_s = 0.0  # seconds the first compiled penalty call took
+        self._ppo_compiled: PPOLoss | None = None  # ppo_epoch_loss, compiled (``compiled``)
+        self._ppo_compile_s = 0.0
         # resolved speed settings (``prepare``); explicit settings resolve without measuring
         self.speed: SPEED.SpeedChoice | None = None
         self.num_updates = 0
@@ -243,6 +263,7 @@ class PLCQLUpdater:
             pg_loss, v_loss, clip_frac = par_ppo_update(
                 nets.par, self.par_opt, b.next_state, k, logp_old, r_par, b.has_next, cfg,
                 step=lambda: self._step(self.par_opt, list(nets.par.parameters()), "par"),
+                loss_fn=self._ppo_loss_fn(),
             )
 
         # (6) metrics, left on the device ---------------------------------------------------
@@ -377,12 +398,50 @@ class PLCQLUpdater:
         return self.speed
 
     def prepare_compiled(self, batch_size: int) -> None:
-        """Compile the penalty now (not in the first update) where it is to run compiled."""
+        """Compile the penalty and the PPO loss now (not in the first update) where they
+        are to run compiled."""
         if self.compiled and (self.penalty_precision, True) not in self._penalty_fns:
             self.measure_penalty(batch_size, self.penalty_precision, True, reps=1)
-        if self._compile_s and self.speed is not None:
+        if self.compiled and self.cfg.uses_par_policy and self._ppo_compiled is None:
+            self._warm_ppo(batch_size)
+        measured = {}
+        if self._compile_s:
+            measured["compile_s"] = self._compile_s
+        if self._ppo_compile_s:
+            measured["ppo_compile_s"] = self._ppo_compile_s
+        if measured and self.speed is not None:
             self.speed = dataclasses.replace(self.speed, measured={
-                **self.speed.measured, "compile_s": self._compile_s})
+                **self.speed.measured, **measured})
+
+    def _ppo_loss_fn(self) -> PPOLoss:
+        """The PPO loss the update runs: compiled where the penalty is (``compile``)."""
+        if not self.compiled or self.reference:
+            return ppo_epoch_loss
+        if self._ppo_compiled is None:
+            self._ppo_compiled = torch.compile(ppo_epoch_loss, dynamic=False)
+        return self._ppo_compiled
+
+    def _warm_ppo(self, batch_size: int) -> None:
+        """Compile the PPO loss on random inputs of the update's shapes: one forward and
+        backward on the PAR networks, whose gradients are then cleared (no optimiser
+        step, so parameters, optimiser state and the training RNG are untouched)."""
+        g = torch.Generator(device=self.device)
+        g.manual_seed(54321)
+        B, n, dev = batch_size, self.spec.n_agents, self.device
+        ctx = torch.randn((B, self.spec.state_dim), generator=g, device=dev)
+        k = torch.randint(1, n + 1, (B,), generator=g, device=dev)
+        logp_old = torch.full((B,), -float(np.log(n)), device=dev)
+        adv = torch.randn((B,), generator=g, device=dev)
+        r = torch.randn((B,), generator=g, device=dev)
+        valid = torch.ones((B,), dtype=torch.bool, device=dev)
+        fn = self._ppo_loss_fn()
+        _sync(dev)
+        t0 = time.perf_counter()
+        fn(self.nets.par, ctx, k, logp_old, adv, r, valid, self.cfg.ppo_clip,
+           self.cfg.par_entropy)[0].backward()
+        _sync(dev)
+        self._ppo_compile_s = time.perf_counter() - t0
+        self.nets.par.zero_grad(set_to_none=True)
 
     def set_speed(self, choice: SPEED.SpeedChoice | dict[str, Any]) -> None:
         """Adopt settings resolved elsewhere (a checkpoint, or rank 0 of several learners),
@@ -445,32 +504,43 @@ class PLCQLUpdater:
         mult = 3 if self.cfg.cql_sampling == "uniform+policy" else 1
         return self.cfg.cql_samples * (1 if self.cfg.penalty_form == "expectation" else mult)
 
-    def _cf_candidates(self, b: Batch, gen: torch.Generator | None = None
+    def _cf_candidates(self, b: Batch, gen: torch.Generator | None = None,
+                       idx: torch.Tensor | None = None
                        ) -> tuple[torch.Tensor, torch.Tensor | float]:
-        """Continuous penalty samples (n, B, M', A), agent-major, and log densities (n, B, M')."""
+        """Continuous penalty samples (n, X, M', A), agent-major, and log densities (n, X, M').
+
+        X = B: every agent at every transition (the exact term). ``idx`` (n, R): agent i's
+        candidates only at transitions ``idx[i]`` (the sampled term's rows), so X = R and
+        no random numbers are drawn for counterfactuals the estimator does not use."""
         cfg, g = self.cfg, (gen or self.gen)
-        B, n, A = b.size, self.spec.n_agents, self.spec.act_dim
+        n, A = self.spec.n_agents, self.spec.act_dim
+        X = b.size if idx is None else idx.shape[1]
         M = cfg.cql_samples
         low, high, mask = self.low, self.high, self.act_mask
         lo, hi, m = low[:, None, None], high[:, None, None], mask[:, None, None]  # (n,1,1,A)
+        agents = torch.arange(n, device=self.device)[:, None]
+
+        def policy(o: torch.Tensor) -> torch.Tensor:  # (n, X, 1, A)
+            pi = self.nets.actor(o)[0].transpose(0, 1)  # (n, B, A)
+            return (pi if idx is None else pi[agents, idx])[:, :, None]
+
         with torch.no_grad():
             if cfg.penalty_form == "expectation":
-                pi = self.nets.actor(b.obs)[0].transpose(0, 1)[:, :, None]  # (n, B, 1, A)
-                noise = torch.randn((n, B, M, A), generator=g, device=self.device)
-                cand = pi + cfg.cql_policy_noise * noise * m
+                noise = torch.randn((n, X, M, A), generator=g, device=self.device)
+                cand = policy(b.obs) + cfg.cql_policy_noise * noise * m
                 return torch.maximum(torch.minimum(cand, hi), lo) * m, 0.0
-            u = torch.rand((n, B, M, A), generator=g, device=self.device)
+            u = torch.rand((n, X, M, A), generator=g, device=self.device)
             uni = (lo + u * (hi - lo)) * m
             width = torch.where(mask > 0, high - low, torch.ones_like(high))
-            log_uni = (-torch.log(width).sum(-1)).view(n, 1, 1).expand(n, B, M)
+            log_uni = (-torch.log(width).sum(-1)).view(n, 1, 1).expand(n, X, M)
             if cfg.cql_sampling == "uniform":
                 return uni, log_uni
             parts, logds = [uni], [log_uni]
             sig = cfg.cql_policy_noise
             d = mask.sum(-1).view(n, 1, 1)
             for o in (b.obs, b.next_obs):
-                pi = self.nets.actor(o)[0].transpose(0, 1)[:, :, None]  # (n, B, 1, A)
-                eps = torch.randn((n, B, M, A), generator=g, device=self.device) * sig * m
+                pi = policy(o)
+                eps = torch.randn((n, X, M, A), generator=g, device=self.device) * sig * m
                 parts.append(torch.maximum(torch.minimum(pi + eps, hi), lo) * m)
                 logds.append(-0.5 * (eps / sig).pow(2).sum(-1)
                              - d * (np.log(sig) + 0.5 * np.log(2 * np.pi)))
@@ -531,20 +601,29 @@ class PLCQLUpdater:
         per transition): agent-grouped rows (``L.agent_rows``), s (n, R, S), a (n, R, n, A),
         the chosen agents' candidates (n, R, M', A) and row weights lambda_i n / m."""
         cfg, B, n = self.cfg, b.size, self.spec.n_agents
-        cand, logd = (None, 0.0) if self.spec.discrete else self._cf_candidates(b, gen)
         legal = b.legal.transpose(0, 1) if self.spec.discrete else None  # (n, B, K)
         m = cfg.sampled_agents("penalty_agents", n)
         if m is None:
+            cand, logd = (None, 0.0) if self.spec.discrete else self._cf_candidates(b, gen)
             return PenaltyInputs(b.state, a_enc, cand, logd, legal, None,
                                  self._penalty_chunk(B, precision))
         slots, chunk = self._row_layout(B, m, precision)
         rows = L.agent_rows(n, m, B, gen or self.gen, self.device, slots=slots)
         agents = torch.arange(n, device=self.device)[:, None]
         idx = rows.idx
+        cand, logd = None, 0.0
+        if not self.spec.discrete:
+            # the chosen rows' candidates only, drawn for the rows before padding (so the
+            # draws do not depend on the chunk layout); padding slots (weight 0) repeat
+            # the first row's
+            r0 = L.agent_slots(n, m, B)
+            cand, logd = self._cf_candidates(b, gen, idx[:, :r0])
+            if slots > r0:
+                cand = torch.cat([cand, cand[:, :1].expand(-1, slots - r0, -1, -1)], 1)
+                if not isinstance(logd, float):
+                    logd = torch.cat([logd, logd[:, :1].expand(-1, slots - r0, -1)], 1)
         return PenaltyInputs(
-            b.state[idx], a_enc[idx],
-            None if cand is None else cand[agents, idx],  # (n, R, M', A)
-            logd if isinstance(logd, float) else logd[agents, idx],
+            b.state[idx], a_enc[idx], cand, logd,
             None if legal is None else legal[agents, idx],
             self.cf_weights[:, None] * rows.weight, chunk)
 

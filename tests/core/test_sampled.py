@@ -102,6 +102,31 @@ def _gen(seed):
     return torch.Generator().manual_seed(seed)
 
 
+@pytest.mark.parametrize("sampling", ["uniform", "uniform+policy"])
+def test_candidates_drawn_for_the_chosen_rows_only(sampling):
+    """The sampled penalty draws candidates only at its rows: with every transition as
+    every agent's rows, the same generator gives exactly the exact term's candidates;
+    for real rows the policy part is centred on the rows' own actions."""
+    up = _updater(SPEC, cql_sampling=sampling)
+    b = random_batch(SPEC, 12)
+    every = torch.arange(12).repeat(N, 1)
+    with torch.no_grad():
+        full, lf = up._cf_candidates(b, _gen(4))
+        rows, lr = up._cf_candidates(b, _gen(4), every)
+        assert torch.equal(full, rows) and torch.equal(torch.as_tensor(lf), torch.as_tensor(lr))
+        idx = L.agent_rows(N, 1, 12, _gen(5)).idx  # (N, R), R = 3
+        cand, logd = up._cf_candidates(b, _gen(6), idx)
+        M = up.cfg.cql_samples
+        assert cand.shape == (N, idx.shape[1], M * (3 if sampling != "uniform" else 1), 2)
+        assert logd.shape == cand.shape[:3]
+        assert float(cand.min()) >= 0.0 and float(cand.max()) <= 1.0
+        if sampling != "uniform":
+            pi = up.nets.actor(b.obs)[0].transpose(0, 1)  # (N, B, A)
+            own = pi[torch.arange(N)[:, None], idx]  # (N, R, A)
+            dev = (cand[:, :, M:2 * M] - own[:, :, None]).abs()
+            assert float(dev.mean()) < 3 * up.cfg.cql_policy_noise  # near their own pi
+
+
 @pytest.mark.parametrize("spec", [SPEC, DSPEC], ids=["continuous", "discrete"])
 def test_sampled_penalty_with_every_row_at_weight_lambda_is_the_exact_term(spec):
     # every agent at every transition, weight lambda_i: the rows' term is the exact sum

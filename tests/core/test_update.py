@@ -248,3 +248,43 @@ def test_actor_saturation_metric_counts_components_at_a_bound(actor_agents):
     assert 0.05 < want < 0.95
     got = up.update(b).metrics()["actor/saturation"]
     assert got == pytest.approx(want, abs=1e-6)
+
+
+def test_compiled_ppo_loss_equals_eager_and_warming_it_touches_nothing():
+    """The PPO loss under ``torch.compile`` (what ``compile`` runs) gives the eager
+    epochs' parameters; compiling it ahead (``_warm_ppo``) changes no parameter,
+    gradient, optimiser state or training RNG."""
+    import copy
+
+    from plcql_ray.core.update import par_ppo_update, ppo_epoch_loss
+
+    up = PLCQLUpdater(_cfg(variant="plcql"), SPEC, seed=5)
+    b = random_batch(SPEC, 64)
+    tgt = up.par_target(b)
+    r = torch.randn(64, generator=torch.Generator().manual_seed(3))
+    start = [p.detach().clone() for p in up.nets.par.parameters()]
+    eager_par = copy.deepcopy(up.nets.par)
+    eager_opt = torch.optim.Adam(eager_par.parameters(), lr=up.cfg.par_lr, foreach=True)
+    compiled = torch.compile(ppo_epoch_loss, dynamic=False)
+    comp_opt = torch.optim.Adam(up.nets.par.parameters(), lr=up.cfg.par_lr, foreach=True)
+    for _ in range(2):
+        outs = [par_ppo_update(net, opt, b.next_state, tgt.k, tgt.logp_old, r, b.has_next,
+                               up.cfg, loss_fn=fn)
+                for net, opt, fn in ((eager_par, eager_opt, ppo_epoch_loss),
+                                     (up.nets.par, comp_opt, compiled))]
+        for x, y in zip(*outs):
+            torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-6)
+    for p, q in zip(eager_par.parameters(), up.nets.par.parameters()):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+    assert sum(not torch.equal(p, s) for p, s in zip(up.nets.par.parameters(), start)) >= 4
+
+    # warming: a fresh updater keeps its state bit for bit
+    w = PLCQLUpdater(_cfg(variant="plcql", compile=True), SPEC, seed=5)
+    rng = w.gen.get_state().clone()
+    params = [p.detach().clone() for p in w.nets.parameters()]
+    w._warm_ppo(64)
+    assert w._ppo_compile_s > 0 and w._ppo_compiled is not None
+    assert torch.equal(w.gen.get_state(), rng)
+    assert all(torch.equal(a, c) for a, c in zip(params, w.nets.parameters()))
+    assert all(p.grad is None for p in w.nets.par.parameters())
+    assert not w.par_opt.state  # no optimiser step was taken
