@@ -128,13 +128,16 @@ def test_same_seed_same_checksums(tmp_path):
 @pytest.mark.timeout(180)
 @pytest.mark.parametrize("discrete", [False, True])
 def test_ray_data_reader_matches_numpy_reader(tmp_path, ray_2cpu, discrete):
+    # several shards, each read by its own task; one pass over the dataset (each pass
+    # schedules a Ray Data job, the test's cost)
     card, _ = write_synthetic(tmp_path / "d", card=synthetic_card(discrete=discrete),
                               episodes=8, shard_rows=10)
+    assert len(card.shards) >= 2
     ds = read_dataset(tmp_path / "d")
-    rows = ds.take_all()
-    assert len(rows) == card.transitions
     want = load_arrays(tmp_path / "d")
-    batch = next(iter(ds.iter_batches(batch_size=card.transitions, batch_format="numpy")))
+    batches = list(ds.iter_batches(batch_size=None, batch_format="numpy"))
+    batch = {k: np.concatenate([b[k] for b in batches]) for k in batches[0]}
+    assert len(batch["t"]) == card.transitions
     order = np.lexsort((batch["t"], batch["episode_id"]))
     for c in columns_for(card):
         got = np.asarray(batch[c.name])[order]
