@@ -188,8 +188,7 @@ def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
         tgt = up.par_target(b)
         r = torch.randn(B, device=device)
         par = _median_ms(lambda: U.par_ppo_update(up.nets.par, up.par_opt, b.next_state,
-                                                  tgt.k, tgt.logp_old, r, b.has_next, cfg,
-                                                  loss_fn=up._ppo_loss_fn()),
+                                                  tgt.k, tgt.logp_old, r, b.has_next, cfg),
                          max(3, reps // 2), device)
     if device.startswith("cuda"):
         peak_mb = torch.cuda.max_memory_allocated() / 2**20

@@ -88,9 +88,7 @@ class CoreConfig:
     actor_agents: str | int = "all"  # actor loss over every agent, or m sampled per transition
     penalty_chunk: int = 0  # transitions per penalty chunk; 0 -> auto (CPU: cache-sized)
     penalty_precision: str = "float32"  # "auto" (bf16 where native and faster), float32, bfloat16
-    # torch.compile the penalty and the PPO loss: true, false or "auto" (both where the
-    # compiled penalty measures faster)
-    compile: bool | str = False
+    compile: bool | str = False  # torch.compile the penalty: true, false or "auto" (where faster)
 
     # ---- derived ----------------------------------------------------------------------
     @property

@@ -115,8 +115,7 @@ class SpeedChoice:
     reason: str  # one line: why this precision and why (not) compiled
     hardware: dict[str, Any] = field(default_factory=dict)
     # microseconds of penalty forward+backward per transition, per setting measured,
-    # plus "compile_s" (seconds the first compiled penalty call took) and "ppo_compile_s"
-    # (the PPO loss's compilation, PLCQL variants) where compiled
+    # plus "compile_s" (seconds the first compiled call took) where compiled
     measured: dict[str, float] = field(default_factory=dict)
     requested: dict[str, Any] = field(default_factory=dict)  # what the config asked for
     warnings: tuple[str, ...] = ()

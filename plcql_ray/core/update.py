@@ -42,48 +42,30 @@ from plcql_ray.core.spec import AgentSpec
 GradHook = Callable[[list[nn.Parameter]], None]
 
 
-def ppo_epoch_loss(par: PARPolicy, context: torch.Tensor, k: torch.Tensor,
-                   logp_old: torch.Tensor, adv: torch.Tensor, r_par: torch.Tensor,
-                   valid: torch.Tensor | None, clip: float, entropy: float
-                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One PPO pass's loss: clipped surrogate + value loss - entropy bonus.
-
-    Returns (total, policy loss, value loss, clip fraction). A function of its tensors
-    alone, so ``torch.compile`` can fuse its elementwise work (``PLCQLUpdater``)."""
-    logits = par.logits(context)
-    logp = torch.log_softmax(logits, -1).gather(1, (k - 1)[:, None])[:, 0]
-    pg_loss, clip_frac = L.ppo_clip_loss(logp, logp_old, adv, clip, valid)
-    v_loss = L.value_loss(par.v(context), r_par, valid)
-    ent = L.masked_mean(L.categorical_entropy(logits), valid)
-    return pg_loss + v_loss - entropy * ent, pg_loss, v_loss, clip_frac
-
-
-PPOLoss = Callable[..., tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
-
-
 def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Tensor,
                    k: torch.Tensor, logp_old: torch.Tensor, r_par: torch.Tensor,
                    valid: torch.Tensor | None, cfg: CoreConfig,
-                   step: Callable[[], None] | None = None,
-                   loss_fn: PPOLoss = ppo_epoch_loss,
+                   step: Callable[[], None] | None = None
                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """[PLCQL Alg. 1 l.19, 26-27] PPO on the contextual bandit over k, plus the value baseline.
 
     context (B, S) = s'; k (B,) in 1..n; logp_old (B,); r_par (B,) bandit reward; valid
     (B,) rows whose k was drawn from pi_par. No transitions, so no GAE or discounting:
-    A = r_par - V_par(s'), normalised over the batch. ``loss_fn``: ``ppo_epoch_loss`` or
-    its compiled form. Returns the last epoch's (policy loss, value loss, clip fraction),
-    detached.
+    A = r_par - V_par(s'), normalised over the batch. Returns the last epoch's
+    (policy loss, value loss, clip fraction), detached.
     """
     with torch.no_grad():
         adv = r_par - par.v(context)
         if cfg.normalize_advantage:
             adv = L.normalise_advantage(adv, valid)
     for _ in range(cfg.ppo_epochs):
-        total, pg_loss, v_loss, clip_frac = loss_fn(par, context, k, logp_old, adv, r_par,
-                                                    valid, cfg.ppo_clip, cfg.par_entropy)
+        logits = par.logits(context)
+        logp = torch.log_softmax(logits, -1).gather(1, (k - 1)[:, None])[:, 0]
+        pg_loss, clip_frac = L.ppo_clip_loss(logp, logp_old, adv, cfg.ppo_clip, valid)
+        v_loss = L.value_loss(par.v(context), r_par, valid)
+        ent = L.masked_mean(L.categorical_entropy(logits), valid)
         opt.zero_grad(set_to_none=True)
-        total.backward()
+        (pg_loss + v_loss - cfg.par_entropy * ent).backward()
         step() if step is not None else opt.step()
     return pg_loss.detach(), v_loss.detach(), clip_frac.detach()
 
@@ -196,8 +178,6 @@ class PLCQLUpdater:
         self.reference = reference
         self._penalty_fns: dict[tuple[str, bool], Callable[..., torch.Tensor]] = {}
         self._compile_s = 0.0  # seconds the first compiled penalty call took
-        self._ppo_compiled: PPOLoss | None = None  # ppo_epoch_loss, compiled (``compiled``)
-        self._ppo_compile_s = 0.0
         # resolved speed settings (``prepare``); explicit settings resolve without measuring
         self.speed: SPEED.SpeedChoice | None = None
         self.num_updates = 0
@@ -263,7 +243,6 @@ class PLCQLUpdater:
             pg_loss, v_loss, clip_frac = par_ppo_update(
                 nets.par, self.par_opt, b.next_state, k, logp_old, r_par, b.has_next, cfg,
                 step=lambda: self._step(self.par_opt, list(nets.par.parameters()), "par"),
-                loss_fn=self._ppo_loss_fn(),
             )
 
         # (6) metrics, left on the device ---------------------------------------------------
@@ -398,50 +377,12 @@ class PLCQLUpdater:
         return self.speed
 
     def prepare_compiled(self, batch_size: int) -> None:
-        """Compile the penalty and the PPO loss now (not in the first update) where they
-        are to run compiled."""
+        """Compile the penalty now (not in the first update) where it is to run compiled."""
         if self.compiled and (self.penalty_precision, True) not in self._penalty_fns:
             self.measure_penalty(batch_size, self.penalty_precision, True, reps=1)
-        if self.compiled and self.cfg.uses_par_policy and self._ppo_compiled is None:
-            self._warm_ppo(batch_size)
-        measured = {}
-        if self._compile_s:
-            measured["compile_s"] = self._compile_s
-        if self._ppo_compile_s:
-            measured["ppo_compile_s"] = self._ppo_compile_s
-        if measured and self.speed is not None:
+        if self._compile_s and self.speed is not None:
             self.speed = dataclasses.replace(self.speed, measured={
-                **self.speed.measured, **measured})
-
-    def _ppo_loss_fn(self) -> PPOLoss:
-        """The PPO loss the update runs: compiled where the penalty is (``compile``)."""
-        if not self.compiled or self.reference:
-            return ppo_epoch_loss
-        if self._ppo_compiled is None:
-            self._ppo_compiled = torch.compile(ppo_epoch_loss, dynamic=False)
-        return self._ppo_compiled
-
-    def _warm_ppo(self, batch_size: int) -> None:
-        """Compile the PPO loss on random inputs of the update's shapes: one forward and
-        backward on the PAR networks, whose gradients are then cleared (no optimiser
-        step, so parameters, optimiser state and the training RNG are untouched)."""
-        g = torch.Generator(device=self.device)
-        g.manual_seed(54321)
-        B, n, dev = batch_size, self.spec.n_agents, self.device
-        ctx = torch.randn((B, self.spec.state_dim), generator=g, device=dev)
-        k = torch.randint(1, n + 1, (B,), generator=g, device=dev)
-        logp_old = torch.full((B,), -float(np.log(n)), device=dev)
-        adv = torch.randn((B,), generator=g, device=dev)
-        r = torch.randn((B,), generator=g, device=dev)
-        valid = torch.ones((B,), dtype=torch.bool, device=dev)
-        fn = self._ppo_loss_fn()
-        _sync(dev)
-        t0 = time.perf_counter()
-        fn(self.nets.par, ctx, k, logp_old, adv, r, valid, self.cfg.ppo_clip,
-           self.cfg.par_entropy)[0].backward()
-        _sync(dev)
-        self._ppo_compile_s = time.perf_counter() - t0
-        self.nets.par.zero_grad(set_to_none=True)
+                **self.speed.measured, "compile_s": self._compile_s})
 
     def set_speed(self, choice: SPEED.SpeedChoice | dict[str, Any]) -> None:
         """Adopt settings resolved elsewhere (a checkpoint, or rank 0 of several learners),

@@ -151,8 +151,8 @@ class PLCQLTorchLearner(TorchLearner):
         self.metrics.log_value((mid, K.PERF_PENALTY_BF16),
                                float(speed.penalty_precision == "bfloat16"), window=1)
         self.metrics.log_value((mid, K.PERF_COMPILED), float(speed.compile), window=1)
-        compile_s = speed.measured.get("compile_s", 0.0) + speed.measured.get("ppo_compile_s", 0.0)
-        self.metrics.log_value((mid, K.PERF_COMPILE_S), compile_s, window=1)
+        self.metrics.log_value((mid, K.PERF_COMPILE_S), speed.measured.get("compile_s", 0.0),
+                               window=1)
         self.metrics.log_value((mid, K.PERF_SPEED_SETUP_S), self._speed_setup_s, window=1)
         return self.metrics.reduce()
 
