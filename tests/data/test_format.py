@@ -128,8 +128,7 @@ def test_same_seed_same_checksums(tmp_path):
 @pytest.mark.timeout(180)
 @pytest.mark.parametrize("discrete", [False, True])
 def test_ray_data_reader_matches_numpy_reader(tmp_path, ray_2cpu, discrete):
-    # several shards, each read by its own task; one pass over the dataset (each pass
-    # schedules a Ray Data job, the test's cost)
+    # several shards; one pass over the dataset (each pass is a Ray Data job)
     card, _ = write_synthetic(tmp_path / "d", card=synthetic_card(discrete=discrete),
                               episodes=8, shard_rows=10)
     assert len(card.shards) >= 2
