@@ -68,7 +68,19 @@ def read_dataset(
     card = validate_dataset(path) if validate and not _is_uri(path) else load_card(path)
     if not card.shards:
         raise DatasetError(f"{path}: dataset is empty (no shards in card.json)")
-    return ray.data.read_parquet(shard_paths(path, card), columns=columns, **read_parquet_kwargs)
+    # Ray Data's first Parquet reader, not 2.60's default second one: the second starts a
+    # pool of 32 footer-reader actors (one Python process each) for every read, to learn
+    # per-row-group statistics our card already holds. On a 2-core machine that made
+    # reading a 2,000-row dataset take 32 s against 11 s (17 s with a pool of one), and it
+    # was most of a short run's start-up. The flag is read only when the read is planned,
+    # so it is set for this call and restored.
+    ctx = ray.data.DataContext.get_current()
+    v2, ctx.use_datasource_v2 = ctx.use_datasource_v2, False
+    try:
+        return ray.data.read_parquet(shard_paths(path, card), columns=columns,
+                                     **read_parquet_kwargs)
+    finally:
+        ctx.use_datasource_v2 = v2
 
 
 def load_arrays(path: str | Path, columns: list[str] | None = None) -> dict[str, np.ndarray]:
