@@ -159,6 +159,11 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
             raise ConfigError(f"{grid_file}: the experiment file changed since this grid "
                               f"started ({exp.path}); resume it unchanged or use a new "
                               "--output")
+        if _all_finished(exp, exp_dir):
+            # nothing to run: no Ray start-up, no Tune restore (the report is rewritten)
+            print(f"{exp_dir}: all {len(exp.cells)} trials finished; nothing to resume",
+                  flush=True)
+            return exp_dir
     # datasets first, in this process: trials never build the same dataset at once
     datasets: dict[tuple[str, str], str] = {}
     for c in exp.cells:
@@ -223,6 +228,18 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
         )
     tuner.fit()
     return exp_dir
+
+
+def _all_finished(exp: Experiment, exp_dir: Path) -> bool:
+    """Whether every cell of ``exp`` has a trial in ``exp_dir`` that ran all its
+    iterations (as the report counts them)."""
+    from plcql_ray.experiments.report import read_trial
+
+    if not exp_dir.is_dir():
+        return False
+    done = {r.cell.name for p in exp_dir.glob("*/")
+            if (r := read_trial(p)) is not None and r.finished}
+    return all(c.name in done for c in exp.cells)
 
 
 def _trial_name(trial) -> str:

@@ -71,11 +71,15 @@ def test_smoke_experiment_runs_reports_and_resumes(tmp_path, spread_dataset):
     assert f"`{digests[0]}` | `{digests[1]}` |" in md  # both digests in the datasets table
     assert (out / "curves_mpe-spread_random.png").stat().st_size > 10_000
 
-    # --resume on a finished grid reruns nothing
+    # --resume on a finished grid reruns nothing, and starts no Ray to find that out
     before = {d.name: (d / "result.json").read_text() for d in trials}
+    (out / "results.csv").unlink()
     p = _run(["run", str(f), "--output", str(out), "--resume"], env)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    assert "all 2 trials finished; nothing to resume" in p.stdout
+    assert "Started a local Ray" not in p.stdout + p.stderr
     assert {d.name: (d / "result.json").read_text() for d in trials} == before
+    assert (out / "results.csv").exists()  # the report is rewritten all the same
 
     # a changed file does not resume into the old grid
     spec["seeds"] = [0, 1]
