@@ -86,6 +86,7 @@ class PLCQLConfig(AlgorithmConfig):
         actor_reg=NotProvided,
         actor_reg_on=NotProvided,
         actor_entropy=NotProvided,
+        actor_bc=NotProvided,
         max_grad_norm=NotProvided,
         input_norm=NotProvided,
         reward_scale=NotProvided,
@@ -133,6 +134,8 @@ class PLCQLConfig(AlgorithmConfig):
             actor_reg: actor regulariser: weight x sum_i mean(tanh output_i^2) (CFCQL)
             actor_reg_on: "tanh": CFCQL's (bounded); "pre-tanh": unbounded, no saturation
             actor_entropy: discrete actors: entropy bonus beta
+            actor_bc: behaviour-regularised actor (TD3+BC's form, alpha = 1 /
+                actor_bc; not the paper's): 0, Algorithm 1's actor
             max_grad_norm: clip critic (ensemble) and each actor's grad norm
             input_norm: "dataset": fixed mean/std of states, obs, actions; "batch": the
                 critic's per call (CFCQL's BatchNorm in training mode); "none"

@@ -59,6 +59,10 @@ class CoreConfig:
     actor_reg: float = 1e-3  # actor regulariser: weight x sum_i mean(tanh output_i^2) (CFCQL)
     actor_reg_on: str = "tanh"  # "tanh": CFCQL's (bounded); "pre-tanh": unbounded, no saturation
     actor_entropy: float = 0.01  # discrete actors: entropy bonus beta
+    # behaviour-regularised actor (not the paper's; TD3+BC's form with alpha = 1 / actor_bc):
+    # 0 is Algorithm 1's actor; > 0 minimises -Q_1 / mean|Q_1| + actor_bc x the squared
+    # distance to the data's actions on the tanh scale (discrete: their NLL)
+    actor_bc: float = 0.0
     max_grad_norm: float | None = 0.5  # clip critic (ensemble) and each actor's grad norm
     # --- data and inputs ---
     # "dataset": fixed mean/std of states, obs, actions; "batch": the critic normalises
@@ -153,6 +157,9 @@ class CoreConfig:
                 raise ConfigError(f"{name}: must be > 0, got {getattr(self, name)}")
         if self.alpha < 0:
             raise ConfigError(f"alpha: must be >= 0, got {self.alpha}")
+        if not self.actor_bc >= 0:  # NaN fails too
+            raise ConfigError(f"actor_bc: must be >= 0 (0: the paper's actor), got "
+                              f"{self.actor_bc}")
         if self.cql_samples < 1:
             raise ConfigError(f"cql_samples: must be >= 1, got {self.cql_samples}")
         if self.cql_sampling not in ("uniform", "uniform+policy"):

@@ -141,20 +141,44 @@ def weighted_mean(x: torch.Tensor, weights: torch.Tensor | None) -> torch.Tensor
 
 def actor_loss_continuous(q1_cf: torch.Tensor, pre_tanh: torch.Tensor, act_mask: torch.Tensor,
                           reg: float = 1e-3, on: str = "tanh",
-                          row_weights: torch.Tensor | None = None) -> torch.Tensor:
+                          row_weights: torch.Tensor | None = None, bc: float = 0.0,
+                          data_unit: torch.Tensor | None = None) -> torch.Tensor:
     """[PLCQL Alg. 1 l.22; CFCQL's regulariser] -mean_{i,b} Q_1(s, a_i = pi_i(o_i), a_-i)
     + reg * sum_i mean_{b,d} x_i^2, the mean over agent i's true action dims, where x is
     the tanh output (``on="tanh"``, CFCQL's) or its input (``"pre-tanh"``, which grows
     without bound as the actor saturates and so holds it off the action box's corners).
 
+    ``bc > 0``: the behaviour-regularised actor (TD3+BC's form, alpha = 1 / bc; not the
+    paper's): the Q term is divided by its own mean |Q_1| (no gradient through it), and
+    ``bc * mean_{b,i,d} (tanh(pre)_i - data_unit_i)^2`` is added, the data's actions
+    ``data_unit`` (B, n, A) on the actors' tanh scale [-1, 1] (``unit_actions``).
+
     q1_cf (n, B); pre_tanh (B, n, A) (padded dims are 0); act_mask (n, A) 1 on true dims.
     Sampled actor step: q1_cf (n, R) agent-grouped rows with ``row_weights`` (n, R).
     """
     B = pre_tanh.shape[0]
-    x = torch.tanh(pre_tanh) if on == "tanh" else pre_tanh
+    t = torch.tanh(pre_tanh)
+    x = t if on == "tanh" else pre_tanh
     t2 = x.pow(2) * act_mask  # (B, n, A)
     per_agent = t2.sum(dim=(0, 2)) / (B * act_mask.sum(-1).clamp_min(1.0))  # (n,)
-    return -weighted_mean(q1_cf, row_weights) + reg * per_agent.sum()
+    q_term = weighted_mean(q1_cf, row_weights)
+    if bc <= 0.0:
+        return -q_term + reg * per_agent.sum()
+    if data_unit is None:
+        raise ValueError("actor_loss_continuous: bc > 0 needs the data's actions (data_unit)")
+    scale = weighted_mean(q1_cf.abs(), row_weights).detach().clamp_min(1e-6)
+    sq = (t - data_unit).pow(2) * act_mask
+    clone = sq.sum() / (B * act_mask.sum()).clamp_min(1.0)
+    return -q_term / scale + bc * clone + reg * per_agent.sum()
+
+
+def unit_actions(actions: torch.Tensor, low: torch.Tensor, high: torch.Tensor,
+                 act_mask: torch.Tensor) -> torch.Tensor:
+    """Actions (B, n, A) in their bounds -> the actors' tanh scale: 2 (a - low) / (high -
+    low) - 1 in [-1, 1] on true dims, 0 on padded ones."""
+    width = (high - low).clamp_min(1e-12)
+    return torch.where(act_mask > 0, 2.0 * (actions - low) / width - 1.0,
+                       torch.zeros_like(actions))
 
 
 SATURATION_MARGIN = 0.01  # within 1% of the action range from a bound: |tanh| >= 0.98
@@ -173,12 +197,16 @@ def action_saturation(pre_tanh: torch.Tensor, act_mask: torch.Tensor,
 
 
 def actor_loss_discrete(logits: torch.Tensor, q1_all: torch.Tensor,
-                        entropy_coef: float = 0.0, row_weights: torch.Tensor | None = None
+                        entropy_coef: float = 0.0, row_weights: torch.Tensor | None = None,
+                        bc: float = 0.0, data_actions: torch.Tensor | None = None
                         ) -> tuple[torch.Tensor, torch.Tensor]:
     """Exact expectation over legal actions: -mean_{b,i} sum_a pi_i(a|o_i) Q_1(s, a, a_-i) - beta H.
 
     logits, q1_all: same shape, (..., K); logits masked (-inf illegal); ``row_weights``
-    (the leading dims) weight the mean (sampled rows). -> (loss, entropy).
+    (the leading dims) weight the mean (sampled rows). ``bc > 0``: the behaviour-
+    regularised actor (as ``actor_loss_continuous``): the Q term divided by its mean
+    |value| and ``bc`` x the data's actions' negative log-likelihood added,
+    ``data_actions`` (the leading dims, int). -> (loss, entropy).
     """
     logp = torch.log_softmax(logits, dim=-1)
     p = logp.exp()
@@ -186,7 +214,17 @@ def actor_loss_discrete(logits: torch.Tensor, q1_all: torch.Tensor,
     ev = (p * q1_all.masked_fill(~finite, 0.0)).sum(dim=-1)
     ent = -(p * logp.masked_fill(~finite, 0.0)).sum(dim=-1)
     ent_mean = weighted_mean(ent, row_weights)
-    return -weighted_mean(ev, row_weights) - entropy_coef * ent_mean, ent_mean
+    q_term = weighted_mean(ev, row_weights)
+    if bc <= 0.0:
+        return -q_term - entropy_coef * ent_mean, ent_mean
+    if data_actions is None:
+        raise ValueError("actor_loss_discrete: bc > 0 needs the data's actions")
+    scale = weighted_mean(ev.abs(), row_weights).detach().clamp_min(1e-6)
+    nll = -logp.gather(-1, data_actions.unsqueeze(-1)).squeeze(-1)
+    # a data action the mask calls illegal has -inf log-probability: left out, not infinite
+    nll = nll.masked_fill(~torch.isfinite(nll), 0.0)
+    clone = weighted_mean(nll, row_weights)
+    return -q_term / scale + bc * clone - entropy_coef * ent_mean, ent_mean
 
 
 def uncertainty_weight(u: torch.Tensor, temperature: float) -> torch.Tensor:

@@ -637,14 +637,23 @@ class PLCQLUpdater:
             logits = nets.actor(b.obs, b.legal)
             with torch.no_grad():
                 q1 = nets.critic.counterfactual_onehot(b.state, a_enc, first)[0]  # (n, B, K)
-            loss, _ = L.actor_loss_discrete(logits, q1.transpose(0, 1), cfg.actor_entropy)
+            loss, _ = L.actor_loss_discrete(logits, q1.transpose(0, 1), cfg.actor_entropy,
+                                            bc=cfg.actor_bc, data_actions=b.actions)
             return loss, torch.full((), float("nan"), device=self.device)
         act, pre = nets.actor(b.obs)  # (B, n, A)
         cand = act.transpose(0, 1).unsqueeze(2)  # (n, B, 1, A)
         q1 = nets.critic.counterfactual(b.state, a_enc, cand, first, detach=True)  # (1,n,B,1)
         return (L.actor_loss_continuous(q1[0, :, :, 0], pre, self.act_mask, cfg.actor_reg,
-                                        cfg.actor_reg_on),
+                                        cfg.actor_reg_on, bc=cfg.actor_bc,
+                                        data_unit=self._data_unit(b)),
                 L.action_saturation(pre, self.act_mask))
+
+    def _data_unit(self, b: Batch) -> torch.Tensor | None:
+        """The data's actions on the actors' tanh scale, for the behaviour-regularised
+        actor (``actor_bc`` > 0); None otherwise."""
+        if self.cfg.actor_bc <= 0:
+            return None
+        return L.unit_actions(b.actions, self.low, self.high, self.act_mask)
 
     def _actor_loss_sampled(self, b: Batch, a_enc: torch.Tensor, m: int
                             ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -664,7 +673,9 @@ class PLCQLUpdater:
                     if nets.critic.uses_batch_stats else None
                 q1 = nets.critic.counterfactual_rows(s_rows, a_rows, None, first,
                                                      stats=stats)[0]
-            loss, _ = L.actor_loss_discrete(logits, q1, cfg.actor_entropy, rows.weight)
+            loss, _ = L.actor_loss_discrete(logits, q1, cfg.actor_entropy, rows.weight,
+                                            bc=cfg.actor_bc,
+                                            data_actions=b.actions[idx, agents])
             return loss, torch.full((), float("nan"), device=self.device)
         act, pre = nets.actor(b.obs)  # (B, n, A)
         cand = act[idx, agents].unsqueeze(2)  # (n, R, 1, A)
@@ -673,7 +684,8 @@ class PLCQLUpdater:
         q1 = nets.critic.counterfactual_rows(s_rows, a_rows, cand, first, detach=True,
                                              stats=stats)
         return (L.actor_loss_continuous(q1[0, :, :, 0], pre, self.act_mask, cfg.actor_reg,
-                                        cfg.actor_reg_on, rows.weight),
+                                        cfg.actor_reg_on, rows.weight, bc=cfg.actor_bc,
+                                        data_unit=self._data_unit(b)),
                 L.action_saturation(pre, self.act_mask))  # every agent's, on the batch
 
     # ---- checkpointing -----------------------------------------------------------------------

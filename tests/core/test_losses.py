@@ -196,3 +196,70 @@ def test_action_saturation_hand_values():
     # tanh: 3 -> 0.995 (at), -0.1 (no), -5 (at), 0 (no), -2.4 -> 0.984 (at), 2.2 -> 0.976 (no)
     assert float(L.action_saturation(x, mask)) == pytest.approx(3 / 6)
     assert float(L.action_saturation(x, mask, margin=0.02)) == pytest.approx(4 / 6)
+
+
+def test_unit_actions_maps_bounds_to_the_tanh_scale():
+    low, high = t([[0.0, -2.0], [1.0, 0.0]]), t([[1.0, 2.0], [3.0, 0.0]])
+    mask = t([[1.0, 1.0], [1.0, 0.0]])  # agent 1's second dim is padding (low = high)
+    a = t([[[0.0, 2.0], [2.0, 0.0]], [[0.25, -1.0], [3.0, 0.0]]])  # (B=2, n=2, A=2)
+    got = L.unit_actions(a, low, high, mask).numpy()
+    np.testing.assert_allclose(got, [[[-1.0, 1.0], [0.0, 0.0]], [[-0.5, -0.5], [1.0, 0.0]]],
+                               atol=1e-6)
+
+
+def test_behaviour_regularised_continuous_actor_loss_hand_computed():
+    q1 = t([[1.0, -3.0], [5.0, 7.0]])  # (n=2, B=2): mean 2.5, mean |q| 4
+    pre = t([[[0.5, -1.0], [1.0, 0.0]], [[0.0, 1.0], [-1.0, 2.0]]])  # (B, n, A)
+    mask = t([[1.0, 1.0], [1.0, 0.0]])  # agent 1 has one true dim
+    data = t([[[0.2, -0.4], [0.9, 0.0]], [[-0.1, 0.3], [-0.5, 0.0]]])
+    th = np.tanh
+    sq = [(th(0.5) - 0.2) ** 2, (th(-1.0) + 0.4) ** 2, (th(1.0) - 0.9) ** 2,
+          (th(0.0) + 0.1) ** 2, (th(1.0) - 0.3) ** 2, (th(-1.0) + 0.5) ** 2]
+    reg0 = np.mean([th(0.5) ** 2, th(-1.0) ** 2, th(0.0) ** 2, th(1.0) ** 2])
+    reg1 = np.mean([th(1.0) ** 2, th(-1.0) ** 2])
+    got = L.actor_loss_continuous(q1, pre, mask, reg=0.1, bc=2.0, data_unit=data).item()
+    assert got == pytest.approx(-2.5 / 4.0 + 2.0 * np.mean(sq) + 0.1 * (reg0 + reg1),
+                                rel=1e-6)
+    # the Q term is scale-free (TD3+BC's normalisation): Q x 10 gives the same loss
+    got10 = L.actor_loss_continuous(10 * q1, pre, mask, reg=0.1, bc=2.0, data_unit=data)
+    assert got10.item() == pytest.approx(got, rel=1e-6)
+    # bc = 0 is the paper's actor, unnormalised, whatever data_unit says
+    assert L.actor_loss_continuous(q1, pre, mask, reg=0.1, bc=0.0, data_unit=data).item() \
+        == pytest.approx(L.actor_loss_continuous(q1, pre, mask, reg=0.1).item())
+    with pytest.raises(ValueError, match="data_unit"):
+        L.actor_loss_continuous(q1, pre, mask, bc=1.0)
+
+
+def test_behaviour_regularised_actor_gradient_points_at_the_data():
+    """With the Q term flat, the clone term's gradient moves each tanh output toward the
+    data's action; the normaliser gets no gradient (its Q values are treated as fixed)."""
+    pre = t([[[0.3, -0.2]]]).requires_grad_(True)  # (B=1, n=1, A=2)
+    data = t([[[0.9, -0.9]]])
+    q = torch.zeros(1, 1)
+    L.actor_loss_continuous(q + 1.0, pre, torch.ones(1, 2), reg=0.0, bc=1.0,
+                            data_unit=data).backward()
+    g = pre.grad[0, 0].numpy()
+    want = 2 * (np.tanh([0.3, -0.2]) - [0.9, -0.9]) * (1 - np.tanh([0.3, -0.2]) ** 2) / 2
+    np.testing.assert_allclose(g, want, rtol=1e-5)
+    assert g[0] < 0 < g[1]  # descent raises the first output, lowers the second
+
+
+def test_behaviour_regularised_discrete_actor_loss_hand_computed():
+    # (B=2, K=3); row 1's third action illegal, and row 1's data action (2) illegal too
+    logits = torch.log(t([[0.2, 0.3, 0.5], [0.25, 0.75, 0.0]]))
+    q = t([[2.0, -4.0, 6.0], [4.0, 8.0, 1000.0]])
+    data = torch.tensor([1, 2])
+    ev = np.array([0.2 * 2 - 0.3 * 4 + 0.5 * 6, 0.25 * 4 + 0.75 * 8])
+    h = -np.array([0.2 * np.log(0.2) + 0.3 * np.log(0.3) + 0.5 * np.log(0.5),
+                   0.25 * np.log(0.25) + 0.75 * np.log(0.75)])
+    nll = np.array([-np.log(0.3), 0.0])  # the illegal data action is left out
+    loss, ent = L.actor_loss_discrete(logits, q, entropy_coef=0.5, bc=3.0, data_actions=data)
+    want = -ev.mean() / np.abs(ev).mean() + 3.0 * nll.mean() - 0.5 * h.mean()
+    assert loss.item() == pytest.approx(want, rel=1e-5)
+    assert ent.item() == pytest.approx(h.mean(), rel=1e-5)
+    # row weights weight every term the same way
+    w = t([3.0, 1.0])
+    loss_w, _ = L.actor_loss_discrete(logits, q, 0.5, w, bc=3.0, data_actions=data)
+    avg = lambda x: float((x * np.array([3.0, 1.0])).sum() / 4.0)  # noqa: E731
+    assert loss_w.item() == pytest.approx(
+        -avg(ev) / avg(np.abs(ev)) + 3.0 * avg(nll) - 0.5 * avg(h), rel=1e-5)

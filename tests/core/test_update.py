@@ -248,3 +248,47 @@ def test_actor_saturation_metric_counts_components_at_a_bound(actor_agents):
     assert 0.05 < want < 0.95
     got = up.update(b).metrics()["actor/saturation"]
     assert got == pytest.approx(want, abs=1e-6)
+
+
+@pytest.mark.parametrize("actor_agents", ["all", 1])
+@pytest.mark.parametrize("spec", [SPEC, DSPEC], ids=["continuous", "discrete"])
+def test_behaviour_regularised_actor_moves_toward_the_data(spec, actor_agents):
+    """actor_bc > 0 (the named variant outside Algorithm 1): on a fixed batch the actors
+    come closer to the data's actions than the paper's actor does from the same start
+    (continuous: squared distance on the tanh scale; discrete: the data's NLL)."""
+    from plcql_ray.core import losses as L
+    from plcql_ray.core.batch import Batch
+
+    b = random_batch(spec, 128, seed=5)
+    # a behaviour the actors can represent: each agent's action a function of its obs
+    if spec.discrete:
+        act = b.obs[..., :spec.n_actions_max].argmax(-1)
+    else:
+        low, high, mask = spec.bounds()
+        act = (low + 0.5 * (torch.tanh(b.obs[..., :spec.act_dim]) + 1) * (high - low)) * mask
+    b = Batch(**{**b.__dict__, "actions": act})
+
+    def distance(up):
+        with torch.no_grad():
+            if spec.discrete:
+                logp = torch.log_softmax(up.nets.actor(b.obs, b.legal), -1)
+                return float(-logp.gather(-1, b.actions.unsqueeze(-1)).mean())
+            _, pre = up.nets.actor(b.obs)
+            data = L.unit_actions(b.actions, up.low, up.high, up.act_mask)
+            return float(((torch.tanh(pre) - data) ** 2 * up.act_mask).sum()
+                         / (b.size * up.act_mask.sum()))
+
+    ends = {}
+    for bc in (0.0, 10.0):
+        up = PLCQLUpdater(_cfg(variant="k-n", policy_delay=1, actor_lr=3e-3, actor_bc=bc,
+                               actor_agents=actor_agents), spec, seed=2)
+        start = distance(up)
+        for _ in range(60):
+            up.update(b)
+        ends[bc] = distance(up)
+    assert ends[10.0] < 0.7 * start and ends[10.0] < 0.7 * ends[0.0], (start, ends)
+
+
+def test_actor_bc_must_be_non_negative():
+    with pytest.raises(ConfigError, match="actor_bc: must be >= 0"):
+        _cfg(actor_bc=-1.0).validate()
