@@ -15,6 +15,7 @@ import csv
 import hashlib
 import json
 import math
+import os
 import platform
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -277,6 +278,10 @@ def write_report(directory: str | Path) -> Path:
         raise ConfigError(f"{d}: no {GRID_FILE}; not an experiment directory made by "
                           "`python -m plcql_ray.experiments run`")
     meta = json.loads(meta_file.read_text())
+    # the directory as the commands should name it: relative to here when it is below here,
+    # so a published report names no path of the machine that made it
+    rel = os.path.relpath(d.resolve())
+    shown = rel if not rel.startswith("..") else str(d)
     cells = [Cell.from_dict(c) for c in meta["cells"]]
     exp_dir = d / meta["name"]
     records = [r for p in sorted(exp_dir.glob("*/")) if (r := read_trial(p)) is not None]
@@ -312,7 +317,8 @@ def write_report(directory: str | Path) -> Path:
              f"- file: `{meta['file']}`; protocol `{meta['protocol']}`: "
              f"{meta.get('protocol_describe', '')}",
              "- made by: `python -m plcql_ray.experiments run "
-             f"{meta['file']} --output {d}` then `python -m plcql_ray.experiments report {d}`",
+             f"{meta['file']} --output {shown}` then `python -m plcql_ray.experiments report "
+             f"{shown}`",
              f"- machine: {meta.get('machine', platform.processor() or platform.machine())}",
              f"- evaluation: deterministic decentralised actors, {t0.get('eval_episodes')} "
              f"episodes every {t0.get('eval_every')} updates (episode seeds from "
