@@ -43,12 +43,17 @@ def _reachable(addr: str, timeout: float = 2.0) -> bool:
 
 
 def connect(address: str | None = None, *, local_cpus: int = 2) -> str:
-    """Initialise Ray; returns "cluster" or "local"."""
+    """Initialise Ray; returns "cluster" or "local". ``address="local"``: a new local
+    instance of ``local_cpus``, whatever runs on the machine already (a second job beside
+    one whose local instance Ray has recorded as the machine's cluster)."""
     import ray
 
     if ray.is_initialized():
         return "existing"
-    addr = address or os.environ.get("RAY_ADDRESS") or _ray_start_cluster_address()
+    if address == "local":
+        addr = None
+    else:
+        addr = address or os.environ.get("RAY_ADDRESS") or _ray_start_cluster_address()
     if addr:
         ray.init(address=addr, log_to_driver=False)
         return "cluster"

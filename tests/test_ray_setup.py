@@ -58,3 +58,18 @@ def test_a_job_starts_locally_beside_a_dead_recorded_cluster():
     assert "does not answer" in r.stdout
     assert "mode local" in r.stdout
     assert float(r.stdout.split("cpus")[1].split()[0]) >= 2
+
+
+def test_address_local_starts_its_own_instance_without_looking_for_one(monkeypatch):
+    """--address local: never the recorded cluster (another job's instance), always a
+    local one with the job's CPUs."""
+    import ray
+
+    calls = []
+    monkeypatch.setenv("RAY_ADDRESS", "10.0.0.1:6379")
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", lambda **kw: calls.append(kw))
+    monkeypatch.setattr(ray_setup, "_ray_start_cluster_address",
+                        lambda: pytest.fail("looked for a running cluster"))
+    assert ray_setup.connect("local", local_cpus=5) == "local"
+    assert calls and calls[0]["address"] == "local" and calls[0]["num_cpus"] >= 5
