@@ -10,6 +10,8 @@
 from __future__ import annotations
 
 import json
+import math
+import os
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -68,19 +70,25 @@ def read_dataset(
     card = validate_dataset(path) if validate and not _is_uri(path) else load_card(path)
     if not card.shards:
         raise DatasetError(f"{path}: dataset is empty (no shards in card.json)")
-    # Ray Data's first Parquet reader, not 2.60's default second one: the second starts a
-    # pool of 32 footer-reader actors (one Python process each) for every read, to learn
-    # per-row-group statistics our card already holds. On a 2-core machine that made
-    # reading a 2,000-row dataset take 32 s against 11 s (17 s with a pool of one), and it
-    # was most of a short run's start-up. The flag is read only when the read is planned,
-    # so it is set for this call and restored.
-    ctx = ray.data.DataContext.get_current()
-    v2, ctx.use_datasource_v2 = ctx.use_datasource_v2, False
+    # Ray 2.60's Parquet reader lists the files through a pool of footer-reader actors,
+    # 32 by default (RAY_DATA_PARQUET_FOOTER_NUM_ACTORS), one Python process each, started
+    # at every read. Our card already names every shard, so one actor per 10 shards (its
+    # batch of footers) is enough: on the 2-core machine reading the 2,000-row test dataset
+    # took 32 s with 32 actors and 17 s with one. The variable is read when the read is
+    # planned, in this process, so it is set for this call and restored; a value the user
+    # set is kept. (Ray Data's first reader, use_datasource_v2 = False, read it in 11 s but
+    # does not fuse the read with the pre-learner's map: with one CPU for data tasks two
+    # trials' 50,000-row reads then sat at 4% CPU for over 5 minutes, waiting for it.)
+    key = "RAY_DATA_PARQUET_FOOTER_NUM_ACTORS"
+    before = os.environ.get(key)
+    if before is None:
+        os.environ[key] = str(max(1, min(32, math.ceil(len(card.shards) / 10))))
     try:
         return ray.data.read_parquet(shard_paths(path, card), columns=columns,
                                      **read_parquet_kwargs)
     finally:
-        ctx.use_datasource_v2 = v2
+        if before is None:
+            os.environ.pop(key, None)
 
 
 def load_arrays(path: str | Path, columns: list[str] | None = None) -> dict[str, np.ndarray]:

@@ -171,3 +171,36 @@ def test_content_digest_ignores_the_encoding_and_sees_values(tmp_path):
     arrays["reward"] = arrays["reward"].copy()
     arrays["reward"][0] = np.nextafter(arrays["reward"][0], np.float32(np.inf))
     assert content_sha256(arrays, cols) != z.shards[0]["content_sha256"]
+
+
+@pytest.mark.parametrize("shards,user,want", [(1, None, "1"), (25, None, "3"),
+                                              (1000, None, "32"), (25, "7", "7")])
+def test_read_sizes_the_footer_reader_pool_to_the_shards(monkeypatch, shards, user, want):
+    """Ray's Parquet reader starts RAY_DATA_PARQUET_FOOTER_NUM_ACTORS processes per read
+    (32 by default): read_dataset asks for one per 10 shards, for its own read only, and
+    keeps a value the user set."""
+    import os
+    import types
+
+    import ray.data
+
+    from plcql_ray.data import reader
+
+    key = "RAY_DATA_PARQUET_FOOTER_NUM_ACTORS"
+    if user is None:
+        monkeypatch.delenv(key, raising=False)
+    else:
+        monkeypatch.setenv(key, user)
+    card = types.SimpleNamespace(shards=[{"file": f"part-{i:05d}.parquet"}
+                                         for i in range(shards)])
+    monkeypatch.setattr(reader, "load_card", lambda path: card)
+    seen = {}
+
+    def fake_read(paths, **kw):
+        seen.update(paths=paths, actors=os.environ.get(key))
+        return "dataset"
+
+    monkeypatch.setattr(ray.data, "read_parquet", fake_read)
+    assert reader.read_dataset("/data/d") == "dataset"
+    assert seen["actors"] == want and len(seen["paths"]) == shards
+    assert os.environ.get(key) == user  # restored after the call
