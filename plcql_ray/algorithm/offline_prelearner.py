@@ -11,14 +11,7 @@ from __future__ import annotations
 
 from ray.rllib.offline.offline_data import OfflineData
 
-from plcql_ray.data.prelearn import (  # noqa: F401 - re-exported, the pipeline's pieces
-    LEARNER_COLUMNS_CONTINUOUS,
-    LEARNER_COLUMNS_DISCRETE,
-    moment_sums,
-    moments,
-    moments_from_sums,
-    prelearn_batch,
-)
+from plcql_ray.data.prelearn import prelearn_batch
 from plcql_ray.data.reader import load_card, read_dataset
 
 

@@ -346,7 +346,7 @@ class PLCQL(Algorithm):
         if keys:
             # statistics of every learner's rows together (the whole dataset, less the few
             # rows an equal split of several learners drops), identical on every learner
-            from plcql_ray.algorithm.offline_prelearner import moments_from_sums
+            from plcql_ray.data.prelearn import moments_from_sums
 
             sums = [s for _, s in loaded]
 

@@ -157,7 +157,7 @@ def actor_loss_continuous(q1_cf: torch.Tensor, pre_tanh: torch.Tensor, act_mask:
     Sampled actor step: q1_cf (n, R) agent-grouped rows with ``row_weights`` (n, R).
     """
     B = pre_tanh.shape[0]
-    t = torch.tanh(pre_tanh)
+    t = torch.tanh(pre_tanh) if on == "tanh" or bc > 0.0 else None
     x = t if on == "tanh" else pre_tanh
     t2 = x.pow(2) * act_mask  # (B, n, A)
     per_agent = t2.sum(dim=(0, 2)) / (B * act_mask.sum(-1).clamp_min(1.0))  # (n,)

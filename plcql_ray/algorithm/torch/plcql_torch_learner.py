@@ -21,9 +21,9 @@ from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.learner.torch.torch_learner import TorchLearner
 
 from plcql_ray.algorithm import plcql_learner as K
-from plcql_ray.algorithm.offline_prelearner import moment_sums
 from plcql_ray.core.buffer import DeviceBuffer, MetricSums
 from plcql_ray.core.update import PLCQLUpdater
+from plcql_ray.data.prelearn import moment_sums
 
 CORE_STATE = "plcql_core"
 
