@@ -237,7 +237,7 @@ class QEnsemble(nn.Module):
         istd = self.action_norm.inv_std if stats is None or stats.a_istd is None \
             else stats.a_istd
         if self._a_affine:
-            istd = istd * self.bn_a_weight
+            istd = istd * self._p(self.bn_a_weight, None, detach)
         return self._p(self.w_a, members, detach) * istd[None, :, :, None]
 
     @property
@@ -255,11 +255,23 @@ class QEnsemble(nn.Module):
         b1 = self._p(self.b1, members, detach)
         E = w_s.shape[0]
         # (B, S): once per call, shared by every counterfactual row
-        s = self.state_norm(s) if stats is None else (s - stats.s_mean) * stats.s_istd
-        if self.batch_stats:  # BatchNorm's scale and shift
-            s = s * self.bn_s_weight + self.bn_s_bias
+        if not self.batch_stats:
+            s = self.state_norm(s) if stats is None else (s - stats.s_mean) * stats.s_istd
+        else:
+            # BatchNorm's scale (and the batch statistics' inverse std) folded into w_s and
+            # its shift into the bias, as the action side's are: the gradient of the scale
+            # then comes from the (S, H) weight gradient, where the row form
+            # (s * gamma + beta) @ w_s needs an (E', B, S) input gradient for it
+            gamma = self._p(self.bn_s_weight, None, detach)
+            if stats is None:
+                s = self.state_norm(s)
+            else:
+                s, gamma = s - stats.s_mean, gamma * stats.s_istd
+            b1 = b1 + torch.einsum("s,esh->eh", self._p(self.bn_s_bias, None, detach),
+                                   w_s)[:, None]
+            w_s = w_s * gamma[None, :, None]
         if self._a_affine:  # the action shift: sum_j beta_j w_a[j] (the scale is in w_a)
-            b1 = b1 + torch.einsum("na,enah->eh", self.bn_a_bias,
+            b1 = b1 + torch.einsum("na,enah->eh", self._p(self.bn_a_bias, None, detach),
                                    self._p(self.w_a, members, detach))[:, None]
         hs = torch.baddbmm(b1, s.unsqueeze(0).expand(E, -1, -1), w_s)  # (E', B, H)
         ha = a.reshape(1, a.shape[0], -1).expand(E, -1, -1).bmm(w_a.reshape(E, -1, w_a.shape[-1]))

@@ -88,6 +88,61 @@ def test_counterfactual_statistics_are_those_of_every_materialised_row():
     torch.testing.assert_close(g_fast, c2.grad, rtol=1e-4, atol=1e-5)
 
 
+def _bn_reference_grads(q: QEnsemble, s, a) -> dict[str, torch.Tensor]:
+    """Gradients of sum Q on the rows (s, a) through torch's BatchNorm1d (``_bn_reference``)
+    with respect to the critic's first layer and BatchNorm's scale and shift."""
+    x = torch.cat([s, a.reshape(a.shape[0], -1)], dim=1)
+    bn = nn.BatchNorm1d(x.shape[1], eps=1e-5).train()
+    with torch.no_grad():
+        bn.weight.copy_(torch.cat([q.bn_s_weight, q.bn_a_weight.reshape(-1)]))
+        bn.bias.copy_(torch.cat([q.bn_s_bias, q.bn_a_bias.reshape(-1)]))
+    w_s, w_a, b1 = (p.detach().clone().requires_grad_(True) for p in (q.w_s, q.w_a, q.b1))
+    w1 = torch.cat([w_s, w_a.reshape(E, -1, w_a.shape[-1])], dim=1)
+    h = torch.baddbmm(b1, bn(x).unsqueeze(0).expand(E, -1, -1), w1)
+    for layer in q.layers:
+        h = layer(F.relu(h))
+    h.sum().backward()
+    return {"w_s": w_s.grad, "w_a": w_a.grad, "b1": b1.grad,
+            "bn_s_weight": bn.weight.grad[:S], "bn_s_bias": bn.bias.grad[:S],
+            "bn_a_weight": bn.weight.grad[S:].reshape(n, A),
+            "bn_a_bias": bn.bias.grad[S:].reshape(n, A)}
+
+
+@pytest.mark.parametrize("rows", [False, True])
+def test_parameter_gradients_are_batchnorms_and_detach_routes_none(rows):
+    """BatchNorm's scale and shift are folded into the first layer's weights and bias; their
+    gradients (and the first layer's) must equal those through torch's BatchNorm1d on
+    every materialised row, for both counterfactual layouts. ``detach`` (the actor step)
+    gives no critic parameter a gradient, BatchNorm's included."""
+    q = _q()
+    B, X = 6, 3
+    if rows:
+        s_rows, a_rows = torch.randn(n, B, S) * 2 + 1, torch.rand(n, B, n, A)
+        cand = torch.rand(n, B, X, A) * 2 - 1
+        q.counterfactual_rows(s_rows, a_rows, cand).sum().backward()
+        joint = a_rows[:, :, None].expand(n, B, X, n, A).clone()
+        for i in range(n):
+            joint[i, :, :, i] = cand[i]
+        s_all = s_rows[:, :, None].expand(n, B, X, S).reshape(-1, S)
+        want = _bn_reference_grads(q, s_all, joint.reshape(-1, n, A))
+    else:
+        s, a = torch.randn(B, S) * 2 + 1, torch.rand(B, n, A)
+        cand = torch.rand(n, B, X, A) * 2 - 1
+        q.counterfactual(s, a, cand).sum().backward()
+        want = _bn_reference_grads(q, *_materialise(s, a, cand))
+    for name, g in want.items():
+        torch.testing.assert_close(getattr(q, name).grad, g, rtol=1e-4, atol=1e-4,
+                                   msg=lambda m, name=name: f"{name}: {m}")
+    q.zero_grad(set_to_none=True)
+    c = cand.clone().requires_grad_(True)
+    if rows:
+        q.counterfactual_rows(s_rows, a_rows, c, detach=True).sum().backward()
+    else:
+        q.counterfactual(s, a, c, detach=True).sum().backward()
+    assert c.grad is not None and c.grad.abs().sum() > 0
+    assert all(p.grad is None for p in q.parameters())
+
+
 def test_counterfactual_rows_statistics_are_those_of_every_row():
     q = _q()
     R, X = 5, 3
