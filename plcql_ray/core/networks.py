@@ -244,17 +244,14 @@ class QEnsemble(nn.Module):
     def _a_affine(self) -> bool:
         return self.batch_stats and self.batch_action_stats
 
-    def base(self, s: torch.Tensor, a: torch.Tensor, members: slice | None = None,
-             detach: bool = False, stats: NormStats | None = None) -> torch.Tensor:
-        """First-layer pre-activation of the joint (s, a). s (B, S), a (B, n, A) -> (E', B, H).
-        ``stats``: this call's normalisation (None: the fixed buffers)."""
-        w_s, w_a = self._p(self.w_s, members, detach), self._w_a(members, detach, stats)
-        a_mean = self.action_norm.mean if stats is None or stats.a_mean is None \
-            else stats.a_mean
-        a = a - a_mean  # (B, n, A); the scale is in w_a
-        b1 = self._p(self.b1, members, detach)
+    def state_block(self, s: torch.Tensor, members: slice | None = None, detach: bool = False,
+                    stats: NormStats | None = None) -> torch.Tensor:
+        """The state's part of the first-layer pre-activation, bias included:
+        s (B, S) -> (E', B, H). Every row of a transition shares it; ``base`` adds the
+        joint action's part. An update computes it once for the TD step and the penalty
+        (``hs`` below)."""
+        w_s, b1 = self._p(self.w_s, members, detach), self._p(self.b1, members, detach)
         E = w_s.shape[0]
-        # (B, S): once per call, shared by every counterfactual row
         if not self.batch_stats:
             s = self.state_norm(s) if stats is None else (s - stats.s_mean) * stats.s_istd
         else:
@@ -270,11 +267,25 @@ class QEnsemble(nn.Module):
             b1 = b1 + torch.einsum("s,esh->eh", self._p(self.bn_s_bias, None, detach),
                                    w_s)[:, None]
             w_s = w_s * gamma[None, :, None]
-        if self._a_affine:  # the action shift: sum_j beta_j w_a[j] (the scale is in w_a)
-            b1 = b1 + torch.einsum("na,enah->eh", self._p(self.bn_a_bias, None, detach),
-                                   self._p(self.w_a, members, detach))[:, None]
-        hs = torch.baddbmm(b1, s.unsqueeze(0).expand(E, -1, -1), w_s)  # (E', B, H)
+        return torch.baddbmm(b1, s.unsqueeze(0).expand(E, -1, -1), w_s)  # (E', B, H)
+
+    def base(self, s: torch.Tensor | None, a: torch.Tensor, members: slice | None = None,
+             detach: bool = False, stats: NormStats | None = None,
+             hs: torch.Tensor | None = None) -> torch.Tensor:
+        """First-layer pre-activation of the joint (s, a). s (B, S), a (B, n, A) -> (E', B, H).
+        ``stats``: this call's normalisation (None: the fixed buffers). ``hs`` (E', B, H):
+        ``state_block(s)`` computed already (then s is not read)."""
+        w_a = self._w_a(members, detach, stats)
+        a_mean = self.action_norm.mean if stats is None or stats.a_mean is None \
+            else stats.a_mean
+        a = a - a_mean  # (B, n, A); the scale is in w_a
+        if hs is None:
+            hs = self.state_block(s, members, detach, stats)  # once per call
+        E = hs.shape[0]
         ha = a.reshape(1, a.shape[0], -1).expand(E, -1, -1).bmm(w_a.reshape(E, -1, w_a.shape[-1]))
+        if self._a_affine:  # the action shift: sum_j beta_j w_a[j] (the scale is in w_a)
+            ha = ha + torch.einsum("na,enah->eh", self._p(self.bn_a_bias, None, detach),
+                                   self._p(self.w_a, members, detach))[:, None]
         return hs + ha
 
     def agent_contrib(self, a: torch.Tensor, members: slice | None = None,
@@ -318,21 +329,26 @@ class QEnsemble(nn.Module):
         return x.reshape(E, *mid)
 
     def forward(self, s: torch.Tensor, a: torch.Tensor, members: slice | None = None,
-                detach: bool = False, stats: NormStats | None = None) -> torch.Tensor:
-        """Q (E', B) of joint actions a (B, n, A)."""
+                detach: bool = False, stats: NormStats | None = None,
+                hs: torch.Tensor | None = None) -> torch.Tensor:
+        """Q (E', B) of joint actions a (B, n, A); ``hs``: ``state_block(s)``, computed
+        already with this call's statistics."""
         stats = self._resolve(stats, lambda: self.stats_joint(s, a))
-        return self.head(self.base(s, a, members, detach, stats), members, detach)
+        return self.head(self.base(s, a, members, detach, stats, hs), members, detach)
 
     def counterfactual(self, s: torch.Tensor, a: torch.Tensor, cand: torch.Tensor,
                        members: slice | None = None, detach: bool = False,
-                       stats: NormStats | None = None, fused: bool = False) -> torch.Tensor:
+                       stats: NormStats | None = None, fused: bool = False,
+                       hs: torch.Tensor | None = None) -> torch.Tensor:
         """Q with agent i's action replaced by each candidate, all others from ``a``.
 
         s (B, S), a (B, n, A), cand (n, B, X, A) agent-major -> Q (E', n, B, X).
         ``fused``: the formulation for ``torch.compile`` (``agent_contrib``, ``head``).
+        ``hs`` (E', B, H): ``state_block(s)`` computed already (s then only feeds the
+        batch statistics, where they are not given).
         """
         stats = self._resolve(stats, lambda: self.stats_counterfactual(s, a, cand))
-        base = self.base(s, a, members, detach, stats)  # (E', B, H)
+        base = self.base(s, a, members, detach, stats, hs)  # (E', B, H)
         a_t = a.transpose(0, 1).unsqueeze(2)  # (n, B, 1, A)
         own = self.agent_contrib(a_t, members, detach, stats)  # (E', n, B, 1, H)
         new = self.agent_contrib(cand, members, detach, stats, fused)  # (E', n, B, X, H)
@@ -341,7 +357,8 @@ class QEnsemble(nn.Module):
     def counterfactual_rows(self, s_rows: torch.Tensor, a_rows: torch.Tensor,
                             cand: torch.Tensor | None, members: slice | None = None,
                             detach: bool = False, stats: NormStats | None = None,
-                            fused: bool = False) -> torch.Tensor:
+                            fused: bool = False, hs: torch.Tensor | None = None
+                            ) -> torch.Tensor:
         """Q with one agent replaced per row: the sampled estimators' rows, grouped by agent.
 
         Row (i, r) replaces agent i of the transition (s_rows[i, r], a_rows[i, r]) by each
@@ -349,12 +366,15 @@ class QEnsemble(nn.Module):
         a_rows (n, R, n, A), cand (n, R, X, A) -> Q (E', n, R, X). ``cand=None`` (discrete,
         one-hot actions): every action of agent i, X = K. Agent i's rows meet only its own
         first-layer block (one batched matmul over agents, as ``counterfactual``), so the
-        cost follows the number of rows (m B), not n B.
+        cost follows the number of rows (m B), not n B. ``hs`` (E', n, R, H): the rows'
+        ``state_block`` computed already (s_rows then only feeds the batch statistics,
+        where they are not given; it may be None when they are).
         """
         stats = self._resolve(stats, lambda: self.stats_rows(s_rows, a_rows, cand))
-        n, R = s_rows.shape[:2]
-        base = self.base(s_rows.reshape(n * R, -1), a_rows.reshape(n * R, n, -1),
-                         members, detach, stats)
+        n, R = a_rows.shape[:2]
+        base = self.base(None if s_rows is None else s_rows.reshape(n * R, -1),
+                         a_rows.reshape(n * R, n, -1), members, detach, stats,
+                         None if hs is None else hs.reshape(hs.shape[0], n * R, -1))
         base = base.view(base.shape[0], n, R, 1, base.shape[-1])  # (E', n, R, 1, H)
         agents = torch.arange(n, device=a_rows.device)
         a_own = a_rows[agents, :, agents]  # (n, R, A): agent i's own logged action
@@ -367,14 +387,16 @@ class QEnsemble(nn.Module):
 
     def counterfactual_onehot(self, s: torch.Tensor, a: torch.Tensor,
                               members: slice | None = None, detach: bool = False,
-                              stats: NormStats | None = None) -> torch.Tensor:
+                              stats: NormStats | None = None,
+                              hs: torch.Tensor | None = None) -> torch.Tensor:
         """Discrete: Q for every action of every agent (others from ``a``, one-hot).
 
         s (B, S), a (B, n, K) one-hot -> Q (E', n, B, K). A one-hot candidate's first-layer
-        term is a row of ``w_a``, so the candidates need no matmul.
+        term is a row of ``w_a``, so the candidates need no matmul. ``hs``: as in
+        ``counterfactual``.
         """
         stats = self._resolve(stats, lambda: self.stats_counterfactual(s, a, None))
-        base = self.base(s, a, members, detach, stats)  # (E', B, H)
+        base = self.base(s, a, members, detach, stats, hs)  # (E', B, H)
         own = self.agent_contrib(a.transpose(0, 1).unsqueeze(2), members, detach,
                                  stats)  # (E', n, B, 1, H)
         w_a = self._p(self.w_a, members, detach)  # (E', n, K, H)
@@ -542,11 +564,16 @@ class PARPolicy(nn.Module):
             self.policy.net[-1].weight.mul_(0.01)
             self.policy.net[-1].bias.zero_()
 
-    def logits(self, s: torch.Tensor) -> torch.Tensor:
-        return self.policy(self.state_norm(s))
+    def logits(self, s: torch.Tensor, x: torch.Tensor | None = None) -> torch.Tensor:
+        """Logits (B, n) of states s (B, S); ``x``: ``features(s)`` computed already."""
+        return self.policy(self.state_norm(s) if x is None else x)
 
-    def v(self, s: torch.Tensor) -> torch.Tensor:
-        return self.value(self.state_norm(s)).squeeze(-1)
+    def v(self, s: torch.Tensor, x: torch.Tensor | None = None) -> torch.Tensor:
+        return self.value(self.state_norm(s) if x is None else x).squeeze(-1)
+
+    def features(self, s: torch.Tensor) -> torch.Tensor:
+        """The normalised states both heads read (no parameters: compute once per batch)."""
+        return self.state_norm(s)
 
 
 class PLCQLNetworks(nn.Module):

@@ -55,14 +55,15 @@ def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Te
     (policy loss, value loss, clip fraction), detached.
     """
     with torch.no_grad():
-        adv = r_par - par.v(context)
+        x = par.features(context)  # normalised once, not twice per epoch
+        adv = r_par - par.v(context, x)
         if cfg.normalize_advantage:
             adv = L.normalise_advantage(adv, valid)
     for _ in range(cfg.ppo_epochs):
-        logits = par.logits(context)
+        logits = par.logits(context, x)
         logp = torch.log_softmax(logits, -1).gather(1, (k - 1)[:, None])[:, 0]
         pg_loss, clip_frac = L.ppo_clip_loss(logp, logp_old, adv, cfg.ppo_clip, valid)
-        v_loss = L.value_loss(par.v(context), r_par, valid)
+        v_loss = L.value_loss(par.v(context, x), r_par, valid)
         ent = L.masked_mean(L.categorical_entropy(logits), valid)
         opt.zero_grad(set_to_none=True)
         (pg_loss + v_loss - cfg.par_entropy * ent).backward()
@@ -80,6 +81,8 @@ class PenaltyInputs(NamedTuple):
     legal: torch.Tensor | None
     w_rows: torch.Tensor | None  # sampled rows' weights (n, R); None: the exact term
     chunk: int
+    hs: torch.Tensor | None = None  # the batch's critic state block (E, B, H), shared
+    idx: torch.Tensor | None = None  # sampled: row (i, r)'s transition (n, R)
 
 
 class ParTarget(NamedTuple):
@@ -205,12 +208,18 @@ class PLCQLUpdater:
 
         # (2) critic step: TD + counterfactual penalty -------------------------------
         self.critic_opt.zero_grad(set_to_none=True)
-        q = nets.critic(b.state, a_enc)  # (E, B)
+        critic = nets.critic
+        stats = critic.stats_joint(b.state, a_enc) if critic.uses_batch_stats else None
+        hs, hs_leaf = self._shared_state_block(b, stats)
+        q = critic(b.state, a_enc, stats=stats, hs=hs_leaf)  # (E, B)
         td = L.critic_td_loss(q, y)
         # the dataset-action half of xi_c, over the whole batch
         q_data_term = cfg.alpha * self.cf_weights.sum() * q.mean(dim=1).sum()
         (td - q_data_term).backward()
-        cf_value = self._penalty_backward(b, a_enc)  # sum_j mean_b of the cf term (detached)
+        # sum_j mean_b of the cf term (detached)
+        cf_value = self._penalty_backward(b, a_enc, hs=hs_leaf)
+        if hs is not None:  # the TD step's and the penalty's gradients of the state block
+            hs.backward(hs_leaf.grad)
         penalty = cfg.alpha * cf_value - q_data_term.detach()
         critic_norm = self._step(self.critic_opt, list(nets.critic.parameters()), "critic")
         if cfg.target_update == "every-step":
@@ -285,6 +294,21 @@ class PLCQLUpdater:
         return res
 
     # ---- pieces ---------------------------------------------------------------------------
+    def _shared_state_block(self, b: Batch, stats
+                            ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """The critic's state block for the batch's states, computed once for the TD step
+        and every penalty row (the rows of a transition share its state): (hs, a leaf
+        copy of it that the TD loss and the penalty chunks read and accumulate their
+        gradients in); (None, None) on the plain reference path, which recomputes it.
+
+        With ``input_norm: batch`` the state columns are normalised with the batch's
+        statistics: the penalty's rows repeat each transition's state the same number of
+        times (n M' exact, m sampled), so their state statistics are the batch's."""
+        if self.reference:
+            return None, None
+        hs = self.nets.critic.state_block(b.state, stats=stats)  # (E, B, H)
+        return hs, hs.detach().requires_grad_(True)
+
     @torch.no_grad()
     def par_target(self, b: Batch) -> ParTarget:
         """[PLCQL Alg. 1 l.6-10] k ~ pi_par(.|s'), a k-subset, a'(k) and Y (or SPaCQL's Y)."""
@@ -402,7 +426,14 @@ class PLCQLUpdater:
         b = random_batch(self.spec, batch_size, self.device, torch.Generator().manual_seed(1))
         a_enc = _encode(b.actions, self.spec)
         fn = self._penalty_fn(precision, compiled)
-        inputs = self._penalty_inputs(b, a_enc, g, precision)
+        hs = None  # as the update passes it (``_shared_state_block``)
+        if not self.reference:
+            critic = self.nets.critic
+            with torch.no_grad():
+                st = critic.stats_joint(b.state, a_enc) if critic.uses_batch_stats else None
+                hs = critic.state_block(b.state, stats=st)
+            hs.requires_grad_(True)
+        inputs = self._penalty_inputs(b, a_enc, g, precision, hs)
         stats = self._penalty_stats(inputs)  # as the update passes them (one compilation)
         chunks = [(args, rows if stats is None else {**rows, "stats": stats})
                   for args, rows in self._chunks(inputs)]
@@ -491,7 +522,7 @@ class PLCQLUpdater:
                       logd: torch.Tensor | float, legal: torch.Tensor | None,
                       w_rows: torch.Tensor | None = None,
                       precision: str = "float32", stats=None,
-                      fused: bool = False) -> torch.Tensor:
+                      fused: bool = False, hs: torch.Tensor | None = None) -> torch.Tensor:
         """sum over members and rows of the chunk's counterfactual term (a scalar).
 
         Exact: s (b, S), a (b, n, A), cand (n, b, X, A). Sampled (``w_rows`` (n, r) given,
@@ -499,20 +530,21 @@ class PLCQLUpdater:
         are agent i's rows (``AgentRows``), cand, logd and legal hold those rows.
         ``stats``: the whole call's batch normalisation (``input_norm: batch``), so that
         chunks see the statistics of every row, not their own. ``fused``: the critic's
-        formulation for ``torch.compile`` (``QEnsemble.agent_contrib``/``head``)."""
+        formulation for ``torch.compile`` (``QEnsemble.agent_contrib``/``head``). ``hs``:
+        the rows' critic state block (``_shared_state_block``), s then None."""
         cfg, critic = self.cfg, self.nets.critic
         weights = self.cf_weights if w_rows is None else w_rows
         with torch.autocast(self.device.type, dtype=torch.bfloat16,
                             enabled=precision == "bfloat16"):
             if w_rows is not None:
                 q = critic.counterfactual_rows(s, a, cand, stats=stats,
-                                               fused=fused)  # (E, n, r, X)
+                                               fused=fused, hs=hs)  # (E, n, r, X)
             elif self.spec.discrete:
-                q = critic.counterfactual_onehot(s, a, stats=stats)  # (E, n, b, K)
+                q = critic.counterfactual_onehot(s, a, stats=stats, hs=hs)  # (E, n, b, K)
             elif self.reference:
                 q = critic.naive_counterfactual(s, a, cand, stats)  # (E, n, b, M')
             else:
-                q = critic.counterfactual(s, a, cand, stats=stats, fused=fused)
+                q = critic.counterfactual(s, a, cand, stats=stats, fused=fused, hs=hs)
         q = q.float()
         if self.spec.discrete:
             term = L.cf_logsumexp_discrete(q, legal, weights, cfg.lse_temperature)
@@ -527,27 +559,30 @@ class PLCQLUpdater:
         compiled = compiled and not self.reference
         key = (precision, compiled)
         if key not in self._penalty_fns:
-            def fn(s, a, cand, logd, legal, w_rows=None, stats=None):
+            def fn(s, a, cand, logd, legal, w_rows=None, stats=None, hs=None):
                 return self._penalty_term(s, a, cand, logd, legal, w_rows, precision, stats,
-                                          fused=compiled)
+                                          fused=compiled, hs=hs)
 
             self._penalty_fns[key] = torch.compile(fn, dynamic=False) if compiled else fn
         return self._penalty_fns[key]
 
     def _penalty_inputs(self, b: Batch, a_enc: torch.Tensor, gen: torch.Generator | None = None,
-                        precision: str | None = None) -> PenaltyInputs:
+                        precision: str | None = None, hs: torch.Tensor | None = None
+                        ) -> PenaltyInputs:
         """The penalty's inputs with a leading row axis the chunks slice (dim 0 of s and a
         for the exact term, dim 1 of everything else). Exact: s (B, S), a (B, n, A),
         candidates (n, B, M', A), log densities, legal masks (n, B, K). Sampled (m agents
         per transition): agent-grouped rows (``L.agent_rows``), s (n, R, S), a (n, R, n, A),
-        the chosen agents' candidates (n, R, M', A) and row weights lambda_i n / m."""
+        the chosen agents' candidates (n, R, M', A) and row weights lambda_i n / m.
+        ``hs``: the batch's critic state block (a leaf), which the chunks read in place of
+        recomputing it from s (s then feeds only the batch statistics)."""
         cfg, B, n = self.cfg, b.size, self.spec.n_agents
         legal = b.legal.transpose(0, 1) if self.spec.discrete else None  # (n, B, K)
         m = cfg.sampled_agents("penalty_agents", n)
         if m is None:
             cand, logd = (None, 0.0) if self.spec.discrete else self._cf_candidates(b, gen)
             return PenaltyInputs(b.state, a_enc, cand, logd, legal, None,
-                                 self._penalty_chunk(B, precision))
+                                 self._penalty_chunk(B, precision), hs)
         slots, chunk = self._row_layout(B, m, precision)
         rows = L.agent_rows(n, m, B, gen or self.gen, self.device, slots=slots)
         agents = torch.arange(n, device=self.device)[:, None]
@@ -566,7 +601,7 @@ class PLCQLUpdater:
         return PenaltyInputs(
             b.state[idx], a_enc[idx], cand, logd,
             None if legal is None else legal[agents, idx],
-            self.cf_weights[:, None] * rows.weight, chunk)
+            self.cf_weights[:, None] * rows.weight, chunk, hs, idx)
 
     def _row_layout(self, B: int, m: int, precision: str | None = None) -> tuple[int, int]:
         """Slots R per agent and the chunk (in slots) for the sampled penalty: R the least
@@ -580,13 +615,18 @@ class PLCQLUpdater:
 
     def _chunks(self, p: PenaltyInputs) -> Iterator[tuple]:
         """The penalty's arguments chunk by chunk (exact: transitions; sampled: slots)."""
-        total = p.s.shape[0] if p.w_rows is None else p.s.shape[1]
+        total = p.a.shape[0] if p.w_rows is None else p.a.shape[1]
         for s0 in range(0, total, p.chunk):
             sl = slice(s0, min(total, s0 + p.chunk))
             if p.w_rows is None:
                 s, a, w = p.s[sl], p.a[sl], {}
             else:
                 s, a, w = p.s[:, sl], p.a[:, sl], {"w_rows": p.w_rows[:, sl]}
+            if p.hs is not None:
+                # each chunk reads the shared state block through its own slice or gather,
+                # so its backward adds its part to the leaf's gradient
+                w["hs"] = p.hs[:, sl] if p.idx is None else p.hs[:, p.idx[:, sl]]
+                s = None
             yield (s, a, None if p.cand is None else p.cand[:, sl],
                    p.logd if isinstance(p.logd, float) else p.logd[:, sl],
                    None if p.legal is None else p.legal[:, sl]), w
@@ -603,16 +643,18 @@ class PLCQLUpdater:
             return critic.stats_rows(p.s, p.a, p.cand, valid=p.w_rows > 0)
 
     def _penalty_backward(self, b: Batch, a_enc: torch.Tensor,
-                          gen: torch.Generator | None = None) -> torch.Tensor:
+                          gen: torch.Generator | None = None,
+                          hs: torch.Tensor | None = None) -> torch.Tensor:
         """Backward of alpha * sum_j mean_b cf_term, in cache-sized chunks of the batch.
 
         The chunks' gradients add up to the full batch's exactly; returns the detached
-        value sum_j mean_b cf_term (alpha not applied).
+        value sum_j mean_b cf_term (alpha not applied). ``hs``: the shared state block's
+        leaf (``_shared_state_block``), which receives the state block's gradient.
         """
         cfg, B = self.cfg, b.size
         if cfg.alpha == 0:
             return torch.zeros((), device=self.device)
-        inputs = self._penalty_inputs(b, a_enc, gen)
+        inputs = self._penalty_inputs(b, a_enc, gen, hs=hs)
         fn = self._penalty_fn(self.penalty_precision, self.compiled)
         stats = self._penalty_stats(inputs)
         total = torch.zeros((), device=self.device)

@@ -139,6 +139,35 @@ def test_fast_path_equals_plain_reference_implementation(variant):
             assert (math.isnan(a) and math.isnan(c)) or a == pytest.approx(c, rel=1e-4, abs=1e-4)
 
 
+@pytest.mark.parametrize("spec", [SPEC, DSPEC], ids=["continuous", "discrete"])
+@pytest.mark.parametrize("norm", ["dataset", "batch"])
+@pytest.mark.parametrize("agents", ["all", 1], ids=["exact", "sampled"])
+def test_shared_state_block_gives_the_critic_the_same_gradient(spec, norm, agents):
+    """The fast path computes the critic's state block once and lets the TD step and
+    every penalty chunk read it; the plain reference recomputes it in each. The critic's
+    gradient after both backward passes must be the same, parameter by parameter
+    (BatchNorm's scale and shift and the first layer included)."""
+    grads = {}
+    b = random_batch(spec, 40)
+    for ref in (False, True):
+        cfg = _cfg(penalty_chunk=7, input_norm=norm, penalty_agents=agents, alpha=2.0)
+        up = PLCQLUpdater(cfg, spec, seed=4, reference=ref)
+        got = []
+        up.grad_hook = lambda ps, got=got: got.append(
+            {n: p.grad.clone() for n, p in up.nets.critic.named_parameters()
+             if p.grad is not None}) if not got else None
+        up.update(b)
+        grads[ref] = got[0]
+    assert set(grads[False]) == set(grads[True])
+    assert {"w_s", "b1"} <= set(grads[False])
+    if norm == "batch":
+        assert "bn_s_weight" in grads[False]
+    for name, g in grads[False].items():
+        assert g.abs().sum() > 0, name
+        torch.testing.assert_close(g, grads[True][name], rtol=1e-4, atol=1e-5,
+                                   msg=lambda m, name=name: f"{name}: {m}")
+
+
 def test_penalty_chunking_does_not_change_results():
     """Chunked backward passes add up to the unchunked critic gradient."""
     grads = {}
