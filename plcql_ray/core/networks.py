@@ -275,18 +275,23 @@ class QEnsemble(nn.Module):
         """First-layer pre-activation of the joint (s, a). s (B, S), a (B, n, A) -> (E', B, H).
         ``stats``: this call's normalisation (None: the fixed buffers). ``hs`` (E', B, H):
         ``state_block(s)`` computed already (then s is not read)."""
+        if hs is None:
+            hs = self.state_block(s, members, detach, stats)  # once per call
+        return hs + self.action_block(a, members, detach, stats)
+
+    def action_block(self, a: torch.Tensor, members: slice | None = None, detach: bool = False,
+                     stats: NormStats | None = None) -> torch.Tensor:
+        """The joint action's part of the first-layer pre-activation: a (B, n, A) -> (E', B, H)."""
         w_a = self._w_a(members, detach, stats)
         a_mean = self.action_norm.mean if stats is None or stats.a_mean is None \
             else stats.a_mean
         a = a - a_mean  # (B, n, A); the scale is in w_a
-        if hs is None:
-            hs = self.state_block(s, members, detach, stats)  # once per call
-        E = hs.shape[0]
+        E = w_a.shape[0]
         ha = a.reshape(1, a.shape[0], -1).expand(E, -1, -1).bmm(w_a.reshape(E, -1, w_a.shape[-1]))
         if self._a_affine:  # the action shift: sum_j beta_j w_a[j] (the scale is in w_a)
             ha = ha + torch.einsum("na,enah->eh", self._p(self.bn_a_bias, None, detach),
                                    self._p(self.w_a, members, detach))[:, None]
-        return hs + ha
+        return ha
 
     def agent_contrib(self, a: torch.Tensor, members: slice | None = None,
                       detach: bool = False, stats: NormStats | None = None,
@@ -335,6 +340,21 @@ class QEnsemble(nn.Module):
         already with this call's statistics."""
         stats = self._resolve(stats, lambda: self.stats_joint(s, a))
         return self.head(self.base(s, a, members, detach, stats, hs), members, detach)
+
+    def forward_actions(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Q (E, G, B) of G joint actions per state: s (B, S), a (G, B, n, A). The state
+        block is computed once per state, not once per joint action (SPaCQL's target
+        evaluates n subsets of one next state). With batch statistics it normalises the
+        G B rows as BatchNorm would: each state repeated G times, so the state columns'
+        statistics are the states' own."""
+        G, B = a.shape[:2]
+        flat = a.reshape(G * B, *a.shape[2:])
+        stats = self._resolve(None, lambda: self._with_actions(*_moments(s, (0,)),
+                                                               *_moments(flat, (0,))))
+        hs = self.state_block(s, stats=stats)  # (E, B, H)
+        ha = self.action_block(flat, stats=stats)  # (E, G B, H)
+        h1 = ha.view(ha.shape[0], G, B, -1) + hs[:, None]
+        return self.head(h1)
 
     def counterfactual(self, s: torch.Tensor, a: torch.Tensor, cand: torch.Tensor,
                        members: slice | None = None, detach: bool = False,

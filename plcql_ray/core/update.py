@@ -329,9 +329,13 @@ class PLCQLUpdater:
         if cfg.spec.target == "every-k":
             masks = P.force_full_replacement(P.spacql_masks(B, n, g, self.device), b.has_next)
             a_next_all = P.replace_actions(logged_next, pi_next, masks)  # (n, B, n, A)
-            s_rep = b.next_state.repeat(n, 1)
-            q_t = nets.critic_target(s_rep, a_next_all.reshape(n * B, n, -1))
-            q_t = q_t.reshape(-1, n, B).transpose(0, 1)  # (n, E, B)
+            if self.reference:  # the plain form: every subset's full critic input
+                s_rep = b.next_state.repeat(n, 1)
+                q_t = nets.critic_target(s_rep, a_next_all.reshape(n * B, n, -1))
+                q_t = q_t.reshape(-1, n, B)
+            else:  # one state block per next state for all n subsets
+                q_t = nets.critic_target.forward_actions(b.next_state, a_next_all)
+            q_t = q_t.transpose(0, 1)  # (n, E, B)
             y, w_k = L.spacql_target(reward, b.terminated, q_t, cfg.gamma)
             u_k = q_t.std(dim=1, unbiased=False)  # (n, B)
             # the bandit-reward/log path uses the k = n configuration

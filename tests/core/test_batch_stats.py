@@ -255,3 +255,19 @@ def test_actor_input_norm_is_batchnorm_in_training_and_dataset_stats_in_eval():
     torch.testing.assert_close(norm(obs), (obs - 2.0) / 0.5 * norm.weight + norm.bias)
     norm.train()  # one row (a rollout in training mode) falls back to the dataset's
     torch.testing.assert_close(norm(obs[:1]), (obs[:1] - 2.0) / 0.5 * norm.weight + norm.bias)
+
+
+@pytest.mark.parametrize("batch", [True, False])
+def test_forward_actions_equals_the_critic_on_every_repeated_state(batch):
+    """SPaCQL's target: G joint actions per next state, the state block computed once. It
+    must equal the critic on the materialised (state, joint action) rows, whose batch
+    statistics repeat each state G times."""
+    q = _q(batch)
+    G, B = 3, 8
+    s, a = torch.randn(B, S) * 2 + 1, torch.rand(G, B, n, A)
+    got = q.forward_actions(s, a)  # (E, G, B)
+    rows = q(s.repeat(G, 1), a.reshape(G * B, n, A)).reshape(E, G, B)
+    torch.testing.assert_close(got, rows, rtol=1e-4, atol=1e-4)
+    if batch:
+        want = _bn_reference(q, s.repeat(G, 1), a.reshape(G * B, n, A)).reshape(E, G, B)
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)

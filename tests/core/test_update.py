@@ -134,7 +134,7 @@ def test_fast_path_equals_plain_reference_implementation(variant):
         rf, rr = fast.update(b), ref.update(b)
         mf, mr = rf.metrics(), rr.metrics()
         for name in ("losses/critic_td", "losses/penalty", "losses/actor", "q/mean",
-                     "par/policy_loss"):
+                     "q/target_mean", "par/policy_loss"):
             a, c = mf[name], mr[name]
             assert (math.isnan(a) and math.isnan(c)) or a == pytest.approx(c, rel=1e-4, abs=1e-4)
 
