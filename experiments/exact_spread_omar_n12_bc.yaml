@@ -5,6 +5,9 @@
 # (small protocol, 3 seeds, BatchNorm input, critic lr 0.01, actor lr 0.001). An exact
 # update costs about 7x a sampled one at n = 12 (docs/scaling_epyc.json: 793 against
 # 118 ms at 2 threads), so a trial is about an hour of one CPU on the 2-core EPYC.
+# Run December 18: seeds 0 and 1 on commit 4958f2a (3,970-5,519 s each, beside the other
+# and other jobs), seed 2 on d324fe9, which computes the critic's state block once (the
+# same math; 2,016 s). 47.6 +- 0.1 (docs/results/exact_spread_omar_n12_bc.md).
 name: exact_spread_omar_n12_bc
 protocol: small
 seeds: [0, 1, 2]
