@@ -341,20 +341,29 @@ class QEnsemble(nn.Module):
         stats = self._resolve(stats, lambda: self.stats_joint(s, a))
         return self.head(self.base(s, a, members, detach, stats, hs), members, detach)
 
-    def forward_actions(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+    def forward_actions(self, s: torch.Tensor, a: torch.Tensor,
+                        budget: int = 1 << 20) -> torch.Tensor:
         """Q (E, G, B) of G joint actions per state: s (B, S), a (G, B, n, A). The state
         block is computed once per state, not once per joint action (SPaCQL's target
         evaluates n subsets of one next state). With batch statistics it normalises the
         G B rows as BatchNorm would: each state repeated G times, so the state columns'
-        statistics are the states' own."""
+        statistics are the states' own. ``budget``: activation entries per group of joint
+        actions evaluated at once."""
         G, B = a.shape[:2]
         flat = a.reshape(G * B, *a.shape[2:])
         stats = self._resolve(None, lambda: self._with_actions(*_moments(s, (0,)),
                                                                *_moments(flat, (0,))))
         hs = self.state_block(s, stats=stats)  # (E, B, H)
-        ha = self.action_block(flat, stats=stats)  # (E, G B, H)
-        h1 = ha.view(ha.shape[0], G, B, -1) + hs[:, None]
-        return self.head(h1)
+        # a few joint actions at a time: each group's (E, g B, H) activations stay
+        # cache-sized (about 4 MiB) instead of every group's at once (31 MB at E = 10,
+        # n = 12, B = 1,024), which the CPU's elementwise passes spent their time on
+        g = max(1, min(G, budget // max(1, hs.shape[0] * B * hs.shape[-1])))
+        out = []
+        for j in range(0, G, g):
+            part = a[j:j + g]
+            ha = self.action_block(part.reshape(-1, *a.shape[2:]), stats=stats)
+            out.append(self.head(ha.view(ha.shape[0], part.shape[0], B, -1) + hs[:, None]))
+        return out[0] if len(out) == 1 else torch.cat(out, dim=1)
 
     def counterfactual(self, s: torch.Tensor, a: torch.Tensor, cand: torch.Tensor,
                        members: slice | None = None, detach: bool = False,

@@ -265,9 +265,13 @@ def test_forward_actions_equals_the_critic_on_every_repeated_state(batch):
     q = _q(batch)
     G, B = 3, 8
     s, a = torch.randn(B, S) * 2 + 1, torch.rand(G, B, n, A)
-    got = q.forward_actions(s, a)  # (E, G, B)
+    got = q.forward_actions(s, a)  # (E, G, B), one group
     rows = q(s.repeat(G, 1), a.reshape(G * B, n, A)).reshape(E, G, B)
     torch.testing.assert_close(got, rows, rtol=1e-4, atol=1e-4)
+    # evaluated a group of joint actions at a time (1 and 2 of the 3 per group): the same
+    for budget in (1, 2 * E * B * H[0]):
+        torch.testing.assert_close(q.forward_actions(s, a, budget=budget), got,
+                                   rtol=1e-5, atol=1e-5)
     if batch:
         want = _bn_reference(q, s.repeat(G, 1), a.reshape(G * B, n, A)).reshape(E, G, B)
         torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
