@@ -173,13 +173,11 @@ def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
     target = _median_ms(lambda: up.par_target(b), max(3, reps // 2), device)
 
     def penalty_phase():  # as the update runs it: the state block shared with the TD step
-        critic = up.nets.critic
-        stats = critic.stats_joint(b.state, a_enc) if critic.uses_batch_stats else None
-        hs, leaf = up._shared_state_block(b, stats)
+        _, hs, leaf = up._shared_state_block(b, a_enc)
         up._penalty_backward(b, a_enc, hs=leaf)
         if hs is not None:
             hs.backward(leaf.grad)
-        critic.zero_grad(set_to_none=True)
+        up.nets.critic.zero_grad(set_to_none=True)
 
     pen = _median_ms(penalty_phase, max(3, reps // 2), device)
 

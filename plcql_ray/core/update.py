@@ -208,10 +208,8 @@ class PLCQLUpdater:
 
         # (2) critic step: TD + counterfactual penalty -------------------------------
         self.critic_opt.zero_grad(set_to_none=True)
-        critic = nets.critic
-        stats = critic.stats_joint(b.state, a_enc) if critic.uses_batch_stats else None
-        hs, hs_leaf = self._shared_state_block(b, stats)
-        q = critic(b.state, a_enc, stats=stats, hs=hs_leaf)  # (E, B)
+        stats, hs, hs_leaf = self._shared_state_block(b, a_enc)
+        q = nets.critic(b.state, a_enc, stats=stats, hs=hs_leaf)  # (E, B)
         td = L.critic_td_loss(q, y)
         # the dataset-action half of xi_c, over the whole batch
         q_data_term = cfg.alpha * self.cf_weights.sum() * q.mean(dim=1).sum()
@@ -294,20 +292,22 @@ class PLCQLUpdater:
         return res
 
     # ---- pieces ---------------------------------------------------------------------------
-    def _shared_state_block(self, b: Batch, stats
-                            ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    def _shared_state_block(self, b: Batch, a_enc: torch.Tensor):
         """The critic's state block for the batch's states, computed once for the TD step
-        and every penalty row (the rows of a transition share its state): (hs, a leaf
-        copy of it that the TD loss and the penalty chunks read and accumulate their
-        gradients in); (None, None) on the plain reference path, which recomputes it.
+        and every penalty row (the rows of a transition share its state): (the batch's
+        statistics where ``input_norm: batch`` else None, hs, a leaf copy of hs that the
+        TD loss and the penalty chunks read and accumulate their gradients in); hs and
+        the leaf are None on the plain reference path, which recomputes the block.
 
         With ``input_norm: batch`` the state columns are normalised with the batch's
         statistics: the penalty's rows repeat each transition's state the same number of
         times (n M' exact, m sampled), so their state statistics are the batch's."""
+        critic = self.nets.critic
+        stats = critic.stats_joint(b.state, a_enc) if critic.uses_batch_stats else None
         if self.reference:
-            return None, None
-        hs = self.nets.critic.state_block(b.state, stats=stats)  # (E, B, H)
-        return hs, hs.detach().requires_grad_(True)
+            return stats, None, None
+        hs = critic.state_block(b.state, stats=stats)  # (E, B, H)
+        return stats, hs, hs.detach().requires_grad_(True)
 
     @torch.no_grad()
     def par_target(self, b: Batch) -> ParTarget:
@@ -430,13 +430,7 @@ class PLCQLUpdater:
         b = random_batch(self.spec, batch_size, self.device, torch.Generator().manual_seed(1))
         a_enc = _encode(b.actions, self.spec)
         fn = self._penalty_fn(precision, compiled)
-        hs = None  # as the update passes it (``_shared_state_block``)
-        if not self.reference:
-            critic = self.nets.critic
-            with torch.no_grad():
-                st = critic.stats_joint(b.state, a_enc) if critic.uses_batch_stats else None
-                hs = critic.state_block(b.state, stats=st)
-            hs.requires_grad_(True)
+        _, _, hs = self._shared_state_block(b, a_enc)  # as the update passes it
         inputs = self._penalty_inputs(b, a_enc, g, precision, hs)
         stats = self._penalty_stats(inputs)  # as the update passes them (one compilation)
         chunks = [(args, rows if stats is None else {**rows, "stats": stats})
