@@ -153,7 +153,7 @@ def test_shared_state_block_gives_the_critic_the_same_gradient(spec, norm, agent
         cfg = _cfg(penalty_chunk=7, input_norm=norm, penalty_agents=agents, alpha=2.0)
         up = PLCQLUpdater(cfg, spec, seed=4, reference=ref)
         got = []
-        up.grad_hook = lambda ps, got=got: got.append(
+        up.grad_hook = lambda ps, got=got, up=up: got.append(
             {n: p.grad.clone() for n, p in up.nets.critic.named_parameters()
              if p.grad is not None}) if not got else None
         up.update(b)
