@@ -74,7 +74,7 @@ def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Te
 class PenaltyInputs(NamedTuple):
     """What the counterfactual penalty consumes, chunked along its row axis (``_chunks``)."""
 
-    s: torch.Tensor
+    s: torch.Tensor | None  # sampled with the shared state block and no batch stats: None
     a: torch.Tensor
     cand: torch.Tensor | None
     logd: torch.Tensor | float
@@ -596,8 +596,11 @@ class PLCQLUpdater:
                 cand = torch.cat([cand, cand[:, :1].expand(-1, slots - r0, -1, -1)], 1)
                 if not isinstance(logd, float):
                     logd = torch.cat([logd, logd[:, :1].expand(-1, slots - r0, -1)], 1)
+        # the rows' states only where something reads them: the recomputed state block,
+        # or the batch statistics (the shared block replaces them otherwise)
+        s_rows = b.state[idx] if hs is None or self.nets.critic.uses_batch_stats else None
         return PenaltyInputs(
-            b.state[idx], a_enc[idx], cand, logd,
+            s_rows, a_enc[idx], cand, logd,
             None if legal is None else legal[agents, idx],
             self.cf_weights[:, None] * rows.weight, chunk, hs, idx)
 
@@ -619,7 +622,8 @@ class PLCQLUpdater:
             if p.w_rows is None:
                 s, a, w = p.s[sl], p.a[sl], {}
             else:
-                s, a, w = p.s[:, sl], p.a[:, sl], {"w_rows": p.w_rows[:, sl]}
+                s = None if p.s is None else p.s[:, sl]
+                a, w = p.a[:, sl], {"w_rows": p.w_rows[:, sl]}
             if p.hs is not None:
                 # each chunk reads the shared state block through its own slice or gather,
                 # so its backward adds its part to the leaf's gradient
