@@ -434,7 +434,7 @@ class PLCQLUpdater:
         inputs = self._penalty_inputs(b, a_enc, g, precision, hs)
         stats = self._penalty_stats(inputs)  # as the update passes them (one compilation)
         chunks = [(args, rows if stats is None else {**rows, "stats": stats})
-                  for args, rows in self._chunks(inputs)]
+                  for args, rows, _ in self._chunks(inputs)]
         per_chunk = batch_size / len(chunks)  # transitions a chunk stands for
         times = []
         for i in range(reps + 2):
@@ -625,13 +625,33 @@ class PLCQLUpdater:
                 s = None if p.s is None else p.s[:, sl]
                 a, w = p.a[:, sl], {"w_rows": p.w_rows[:, sl]}
             if p.hs is not None:
-                # each chunk reads the shared state block through its own slice or gather,
-                # so its backward adds its part to the leaf's gradient
-                w["hs"] = p.hs[:, sl] if p.idx is None else p.hs[:, p.idx[:, sl]]
+                # each chunk reads its slice or gather of the shared state block as a leaf
+                # of its own, whose gradient ``_add_chunk_grad`` adds into the batch's: a
+                # view of the batch's leaf would make every chunk's backward allocate,
+                # zero-fill and add a batch-sized gradient (at paper shapes 32 chunks, a
+                # tenth of the eager update)
+                view = p.hs[:, sl] if p.idx is None else p.hs[:, p.idx[:, sl]]
+                w["hs"] = view.detach().requires_grad_(True)
                 s = None
             yield (s, a, None if p.cand is None else p.cand[:, sl],
                    p.logd if isinstance(p.logd, float) else p.logd[:, sl],
-                   None if p.legal is None else p.legal[:, sl]), w
+                   None if p.legal is None else p.legal[:, sl]), w, sl
+
+    @staticmethod
+    def _add_chunk_grad(p: PenaltyInputs, sl: slice, leaf: torch.Tensor | None) -> None:
+        """Adds a chunk's state-block gradient (its leaf's, ``_chunks``) into the batch's
+        leaf ``p.hs``: a slice add (exact) or an index add over the rows' transitions
+        (sampled; a transition's rows may repeat)."""
+        if leaf is None or leaf.grad is None:
+            return
+        if p.hs.grad is None:
+            p.hs.grad = torch.zeros_like(p.hs)
+        g = p.hs.grad
+        if p.idx is None:
+            g[:, sl] += leaf.grad
+        else:
+            g.index_add_(1, p.idx[:, sl].reshape(-1),
+                         leaf.grad.reshape(g.shape[0], -1, g.shape[-1]))
 
     def _penalty_stats(self, p: PenaltyInputs):
         """``input_norm: batch``: the statistics of all the penalty's rows (one call in
@@ -660,11 +680,12 @@ class PLCQLUpdater:
         fn = self._penalty_fn(self.penalty_precision, self.compiled)
         stats = self._penalty_stats(inputs)
         total = torch.zeros((), device=self.device)
-        for args, rows in self._chunks(inputs):
+        for args, rows, sl in self._chunks(inputs):
             if stats is not None:
                 rows = {**rows, "stats": stats}
             part = fn(*args, **rows) / B
             (cfg.alpha * part).backward()
+            self._add_chunk_grad(inputs, sl, rows.get("hs"))
             total = total + part.detach()
         return total
 

@@ -141,12 +141,14 @@ def test_fast_path_equals_plain_reference_implementation(variant):
 
 @pytest.mark.parametrize("spec", [SPEC, DSPEC], ids=["continuous", "discrete"])
 @pytest.mark.parametrize("norm", ["dataset", "batch"])
-@pytest.mark.parametrize("agents", ["all", 1], ids=["exact", "sampled"])
+@pytest.mark.parametrize("agents", ["all", 1, 2], ids=["exact", "sampled", "sampled-m2"])
 def test_shared_state_block_gives_the_critic_the_same_gradient(spec, norm, agents):
     """The fast path computes the critic's state block once and lets the TD step and
     every penalty chunk read it; the plain reference recomputes it in each. The critic's
     gradient after both backward passes must be the same, parameter by parameter
-    (BatchNorm's scale and shift and the first layer included)."""
+    (BatchNorm's scale and shift and the first layer included). Each chunk's part of
+    the block's gradient is added into the batch's (m = 2: a chunk holds some
+    transitions twice, in two agents' rows)."""
     grads = {}
     b = random_batch(spec, 40)
     for ref in (False, True):
