@@ -319,18 +319,24 @@ class QEnsemble(nn.Module):
              detach: bool = False, fused: bool = False) -> torch.Tensor:
         """ReLU and the remaining layers. h1 (E', *mid, H) -> Q (E', *mid).
 
-        ``fused`` (for ``torch.compile``): the output layer (one unit) as a product and a
-        sum over the hidden units, which the compiler fuses with the ReLU before it; a
-        batched matmul with one output column runs as a slow matrix-vector product."""
+        The output layer (one unit) runs as a product and a sum over the hidden units: a
+        batched matmul with one output column runs as a slow matrix-vector product
+        (forward and backward 2.6x the product's time at (10, 960, 64) on a 2-core EPYC),
+        and the compiler fuses the product with the ReLU before it. ``fused`` (for
+        ``torch.compile``): a hidden layer's bias is added after its matmul, in the kernel
+        the compiler fuses with the next ReLU, instead of being copied into the matmul's
+        output first (``baddbmm``, the better form eagerly)."""
         E, mid = h1.shape[0], h1.shape[1:-1]
         x = h1.reshape(E, -1, h1.shape[-1])
         last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
-            if fused and i == last and layer.weight.shape[-1] == 1:
-                w, b = self._p(layer.weight, members, detach), self._p(layer.bias, members, detach)
+            w, b = self._p(layer.weight, members, detach), self._p(layer.bias, members, detach)
+            if i == last and w.shape[-1] == 1:
                 x = (F.relu(x) * w[:, None, :, 0]).sum(-1, keepdim=True) + b
+            elif fused:
+                x = torch.bmm(F.relu(x), w) + b
             else:
-                x = layer(F.relu(x), members, detach)
+                x = torch.baddbmm(b, F.relu(x), w)
         return x.reshape(E, *mid)
 
     def forward(self, s: torch.Tensor, a: torch.Tensor, members: slice | None = None,
@@ -381,7 +387,9 @@ class QEnsemble(nn.Module):
         a_t = a.transpose(0, 1).unsqueeze(2)  # (n, B, 1, A)
         own = self.agent_contrib(a_t, members, detach, stats)  # (E', n, B, 1, H)
         new = self.agent_contrib(cand, members, detach, stats, fused)  # (E', n, B, X, H)
-        return self.head(new - own + base[:, None, :, None, :], members, detach, fused)
+        # the small terms combined first: one broadcast add over the candidates' rows, whose
+        # backward is one sum over them (new - own + base would take a negation and two)
+        return self.head(new + (base[:, None, :, None, :] - own), members, detach, fused)
 
     def counterfactual_rows(self, s_rows: torch.Tensor, a_rows: torch.Tensor,
                             cand: torch.Tensor | None, members: slice | None = None,
@@ -412,7 +420,7 @@ class QEnsemble(nn.Module):
             new = self._p(self.w_a, members, detach)[:, :, None]  # (E', n, 1, K, H)
         else:
             new = self.agent_contrib(cand, members, detach, stats, fused)  # (E', n, R, X, H)
-        return self.head(new - own + base, members, detach, fused)
+        return self.head(new + (base - own), members, detach, fused)  # as ``counterfactual``
 
     def counterfactual_onehot(self, s: torch.Tensor, a: torch.Tensor,
                               members: slice | None = None, detach: bool = False,
@@ -429,7 +437,7 @@ class QEnsemble(nn.Module):
         own = self.agent_contrib(a.transpose(0, 1).unsqueeze(2), members, detach,
                                  stats)  # (E', n, B, 1, H)
         w_a = self._p(self.w_a, members, detach)  # (E', n, K, H)
-        return self.head(w_a[:, :, None] - own + base[:, None, :, None, :], members, detach)
+        return self.head(w_a[:, :, None] + (base[:, None, :, None, :] - own), members, detach)
 
     def naive_forward(self, s: torch.Tensor, a: torch.Tensor,
                       stats: NormStats | None = None) -> torch.Tensor:
