@@ -106,6 +106,43 @@ def probe_hardware(device: torch.device | str = "cpu") -> Hardware:
     return Hardware("cpu", model, cap, True, f"CPU has {'/'.join(hw)} ({cap} kernels)")
 
 
+# glibc's malloc (``mallopt`` parameters): the largest mmap threshold it accepts on 64-bit,
+# and a trim threshold no update's freed activations reach
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MMAP_THRESHOLD = 32 << 20
+_TRIM_THRESHOLD = 1 << 30
+_ALLOCATOR: bool | None = None  # this process's result of ``retain_freed_memory``
+
+
+def retain_freed_memory() -> bool:
+    """Keeps the CPU's freed tensor memory in the process for the next update (glibc).
+
+    Torch frees an update's activations to malloc, and glibc by default returns memory
+    at the top of its heap to the system once more than a few MB are free there, and
+    serves large allocations with fresh mmaps: the next update then page-faults the same
+    few MB in again. At paper shapes that was 4,000 page faults per update, and the
+    compiled ``cfcql`` update ran 37.3 -> 29.6 ms (median of 20, one process) without
+    them. Here malloc keeps freed memory up to 1 GiB and serves allocations up to 32 MiB
+    from its heap, so the process's resident memory stays near its peak.
+
+    Once per process; not on other C libraries (musl, macOS) or where
+    ``PLCQL_RETAIN_FREED_MEMORY=0``. Returns whether the settings are in effect."""
+    global _ALLOCATOR
+    if _ALLOCATOR is None:
+        _ALLOCATOR = False
+        if os.environ.get("PLCQL_RETAIN_FREED_MEMORY", "1") != "0" and \
+                platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
+            try:
+                import ctypes
+
+                libc = ctypes.CDLL("libc.so.6")
+                _ALLOCATOR = bool(libc.mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD)) and \
+                    bool(libc.mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD))
+            except (OSError, AttributeError):
+                _ALLOCATOR = False
+    return _ALLOCATOR
+
+
 @dataclass(frozen=True)
 class SpeedChoice:
     """The resolved speed settings of one learner, why, and what was measured."""

@@ -165,6 +165,8 @@ class PLCQLUpdater:
         self.reward_scale = 1.0 if cfg.reward_scale is None else float(cfg.reward_scale)
         self.spec = spec
         self.device = torch.device(device)
+        if self.device.type == "cpu":
+            SPEED.retain_freed_memory()  # no page faults for each update's activations
         if nets is None:
             torch.manual_seed(seed)  # parameter initialisation
             nets = PLCQLNetworks(spec, cfg)

@@ -146,3 +146,55 @@ def test_resume_keeps_the_stored_choice():
     explicit = PLCQLUpdater(_small(penalty_precision="float32", compile=False), SPEC, seed=0)
     explicit.load_state_dict(state)
     assert explicit.prepare(64).penalty_precision == "float32"
+
+
+
+GLIBC = __import__("platform").libc_ver()[0] == "glibc"
+_FAULTS = """
+import resource, torch
+from plcql_ray.core.batch import random_batch
+from plcql_ray.core.config import CoreConfig
+from plcql_ray.core.spec import AgentSpec
+from plcql_ray.core.update import PLCQLUpdater
+torch.set_num_threads(1)
+spec = AgentSpec.continuous(3, 54, 18, 5, low=0.0, high=1.0)
+up = PLCQLUpdater(CoreConfig(ensemble_size=10, penalty_precision="float32",
+                             compile=False).validate(3), spec, seed=0)
+b = random_batch(spec, 64)
+for _ in range(3):
+    up.update(b)
+f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(5):
+    up.update(b)
+print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / 5)
+"""
+
+
+@pytest.mark.skipif(not GLIBC, reason="the malloc settings are glibc's")
+def test_updates_reuse_freed_memory_without_page_faults():
+    """A CPU updater keeps freed tensor memory in the process (``retain_freed_memory``):
+    after warm-up an update touches almost no new pages, where glibc's defaults return
+    the freed activations to the system and fault them in again at every update
+    (about 6,000 page faults per update at these shapes)."""
+    import os
+    import subprocess
+    import sys
+
+    faults = {}
+    for flag in ("1", "0"):
+        env = {**os.environ, "PLCQL_RETAIN_FREED_MEMORY": flag}
+        out = subprocess.run([sys.executable, "-c", _FAULTS], env=env, check=True,
+                             capture_output=True, text=True).stdout
+        faults[flag] = float(out.split()[-1])
+    assert faults["0"] > 1_000, faults  # the defaults' behaviour the setting removes
+    assert faults["1"] < faults["0"] / 4, faults
+
+
+def test_retain_freed_memory_is_once_per_process_and_can_be_switched_off(monkeypatch):
+    monkeypatch.setattr(S, "_ALLOCATOR", None)
+    monkeypatch.setenv("PLCQL_RETAIN_FREED_MEMORY", "0")
+    assert S.retain_freed_memory() is False
+    monkeypatch.setenv("PLCQL_RETAIN_FREED_MEMORY", "1")
+    assert S.retain_freed_memory() is False  # decided once per process
+    monkeypatch.setattr(S, "_ALLOCATOR", None)
+    assert S.retain_freed_memory() is GLIBC
