@@ -33,9 +33,12 @@ from plcql_ray.behaviour.store import MissingBundleError
 from plcql_ray.core.config import VARIANTS, ConfigError, CoreConfig, read_yaml_mapping
 from plcql_ray.data.cache import ensure_dataset
 from plcql_ray.data.schema import DatasetError
+from plcql_ray.data.verify import VERIFY_MODES, describe_verification, verify_dataset
 from plcql_ray.defaults import SPEED_TRAINING, TRAIN_DEFAULTS
+from plcql_ray.errors import in_chain, innermost
 from plcql_ray.paths import results_dir
 
+DEBUG_ENV = "PLCQL_RAY_DEBUG"
 DEFAULT_TASK = "mpe/spread"
 DEFAULT_QUALITY = "medium-replay"
 RUN_KEYS = ("task", "quality", "dataset", "num_updates", "batch_size", "num_learners",
@@ -74,7 +77,15 @@ def build_parser() -> argparse.ArgumentParser:
     a("--set", action="append", default=[], metavar="FIELD=VALUE",
       help="override one PLCQL field, e.g. --set alpha=2.5 (repeatable)")
     a("--output", help="output directory (default results/<task>-<quality>-<variant>-<time>)")
-    a("--resume", action="store_true", help="continue from the latest checkpoint in --output")
+    a("--resume", action="store_true",
+      help="continue from the latest checkpoint in --output (refused when there is none)")
+    a("--resume-or-start", action="store_true",
+      help="continue from the latest checkpoint in --output if there is one, else start")
+    a("--verify", choices=VERIFY_MODES, default="full",
+      help="check the dataset's shards against its card before training: full (sizes and "
+           "SHA-256, default), size (names, sizes, Parquet footers), none (the card only)")
+    a("--debug", action="store_true",
+      help=f"print tracebacks for dataset and input errors (also {DEBUG_ENV}=1)")
     a("--quiet", action="store_true", help="no progress bar")
     a("--max-failures", type=int, default=3,
       help="restart dead learners from the last checkpoint up to this many times")
@@ -277,6 +288,10 @@ class Run:
     speed: dict[str, Any] = field(default_factory=dict)
     rows: list[dict[str, float]] = field(default_factory=list)
     remote: str | None = None  # --output on object storage (out is its local staging copy)
+    verification: dict[str, Any] = field(default_factory=dict)  # what verify_dataset checked
+    debug: bool = False  # --debug / PLCQL_RAY_DEBUG: tracebacks, Ray Data's error logs
+    created_out: bool = False  # this run made the output directory (removed if it fails
+    # before its first update, so a corrected rerun needs no --resume)
     autoscaling: bool = False  # wait for resources instead of refusing
     max_failures: int = 3  # learner restarts from the last checkpoint before giving up
     failures: int = 0
@@ -334,21 +349,28 @@ def prepare_run(s: dict[str, Any], args: argparse.Namespace) -> Run:
     cfg = build_config(s, dataset)
     cfg.check()
     card = cfg.dataset_card
+    verification = verify_dataset(dataset, args.verify, card)
+    print(f"dataset verified: {describe_verification(verification)}", flush=True)
     s["task"], s["quality"] = card.task, card.quality  # the data decides, whatever the flags
     variant = cfg.core_config().variant
-    remote = _remote_output(args.output, args.resume)
+    resume = args.resume or args.resume_or_start
+    remote = _remote_output(args.output, resume)
     if remote is not None:  # object storage: work in a local staging copy, mirrored up
         out = storage.staging_dir(remote)
     else:
         out = Path(args.output) if args.output else results_dir() / (
             f"{card.task.replace('/', '-')}-{card.quality}-{variant}-"
             f"{datetime.now().strftime('%Y%m%d-%H%M%S')}")
-    if out.exists() and not args.resume and any(out.iterdir()):
+    if out.exists() and not resume and any(out.iterdir()):
         raise ConfigError(f"--output {out} exists and is not empty (use --resume to continue)")
+    if args.resume and runstate.latest_intact(out, warn=lambda m: None) is None:
+        raise ConfigError(f"--resume: {remote or out} holds no checkpoint to resume from "
+                          "(check --output; --resume-or-start starts a fresh run there)")
     ident = runstate.run_identity({**s, "dataset": dataset}, card, resolved_training(cfg))
-    changes = runstate.check_resume(out, ident) if args.resume else []
-    if args.resume and (out / "checkpoints").exists():
+    changes = runstate.check_resume(out, ident) if resume else []
+    if resume and (out / "checkpoints").exists():
         runstate.latest_intact(out, warn=lambda m: None)  # none intact: refuse now, not later
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     runstate.write_identity(out, ident, changes)
     for c in changes:
@@ -360,7 +382,8 @@ def prepare_run(s: dict[str, Any], args: argparse.Namespace) -> Run:
           + (f" (staged in {out})" if remote else ""), flush=True)
     run = Run(s, cfg, dataset, out, remote=remote, can_eval=is_registered(card.task),
               autoscaling=bool(getattr(args, "autoscaling", False)),
-              max_failures=int(getattr(args, "max_failures", 3)))
+              max_failures=int(getattr(args, "max_failures", 3)),
+              verification=verification.to_dict(), created_out=created)
     if not run.can_eval:  # converted external data (e.g. SMAC): no environment to evaluate in
         print(f"note: task {card.task!r} has no registered environment; training without "
               "evaluation", flush=True)
@@ -389,11 +412,25 @@ def start_algorithm(run: Run) -> None:
     ctx = DataContext.get_current()
     ctx.enable_progress_bars = False
     ctx.print_on_execution_start = False
+    if not run.debug:  # a dataset error is said once, as one line, by main()
+        import logging
+
+        for name in ("ray.data", "ray"):  # handler filters see the child loggers' records
+            for h in logging.getLogger(name).handlers:
+                h.addFilter(_quiet_data_task_errors)
     t0 = time.time()
     run.algo = run.cfg.build_algo()
     run.setup_s = time.time() - t0
     run.speed = run.algo.speed_settings()
     print(_speed_line(run.speed), flush=True)
+
+
+def _quiet_data_task_errors(record) -> bool:
+    """Drops Ray Data's two log lines announcing a failed task (main() reports the
+    dataset error they stand for in one line, or re-raises what is not one)."""
+    msg = str(record.msg)
+    return not (msg.startswith("An exception was raised from a task of operator")
+                or msg.startswith("Exception occurred in user code"))
 
 
 def restore(run: Run, resume: bool) -> None:
@@ -446,23 +483,11 @@ def _install_stop_handlers(run: Run) -> None:
         signal.signal(sig, handler)
 
 
-def _in_chain(e: BaseException | None, match) -> BaseException | None:
-    """The first exception in ``e``'s chain (itself, causes, contexts, a Ray task error's
-    ``cause``) that ``match`` accepts."""
-    seen = set()
-    while e is not None and id(e) not in seen:
-        seen.add(id(e))
-        if match(e):
-            return e
-        e = getattr(e, "cause", None) or e.__cause__ or e.__context__
-    return None
-
-
 def _nonfinite(e: BaseException):
     """The NonFiniteError inside ``e`` (directly, as a cause, or in a Ray task error)."""
     from plcql_ray.core.results import NonFiniteError
 
-    return _in_chain(e, lambda x: isinstance(x, NonFiniteError))
+    return in_chain(e, lambda x: isinstance(x, NonFiniteError))
 
 
 _ACTOR_DEATH = {"RayActorError", "ActorDiedError", "ActorUnavailableError",
@@ -471,7 +496,7 @@ _ACTOR_DEATH = {"RayActorError", "ActorDiedError", "ActorUnavailableError",
 
 def _learner_died(e: BaseException) -> bool:
     """Whether ``e`` is (or wraps) a Ray actor's death: a learner process that is gone."""
-    return _in_chain(e, lambda x: bool({c.__name__ for c in type(x).__mro__}
+    return in_chain(e, lambda x: bool({c.__name__ for c in type(x).__mro__}
                                        & _ACTOR_DEATH)) is not None
 
 
@@ -586,6 +611,7 @@ def write_outputs(run: Run) -> dict[str, Any]:
         "wall_time_s": time.time() - run.t_start, "train_time_s": run.train_time,
         "updates_per_s": ((done - run.start) / run.train_time) if run.train_time else None,
         "setup_s": run.setup_s,
+        "dataset_verification": run.verification,
         "speed": run.speed,
         "ray": run.mode,
         "config": {**{k: v for k, v in run.s.items() if k != "training"},
@@ -618,23 +644,37 @@ def main(argv: list[str] | None = None) -> int:
     """The run's steps, as they read: settings, Ray and the algorithm, resume, the
     training loop (logging and checkpoints), outputs."""
     args = build_parser().parse_args(argv)
+    debug = args.debug or os.environ.get(DEBUG_ENV, "") not in ("", "0")
     try:
         s = resolve_settings(args)
         if args.dry_run:
             print(yaml.safe_dump(dry_run(s), sort_keys=False, default_flow_style=None), end="")
             return 0
         run = prepare_run(s, args)
+        run.debug = debug
     except (ConfigError, DatasetError, MissingBundleError) as e:  # the user's input: one line
+        if debug:
+            raise
         print(f"error: {e}", file=sys.stderr)
         return 2
     try:
         start_algorithm(run)
-    except ConfigError as e:  # resources the cluster cannot give: one line, nothing runs
-        print(f"error: {e}", file=sys.stderr)
+    except Exception as e:
+        # resources the cluster cannot give, or the data failing its row checks or its read
+        # while the learners load it: one line (the dataset's, not a traceback), nothing ran
+        bad = innermost(e, DatasetError) or in_chain(e, lambda x: isinstance(x, ConfigError))
+        if bad is None or debug:
+            raise
+        print(f"error: {bad.args[0] if bad.args else bad}", file=sys.stderr)
+        if run.algo is not None:
+            with contextlib.suppress(Exception):
+                run.algo.stop()
+        if run.created_out and run.remote is None:
+            shutil.rmtree(run.out, ignore_errors=True)
         return 2
     _install_stop_handlers(run)
     try:
-        restore(run, args.resume)
+        restore(run, args.resume or args.resume_or_start)
         train_loop(run, quiet=args.quiet)
         result = write_outputs(run)
         sync_outputs(run)

@@ -173,7 +173,15 @@ def _metric_for(card) -> tuple[str, str]:
     return f"{EVAL_RESULTS}/return_mean", "mean return (no reference returns in the card)"
 
 
-def run_task(sweep: Sweep, entry: TaskEntry, out: Path, resume: bool) -> list[dict[str, Any]]:
+def task_dataset(sweep: Sweep, entry: TaskEntry) -> str:
+    """The entry's dataset: its own path, or the task's cached dataset (built on first use)."""
+    from plcql_ray.data.cache import ensure_dataset
+
+    return entry.dataset or str(ensure_dataset(entry.task, entry.quality, seed=sweep.seed))
+
+
+def run_task(sweep: Sweep, entry: TaskEntry, out: Path, resume: bool,
+             dataset: str | None = None) -> list[dict[str, Any]]:
     """One task's search; returns a row per trial."""
     from ray import tune
     from ray.tune import CheckpointConfig, FailureConfig, RunConfig
@@ -182,9 +190,8 @@ def run_task(sweep: Sweep, entry: TaskEntry, out: Path, resume: bool) -> list[di
     from ray.tune.search.optuna import OptunaSearch
 
     from plcql_ray.algorithm import PLCQL
-    from plcql_ray.data.cache import ensure_dataset
 
-    dataset = entry.dataset or str(ensure_dataset(entry.task, entry.quality, seed=sweep.seed))
+    dataset = dataset or task_dataset(sweep, entry)
     space_specs = {**sweep.search, **entry.search}
     searched = {k: _space(v) for k, v in space_specs.items()}
     config = trial_config(sweep, entry, dataset, searched)
@@ -344,7 +351,13 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("sweep", help="sweep YAML, e.g. tune_configs/smoke.yaml")
     p.add_argument("--output", help="storage directory or URI (default results/sweeps/<name>)")
-    p.add_argument("--resume", action="store_true", help="continue an interrupted sweep")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted sweep (refused when --output holds none)")
+    p.add_argument("--resume-or-start", action="store_true",
+                   help="continue the sweep in --output if there is one, else start it")
+    p.add_argument("--verify", choices=("full", "size", "none"), default="full",
+                   help="check each task's dataset against its card once before any trial: "
+                        "full (SHA-256 and every row's values), size, none")
     p.add_argument("--address", help="Ray cluster address (default: running cluster or local)")
     args = p.parse_args(argv)
     try:
@@ -353,6 +366,25 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     out = Path(args.output or Path("results") / "sweeps" / sweep.name)
+    if args.resume and not args.resume_or_start and "://" not in str(out) and not any(
+            (out / e.name).is_dir() for e in sweep.tasks):
+        print(f"error: --resume: {out} holds no sweep of {sweep.name!r} to resume (check "
+              "--output, or use --resume-or-start to start it there)", file=sys.stderr)
+        return 2
+    args.resume = args.resume or args.resume_or_start
+    from plcql_ray.data.schema import DatasetError
+    from plcql_ray.data.verify import describe_verification, verify_dataset
+
+    datasets: dict[str, str] = {}
+    try:  # every task's dataset, verified once, before any trial of any task starts
+        for entry in sweep.tasks:
+            datasets[entry.name] = task_dataset(sweep, entry)
+        for path in sorted(set(datasets.values())):
+            v = verify_dataset(path, args.verify, rows=args.verify != "none")
+            print(f"dataset verified: {path}: {describe_verification(v)}", flush=True)
+    except (ConfigError, DatasetError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     out.mkdir(parents=True, exist_ok=True)
     print(f"sweep {sweep.name!r}: {len(sweep.tasks)} task(s), {sweep.num_samples} trials each; "
           f"outputs: {out.resolve()}", flush=True)
@@ -379,7 +411,8 @@ def main(argv: list[str] | None = None) -> int:
             all_rows += done_rows[entry.name]
             continue
         try:
-            rows, metric, specs, dataset = run_task(sweep, entry, out, args.resume)
+            rows, metric, specs, dataset = run_task(sweep, entry, out, args.resume,
+                                                    datasets[entry.name])
         except (ConfigError, ValueError, KeyError) as e:
             print(f"error: {entry.name}: {e}", file=sys.stderr)
             return 2

@@ -19,7 +19,7 @@ CORE = PKG / "core"
 
 # module (dotted, without "plcql_ray.") or package prefix -> layer; the most specific wins
 LAYERS = {
-    "paths": 0, "defaults": 0,
+    "paths": 0, "defaults": 0, "errors": 0,
     "core": 1,
     "envs": 2, "storage": 2,
     "behaviour.policy": 3, "behaviour.store": 3, "behaviour.rollout": 3,

@@ -195,3 +195,69 @@ def test_bad_remote_locations_fail_fast_with_one_line(s3, args, msg, capsys):
     assert rc == 2, stderr[-2000:]
     err = stderr.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and msg in err[0], stderr[-2000:]
+
+
+def _upload_damaged(tmp_path, name: str, hurt) -> str:
+    """A small dataset with one kind of damage, uploaded whole to s3://plcql/bad/NAME."""
+    from tests import damage
+    from tests.conftest import write_synthetic
+
+    local = tmp_path / name
+    write_synthetic(local, episodes=8, T=5, shard_rows=10)
+    damage.copy_damaged(local, tmp_path / f"{name}-hurt", hurt)
+    uri = f"s3://plcql/bad/{name}"
+    storage.upload_dir(tmp_path / f"{name}-hurt", uri)
+    return uri
+
+
+def _damages():
+    from tests import damage
+
+    return [
+        (damage.same_size_edit, r"part-00001\.parquet: sha256: expected .*contents changed"),
+        (damage.truncated, r"part-00001\.parquet: size: expected \d+ bytes, found \d+"),
+        (damage.missing, r"part-00001\.parquet: missing: listed in card\.json"),
+        (damage.extra, r"part-00099\.parquet: extra shard"),
+        (damage.newer_format, r"field 'format_version': expected 1, found 2"),
+    ]
+
+
+@pytest.mark.parametrize("case", range(5))
+def test_train_verifies_a_dataset_on_s3_before_anything_starts(s3, tmp_path, case, capsys):
+    import re
+
+    import ray
+
+    from plcql_ray import train
+
+    hurt, pattern = _damages()[case]
+    uri = _upload_damaged(tmp_path, hurt.__name__, hurt)
+    out = tmp_path / "run"
+    assert train.main(["--dataset", uri, "--output", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "Traceback" not in err, err
+    assert re.search(pattern, err) and uri in err, err
+    assert not out.exists() and not ray.is_initialized()
+
+
+def test_a_grid_on_s3_checks_its_datasets_rows_once_before_any_trial(s3, tmp_path, capsys):
+    import yaml
+
+    from plcql_ray.data.collect import collect
+    from plcql_ray.experiments.__main__ import main
+    from tests import damage
+
+    local = tmp_path / "spread"
+    collect("mpe/spread", "random", 400, local, seed=0, shard_rows=100, progress=False)
+    damage.nan_reward(local, row=3)
+    storage.upload_dir(local, "s3://plcql/bad/spread-nan")
+    spec = yaml.safe_load((ROOT / "experiments" / "smoke.yaml").read_text())
+    for t in spec["tasks"]:
+        t["dataset"] = "s3://plcql/bad/spread-nan"
+    f = tmp_path / "grid.yaml"
+    f.write_text(yaml.safe_dump(spec))
+    assert main(["run", str(f), "--output", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: s3://plcql/bad/spread-nan/part-00001.parquet: column "
+                          "'reward': NaN or inf at row 3"), err
+    assert not (tmp_path / "out" / "smoke").exists()

@@ -13,6 +13,8 @@ from ray.rllib.offline.offline_data import OfflineData
 
 from plcql_ray.data.prelearn import prelearn_batch
 from plcql_ray.data.reader import load_card, read_dataset
+from plcql_ray.data.values import Bounds
+from plcql_ray.data.verify import read_failure
 
 
 class PLCQLOfflineData(OfflineData):
@@ -32,12 +34,19 @@ class PLCQLOfflineData(OfflineData):
 
         # rows arrive in shard order, so a learner's buffer (and a resumed run) is reproducible
         DataContext.get_current().execution_options.preserve_order = True
-        self.data = read_dataset(
-            self.path, num_cpus=config.data_num_cpus
-        ).map_batches(
+        # include_paths: the reader's "path" column names a bad row's shard
+        try:
+            data = read_dataset(self.path, num_cpus=config.data_num_cpus, include_paths=True)
+        except Exception as e:  # a footer read while planning: name the shard
+            bad = read_failure(e, self.path, self.card)
+            if bad is None:
+                raise
+            raise bad from e
+        self.data = data.map_batches(
             prelearn_batch,
             fn_kwargs={"discrete": self.card.discrete,
-                       "state_source": config.core_config().state_source or "env"},
+                       "state_source": config.core_config().state_source or "env",
+                       "bounds": Bounds.from_card(self.card), "dataset": str(self.path)},
             batch_format="numpy",
             num_cpus=config.data_num_cpus,
         )

@@ -340,8 +340,16 @@ class PLCQL(Algorithm):
         keys = self.offline_data.stats_keys if self.config.input_norm in ("dataset", "batch") \
             else ()
         # one pass over the data: each learner loads its split and sums its rows' moments
-        loaded = _values(self.learner_group.foreach_learner(
-            lambda learner, splits=splits, keys=keys: learner.load_data(splits, keys)))
+        try:
+            loaded = _values(self.learner_group.foreach_learner(
+                lambda learner, splits=splits, keys=keys: learner.load_data(splits, keys)))
+        except Exception as e:  # a bad row or an unreadable shard: the dataset's fault
+            from plcql_ray.data.verify import read_failure
+
+            bad = read_failure(e, self.offline_data.path, self.offline_data.card)
+            if bad is None:
+                raise
+            raise bad from e
         self.rows_per_learner = [rows for rows, _ in loaded]
         if keys:
             # statistics of every learner's rows together (the whole dataset, less the few

@@ -13,6 +13,9 @@ from typing import Any
 
 import numpy as np
 
+from plcql_ray.data.schema import DatasetError
+from plcql_ray.data.values import Bounds, check_rows
+
 # dataset column -> dtype the learner expects
 LEARNER_COLUMNS_CONTINUOUS = {
     "state": np.float32, "obs": np.float32, "actions": np.float32, "reward": np.float32,
@@ -28,12 +31,21 @@ LEARNER_COLUMNS_DISCRETE = {
 
 
 def prelearn_batch(batch: dict[str, Any], discrete: bool,
-                   state_source: str = "env") -> dict[str, np.ndarray]:
+                   state_source: str = "env", bounds: Bounds | None = None,
+                   dataset: str | None = None) -> dict[str, np.ndarray]:
     """``map_batches`` function: NumPy batch of dataset rows -> learner columns.
 
     ``state_source="obs"``: the critic's state is the learning agents' observations
     concatenated (CFCQL's MPE state), derived here from the obs columns, no rebuild.
+    ``bounds``: check every row's values first (``values.check_rows``); a bad one raises
+    ``DatasetError`` naming the shard (from the reader's ``path`` column), its row,
+    episode and step, and ``dataset``.
     """
+    if bounds is not None:
+        bad = check_rows({k: v for k, v in batch.items()
+                          if isinstance(v, np.ndarray) and k != "path"}, bounds)
+        if bad is not None:
+            raise DatasetError(bad_row_message(batch, bad, dataset))
     columns = LEARNER_COLUMNS_DISCRETE if discrete else LEARNER_COLUMNS_CONTINUOUS
     out = {}
     for name, dtype in columns.items():
@@ -44,6 +56,44 @@ def prelearn_batch(batch: dict[str, Any], discrete: bool,
         for s, o in (("state", "obs"), ("next_state", "next_obs")):
             out[s] = np.ascontiguousarray(out[o].reshape(out[o].shape[0], -1))
     return out
+
+
+def bad_row_message(batch: dict[str, Any], bad: tuple[str, int, str],
+                    dataset: str | None) -> str:
+    """One line for a bad value found in a batch: the shard and its row (found again in
+    the shard by episode and step, since a batch does not know its offset)."""
+    column, i, what = bad
+    ep = int(batch["episode_id"][i]) if "episode_id" in batch else None
+    t = int(batch["t"][i]) if "t" in batch else None
+    shard, row = "?", None
+    if "path" in batch:
+        shard = str(batch["path"][i]).rstrip("/").rsplit("/", 1)[-1]
+        if dataset is not None and ep is not None and t is not None:
+            row = _row_in_shard(f"{str(dataset).rstrip('/')}/{shard}", ep, t)
+    where = f"{str(dataset).rstrip('/')}/{shard}" if dataset else shard
+    at = f"row {row}" if row is not None else "a row"
+    return (f"{where}: column {column!r}: {what} at {at} (episode {ep}, t {t}); the "
+            "dataset is bad, not the training: fix or rebuild it, then run "
+            "`python -m plcql_ray.data validate` on it")
+
+
+def _row_in_shard(shard: str, episode: int, t: int) -> int | None:
+    """The row of (episode, t) in ``shard``; None when the shard cannot be read here."""
+    import pyarrow.parquet as pq
+
+    try:
+        if "://" in shard and not shard.startswith("file://"):
+            from plcql_ray import storage
+
+            fs, p = storage.resolve(shard)
+            table = pq.read_table(p, columns=["episode_id", "t"], filesystem=fs)
+        else:
+            table = pq.read_table(shard, columns=["episode_id", "t"])
+    except Exception:
+        return None
+    hit = np.flatnonzero((table.column("episode_id").to_numpy() == episode)
+                         & (table.column("t").to_numpy() == t))
+    return int(hit[0]) if len(hit) else None
 
 
 def moment_sums(batches, keys: tuple[str, ...]) -> dict[str, list]:

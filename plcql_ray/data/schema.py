@@ -94,6 +94,14 @@ class DatasetCard(AgentSizes):
         """Parse and type-check a card; errors name ``where`` and the field."""
         if not isinstance(d, dict):
             raise DatasetError(f"{where}: expected a JSON object, found {type(d).__name__}")
+        version = d.get("format_version", FORMAT_VERSION)
+        if version != FORMAT_VERSION:  # first: a newer card may have fields we do not know
+            newer = isinstance(version, int) and version > FORMAT_VERSION
+            raise DatasetError(
+                f"{where}: field 'format_version': expected {FORMAT_VERSION}, found "
+                f"{version!r}" + ("; written by a newer plcql_ray: upgrade to read it"
+                                  if newer else "")
+            )
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
@@ -112,11 +120,6 @@ class DatasetCard(AgentSizes):
         _check_type(d, "episode_length", int, where)
         _check_type(d, "episodes", int, where)
         _check_type(d, "transitions", int, where)
-        if d.get("format_version", FORMAT_VERSION) != FORMAT_VERSION:
-            raise DatasetError(
-                f"{where}: field 'format_version': expected {FORMAT_VERSION}, "
-                f"found {d.get('format_version')!r}"
-            )
         if d["action_kind"] not in ("continuous", "discrete"):
             raise DatasetError(
                 f"{where}: field 'action_kind': expected 'continuous' or 'discrete', "

@@ -26,6 +26,7 @@ from plcql_ray.data.schema import (
     sha256_file,
     to_numpy,
 )
+from plcql_ray.data.values import Bounds, check_rows
 
 _SHARD_RE = re.compile(r"part-\d{5}\.parquet")
 
@@ -71,6 +72,9 @@ def validate_dataset(path: str | Path, check_checksums: bool = True) -> DatasetC
         where = str(shard)
         if not shard.exists():
             raise DatasetError(f"{where}: missing (listed in card.json)")
+        if "bytes" in s and shard.stat().st_size != s["bytes"]:
+            raise DatasetError(f"{where}: size: card says {s['bytes']} bytes, file has "
+                               f"{shard.stat().st_size} (truncated or rewritten)")
         if check_checksums and sha256_file(shard) != s.get("sha256"):
             raise DatasetError(f"{where}: checksum mismatch (file changed or corrupt)")
         try:
@@ -163,52 +167,16 @@ def _check_schema(schema: pa.Schema, expected: list[Column], where: str) -> None
 
 
 def _check_values(cols: dict[str, np.ndarray], card: DatasetCard, expected, where: str) -> None:
-    for c in expected:
-        if c.dtype == np.float32:
-            bad = ~np.isfinite(cols[c.name])
-            if bad.any():
-                row = int(np.argwhere(bad)[0][0])
-                raise DatasetError(f"{where}: column {c.name!r}: NaN or inf at row {row}")
-    n = card.n_agents
+    bad = check_rows(cols, Bounds.from_card(card))
+    if bad is not None:
+        name, row, what = bad
+        raise DatasetError(f"{where}: column {name!r}: {what} at row {row}")
     for name in ("obs", "next_obs"):
         for i, size in enumerate(card.obs_sizes):
             if size < card.obs_max and np.any(cols[name][:, i, size:] != 0):
                 raise DatasetError(
                     f"{where}: column {name!r}: agent {i} has non-zero padding beyond "
                     f"its {size} observation entries"
-                )
-    if card.discrete:
-        for name in ("legal_actions", "next_legal_actions"):
-            if np.any(cols[name] > 1):
-                row = int(np.argwhere(cols[name] > 1)[0][0])
-                raise DatasetError(f"{where}: column {name!r}: expected 0/1, found "
-                                   f"another value at row {row}")
-        for name, legal in (("actions", "legal_actions"), ("next_actions", "next_legal_actions")):
-            a = cols[name]
-            k = np.asarray(card.num_actions)[None, :]
-            if np.any(a < 0) or np.any(a >= k):
-                raise DatasetError(f"{where}: column {name!r}: action outside 0..num_actions-1")
-            if name == "actions":
-                ok = np.take_along_axis(cols[legal], a[..., None], axis=2)[..., 0] > 0
-                if not ok.all():
-                    row = int(np.argwhere(~ok)[0][0])
-                    raise DatasetError(
-                        f"{where}: column 'actions': illegal action at row {row} "
-                        f"(not in legal_actions)"
-                    )
-    else:
-        low = np.zeros((n, card.act_max), np.float32)
-        high = np.zeros((n, card.act_max), np.float32)
-        for i in range(n):
-            low[i, : card.action_sizes[i]] = card.action_low[i]
-            high[i, : card.action_sizes[i]] = card.action_high[i]
-        for name in ("actions", "next_actions"):
-            a = cols[name]
-            tol = 1e-5
-            if np.any(a < low - tol) or np.any(a > high + tol):
-                row = int(np.argwhere((a < low - tol) | (a > high + tol))[0][0])
-                raise DatasetError(
-                    f"{where}: column {name!r}: action outside the card's bounds at row {row}"
                 )
 
 

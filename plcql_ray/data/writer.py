@@ -211,6 +211,7 @@ class DatasetWriter:
                 path = self._tmp / s["file"]
                 table = pq.read_table(path).replace_schema_metadata(schema.metadata)
                 pq.write_table(table, path, compression=self.compression)
+                s["bytes"] = path.stat().st_size
                 s["sha256"] = sha256_file(path)
                 s["content_sha256"] = content_sha256(
                     {c.name: to_numpy(table.column(c.name), c) for c in self.columns},

@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 from plcql_ray.core.config import ConfigError
+from plcql_ray.data.schema import DatasetError
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -28,10 +29,25 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("file", help="experiment YAML, e.g. experiments/smoke.yaml")
     r.add_argument("--output", help="directory or URI (default results/experiments/<name>)")
     r.add_argument("--address", help="Ray cluster address (default: running cluster or local)")
-    r.add_argument("--resume", action="store_true", help="continue an interrupted grid")
+    r.add_argument("--resume", action="store_true",
+                   help="continue an interrupted grid (refused when --output holds none)")
+    r.add_argument("--resume-or-start", action="store_true",
+                   help="continue the grid in --output if there is one, else start it")
+    r.add_argument("--verify", choices=("full", "size", "none"), default="full",
+                   help="check each dataset against its card once before any trial: full "
+                        "(SHA-256 and every row's values), size (sizes, footers, rows), "
+                        "none")
     r.add_argument("--max-concurrent", type=int,
                    help="at most this many trials at once (default: as many as fit)")
     r.add_argument("--dry-run", action="store_true", help="list the cells and exit")
+    r.add_argument("--only", metavar="KEY=VALUE[,...]",
+                   help="run only the cells that match, e.g. task=mpe/tag-omar,variant=bc|plcql "
+                        "(keys: task, quality, variant, seed; | separates alternatives)")
+    r.add_argument("--plan", action="store_true",
+                   help="print every trial with its estimated CPU-hours, measured on this "
+                        "machine (a few updates and episodes per distinct learner), and exit")
+    r.add_argument("--plan-device", default="cpu",
+                   help="device the plan measures updates on (cuda: GPU-hours)")
     rep = sub.add_parser("report", help="write results.md/results.csv/curves for DIR")
     rep.add_argument("dir")
     rep.add_argument("--publish", metavar="DOCS_DIR",
@@ -55,15 +71,25 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     from plcql_ray.experiments.runner import run_experiment
-    from plcql_ray.experiments.spec import load_experiment
+    from plcql_ray.experiments.spec import load_experiment, select_cells
     from plcql_ray.paths import results_dir
 
     try:
-        exp = load_experiment(args.file)
+        exp = select_cells(load_experiment(args.file), args.only)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(exp.describe(), flush=True)
+    print(exp.describe() + (f"; --only {args.only}" if args.only else ""), flush=True)
+    if args.plan:
+        import os
+
+        from plcql_ray.experiments.plan import format_plan, plan
+        from plcql_ray.experiments.runner import machine_description
+
+        costs = plan(exp, device=args.plan_device)
+        at_once = args.max_concurrent or max(1, (os.cpu_count() or 2) // 2)
+        print(format_plan(exp, costs, at_once, args.plan_device, machine_description()))
+        return 0
     if args.dry_run:
         for c in exp.cells:
             t = c.trial
@@ -73,8 +99,9 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.output) if args.output else results_dir() / "experiments" / exp.name
     try:
         run_experiment(exp, out, address=args.address, resume=args.resume,
-                       max_concurrent=args.max_concurrent)
-    except ConfigError as e:
+                       max_concurrent=args.max_concurrent,
+                       resume_or_start=args.resume_or_start, verify=args.verify)
+    except (ConfigError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     md = write_report(out)

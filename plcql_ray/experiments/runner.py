@@ -134,8 +134,14 @@ def concurrent_trials(cluster_cpus: float, per_trial_cpus: float) -> int:
 
 def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
                    resume: bool = False, verbose: int = 1,
-                   max_concurrent: int | None = None) -> Path:
-    """Run (or continue) the grid; returns Tune's experiment directory."""
+                   max_concurrent: int | None = None, resume_or_start: bool = False,
+                   verify: str = "full") -> Path:
+    """Run (or continue) the grid; returns Tune's experiment directory.
+
+    ``resume``: continue the grid in ``out`` (refused when there is none);
+    ``resume_or_start``: continue it if it is there, else start it. Every dataset is
+    verified once (``verify``: full, size or none; rows checked unless none) before any
+    trial starts."""
     from ray import tune
     from ray.tune import CheckpointConfig, FailureConfig, RunConfig
 
@@ -146,6 +152,13 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
     out.mkdir(parents=True, exist_ok=True)
     exp_dir = (out / exp.name).resolve()
     grid_file = out / GRID_FILE
+    if resume and not resume_or_start and not grid_file.exists():
+        from plcql_ray.core.config import ConfigError
+
+        raise ConfigError(f"--resume: {out} holds no grid of {exp.name} to resume "
+                          f"({GRID_FILE} missing; check --output, or use --resume-or-start "
+                          "to start it there)")
+    resume = resume or resume_or_start
     if resume and grid_file.exists():
         before = json.loads(grid_file.read_text())
         def key(c: dict) -> str:
@@ -174,6 +187,12 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
             datasets[key] = str(ensure_dataset(
                 c.task, c.quality, seed=c.trial["dataset_seed"],
                 scale=c.trial["dataset_scale"], progress=verbose > 0))
+    from plcql_ray.data.verify import describe_verification, verify_dataset
+
+    for path in sorted(set(datasets.values())):  # once per dataset, not per trial
+        v = verify_dataset(path, verify, rows=verify != "none")
+        if verbose:
+            print(f"dataset verified: {path}: {describe_verification(v)}", flush=True)
     configs = [cell_config(c, datasets[(c.task, c.quality)]) for c in exp.cells]
     for cfg in configs:  # every cell's own checks (variant against the data's agents)
         cfg.check()

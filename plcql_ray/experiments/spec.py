@@ -24,7 +24,7 @@ evaluations (the last one alone is reported beside it).
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -230,3 +230,33 @@ def load_experiment(path: str | Path) -> Experiment:
     return Experiment(name=str(y.get("name", path.stem)), path=where, protocol=protocol,
                       seeds=list(seeds), tasks=tasks, variants=variants, training=training,
                       trial=trial, cells=cells)
+
+
+FILTER_KEYS = {"task": "task", "quality": "quality", "variant": "label", "seed": "seed"}
+
+
+def select_cells(exp: Experiment, only: str | None) -> Experiment:
+    """The experiment restricted to the cells ``only`` names: comma-separated
+    ``KEY=VALUE`` terms, KEY one of task, quality, variant (a row label of the file) and
+    seed; ``|`` separates alternatives (``task=mpe/tag-omar,variant=bc|ma-td3bc``). Terms
+    on different keys must all hold. A term that matches no cell is an error naming it."""
+    if not only:
+        return exp
+    wanted: dict[str, set[str]] = {}
+    for term in only.split(","):
+        key, sep, value = term.strip().partition("=")
+        if not sep or key not in FILTER_KEYS or not value:
+            raise ConfigError(f"--only {only!r}: term {term!r}: expected KEY=VALUE with KEY "
+                              f"one of {sorted(FILTER_KEYS)}")
+        wanted.setdefault(key, set()).update(v.strip() for v in value.split("|"))
+    for key, values in wanted.items():
+        have = {str(getattr(c, FILTER_KEYS[key])) for c in exp.cells}
+        missing = sorted(values - have)
+        if missing:
+            raise ConfigError(f"--only: {key}={'|'.join(missing)} matches no cell of "
+                              f"{exp.path} (its {key}s: {', '.join(sorted(have))})")
+    cells = [c for c in exp.cells if all(str(getattr(c, FILTER_KEYS[k])) in v
+                                         for k, v in wanted.items())]
+    if not cells:
+        raise ConfigError(f"--only {only!r}: no cell of {exp.path} matches every term")
+    return replace(exp, cells=cells)

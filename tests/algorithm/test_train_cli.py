@@ -35,10 +35,13 @@ SMALL = ["--set", "critic_hidden=[32,32]", "--set", "ensemble_size=4", "--batch-
 
 def test_cli_writes_every_output_and_resumes(spread_dataset, tmp_path):
     out = tmp_path / "run"
+    # --resume-or-start on an empty --output: a fresh run (plain --resume would refuse)
     r = _run("--dataset", str(spread_dataset), "--num-updates", "20", "--eval-every", "10",
-             "--checkpoint-every", "10", "--output", str(out), *SMALL)
+             "--checkpoint-every", "10", "--output", str(out), "--resume-or-start", *SMALL)
     assert r.returncode == 0, r.stderr[-3000:]
     assert f"outputs: {out.resolve()}" in r.stdout
+    assert "no checkpoint to resume from; starting fresh" in r.stdout
+    assert "dataset verified: full (1 shards" in r.stdout
     res = json.loads((out / "result.json").read_text())
     for key in ("score_mean", "score_std", "return_mean", "updates", "wall_time_s",
                 "updates_per_s", "config", "dataset_return_mean", "final_evaluation"):

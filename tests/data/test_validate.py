@@ -27,6 +27,7 @@ def _rewrite_shard(path, fn, shard=0, fix_checksum=True):
     pq.write_table(table, f)
     if fix_checksum:
         card["shards"][shard]["sha256"] = sha256_file(f)
+        card["shards"][shard]["bytes"] = f.stat().st_size
         (path / CARD_FILE).write_text(json.dumps(card))
 
 
@@ -155,8 +156,15 @@ def test_card_metadata_disagrees(synthetic_dataset):
 def test_checksum_mismatch(synthetic_dataset):
     path, _, _ = synthetic_dataset
     _rewrite_shard(path, lambda t: t.slice(0, t.num_rows), fix_checksum=False)
-    _edit_card(path, lambda c: c["shards"][0].update(sha256="0" * 64))
+    size = (path / "part-00000.parquet").stat().st_size
+    _edit_card(path, lambda c: c["shards"][0].update(sha256="0" * 64, bytes=size))
     _expect(path, r"part-00000\.parquet: checksum mismatch")
+
+
+def test_size_mismatch(synthetic_dataset):
+    path, _, _ = synthetic_dataset
+    _edit_card(path, lambda c: c["shards"][0].update(bytes=c["shards"][0]["bytes"] + 1))
+    _expect(path, r"part-00000\.parquet: size: card says \d+ bytes, file has \d+")
 
 
 def test_truncated_file(synthetic_dataset):
@@ -164,7 +172,8 @@ def test_truncated_file(synthetic_dataset):
     f = path / card.shards[1]["file"]
     data = f.read_bytes()
     f.write_bytes(data[: len(data) // 2])
-    _edit_card(path, lambda c: c["shards"][1].update(sha256=sha256_file(f)))
+    _edit_card(path, lambda c: c["shards"][1].update(sha256=sha256_file(f),
+                                                     bytes=f.stat().st_size))
     _expect(path, r"part-00001\.parquet: unreadable Parquet file \(truncated\?\)")
 
 

@@ -1,0 +1,175 @@
+"""Training trusts nothing it reads: every way a dataset goes bad after it was written,
+through the entry points (``train``, ``experiments run``). Verification failures end
+before Ray starts; bad rows and unreadable shards are found as the learners load the
+data, before the first update, and reported as the dataset's, in one line."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from tests import damage
+from tests.conftest import write_synthetic
+
+ROOT = Path(__file__).parents[2]
+TINY = ["--set", "critic_hidden=[16,16]", "--set", "actor_hidden=[16]", "--set",
+        "par_hidden=[16]", "--set", "ensemble_size=2", "--batch-size", "16",
+        "--set", "compile=false", "--set", "penalty_precision=float32",
+        "--updates-per-iteration", "5", "--num-updates", "10", "--eval-workers", "1",
+        "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory):
+    """A small dataset of a task with no environment (no evaluation: the checks only)."""
+    path = tmp_path_factory.mktemp("clean") / "ds"
+    write_synthetic(path, episodes=8, T=5, shard_rows=10)
+    return path
+
+
+def _one_error_line(err: str) -> str:
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    assert lines and lines[0].startswith("error: "), err[-3000:]
+    assert "Traceback" not in err, err[-3000:]
+    return "\n".join(lines)
+
+
+VERIFY_CASES = [
+    (damage.rewards_1000, r"part-00001\.parquet: size: expected \d+ bytes, found \d+"),
+    (damage.same_size_edit, r"part-00001\.parquet: sha256: expected .* \(contents changed\)"),
+    (damage.truncated, r"part-00001\.parquet: size: expected \d+ bytes, found \d+ \(trunc"),
+    (damage.missing, r"part-00001\.parquet: missing: listed in card\.json"),
+    (damage.extra, r"part-00099\.parquet: extra shard: on disk"),
+    (damage.newer_format, r"field 'format_version': expected 1, found 2; written by a newer"),
+]
+
+
+@pytest.mark.parametrize("hurt,pattern", VERIFY_CASES, ids=lambda x: getattr(x, "__name__",
+                                                                               ""))
+def test_train_refuses_a_dataset_that_is_not_what_its_card_says(clean, tmp_path, hurt,
+                                                                 pattern, capsys):
+    import ray
+
+    from plcql_ray import train
+
+    ds = damage.copy_damaged(clean, tmp_path / "ds", hurt)
+    out = tmp_path / "run"
+    assert train.main(["--dataset", str(ds), "--output", str(out), *TINY]) == 2
+    err = _one_error_line(capsys.readouterr().err)
+    assert re.search(pattern, err), err
+    assert str(ds) in err
+    assert not out.exists() and not ray.is_initialized()  # nothing started, nothing written
+
+
+def test_verify_modes_and_the_result_records_which_was_used(clean, tmp_path, capsys):
+    from plcql_ray import train
+
+    ds = damage.copy_damaged(clean, tmp_path / "ds", damage.same_size_edit)
+    # size mode cannot see a same-size edit; --dry-run stops before training
+    assert train.main(["--dataset", str(ds), "--verify", "size", "--dry-run", *TINY]) == 0
+    capsys.readouterr()
+    ok = damage.copy_damaged(clean, tmp_path / "ok", lambda p: None)
+    r = subprocess.run([sys.executable, "-m", "plcql_ray.train", "--dataset", str(ok),
+                        "--output", str(tmp_path / "run"), "--verify", "size", *TINY],
+                       cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "dataset verified: size (" in r.stdout
+    res = json.loads((tmp_path / "run" / "result.json").read_text())
+    assert res["dataset_verification"]["mode"] == "size"
+    assert res["dataset_verification"]["shards"] == len(json.loads(
+        (ok / "card.json").read_text())["shards"])
+
+
+def test_resume_with_nothing_to_resume_is_refused_unless_asked_to_start(clean, tmp_path,
+                                                                        capsys):
+    from plcql_ray import train
+
+    out = tmp_path / "never-ran"
+    assert train.main(["--dataset", str(clean), "--output", str(out), "--resume",
+                       *TINY]) == 2
+    err = _one_error_line(capsys.readouterr().err)
+    assert "--resume: " in err and "holds no checkpoint to resume from" in err
+    assert "--resume-or-start" in err and not out.exists()
+
+
+@pytest.mark.ray
+@pytest.mark.timeout(900)
+def test_bad_rows_and_unreadable_shards_stop_training_before_its_first_update(clean,
+                                                                              tmp_path):
+    """One subprocess per case (each its own Ray): a NaN reward under checksums that
+    match it (a converter's bug), and a truncated shard whose card was re-recorded, read
+    with --verify none. (Out-of-bounds actions: the grid test below and the pre-learner's
+    own test; --resume-or-start: test_train_cli's first run.)"""
+    cases = [
+        (damage.nan_reward, [], r"part-00001\.parquet: column 'reward': NaN or inf at "
+                                r"row 3 \(episode \d+, t \d+\); the dataset is bad"),
+        (damage.truncated_checksummed, ["--verify", "none"],
+         r"part-00001\.parquet: unreadable Parquet file in dataset .*magic bytes"),
+    ]
+    for hurt, extra, pattern in cases:
+        ds = damage.copy_damaged(clean, tmp_path / hurt.__name__, hurt)
+        out = tmp_path / f"run-{hurt.__name__}"
+        r = subprocess.run([sys.executable, "-m", "plcql_ray.train", "--dataset", str(ds),
+                            "--output", str(out), *extra, *TINY], cwd=ROOT,
+                           capture_output=True, text=True, timeout=600)
+        assert r.returncode == 2, r.stderr[-3000:]
+        errors = [ln for ln in r.stderr.splitlines()
+                  if ln.startswith("error") or " ERROR " in ln or "Error:" in ln]
+        assert len(errors) == 1 and errors[0].startswith("error: "), r.stderr[-3000:]
+        assert re.search(pattern, errors[0]), errors[0]
+        assert "Traceback" not in r.stderr, r.stderr[-3000:]
+        assert not out.exists()  # no checkpoint, no result, no half-made run directory
+
+
+@pytest.fixture(scope="module")
+def spread(tmp_path_factory):
+    """400 real mpe/spread transitions in 4 shards (a grid's cells need a real task)."""
+    from plcql_ray.data.collect import collect
+
+    path = tmp_path_factory.mktemp("spread") / "ds"
+    collect("mpe/spread", "random", 400, path, seed=0, shard_rows=100, progress=False)
+    return path
+
+
+def _grid(tmp_path, dataset) -> Path:
+    spec = yaml.safe_load((ROOT / "experiments" / "smoke.yaml").read_text())
+    for t in spec["tasks"]:
+        t["dataset"] = str(dataset)
+    f = tmp_path / "grid.yaml"
+    f.write_text(yaml.safe_dump(spec))
+    return f
+
+
+@pytest.mark.parametrize("hurt,pattern", [
+    (damage.truncated, r"part-00001\.parquet: size: expected"),
+    (damage.extra, r"part-00099\.parquet: extra shard"),
+    (damage.nan_reward, r"part-00001\.parquet: column 'reward': NaN or inf at row 3"),
+    (damage.action_out_of_bounds, r"part-00001\.parquet: column 'actions': action outside"),
+], ids=lambda x: getattr(x, "__name__", ""))
+def test_a_grid_whose_dataset_fails_stops_before_any_trial(spread, tmp_path, hurt, pattern,
+                                                           capsys):
+    import ray
+
+    from plcql_ray.experiments.__main__ import main
+
+    ds = damage.copy_damaged(spread, tmp_path / "ds", hurt)
+    out = tmp_path / "out"
+    assert main(["run", str(_grid(tmp_path, ds)), "--output", str(out)]) == 2
+    err = _one_error_line(capsys.readouterr().err)
+    assert re.search(pattern, err), err
+    assert not ray.is_initialized() and not (out / "smoke").exists()
+
+
+def test_grid_resume_with_no_grid_is_refused(spread, tmp_path, capsys):
+    from plcql_ray.experiments.__main__ import main
+
+    assert main(["run", str(_grid(tmp_path, spread)), "--output", str(tmp_path / "o"),
+                 "--resume"]) == 2
+    err = _one_error_line(capsys.readouterr().err)
+    assert "holds no grid of smoke to resume" in err and "--resume-or-start" in err
