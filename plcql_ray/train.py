@@ -159,6 +159,8 @@ def resolved_training(cfg_or_core, n_agents: int | None = None) -> dict[str, Any
     core = cfg_or_core if isinstance(cfg_or_core, CoreConfig) else cfg_or_core.core_config()
     d = core.to_dict()
     d["ensemble_size"] = core.ensemble
+    d["actor_bc"] = core.bc_weight  # the variant's where not set
+    d["alpha"] = core.penalty_weight  # 0 where the variant has no penalty
     for k, v in d.items():
         if isinstance(v, tuple):
             d[k] = list(v)

@@ -20,7 +20,7 @@ training:
   actor_reg: 0.001  # actor regulariser: weight x sum_i mean(tanh output_i^2) (CFCQL)
   actor_reg_on: tanh  # "tanh": CFCQL's (bounded); "pre-tanh": unbounded, no saturation
   actor_entropy: 0.01  # discrete actors: entropy bonus beta
-  actor_bc: 0.0  # behaviour-regularised actor (TD3+BC's, alpha = 1 / actor_bc); 0: the paper's
+  actor_bc: null  # behaviour-regularised actor (TD3+BC's, alpha = 1 / actor_bc); 0: the paper's; null: the variant's (0; ma-td3bc 0.4)
   max_grad_norm: 0.5  # clip critic (ensemble) and each actor's grad norm
   input_norm: dataset  # "dataset": fixed mean/std of states, obs, actions; "none"
   reward_scale: null  # training reward x this; None: the task's CFCQL scale

@@ -135,7 +135,8 @@ class PLCQLConfig(AlgorithmConfig):
             actor_reg_on: "tanh": CFCQL's (bounded); "pre-tanh": unbounded, no saturation
             actor_entropy: discrete actors: entropy bonus beta
             actor_bc: behaviour-regularised actor (TD3+BC's form, alpha = 1 /
-                actor_bc; not the paper's): 0, Algorithm 1's actor
+                actor_bc; not the paper's): 0, Algorithm 1's actor; None, the variant's
+                (0; ma-td3bc 0.4)
             max_grad_norm: clip critic (ensemble) and each actor's grad norm
             input_norm: "dataset": fixed mean/std of states, obs, actions; "batch": the
                 critic's per call (CFCQL's BatchNorm in training mode); "none"

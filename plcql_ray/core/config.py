@@ -17,6 +17,9 @@ class Variant:
     uncertainty_weight: bool  # the bandit reward carries w (False: the w = 1 ablation)
     default_ensemble: int  # E when ensemble_size is None
     min_ensemble: int  # smallest E the variant is defined for (its uncertainty needs 2)
+    penalty: bool = True  # the counterfactual conservative penalty (False: alpha unused)
+    critic: bool = True  # trains a critic (False: behaviour cloning, the actors alone)
+    actor_bc: float = 0.0  # the behaviour-cloning weight when actor_bc is None
 
 
 VARIANT_TABLE: dict[str, Variant] = {
@@ -26,6 +29,11 @@ VARIANT_TABLE: dict[str, Variant] = {
     "k-n": Variant("full", False, True, 10, 1),
     "spacql": Variant("every-k", False, True, 10, 2),
     "cfcql": Variant("full", False, True, 2, 1),  # CFCQL's twin Q
+    # reference learners (Table 2's MA-TD3+BC; behaviour cloning): what the data allows
+    # MA-TD3+BC: twin Q, every agent's next action from the target actors, no penalty,
+    # TD3+BC's actor with its alpha 2.5 (actor_bc = 1 / alpha); actor_bc 0 is MA-TD3
+    "ma-td3bc": Variant("full", False, True, 2, 1, penalty=False, actor_bc=0.4),
+    "bc": Variant("full", False, True, 1, 1, penalty=False, critic=False),
 }
 VARIANTS = tuple(VARIANT_TABLE)
 
@@ -62,7 +70,8 @@ class CoreConfig:
     # behaviour-regularised actor (not the paper's; TD3+BC's form with alpha = 1 / actor_bc):
     # 0 is Algorithm 1's actor; > 0 minimises -Q_1 / mean|Q_1| + actor_bc x the squared
     # distance to the data's actions on the tanh scale (discrete: their NLL)
-    actor_bc: float = 0.0
+    # None: the variant's (0 for all but ma-td3bc, whose 0.4 is TD3+BC's alpha 2.5)
+    actor_bc: float | None = None
     max_grad_norm: float | None = 0.5  # clip critic (ensemble) and each actor's grad norm
     # --- data and inputs ---
     # "dataset": fixed mean/std of states, obs, actions; "batch": the critic normalises
@@ -109,6 +118,16 @@ class CoreConfig:
     @property
     def uses_par_policy(self) -> bool:
         return self.spec.par_policy
+
+    @property
+    def bc_weight(self) -> float:
+        """The actor's behaviour-cloning weight (``actor_bc``, or the variant's)."""
+        return self.spec.actor_bc if self.actor_bc is None else float(self.actor_bc)
+
+    @property
+    def penalty_weight(self) -> float:
+        """alpha where the variant has the conservative penalty, else 0."""
+        return self.alpha if self.spec.penalty else 0.0
 
     def validate(self, n_agents: int | None = None, discrete: bool | None = None) -> CoreConfig:
         """Raise ``ConfigError`` naming the field; return self for chaining."""
@@ -157,7 +176,7 @@ class CoreConfig:
                 raise ConfigError(f"{name}: must be > 0, got {getattr(self, name)}")
         if self.alpha < 0:
             raise ConfigError(f"alpha: must be >= 0, got {self.alpha}")
-        if not self.actor_bc >= 0:  # NaN fails too
+        if self.actor_bc is not None and not self.actor_bc >= 0:  # NaN fails too
             raise ConfigError(f"actor_bc: must be >= 0 (0: the paper's actor), got "
                               f"{self.actor_bc}")
         if self.cql_samples < 1:

@@ -167,9 +167,27 @@ def actor_loss_continuous(q1_cf: torch.Tensor, pre_tanh: torch.Tensor, act_mask:
     if data_unit is None:
         raise ValueError("actor_loss_continuous: bc > 0 needs the data's actions (data_unit)")
     scale = weighted_mean(q1_cf.abs(), row_weights).detach().clamp_min(1e-6)
-    sq = (t - data_unit).pow(2) * act_mask
-    clone = sq.sum() / (B * act_mask.sum()).clamp_min(1.0)
-    return -q_term / scale + bc * clone + reg * per_agent.sum()
+    return -q_term / scale + bc * bc_loss_continuous(t, data_unit, act_mask) + \
+        reg * per_agent.sum()
+
+
+def bc_loss_continuous(tanh_actions: torch.Tensor, data_unit: torch.Tensor,
+                       act_mask: torch.Tensor) -> torch.Tensor:
+    """Behaviour cloning: mean_{b,i,d} (tanh(pre)_i - data_unit_i)^2 over true action dims,
+    both (B, n, A) on the actors' tanh scale [-1, 1]; act_mask (n, A)."""
+    B = tanh_actions.shape[0]
+    sq = (tanh_actions - data_unit).pow(2) * act_mask
+    return sq.sum() / (B * act_mask.sum()).clamp_min(1.0)
+
+
+def bc_loss_discrete(logp: torch.Tensor, data_actions: torch.Tensor,
+                     row_weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Behaviour cloning: the mean negative log-likelihood of the data's actions
+    ``data_actions`` (the leading dims, int) under log-probabilities ``logp`` (..., K);
+    a data action the mask calls illegal (-inf) is left out, not infinite."""
+    nll = -logp.gather(-1, data_actions.unsqueeze(-1)).squeeze(-1)
+    nll = nll.masked_fill(~torch.isfinite(nll), 0.0)
+    return weighted_mean(nll, row_weights)
 
 
 def unit_actions(actions: torch.Tensor, low: torch.Tensor, high: torch.Tensor,
@@ -220,10 +238,7 @@ def actor_loss_discrete(logits: torch.Tensor, q1_all: torch.Tensor,
     if data_actions is None:
         raise ValueError("actor_loss_discrete: bc > 0 needs the data's actions")
     scale = weighted_mean(ev.abs(), row_weights).detach().clamp_min(1e-6)
-    nll = -logp.gather(-1, data_actions.unsqueeze(-1)).squeeze(-1)
-    # a data action the mask calls illegal has -inf log-probability: left out, not infinite
-    nll = nll.masked_fill(~torch.isfinite(nll), 0.0)
-    clone = weighted_mean(nll, row_weights)
+    clone = bc_loss_discrete(logp, data_actions, row_weights)
     return -q_term / scale + bc * clone - entropy_coef * ent_mean, ent_mean
 
 

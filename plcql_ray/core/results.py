@@ -19,6 +19,7 @@ class CriticPhase:
     q_max: torch.Tensor
     target_mean: torch.Tensor  # mean Y
     grad_norm: torch.Tensor  # critic gradient norm before clipping
+    used: bool = True  # False for behaviour cloning (no critic): every value NaN
 
 
 @dataclass(frozen=True)
@@ -112,8 +113,9 @@ class UpdateResult:
         """``CHECKED`` as one device tensor; undefined entries are 0 (finite)."""
         c, a, p = self.critic, self.actor, self.par
         zero = torch.zeros((), device=c.td.device)
+        critic = (c.td, c.penalty, c.grad_norm) if c.used else (zero, zero, zero)
         return torch.stack([
-            c.td, c.penalty, c.grad_norm,
+            *critic,
             a.loss if a.updated else zero, a.grad_norm if a.updated else zero,
             p.policy_loss if p.used else zero, p.value_loss if p.used else zero,
         ]).float()

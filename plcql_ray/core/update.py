@@ -196,6 +196,8 @@ class PLCQLUpdater:
     def update(self, b: Batch) -> UpdateResult:
         if self.speed is None:
             self.prepare(b.size)
+        if not self.cfg.spec.critic:
+            return self._bc_update(b)
         cfg, spec, nets = self.cfg, self.spec, self.nets
         n, B = spec.n_agents, b.size
         a_enc = _encode(b.actions, spec)  # (B, n, A)
@@ -214,13 +216,13 @@ class PLCQLUpdater:
         q = nets.critic(b.state, a_enc, stats=stats, hs=hs_leaf)  # (E, B)
         td = L.critic_td_loss(q, y)
         # the dataset-action half of xi_c, over the whole batch
-        q_data_term = cfg.alpha * self.cf_weights.sum() * q.mean(dim=1).sum()
+        q_data_term = cfg.penalty_weight * self.cf_weights.sum() * q.mean(dim=1).sum()
         (td - q_data_term).backward()
         # sum_j mean_b of the cf term (detached)
         cf_value = self._penalty_backward(b, a_enc, hs=hs_leaf)
         if hs is not None:  # the TD step's and the penalty's gradients of the state block
             hs.backward(hs_leaf.grad)
-        penalty = cfg.alpha * cf_value - q_data_term.detach()
+        penalty = cfg.penalty_weight * cf_value - q_data_term.detach()
         critic_norm = self._step(self.critic_opt, list(nets.critic.parameters()), "critic")
         if cfg.target_update == "every-step":
             _polyak(nets.critic_target, nets.critic, cfg.tau)
@@ -290,6 +292,36 @@ class PLCQLUpdater:
                     mean_k=k_used.mean(), k_hist=hist, evals_per_transition=tgt.target_evals,
                     u_per_k=None if tgt.spacql_u is None else tgt.spacql_u.mean(1)),
             )
+        self.num_updates += 1
+        return res
+
+    def _bc_update(self, b: Batch) -> UpdateResult:
+        """Variant ``bc``: every update one actor step on behaviour cloning of each agent's
+        logged actions (squared error on the tanh scale; discrete: their NLL). No critic,
+        no targets, no PAR policy: their metrics are NaN."""
+        nets, n = self.nets, self.spec.n_agents
+        nan = torch.full((), float("nan"), device=self.device)
+        self.actor_opt.zero_grad(set_to_none=True)
+        if self.spec.discrete:
+            logp = torch.log_softmax(nets.actor(b.obs, b.legal), -1)  # (B, n, K)
+            loss, saturation = L.bc_loss_discrete(logp, b.actions), nan
+        else:
+            act, pre = nets.actor(b.obs)  # (B, n, A)
+            data = L.unit_actions(b.actions, self.low, self.high, self.act_mask)
+            loss = L.bc_loss_continuous(torch.tanh(pre), data, self.act_mask)
+            saturation = L.action_saturation(pre, self.act_mask)
+        loss.backward()
+        norm = self._step(self.actor_opt, list(nets.actor.parameters()), "actor")
+        res = UpdateResult(
+            update=self.num_updates,
+            critic=CriticPhase(td=nan, penalty=nan, q_mean=nan, q_min=nan, q_max=nan,
+                               target_mean=nan, grad_norm=nan, used=False),
+            actor=ActorPhase(updated=True, loss=loss.detach(), grad_norm=norm,
+                             saturation=saturation),
+            par=ParPhase(policy_loss=nan, value_loss=nan, entropy=nan, clip_frac=nan,
+                         expected_k=nan, u_q=nan, r_par=nan, w=nan, used=False),
+            target=TargetPhase(mean_k=nan, k_hist=torch.zeros(n, device=self.device),
+                               evals_per_transition=0))
         self.num_updates += 1
         return res
 
@@ -397,6 +429,9 @@ class PLCQLUpdater:
         two, plus compilation where compiled is tried). Compiles here, not in the first
         update, so update rates exclude compilation. Never touches the training RNG."""
         hw = hardware or SPEED.probe_hardware(self.device)
+        if not self.cfg.spec.penalty:  # nothing to tune: the penalty is what is measured
+            self.speed = SPEED.choose("float32", False, hw, None)
+            return self.speed
 
         def measure(precision: str, compiled: bool) -> float:
             return self.measure_penalty(batch_size, precision, compiled)
@@ -676,7 +711,7 @@ class PLCQLUpdater:
         leaf (``_shared_state_block``), which receives the state block's gradient.
         """
         cfg, B = self.cfg, b.size
-        if cfg.alpha == 0:
+        if cfg.penalty_weight == 0:
             return torch.zeros((), device=self.device)
         inputs = self._penalty_inputs(b, a_enc, gen, hs=hs)
         fn = self._penalty_fn(self.penalty_precision, self.compiled)
@@ -686,7 +721,7 @@ class PLCQLUpdater:
             if stats is not None:
                 rows = {**rows, "stats": stats}
             part = fn(*args, **rows) / B
-            (cfg.alpha * part).backward()
+            (cfg.penalty_weight * part).backward()
             self._add_chunk_grad(inputs, sl, rows.get("hs"))
             total = total + part.detach()
         return total
@@ -705,20 +740,20 @@ class PLCQLUpdater:
             with torch.no_grad():
                 q1 = nets.critic.counterfactual_onehot(b.state, a_enc, first)[0]  # (n, B, K)
             loss, _ = L.actor_loss_discrete(logits, q1.transpose(0, 1), cfg.actor_entropy,
-                                            bc=cfg.actor_bc, data_actions=b.actions)
+                                            bc=cfg.bc_weight, data_actions=b.actions)
             return loss, torch.full((), float("nan"), device=self.device)
         act, pre = nets.actor(b.obs)  # (B, n, A)
         cand = act.transpose(0, 1).unsqueeze(2)  # (n, B, 1, A)
         q1 = nets.critic.counterfactual(b.state, a_enc, cand, first, detach=True)  # (1,n,B,1)
         return (L.actor_loss_continuous(q1[0, :, :, 0], pre, self.act_mask, cfg.actor_reg,
-                                        cfg.actor_reg_on, bc=cfg.actor_bc,
+                                        cfg.actor_reg_on, bc=cfg.bc_weight,
                                         data_unit=self._data_unit(b)),
                 L.action_saturation(pre, self.act_mask))
 
     def _data_unit(self, b: Batch) -> torch.Tensor | None:
         """The data's actions on the actors' tanh scale, for the behaviour-regularised
         actor (``actor_bc`` > 0); None otherwise."""
-        if self.cfg.actor_bc <= 0:
+        if self.cfg.bc_weight <= 0:
             return None
         return L.unit_actions(b.actions, self.low, self.high, self.act_mask)
 
@@ -741,7 +776,7 @@ class PLCQLUpdater:
                 q1 = nets.critic.counterfactual_rows(s_rows, a_rows, None, first,
                                                      stats=stats)[0]
             loss, _ = L.actor_loss_discrete(logits, q1, cfg.actor_entropy, rows.weight,
-                                            bc=cfg.actor_bc,
+                                            bc=cfg.bc_weight,
                                             data_actions=b.actions[idx, agents])
             return loss, torch.full((), float("nan"), device=self.device)
         act, pre = nets.actor(b.obs)  # (B, n, A)
@@ -751,7 +786,7 @@ class PLCQLUpdater:
         q1 = nets.critic.counterfactual_rows(s_rows, a_rows, cand, first, detach=True,
                                              stats=stats)
         return (L.actor_loss_continuous(q1[0, :, :, 0], pre, self.act_mask, cfg.actor_reg,
-                                        cfg.actor_reg_on, rows.weight, bc=cfg.actor_bc,
+                                        cfg.actor_reg_on, rows.weight, bc=cfg.bc_weight,
                                         data_unit=self._data_unit(b)),
                 L.action_saturation(pre, self.act_mask))  # every agent's, on the batch
 
