@@ -1,4 +1,4 @@
-# mpe/spread (cooperative navigation) with CFCQL's published settings (ALGORITHM.md):
+# mpe/spread (cooperative navigation) with CFCQL's published settings (docs/algorithm.md):
 # batch 1024, hidden 64, tau 0.01, gamma 0.95; lr 1e-3 (CFCQL's 0.01 diverges here: README,
 # "Learning rate"). CFCQL's alpha per quality:
 # random 0.5, medium-replay 1.0, medium 5.0, expert 2.5 (pick with --set alpha=...).

@@ -1,6 +1,6 @@
 # smax/3s_vs_5z (JaxMARL's SMAX, the SMAC map re-implemented in JAX; extra [smax]) with the
 # settings of CFCQL's discrete (SMAC) code, thu-rllab/CFCQL discrete/src/config (recorded
-# in ALGORITHM.md): Adam lr 1e-3, gamma 0.99, the counterfactual penalty's global alpha
+# in docs/algorithm.md): Adam lr 1e-3, gamma 0.99, the counterfactual penalty's global alpha
 # 50 (its per-map command lists sweep 0.5, 5, 50 and 200).
 # What differs, because our learners differ: CFCQL trains QMIX-style GRU agents on
 # batches of 128 whole episodes with a hard target copy every 200 episodes; ours are MLP

@@ -1,6 +1,6 @@
 """``python -m plcql_ray.experiments``: run an experiment grid, or report on one.
 
-    python -m plcql_ray.experiments run experiments/ablation_spread.yaml [--output DIR]
+    python -m plcql_ray.experiments run experiments/paper/ablation_spread.yaml [--output DIR]
         [--address auto] [--resume]
     python -m plcql_ray.experiments report DIR
 
@@ -46,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--plan", action="store_true",
                    help="print every trial with its estimated CPU-hours, measured on this "
                         "machine (a few updates and episodes per distinct learner), and exit")
+    r.add_argument("--protocol", help="run (or --plan) the grid under this protocol instead "
+                   "of the file's (small, paper); the output gets the protocol's suffix")
     r.add_argument("--plan-device", default="cpu",
                    help="device the plan measures updates on (cuda: GPU-hours)")
     rep = sub.add_parser("report", help="write results.md/results.csv/curves for DIR")
@@ -75,7 +77,11 @@ def main(argv: list[str] | None = None) -> int:
     from plcql_ray.paths import results_dir
 
     try:
-        exp = select_cells(load_experiment(args.file), args.only)
+        exp = select_cells(load_experiment(args.file, args.protocol), args.only)
+        if args.protocol:  # another budget is another grid: its own output directory
+            from dataclasses import replace
+
+            exp = replace(exp, name=f"{exp.name}-{args.protocol}")
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

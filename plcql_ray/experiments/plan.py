@@ -55,12 +55,12 @@ def _core_config(cell: Cell):
 
 def _episode_seconds(task: str, spec, core, episodes: int = 2) -> float:
     from plcql_ray.core.networks import PLCQLNetworks
-    from plcql_ray.evaluation import rollout_returns
+    from plcql_ray.evaluation import actor_outcomes
 
     nets = PLCQLNetworks(spec, core)
     state = nets.actor.state_dict()
     t0 = time.perf_counter()
-    rollout_returns(task, spec, core, state, episodes, seed=0)
+    actor_outcomes(task, spec, core, state, episodes, seed=0)
     return (time.perf_counter() - t0) / episodes
 
 

@@ -25,8 +25,7 @@ from typing import Any
 import numpy as np
 
 from plcql_ray.experiments import stats
-from plcql_ray.experiments.runner import GRID_FILE
-from plcql_ray.experiments.spec import Cell
+from plcql_ray.experiments.spec import GRID_FILE, Cell
 
 
 @dataclass
@@ -387,14 +386,28 @@ def write_report(directory: str | Path) -> Path:
     return md
 
 
+PURPOSES = ("paper", "studies", "diagnostics")
+
+
+def purpose(experiment_file: str) -> str | None:
+    """The folder of ``experiments/`` an experiment file lives in (paper, studies,
+    diagnostics), or None for a file elsewhere."""
+    parts = Path(experiment_file).parts
+    return next((p for p in parts[-2:-1] if p in PURPOSES), None)
+
+
 def publish(directory: str | Path, docs: str | Path) -> Path:
-    """Copy a written report and its pictures to ``docs/<name>.md`` and ``docs/<name>/``
-    (for the repository's docs: generated, never edited by hand)."""
+    """Copy a written report and its pictures to ``docs/[<purpose>/]<name>.md`` and
+    ``<name>/`` beside it (for the repository's docs: generated, never edited by hand);
+    the purpose is the folder of ``experiments/`` the file came from."""
     import shutil
 
     d, docs = Path(directory), Path(docs)
     meta = json.loads((d / GRID_FILE).read_text())
     name = meta["name"]
+    group = purpose(meta.get("file", ""))
+    if group:  # docs/results/<paper|studies|diagnostics>/, as experiments/ is laid out
+        docs = docs / group
     pics = docs / name
     pics.mkdir(parents=True, exist_ok=True)
     text = (d / "results.md").read_text()

@@ -19,13 +19,11 @@ from pathlib import Path
 from typing import Any
 
 from plcql_ray.algorithm.plcql import PLCQL
-from plcql_ray.experiments.spec import Cell, Experiment
+from plcql_ray.experiments.spec import GRID_FILE, Cell, Experiment
 
 # DATA_CPUS: kept free outside every trial. Ray Data's tasks never run inside a trial's
 # placement group, and the file listing asks for a whole CPU (the reserve `train` checks)
 from plcql_ray.runstate import DATA_CPUS
-
-GRID_FILE = "experiment.json"  # the experiment as run (cells, protocol), beside Tune's state
 
 
 def cell_config(cell: Cell, dataset: str):

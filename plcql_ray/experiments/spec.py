@@ -31,6 +31,8 @@ from typing import Any
 from plcql_ray.core.config import ConfigError, CoreConfig, read_yaml_mapping
 from plcql_ray.defaults import SPEED_TRAINING
 
+GRID_FILE = "experiment.json"  # the experiment as run (cells, protocol), beside Tune's state
+
 # Run settings of a trial and their defaults (a protocol changes the budgets).
 TRIAL_KEYS: dict[str, Any] = {
     "num_updates": None,  # from the protocol
@@ -150,14 +152,31 @@ def _check_training(fields: dict[str, Any], where: str) -> None:
         raise ConfigError(f"{where}: unknown PLCQL field(s) {bad}")
 
 
-def load_experiment(path: str | Path) -> Experiment:
-    """Parse and validate an experiment file into its cells (no Ray, no data read)."""
+def find_experiment(path: str | Path) -> Path:
+    """``path`` itself where it exists; else a bare name (``ablation_spread`` or
+    ``ablation_spread.yaml``) looked up in ``experiments/`` and its purpose folders
+    (paper, studies, diagnostics) under the current directory."""
+    path = Path(path)
+    if path.exists() or len(path.parts) > 1:
+        return path
+    name = path.name if path.suffix == ".yaml" else f"{path.name}.yaml"
+    found = sorted(Path("experiments").glob(f"**/{name}"))
+    if len(found) > 1:
+        raise ConfigError(f"{path}: several experiment files have that name: "
+                          f"{', '.join(map(str, found))}; give the path")
+    return found[0] if found else path
+
+
+def load_experiment(path: str | Path, protocol: str | None = None) -> Experiment:
+    """Parse and validate an experiment file into its cells (no Ray, no data read).
+    ``protocol``: use this protocol instead of the file's (what its grid would cost or
+    give at another budget; the file's ``trial`` overrides still apply)."""
     from plcql_ray.envs import is_registered
 
-    path = Path(path)
+    path = find_experiment(path)
     where = str(path)
     y = read_yaml_mapping(path, where, "no such experiment file", list(KNOWN_KEYS))
-    proto_name = y.get("protocol", "small")
+    proto_name = protocol or y.get("protocol", "small")
     if proto_name not in PROTOCOLS:
         raise ConfigError(f"{where}: protocol: expected one of {sorted(PROTOCOLS)}, "
                           f"found {proto_name!r}")

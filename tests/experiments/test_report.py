@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 
 from plcql_ray.experiments.report import write_report
-from plcql_ray.experiments.runner import GRID_FILE
-from plcql_ray.experiments.spec import load_experiment
+from plcql_ray.experiments.spec import GRID_FILE, load_experiment
 
 ROOT = Path(__file__).parents[2]
 

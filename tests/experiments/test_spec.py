@@ -14,7 +14,7 @@ ROOT = Path(__file__).parents[2]
 
 
 def test_shipped_files_expand_to_their_grids():
-    abl = load_experiment(ROOT / "experiments" / "ablation_spread.yaml")
+    abl = load_experiment(ROOT / "experiments" / "paper" / "ablation_spread.yaml")
     assert len(abl.cells) == 2 * 5 * 5
     assert len({c.name for c in abl.cells}) == len(abl.cells)
     by = {(c.task, c.label, c.seed): c for c in abl.cells}
@@ -26,11 +26,11 @@ def test_shipped_files_expand_to_their_grids():
     assert c.trial["num_updates"] == small["num_updates"]
     assert c.trial["eval_episodes"] >= 100  # the protocol's floor on MPE
     assert c.trial["dataset_scale"] == "small"
-    t2 = load_experiment(ROOT / "experiments" / "table2_mpe.yaml")
+    t2 = load_experiment(ROOT / "experiments" / "paper" / "table2_mpe.yaml")
     alpha = {(c.task, c.quality): c.training["alpha"] for c in t2.cells}
     assert alpha[("mpe/world-omar", "medium")] == 0.32
     assert alpha[("mpe/spread-omar", "medium")] == 5.0
-    hc = load_experiment(ROOT / "experiments" / "table2_halfcheetah.yaml")
+    hc = load_experiment(ROOT / "experiments" / "paper" / "table2_halfcheetah.yaml")
     assert all(c.trial["eval_episodes"] >= 10 for c in hc.cells)
     assert load_experiment(ROOT / "experiments" / "smoke.yaml").cells[0].trial[
         "num_updates"] == 60
@@ -39,7 +39,7 @@ def test_shipped_files_expand_to_their_grids():
 def test_grid_is_seed_major():
     """Every (task, quality, variant) at seed 0 before any at seed 1: a grid stopped part
     way holds whole comparisons at the seeds it reached."""
-    t2 = load_experiment(ROOT / "experiments" / "table2_mpe.yaml")
+    t2 = load_experiment(ROOT / "experiments" / "paper" / "table2_mpe.yaml")
     per_seed = len(t2.tasks) * len(t2.variants)
     seeds = [c.seed for c in t2.cells]
     assert seeds == sorted(seeds) and len(t2.cells) == per_seed * len(t2.seeds)
@@ -52,28 +52,50 @@ def test_grid_is_seed_major():
     assert [c.label for c in first[:len(t2.variants)]] == list(t2.variants)
 
 
-@pytest.mark.parametrize("path", sorted((ROOT / "experiments").glob("*.yaml")),
+@pytest.mark.parametrize("path", sorted((ROOT / "experiments").rglob("*.yaml")),
                          ids=lambda p: p.name)
 def test_every_shipped_file_loads(path):
     exp = load_experiment(path)
     assert exp.cells and len({c.name for c in exp.cells}) == len(exp.cells)
 
 
-def test_table2_spread_omar_file_is_table2s_spread_omar_rows():
-    """The file that runs Table 2's spread-omar rows alone trains exactly those cells."""
-    full = load_experiment(ROOT / "experiments" / "table2_mpe.yaml")
-    part = load_experiment(ROOT / "experiments" / "table2_mpe_spread_omar.yaml")
-    want = {c.name: (c.training, c.trial) for c in full.cells if c.task == "mpe/spread-omar"}
-    assert {c.name: (c.training, c.trial) for c in part.cells} == want
+def test_only_selects_a_grids_cells_and_names_what_matches_nothing():
+    from plcql_ray.experiments.spec import select_cells
+
+    full = load_experiment(ROOT / "experiments" / "paper" / "table2_mpe.yaml")
+    part = select_cells(full, "task=mpe/tag-omar|mpe/world-omar")
+    want = [c for c in full.cells if c.task in ("mpe/tag-omar", "mpe/world-omar")]
+    assert part.cells == want and len(want) == 2 * 4 * 3 * 5  # the order kept
+    two = select_cells(full, "task=mpe/tag-omar, variant=plcql|cfcql ,seed=0|3")
+    assert {(c.task, c.label, c.seed) for c in two.cells} == {
+        ("mpe/tag-omar", v, s) for v in ("plcql", "cfcql") for s in (0, 3)}
+    assert len(two.cells) == 4 * 2 * 2  # four qualities
+    assert select_cells(full, None) is full
+    with pytest.raises(ConfigError, match=r"variant=pclql matches no cell .*its variants: "
+                                          r"cfcql, plcql, spacql"):
+        select_cells(full, "variant=pclql")
+    with pytest.raises(ConfigError, match=r"term 'colour=red': expected KEY=VALUE"):
+        select_cells(full, "colour=red")
 
 
-def test_table2_tag_world_file_is_table2s_tag_and_world_rows():
-    full = load_experiment(ROOT / "experiments" / "table2_mpe.yaml")
-    part = load_experiment(ROOT / "experiments" / "table2_mpe_tag_world_omar.yaml")
-    want = {c.name: (c.training, c.trial) for c in full.cells
-            if c.task in ("mpe/tag-omar", "mpe/world-omar")}
-    assert {c.name: (c.training, c.trial) for c in part.cells} == want
-    assert len(want) == 2 * 4 * 3 * 5
+def test_experiment_files_are_found_by_name_in_their_purpose_folders(monkeypatch):
+    from plcql_ray.experiments.spec import find_experiment
+
+    monkeypatch.chdir(ROOT)
+    assert find_experiment("ablation_spread") == Path("experiments/paper/ablation_spread.yaml")
+    assert find_experiment("budget_tag_omar_expert.yaml") == Path(
+        "experiments/studies/budget_tag_omar_expert.yaml")
+    assert find_experiment("no_such_grid") == Path("no_such_grid")  # the loader names it
+    with pytest.raises(ConfigError, match="no such experiment file"):
+        load_experiment("no_such_grid")
+
+
+def test_reports_publish_into_their_purpose_folder():
+    from plcql_ray.experiments.report import purpose
+
+    assert purpose("experiments/paper/table2_mpe.yaml") == "paper"
+    assert purpose("/abs/experiments/studies/x.yaml") == "studies"
+    assert purpose("experiments/smoke.yaml") is None
 
 
 def test_paper_protocol_uses_cfcqls_budgets():
