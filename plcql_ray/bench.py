@@ -142,7 +142,8 @@ def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
     phases, peak memory, target evaluations per transition."""
     import resource
 
-    from plcql_ray.core import update as U
+    from plcql_ray.core.batch import encode_actions
+    from plcql_ray.core.steps import par_ppo_update
 
     if a["threads"]:
         torch.set_num_threads(a["threads"])
@@ -157,7 +158,7 @@ def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
     B = a["batch"]
     speed = up.prepare(B)
     b = random_batch(spec, B, device)
-    a_enc = U._encode(b.actions, spec)
+    a_enc = encode_actions(b.actions, spec)
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
     for _ in range(a["warmup"]):
@@ -173,8 +174,8 @@ def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
     target = _median_ms(lambda: up.par_target(b), max(3, reps // 2), device)
 
     def penalty_phase():  # as the update runs it: the state block shared with the TD step
-        _, hs, leaf = up._shared_state_block(b, a_enc)
-        up._penalty_backward(b, a_enc, hs=leaf)
+        _, hs, leaf = up.shared_state_block(b, a_enc)
+        up.penalty_backward(b, a_enc, hs=leaf)
         if hs is not None:
             hs.backward(leaf.grad)
         up.nets.critic.zero_grad(set_to_none=True)
@@ -182,7 +183,7 @@ def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
     pen = _median_ms(penalty_phase, max(3, reps // 2), device)
 
     def actor_phase():
-        up._actor_loss(b, a_enc)[0].backward()
+        up.actor_loss(b, a_enc)[0].backward()
         up.nets.zero_grad(set_to_none=True)
 
     act = _median_ms(actor_phase, max(3, reps // 2), device)
@@ -190,7 +191,7 @@ def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
     if cfg.uses_par_policy:
         tgt = up.par_target(b)
         r = torch.randn(B, device=device)
-        par = _median_ms(lambda: U.par_ppo_update(up.nets.par, up.par_opt, b.next_state,
+        par = _median_ms(lambda: par_ppo_update(up.nets.par, up.par_opt, b.next_state,
                                                   tgt.k, tgt.logp_old, r, b.has_next, cfg),
                          max(3, reps // 2), device)
     if device.startswith("cuda"):
@@ -544,40 +545,7 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("--episodes-single", type=int, default=32)
     se.add_argument("--json", help="write the rows here")
     se.set_defaults(fn=cmd_smax_eval)
-    k = sub.add_parser("soak", help="train while killing learners and the driver at random "
-                       "moments; check every run ends identical to an uninterrupted one")
-    k.add_argument("--minutes", type=float, default=30.0, help="keep starting rounds until")
-    k.add_argument("--seed", type=int, default=0, help="seeds the fault schedule and runs")
-    k.add_argument("--output", help="working directory (default: <results>/soak)")
-    k.add_argument("--num-updates", type=int, default=3000, help="updates per round")
-    k.add_argument("--updates-per-iteration", type=int, default=10)
-    k.add_argument("--checkpoint-every", type=int, default=100)
-    k.add_argument("--delay", type=float, nargs=2, default=(10.0, 40.0),
-                   metavar=("MIN", "MAX"), help="seconds between faults, uniform")
-    k.set_defaults(fn=cmd_soak)
     return p
-
-
-def cmd_soak(args) -> int:
-    from pathlib import Path
-
-    from plcql_ray.paths import results_dir
-    from plcql_ray.soak import soak
-
-    if args.num_updates % args.updates_per_iteration or \
-            args.checkpoint_every % args.updates_per_iteration:
-        print("error: --num-updates and --checkpoint-every must be multiples of "
-              "--updates-per-iteration", file=sys.stderr)
-        return 2
-    out = Path(args.output) if args.output else results_dir() / "soak"
-    rep = soak(args.minutes, args.seed, out, args.num_updates, args.updates_per_iteration,
-               args.checkpoint_every, tuple(args.delay),
-               log=lambda m: print(m, flush=True))
-    print(f"soak: {rep['rounds']} rounds in {rep['wall_s'] / 60:.1f} min, {rep['faults']} "
-          f"faults ({rep['learner_kills']} learner kills, {rep['driver_kills']} driver "
-          f"kills); {rep['rounds_identical']} of {rep['rounds']} rounds identical to the "
-          f"uninterrupted run ({out / 'soak.json'})")
-    return 0 if rep["ok"] else 1
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -82,3 +82,10 @@ def random_batch(spec: AgentSpec, B: int, device: torch.device | str = "cpu",
               **extra)
     return Batch(**{k: (v.to(device) if isinstance(v, torch.Tensor) else v)
                     for k, v in b.__dict__.items()})
+
+
+def encode_actions(actions: torch.Tensor, spec: AgentSpec) -> torch.Tensor:
+    """Actions as the critic sees them: (B, n, A) float; discrete -> one-hot (B, n, K)."""
+    if spec.discrete:
+        return torch.nn.functional.one_hot(actions, spec.n_actions_max).to(torch.float32)
+    return actions

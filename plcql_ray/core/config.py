@@ -44,7 +44,7 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class CoreConfig:
-    """Hyper-parameters of the PLCQL update (ALGORITHM.md). Defaults: MPE spread (CFCQL)."""
+    """Hyper-parameters of the PLCQL update (docs/algorithm.md). Defaults: MPE spread (CFCQL)."""
 
     # --- which algorithm ---
     variant: str = "plcql"  # one of VARIANTS
@@ -250,18 +250,6 @@ class CoreConfig:
 
     def replace(self, **kw: Any) -> CoreConfig:
         return replace(self, **kw)
-
-
-def field_docs() -> dict[str, str]:
-    """Field name -> its one-line comment in this file (used to check the YAML defaults)."""
-    import inspect
-    import re
-
-    src = inspect.getsource(CoreConfig)
-    out = {}
-    for m in re.finditer(r"^\s+(\w+): [^=]+= [^#\n]+#\s*(.+)$", src, re.M):
-        out[m.group(1)] = m.group(2).strip()
-    return out
 
 
 def read_yaml_mapping(path, where: str, missing: str = "no such file",

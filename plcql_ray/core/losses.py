@@ -5,7 +5,7 @@ actions. Each function names the equation it implements:
   [PLCQL]  Jin & Montana, "Learning Partial Action Replacement in Offline MARL", Alg. 1.
   [CFCQL]  Shao et al., "Counterfactual Conservative Q Learning for Offline MARL", eq. 4-6.
   [SPaCQL] the soft partial-action-replacement target with inverse-uncertainty weights.
-The restatement the project implements is ALGORITHM.md (shared/).
+The restatement the project implements is docs/algorithm.md.
 """
 
 from __future__ import annotations
@@ -254,7 +254,7 @@ def bandit_reward(q1_next: torch.Tensor, u: torch.Tensor, temperature: float,
     ``paper``: r = w Q_1(s', a'(k)). With w in (0.5, 1.5) this shrinks |Q_1| under
     uncertainty, which *raises* the reward when Q_1 < 0. ``sign-aware``:
     r = Q_1 - |Q_1| (1 - w): equal to the paper's for Q_1 >= 0, and uncertainty lowers
-    the reward for Q_1 < 0 too (ALGORITHM.md, "The bandit reward's sign").
+    the reward for Q_1 < 0 too (docs/algorithm.md, "Options outside the paper").
     """
     if not weighted:
         return q1_next.detach()

@@ -320,9 +320,8 @@ class QEnsemble(nn.Module):
         """ReLU and the remaining layers. h1 (E', *mid, H) -> Q (E', *mid).
 
         The output layer (one unit) runs as a product and a sum over the hidden units: a
-        batched matmul with one output column runs as a slow matrix-vector product
-        (forward and backward 2.6x the product's time at (10, 960, 64) on a 2-core EPYC),
-        and the compiler fuses the product with the ReLU before it. ``fused`` (for
+        batched matmul with one output column runs as a slow matrix-vector product, and the
+        compiler fuses the product with the ReLU before it. ``fused`` (for
         ``torch.compile``): a hidden layer's bias is added after its matmul, in the kernel
         the compiler fuses with the next ReLU, instead of being copied into the matmul's
         output first (``baddbmm``, the better form eagerly)."""

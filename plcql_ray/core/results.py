@@ -73,7 +73,7 @@ CHECKED = ("losses/critic_td", "losses/penalty", "grad/critic_norm", "losses/act
 
 @dataclass(frozen=True)
 class UpdateResult:
-    """Everything one update logs (ALGORITHM.md, "Logged per update"), as device tensors:
+    """Everything one update logs (docs/algorithm.md), as device tensors:
     nothing here forces a host sync. ``metrics()`` reads them (one sync); the learner
     instead accumulates ``metric_vector()`` on the device over a whole iteration."""
 

@@ -94,3 +94,12 @@ class AgentSpec:
     @classmethod
     def discrete_agents(cls, n: int, state_dim: int, obs_dim: int, num_actions: int) -> AgentSpec:
         return cls(n, state_dim, obs_dim, True, num_actions=(num_actions,) * n)
+
+
+def normalised_score(episode_return: float, random: float | None,
+                     expert: float | None) -> float | None:
+    """100 (R - R_random) / (R_expert - R_random): 0 is the uniform-random policy, 100
+    the expert behaviour policy; None without both references (or with equal ones)."""
+    if random is None or expert is None or expert == random:
+        return None
+    return 100.0 * (episode_return - random) / (expert - random)

@@ -120,10 +120,10 @@ def retain_freed_memory() -> bool:
     Torch frees an update's activations to malloc, and glibc by default returns memory
     at the top of its heap to the system once more than a few MB are free there, and
     serves large allocations with fresh mmaps: the next update then page-faults the same
-    few MB in again. At paper shapes that was 4,000 page faults per update, and the
-    compiled ``cfcql`` update ran 37.3 -> 29.6 ms (median of 20, one process) without
-    them. Here malloc keeps freed memory up to 1 GiB and serves allocations up to 32 MiB
-    from its heap, so the process's resident memory stays near its peak.
+    few MB in again (thousands of page faults per update at paper shapes;
+    docs/performance.md). Here malloc keeps freed memory up to 1 GiB and serves
+    allocations up to 32 MiB from its heap, so the process's resident memory stays near
+    its peak.
 
     Once per process; not on other C libraries (musl, macOS) or where
     ``PLCQL_RETAIN_FREED_MEMORY=0``. Returns whether the settings are in effect."""

@@ -9,7 +9,8 @@ from plcql_ray.core.config import CoreConfig
 from plcql_ray.core.networks import PARPolicy
 from plcql_ray.core.par import sample_categorical
 from plcql_ray.core.spec import AgentSpec
-from plcql_ray.core.update import PLCQLUpdater, par_ppo_update
+from plcql_ray.core.steps import par_ppo_update
+from plcql_ray.core.update import PLCQLUpdater
 
 
 def test_par_policy_learns_state_dependent_k():
@@ -79,7 +80,7 @@ def test_full_replacement_overestimates_ood_joint_action_par_does_not():
         _additive_critic(up)
         for _ in range(60):  # the real actor loss, critic frozen
             up.actor_opt.zero_grad()
-            up._actor_loss(b, torch.nn.functional.one_hot(b.actions, 2).float())[0].backward()
+            up.actor_loss(b, torch.nn.functional.one_hot(b.actions, 2).float())[0].backward()
             up.actor_opt.step()
         up.nets.actor_target.load_state_dict(up.nets.actor.state_dict())
         greedy = up.nets.act(torch.zeros(1, 2, 2))

@@ -12,7 +12,8 @@ import torch
 from plcql_ray.core.batch import random_batch
 from plcql_ray.core.config import ConfigError, CoreConfig
 from plcql_ray.core.spec import AgentSpec
-from plcql_ray.core.update import PLCQLUpdater, clip_grad_norm_per_group
+from plcql_ray.core.steps import clip_grad_norm_per_group
+from plcql_ray.core.update import PLCQLUpdater
 from plcql_ray.data.prelearn import moments, prelearn_batch
 
 SPEC = AgentSpec.continuous(3, 12, 4, 2, low=0.0, high=1.0)

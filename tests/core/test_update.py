@@ -115,7 +115,7 @@ def test_par_losses_do_not_change_critic_or_actor():
     tgt = up.par_target(b)
     before = [p.detach().clone() for p in [*up.nets.critic.parameters(),
                                            *up.nets.actor.parameters()]]
-    from plcql_ray.core.update import par_ppo_update
+    from plcql_ray.core.steps import par_ppo_update
 
     par_ppo_update(up.nets.par, up.par_opt, b.next_state, tgt.k, tgt.logp_old,
                    torch.randn(64), b.has_next, up.cfg)
@@ -238,8 +238,8 @@ def test_penalty_against_an_independent_oracle(sampling):
                penalty_chunk=3)
     up = PLCQLUpdater(cfg, SPEC, seed=0)
     b = random_batch(SPEC, 8)
-    fast = float(up._penalty_backward(b, b.actions, gen=torch.Generator().manual_seed(5)))
-    cand, logd = up._cf_candidates(b, torch.Generator().manual_seed(5))  # the same draws
+    fast = float(up.penalty_backward(b, b.actions, gen=torch.Generator().manual_seed(5)))
+    cand, logd = up.penalty.candidates(b, torch.Generator().manual_seed(5))  # the same draws
     n, B, X = cand.shape[0], b.size, cand.shape[2]
     logd = logd.expand(n, B, X) if torch.is_tensor(logd) else torch.zeros(n, B, X)
     critic, lam = up.nets.critic, np.full(n, 1 / n)
