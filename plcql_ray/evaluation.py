@@ -61,19 +61,19 @@ def build_actors(spec: AgentSpec, cfg: CoreConfig, state: dict[str, Any]) -> tor
     return actor.eval()
 
 
-def rollout_returns(task_id: str, spec: AgentSpec, cfg: CoreConfig, actor_state: dict,
+def actor_outcomes(task_id: str, spec: AgentSpec, cfg: CoreConfig, actor_state: dict,
                     episodes: int, seed: int) -> tuple[list[float], list[bool] | None]:
     """Episode returns (and win flags where the task has them) of the deterministic
     decentralised actors (one process)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one env, batch-1 inference: more threads only add overhead
     try:
-        return _rollout_returns(task_id, spec, cfg, actor_state, episodes, seed)
+        return _actor_outcomes(task_id, spec, cfg, actor_state, episodes, seed)
     finally:
         torch.set_num_threads(threads)  # inline in a learner's process: leave it as it was
 
 
-def _rollout_returns(task_id, spec, cfg, actor_state, episodes, seed) -> list[float]:
+def _actor_outcomes(task_id, spec, cfg, actor_state, episodes, seed) -> list[float]:
     task = get_task(task_id)
     actor = build_actors(spec, cfg, actor_state)
 
@@ -111,13 +111,13 @@ def evaluate(task_id: str, spec: AgentSpec, cfg: CoreConfig, actor_state: dict,
     workers = max(1, min(workers, episodes))
     per = [episodes // workers + (1 if i < episodes % workers else 0) for i in range(workers)]
     if ray.is_initialized() and workers > 1:
-        fn = ray.remote(num_cpus=num_cpus_per_worker)(rollout_returns)
+        fn = ray.remote(num_cpus=num_cpus_per_worker)(actor_outcomes)
         state_ref = ray.put(actor_state)
         refs = [fn.remote(task_id, spec, cfg, state_ref, m, seed + 1000 * i)
                 for i, m in enumerate(per) if m > 0]
         parts = ray.get(refs)
     else:
-        parts = [rollout_returns(task_id, spec, cfg, actor_state, episodes, seed)]
+        parts = [actor_outcomes(task_id, spec, cfg, actor_state, episodes, seed)]
     returns = [r for part, _ in parts for r in part]
     wins = None if any(w is None for _, w in parts) else [w for _, ws in parts for w in ws]
     r = np.asarray(returns)

@@ -1,4 +1,4 @@
-"""``python -m plcql_ray.bench soak``: training under random faults, checked for sameness.
+"""``python -m plcql_ray.soak``: training under random faults, checked for sameness.
 
 Each round trains one short run (``plcql_ray.train`` as a user starts it, one remote
 learner) while a seeded schedule kills, at random moments, either a learner process
@@ -237,3 +237,43 @@ def summary(rounds: list[dict], minutes: float, seed: int, wall: float) -> dict[
         "ok": bool(rounds) and all(r["ok"] for r in rounds),
         "per_round": rounds,
     }
+
+
+def build_parser():
+    import argparse
+
+    k = argparse.ArgumentParser(prog="python -m plcql_ray.soak", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    k.add_argument("--minutes", type=float, default=30.0, help="keep starting rounds until")
+    k.add_argument("--seed", type=int, default=0, help="seeds the fault schedule and runs")
+    k.add_argument("--output", help="working directory (default: <results>/soak)")
+    k.add_argument("--num-updates", type=int, default=3000, help="updates per round")
+    k.add_argument("--updates-per-iteration", type=int, default=10)
+    k.add_argument("--checkpoint-every", type=int, default=100)
+    k.add_argument("--delay", type=float, nargs=2, default=(10.0, 40.0),
+                   metavar=("MIN", "MAX"), help="seconds between faults, uniform")
+    return k
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from plcql_ray.paths import results_dir
+
+    if args.num_updates % args.updates_per_iteration or \
+            args.checkpoint_every % args.updates_per_iteration:
+        print("error: --num-updates and --checkpoint-every must be multiples of "
+              "--updates-per-iteration", file=sys.stderr)
+        return 2
+    out = Path(args.output) if args.output else results_dir() / "soak"
+    rep = soak(args.minutes, args.seed, out, args.num_updates, args.updates_per_iteration,
+               args.checkpoint_every, tuple(args.delay),
+               log=lambda m: print(m, flush=True))
+    print(f"soak: {rep['rounds']} rounds in {rep['wall_s'] / 60:.1f} min, {rep['faults']} "
+          f"faults ({rep['learner_kills']} learner kills, {rep['driver_kills']} driver "
+          f"kills); {rep['rounds_identical']} of {rep['rounds']} rounds identical to the "
+          f"uninterrupted run ({out / 'soak.json'})")
+    return 0 if rep["ok"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -201,12 +201,6 @@ def dry_run(s: dict[str, Any]) -> dict[str, Any]:
     return {"run": run, "training": training}
 
 
-def _latest_checkpoint(out: Path) -> Path | None:
-    """The newest intact checkpoint (damaged newer ones are skipped with a warning)."""
-    found = runstate.latest_intact(out)
-    return None if found is None else found[0]
-
-
 def _save_checkpoint(algo, out: Path, updates: int, keep: int = 3) -> Path:
     return runstate.save_checkpoint(algo, out, updates, keep)
 

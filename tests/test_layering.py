@@ -132,3 +132,41 @@ def test_importing_core_does_not_load_ray():
     code = "import sys, plcql_ray.core; print('ray' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def _module_graph() -> dict[str, set[str]]:
+    """Module -> the modules of its own package it imports (anywhere in the file)."""
+    graph: dict[str, set[str]] = {}
+    for f in PKG.rglob("*.py"):
+        me = _module_name(f)
+        if not me or "." not in me:
+            continue
+        pkg = me.rsplit(".", 1)[0] if f.name != "__init__.py" else me
+        for _, other in _imports(f):
+            if other and other != me and other.startswith(pkg + ".") and \
+                    (PKG / (other.replace(".", "/") + ".py")).exists():
+                graph.setdefault(me, set()).add(other)
+    return graph
+
+
+def test_no_import_cycle_between_the_modules_of_a_package():
+    graph = _module_graph()
+    cycles = []
+
+    def visit(node, path, on_path, done):
+        on_path.add(node)
+        path.append(node)
+        for nxt in sorted(graph.get(node, ())):
+            if nxt in on_path:
+                cycles.append(" -> ".join(path[path.index(nxt):] + [nxt]))
+            elif nxt not in done:
+                visit(nxt, path, on_path, done)
+        path.pop()
+        on_path.discard(node)
+        done.add(node)
+
+    done: set[str] = set()
+    for node in sorted(graph):
+        if node not in done:
+            visit(node, [], set(), done)
+    assert not cycles, "\n".join(cycles)

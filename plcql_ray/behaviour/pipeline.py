@@ -19,12 +19,10 @@ import numpy as np
 
 from plcql_ray.behaviour.ppo import PPOSettings, PPOTrainer
 from plcql_ray.behaviour.rollout import rollout_outcomes
+from plcql_ray.behaviour.settings import settings_for
 from plcql_ray.behaviour.store import save_bundle
-from plcql_ray.behaviour.trainer import BehaviourTrainer, TrainSettings, settings_for
-
-
-def normalised(r: float, lo: float, hi: float) -> float:
-    return 100.0 * (r - lo) / (hi - lo)
+from plcql_ray.behaviour.trainer import BehaviourTrainer, TrainSettings
+from plcql_ray.core.spec import normalised_score
 
 
 def train_behaviour(task_id: str, out_dir: Path, settings: TrainSettings | None = None,
@@ -84,13 +82,13 @@ def train_behaviour(task_id: str, out_dir: Path, settings: TrainSettings | None 
     # medium: the snapshots nearest 50 by their training evaluation, re-measured
     earlier = main.snapshots[:-1]
     order = sorted(range(len(earlier)),
-                   key=lambda i: abs(normalised(earlier[i].eval_return, rand, expert) - 50))
+                   key=lambda i: abs(normalised_score(earlier[i].eval_return, rand, expert) - 50))
     best, best_gap, cand_rows = None, None, []
     for i in order[:medium_candidates]:
         r, won = measure(earlier[i].policy, max(50, n_ref // 2), seed=2)
-        gap = abs(normalised(r, rand, expert) - 50)
+        gap = abs(normalised_score(r, rand, expert) - 50)
         cand_rows.append({"step": earlier[i].step, "return": r,
-                          "normalised": normalised(r, rand, expert),
+                          "normalised": normalised_score(r, rand, expert),
                           **({"win_rate": won["win_rate"]} if won else {})})
         if best_gap is None or gap < best_gap:
             best, best_gap, medium_return, medium_won = i, gap, r, won
@@ -135,7 +133,7 @@ def train_behaviour(task_id: str, out_dir: Path, settings: TrainSettings | None 
         **({"win_rates": wins} if wins else {}),
         "expert": {"step": final.step, "return": expert, "episodes": n_ref},
         "medium": {"step": medium.step, "return": medium_return,
-                   "normalised": normalised(medium_return, rand, expert),
+                   "normalised": normalised_score(medium_return, rand, expert),
                    "candidates": cand_rows},
         "medium_replay": {"schedule": schedule,
                           "transitions": int(sum(x["steps"] for x in schedule))},
@@ -172,7 +170,7 @@ def remeasure_references(task_id: str, episodes: int, directory: Path | None = N
                    .mean())
     meta["expert"].update({"return": expert, "episodes": episodes})
     meta["reference_returns"].update({"expert": expert, "expert_episodes": episodes})
-    meta["medium"].update({"return": medium, "normalised": normalised(medium, rand, expert),
+    meta["medium"].update({"return": medium, "normalised": normalised_score(medium, rand, expert),
                            "episodes": episodes})
     js = b.path.with_suffix(".json")
     tmp = js.with_suffix(".json.tmp")

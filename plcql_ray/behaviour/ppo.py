@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from plcql_ray.behaviour.phases import PhaseResult, Snapshot
 from plcql_ray.behaviour.policy import TeamPolicy, per_agent_weights
 from plcql_ray.core.networks import MLP, DiscreteActors
 from plcql_ray.core.spec import AgentSpec
@@ -153,7 +154,6 @@ class PPOTrainer:
         """The learners' phase as a ``PhaseResult`` (no fixed opponents on SMAX)."""
         from tqdm.auto import tqdm
 
-        from plcql_ray.behaviour.trainer import PhaseResult, Snapshot
 
         st = self.st
         B, T = st.num_envs, st.rollout_steps

@@ -37,6 +37,7 @@ from plcql_ray.behaviour.policy import TeamPolicy
 from plcql_ray.behaviour.rollout import rollout_returns
 from plcql_ray.behaviour.store import save_bundle
 from plcql_ray.core.config import ConfigError
+from plcql_ray.core.spec import normalised_score
 
 # mpe2 simple_spread observation: [vel (2), pos (2), landmarks - pos (2N), ...]
 _VEL, _LANDMARKS = 0, 4
@@ -104,7 +105,6 @@ def scripted_behaviour(task_id: str, out_dir: Path, st: ScriptedSettings | None 
                        log=print) -> Path:
     """Measure the references, find medium's gain, write the bundle (as ``train_behaviour``
     does for a trained one)."""
-    from plcql_ray.behaviour.pipeline import normalised
     from plcql_ray.envs import get_task
 
     st = st or ScriptedSettings()
@@ -130,7 +130,7 @@ def scripted_behaviour(task_id: str, out_dir: Path, st: ScriptedSettings | None 
     for _ in range(st.search_steps):  # normalised return rises with the gain
         g = 0.5 * (lo + hi)
         r = measure(g, st.search_episodes, st.seed + 2)
-        cands.append({"gain": g, "return": r, "normalised": normalised(r, rand, expert)})
+        cands.append({"gain": g, "return": r, "normalised": normalised_score(r, rand, expert)})
         lo, hi = (g, hi) if cands[-1]["normalised"] < 50 else (lo, g)
     best = min(cands, key=lambda c: abs(c["normalised"] - 50))
     g_med = best["gain"]
@@ -157,7 +157,7 @@ def scripted_behaviour(task_id: str, out_dir: Path, st: ScriptedSettings | None 
         "expert": {"step": 0, "gain": 1.0, "return": expert,
                    "episodes": st.reference_episodes},
         "medium": {"step": 0, "gain": g_med, "return": medium,
-                   "normalised": normalised(medium, rand, expert),
+                   "normalised": normalised_score(medium, rand, expert),
                    "episodes": st.reference_episodes // 2, "candidates": cands},
         "medium_replay": {"schedule": schedule,
                           "transitions": int(sum(x["steps"] for x in schedule))},

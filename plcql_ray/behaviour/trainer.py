@@ -19,18 +19,16 @@ medium/medium-replay/expert snapshots, so every dataset sees the same fixed oppo
 from __future__ import annotations
 
 import copy
-import dataclasses
-import re
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
 from torch.nn import functional as F
 
+from plcql_ray.behaviour.phases import PhaseResult, Snapshot
 from plcql_ray.behaviour.policy import TeamPolicy, per_agent_weights
 from plcql_ray.behaviour.rollout import rollout_returns
-from plcql_ray.core.config import ConfigError
 from plcql_ray.core.networks import ContinuousActors, DiscreteActors, QEnsemble
 from plcql_ray.core.spec import AgentSpec
 from plcql_ray.envs.rollout import TaskEnv
@@ -86,37 +84,6 @@ SETTINGS: dict[str, TrainSettings] = {
         lr_critic=3e-4, critic_hidden=(256, 256), update_every=1, snapshots=40,
         eval_episodes=3, final_eval_episodes=100),
 }
-
-
-SCRIPTED_SPREAD_AGENTS = 12  # spread with this many agents or more: scripted behaviour
-
-
-def settings_for(task_id: str):
-    """The task's behaviour-training settings: ``TrainSettings`` (TD3), ``PPOSettings``
-    for the vectorised SMAX maps, or ``ScriptedSettings`` for spread (mpe2's or OMAR's)
-    with 12 or more agents."""
-    from plcql_ray.behaviour.ppo import SETTINGS as PPO_SETTINGS
-
-    if task_id in PPO_SETTINGS:
-        return copy.deepcopy(PPO_SETTINGS[task_id])
-    if task_id in SETTINGS:
-        return copy.deepcopy(SETTINGS[task_id])
-    many = re.fullmatch(r"mpe/spread(?:-omar)?-n(\d+)", task_id)
-    if many and int(many[1]) >= SCRIPTED_SPREAD_AGENTS:
-        # neither TD3 layout below learned spread-n12 (docs/behaviour-policies.md): a
-        # scripted controller whose gain sets the quality (behaviour.scripted)
-        from plcql_ray.behaviour.scripted import ScriptedSettings
-
-        return ScriptedSettings()
-    if many and int(many[1]) >= 6:
-        # independent per-agent actors did not learn spread-n12 in 100k steps (evaluated
-        # return -642 after the warm-up, -696 at 78k steps); one shared actor sees every
-        # agent's experience
-        return dataclasses.replace(SETTINGS["mpe/spread"], share_actor=True)
-    if task_id.startswith("mpe/spread"):
-        return copy.deepcopy(SETTINGS["mpe/spread"])
-    raise ConfigError(f"no behaviour-training settings for task {task_id!r}; known: "
-                      + ", ".join([*SETTINGS, *PPO_SETTINGS]))
 
 
 @dataclass
@@ -277,24 +244,6 @@ class TeamLearner:
                         pt.lerp_(p, st.tau)
             out["actor_loss"] = float(loss_a.detach())
         return out
-
-
-@dataclass
-class Snapshot:
-    step: int
-    eval_return: float
-    policy: TeamPolicy = field(repr=False)
-
-
-@dataclass
-class PhaseResult:
-    snapshots: list[Snapshot]
-    start_steps: int
-    steps: int
-    curve: list[tuple[int, float]]
-    opponent: TeamPolicy | None = None
-    wall_s: float = 0.0
-    win_curve: list[tuple[int, float]] | None = None  # tasks with a win flag (SMAX)
 
 
 def evaluate(task, policy: TeamPolicy, episodes: int, seed: int,

@@ -221,8 +221,8 @@ def _cmd_reference(args) -> int:
 
 def _cmd_train_behaviour(args) -> int:
     from plcql_ray.behaviour.pipeline import train_behaviour
+    from plcql_ray.behaviour.settings import settings_for
     from plcql_ray.behaviour.store import PACKAGE_DIR
-    from plcql_ray.behaviour.trainer import settings_for
     from plcql_ray.paths import cache_dir
 
     st = settings_for(args.task)

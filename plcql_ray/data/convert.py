@@ -28,8 +28,6 @@ from plcql_ray.data.schema import DatasetCard, DatasetError
 from plcql_ray.data.writer import DatasetWriter
 from plcql_ray.envs import UnknownTaskError, get_task
 
-SOURCES = ("omar", "cfcql-smac")
-
 
 def _registered(task: str | None):
     if task is None:

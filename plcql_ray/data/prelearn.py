@@ -2,9 +2,8 @@
 input statistics' moment sums.
 
 Kept free of Ray and RLlib on purpose: every Ray Data worker that runs
-``prelearn_batch`` imports this module to unpickle it, and a worker importing RLlib (14 s
-on a loaded 2-core machine, against 3 s for this module) made a small dataset's read the
-slowest part of a run's start-up.
+``prelearn_batch`` imports this module to unpickle it, and importing RLlib there made a
+small dataset's read the slowest part of a run's start-up.
 """
 
 from __future__ import annotations

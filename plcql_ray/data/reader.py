@@ -70,15 +70,13 @@ def read_dataset(
     card = validate_dataset(path) if validate and not _is_uri(path) else load_card(path)
     if not card.shards:
         raise DatasetError(f"{path}: dataset is empty (no shards in card.json)")
-    # Ray 2.60's Parquet reader lists the files through a pool of footer-reader actors,
-    # 32 by default (RAY_DATA_PARQUET_FOOTER_NUM_ACTORS), one Python process each, started
-    # at every read. Our card already names every shard, so one actor per 10 shards (its
-    # batch of footers) is enough: on the 2-core machine reading the 2,000-row test dataset
-    # took 32 s with 32 actors and 17 s with one. The variable is read when the read is
-    # planned, in this process, so it is set for this call and restored; a value the user
-    # set is kept. (Ray Data's first reader, use_datasource_v2 = False, read it in 11 s but
-    # does not fuse the read with the pre-learner's map: with one CPU for data tasks two
-    # trials' 50,000-row reads then sat at 4% CPU for over 5 minutes, waiting for it.)
+    # Ray 2.60's Parquet reader lists the files through a pool of footer-reader actors
+    # (32 by default, RAY_DATA_PARQUET_FOOTER_NUM_ACTORS), one Python process each, started
+    # at every read. The card already names every shard, so one actor per 10 shards is
+    # enough. The variable is read when the read is planned, in this process, so it is
+    # set for this call and restored; a value the user set is kept. (Ray Data's first
+    # reader, use_datasource_v2 = False, does not fuse the read with the pre-learner's
+    # map, which starves the map of CPUs when data tasks have one: not used.)
     key = "RAY_DATA_PARQUET_FOOTER_NUM_ACTORS"
     before = os.environ.get(key)
     if before is None:

@@ -74,10 +74,10 @@ class DatasetCard(AgentSizes):
 
     def normalised_score(self, episode_return: float) -> float | None:
         """100 (R - R_random) / (R_expert - R_random), or None without both references."""
-        lo, hi = self.reference_returns.get("random"), self.reference_returns.get("expert")
-        if lo is None or hi is None or hi == lo:
-            return None
-        return 100.0 * (episode_return - lo) / (hi - lo)
+        from plcql_ray.core.spec import normalised_score
+
+        return normalised_score(episode_return, self.reference_returns.get("random"),
+                                self.reference_returns.get("expert"))
 
     # ---- (de)serialisation ---------------------------------------------------------
     def to_dict(self, with_shards: bool = True) -> dict[str, Any]:

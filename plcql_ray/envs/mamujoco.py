@@ -7,7 +7,7 @@ from importlib.metadata import version
 
 import numpy as np
 
-from plcql_ray.envs.registry import Task, TaskSpec, register_task
+from plcql_ray.envs.task import Task, TaskSpec, register_task
 
 
 class MaMuJoCoTask(Task):

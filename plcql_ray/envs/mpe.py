@@ -6,7 +6,7 @@ from importlib.metadata import version
 
 import numpy as np
 
-from plcql_ray.envs.registry import Task, TaskSpec, register_task
+from plcql_ray.envs.task import Task, TaskSpec, register_task
 
 
 def _action_fields(spaces, discrete: bool) -> dict:
@@ -108,7 +108,7 @@ class MPESpread(MPETask):
         (uniform random, 1000 episodes: -711.3 against -74.9). As stored, on spread-n12
         medium-replay the TD loss was 110 against a penalty of 22 (the 3-agent task: 3.3
         against 17.9) and the actors saturated below random within 1,000 updates
-        (README, Results). 3 / N keeps the sum at three agents' worth of reward, the
+        (docs/results.md). 3 / N keeps the sum at three agents' worth of reward, the
         scale CFCQL's alpha was measured at here (1 for the 3-agent task)."""
         return {"reward_scale": 3.0 / self.spec.n_agents, "state_source": "obs"}
 
@@ -196,7 +196,7 @@ def _omar_spread_module():
     components (0, max(-u_x, 0), max(u_x, 0), max(-u_y, 0), max(u_y, 0)), which give
     exactly that force. (With the five, a critic trained on OMAR's reward extrapolated
     along the directions that do nothing and drove the actors to all-ones, no force:
-    README, Results.)
+    docs/results.md.)
 
     And OMAR's physics: the original MPE's ``World.integrate_state`` updates an agent's
     velocity (damping, then force / mass x dt) and *then* moves it with the new velocity.

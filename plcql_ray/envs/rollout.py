@@ -24,7 +24,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from plcql_ray.envs.registry import Task
+from plcql_ray.envs.task import Task
 
 # policy(obs (n, O) float32, legal (n, K) bool | None, rng) -> actions (n, A) or (n,)
 Policy = Callable[[np.ndarray, np.ndarray | None, np.random.Generator], np.ndarray]

@@ -27,7 +27,7 @@ from importlib.util import find_spec
 import numpy as np
 
 from plcql_ray.core.config import ConfigError
-from plcql_ray.envs.registry import Task, TaskSpec, register_task
+from plcql_ray.envs.task import Task, TaskSpec, register_task
 
 SMAX_MAPS = ("2s3z", "3s_vs_5z", "5m_vs_6m", "6h_vs_8z")
 INSTALL = "pip install -e '.[smax]'"
@@ -329,7 +329,7 @@ class SMAXTask(Task):
 
 def _factory(m):
     if m["map"] not in SMAX_MAPS:
-        from plcql_ray.envs.registry import UnknownTaskError
+        from plcql_ray.envs.task import UnknownTaskError
 
         raise UnknownTaskError(f"unknown SMAX map {m['map']!r}; known: {', '.join(SMAX_MAPS)}")
     if not smax_available():

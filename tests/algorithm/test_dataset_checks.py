@@ -5,10 +5,7 @@ data, before the first update, and reported as the dataset's, in one line."""
 
 from __future__ import annotations
 
-import json
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -67,25 +64,6 @@ def test_train_refuses_a_dataset_that_is_not_what_its_card_says(clean, tmp_path,
     assert not out.exists() and not ray.is_initialized()  # nothing started, nothing written
 
 
-def test_verify_modes_and_the_result_records_which_was_used(clean, tmp_path, capsys):
-    from plcql_ray import train
-
-    ds = damage.copy_damaged(clean, tmp_path / "ds", damage.same_size_edit)
-    # size mode cannot see a same-size edit; --dry-run stops before training
-    assert train.main(["--dataset", str(ds), "--verify", "size", "--dry-run", *TINY]) == 0
-    capsys.readouterr()
-    ok = damage.copy_damaged(clean, tmp_path / "ok", lambda p: None)
-    r = subprocess.run([sys.executable, "-m", "plcql_ray.train", "--dataset", str(ok),
-                        "--output", str(tmp_path / "run"), "--verify", "size", *TINY],
-                       cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert "dataset verified: size (" in r.stdout
-    res = json.loads((tmp_path / "run" / "result.json").read_text())
-    assert res["dataset_verification"]["mode"] == "size"
-    assert res["dataset_verification"]["shards"] == len(json.loads(
-        (ok / "card.json").read_text())["shards"])
-
-
 def test_resume_with_nothing_to_resume_is_refused_unless_asked_to_start(clean, tmp_path,
                                                                         capsys):
     from plcql_ray import train
@@ -101,30 +79,38 @@ def test_resume_with_nothing_to_resume_is_refused_unless_asked_to_start(clean, t
 @pytest.mark.ray
 @pytest.mark.timeout(900)
 def test_bad_rows_and_unreadable_shards_stop_training_before_its_first_update(clean,
-                                                                              tmp_path):
-    """One subprocess per case (each its own Ray): a NaN reward under checksums that
+                                                                              tmp_path,
+                                                                              capsys):
+    """In this process, one Ray instance for both cases: a NaN reward under checksums that
     match it (a converter's bug), and a truncated shard whose card was re-recorded, read
-    with --verify none. (Out-of-bounds actions: the grid test below and the pre-learner's
-    own test; --resume-or-start: test_train_cli's first run.)"""
+    with --verify none. Each stops as the learners load the rows: one error line naming
+    the shard (and row), no traceback, no run directory left. (Out-of-bounds actions: the
+    grid test below and the pre-learner's own test; --resume-or-start and the recorded
+    verification: test_train_cli's first run.)"""
+    import ray
+
+    from plcql_ray import train
+
     cases = [
         (damage.nan_reward, [], r"part-00001\.parquet: column 'reward': NaN or inf at "
                                 r"row 3 \(episode \d+, t \d+\); the dataset is bad"),
         (damage.truncated_checksummed, ["--verify", "none"],
          r"part-00001\.parquet: unreadable Parquet file in dataset .*magic bytes"),
     ]
-    for hurt, extra, pattern in cases:
-        ds = damage.copy_damaged(clean, tmp_path / hurt.__name__, hurt)
-        out = tmp_path / f"run-{hurt.__name__}"
-        r = subprocess.run([sys.executable, "-m", "plcql_ray.train", "--dataset", str(ds),
-                            "--output", str(out), *extra, *TINY], cwd=ROOT,
-                           capture_output=True, text=True, timeout=600)
-        assert r.returncode == 2, r.stderr[-3000:]
-        errors = [ln for ln in r.stderr.splitlines()
-                  if ln.startswith("error") or " ERROR " in ln or "Error:" in ln]
-        assert len(errors) == 1 and errors[0].startswith("error: "), r.stderr[-3000:]
-        assert re.search(pattern, errors[0]), errors[0]
-        assert "Traceback" not in r.stderr, r.stderr[-3000:]
-        assert not out.exists()  # no checkpoint, no result, no half-made run directory
+    try:
+        for hurt, extra, pattern in cases:
+            ds = damage.copy_damaged(clean, tmp_path / hurt.__name__, hurt)
+            out = tmp_path / f"run-{hurt.__name__}"
+            rc = train.main(["--dataset", str(ds), "--output", str(out), *extra, *TINY])
+            err = capsys.readouterr().err
+            errors = [ln for ln in err.splitlines()
+                      if ln.startswith("error") or " ERROR " in ln or "Error:" in ln]
+            assert rc == 2 and len(errors) == 1, err[-3000:]
+            assert errors[0].startswith("error: ") and re.search(pattern, errors[0]), err
+            assert "Traceback" not in err, err[-3000:]
+            assert not out.exists()  # no checkpoint, no result, no half-made run directory
+    finally:
+        ray.shutdown()
 
 
 @pytest.fixture(scope="module")

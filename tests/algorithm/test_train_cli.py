@@ -43,6 +43,10 @@ def test_cli_writes_every_output_and_resumes(spread_dataset, tmp_path):
     assert "no checkpoint to resume from; starting fresh" in r.stdout
     assert "dataset verified: full (1 shards" in r.stdout
     res = json.loads((out / "result.json").read_text())
+    assert res["dataset_verification"]["mode"] == "full"
+    assert res["dataset_verification"]["bytes"] == sum(
+        p.stat().st_size for p in Path(spread_dataset).glob("*.parquet"))
+    res = json.loads((out / "result.json").read_text())
     for key in ("score_mean", "score_std", "return_mean", "updates", "wall_time_s",
                 "updates_per_s", "config", "dataset_return_mean", "final_evaluation"):
         assert key in res, key

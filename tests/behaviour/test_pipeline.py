@@ -7,9 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from plcql_ray.behaviour.pipeline import normalised, train_behaviour
+from plcql_ray.behaviour.pipeline import train_behaviour
+from plcql_ray.behaviour.settings import settings_for
 from plcql_ray.behaviour.store import load_bundle
-from plcql_ray.behaviour.trainer import settings_for
+from plcql_ray.core.spec import normalised_score as normalised
 from plcql_ray.data import validate_dataset
 from plcql_ray.data.collect import collect
 from plcql_ray.data.reader import load_arrays

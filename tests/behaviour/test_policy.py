@@ -6,7 +6,8 @@ import numpy as np
 import torch
 
 from plcql_ray.behaviour.policy import TeamPolicy
-from plcql_ray.behaviour.trainer import Team, TeamLearner, TrainSettings, settings_for
+from plcql_ray.behaviour.settings import settings_for
+from plcql_ray.behaviour.trainer import Team, TeamLearner, TrainSettings
 from plcql_ray.envs import get_task
 
 

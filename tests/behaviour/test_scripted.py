@@ -8,8 +8,8 @@ import pytest
 
 from plcql_ray.behaviour.pipeline import train_behaviour
 from plcql_ray.behaviour.scripted import ScriptedSettings, spread_controller
+from plcql_ray.behaviour.settings import settings_for
 from plcql_ray.behaviour.store import load_bundle
-from plcql_ray.behaviour.trainer import settings_for
 from plcql_ray.core.config import ConfigError
 from plcql_ray.data import validate_dataset
 from plcql_ray.data.collect import behaviour_plan, collect
