@@ -40,6 +40,75 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
+def count_flops(fn) -> int:
+    """Floating-point operations of one call of ``fn`` as torch's ``FlopCounterMode``
+    counts them: the matmuls (mm, bmm, addmm, baddbmm, ...) forward and backward, 2 per
+    multiply-add; elementwise work is not counted. Run on an eager updater (the counts do
+    not depend on compilation or precision)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return int(counter.get_total_flops())
+
+
+def matmul_peak_gflops(device: str = "cpu", size: int = 2048, reps: int = 5) -> float:
+    """The machine's own limit, measured now on the current threads: GFLOP/s of a large
+    fp32 matmul (size x size by size x size, the best of ``reps``)."""
+    a = torch.randn(size, size, device=device)
+    b = torch.randn(size, size, device=device)
+    a @ b  # warm-up
+    best = float("inf")
+    for _ in range(reps):
+        _sync(device)
+        t0 = time.perf_counter()
+        a @ b
+        _sync(device)
+        best = min(best, time.perf_counter() - t0)
+    return 2 * size**3 / best / 1e9
+
+
+def _rate(gflop: float, ms: float, peak: float) -> str:
+    """'x GFLOP, y GFLOP/s (z% of peak)' for one phase."""
+    rate = gflop / (ms / 1e3) if ms > 0 else float("nan")
+    return f"{gflop:.2f} GFLOP, {rate:.1f} GFLOP/s ({100 * rate / peak:.0f}% of peak)"
+
+
+def update_flops(cfg: CoreConfig, spec: AgentSpec, batch: int, device: str = "cpu"
+                 ) -> dict[str, int]:
+    """FLOPs of one update and of its phases at these shapes (an eager float32 twin; the
+    actor step counts once per ``policy_delay`` updates, as the update runs it)."""
+    import dataclasses
+
+    from plcql_ray.core.batch import encode_actions
+    from plcql_ray.core.steps import par_ppo_update
+
+    twin = dataclasses.replace(cfg, compile=False, penalty_precision="float32")
+    up = PLCQLUpdater(twin, spec, device=device, seed=0)
+    up.prepare(batch)
+    b = random_batch(spec, batch, device)
+    a_enc = encode_actions(b.actions, spec)
+    # a whole round of policy_delay updates: the last one also steps the actors
+    round_ = count_flops(lambda: [up.update(b) for _ in range(cfg.policy_delay)])
+    out = {"update": round_ // cfg.policy_delay,
+           "target": count_flops(lambda: up.par_target(b))}
+
+    def penalty():
+        _, hs, leaf = up.shared_state_block(b, a_enc)
+        up.penalty_backward(b, a_enc, hs=leaf)
+        if hs is not None:
+            hs.backward(leaf.grad)
+    out["penalty"] = count_flops(penalty)
+    out["actor"] = count_flops(lambda: up.actor_loss(b, a_enc)[0].backward())
+    if cfg.uses_par_policy:
+        tgt = up.par_target(b)
+        r = torch.randn(batch, device=device)
+        out["par"] = count_flops(lambda: par_ppo_update(
+            up.nets.par, up.par_opt, b.next_state, tgt.k, tgt.logp_old, r, b.has_next, twin))
+    up.nets.zero_grad(set_to_none=True)
+    return out
+
+
 def time_update(cfg: CoreConfig, spec: AgentSpec, batch: int, iters: int, warmup: int,
                 device: str = "cpu", reference: bool = False) -> dict:
     up = PLCQLUpdater(cfg, spec, device=device, seed=0, reference=reference)
@@ -101,6 +170,10 @@ def cmd_core(args) -> int:
                   threads=torch.get_num_threads(), device=args.device,
                   precision=args.precision, compile=args.compile,
                   input_norm=args.input_norm, torch=torch.__version__)
+    peak = matmul_peak_gflops(args.device)
+    flops = update_flops(cfg, spec, args.batch, args.device)
+    print(f"machine peak: {peak:.1f} GFLOP/s (a 2048^3 fp32 matmul, {torch.get_num_threads()} "
+          f"threads, {args.device}); one update {flops['update'] / 1e9:.2f} GFLOP of matmuls")
     runs = []
     impls = {"fast": [False], "reference": [True], "both": [False, True]}[args.impl]
     for ref in impls:
@@ -115,7 +188,11 @@ def cmd_core(args) -> int:
               f"{r['ms_per_update']:8.2f} ms/update (p90 {r['ms_p90']:.2f})  "
               f"{r['updates_per_s']:7.2f} updates/s  target phase {r['target_phase_ms']:.2f} ms  "
               f"target evals/transition {r['target_evals_per_transition']}")
-    out = {"variant": args.variant, "shapes": shapes, "runs": runs}
+        r["gflop"] = {k: v / 1e9 for k, v in flops.items()}
+        print(f"  update: {_rate(flops['update'] / 1e9, r['ms_per_update'], peak)}; "
+              f"target: {_rate(flops['target'] / 1e9, r['target_phase_ms'], peak)}")
+    out = {"variant": args.variant, "shapes": shapes, "runs": runs,
+           "peak_gflops": peak, "gflop_per_update": flops["update"] / 1e9}
     if len(runs) == 2:
         out["speedup_vs_reference"] = runs[1]["ms_per_update"] / runs[0]["ms_per_update"]
         print(f"speed-up over the plain vectorised reference: {out['speedup_vs_reference']:.2f}x")
@@ -198,7 +275,8 @@ def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
         peak_mb = torch.cuda.max_memory_allocated() / 2**20
     else:  # the process's peak resident set (this point ran in a fresh process)
         peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return {"agents": n, "variant": variant, "penalty": penalty,
+    fl = {k: v / 1e9 for k, v in update_flops(cfg, spec, B, device).items()}
+    return {"agents": n, "variant": variant, "penalty": penalty, "gflop": fl,
             "ms_per_update": ms, "target_ms": target, "penalty_ms": pen,
             "actor_ms": act, "actor_ms_per_update": act / cfg.policy_delay, "par_ms": par,
             "peak_mb": peak_mb, "target_evals_per_transition": res.target_evals_per_transition,
@@ -227,6 +305,11 @@ def cmd_scaling(args) -> int:
                                        "hidden", "samples", "precision", "compile", "batch",
                                        "warmup", "iters", "sampled_m")}
     rows = []
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    peak = matmul_peak_gflops(args.device)
+    print(f"machine peak: {peak:.1f} GFLOP/s (a 2048^3 fp32 matmul, {torch.get_num_threads()} "
+          f"threads, {args.device}); per phase: ms, then GFLOP/s and its % of that peak")
     print(f"{'n':>3} {'variant':8} {'penalty':8} {'ms/upd':>8} {'target':>7} {'penalty':>8} "
           f"{'actor':>7} {'PAR':>6} {'peak MB':>8} {'evals':>5}  speed")
     ctx = mp.get_context("spawn")
@@ -240,10 +323,19 @@ def cmd_scaling(args) -> int:
                       f"{r['penalty_ms']:8.1f} {r['actor_ms']:7.1f} {r['par_ms']:6.1f} "
                       f"{r['peak_mb']:8.0f} {r['target_evals_per_transition']:>5}  {r['speed']}",
                       flush=True)
+                g = r["gflop"]
+                phases = [("update", r["ms_per_update"]), ("target", r["target_ms"]),
+                          ("penalty", r["penalty_ms"]), ("actor", r["actor_ms"]),
+                          ("par", r["par_ms"])]
+                r["gflops"] = {k: g[k] / (t / 1e3) for k, t in phases if k in g and t > 0}
+                r["fraction_of_peak"] = {k: v / peak for k, v in r["gflops"].items()}
+                print("      " + "; ".join(
+                    f"{k} {r['gflops'][k]:.1f} GFLOP/s ({100 * r['fraction_of_peak'][k]:.0f}%)"
+                    for k in r["gflops"]), flush=True)
     goals = scaling_goals(rows)
     for line in goals["lines"]:
         print(line)
-    out = {"shapes": {**a, "torch": torch.__version__}, "rows": rows,
+    out = {"shapes": {**a, "torch": torch.__version__}, "peak_gflops": peak, "rows": rows,
            "goals": {k: v for k, v in goals.items() if k != "lines"}}
     if args.json:
         with open(args.json, "w") as f:

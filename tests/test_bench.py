@@ -25,6 +25,12 @@ def test_scaling_reports_every_combination_phases_and_goals(tmp_path):
         # the target's evaluations per transition: 1 for PLCQL, n for SPaCQL
         assert r["target_evals_per_transition"] == (1 if r["variant"] == "plcql"
                                                     else r["agents"])
+        # every phase's work and its rate beside the machine's measured peak
+        assert set(r["gflops"]) >= {"update", "target", "penalty", "actor"}
+        assert ("par" in r["gflops"]) == (r["variant"] == "plcql")
+        for k, v in r["gflops"].items():
+            assert v > 0 and r["fraction_of_peak"][k] == v / d["peak_gflops"]
+    assert d["peak_gflops"] > 0
     assert "plcql_sampled_n4_over_n2" in d["goals"]
     assert (tmp_path / "s.png").stat().st_size > 5000
 
@@ -32,3 +38,21 @@ def test_scaling_reports_every_combination_phases_and_goals(tmp_path):
 def test_scaling_refuses_unknown_variants(capsys):
     assert bench.main(["scaling", "--variants", "plcql,nope"]) == 2
     assert "unknown variant 'nope'" in capsys.readouterr().err
+
+
+def test_flop_count_of_a_matmul_and_of_an_update():
+    import torch
+
+    a, b = torch.randn(30, 40), torch.randn(40, 50)
+    assert bench.count_flops(lambda: a @ b) == 2 * 30 * 40 * 50
+    from plcql_ray.core.config import CoreConfig
+    from plcql_ray.core.spec import AgentSpec
+
+    spec = AgentSpec.continuous(3, 12, 4, 2, low=0.0, high=1.0)
+    cfg = CoreConfig(ensemble_size=2, critic_hidden=(8, 8), actor_hidden=(8,),
+                     par_hidden=(8,), cql_samples=2)
+    f = bench.update_flops(cfg, spec, 16)
+    assert f["penalty"] > f["target"] > 0 and f["update"] > f["penalty"]
+    # the penalty scales with the batch (twice the rows, twice the work)
+    f2 = bench.update_flops(cfg, spec, 32)
+    assert 1.9 < f2["penalty"] / f["penalty"] < 2.1
