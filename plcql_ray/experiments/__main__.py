@@ -90,10 +90,15 @@ def main(argv: list[str] | None = None) -> int:
         import os
 
         from plcql_ray.experiments.plan import format_plan, plan
-        from plcql_ray.experiments.runner import machine_description
+        from plcql_ray.experiments.runner import concurrent_trials, machine_description
+        from plcql_ray.runstate import DATA_CPUS
 
         costs = plan(exp, device=args.plan_device)
-        at_once = args.max_concurrent or max(1, (os.cpu_count() or 2) // 2)
+        # as the runner's local instance fits them: the cores plus the data tasks' CPU
+        per_trial = max(c.trial["num_cpus_per_learner"] * max(1, c.trial["num_learners"])
+                        for c in exp.cells)
+        at_once = args.max_concurrent or concurrent_trials(
+            float((os.cpu_count() or 2) + DATA_CPUS), float(per_trial))
         print(format_plan(exp, costs, at_once, args.plan_device, machine_description()))
         return 0
     if args.dry_run:

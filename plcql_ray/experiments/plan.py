@@ -4,8 +4,9 @@ starts.
 Costs are measured here, on this machine, in the same run: for each distinct learner
 (task and PLCQL fields, seeds aside) a few updates at the trial's batch size and the
 task's shapes (``bench.time_update``: eager float32 on one thread, as a trial runs
-without compilation; a compiled trial is up to about 1.5x faster), and a few
-evaluation episodes of a fresh actor. A trial's estimate is
+without compilation; a compiled trial is up to about 1.5x faster), and, per task and
+actor shape, one evaluation of a fresh actor as the trials play it (after a warm-up
+episode). A trial's estimate is
 
     updates x seconds per update + evaluations x episodes x seconds per episode
 
@@ -53,12 +54,16 @@ def _core_config(cell: Cell):
     return CoreConfig.from_dict(kw)
 
 
-def _episode_seconds(task: str, spec, core, episodes: int = 2) -> float:
+def _episode_seconds(task: str, spec, core, episodes: int) -> float:
+    """Seconds per episode of one evaluation of ``episodes`` episodes, as the trials play
+    it (vectorised where the task is), after one warm-up episode (compilation, env
+    start-up)."""
     from plcql_ray.core.networks import PLCQLNetworks
     from plcql_ray.evaluation import actor_outcomes
 
     nets = PLCQLNetworks(spec, core)
     state = nets.actor.state_dict()
+    actor_outcomes(task, spec, core, state, 1, seed=0)
     t0 = time.perf_counter()
     actor_outcomes(task, spec, core, state, episodes, seed=0)
     return (time.perf_counter() - t0) / episodes
@@ -72,20 +77,27 @@ def plan(exp: Experiment, device: str = "cpu", iters: int = 5) -> list[TrialCost
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    measured: dict[str, tuple[float, float]] = {}
+    measured: dict[str, float] = {}
+    episode_s: dict[str, float] = {}
     out = []
     try:
         for c in exp.cells:
             key = json.dumps([c.task, c.training, c.trial["batch_size"]], sort_keys=True,
                              default=str)
-            if key not in measured:
+            t = c.trial
+            # the evaluation's cost depends on the task, the actors and the episode count
+            ekey = json.dumps([c.task, c.training.get("actor_hidden"),
+                               c.training.get("share_actor"), t["eval_episodes"]],
+                              default=str)
+            if key not in measured or ekey not in episode_s:
                 core = _core_config(c)
                 spec = _spec_for(c.task, core)
-                r = time_update(core, spec, c.trial["batch_size"], iters, 2, device)
-                measured[key] = (r["ms_per_update"] / 1e3,
-                                 _episode_seconds(c.task, spec, core))
-            upd, ep = measured[key]
-            t = c.trial
+            if key not in measured:
+                r = time_update(core, spec, t["batch_size"], iters, 2, device)
+                measured[key] = r["ms_per_update"] / 1e3
+            if ekey not in episode_s:
+                episode_s[ekey] = _episode_seconds(c.task, spec, core, t["eval_episodes"])
+            upd, ep = measured[key], episode_s[ekey]
             evals = t["num_updates"] // t["eval_every"] if t["eval_every"] else 1
             secs = t["num_updates"] * upd + evals * t["eval_episodes"] * ep
             out.append(TrialCost(c, upd, ep, secs / 3600.0))
