@@ -92,3 +92,46 @@ def test_full_replacement_overestimates_ood_joint_action_par_does_not():
     assert (k_full == 2).all() and (k_par == 1).all()
     assert abs(y_full - gamma * 10.0) < 0.2  # the OOD (1,1): overestimated (true -20)
     assert abs(y_par - gamma * 5.0) < 0.2  # in-distribution joint actions: true value 5
+
+
+def test_the_papers_bandit_reward_drives_pi_par_to_k_equals_n_on_the_matrix_game():
+    """What Algorithm 1's reward does on the game above (docs/algorithm.md): with the
+    actors at their best response (1, 1) and the additive critic, the reward
+    w Q_1(s', a'(k)) is 10 for k = 2 (the unseen joint action) against 5 for k = 1, and
+    the ensemble agrees (u = 0, w = 1) whatever T, so PPO moves pi_par to k = n: the
+    out-of-data joint action the previous test shows k = 1 avoids. A change to the
+    paper's path that alters this shows here."""
+    from plcql_ray.core import losses as L
+
+    spec = AgentSpec.discrete_agents(2, 2, 2, 2)
+    B = 512
+    zeros = torch.zeros(B, 2, dtype=torch.int64)
+    b = Batch(
+        state=torch.tensor([[1.0, 0.0]]).expand(B, 2), obs=torch.zeros(B, 2, 2),
+        actions=zeros, reward=torch.zeros(B), next_state=torch.tensor([[0.0, 1.0]]).expand(B, 2),
+        next_obs=torch.zeros(B, 2, 2), next_actions=zeros, has_next=torch.ones(B, dtype=torch.bool),
+        terminated=torch.zeros(B), legal=torch.ones(B, 2, 2, dtype=torch.bool),
+        next_legal=torch.ones(B, 2, 2, dtype=torch.bool),
+    )
+    for temperature in (1.0, 100.0):
+        cfg = CoreConfig(variant="plcql", ensemble_size=2, critic_hidden=(2,),
+                         actor_hidden=(8,), actor_lr=0.05, actor_entropy=0.0,
+                         temperature=temperature, par_lr=3e-3)
+        up = PLCQLUpdater(cfg, spec, seed=0)
+        _additive_critic(up)
+        for _ in range(60):
+            up.actor_opt.zero_grad()
+            up.actor_loss(b, torch.nn.functional.one_hot(b.actions, 2).float())[0].backward()
+            up.actor_opt.step()
+        up.nets.actor_target.load_state_dict(up.nets.actor.state_dict())
+        for _ in range(60):  # steps (1), (3) and (5) of the update, the critic frozen
+            tgt = up.par_target(b)
+            with torch.no_grad():
+                q = up.nets.critic(b.next_state, tgt.a_next)  # (E, B)
+                u = q.std(dim=0, unbiased=False)
+                r = L.bandit_reward(q[0], u, temperature, weighted=True, form="paper")
+            par_ppo_update(up.nets.par, up.par_opt, b.next_state, tgt.k, tgt.logp_old, r,
+                           b.has_next, cfg)
+        with torch.no_grad():
+            p = torch.softmax(up.nets.par.logits(b.next_state[:1]), -1)[0]
+        assert p[1] > 0.95, (temperature, p)  # k = n = 2
