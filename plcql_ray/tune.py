@@ -26,6 +26,7 @@ from typing import Any
 import yaml
 
 from plcql_ray.core.config import ConfigError, CoreConfig, read_yaml_mapping
+from plcql_ray.data.verify import VERIFY_MODES
 from plcql_ray.defaults import SPEED_TRAINING
 from plcql_ray.defaults import TRIAL_DEFAULTS as _TRIAL_DEFAULTS
 
@@ -355,7 +356,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="continue an interrupted sweep (refused when --output holds none)")
     p.add_argument("--resume-or-start", action="store_true",
                    help="continue the sweep in --output if there is one, else start it")
-    p.add_argument("--verify", choices=("full", "size", "none"), default="full",
+    p.add_argument("--verify", choices=VERIFY_MODES, default="full",
                    help="check each task's dataset against its card once before any trial: "
                         "full (SHA-256 and every row's values), size, none")
     p.add_argument("--address", help="Ray cluster address (default: running cluster or local)")
@@ -373,15 +374,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     args.resume = args.resume or args.resume_or_start
     from plcql_ray.data.schema import DatasetError
-    from plcql_ray.data.verify import describe_verification, verify_dataset
+    from plcql_ray.data.verify import verify_grid_datasets
 
     datasets: dict[str, str] = {}
     try:  # every task's dataset, verified once, before any trial of any task starts
         for entry in sweep.tasks:
             datasets[entry.name] = task_dataset(sweep, entry)
-        for path in sorted(set(datasets.values())):
-            v = verify_dataset(path, args.verify, rows=args.verify != "none")
-            print(f"dataset verified: {path}: {describe_verification(v)}", flush=True)
+        verify_grid_datasets(datasets.values(), args.verify,
+                             log=lambda m: print(m, flush=True))
     except (ConfigError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

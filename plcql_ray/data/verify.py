@@ -42,10 +42,12 @@ class Verification:
     shards: int
     bytes: int
     seconds: float
+    rows: bool = False  # every row's values were checked too
 
     def to_dict(self) -> dict[str, Any]:
         mb_s = self.bytes / 1e6 / self.seconds if self.seconds > 0 and self.bytes else None
         return {"mode": self.mode, "shards": self.shards, "bytes": self.bytes,
+                "rows_checked": self.rows,
                 "seconds": round(self.seconds, 3),
                 "mb_per_s": None if mb_s is None else round(mb_s, 1)}
 
@@ -171,7 +173,7 @@ def verify_dataset(path: str | Path, mode: str = "full",
             f"{base}: dataset failed verification ({mode}; {len(problems)} problem"
             f"{'s' if len(problems) > 1 else ''}; expected what {CARD_FILE} records):\n"
             + "\n".join(f"  {base}/{p}" for p in problems))
-    return Verification(mode, len(card.shards), total, time.perf_counter() - t0)
+    return Verification(mode, len(card.shards), total, time.perf_counter() - t0, rows)
 
 
 def _reason(e: BaseException) -> str:
@@ -265,5 +267,14 @@ def describe_verification(v: Verification) -> str:
         return (f"size ({v.shards} shards: names, sizes and Parquet footers, "
                 f"{v.seconds:.2f} s)")
     rate = v.to_dict()["mb_per_s"]
-    return (f"full ({v.shards} shards, {v.bytes / 1e6:.1f} MB of SHA-256 in {v.seconds:.2f} s"
-            + (f", {rate:g} MB/s" if rate else "") + ")")
+    return (f"full ({v.shards} shards, {v.bytes / 1e6:.1f} MB of SHA-256"
+            + (" and every row's values" if v.rows else "") + f" in {v.seconds:.2f} s"
+            + (f", {rate:g} MB/s" if rate and not v.rows else "") + ")")
+
+
+def verify_grid_datasets(paths, mode: str, log=print) -> None:
+    """What the experiment runner and Tune do before a grid's first trial: each distinct
+    dataset verified once, its rows included unless ``mode`` is none."""
+    for path in sorted(set(paths)):
+        v = verify_dataset(path, mode, rows=mode != "none")
+        log(f"dataset verified: {path}: {describe_verification(v)}")

@@ -19,6 +19,7 @@ from pathlib import Path
 
 from plcql_ray.core.config import ConfigError
 from plcql_ray.data.schema import DatasetError
+from plcql_ray.data.verify import VERIFY_MODES
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -33,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="continue an interrupted grid (refused when --output holds none)")
     r.add_argument("--resume-or-start", action="store_true",
                    help="continue the grid in --output if there is one, else start it")
-    r.add_argument("--verify", choices=("full", "size", "none"), default="full",
+    r.add_argument("--verify", choices=VERIFY_MODES, default="full",
                    help="check each dataset against its card once before any trial: full "
                         "(SHA-256 and every row's values), size (sizes, footers, rows), "
                         "none")

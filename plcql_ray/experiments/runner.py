@@ -185,12 +185,10 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
             datasets[key] = str(ensure_dataset(
                 c.task, c.quality, seed=c.trial["dataset_seed"],
                 scale=c.trial["dataset_scale"], progress=verbose > 0))
-    from plcql_ray.data.verify import describe_verification, verify_dataset
+    from plcql_ray.data.verify import verify_grid_datasets
 
-    for path in sorted(set(datasets.values())):  # once per dataset, not per trial
-        v = verify_dataset(path, verify, rows=verify != "none")
-        if verbose:
-            print(f"dataset verified: {path}: {describe_verification(v)}", flush=True)
+    verify_grid_datasets(datasets.values(), verify,  # once per dataset, not per trial
+                         log=lambda m: verbose and print(m, flush=True))
     configs = [cell_config(c, datasets[(c.task, c.quality)]) for c in exp.cells]
     for cfg in configs:  # every cell's own checks (variant against the data's agents)
         cfg.check()

@@ -51,6 +51,30 @@ def _additive_critic(up: PLCQLUpdater) -> None:
     up.nets.critic.load_state_dict(q.state_dict())
 
 
+def _matrix_game() -> tuple[AgentSpec, Batch]:
+    """Two agents, two actions, one transition s -> s' repeated: the data's actions are
+    (0, 0) at s and at s' (the game the next two tests play)."""
+    spec = AgentSpec.discrete_agents(2, 2, 2, 2)
+    B = 512
+    zeros = torch.zeros(B, 2, dtype=torch.int64)
+    return spec, Batch(
+        state=torch.tensor([[1.0, 0.0]]).expand(B, 2), obs=torch.zeros(B, 2, 2),
+        actions=zeros, reward=torch.zeros(B), next_state=torch.tensor([[0.0, 1.0]]).expand(B, 2),
+        next_obs=torch.zeros(B, 2, 2), next_actions=zeros, has_next=torch.ones(B, dtype=torch.bool),
+        terminated=torch.zeros(B), legal=torch.ones(B, 2, 2, dtype=torch.bool),
+        next_legal=torch.ones(B, 2, 2, dtype=torch.bool),
+    )
+
+
+def _train_actors(up: PLCQLUpdater, b: Batch) -> None:
+    """The real actor loss against the frozen critic, then the target actors copied."""
+    for _ in range(60):
+        up.actor_opt.zero_grad()
+        up.actor_loss(b, torch.nn.functional.one_hot(b.actions, 2).float())[0].backward()
+        up.actor_opt.step()
+    up.nets.actor_target.load_state_dict(up.nets.actor.state_dict())
+
+
 def test_full_replacement_overestimates_ood_joint_action_par_does_not():
     """Matrix game with sparse joint-action coverage.
 
@@ -62,27 +86,15 @@ def test_full_replacement_overestimates_ood_joint_action_par_does_not():
     (1,1) and bootstraps 10; the PAR target with k = 1 evaluates (1,0) or (0,1), both in
     the data, and bootstraps their true value 5.
     """
-    spec = AgentSpec.discrete_agents(2, 2, 2, 2)
-    B, gamma = 512, 0.9
-    zeros = torch.zeros(B, 2, dtype=torch.int64)
-    b = Batch(
-        state=torch.tensor([[1.0, 0.0]]).expand(B, 2), obs=torch.zeros(B, 2, 2),
-        actions=zeros, reward=torch.zeros(B), next_state=torch.tensor([[0.0, 1.0]]).expand(B, 2),
-        next_obs=torch.zeros(B, 2, 2), next_actions=zeros, has_next=torch.ones(B, dtype=torch.bool),
-        terminated=torch.zeros(B), legal=torch.ones(B, 2, 2, dtype=torch.bool),
-        next_legal=torch.ones(B, 2, 2, dtype=torch.bool),
-    )
+    spec, b = _matrix_game()
+    gamma = 0.9
     results = {}
     for variant, k in (("k-n", None), ("fixed-k", 1)):
         cfg = CoreConfig(variant=variant, k=k, ensemble_size=2, critic_hidden=(2,),
                          actor_hidden=(8,), gamma=gamma, actor_lr=0.05, actor_entropy=0.0)
         up = PLCQLUpdater(cfg, spec, seed=0)
         _additive_critic(up)
-        for _ in range(60):  # the real actor loss, critic frozen
-            up.actor_opt.zero_grad()
-            up.actor_loss(b, torch.nn.functional.one_hot(b.actions, 2).float())[0].backward()
-            up.actor_opt.step()
-        up.nets.actor_target.load_state_dict(up.nets.actor.state_dict())
+        _train_actors(up, b)
         greedy = up.nets.act(torch.zeros(1, 2, 2))
         assert greedy.tolist() == [[1, 1]]  # each agent's best response to the data is 1
         tgt = up.par_target(b)
@@ -103,27 +115,14 @@ def test_the_papers_bandit_reward_drives_pi_par_to_k_equals_n_on_the_matrix_game
     paper's path that alters this shows here."""
     from plcql_ray.core import losses as L
 
-    spec = AgentSpec.discrete_agents(2, 2, 2, 2)
-    B = 512
-    zeros = torch.zeros(B, 2, dtype=torch.int64)
-    b = Batch(
-        state=torch.tensor([[1.0, 0.0]]).expand(B, 2), obs=torch.zeros(B, 2, 2),
-        actions=zeros, reward=torch.zeros(B), next_state=torch.tensor([[0.0, 1.0]]).expand(B, 2),
-        next_obs=torch.zeros(B, 2, 2), next_actions=zeros, has_next=torch.ones(B, dtype=torch.bool),
-        terminated=torch.zeros(B), legal=torch.ones(B, 2, 2, dtype=torch.bool),
-        next_legal=torch.ones(B, 2, 2, dtype=torch.bool),
-    )
+    spec, b = _matrix_game()
     for temperature in (1.0, 100.0):
         cfg = CoreConfig(variant="plcql", ensemble_size=2, critic_hidden=(2,),
                          actor_hidden=(8,), actor_lr=0.05, actor_entropy=0.0,
                          temperature=temperature, par_lr=3e-3)
         up = PLCQLUpdater(cfg, spec, seed=0)
         _additive_critic(up)
-        for _ in range(60):
-            up.actor_opt.zero_grad()
-            up.actor_loss(b, torch.nn.functional.one_hot(b.actions, 2).float())[0].backward()
-            up.actor_opt.step()
-        up.nets.actor_target.load_state_dict(up.nets.actor.state_dict())
+        _train_actors(up, b)
         for _ in range(60):  # steps (1), (3) and (5) of the update, the critic frozen
             tgt = up.par_target(b)
             with torch.no_grad():
