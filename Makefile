@@ -22,10 +22,11 @@ $(STAMP): pyproject.toml
 	fi
 	touch $(STAMP)
 
-# the optional SMAX tasks (jaxmarl + CPU jax): installed for the tests, not for `make train`
+# the optional extras (SMAX tasks: jaxmarl + CPU jax; OG-MARL vaults: flashbax): installed for
+# the tests, not for `make train`
 $(SMAX): $(STAMP)
-	@if [ -x $(BIN)/uv ]; then $(BIN)/uv pip install -q --python $(BIN)/python -e '.[test,smax]'; \
-	else $(BIN)/python -m pip install -q -e '.[test,smax]'; fi
+	@if [ -x $(BIN)/uv ]; then $(BIN)/uv pip install -q --python $(BIN)/python -e '.[test,smax,og-marl]'; \
+	else $(BIN)/python -m pip install -q -e '.[test,smax,og-marl]'; fi
 	touch $(SMAX)
 
 train: $(STAMP)

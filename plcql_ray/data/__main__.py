@@ -54,6 +54,22 @@ def _cmd_build(args) -> int:
 def _cmd_convert(args) -> int:
     from plcql_ray.data.convert import convert_cfcql_smac, convert_omar
 
+    if args.source == "og-marl":
+        from plcql_ray.data.ogmarl import convert_og_marl
+
+        for card, why in convert_og_marl(args.src, args.out, args.uid, args.task,
+                                         overwrite=args.overwrite):
+            uid = card.generator["og_marl"]["uid"]
+            print(f"converted {args.src} ({uid}) -> {card.task}: {card.transitions} "
+                  f"transitions, {card.episodes} episodes"
+                  + (f", {card.generator['og_marl']['dropped_steps']} last steps without a "
+                     "next observation dropped" if card.generator["og_marl"]["dropped_steps"]
+                     else ""))
+            if why is not None:
+                print(f"note: {why}: it trains without evaluation")
+        return 0
+    if args.uid is not None:
+        raise ConfigError("--uid is for --from og-marl (a vault's dataset)")
     if args.source == "omar":
         card = convert_omar(args.src, args.out, args.task, args.episode_length,
                             overwrite=args.overwrite)
@@ -61,6 +77,15 @@ def _cmd_convert(args) -> int:
         card = convert_cfcql_smac(args.src, args.out, args.task, overwrite=args.overwrite)
     print(f"converted {args.src} ({args.source}) -> {args.out}: {card.transitions} transitions, "
           f"{card.episodes} episodes, task {card.task}")
+    return 0
+
+
+def _cmd_export(args) -> int:
+    from plcql_ray.data.ogmarl import export_og_marl
+
+    dest = export_og_marl(args.dataset, args.out, args.uid, overwrite=args.overwrite)
+    print(f"exported {args.dataset} -> {dest} (OG-MARL vault {Path(args.out).name}, "
+          f"uid {dest.name})")
     return 0
 
 
@@ -284,9 +309,14 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("--quiet", action="store_true", help="no progress bars")
     bd.set_defaults(fn=_cmd_build)
 
-    cv = sub.add_parser("convert", help="convert OMAR or CFCQL-SMAC files into this format")
-    cv.add_argument("--from", dest="source", required=True, choices=("omar", "cfcql-smac"))
-    cv.add_argument("src", help="OMAR directory of .npy files, or CFCQL SMAC .h5 file")
+    cv = sub.add_parser("convert", help="convert OMAR or CFCQL-SMAC files, or OG-MARL vaults, "
+                                        "into this format")
+    cv.add_argument("--from", dest="source", required=True,
+                    choices=("omar", "cfcql-smac", "og-marl"))
+    cv.add_argument("src", help="OMAR directory of .npy files, CFCQL SMAC .h5 file, or OG-MARL "
+                                "vault directory (<name>.vlt, or one of its uids)")
+    cv.add_argument("--uid", help="og-marl: the vault's dataset (e.g. Good, Medium, Poor, "
+                                  "Replay), or 'all' (each into OUT/<uid>); default: its only one")
     cv.add_argument("--out", required=True, help="output dataset directory (must not exist)")
     cv.add_argument("--task", help="registered task to check against and take the card from "
                                    "(else the data's own description)")
@@ -294,6 +324,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="OMAR: steps per episode (default: the task's, else 25 for MPE)")
     cv.add_argument("--overwrite", action="store_true")
     cv.set_defaults(fn=_cmd_convert)
+
+    ex = sub.add_parser("export", help="write a dataset as an OG-MARL vault (flashbax's Vault)")
+    ex.add_argument("--to", dest="target", required=True, choices=("og-marl",))
+    ex.add_argument("dataset", help="dataset directory or URI")
+    ex.add_argument("--out", required=True, help="vault directory (<name>.vlt); the dataset goes "
+                                                 "into OUT/<uid>")
+    ex.add_argument("--uid", help="the vault uid (default: the dataset's quality)")
+    ex.add_argument("--overwrite", action="store_true", help="replace OUT/<uid> if it exists")
+    ex.set_defaults(fn=_cmd_export)
 
     v = sub.add_parser("validate", help="check a dataset completely (exit 2 if unsound)")
     v.add_argument("path")
