@@ -167,3 +167,18 @@ def test_bad_vaults_name_what_is_wrong_and_write_nothing(tmp_path, capsys):
     assert main(["export", "--to", "og-marl", str(tmp_path / "out"),
                  "--out", str(tmp_path / "v.vlt"), "--uid", "Good"]) == 2
     assert "Good: exists (pass --overwrite" in capsys.readouterr().err
+
+
+def test_without_the_extra_one_line_names_the_install_command(tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "flashbax.vault", None)  # import fails as if absent
+    (tmp_path / "v.vlt" / "Good").mkdir(parents=True)
+    (tmp_path / "v.vlt" / "Good" / "metadata.json").write_text(
+        '{"structure_shape": {"observations": 0, "actions": 0, "rewards": 0, '
+        '"terminals": 0, "truncations": 0}}')
+    with pytest.raises(DatasetError, match=r"need flashbax: pip install -e '\.\[og-marl\]'"):
+        convert_og_marl(tmp_path / "v.vlt", tmp_path / "out")
+    with pytest.raises(DatasetError, match=r"\[og-marl\]"):
+        export_og_marl(tmp_path / "ds", tmp_path / "x.vlt")
+    assert not (tmp_path / "out").exists()
