@@ -100,6 +100,7 @@ class PLCQLConfig(AlgorithmConfig):
         cf_weights=NotProvided,
         temperature=NotProvided,
         bandit_reward=NotProvided,
+        lcb_beta=NotProvided,
         par_lr=NotProvided,
         ppo_clip=NotProvided,
         ppo_epochs=NotProvided,
@@ -150,7 +151,9 @@ class PLCQLConfig(AlgorithmConfig):
             lse_temperature: temperature of the logsumexp
             cf_weights: lambda_i per agent; None -> uniform 1/n
             temperature: T in w = sigmoid(-u_Q T) + 0.5 (CQL's LSE one: lse_temperature)
-            bandit_reward: "paper": w Q_1; "sign-aware": Q_1 - |Q_1| (1 - w)
+            bandit_reward: "paper": w Q_1; "sign-aware": Q_1 - |Q_1| (1 - w);
+                "lower-confidence": mean_E Q - lcb_beta x std_E Q
+            lcb_beta: lower-confidence only: ensemble standard deviations subtracted
             par_lr: Adam learning rate of PAR policy and value baseline
             ppo_clip: PPO clip epsilon
             ppo_epochs: PPO passes over each batch

@@ -90,7 +90,9 @@ class CoreConfig:
     cf_weights: tuple[float, ...] | None = None  # lambda_i per agent; None -> uniform 1/n
     # --- PAR policy (contextual bandit, PPO) ---
     temperature: float = 1.0  # T in w = sigmoid(-u_Q T) + 0.5 (CQL's LSE one: lse_temperature)
-    bandit_reward: str = "paper"  # "paper": w Q_1; "sign-aware": Q_1 - |Q_1| (1 - w)
+    bandit_reward: str = "paper"  # "paper": w Q_1; "sign-aware": Q_1 - |Q_1| (1 - w);
+    # "lower-confidence": mean_E Q - lcb_beta x std_E Q (docs/par-testbed.md)
+    lcb_beta: float = 10.0  # lower-confidence only: ensemble standard deviations subtracted
     par_lr: float = 3e-4  # Adam learning rate of PAR policy and value baseline
     ppo_clip: float = 0.2  # PPO clip epsilon
     ppo_epochs: int = 4  # PPO passes over each batch
@@ -134,7 +136,7 @@ class CoreConfig:
         choices = {"target_update": ("with-actor", "every-step"),
                    "actor_reg_on": ("tanh", "pre-tanh"),
                    "input_norm": ("dataset", "batch", "none"),
-                   "bandit_reward": ("paper", "sign-aware"),
+                   "bandit_reward": ("paper", "sign-aware", "lower-confidence"),
                    "state_source": (None, "obs", "env")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -165,6 +167,12 @@ class CoreConfig:
                 f"ensemble_size: variant {self.variant!r} needs E >= {self.spec.min_ensemble} "
                 f"(its uncertainty is the ensemble's standard deviation), got {self.ensemble}"
             )
+        if self.lcb_beta < 0:
+            raise ConfigError(f"lcb_beta: must be >= 0, got {self.lcb_beta}")
+        if self.bandit_reward == "lower-confidence" and self.ensemble < 2 and \
+                self.uses_par_policy:
+            raise ConfigError("bandit_reward lower-confidence: needs an ensemble "
+                              f"(ensemble_size >= 2), got {self.ensemble}")
         if self.temperature <= 0:
             raise ConfigError(f"temperature: must be > 0, got {self.temperature}")
         for name in ("gamma", "tau"):

@@ -248,14 +248,22 @@ def uncertainty_weight(u: torch.Tensor, temperature: float) -> torch.Tensor:
 
 
 def bandit_reward(q1_next: torch.Tensor, u: torch.Tensor, temperature: float,
-                  weighted: bool = True, form: str = "paper") -> torch.Tensor:
+                  weighted: bool = True, form: str = "paper",
+                  q_mean: torch.Tensor | None = None, beta: float = 0.0) -> torch.Tensor:
     """[PLCQL Alg. 1 l.14] the PAR policy's reward; ``weighted=False`` is the w = 1 ablation.
 
     ``paper``: r = w Q_1(s', a'(k)). With w in (0.5, 1.5) this shrinks |Q_1| under
     uncertainty, which *raises* the reward when Q_1 < 0. ``sign-aware``:
     r = Q_1 - |Q_1| (1 - w): equal to the paper's for Q_1 >= 0, and uncertainty lowers
     the reward for Q_1 < 0 too (docs/algorithm.md, "Options outside the paper").
+    ``lower-confidence``: r = mean_E Q(s', a'(k)) - beta u, the ensemble's lower
+    confidence bound on the target's value (``q_mean``: the ensemble mean; u its standard
+    deviation; no w, no temperature; docs/par-testbed.md).
     """
+    if form == "lower-confidence":
+        if q_mean is None:
+            raise ValueError("bandit_reward lower-confidence: needs the ensemble mean")
+        return (q_mean - beta * u).detach()
     if not weighted:
         return q1_next.detach()
     w = uncertainty_weight(u, temperature)
@@ -264,7 +272,8 @@ def bandit_reward(q1_next: torch.Tensor, u: torch.Tensor, temperature: float,
     elif form == "sign-aware":
         r = q1_next - q1_next.abs() * (1.0 - w)
     else:
-        raise ValueError(f"bandit_reward: expected 'paper' or 'sign-aware', got {form!r}")
+        raise ValueError("bandit_reward: expected 'paper', 'sign-aware' or 'lower-confidence', "
+                         f"got {form!r}")
     return r.detach()
 
 

@@ -25,6 +25,96 @@ def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Te
 
     context (B, S) = s'; k (B,) in 1..n; logp_old (B,); r_par (B,) bandit reward; valid
     (B,) rows whose k was drawn from pi_par. No transitions, so no GAE or discounting:
+    A = r_par - V_par(s'), normalised over the batch; ``ppo_epochs`` full-batch epochs of
+    the clipped surrogate, the value loss and the entropy bonus. Returns the last epoch's
+    (policy loss, value loss, clip fraction), detached.
+
+    The same math as ``par_ppo_update_reference`` (autograd), written out: both heads are
+    tanh MLPs, so each epoch is their forward pass, the losses' gradients at the outputs
+    in closed form and the backward matmuls, with no autograd graph; the gradients go to
+    ``.grad`` and ``step`` (the optimiser, after any all-reduce) applies them.
+    """
+    pol = [m for m in par.policy.net if isinstance(m, nn.Linear)]
+    val = [m for m in par.value.net if isinstance(m, nn.Linear)]
+    with torch.no_grad():
+        x = par.features(context)  # normalised once, not twice per epoch
+        B = x.shape[0]
+        if valid is None:
+            m = torch.ones(B, dtype=x.dtype, device=x.device)
+        else:
+            m = valid.to(x.dtype)
+        scale = m / m.sum().clamp_min(1.0)  # d masked_mean / d row
+        hv = _mlp_forward(val, x)
+        adv = r_par - hv[-1][:, 0]
+        if cfg.normalize_advantage:
+            adv = L.normalise_advantage(adv, valid)
+        onehot = torch.zeros(B, par.n_agents, dtype=x.dtype, device=x.device)
+        onehot.scatter_(1, (k - 1)[:, None], 1.0)
+        lo, hi = 1.0 - cfg.ppo_clip, 1.0 + cfg.ppo_clip
+        for epoch in range(cfg.ppo_epochs):
+            hp = _mlp_forward(pol, x)
+            if epoch:
+                hv = _mlp_forward(val, x)
+            logits, v = hp[-1], hv[-1][:, 0]
+            logp_all = torch.log_softmax(logits, -1)
+            p = logp_all.exp()
+            logp = (logp_all * onehot).sum(-1)
+            ratio = torch.exp(logp - logp_old)
+            unclipped = ratio * adv
+            surr = torch.minimum(unclipped, ratio.clamp(lo, hi) * adv)
+            pg_loss = -(surr * scale).sum()
+            clip_frac = (((ratio - 1.0).abs() > cfg.ppo_clip).to(x.dtype) * scale).sum()
+            v_err = v - r_par
+            v_loss = (v_err * v_err * scale).sum()
+            # d pg / d logp: -A rho where the unclipped term is the minimum (ties count
+            # whole, as minimum's and clamp's gradients add up there), else 0
+            flows = (adv >= 0) & (ratio <= hi) | (adv < 0) & (ratio >= lo)
+            g_logp = -(unclipped * scale) * flows.to(x.dtype)
+            g_logits = g_logp[:, None] * (onehot - p)
+            if cfg.par_entropy:
+                ent = -(p * logp_all).sum(-1)
+                g_logits += (cfg.par_entropy * scale)[:, None] * p * (logp_all + ent[:, None])
+            g_v = (2.0 * v_err * scale)[:, None]
+            grads = _mlp_backward(pol, hp, g_logits) + _mlp_backward(val, hv, g_v)
+            for lin_grads, mod in zip(grads, pol + val):
+                mod.weight.grad, mod.bias.grad = lin_grads
+            if step is not None:
+                step()
+            else:
+                opt.step()
+    return pg_loss, v_loss, clip_frac
+
+
+def _mlp_forward(linears: list[nn.Linear], x: torch.Tensor) -> list[torch.Tensor]:
+    """Inputs of every layer and the output: [x, h1, ..., out] (tanh between layers)."""
+    hs = [x]
+    for i, lin in enumerate(linears):
+        z = torch.addmm(lin.bias, hs[-1], lin.weight.t())
+        hs.append(torch.tanh(z) if i < len(linears) - 1 else z)
+    return hs
+
+
+def _mlp_backward(linears: list[nn.Linear], hs: list[torch.Tensor], g: torch.Tensor
+                  ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """(weight grad, bias grad) of each layer from the output gradient ``g``."""
+    out: list[tuple[torch.Tensor, torch.Tensor]] = []
+    for i in range(len(linears) - 1, -1, -1):
+        out.append((g.t() @ hs[i], g.sum(0)))
+        if i:
+            g = (g @ linears[i].weight) * (1.0 - hs[i] * hs[i])
+    return out[::-1]
+
+
+def par_ppo_update_reference(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Tensor,
+                   k: torch.Tensor, logp_old: torch.Tensor, r_par: torch.Tensor,
+                   valid: torch.Tensor | None, cfg: CoreConfig,
+                   step: Callable[[], None] | None = None
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """[PLCQL Alg. 1 l.19, 26-27] PPO on the contextual bandit over k, plus the value
+    baseline, through autograd: the reference ``par_ppo_update`` must equal.
+
+    context (B, S) = s'; k (B,) in 1..n; logp_old (B,); r_par (B,) bandit reward; valid
+    (B,) rows whose k was drawn from pi_par. No transitions, so no GAE or discounting:
     A = r_par - V_par(s'), normalised over the batch. Returns the last epoch's
     (policy loss, value loss, clip fraction), detached.
     """

@@ -160,7 +160,8 @@ class PLCQLUpdater:
             w = L.uncertainty_weight(u, cfg.temperature)
             r_par = L.bandit_reward(q_next_online[0], u, cfg.temperature,
                                     weighted=cfg.spec.uncertainty_weight,
-                                    form=cfg.bandit_reward)
+                                    form=cfg.bandit_reward,
+                                    q_mean=q_next_online.mean(dim=0), beta=cfg.lcb_beta)
 
         # (4) delayed actor step; then all targets move once -------------------------------
         actor_loss, actor_norm, saturation = nan, nan, nan

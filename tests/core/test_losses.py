@@ -146,6 +146,20 @@ def test_bandit_reward_sign_under_uncertainty():
         L.bandit_reward(pos, u, 1.0, form="other")
 
 
+def test_lower_confidence_bandit_reward_is_the_ensembles_mean_minus_beta_spreads():
+    # ensemble of 4 at two targets: the same mean 1.0, spreads 0 and 0.5
+    q = t([[1.0, 0.5], [1.0, 1.5], [1.0, 0.5], [1.0, 1.5]])
+    u = q.std(dim=0, unbiased=False)
+    r = L.bandit_reward(q[0], u, 7.0, form="lower-confidence", q_mean=q.mean(0), beta=3.0)
+    np.testing.assert_allclose(r.numpy(), [1.0, 1.0 - 3.0 * 0.5], rtol=1e-6)
+    # Q_1 and the temperature play no part; w = 1 (weighted=False) changes nothing
+    r1 = L.bandit_reward(q[1], u, 1.0, weighted=False, form="lower-confidence",
+                         q_mean=q.mean(0), beta=3.0)
+    np.testing.assert_allclose(r1.numpy(), r.numpy())
+    with pytest.raises(ValueError, match="ensemble mean"):
+        L.bandit_reward(q[0], u, 1.0, form="lower-confidence")
+
+
 def test_ppo_clip_upper_edge_positive_advantage():
     # rho = e^0.5 ~ 1.65 > 1.2 with A > 0: clipped at 1.2 * A, no gradient
     lp_new = t([0.5]).requires_grad_()

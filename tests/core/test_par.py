@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -76,3 +77,46 @@ def test_smoothed_target_actions_stay_in_bounds_and_padding_zero():
     assert (out >= low).all() and (out <= high).all()
     assert (out[:, 1, 1] == 0).all()
     assert (out - a).abs().max() <= 0.1 * 1.0 + 1e-6  # clip * half-range (max 1)
+
+
+@pytest.mark.parametrize("entropy,masked,normalise,epochs",
+                         [(0.0, True, True, 4), (0.05, False, True, 4), (0.01, True, False, 2)])
+def test_the_written_out_ppo_step_equals_autograd_after_several_updates(entropy, masked,
+                                                                        normalise, epochs):
+    """par_ppo_update (closed-form gradients, no autograd graph) against
+    par_ppo_update_reference (autograd through the losses): the same parameters and
+    optimiser state after 6 updates of 4 epochs, with clipping active (rewards large
+    against the advantage scale and a ratio far from 1) and masked rows."""
+    import copy
+
+    from plcql_ray.core.config import CoreConfig
+    from plcql_ray.core.networks import PARPolicy
+    from plcql_ray.core.steps import par_ppo_update, par_ppo_update_reference
+
+    torch.manual_seed(0)
+    cfg = CoreConfig(par_entropy=entropy, normalize_advantage=normalise, ppo_epochs=epochs,
+                     par_lr=3e-3)
+    B, S, n = 256, 10, 4
+    ref = PARPolicy(S, n, (32, 16))
+    fast = copy.deepcopy(ref)
+    opt_r = torch.optim.Adam(ref.parameters(), lr=cfg.par_lr, foreach=True)
+    opt_f = torch.optim.Adam(fast.parameters(), lr=cfg.par_lr, foreach=True)
+    clipped = []
+    for _ in range(6):
+        ctx = torch.randn(B, S)
+        with torch.no_grad():
+            logits = ref.logits(ctx)
+            k = torch.multinomial(torch.softmax(logits, -1), 1)[:, 0] + 1
+            logp_old = torch.log_softmax(logits, -1).gather(1, (k - 1)[:, None])[:, 0] - 0.3
+        r = 5 * torch.randn(B)
+        valid = torch.rand(B) > 0.2 if masked else None
+        out_r = par_ppo_update_reference(ref, opt_r, ctx, k, logp_old, r, valid, cfg)
+        out_f = par_ppo_update(fast, opt_f, ctx, k, logp_old, r, valid, cfg)
+        for a, b in zip(out_r, out_f):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+        clipped.append(float(out_r[2]))
+    assert max(clipped) > 0.05  # the clip was active: its gradient branch is exercised
+    for (name, a), b in zip(ref.named_parameters(), fast.parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=2e-7, msg=name)
+    for sa, sb in zip(opt_r.state.values(), opt_f.state.values()):
+        torch.testing.assert_close(sa["exp_avg_sq"], sb["exp_avg_sq"], rtol=1e-4, atol=1e-12)
