@@ -101,6 +101,7 @@ class PLCQLConfig(AlgorithmConfig):
         temperature=NotProvided,
         bandit_reward=NotProvided,
         lcb_beta=NotProvided,
+        critic_bootstrap=NotProvided,
         par_lr=NotProvided,
         ppo_clip=NotProvided,
         ppo_epochs=NotProvided,
@@ -154,6 +155,8 @@ class PLCQLConfig(AlgorithmConfig):
             bandit_reward: "paper": w Q_1; "sign-aware": Q_1 - |Q_1| (1 - w);
                 "lower-confidence": mean_E Q - lcb_beta x std_E Q
             lcb_beta: lower-confidence only: ensemble standard deviations subtracted
+            critic_bootstrap: each Q member's TD loss over its own Bernoulli(p) share of
+                the batch (0: every row, Algorithm 1)
             par_lr: Adam learning rate of PAR policy and value baseline
             ppo_clip: PPO clip epsilon
             ppo_epochs: PPO passes over each batch

@@ -72,6 +72,9 @@ class CoreConfig:
     # distance to the data's actions on the tanh scale (discrete: their NLL)
     # None: the variant's (0 for all but ma-td3bc, whose 0.4 is TD3+BC's alpha 2.5)
     actor_bc: float | None = None
+    # each Q member's TD loss over its own Bernoulli(p) share of the batch's rows (a
+    # bootstrapped ensemble, not the paper's; 0: every member on every row, Algorithm 1)
+    critic_bootstrap: float = 0.0
     max_grad_norm: float | None = 0.5  # clip critic (ensemble) and each actor's grad norm
     # --- data and inputs ---
     # "dataset": fixed mean/std of states, obs, actions; "batch": the critic normalises
@@ -92,7 +95,7 @@ class CoreConfig:
     temperature: float = 1.0  # T in w = sigmoid(-u_Q T) + 0.5 (CQL's LSE one: lse_temperature)
     bandit_reward: str = "paper"  # "paper": w Q_1; "sign-aware": Q_1 - |Q_1| (1 - w);
     # "lower-confidence": mean_E Q - lcb_beta x std_E Q (docs/par-testbed.md)
-    lcb_beta: float = 10.0  # lower-confidence only: ensemble standard deviations subtracted
+    lcb_beta: float = 30.0  # lower-confidence only: ensemble standard deviations subtracted
     par_lr: float = 3e-4  # Adam learning rate of PAR policy and value baseline
     ppo_clip: float = 0.2  # PPO clip epsilon
     ppo_epochs: int = 4  # PPO passes over each batch
@@ -167,6 +170,9 @@ class CoreConfig:
                 f"ensemble_size: variant {self.variant!r} needs E >= {self.spec.min_ensemble} "
                 f"(its uncertainty is the ensemble's standard deviation), got {self.ensemble}"
             )
+        if not 0.0 <= self.critic_bootstrap < 1.0:
+            raise ConfigError(f"critic_bootstrap: expected a row share in [0, 1) (0: off), "
+                              f"got {self.critic_bootstrap}")
         if self.lcb_beta < 0:
             raise ConfigError(f"lcb_beta: must be >= 0, got {self.lcb_beta}")
         if self.bandit_reward == "lower-confidence" and self.ensemble < 2 and \

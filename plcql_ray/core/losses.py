@@ -40,9 +40,16 @@ def spacql_target(reward: torch.Tensor, terminated: torch.Tensor, q_next: torch.
     return reward + gamma * (1.0 - terminated) * (w * q_min).sum(dim=1), w
 
 
-def critic_td_loss(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """[PLCQL Alg. 1 l.11] sum_j mean_b (Q_j(s, a) - Y)^2. q (E, B), target (B,) -> scalar."""
-    return (q - target.detach().unsqueeze(0)).pow(2).mean(dim=1).sum()
+def critic_td_loss(q: torch.Tensor, target: torch.Tensor,
+                   members_rows: torch.Tensor | None = None) -> torch.Tensor:
+    """[PLCQL Alg. 1 l.11] sum_j mean_b (Q_j(s, a) - Y)^2. q (E, B), target (B,) -> scalar.
+    ``members_rows`` (E, B) bool: each member's mean over its own rows only (the
+    bootstrapped ensemble, ``critic_bootstrap``)."""
+    err = (q - target.detach().unsqueeze(0)).pow(2)
+    if members_rows is None:
+        return err.mean(dim=1).sum()
+    m = members_rows.to(err.dtype)
+    return ((err * m).sum(dim=1) / m.sum(dim=1).clamp_min(1.0)).sum()
 
 
 def cf_logsumexp(q_cf: torch.Tensor, log_density: torch.Tensor | float,

@@ -39,10 +39,8 @@ def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Te
     with torch.no_grad():
         x = par.features(context)  # normalised once, not twice per epoch
         B = x.shape[0]
-        if valid is None:
-            m = torch.ones(B, dtype=x.dtype, device=x.device)
-        else:
-            m = valid.to(x.dtype)
+        m = torch.ones(B, dtype=x.dtype, device=x.device) if valid is None else \
+            valid.to(x.dtype)
         scale = m / m.sum().clamp_min(1.0)  # d masked_mean / d row
         hv = _mlp_forward(val, x)
         adv = r_par - hv[-1][:, 0]

@@ -139,7 +139,11 @@ class PLCQLUpdater:
         self.critic_opt.zero_grad(set_to_none=True)
         stats, hs, hs_leaf = self.shared_state_block(b, a_enc)
         q = nets.critic(b.state, a_enc, stats=stats, hs=hs_leaf)  # (E, B)
-        td = L.critic_td_loss(q, y)
+        rows = None
+        if cfg.critic_bootstrap > 0:
+            rows = torch.rand(q.shape, generator=self.gen, device=self.device) < \
+                cfg.critic_bootstrap
+        td = L.critic_td_loss(q, y, rows)
         # the dataset-action half of xi_c, over the whole batch
         q_data_term = cfg.penalty_weight * self.cf_weights.sum() * q.mean(dim=1).sum()
         (td - q_data_term).backward()

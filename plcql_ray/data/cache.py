@@ -23,9 +23,9 @@ from plcql_ray.paths import dataset_cache_path
 
 SCALES: dict[str, dict[str, int | None]] = {
     "small": {"random": 50_000, "medium-replay": 50_000, "medium": 50_000, "expert": 50_000,
-              "mixed": 50_000},
+              "mixed": 50_000, "coverage": 20_000},
     "paper": {"random": 1_000_000, "medium-replay": None, "medium": 1_000_000,
-              "expert": 1_000_000, "mixed": 1_000_000},
+              "expert": 1_000_000, "mixed": 1_000_000, "coverage": 100_000},
 }
 
 
@@ -62,8 +62,10 @@ def ensure_dataset(task: str, quality: str, transitions: int | None = None,
 
     ``transitions`` overrides the scale's size (cached under that number instead).
     """
-    if quality not in ALL_QUALITIES:
-        raise ConfigError(f"unknown quality {quality!r}; available: {', '.join(ALL_QUALITIES)}")
+    own = get_task(task).qualities
+    if quality not in ALL_QUALITIES and quality not in own:
+        raise ConfigError(f"unknown quality {quality!r}; available: "
+                          f"{', '.join(dict.fromkeys(ALL_QUALITIES + tuple(own)))}")
     if transitions is None:
         n = scale_transitions(scale, quality)
         path = cached_path(task, quality, scale, seed)

@@ -69,8 +69,14 @@ def behaviour_plan(task: Task, quality: str, transitions: int | None
     ``transitions=None`` means the quality's natural size: only medium-replay has one
     (every step the learner took until medium); the others need a count.
     """
+    scripted = task.scripted_behaviour(quality)
+    if scripted is not None:
+        if transitions is None:
+            raise ConfigError(f"quality {quality!r} needs a number of transitions")
+        return [(scripted[0], transitions)], scripted[1], {}
     if quality not in ALL_QUALITIES:
-        raise ConfigError(f"unknown quality {quality!r}; available: {', '.join(ALL_QUALITIES)}")
+        raise ConfigError(f"unknown quality {quality!r}; available: "
+                          f"{', '.join(ALL_QUALITIES + task.qualities)}")
     if transitions is not None and transitions <= 0:
         raise ConfigError(f"transitions must be positive, got {transitions}")
     if quality == "random":

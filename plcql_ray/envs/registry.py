@@ -84,3 +84,4 @@ def _ensure_builtin() -> None:
         from plcql_ray.envs import mpe  # noqa: F401, I001  (registers its tasks, first)
         from plcql_ray.envs import mamujoco  # noqa: F401
         from plcql_ray.envs import smax  # noqa: F401  (optional extra; builds lazily)
+        from plcql_ray.envs import toy  # noqa: F401  (the PAR testbed)

@@ -106,6 +106,11 @@ class Task:
     def opponent_env_actions(self, a: np.ndarray) -> dict[str, np.ndarray]:
         raise NotImplementedError(f"task {self.spec.task_id!r} has no fixed opponents")
 
+    def scripted_behaviour(self, quality: str):
+        """A task whose data comes from a designed policy rather than a trained bundle
+        (the PAR testbed): ``(Policy, description)`` for ``quality``, else None."""
+        return None
+
     def package_versions(self) -> dict[str, str]:
         """Versions of the packages that define this task's dynamics (recorded in cards)."""
         return {}

@@ -69,6 +69,21 @@ def _episode_seconds(task: str, spec, core, episodes: int) -> float:
     return (time.perf_counter() - t0) / episodes
 
 
+def _testbed_update_seconds(cell: Cell, iters: int) -> float:
+    """Seconds per update of a testbed trial as it runs (data on the cached dataset)."""
+    from plcql_ray.data.cache import ensure_dataset
+    from plcql_ray.experiments.testbed import TestbedTrial
+
+    ds = ensure_dataset(cell.task, cell.quality, seed=cell.trial["dataset_seed"],
+                        scale=cell.trial["dataset_scale"], progress=False)
+    tr = TestbedTrial(cell.task, str(ds), cell.training, cell.seed,
+                      batch_size=cell.trial["batch_size"])
+    tr.step(2)  # warm-up
+    t0 = time.perf_counter()
+    tr.step(max(5, iters * 4))
+    return (time.perf_counter() - t0) / max(5, iters * 4)
+
+
 def plan(exp: Experiment, device: str = "cpu", iters: int = 5) -> list[TrialCost]:
     """Measure each distinct learner once; cost every cell."""
     import torch
@@ -89,6 +104,12 @@ def plan(exp: Experiment, device: str = "cpu", iters: int = 5) -> list[TrialCost
             ekey = json.dumps([c.task, c.training.get("actor_hidden"),
                                c.training.get("share_actor"), t["eval_episodes"]],
                               default=str)
+            if exp.protocol.name == "testbed":  # in-process trials, exact evaluation
+                if key not in measured:
+                    measured[key] = _testbed_update_seconds(c, iters)
+                upd = measured[key]
+                out.append(TrialCost(c, upd, 0.0, t["num_updates"] * upd / 3600.0))
+                continue
             if key not in measured or ekey not in episode_s:
                 core = _core_config(c)
                 spec = _spec_for(c.task, core)

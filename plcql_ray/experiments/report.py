@@ -100,6 +100,11 @@ def read_trial(trial_dir: Path) -> RunRecord | None:
     ev = last.get("eval") or {}
     if ev.get("return_mean") is not None:
         rec.final["eval/return_mean"] = float(ev["return_mean"])
+    for kind, v in (ev.get("per_kind") or {}).items():  # the testbed's exact values
+        rec.final[f"value/{kind}"] = float(v)
+    for k, v in lm.items():
+        if k.startswith("par/expected_k_") and isinstance(v, int | float):
+            rec.final[k] = float(v)
     exp = last.get("experiment") or {}
     rec.iterations = int(last["training_iteration"])
     rec.target_iterations = int(exp.get("iterations", cell.trial["num_updates"]
@@ -319,12 +324,17 @@ def write_report(directory: str | Path) -> Path:
              f"{meta['file']} --output {shown}` then `python -m plcql_ray.experiments report "
              f"{shown}`",
              f"- machine: {meta.get('machine', platform.processor() or platform.machine())}",
-             f"- evaluation: deterministic decentralised actors, {t0.get('eval_episodes')} "
-             f"episodes every {t0.get('eval_every')} updates (episode seeds from "
-             f"{t0.get('eval_seed')}, the same for every variant and seed); a run's score is "
-             f"the mean of its last {last} evaluations (on SMAX maps: the win rate, the "
-             "fraction of evaluation battles won, SMAC's measure); 'last' is the final "
-             "evaluation alone",
+             (f"- evaluation: the deterministic actors' exact value every "
+              f"{t0.get('eval_every')} updates, per state kind and their mean (normalised: "
+              "the score); a run's score is the mean of its last "
+              f"{last} evaluations; 'last' is the final evaluation alone"
+              if meta.get("protocol") == "testbed" else
+              f"- evaluation: deterministic decentralised actors, {t0.get('eval_episodes')} "
+              f"episodes every {t0.get('eval_every')} updates (episode seeds from "
+              f"{t0.get('eval_seed')}, the same for every variant and seed); a run's score is "
+              f"the mean of its last {last} evaluations (on SMAX maps: the win rate, the "
+              "fraction of evaluation battles won, SMAC's measure); 'last' is the final "
+              "evaluation alone"),
              "- statistics: mean ± standard deviation over seeds; 95% percentile-bootstrap CI "
              "of the mean over seeds (2,000 resamples); across tasks the IQM and the mean "
              "with 95% stratified-bootstrap CIs (rliable's definitions, "
@@ -375,6 +385,7 @@ def write_report(directory: str | Path) -> Path:
                          f"{_fmt(g['eval_return'], 2)} | {_fmt(g['td'], 3)} | "
                          f"{_fmt(g['penalty'], 3)} | {_fmt(g['penalty_share'], 2)} | "
                          f"{_fmt(g['saturation'], 3)} |")
+    lines += _per_kind_lines(records, cells)
     total_cpu = sum(r["cpu_hours"] for r in rows)
     total_gpu = sum(r["gpu_hours"] for r in rows)
     lines += ["", f"Compute: {total_cpu:.2f} CPU-hours, {total_gpu:.2f} GPU-hours "
@@ -384,6 +395,57 @@ def write_report(directory: str | Path) -> Path:
     md = d / "results.md"
     md.write_text("\n".join(lines))
     return md
+
+
+def per_kind(records: list[RunRecord], cells: list[Cell]) -> list[dict[str, Any]]:
+    """The PAR testbed's final exact value and E[k | s'] per state kind, per (task,
+    quality, label): mean and 95% bootstrap CI over finished seeds."""
+    order = list(dict.fromkeys((c.task, c.quality, c.label) for c in cells))
+    out = []
+    for key in order:
+        runs = [r for r in records if (r.cell.task, r.cell.quality, r.cell.label) == key
+                and r.finished]
+        kinds = [k[len("value/"):] for k in (runs[0].final if runs else {})
+                 if k.startswith("value/")]
+        if not kinds:
+            continue
+        row: dict[str, Any] = {"task": key[0], "quality": key[1], "variant": key[2],
+                               "seeds": len(runs), "kinds": {}}
+        for kind in kinds:
+            vals = [r.final[f"value/{kind}"] for r in runs]
+            m, lo, hi = stats.bootstrap_mean_ci(vals)
+            ks = [r.final[f"par/expected_k_{kind}"] for r in runs
+                  if f"par/expected_k_{kind}" in r.final]
+            row["kinds"][kind] = {"mean": m, "low": lo, "high": hi,
+                                  "expected_k": float(np.mean(ks)) if ks else math.nan}
+        out.append(row)
+    return out
+
+
+def _per_kind_lines(records: list[RunRecord], cells: list[Cell]) -> list[str]:
+    rows = per_kind(records, cells)
+    if not rows:
+        return []
+    kinds = [k for k in rows[0]["kinds"] if k != "mean"]
+    lines = ["", "## Per state kind (exact values at the end of training)", "",
+             "The actors' exact return per kind of episode (the testbed's evaluation has no "
+             "noise: the episode is deterministic given its kind) with its 95% bootstrap CI "
+             "over seeds, and the PAR policy's E[k | s'] in that kind's risky state (the "
+             "fixed variants' own k).", "",
+             "| task | variant | seeds | " + " | ".join(
+                 f"{k} value | E[k \\| {k}]" for k in kinds) + " | mean value |",
+             "|---|---|---|" + "---|---|" * len(kinds) + "---|"]
+    for r in rows:
+        cellv = []
+        for k in kinds:
+            v = r["kinds"][k]
+            cellv.append(f"{v['mean']:.3f} [{v['low']:.3f}, {v['high']:.3f}] | "
+                         f"{_fmt(v['expected_k'], 2)}")
+        mv = r["kinds"].get("mean")
+        lines.append(f"| {r['task']} | {r['variant']} | {r['seeds']} | " + " | ".join(cellv)
+                     + (f" | {mv['mean']:.3f} [{mv['low']:.3f}, {mv['high']:.3f}] |"
+                        if mv else " | — |"))
+    return lines
 
 
 PURPOSES = ("paper", "studies", "diagnostics")

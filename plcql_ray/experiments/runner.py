@@ -189,10 +189,19 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
 
     verify_grid_datasets(datasets.values(), verify,  # once per dataset, not per trial
                          log=lambda m: verbose and print(m, flush=True))
-    configs = [cell_config(c, datasets[(c.task, c.quality)]) for c in exp.cells]
-    for cfg in configs:  # every cell's own checks (variant against the data's agents)
-        cfg.check()
-    per_trial = max(footprint(cfg)["cpus"] for cfg in configs)
+    testbed = exp.protocol.name == "testbed"
+    if testbed:  # in-process core trials: one CPU each
+        from plcql_ray.envs import get_task
+        from plcql_ray.experiments.testbed import _tune_trainable, testbed_training
+
+        for c in exp.cells:
+            testbed_training(c.training).validate(get_task(c.task).spec.n_agents)
+        per_trial, trainable = 1.0, _tune_trainable()
+    else:
+        configs = [cell_config(c, datasets[(c.task, c.quality)]) for c in exp.cells]
+        for cfg in configs:  # every cell's own checks (variant against the data's agents)
+            cfg.check()
+        per_trial, trainable = max(footprint(cfg)["cpus"] for cfg in configs), ExperimentTrial
     grid_file.write_text(json.dumps({
         "name": exp.name, "file": exp.path, "protocol": exp.protocol.name,
         "protocol_describe": exp.protocol.describe, "started": time.time(),
@@ -219,7 +228,7 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
     if resume and tune.Tuner.can_restore(str(exp_dir)):
         print(f"resuming {exp_dir}: finished trials are kept, the rest continue from "
               "their last checkpoint", flush=True)
-        tuner = tune.Tuner.restore(str(exp_dir), trainable=ExperimentTrial,
+        tuner = tune.Tuner.restore(str(exp_dir), trainable=trainable,
                                    param_space=param_space, resume_errored=True,
                                    restart_errored=False)
     else:
@@ -229,7 +238,7 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
             raise ConfigError(f"--output {out}: {exp_dir.name}/ exists (use --resume to "
                               "continue it)")
         tuner = tune.Tuner(
-            ExperimentTrial,
+            trainable,
             param_space=param_space,
             tune_config=tune.TuneConfig(max_concurrent_trials=at_once,
                                         trial_name_creator=_trial_name,

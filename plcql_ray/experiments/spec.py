@@ -93,6 +93,13 @@ PROTOCOLS: dict[str, Protocol] = {
         {"": 100, "mamujoco/": 10},
         "1,500 critic updates on MPE (3,000 on MaMuJoCo), small datasets, 6 evaluations "
         "per run"),
+    # The PAR testbed (toy/par-coverage): in-process trials of the core update with the
+    # exact value per state kind at every evaluation (no episodes: the value is exact)
+    "testbed": Protocol(
+        "testbed", "small", {"": 1_500}, 6, {"": 0},
+        "1,500 updates of the core learner in the trial's process on the testbed's "
+        "20,000-transition dataset, the actors' exact value per state kind at 6 "
+        "evaluations (experiments/testbed.py)"),
 }
 
 

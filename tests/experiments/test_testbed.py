@@ -1,0 +1,68 @@
+"""The PAR testbed's findings, kept as tests (docs/par-testbed.md; the 10-seed figures are
+in docs/results/studies/par_testbed.md): the premise (k = 1 is right in sparse states,
+k = n in covered ones), Algorithm 1's reward collapsing pi_par to k = n, and the
+lower-confidence reward choosing per state. One seed each, the grid's settings."""
+
+from __future__ import annotations
+
+import pytest
+
+from plcql_ray.experiments.testbed import run_trial
+
+TASK = "toy/par-coverage"
+BASE = {"ensemble_size": 4, "alpha": 0.0}
+UPDATES = 1500
+
+
+@pytest.fixture(scope="module")
+def dataset():
+    from plcql_ray.data.cache import ensure_dataset
+
+    return str(ensure_dataset(TASK, "coverage", progress=False))
+
+
+@pytest.fixture(scope="module")
+def finals(dataset):
+    """The final evaluation of each variant (seed 0)."""
+    variants = {"k1": {"variant": "fixed-k", "k": 1}, "kn": {"variant": "k-n"},
+                "paper": {"variant": "plcql", "temperature": 1.0},
+                "lcb": {"variant": "plcql", "bandit_reward": "lower-confidence",
+                        "lcb_beta": 30.0}}
+    out = {}
+    for name, v in variants.items():
+        *_, last = run_trial(TASK, dataset, {**BASE, **v}, 0, UPDATES, UPDATES // 2,
+                             batch_size=128)
+        out[name] = last
+    return out
+
+
+def chooses_per_state(final, n: int = 3) -> bool:
+    """Item 4's property: E[k | covered] >= n - 0.5 and E[k | sparse] <= 1.5."""
+    ek = {k: v for k, v in final["metrics"].items() if k.startswith("par/expected_k_")}
+    return ek["par/expected_k_covered"] >= n - 0.5 and ek["par/expected_k_sparse"] <= 1.5
+
+
+def test_premise_k1_wins_in_sparse_states_and_kn_in_covered_ones(finals):
+    k1, kn = finals["k1"]["values"], finals["kn"]["values"]
+    assert k1["sparse"] == pytest.approx(0.5) and kn["sparse"] < 0.0  # the trap
+    assert kn["covered"] > 0.95 and k1["covered"] == pytest.approx(0.5)  # safe, not the corner
+
+
+def test_the_papers_reward_collapses_pi_par_to_k_equals_n(finals):
+    """Algorithm 1's r = w Q_1(s', a'(k)) rises with k in both kinds (the critic
+    extrapolates the single deviations), so pi_par goes to k = n in the sparse state too
+    and the actors walk into the trap, as k = n's do."""
+    f = finals["paper"]
+    assert f["metrics"]["par/expected_k_covered"] > 2.9
+    assert f["metrics"]["par/expected_k_sparse"] > 2.5
+    assert f["values"]["sparse"] < 0.0
+    assert not chooses_per_state(f)
+
+
+def test_the_lower_confidence_reward_chooses_per_state_and_forced_k_does_not(finals):
+    assert chooses_per_state(finals["lcb"])
+    v = finals["lcb"]["values"]
+    assert v["sparse"] == pytest.approx(0.5) and v["covered"] > 0.95
+    assert v["mean"] > max(finals["k1"]["values"]["mean"], finals["kn"]["values"]["mean"])
+    # the property fails for a PAR policy forced to either end
+    assert not chooses_per_state(finals["kn"]) and not chooses_per_state(finals["k1"])
