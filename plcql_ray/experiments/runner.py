@@ -242,7 +242,10 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
             param_space=param_space,
             tune_config=tune.TuneConfig(max_concurrent_trials=at_once,
                                         trial_name_creator=_trial_name,
-                                        trial_dirname_creator=_trial_name),
+                                        trial_dirname_creator=_trial_name,
+                                        # testbed trials take seconds: one process per
+                                        # slot for the whole grid, not one per trial
+                                        reuse_actors=testbed),
             run_config=RunConfig(
                 name=exp.name, storage_path=str(out.resolve()), stop=_stop,
                 failure_config=FailureConfig(max_failures=max_failures),

@@ -123,6 +123,10 @@ def _tune_trainable():
     from plcql_ray.experiments.spec import Cell
 
     class TestbedTrainable(tune.Trainable):
+        def reset_config(self, new_config):  # Tune reuses this process for the next cell
+            self.setup(new_config)
+            return True
+
         def setup(self, config):
             t0 = time.perf_counter()
             self.cell = Cell.from_dict(config["cell"])
