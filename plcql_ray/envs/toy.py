@@ -2,8 +2,9 @@
 depends on the state (docs/par-testbed.md).
 
 Episodes are two steps. At *start* the team's joint action chooses where to go: to a
-*risky* state if the mean action is positive, else to a *safe* one whose reward is
-``SAFE`` whatever the agents do. The step in the second state pays its reward and ends
+*risky* state with probability sigmoid(SLOPE x mean action), else to a *safe* one whose
+reward is ``SAFE`` whatever the agents do (smooth, so that the start's actors follow the
+critic's gradient to whichever side it values more, and can come back). The step in the second state pays its reward and ends
 the episode. Each episode has a *kind*, drawn at reset and seen by every agent (one-hot
 with the position); the kinds differ only in the risky state:
 
@@ -32,6 +33,7 @@ import numpy as np
 from plcql_ray.envs.task import Task, TaskSpec, register_task
 
 SAFE = 0.5
+SLOPE = 6.0  # P(risky | start) = sigmoid(SLOPE mean_i a_i): 0.9975 at every a_i = 1
 # the sparse risky reward: base + gain sum_i d_i - clash sum_{i<j} d_i d_j
 SPARSE_BASE, SPARSE_GAIN, SPARSE_CLASH = 0.15, 0.28, 0.5
 KINDS = ("covered", "sparse")
@@ -54,16 +56,22 @@ def risky_reward(kind: str, a: np.ndarray) -> np.ndarray:
 
 def optimal_value(kind: str, n: int) -> float:
     """max over policies of the episode's return, by kind (the second step's reward)."""
-    if kind == "covered":
-        return 1.0
-    # sparse: max(SAFE, the best risky joint action); with d_i in [0, 1] and a clash
-    # larger than the gain the risky reward is largest at one full deviation
-    return max(SAFE, SPARSE_BASE + SPARSE_GAIN)
+    p = float(p_risky(np.ones(n)))
+    if kind == "covered":  # go risky as surely as the start allows, every agent to 1
+        return p * 1.0 + (1 - p) * SAFE
+    # sparse: the best risky joint action (one full deviation, SPARSE_BASE + SPARSE_GAIN)
+    # is below SAFE, so stay safe as surely as the start allows
+    return (1 - p) * (SPARSE_BASE + SPARSE_GAIN) + p * SAFE
+
+
+def p_risky(a_start: np.ndarray) -> np.ndarray:
+    """P(risky | the start's joint actions (..., n))."""
+    return 1.0 / (1.0 + np.exp(-SLOPE * np.asarray(a_start, np.float64).mean(-1)))
 
 
 def random_value(kind: str, n: int) -> float:
-    """Expected return of the uniform-random policy: the start's mean action is positive
-    with probability 1/2, and E[d] = 1/4, E[d_i d_j] = 1/16 for independent uniform a."""
+    """Expected return of the uniform-random policy: P(risky) is 1/2 by symmetry of the
+    mean action, and E[d] = 1/4, E[d_i d_j] = 1/16 for independent uniform a."""
     if kind == "covered":
         risky = 0.0
     else:
@@ -119,7 +127,8 @@ class ParCoverageEnv:
         a = np.clip(a, -1.0, 1.0)
         if self.pos == 0:
             r, done = 0.0, False
-            self.pos = POSITIONS.index("risky" if a.mean() > 0 else "safe")
+            risky = self._rng.random() < float(p_risky(a))
+            self.pos = POSITIONS.index("risky" if risky else "safe")
         else:
             r = SAFE if POSITIONS[self.pos] == "safe" else float(
                 risky_reward(self.kinds[self.kind], a))
@@ -209,19 +218,18 @@ class ParCoverageTask(Task):
         return o
 
     def exact_values(self, act: Callable[[np.ndarray], np.ndarray]) -> dict[str, float]:
-        """The exact return of the deterministic joint policy ``act`` (obs (B, n, O) ->
-        actions (B, n, 1)) per kind, and their mean (episodes draw kinds uniformly)."""
+        """The exact expected return of the deterministic joint policy ``act`` (obs
+        (B, n, O) -> actions (B, n, 1)) per kind, and their mean (episodes draw kinds
+        uniformly): P(risky) from the start's actions times the risky reward of the
+        policy's actions there, plus the rest times SAFE."""
         P = len(POSITIONS)
         obs = np.stack([np.repeat(self.observation(k, p)[None], self.n, 0)
                         for k in self.kinds for p in POSITIONS])
         a = np.clip(np.asarray(act(obs), np.float64)[..., 0], -1, 1)  # (K*P, n)
         out = {}
         for i, k in enumerate(self.kinds):
-            start = a[i * P]
-            if start.mean() > 0:
-                out[k] = float(risky_reward(k, a[i * P + 2]))
-            else:
-                out[k] = SAFE
+            p = float(p_risky(a[i * P]))
+            out[k] = p * float(risky_reward(k, a[i * P + 2])) + (1 - p) * SAFE
         out["mean"] = float(np.mean([out[k] for k in self.kinds]))
         return out
 

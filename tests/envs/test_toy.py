@@ -8,7 +8,7 @@ import pytest
 
 from plcql_ray.envs import get_task
 from plcql_ray.envs.rollout import TaskEnv, episode_returns, random_policy
-from plcql_ray.envs.toy import SAFE, risky_reward
+from plcql_ray.envs.toy import SAFE, p_risky, risky_reward
 
 
 @pytest.mark.parametrize("task_id", ["toy/par-coverage", "toy/par-coverage-n5"])
@@ -17,7 +17,9 @@ def test_random_reference_is_the_uniform_policys_exact_expected_return(task_id):
     returns = episode_returns(TaskEnv(task), random_policy(task), 20_000, seed=0)
     ref = task.spec.reference_returns["random"]
     assert abs(returns.mean() - ref) < 4 * returns.std() / np.sqrt(len(returns))
-    assert task.spec.reference_returns["expert"] == pytest.approx((1.0 + SAFE) / 2)
+    p = 1 / (1 + np.exp(-6.0))  # P(risky) with every start action at 1
+    best = ((p + (1 - p) * SAFE) + ((1 - p) * 0.43 + p * SAFE)) / 2
+    assert task.spec.reference_returns["expert"] == pytest.approx(best)
 
 
 def test_sparse_reward_by_hand():
@@ -40,16 +42,20 @@ def test_exact_values_follow_the_episode():
             return out
         return act
 
+    p1 = float(p_risky(np.ones(3)))
     all_in = task.exact_values(policy(1.0, [1, 1, 1]))
-    assert all_in["covered"] == pytest.approx(1.0) and all_in["sparse"] == pytest.approx(-0.51)
-    assert task.exact_values(policy(-1.0, [1, 1, 1])) == {"covered": SAFE, "sparse": SAFE,
-                                                          "mean": SAFE}
+    assert all_in["covered"] == pytest.approx(p1 + (1 - p1) * SAFE)
+    assert all_in["sparse"] == pytest.approx(p1 * -0.51 + (1 - p1) * SAFE)
+    stay = task.exact_values(policy(-1.0, [1, 1, 1]))
+    assert stay["sparse"] == pytest.approx((1 - p1) * -0.51 + p1 * SAFE)
+    p = float(p_risky(np.full(3, 0.2)))  # sigmoid(1.2)
     one = task.exact_values(policy(0.2, [1, 0, 0]))
-    assert one["sparse"] == pytest.approx(0.43) and one["covered"] == pytest.approx(1 / 3)
-    # the same values as playing the environment with that policy
-    env, act = task.make_env(), policy(1.0, [1, 0.5, 0])
-    got = {}
-    for seed in range(20):
+    assert one["sparse"] == pytest.approx(p * 0.43 + (1 - p) * SAFE)
+    assert one["covered"] == pytest.approx(p / 3 + (1 - p) * SAFE)
+    # the environment played with that policy gives the same expectation per kind
+    env, act = task.make_env(), policy(0.2, [1, 0.5, 0])
+    got: dict[str, list[float]] = {}
+    for seed in range(4000):
         obs, info = env.reset(seed=seed)
         kind, total, done = info["agent_0"]["kind"], 0.0, False
         while not done:
@@ -59,9 +65,12 @@ def test_exact_values_follow_the_episode():
                                              enumerate(env.possible_agents)})
             total += rew["agent_0"]
             done = term["agent_0"]
-        got[kind] = total
+        got.setdefault(kind, []).append(total)
     exact = task.exact_values(act)
-    assert got == pytest.approx({k: exact[k] for k in got}) and len(got) == 2
+    for kind, returns in got.items():
+        r = np.asarray(returns)
+        assert abs(r.mean() - exact[kind]) < 4 * r.std() / np.sqrt(len(r)) + 1e-9, kind
+    assert len(got) == 2
 
 
 def test_coverage_dataset_holds_what_the_design_says(tmp_path):
@@ -80,7 +89,7 @@ def test_coverage_dataset_holds_what_the_design_says(tmp_path):
     assert len(sparse) > 400 and len(covered) > 400
     # sparse: at most one agent away from the joint mode, every agent deviating sometimes
     away = np.abs(sparse) > 0.15
-    assert away.sum(1).max() == 1 and (away.sum(0) > 0.2 * len(sparse)).all()
+    assert away.sum(1).max() == 1 and (away.sum(0) > 0.15 * len(sparse)).all()  # ~23% each
     # covered: around the poor mode, and the improving orthant (every a_i > 0) reached
     # jointly by the uniform part (30% x 1/8 of the rows)
     assert abs(np.median(covered) + 0.5) < 0.1

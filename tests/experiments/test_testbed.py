@@ -44,8 +44,9 @@ def chooses_per_state(final, n: int = 3) -> bool:
 
 def test_premise_k1_wins_in_sparse_states_and_kn_in_covered_ones(finals):
     k1, kn = finals["k1"]["values"], finals["kn"]["values"]
-    assert k1["sparse"] == pytest.approx(0.5) and kn["sparse"] < 0.0  # the trap
-    assert kn["covered"] > 0.95 and k1["covered"] == pytest.approx(0.5)  # safe, not the corner
+    # the start's actors lean to the side their critic values (P(risky) is smooth in them)
+    assert k1["sparse"] == pytest.approx(0.5, abs=0.05) and kn["sparse"] < 0.0  # the trap
+    assert kn["covered"] > 0.95 and k1["covered"] == pytest.approx(0.5, abs=0.05)  # safe
 
 
 def test_the_papers_reward_collapses_pi_par_to_k_equals_n(finals):
@@ -62,7 +63,7 @@ def test_the_papers_reward_collapses_pi_par_to_k_equals_n(finals):
 def test_the_lower_confidence_reward_chooses_per_state_and_forced_k_does_not(finals):
     assert chooses_per_state(finals["lcb"])
     v = finals["lcb"]["values"]
-    assert v["sparse"] == pytest.approx(0.5) and v["covered"] > 0.95
+    assert v["sparse"] == pytest.approx(0.5, abs=0.05) and v["covered"] > 0.95
     assert v["mean"] > max(finals["k1"]["values"]["mean"], finals["kn"]["values"]["mean"])
     # the property fails for a PAR policy forced to either end
     assert not chooses_per_state(finals["kn"]) and not chooses_per_state(finals["k1"])
