@@ -4,9 +4,10 @@ depends on the state (docs/par-testbed.md).
 Episodes are two steps. At *start* the team's joint action chooses where to go: to a
 *risky* state with probability sigmoid(SLOPE x mean action), else to a *safe* one whose
 reward is ``SAFE`` whatever the agents do (smooth, so that the start's actors follow the
-critic's gradient to whichever side it values more, and can come back). The step in the second state pays its reward and ends
-the episode. Each episode has a *kind*, drawn at reset and seen by every agent (one-hot
-with the position); the kinds differ only in the risky state:
+critic's gradient to whichever side it values more, and can come back). The step in the
+second state pays its reward and ends the episode. Each episode has a *kind*, drawn at
+reset and seen by every agent (one-hot with the position); the kinds differ only in the
+risky state:
 
 - ``covered``: r = mean_i a_i. The data's joint actions spread around a poor mode
   (a_i = -0.5) and reach the good corner (every a_i = 1, r = 1 > SAFE) only together, so
