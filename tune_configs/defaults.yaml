@@ -21,6 +21,7 @@ training:
   actor_reg_on: tanh  # "tanh": CFCQL's (bounded); "pre-tanh": unbounded, no saturation
   actor_entropy: 0.01  # discrete actors: entropy bonus beta
   actor_bc: null  # behaviour-regularised actor (TD3+BC's, alpha = 1 / actor_bc); 0: the paper's; null: the variant's (0; ma-td3bc 0.4)
+  critic_bootstrap: 0.0  # each Q member's TD loss on its own Bernoulli(p) share of the batch; 0: every row (Algorithm 1)
   max_grad_norm: 0.5  # clip critic (ensemble) and each actor's grad norm
   input_norm: dataset  # "dataset": fixed mean/std of states, obs, actions; "none"
   reward_scale: null  # training reward x this; None: the task's CFCQL scale
@@ -33,7 +34,8 @@ training:
   lse_temperature: 1.0  # temperature of the logsumexp
   cf_weights: null  # lambda_i per agent; None -> uniform 1/n
   temperature: 1.0  # T in w = sigmoid(-u_Q T) + 0.5 (CQL's LSE one: lse_temperature)
-  bandit_reward: paper  # "paper": w Q_1; "sign-aware": Q_1 - |Q_1| (1 - w)
+  bandit_reward: paper  # "paper": w Q_1; "sign-aware": Q_1 - |Q_1| (1 - w); "lower-confidence": mean_E Q - lcb_beta std_E Q
+  lcb_beta: 30.0  # lower-confidence only: ensemble standard deviations subtracted
   par_lr: 0.0003  # Adam learning rate of PAR policy and value baseline
   ppo_clip: 0.2  # PPO clip epsilon
   ppo_epochs: 4  # PPO passes over each batch
