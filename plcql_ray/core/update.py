@@ -165,7 +165,9 @@ class PLCQLUpdater:
             r_par = L.bandit_reward(q_next_online[0], u, cfg.temperature,
                                     weighted=cfg.spec.uncertainty_weight,
                                     form=cfg.bandit_reward,
-                                    q_mean=q_next_online.mean(dim=0), beta=cfg.lcb_beta)
+                                    q_mean=q_next_online.mean(dim=0)
+                                    if cfg.bandit_reward == "lower-confidence" else None,
+                                    beta=cfg.lcb_beta)
 
         # (4) delayed actor step; then all targets move once -------------------------------
         actor_loss, actor_norm, saturation = nan, nan, nan
