@@ -34,8 +34,10 @@ training:
   lse_temperature: 1.0  # temperature of the logsumexp
   cf_weights: null  # lambda_i per agent; None -> uniform 1/n
   temperature: 1.0  # T in w = sigmoid(-u_Q T) + 0.5 (CQL's LSE one: lse_temperature)
-  bandit_reward: paper  # "paper": w Q_1; "sign-aware": Q_1 - |Q_1| (1 - w); "lower-confidence": mean_E Q - lcb_beta std_E Q
+  bandit_reward: paper  # "paper": w Q_1; "sign-aware": Q_1 - |Q_1| (1 - w); "lower-confidence": mean_E Q - lcb_beta std_E Q; "coverage-priced": mean_E Q - coverage_price x novelty
   lcb_beta: 30.0  # lower-confidence only: ensemble standard deviations subtracted
+  coverage_price: 0.1  # coverage-priced only: value per unit of relative novelty
+  par_warmup: null  # updates before the PAR policy's first PPO step; null: 0, or 750 under coverage-priced
   par_lr: 0.0003  # Adam learning rate of PAR policy and value baseline
   ppo_clip: 0.2  # PPO clip epsilon
   ppo_epochs: 4  # PPO passes over each batch

@@ -101,6 +101,8 @@ class PLCQLConfig(AlgorithmConfig):
         temperature=NotProvided,
         bandit_reward=NotProvided,
         lcb_beta=NotProvided,
+        coverage_price=NotProvided,
+        par_warmup=NotProvided,
         critic_bootstrap=NotProvided,
         par_lr=NotProvided,
         ppo_clip=NotProvided,
@@ -153,8 +155,12 @@ class PLCQLConfig(AlgorithmConfig):
             cf_weights: lambda_i per agent; None -> uniform 1/n
             temperature: T in w = sigmoid(-u_Q T) + 0.5 (CQL's LSE one: lse_temperature)
             bandit_reward: "paper": w Q_1; "sign-aware": Q_1 - |Q_1| (1 - w);
-                "lower-confidence": mean_E Q - lcb_beta x std_E Q
+                "lower-confidence": mean_E Q - lcb_beta x std_E Q; "coverage-priced":
+                mean_E Q - coverage_price x the target's novelty (docs/par-testbed.md)
             lcb_beta: lower-confidence only: ensemble standard deviations subtracted
+            coverage_price: coverage-priced only: value per unit of relative novelty
+            par_warmup: updates before the PAR policy's first PPO step (None: 0, or 750
+                under coverage-priced)
             critic_bootstrap: each Q member's TD loss over its own Bernoulli(p) share of
                 the batch (0: every row, Algorithm 1)
             par_lr: Adam learning rate of PAR policy and value baseline

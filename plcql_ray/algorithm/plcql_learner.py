@@ -3,6 +3,7 @@
 OPTIMIZER_CRITIC = "critic"
 OPTIMIZER_ACTOR = "actor"
 OPTIMIZER_PAR = "par"
+OPTIMIZER_COVERAGE = "coverage"  # only with bandit_reward: coverage-priced
 
 # metrics logged by the learner (prefixes as in core.UpdateResult.metrics)
 PERF_UPDATES_PER_S = "perf/updates_per_s"

@@ -94,8 +94,14 @@ class CoreConfig:
     # --- PAR policy (contextual bandit, PPO) ---
     temperature: float = 1.0  # T in w = sigmoid(-u_Q T) + 0.5 (CQL's LSE one: lse_temperature)
     bandit_reward: str = "paper"  # "paper": w Q_1; "sign-aware": Q_1 - |Q_1| (1 - w);
-    # "lower-confidence": mean_E Q - lcb_beta x std_E Q (docs/par-testbed.md)
+    # "lower-confidence": mean_E Q - lcb_beta x std_E Q; "coverage-priced": mean_E Q -
+    # coverage_price x the joint action's distance from the data (docs/par-testbed.md)
     lcb_beta: float = 30.0  # lower-confidence only: ensemble standard deviations subtracted
+    coverage_price: float = 0.1  # coverage-priced only: value per unit of relative novelty
+    # updates before the PAR policy's first PPO step (pi_par stays at its near-uniform
+    # start meanwhile); None: 0, or 750 under coverage-priced, whose coverage model must
+    # learn the data before its novelty means anything
+    par_warmup: int | None = None
     par_lr: float = 3e-4  # Adam learning rate of PAR policy and value baseline
     ppo_clip: float = 0.2  # PPO clip epsilon
     ppo_epochs: int = 4  # PPO passes over each batch
@@ -125,6 +131,19 @@ class CoreConfig:
         return self.spec.par_policy
 
     @property
+    def par_warmup_updates(self) -> int:
+        """``par_warmup`` resolved: 0 for the paper's reward forms, 750 for coverage-priced
+        (the best of 0, 500, 750 and 1,000 on the PAR testbed, docs/par-testbed.md)."""
+        if self.par_warmup is not None:
+            return int(self.par_warmup)
+        return 750 if self.bandit_reward == "coverage-priced" else 0
+
+    @property
+    def uses_coverage_model(self) -> bool:
+        """Whether the learner trains a ``CoverageModel`` (the coverage-priced reward)."""
+        return self.uses_par_policy and self.bandit_reward == "coverage-priced"
+
+    @property
     def bc_weight(self) -> float:
         """The actor's behaviour-cloning weight (``actor_bc``, or the variant's)."""
         return self.spec.actor_bc if self.actor_bc is None else float(self.actor_bc)
@@ -139,7 +158,8 @@ class CoreConfig:
         choices = {"target_update": ("with-actor", "every-step"),
                    "actor_reg_on": ("tanh", "pre-tanh"),
                    "input_norm": ("dataset", "batch", "none"),
-                   "bandit_reward": ("paper", "sign-aware", "lower-confidence"),
+                   "bandit_reward": ("paper", "sign-aware", "lower-confidence",
+                                     "coverage-priced"),
                    "state_source": (None, "obs", "env")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -175,6 +195,10 @@ class CoreConfig:
                               f"got {self.critic_bootstrap}")
         if self.lcb_beta < 0:
             raise ConfigError(f"lcb_beta: must be >= 0, got {self.lcb_beta}")
+        if self.par_warmup is not None and self.par_warmup < 0:
+            raise ConfigError(f"par_warmup: must be >= 0 updates or null, got {self.par_warmup}")
+        if not self.coverage_price >= 0:
+            raise ConfigError(f"coverage_price: must be >= 0, got {self.coverage_price}")
         if self.bandit_reward == "lower-confidence" and self.ensemble < 2 and \
                 self.uses_par_policy:
             raise ConfigError("bandit_reward lower-confidence: needs an ensemble "

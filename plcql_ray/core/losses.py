@@ -256,7 +256,8 @@ def uncertainty_weight(u: torch.Tensor, temperature: float) -> torch.Tensor:
 
 def bandit_reward(q1_next: torch.Tensor, u: torch.Tensor, temperature: float,
                   weighted: bool = True, form: str = "paper",
-                  q_mean: torch.Tensor | None = None, beta: float = 0.0) -> torch.Tensor:
+                  q_mean: torch.Tensor | None = None, beta: float = 0.0,
+                  novelty: torch.Tensor | None = None, price: float = 0.0) -> torch.Tensor:
     """[PLCQL Alg. 1 l.14] the PAR policy's reward; ``weighted=False`` is the w = 1 ablation.
 
     ``paper``: r = w Q_1(s', a'(k)). With w in (0.5, 1.5) this shrinks |Q_1| under
@@ -266,7 +267,15 @@ def bandit_reward(q1_next: torch.Tensor, u: torch.Tensor, temperature: float,
     ``lower-confidence``: r = mean_E Q(s', a'(k)) - beta u, the ensemble's lower
     confidence bound on the target's value (``q_mean``: the ensemble mean; u its standard
     deviation; no w, no temperature; docs/par-testbed.md).
+    ``coverage-priced``: r = mean_E Q(s', a'(k)) - price nu(s', a'(k)), ``novelty`` nu the
+    joint action's distillation error relative to the data batch's (``CoverageModel``):
+    the target's value less a price for leaving the data (docs/par-testbed.md).
     """
+    if form == "coverage-priced":
+        if q_mean is None or novelty is None:
+            raise ValueError("bandit_reward coverage-priced: needs the ensemble mean and "
+                             "the novelty")
+        return (q_mean - price * novelty).detach()
     if form == "lower-confidence":
         if q_mean is None:
             raise ValueError("bandit_reward lower-confidence: needs the ensemble mean")
@@ -279,9 +288,16 @@ def bandit_reward(q1_next: torch.Tensor, u: torch.Tensor, temperature: float,
     elif form == "sign-aware":
         r = q1_next - q1_next.abs() * (1.0 - w)
     else:
-        raise ValueError("bandit_reward: expected 'paper', 'sign-aware' or 'lower-confidence', "
-                         f"got {form!r}")
+        raise ValueError("bandit_reward: expected 'paper', 'sign-aware', 'lower-confidence' "
+                         f"or 'coverage-priced', got {form!r}")
     return r.detach()
+
+
+def relative_novelty(err_next: torch.Tensor, err_data: torch.Tensor,
+                     eps: float = 1e-8) -> torch.Tensor:
+    """nu = err(s', a'(k)) / mean_b err(s_b, a_b): a target's distillation error in units
+    of the data batch's (about 1 inside the data, growing away from it)."""
+    return err_next / err_data.mean().clamp_min(eps)
 
 
 def normalise_advantage(adv: torch.Tensor, mask: torch.Tensor | None = None,

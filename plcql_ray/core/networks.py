@@ -612,6 +612,52 @@ class PARPolicy(nn.Module):
         return self.state_norm(s)
 
 
+class CoverageModel(nn.Module):
+    """How far a joint input (s, a) lies from the dataset: random network distillation.
+
+    A frozen, randomly initialised network ``g`` and a trained one ``f`` of the same shape
+    map the normalised ``[s, a_1, ..., a_n]`` to ``features`` outputs; ``f`` is fitted to
+    ``g`` on the dataset's (s, a) only (``error(s, a).mean()`` is its loss). Where the
+    data is dense the two agree; away from it, where ``f`` never saw ``g``, they do not, so
+    ``error`` grows with the joint action's distance from the data at that state, whatever
+    the critic's ensemble does there (``bandit_reward: coverage-priced``,
+    docs/par-testbed.md). ``g``'s weights are buffers: no optimiser touches them and they
+    travel with every state dict.
+    """
+
+    def __init__(self, state_dim: int, n_agents: int, act_dim: int,
+                 hidden: tuple[int, ...] = (64, 64), features: int = 16):
+        super().__init__()
+        self.state_norm = InputNorm(state_dim)
+        self.action_norm = InputNorm(n_agents, act_dim)
+        in_dim = state_dim + n_agents * act_dim
+        self.predictor = _relu_mlp(in_dim, hidden, features)
+        target = _relu_mlp(in_dim, hidden, features)
+        for mod in target.modules():  # parameters -> buffers: fixed, but saved and moved
+            for name, p in list(mod._parameters.items()):
+                del mod._parameters[name]
+                mod.register_buffer(name, p.detach().clone())
+        self.target = target
+
+    def _x(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.state_norm(s), self.action_norm(a).reshape(a.shape[0], -1)], -1)
+
+    def error(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Squared distillation error per row (mean over the features): s (B, S),
+        a (B, n, A) encoded as the critic reads it -> (B,)."""
+        x = self._x(s, a)
+        return (self.predictor(x) - self.target(x)).pow(2).mean(-1)
+
+
+def _relu_mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
+    dims = [in_dim, *hidden]
+    layers: list[nn.Module] = []
+    for a, b in zip(dims[:-1], dims[1:]):
+        layers += [nn.Linear(a, b), nn.ReLU()]
+    layers.append(nn.Linear(dims[-1], out_dim))
+    return nn.Sequential(*layers)
+
+
 class PLCQLNetworks(nn.Module):
     """All networks of one learner (also what the RLModule wraps)."""
 
@@ -627,6 +673,10 @@ class PLCQLNetworks(nn.Module):
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.par = PARPolicy(spec.state_dim, spec.n_agents, tuple(cfg.par_hidden))
+        # built last, so the other networks' initialisation is the same with or without it
+        self.coverage = CoverageModel(spec.state_dim, spec.n_agents, spec.critic_action_dim,
+                                      tuple(cfg.critic_hidden)) \
+            if cfg.uses_coverage_model else None
 
     def set_input_stats(self, stats: Mapping[str, Any]) -> None:
         """Dataset statistics for the inputs (``input_norm: dataset``): ``state_mean`` /
@@ -635,12 +685,13 @@ class PLCQLNetworks(nn.Module):
         ``actions_std`` (n, A) for the critic's action input, as CFCQL's input BatchNorm
         covers the whole critic input; targets get the same. Stored as buffers, so they
         travel with every state dict."""
-        for m in (self.critic, self.critic_target, self.par):
+        extra = [] if self.coverage is None else [self.coverage]
+        for m in (self.critic, self.critic_target, self.par, *extra):
             m.state_norm.set(stats["state_mean"], stats["state_std"])
         for m in (self.actor, self.actor_target):
             m.net.obs_norm.set(stats["obs_mean"], stats["obs_std"])
         if "actions_mean" in stats and not self.spec.discrete:  # the critic's action input
-            for m in (self.critic, self.critic_target):
+            for m in (self.critic, self.critic_target, *extra):
                 m.action_norm.set(stats["actions_mean"], stats["actions_std"])
 
     def input_stats(self) -> dict[str, torch.Tensor]:

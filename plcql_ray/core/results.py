@@ -45,6 +45,7 @@ class ParPhase:
     r_par: torch.Tensor  # mean bandit reward
     w: torch.Tensor  # mean uncertainty weight
     used: bool = False  # whether a PAR policy was trained (its PPO values are defined)
+    novelty: torch.Tensor | None = None  # coverage-priced: mean relative novelty of a'(k)
 
 
 @dataclass(frozen=True)
@@ -93,6 +94,8 @@ class UpdateResult:
         names += [f"par/k_frac_{i + 1}" for i in range(n)]
         if self.target.u_per_k is not None:
             names += [f"spacql/u_k{i + 1}" for i in range(n)]
+        if self.par.novelty is not None:
+            names.append("par/novelty")
         return names
 
     def metric_vector(self) -> torch.Tensor:
@@ -107,6 +110,8 @@ class UpdateResult:
         parts = [scalars, t.k_hist.float()]
         if t.u_per_k is not None:
             parts.append(t.u_per_k.float())
+        if p.novelty is not None:
+            parts.append(p.novelty.float().reshape(1))
         return torch.cat(parts)
 
     def checked_vector(self) -> torch.Tensor:

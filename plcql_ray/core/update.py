@@ -53,16 +53,26 @@ class ParTarget(NamedTuple):
     spacql_u: torch.Tensor | None = None  # (n, B) SPaCQL's target uncertainty u_k
 
 
-def make_optimizers(nets: PLCQLNetworks, cfg: CoreConfig
-                    ) -> tuple[torch.optim.Optimizer, torch.optim.Optimizer, torch.optim.Optimizer]:
-    """One Adam per network group: critic ensemble, actors, PAR policy + value.
+def make_optimizers(nets: PLCQLNetworks, cfg: CoreConfig) -> tuple[torch.optim.Optimizer, ...]:
+    """One Adam per network group: critic ensemble, actors, PAR policy + value, and the
+    coverage model where the reward uses one (``coverage_optimizer``).
 
     ``foreach=True``: one multi-tensor kernel per Adam step instead of a loop over the
     parameters (not torch's default on CPU).
     """
-    return (torch.optim.Adam(nets.critic.parameters(), lr=cfg.critic_lr, foreach=True),
+    opts = (torch.optim.Adam(nets.critic.parameters(), lr=cfg.critic_lr, foreach=True),
             torch.optim.Adam(nets.actor.parameters(), lr=cfg.actor_lr, foreach=True),
             torch.optim.Adam(nets.par.parameters(), lr=cfg.par_lr, foreach=True))
+    cov = coverage_optimizer(nets, cfg)
+    return opts if cov is None else (*opts, cov)
+
+
+def coverage_optimizer(nets: PLCQLNetworks, cfg: CoreConfig) -> torch.optim.Optimizer | None:
+    """The coverage model's Adam (the critic's learning rate), or None without one."""
+    if nets.coverage is None:
+        return None
+    return torch.optim.Adam(nets.coverage.predictor.parameters(), lr=cfg.critic_lr,
+                            foreach=True)
 
 
 def _polyak(target: nn.Module, online: nn.Module, tau: float) -> None:
@@ -97,7 +107,9 @@ class PLCQLUpdater:
         self.nets = nets.to(self.device)
         if optimizers is None:
             optimizers = make_optimizers(self.nets, cfg)
-        self.critic_opt, self.actor_opt, self.par_opt = optimizers
+        self.critic_opt, self.actor_opt, self.par_opt = optimizers[:3]
+        self.coverage_opt = optimizers[3] if len(optimizers) > 3 else \
+            coverage_optimizer(self.nets, cfg)
         self.gen = torch.Generator(device=self.device)
         self.gen.manual_seed(seed)
         self.grad_hook = grad_hook
@@ -162,12 +174,15 @@ class PLCQLUpdater:
             u = q_next_online.std(dim=0, unbiased=False) if cfg.ensemble > 1 else \
                 torch.zeros(B, device=self.device)
             w = L.uncertainty_weight(u, cfg.temperature)
+        novelty = self.coverage_step(b, a_enc, a_next) if nets.coverage is not None else None
+        with torch.no_grad():
             r_par = L.bandit_reward(q_next_online[0], u, cfg.temperature,
                                     weighted=cfg.spec.uncertainty_weight,
                                     form=cfg.bandit_reward,
-                                    q_mean=q_next_online.mean(dim=0)
-                                    if cfg.bandit_reward == "lower-confidence" else None,
-                                    beta=cfg.lcb_beta)
+                                    q_mean=q_next_online.mean(dim=0) if cfg.bandit_reward
+                                    in ("lower-confidence", "coverage-priced") else None,
+                                    beta=cfg.lcb_beta, novelty=novelty,
+                                    price=cfg.coverage_price)
 
         # (4) delayed actor step; then all targets move once -------------------------------
         actor_loss, actor_norm, saturation = nan, nan, nan
@@ -182,7 +197,8 @@ class PLCQLUpdater:
 
         # (5) PAR policy: PPO on the contextual bandit ------------------------------------
         pg_loss = v_loss = clip_frac = nan
-        if cfg.uses_par_policy:
+        par_trained = cfg.uses_par_policy and self.num_updates >= cfg.par_warmup_updates
+        if par_trained:
             pg_loss, v_loss, clip_frac = par_ppo_update(
                 nets.par, self.par_opt, b.next_state, k, logp_old, r_par, b.has_next, cfg,
                 step=lambda: self._step(self.par_opt, list(nets.par.parameters()), "par"),
@@ -219,13 +235,26 @@ class PLCQLUpdater:
                 par=ParPhase(policy_loss=pg_loss.detach(), value_loss=v_loss.detach(),
                              entropy=par_ent, clip_frac=clip_frac.detach(),
                              expected_k=expected_k, u_q=u_mean, r_par=r_par.mean(),
-                             w=w.mean(), used=cfg.uses_par_policy),
+                             w=w.mean(), used=par_trained,
+                             novelty=None if novelty is None else novelty.mean()),
                 target=TargetPhase(
                     mean_k=k_used.mean(), k_hist=hist, evals_per_transition=tgt.target_evals,
                     u_per_k=None if tgt.spacql_u is None else tgt.spacql_u.mean(1)),
             )
         self.num_updates += 1
         return res
+
+    def coverage_step(self, b: Batch, a_enc: torch.Tensor, a_next: torch.Tensor
+                      ) -> torch.Tensor:
+        """One step of the coverage model on the batch's (s, a), then the relative novelty
+        (B,) of the targets' (s', a'(k)) under the updated model (``coverage-priced``)."""
+        cov = self.nets.coverage
+        self.coverage_opt.zero_grad(set_to_none=True)
+        err_data = cov.error(b.state, a_enc)  # (B,)
+        err_data.mean().backward()
+        self._step(self.coverage_opt, list(cov.predictor.parameters()), "coverage")
+        with torch.no_grad():
+            return L.relative_novelty(cov.error(b.next_state, a_next), err_data.detach())
 
     def _bc_update(self, b: Batch) -> UpdateResult:
         """Variant ``bc``: every update one actor step on behaviour cloning of each agent's
@@ -323,7 +352,8 @@ class PLCQLUpdater:
             norm = nn.utils.clip_grad_norm_(params, limit, foreach=True)
         elif group == "actor":
             norm = clip_grad_norm_per_group(params, max_norm)  # each agent's actor (CFCQL)
-        else:  # the PAR policy and its value baseline: PPO's step, unclipped
+        else:  # the PAR policy and its value baseline (PPO's step), the coverage model:
+            # unclipped
             norm = torch.zeros((), device=self.device)
         opt.step()
         return norm.detach()
@@ -395,6 +425,8 @@ class PLCQLUpdater:
             "critic_opt": self.critic_opt.state_dict(),
             "actor_opt": self.actor_opt.state_dict(),
             "par_opt": self.par_opt.state_dict(),
+            **({} if self.coverage_opt is None else
+               {"coverage_opt": self.coverage_opt.state_dict()}),
             "rng": self.gen.get_state(),
             "num_updates": self.num_updates,
             "config": self.cfg.to_dict(),
@@ -406,6 +438,8 @@ class PLCQLUpdater:
         self.critic_opt.load_state_dict(state["critic_opt"])
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.par_opt.load_state_dict(state["par_opt"])
+        if self.coverage_opt is not None:
+            self.coverage_opt.load_state_dict(state["coverage_opt"])
         self.gen.set_state(state["rng"].cpu() if hasattr(state["rng"], "cpu") else state["rng"])
         self.num_updates = int(state["num_updates"])
         if state.get("speed") and "auto" in (self.cfg.penalty_precision, self.cfg.compile):

@@ -1,7 +1,7 @@
 """The PAR testbed's findings, kept as tests (docs/par-testbed.md; the 10-seed figures are
 in docs/results/studies/par_testbed.md): the premise (k = 1 is right in sparse states,
 k = n in covered ones), Algorithm 1's reward collapsing pi_par to k = n, and the
-lower-confidence reward choosing per state. One seed each, the grid's settings."""
+coverage-priced reward choosing per state. One seed each, the grid's settings."""
 
 from __future__ import annotations
 
@@ -26,8 +26,8 @@ def finals(dataset):
     """The final evaluation of each variant (seed 0)."""
     variants = {"k1": {"variant": "fixed-k", "k": 1}, "kn": {"variant": "k-n"},
                 "paper": {"variant": "plcql", "temperature": 1.0},
-                "lcb": {"variant": "plcql", "bandit_reward": "lower-confidence",
-                        "lcb_beta": 30.0}}
+                "coverage": {"variant": "plcql", "bandit_reward": "coverage-priced",
+                             "coverage_price": 0.1}}
     out = {}
     for name, v in variants.items():
         *_, last = run_trial(TASK, dataset, {**BASE, **v}, 0, UPDATES, UPDATES // 2,
@@ -66,12 +66,12 @@ def test_forced_k_fails_the_choice_property(finals):
     assert not chooses_per_state(finals["kn"]) and not chooses_per_state(finals["k1"])
 
 
-@pytest.mark.xfail(strict=True, reason="the lower-confidence reward does not yet choose per "
-                   "state reliably: the ensemble's spread grows out of the data too little "
-                   "and not in every seed (docs/par-testbed.md); seed 0 ends at k = n in "
-                   "the sparse state. Passes once a reward (or a critic) makes it choose")
-def test_the_lower_confidence_reward_chooses_per_state(finals):
-    assert chooses_per_state(finals["lcb"])
-    v = finals["lcb"]["values"]
-    assert v["sparse"] == pytest.approx(0.5, abs=0.05) and v["covered"] > 0.95
-    assert v["mean"] > max(finals["k1"]["values"]["mean"], finals["kn"]["values"]["mean"])
+def test_the_coverage_priced_reward_chooses_per_state_and_beats_both_fixed_k(finals):
+    """Item 4: pi_par picks k = n where the policy's joint action is in the data and
+    k = 1 where it is not, and the actors' exact value beats fixed k = 1 and k = n."""
+    f = finals["coverage"]
+    assert chooses_per_state(f)
+    v = finals["coverage"]["values"]
+    assert v["covered"] > 0.9  # it takes the covered corner, which k = 1 cannot see
+    assert v["sparse"] > 0.0  # and does not walk into the trap k = n walks into
+    assert v["mean"] > max(finals["k1"]["values"]["mean"], finals["kn"]["values"]["mean"]) + 0.05

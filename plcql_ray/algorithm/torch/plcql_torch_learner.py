@@ -49,7 +49,7 @@ class PLCQLTorchLearner(TorchLearner):
             grad_hook=self._allreduce_grads if self._world > 1 else None,
             nets=module.nets,
             optimizers=tuple(self.get_optimizer(DEFAULT_MODULE_ID, n)
-                             for n in (K.OPTIMIZER_CRITIC, K.OPTIMIZER_ACTOR, K.OPTIMIZER_PAR)),
+                             for n in self._optimizer_names(module.nets)),
         )
         self._buffer: DeviceBuffer | None = None
         # speed settings ("auto": probe + a short measurement, compiling where tried) are
@@ -69,13 +69,21 @@ class PLCQLTorchLearner(TorchLearner):
     def configure_optimizers_for_module(self, module_id, config=None) -> None:
         module = self._module[module_id]
         nets, cfg = module.nets, module.core_config
-        for name, net, lr in ((K.OPTIMIZER_CRITIC, nets.critic, cfg.critic_lr),
-                              (K.OPTIMIZER_ACTOR, nets.actor, cfg.actor_lr),
-                              (K.OPTIMIZER_PAR, nets.par, cfg.par_lr)):
+        groups = [(K.OPTIMIZER_CRITIC, nets.critic, cfg.critic_lr),
+                  (K.OPTIMIZER_ACTOR, nets.actor, cfg.actor_lr),
+                  (K.OPTIMIZER_PAR, nets.par, cfg.par_lr)]
+        if nets.coverage is not None:  # the coverage-priced reward's model
+            groups.append((K.OPTIMIZER_COVERAGE, nets.coverage.predictor, cfg.critic_lr))
+        for name, net, lr in groups:
             params = list(net.parameters())
             self.register_optimizer(module_id=module_id, optimizer_name=name,
                                     optimizer=torch.optim.Adam(params, lr=lr, foreach=True),
                                     params=params, lr_or_lr_schedule=lr)
+
+    @staticmethod
+    def _optimizer_names(nets) -> tuple[str, ...]:
+        names = (K.OPTIMIZER_CRITIC, K.OPTIMIZER_ACTOR, K.OPTIMIZER_PAR)
+        return names if nets.coverage is None else (*names, K.OPTIMIZER_COVERAGE)
 
     def _make_modules_ddp_if_necessary(self) -> None:
         """No DDP wrapper: core.update has several backward passes per step (critic,
