@@ -1,0 +1,25 @@
+# "A PAR policy that chooses", item 6, on tag-omar medium (Table 2's cell with the
+# largest gap to its data after expert):
+# PLCQL with Algorithm 1's reward and with the coverage-priced one (docs/par-testbed.md),
+# fixed k = 1, k = n and w = 1, each with the paper's actor and with the
+# behaviour-regularised one (actor_bc 0.4), 5 seeds, E[k | s'] beside every score.
+# Settings as experiments/paper/table2_mpe.yaml's for this cell (CFCQL's alpha 0.6, lr
+# 0.001). The coverage price is in the critic's units (the testbed's 0.1); tag's Q values are of
+# order 1-10, so a price sweep belongs beside this grid if the reward picks one end.
+name: par_choice_tag_omar_medium
+protocol: small
+seeds: [0, 1, 2, 3, 4]
+training: {input_norm: batch, critic_lr: 0.001, actor_lr: 0.001, penalty_precision: float32}
+tasks:
+  - {task: mpe/tag-omar, quality: medium, training: {alpha: 0.6}}
+variants:
+  plcql: {variant: plcql}
+  plcql-coverage: {variant: plcql, bandit_reward: coverage-priced}
+  fixed-k1: {variant: fixed-k, k: 1}
+  k-n: {variant: k-n}
+  w1: {variant: plcql-w1}
+  plcql-bc: {variant: plcql, actor_bc: 0.4}
+  plcql-coverage-bc: {variant: plcql, bandit_reward: coverage-priced, actor_bc: 0.4}
+  fixed-k1-bc: {variant: fixed-k, k: 1, actor_bc: 0.4}
+  k-n-bc: {variant: k-n, actor_bc: 0.4}
+  w1-bc: {variant: plcql-w1, actor_bc: 0.4}
