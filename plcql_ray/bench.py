@@ -135,8 +135,11 @@ def time_update(cfg: CoreConfig, spec: AgentSpec, batch: int, iters: int, warmup
         _sync(device)
         tgt.append(time.perf_counter() - t0)
     med = statistics.median(full)
+    phases = {} if reference or not cfg.spec.critic else \
+        phase_ms(up, b, max(3, iters // 2), device)
     return {
         "impl": "reference" if reference else "fast",
+        "phase_ms": phases,
         "ms_per_update": 1e3 * med,
         "ms_p90": 1e3 * sorted(full)[int(0.9 * (len(full) - 1))],
         "updates_per_s": 1.0 / med,
@@ -160,16 +163,18 @@ def cmd_core(args) -> int:
               critic_hidden=(args.hidden, args.hidden), actor_hidden=(args.hidden, args.hidden),
               cql_samples=args.samples, cql_sampling=args.sampling, share_actor=args.share_actor,
               penalty_precision=args.precision, compile=args.compile,
-              input_norm=args.input_norm)
+              input_norm=args.input_norm, bandit_reward=args.bandit_reward)
     if args.variant == "fixed-k":
         kw["k"] = args.k or 1
+    kw["par_warmup"] = 0  # steady state: the PAR policy's PPO step in every timed update
     cfg = CoreConfig(**kw).validate(spec.n_agents)
     shapes = dict(agents=args.agents, batch=args.batch, ensemble=cfg.ensemble,
                   hidden=args.hidden, samples=args.samples, sampling=args.sampling,
                   obs=args.obs, act=args.act, discrete=args.discrete,
                   threads=torch.get_num_threads(), device=args.device,
                   precision=args.precision, compile=args.compile,
-                  input_norm=args.input_norm, torch=torch.__version__)
+                  input_norm=args.input_norm, bandit_reward=args.bandit_reward,
+                  torch=torch.__version__)
     peak = matmul_peak_gflops(args.device)
     flops = update_flops(cfg, spec, args.batch, args.device)
     print(f"machine peak: {peak:.1f} GFLOP/s (a 2048^3 fp32 matmul, {torch.get_num_threads()} "
@@ -191,6 +196,10 @@ def cmd_core(args) -> int:
         r["gflop"] = {k: v / 1e9 for k, v in flops.items()}
         print(f"  update: {_rate(flops['update'] / 1e9, r['ms_per_update'], peak)}; "
               f"target: {_rate(flops['target'] / 1e9, r['target_phase_ms'], peak)}")
+        for name, ms in r["phase_ms"].items():
+            if name in flops and name != "target" and ms == ms:  # NaN: no such phase
+                per = " (once per policy_delay updates)" if name == "actor" else ""
+                print(f"  {name}: {ms:.2f} ms, {_rate(flops[name] / 1e9, ms, peak)}{per}")
     out = {"variant": args.variant, "shapes": shapes, "runs": runs,
            "peak_gflops": peak, "gflop_per_update": flops["update"] / 1e9}
     if len(runs) == 2:
@@ -214,13 +223,45 @@ def _median_ms(fn, reps: int, device: str) -> float:
     return 1e3 * statistics.median(ts)
 
 
+def phase_ms(up: PLCQLUpdater, b, reps: int, device: str) -> dict[str, float]:
+    """Median ms of each phase of ``up``'s update on batch ``b``, each run alone as the
+    update runs it: the PAR target, the penalty's forward and backward (with the state
+    block it shares with the TD step), one actor step's loss and backward, and the PAR
+    policy's PPO step (NaN without one)."""
+    from plcql_ray.core.batch import encode_actions
+    from plcql_ray.core.steps import par_ppo_update
+
+    cfg, a_enc = up.cfg, encode_actions(b.actions, up.spec)
+    out = {"target": _median_ms(lambda: up.par_target(b), reps, device)}
+
+    def penalty_phase():  # as the update runs it: the state block shared with the TD step
+        _, hs, leaf = up.shared_state_block(b, a_enc)
+        up.penalty_backward(b, a_enc, hs=leaf)
+        if hs is not None:
+            hs.backward(leaf.grad)
+        up.nets.critic.zero_grad(set_to_none=True)
+
+    out["penalty"] = _median_ms(penalty_phase, reps, device)
+
+    def actor_phase():
+        up.actor_loss(b, a_enc)[0].backward()
+        up.nets.zero_grad(set_to_none=True)
+
+    out["actor"] = _median_ms(actor_phase, reps, device)
+    out["par"] = float("nan")
+    if cfg.uses_par_policy:
+        tgt = up.par_target(b)
+        r = torch.randn(b.size, device=device)
+        out["par"] = _median_ms(lambda: par_ppo_update(up.nets.par, up.par_opt, b.next_state,
+                                                         tgt.k, tgt.logp_old, r, b.has_next,
+                                                         cfg), reps, device)
+    return out
+
+
 def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
     """One (n, variant, estimator) point, run in a fresh process: ms per update and its
     phases, peak memory, target evaluations per transition."""
     import resource
-
-    from plcql_ray.core.batch import encode_actions
-    from plcql_ray.core.steps import par_ppo_update
 
     if a["threads"]:
         torch.set_num_threads(a["threads"])
@@ -235,7 +276,6 @@ def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
     B = a["batch"]
     speed = up.prepare(B)
     b = random_batch(spec, B, device)
-    a_enc = encode_actions(b.actions, spec)
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
     for _ in range(a["warmup"]):
@@ -248,29 +288,8 @@ def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
 
     reps = a["iters"]
     ms = _median_ms(full, reps, device)
-    target = _median_ms(lambda: up.par_target(b), max(3, reps // 2), device)
-
-    def penalty_phase():  # as the update runs it: the state block shared with the TD step
-        _, hs, leaf = up.shared_state_block(b, a_enc)
-        up.penalty_backward(b, a_enc, hs=leaf)
-        if hs is not None:
-            hs.backward(leaf.grad)
-        up.nets.critic.zero_grad(set_to_none=True)
-
-    pen = _median_ms(penalty_phase, max(3, reps // 2), device)
-
-    def actor_phase():
-        up.actor_loss(b, a_enc)[0].backward()
-        up.nets.zero_grad(set_to_none=True)
-
-    act = _median_ms(actor_phase, max(3, reps // 2), device)
-    par = float("nan")
-    if cfg.uses_par_policy:
-        tgt = up.par_target(b)
-        r = torch.randn(B, device=device)
-        par = _median_ms(lambda: par_ppo_update(up.nets.par, up.par_opt, b.next_state,
-                                                  tgt.k, tgt.logp_old, r, b.has_next, cfg),
-                         max(3, reps // 2), device)
+    ph = phase_ms(up, b, max(3, reps // 2), device)
+    target, pen, act, par = ph["target"], ph["penalty"], ph["actor"], ph["par"]
     if device.startswith("cuda"):
         peak_mb = torch.cuda.max_memory_allocated() / 2**20
     else:  # the process's peak resident set (this point ran in a fresh process)
@@ -573,6 +592,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--discrete", action="store_true")
     c.add_argument("--num-actions", type=int, default=10)
     c.add_argument("--share-actor", action="store_true")
+    c.add_argument("--bandit-reward", default="paper",
+                   choices=["paper", "sign-aware", "lower-confidence", "coverage-priced"],
+                   help="the PAR policy's reward (coverage-priced adds its coverage model)")
     c.add_argument("--input-norm", choices=["dataset", "batch", "none"], default="dataset",
                    help="critic/actor input normalisation (batch: CFCQL's BatchNorm)")
     c.add_argument("--iters", type=int, default=20)

@@ -84,11 +84,16 @@ def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Te
 
 
 def _mlp_forward(linears: list[nn.Linear], x: torch.Tensor) -> list[torch.Tensor]:
-    """Inputs of every layer and the output: [x, h1, ..., out] (tanh between layers)."""
+    """Inputs of every layer and the output: [x, h1, ..., out] (tanh between layers).
+
+    tanh is computed as 2 sigmoid(2 z) - 1 (the same function to float rounding): torch's
+    CPU tanh kernel takes about 3x as long as its sigmoid on these (B, 64) activations,
+    and the PPO step runs 16 of them."""
     hs = [x]
     for i, lin in enumerate(linears):
         z = torch.addmm(lin.bias, hs[-1], lin.weight.t())
-        hs.append(torch.tanh(z) if i < len(linears) - 1 else z)
+        hs.append(torch.sigmoid(z.mul_(2.0)).mul_(2.0).sub_(1.0) if i < len(linears) - 1
+                  else z)
     return hs
 
 

@@ -22,7 +22,7 @@ from ray.rllib.core.learner.torch.torch_learner import TorchLearner
 
 from plcql_ray.algorithm import plcql_learner as K
 from plcql_ray.core.buffer import DeviceBuffer, MetricSums
-from plcql_ray.core.update import PLCQLUpdater
+from plcql_ray.core.update import PLCQLUpdater, adam
 from plcql_ray.data.prelearn import moment_sums
 
 CORE_STATE = "plcql_core"
@@ -77,7 +77,7 @@ class PLCQLTorchLearner(TorchLearner):
         for name, net, lr in groups:
             params = list(net.parameters())
             self.register_optimizer(module_id=module_id, optimizer_name=name,
-                                    optimizer=torch.optim.Adam(params, lr=lr, foreach=True),
+                                    optimizer=adam(params, lr),
                                     params=params, lr_or_lr_schedule=lr)
 
     @staticmethod
