@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 import time
@@ -75,27 +76,24 @@ def test_cli_writes_every_output_and_resumes(spread_dataset, tmp_path):
 
 
 
-def test_coverage_priced_reward_trains_checkpoints_its_optimiser_and_resumes(spread_dataset,
-                                                                             tmp_path):
-    """The coverage model's optimiser is registered with RLlib (so it is checkpointed
-    with the others) and a resumed run continues with it."""
+def test_coverage_priced_reward_trains_and_checkpoints_its_optimiser(spread_dataset, tmp_path):
+    """The coverage model's optimiser is registered with RLlib, so it is checkpointed with
+    the others (resuming restores every registered optimiser by name, as the test above
+    checks), and the run logs the targets' novelty."""
     import pickle
 
     out = tmp_path / "run"
-    extra = ["--set", "bandit_reward=coverage-priced", "--set", "par_warmup=10",
-             "--eval-every", "0", "--checkpoint-every", "10", "--output", str(out), *SMALL]
-    r = _run("--dataset", str(spread_dataset), "--num-updates", "20", *extra)
+    r = _run("--dataset", str(spread_dataset), "--num-updates", "20", "--set",
+             "bandit_reward=coverage-priced", "--set", "par_warmup=10", "--eval-every", "0",
+             "--checkpoint-every", "20", "--output", str(out), *SMALL)
     assert r.returncode == 0, r.stderr[-3000:]
     state = pickle.loads((out / "checkpoints" / "update_00000020" / "learner_group" /
                           "learner" / "state.pkl").read_bytes())
     assert any("coverage" in k for k in state["optimizer"])
-    r2 = _run("--dataset", str(spread_dataset), "--num-updates", "30", "--resume", *extra)
-    assert r2.returncode == 0, r2.stderr[-3000:]
-    assert "at update 20" in r2.stdout
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
-    assert [r_["num_updates"] for r_ in rows] == [10, 20, 30]
+    assert [r_["num_updates"] for r_ in rows] == [10, 20]
     assert all(r_["par/novelty"] > 0 for r_ in rows)
-
+    assert math.isfinite(rows[-1]["par/policy_loss"])  # PPO runs after the warm-up
 
 BAD_INPUT = [
     (["--dataset", "/nonexistent/plcql-data"], "no such dataset directory"),
