@@ -229,6 +229,10 @@ class CounterfactualPenalty:
                 return self.term(s, a, cand, logd, legal, w_rows, precision, stats,
                                           fused=compiled, hs=hs)
 
+            if compiled:
+                from plcql_ray.core.speed import separate_compile_cache
+
+                separate_compile_cache()
             self._fns[key] = torch.compile(fn, dynamic=False) if compiled else fn
         return self._fns[key]
 

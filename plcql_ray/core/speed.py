@@ -114,6 +114,26 @@ _TRIM_THRESHOLD = 1 << 30
 _ALLOCATOR: bool | None = None  # this process's result of ``retain_freed_memory``
 
 
+def separate_compile_cache() -> str | None:
+    """Give ``torch.compile``'s on-disk caches a directory of their own per CPU kernel
+    level where ``ATEN_CPU_CAPABILITY`` overrides the machine's (imitating an AVX2 CPU on
+    an AVX-512 one): the caches are not keyed by it, and a graph compiled and cached at
+    one level, reused at the other, computed NaNs from the second update on. The level is
+    appended to the directory in use (``TORCHINDUCTOR_CACHE_DIR``, which Ray's workers
+    get set, or torch's default). Nothing changes where the variable is unset. Returns
+    the directory set, or None."""
+    level = os.environ.get("ATEN_CPU_CAPABILITY")
+    if not level:
+        return None
+    from torch._inductor.runtime.cache_dir_utils import cache_dir
+
+    base = os.environ.get("TORCHINDUCTOR_CACHE_DIR") or cache_dir()
+    suffix = f"_{level.lower()}"
+    path = base if base.endswith(suffix) else base.rstrip("/\\") + suffix
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = path
+    return path
+
+
 def retain_freed_memory() -> bool:
     """Keeps the CPU's freed tensor memory in the process for the next update (glibc).
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 
@@ -198,3 +200,19 @@ def test_retain_freed_memory_is_once_per_process_and_can_be_switched_off(monkeyp
     assert S.retain_freed_memory() is False  # decided once per process
     monkeypatch.setattr(S, "_ALLOCATOR", None)
     assert S.retain_freed_memory() is GLIBC
+
+
+def test_compile_cache_is_separate_per_imitated_cpu_level(monkeypatch, tmp_path):
+    """torch.compile's caches are not keyed by ATEN_CPU_CAPABILITY: a graph cached at the
+    machine's own kernel level and reused under an imitated AVX2 level gave NaNs, so the
+    imitated level gets a directory of its own; without the variable nothing changes."""
+    from plcql_ray.core.speed import separate_compile_cache
+
+    monkeypatch.delenv("ATEN_CPU_CAPABILITY", raising=False)
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "inductor"))
+    assert separate_compile_cache() is None
+    assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(tmp_path / "inductor")
+    monkeypatch.setenv("ATEN_CPU_CAPABILITY", "AVX2")
+    assert separate_compile_cache() == str(tmp_path / "inductor_avx2")
+    assert separate_compile_cache() == str(tmp_path / "inductor_avx2")  # idempotent
+    assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == str(tmp_path / "inductor_avx2")
