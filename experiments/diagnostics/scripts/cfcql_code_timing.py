@@ -1,0 +1,133 @@
+"""Time CFCQL's published continuous learner (thu-rllab/CFCQL, ``MATD3CC``) beside our
+``cfcql`` variant, in interleaved pairs on this machine (docs/performance.md).
+
+Their class is imported from a checkout given on the command line and run unchanged on
+random data at MPE spread's shapes (3 agents, observations of 18, ``--act`` action
+entries, batch 1,024, hidden 64, 10 sampled actions) with the flags of `main.py --cql
+--cf_cql --central_critic` (alpha 1.0, lr 0.01). Get their code with the search tool's
+fetch (github:thu-rllab/CFCQL), then `git --git-dir=<mirror> archive HEAD continuous |
+tar -x -C "$SCRATCH"`. It is only imported to be timed, never copied into the project.
+
+    python experiments/diagnostics/scripts/cfcql_code_timing.py CFCQL_CONTINUOUS_DIR \\
+        [--pairs 4] [--act 2] [--threads 2] [--rounds 12]
+
+One pair is one fresh process timing CFCQL's round (1 full update + 4 critic-only
+updates + the target update, CFCQL's schedule; reported per update) and one fresh process
+of `python -m plcql_ray.bench core --variant cfcql --act A --precision float32 --compile
+true --threads T`. Prints each pair's times and ratio, then the median ratio. Absolute
+times differ 2x between machines of one kind and with the host's load: quote ratios of
+one sitting.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[3]
+
+
+def time_cfcql_code(src: str, act: int, threads: int, rounds: int, batch: int = 1024) -> float:
+    """ms per critic update inside CFCQL's 5-update round, in this process."""
+    import time
+    import types
+
+    # their logger import and unconditional .cuda() calls, neutralised for a CPU run
+    sys.modules["tensorboard_logger"] = types.SimpleNamespace(
+        configure=lambda *a, **k: None, log_value=lambda *a, **k: None)
+    sys.path.insert(0, src)
+    import torch
+
+    torch.set_num_threads(threads)
+    torch.Tensor.cuda = lambda self, *a, **k: self
+    from algorithms.maddpg_cc import MATD3CC  # their class, unchanged
+
+    n, obs = 3, 18
+    learner = MATD3CC(
+        agent_init_params={"num_in_pol": obs, "num_out_pol": [act] * n,
+                           "num_in_critic": n * (obs + act), "num_agent": n},
+        alg_types=["td3"] * n, gamma=0.95, tau=0.01, lr=0.01, hidden_dim=64,
+        discrete_action=False, gaussian_noise_std=0.1, agent_max_actions=[1.0] * n,
+        cql=True, cql_alpha=1.0, lse_temp=1.0, num_sampled_actions=10,
+        cql_sample_noise_level=0.2, omar=False, batch_size=batch, env_id="simple_spread",
+        logging_interval=10**9, no_log=True, cf_cql=True, soft_q=True,
+        action_noise_scale=0.05, cf_omar=True, cf_tau=1.0, no_action_reg=False, bc_tau=0.0,
+        sample_action_class="1-1-1", beta_action_noise=1e-5, cf_pol=True, cf_target=False)
+    learner.prep_training(device="cpu")
+    g = torch.Generator().manual_seed(0)
+
+    def batch_():
+        return ([torch.randn(batch, obs, generator=g) for _ in range(n)],
+                [torch.rand(batch, act, generator=g) * 2 - 1 for _ in range(n)],
+                [torch.randn(batch, generator=g) for _ in range(n)],
+                [torch.randn(batch, obs, generator=g) for _ in range(n)],
+                [torch.zeros(batch) for _ in range(n)],
+                [torch.rand(batch, act, generator=g) * 2 - 1 for _ in range(n)])
+
+    data = [batch_() for _ in range(8)]
+    step = [0]
+
+    def one_round():
+        learner.update(data[step[0] % 8], 0)
+        step[0] += 1
+        for j in range(4):
+            learner.update(data[step[0] % 8], j + 1, only_critic=True)
+            step[0] += 1
+        learner.update_all_targets()
+
+    one_round()  # warm-up
+    times = []
+    for _ in range(max(2, rounds // 4)):
+        t0 = time.perf_counter()
+        one_round()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times) / 5
+
+
+def time_ours(act: int, threads: int) -> float:
+    """ms per update of `bench core --variant cfcql`, in a fresh process."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "bench.json"
+        subprocess.run([sys.executable, "-m", "plcql_ray.bench", "core", "--variant", "cfcql",
+                        "--act", str(act), "--precision", "float32", "--compile", "true",
+                        "--threads", str(threads), "--iters", "20", "--json", str(out)],
+                       cwd=ROOT, check=True, capture_output=True, text=True)
+        return float(json.loads(out.read_text())["runs"][0]["ms_per_update"])
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("src", help="CFCQL's continuous/ directory")
+    p.add_argument("--pairs", type=int, default=4)
+    p.add_argument("--act", type=int, default=2)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--rounds", type=int, default=12)
+    p.add_argument("--only-theirs", action="store_true", help=argparse.SUPPRESS)
+    a = p.parse_args()
+    if a.only_theirs:  # the child process of one pair
+        print(f"theirs_ms={time_cfcql_code(a.src, a.act, a.threads, a.rounds):.3f}")
+        return
+    ratios = []
+    for i in range(a.pairs):
+        r = subprocess.run([sys.executable, __file__, a.src, "--act", str(a.act), "--threads",
+                            str(a.threads), "--rounds", str(a.rounds), "--only-theirs"],
+                           check=True, capture_output=True, text=True,
+                           env={**os.environ, "PYTHONWARNINGS": "ignore"})
+        theirs = float(re.search(r"theirs_ms=([0-9.]+)", r.stdout).group(1))
+        ours = time_ours(a.act, a.threads)
+        ratios.append(theirs / ours)
+        print(f"pair {i + 1}: CFCQL's code {theirs:.1f} ms/update, ours {ours:.2f} ms/update: "
+              f"{ratios[-1]:.2f}x", flush=True)
+    print(f"median {statistics.median(ratios):.2f}x over {a.pairs} pairs "
+          f"(min {min(ratios):.2f}x, max {max(ratios):.2f}x)")
+
+
+if __name__ == "__main__":
+    main()
