@@ -26,10 +26,10 @@ import argparse
 import json
 import sys
 import time
-import types
 
 import numpy as np
 import torch
+from cfcql_code import build_matd3cc  # this directory's helper
 
 from plcql_ray.behaviour.rollout import task_env
 from plcql_ray.data.reader import load_arrays, load_card
@@ -61,12 +61,6 @@ def main() -> None:
     p.add_argument("--json", help="write the evaluations here")
     a = p.parse_args()
 
-    sys.modules["tensorboard_logger"] = types.SimpleNamespace(
-        configure=lambda *x, **k: None, log_value=lambda *x, **k: None)
-    sys.path.insert(0, a.src)
-    torch.Tensor.cuda = lambda self, *x, **k: self  # their code calls .cuda() unconditionally
-    from algorithms.maddpg_cc import MATD3CC  # noqa: E402  (their code, unchanged)
-
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     np.random.seed(a.seed)
@@ -77,17 +71,7 @@ def main() -> None:
     N, n, O = arr["obs"].shape
     A = arr["actions"].shape[2]
     B = 1024
-    agent = MATD3CC(
-        agent_init_params={"num_in_pol": O, "num_out_pol": [A] * n,
-                           "num_in_critic": n * O + n * A, "num_agent": n},
-        alg_types=["td3"] * n, gamma=0.95, tau=0.01, lr=a.lr, hidden_dim=64,
-        discrete_action=False, gaussian_noise_std=0.1, agent_max_actions=[1.0] * n,
-        cql=True, cql_alpha=a.alpha, lse_temp=1.0, num_sampled_actions=10,
-        cql_sample_noise_level=0.2, omar=False, batch_size=B, env_id="simple_spread",
-        logging_interval=10**9, no_log=True, cf_cql=True, soft_q=True,
-        action_noise_scale=0.05, cf_omar=True, cf_tau=1.0, no_action_reg=False, bc_tau=0.0,
-        sample_action_class="1-1-1", beta_action_noise=1e-5, cf_pol=True, cf_target=False)
-    agent.prep_training(device="cpu")
+    agent = build_matd3cc(a.src, n, O, A, lr=a.lr, alpha=a.alpha, batch=B)
     if a.bn_affine == "frozen":
         nets = [agent.agent.critic, agent.agent.target_critic, *agent.agent.policys,
                 *agent.agent.target_policys]

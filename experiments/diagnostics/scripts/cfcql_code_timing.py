@@ -37,30 +37,13 @@ ROOT = Path(__file__).resolve().parents[3]
 def time_cfcql_code(src: str, act: int, threads: int, rounds: int, batch: int = 1024) -> float:
     """ms per critic update inside CFCQL's 5-update round, in this process."""
     import time
-    import types
 
-    # their logger import and unconditional .cuda() calls, neutralised for a CPU run
-    sys.modules["tensorboard_logger"] = types.SimpleNamespace(
-        configure=lambda *a, **k: None, log_value=lambda *a, **k: None)
-    sys.path.insert(0, src)
     import torch
+    from cfcql_code import build_matd3cc  # this directory's helper
 
     torch.set_num_threads(threads)
-    torch.Tensor.cuda = lambda self, *a, **k: self
-    from algorithms.maddpg_cc import MATD3CC  # their class, unchanged
-
     n, obs = 3, 18
-    learner = MATD3CC(
-        agent_init_params={"num_in_pol": obs, "num_out_pol": [act] * n,
-                           "num_in_critic": n * (obs + act), "num_agent": n},
-        alg_types=["td3"] * n, gamma=0.95, tau=0.01, lr=0.01, hidden_dim=64,
-        discrete_action=False, gaussian_noise_std=0.1, agent_max_actions=[1.0] * n,
-        cql=True, cql_alpha=1.0, lse_temp=1.0, num_sampled_actions=10,
-        cql_sample_noise_level=0.2, omar=False, batch_size=batch, env_id="simple_spread",
-        logging_interval=10**9, no_log=True, cf_cql=True, soft_q=True,
-        action_noise_scale=0.05, cf_omar=True, cf_tau=1.0, no_action_reg=False, bc_tau=0.0,
-        sample_action_class="1-1-1", beta_action_noise=1e-5, cf_pol=True, cf_target=False)
-    learner.prep_training(device="cpu")
+    learner = build_matd3cc(src, n, obs, act, batch=batch)
     g = torch.Generator().manual_seed(0)
 
     def batch_():
