@@ -1,9 +1,5 @@
-"""Names shared by the PLCQL learner and algorithm (metric keys, optimizers)."""
-
-OPTIMIZER_CRITIC = "critic"
-OPTIMIZER_ACTOR = "actor"
-OPTIMIZER_PAR = "par"
-OPTIMIZER_COVERAGE = "coverage"  # only with bandit_reward: coverage-priced
+"""Names shared by the PLCQL learner and algorithm (metric keys; the optimisers are
+named by ``core.update.optimizer_groups``)."""
 
 # metrics logged by the learner (prefixes as in core.UpdateResult.metrics)
 PERF_UPDATES_PER_S = "perf/updates_per_s"

@@ -572,14 +572,16 @@ class DiscreteActors(nn.Module):
 
 
 class MLP(nn.Module):
-    """Plain MLP with tanh hidden units (the PAR policy and its value baseline)."""
+    """Plain MLP, tanh hidden units by default (the PAR policy and its value baseline;
+    the coverage model's networks use ReLU)."""
 
-    def __init__(self, in_dim: int, hidden: tuple[int, ...], out_dim: int):
+    def __init__(self, in_dim: int, hidden: tuple[int, ...], out_dim: int,
+                 activation: type[nn.Module] = nn.Tanh):
         super().__init__()
         dims = [in_dim, *hidden]
         layers: list[nn.Module] = []
         for a, b in zip(dims[:-1], dims[1:]):
-            layers += [nn.Linear(a, b), nn.Tanh()]
+            layers += [nn.Linear(a, b), activation()]
         layers.append(nn.Linear(dims[-1], out_dim))
         self.net = nn.Sequential(*layers)
 
@@ -631,8 +633,8 @@ class CoverageModel(nn.Module):
         self.state_norm = InputNorm(state_dim)
         self.action_norm = InputNorm(n_agents, act_dim)
         in_dim = state_dim + n_agents * act_dim
-        self.predictor = _relu_mlp(in_dim, hidden, features)
-        target = _relu_mlp(in_dim, hidden, features)
+        self.predictor = MLP(in_dim, hidden, features, activation=nn.ReLU)
+        target = MLP(in_dim, hidden, features, activation=nn.ReLU)
         for mod in target.modules():  # parameters -> buffers: fixed, but saved and moved
             for name, p in list(mod._parameters.items()):
                 del mod._parameters[name]
@@ -647,15 +649,6 @@ class CoverageModel(nn.Module):
         a (B, n, A) encoded as the critic reads it -> (B,)."""
         x = self._x(s, a)
         return (self.predictor(x) - self.target(x)).pow(2).mean(-1)
-
-
-def _relu_mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
-    dims = [in_dim, *hidden]
-    layers: list[nn.Module] = []
-    for a, b in zip(dims[:-1], dims[1:]):
-        layers += [nn.Linear(a, b), nn.ReLU()]
-    layers.append(nn.Linear(dims[-1], out_dim))
-    return nn.Sequential(*layers)
 
 
 class PLCQLNetworks(nn.Module):

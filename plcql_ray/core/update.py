@@ -53,24 +53,20 @@ class ParTarget(NamedTuple):
     spacql_u: torch.Tensor | None = None  # (n, B) SPaCQL's target uncertainty u_k
 
 
+def optimizer_groups(nets: PLCQLNetworks, cfg: CoreConfig) -> list[tuple[str, nn.Module, float]]:
+    """(name, module, learning rate) of each network group with an optimiser of its own:
+    critic ensemble, actors, PAR policy + value, and the coverage model's predictor where
+    the reward uses one. The RLlib learner registers its optimisers under these names."""
+    groups = [("critic", nets.critic, cfg.critic_lr), ("actor", nets.actor, cfg.actor_lr),
+              ("par", nets.par, cfg.par_lr)]
+    if nets.coverage is not None:
+        groups.append(("coverage", nets.coverage.predictor, cfg.critic_lr))
+    return groups
+
+
 def make_optimizers(nets: PLCQLNetworks, cfg: CoreConfig) -> tuple[torch.optim.Optimizer, ...]:
-    """One Adam per network group: critic ensemble, actors, PAR policy + value, and the
-    coverage model where the reward uses one (``coverage_optimizer``).
-
-    Each is ``adam``: torch's fused kernel.
-    """
-    opts = (adam(nets.critic.parameters(), cfg.critic_lr),
-            adam(nets.actor.parameters(), cfg.actor_lr),
-            adam(nets.par.parameters(), cfg.par_lr))
-    cov = coverage_optimizer(nets, cfg)
-    return opts if cov is None else (*opts, cov)
-
-
-def coverage_optimizer(nets: PLCQLNetworks, cfg: CoreConfig) -> torch.optim.Optimizer | None:
-    """The coverage model's Adam (the critic's learning rate), or None without one."""
-    if nets.coverage is None:
-        return None
-    return adam(nets.coverage.predictor.parameters(), cfg.critic_lr)
+    """One ``adam`` per ``optimizer_groups`` entry, in that order."""
+    return tuple(adam(m.parameters(), lr) for _, m, lr in optimizer_groups(nets, cfg))
 
 
 def adam(params: Iterable[nn.Parameter], lr: float) -> torch.optim.Optimizer:
@@ -115,9 +111,9 @@ class PLCQLUpdater:
         self.nets = nets.to(self.device)
         if optimizers is None:
             optimizers = make_optimizers(self.nets, cfg)
+        # one per ``optimizer_groups`` entry, in its order
         self.critic_opt, self.actor_opt, self.par_opt = optimizers[:3]
-        self.coverage_opt = optimizers[3] if len(optimizers) > 3 else \
-            coverage_optimizer(self.nets, cfg)
+        self.coverage_opt = optimizers[3] if self.nets.coverage is not None else None
         self.gen = torch.Generator(device=self.device)
         self.gen.manual_seed(seed)
         self.grad_hook = grad_hook

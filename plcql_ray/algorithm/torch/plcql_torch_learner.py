@@ -22,7 +22,7 @@ from ray.rllib.core.learner.torch.torch_learner import TorchLearner
 
 from plcql_ray.algorithm import plcql_learner as K
 from plcql_ray.core.buffer import DeviceBuffer, MetricSums
-from plcql_ray.core.update import PLCQLUpdater, adam
+from plcql_ray.core.update import PLCQLUpdater, adam, optimizer_groups
 from plcql_ray.data.prelearn import moment_sums
 
 CORE_STATE = "plcql_core"
@@ -48,8 +48,8 @@ class PLCQLTorchLearner(TorchLearner):
             seed=seed + 7919 * self._rank,
             grad_hook=self._allreduce_grads if self._world > 1 else None,
             nets=module.nets,
-            optimizers=tuple(self.get_optimizer(DEFAULT_MODULE_ID, n)
-                             for n in self._optimizer_names(module.nets)),
+            optimizers=tuple(self.get_optimizer(DEFAULT_MODULE_ID, name) for name, _, _ in
+                             optimizer_groups(module.nets, module.core_config)),
         )
         self._buffer: DeviceBuffer | None = None
         # speed settings ("auto": probe + a short measurement, compiling where tried) are
@@ -68,22 +68,11 @@ class PLCQLTorchLearner(TorchLearner):
     # ---- optimisers: one per network group, registered so RLlib checkpoints them ----
     def configure_optimizers_for_module(self, module_id, config=None) -> None:
         module = self._module[module_id]
-        nets, cfg = module.nets, module.core_config
-        groups = [(K.OPTIMIZER_CRITIC, nets.critic, cfg.critic_lr),
-                  (K.OPTIMIZER_ACTOR, nets.actor, cfg.actor_lr),
-                  (K.OPTIMIZER_PAR, nets.par, cfg.par_lr)]
-        if nets.coverage is not None:  # the coverage-priced reward's model
-            groups.append((K.OPTIMIZER_COVERAGE, nets.coverage.predictor, cfg.critic_lr))
-        for name, net, lr in groups:
+        for name, net, lr in optimizer_groups(module.nets, module.core_config):
             params = list(net.parameters())
             self.register_optimizer(module_id=module_id, optimizer_name=name,
                                     optimizer=adam(params, lr),
                                     params=params, lr_or_lr_schedule=lr)
-
-    @staticmethod
-    def _optimizer_names(nets) -> tuple[str, ...]:
-        names = (K.OPTIMIZER_CRITIC, K.OPTIMIZER_ACTOR, K.OPTIMIZER_PAR)
-        return names if nets.coverage is None else (*names, K.OPTIMIZER_COVERAGE)
 
     def _make_modules_ddp_if_necessary(self) -> None:
         """No DDP wrapper: core.update has several backward passes per step (critic,
