@@ -104,7 +104,8 @@ def update_flops(cfg: CoreConfig, spec: AgentSpec, batch: int, device: str = "cp
         tgt = up.par_target(b)
         r = torch.randn(batch, device=device)
         out["par"] = count_flops(lambda: par_ppo_update(
-            up.nets.par, up.par_opt, b.next_state, tgt.k, tgt.logp_old, r, b.has_next, twin))
+            up.nets.par, up.par_opt, b.next_state, tgt.k, tgt.logp_old, r, b.has_next, twin,
+            order=tgt.order))
     up.nets.zero_grad(set_to_none=True)
     return out
 
@@ -163,7 +164,8 @@ def cmd_core(args) -> int:
               critic_hidden=(args.hidden, args.hidden), actor_hidden=(args.hidden, args.hidden),
               cql_samples=args.samples, cql_sampling=args.sampling, share_actor=args.share_actor,
               penalty_precision=args.precision, compile=args.compile,
-              input_norm=args.input_norm, bandit_reward=args.bandit_reward)
+              input_norm=args.input_norm, bandit_reward=args.bandit_reward,
+              par_agents=args.par_agents)
     if args.variant == "fixed-k":
         kw["k"] = args.k or 1
     kw["par_warmup"] = 0  # steady state: the PAR policy's PPO step in every timed update
@@ -174,7 +176,7 @@ def cmd_core(args) -> int:
                   threads=torch.get_num_threads(), device=args.device,
                   precision=args.precision, compile=args.compile,
                   input_norm=args.input_norm, bandit_reward=args.bandit_reward,
-                  torch=torch.__version__)
+                  par_agents=args.par_agents, torch=torch.__version__)
     peak = matmul_peak_gflops(args.device)
     flops = update_flops(cfg, spec, args.batch, args.device)
     print(f"machine peak: {peak:.1f} GFLOP/s (a 2048^3 fp32 matmul, {torch.get_num_threads()} "
@@ -254,7 +256,7 @@ def phase_ms(up: PLCQLUpdater, b, reps: int, device: str) -> dict[str, float]:
         r = torch.randn(b.size, device=device)
         out["par"] = _median_ms(lambda: par_ppo_update(up.nets.par, up.par_opt, b.next_state,
                                                          tgt.k, tgt.logp_old, r, b.has_next,
-                                                         cfg), reps, device)
+                                                         cfg, order=tgt.order), reps, device)
     return out
 
 
@@ -595,6 +597,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--bandit-reward", default="paper",
                    choices=["paper", "sign-aware", "lower-confidence", "coverage-priced"],
                    help="the PAR policy's reward (coverage-priced adds its coverage model)")
+    c.add_argument("--par-agents", choices=["uniform", "scored"], default="uniform",
+                   help="which agents a'(k) replaces: a uniform k-subset, or one the PAR "
+                        "policy scores (Plackett-Luce)")
     c.add_argument("--input-norm", choices=["dataset", "batch", "none"], default="dataset",
                    help="critic/actor input normalisation (batch: CFCQL's BatchNorm)")
     c.add_argument("--iters", type=int, default=20)

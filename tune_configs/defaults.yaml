@@ -38,6 +38,8 @@ training:
   lcb_beta: 30.0  # lower-confidence only: ensemble standard deviations subtracted
   coverage_price: 0.1  # coverage-priced only: value per unit of relative novelty
   par_warmup: null  # updates before the PAR policy's first PPO step; null: 0, or 750 under coverage-priced
+  par_agents: uniform  # which agents a'(k) replaces: uniform (Algorithm 1) or scored (a Plackett-Luce draw over the PAR policy's agent scores)
+  par_score_reg: 0.1  # scored only: weight of the agent scores' variance in the PAR loss
   par_lr: 0.0003  # Adam learning rate of PAR policy and value baseline
   ppo_clip: 0.2  # PPO clip epsilon
   ppo_epochs: 4  # PPO passes over each batch

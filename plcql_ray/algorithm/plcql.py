@@ -103,6 +103,8 @@ class PLCQLConfig(AlgorithmConfig):
         lcb_beta=NotProvided,
         coverage_price=NotProvided,
         par_warmup=NotProvided,
+        par_agents=NotProvided,
+        par_score_reg=NotProvided,
         critic_bootstrap=NotProvided,
         par_lr=NotProvided,
         ppo_clip=NotProvided,
@@ -161,6 +163,11 @@ class PLCQLConfig(AlgorithmConfig):
             coverage_price: coverage-priced only: value per unit of relative novelty
             par_warmup: updates before the PAR policy's first PPO step (None: 0, or 750
                 under coverage-priced)
+            par_agents: which agents a'(k) replaces: "uniform" (Algorithm 1) or
+                "scored" (the PAR policy scores them; a Plackett-Luce draw of k)
+            par_score_reg: scored only: weight of the agent scores' variance in the PAR
+                loss (holds the draw near uniform where the reward does not tell agents
+                apart)
             critic_bootstrap: each Q member's TD loss over its own Bernoulli(p) share of
                 the batch (0: every row, Algorithm 1)
             par_lr: Adam learning rate of PAR policy and value baseline

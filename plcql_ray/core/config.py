@@ -102,6 +102,14 @@ class CoreConfig:
     # start meanwhile); None: 0, or 750 under coverage-priced, whose coverage model must
     # learn the data before its novelty means anything
     par_warmup: int | None = None
+    # which agents a'(k) replaces: "uniform" (Algorithm 1: a uniformly random k-subset) or
+    # "scored" (not the paper's: the PAR policy also scores the agents and the subset is a
+    # Plackett-Luce draw of k of them, trained by the same PPO step; docs/par-testbed.md)
+    par_agents: str = "uniform"
+    # scored only: weight of the agent scores' variance (mean over the batch) in the PAR
+    # loss, which holds the draw near uniform in states where the reward does not tell
+    # the agents apart (without it, what one state teaches leaks into the others)
+    par_score_reg: float = 0.1
     par_lr: float = 3e-4  # Adam learning rate of PAR policy and value baseline
     ppo_clip: float = 0.2  # PPO clip epsilon
     ppo_epochs: int = 4  # PPO passes over each batch
@@ -160,6 +168,7 @@ class CoreConfig:
                    "input_norm": ("dataset", "batch", "none"),
                    "bandit_reward": ("paper", "sign-aware", "lower-confidence",
                                      "coverage-priced"),
+                   "par_agents": ("uniform", "scored"),
                    "state_source": (None, "obs", "env")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -193,6 +202,11 @@ class CoreConfig:
         if not 0.0 <= self.critic_bootstrap < 1.0:
             raise ConfigError(f"critic_bootstrap: expected a row share in [0, 1) (0: off), "
                               f"got {self.critic_bootstrap}")
+        if self.par_agents == "scored" and not self.uses_par_policy:
+            raise ConfigError("par_agents scored: needs a learned PAR policy (variant plcql "
+                              f"or one with par_policy), got variant {self.variant!r}")
+        if not self.par_score_reg >= 0:
+            raise ConfigError(f"par_score_reg: must be >= 0, got {self.par_score_reg}")
         if self.lcb_beta < 0:
             raise ConfigError(f"lcb_beta: must be >= 0, got {self.lcb_beta}")
         if self.par_warmup is not None and self.par_warmup < 0:

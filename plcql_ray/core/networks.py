@@ -590,13 +590,17 @@ class MLP(nn.Module):
 
 
 class PARPolicy(nn.Module):
-    """pi_par(k | s'): softmax over k = 1..n (logit j is k = j + 1), and V_par(s')."""
+    """pi_par(k | s'): softmax over k = 1..n (logit j is k = j + 1), and V_par(s').
 
-    def __init__(self, state_dim: int, n_agents: int, hidden: tuple[int, ...] = (64, 64)):
+    ``scored``: the policy network has n more outputs, one score per agent, from which the
+    replaced subset is drawn (``par_agents: scored``, ``core.par.scored_subset``)."""
+
+    def __init__(self, state_dim: int, n_agents: int, hidden: tuple[int, ...] = (64, 64),
+                 scored: bool = False):
         super().__init__()
-        self.n_agents = n_agents
+        self.n_agents, self.scored = n_agents, scored
         self.state_norm = InputNorm(state_dim)
-        self.policy = MLP(state_dim, hidden, n_agents)
+        self.policy = MLP(state_dim, hidden, 2 * n_agents if scored else n_agents)
         self.value = MLP(state_dim, hidden, 1)
         with torch.no_grad():  # start close to uniform over k
             self.policy.net[-1].weight.mul_(0.01)
@@ -604,7 +608,15 @@ class PARPolicy(nn.Module):
 
     def logits(self, s: torch.Tensor, x: torch.Tensor | None = None) -> torch.Tensor:
         """Logits (B, n) of states s (B, S); ``x``: ``features(s)`` computed already."""
-        return self.policy(self.state_norm(s) if x is None else x)
+        out = self.policy(self.state_norm(s) if x is None else x)
+        return out[:, :self.n_agents] if self.scored else out
+
+    def logits_and_scores(self, s: torch.Tensor, x: torch.Tensor | None = None
+                          ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(logits over k (B, n), agent scores (B, n) or None) from one network pass."""
+        out = self.policy(self.state_norm(s) if x is None else x)
+        n = self.n_agents
+        return (out[:, :n], out[:, n:]) if self.scored else (out, None)
 
     def v(self, s: torch.Tensor, x: torch.Tensor | None = None) -> torch.Tensor:
         return self.value(self.state_norm(s) if x is None else x).squeeze(-1)
@@ -665,7 +677,8 @@ class PLCQLNetworks(nn.Module):
         self.actor = actor_cls(spec, tuple(cfg.actor_hidden), cfg.share_actor, batch_norm=bn)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
-        self.par = PARPolicy(spec.state_dim, spec.n_agents, tuple(cfg.par_hidden))
+        self.par = PARPolicy(spec.state_dim, spec.n_agents, tuple(cfg.par_hidden),
+                             scored=cfg.par_agents == "scored")
         # built last, so the other networks' initialisation is the same with or without it
         self.coverage = CoverageModel(spec.state_dim, spec.n_agents, spec.critic_action_dim,
                                       tuple(cfg.critic_hidden)) \

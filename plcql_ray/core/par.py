@@ -66,3 +66,64 @@ def sample_categorical(logits: torch.Tensor,
     u = torch.rand(logits.shape, generator=generator, device=logits.device)
     g = -torch.log((-torch.log(u.clamp_min(1e-20))).clamp_min(1e-20))
     return (logits + g).argmax(dim=-1)
+
+
+# ---- which agents: a Plackett-Luce draw over per-agent scores (``par_agents: scored``) ----
+#
+# Not in the paper (its future work). The PAR policy also scores each agent at s'; given
+# k, the subset is the first k agents of a Plackett-Luce permutation of those scores,
+# drawn by Gumbel-top-k (scores plus i.i.d. Gumbel noise, ranked). The action PPO sees is
+# (k, the ordered first k agents) for k < n and k alone for k = n, where the set is
+# certain: log pi = log pi(k | s') + [k < n] sum_{j<k} (s_{o_j} - logsumexp_{m>=j} s_{o_m}).
+
+def scored_subset(k: torch.Tensor, scores: torch.Tensor,
+                  generator: torch.Generator | None = None
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The first ``k[b]`` agents of a Plackett-Luce permutation of ``scores`` (B, n).
+
+    Returns (mask (B, n) bool with exactly k[b] True, order (B, n) int64: agent indices in
+    draw order). Uniform scores give a uniformly random k-subset, as ``subset_mask``.
+    """
+    u = torch.rand(scores.shape, generator=generator, device=scores.device)
+    gumbel = -torch.log((-torch.log(u.clamp_min(1e-20))).clamp_min(1e-20))
+    order = (scores + gumbel).argsort(dim=1, descending=True)
+    ranks = order.argsort(dim=1)
+    return ranks < k.unsqueeze(1), order
+
+
+def plackett_luce_terms(scores: torch.Tensor, order: torch.Tensor, k: torch.Tensor
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """What the ordered draw's log-probability and its gradient share.
+
+    scores (B, n); order (B, n) draw order; k (B,). Returns (s_sorted (B, n) the scores in
+    draw order, lse (B, n) logsumexp of the scores not yet drawn at each step, counted
+    (B, n) bool: the steps that count, j < k where k < n, none where k = n).
+    """
+    n = scores.shape[1]
+    s_sorted = scores.gather(1, order)
+    lse = torch.logcumsumexp(s_sorted.flip(1), dim=1).flip(1)
+    steps = torch.arange(n, device=scores.device)
+    counted = (steps[None, :] < k[:, None]) & (k < n)[:, None]
+    return s_sorted, lse, counted
+
+
+def plackett_luce_logp(scores: torch.Tensor, order: torch.Tensor, k: torch.Tensor
+                       ) -> torch.Tensor:
+    """log P(the first k agents of ``order``, in that order | scores); 0 where k = n.
+    scores (B, n); order (B, n); k (B,) -> (B,). Differentiable in ``scores``."""
+    s_sorted, lse, counted = plackett_luce_terms(scores, order, k)
+    return ((s_sorted - lse) * counted).sum(1)
+
+
+def plackett_luce_grad(scores: torch.Tensor, order: torch.Tensor, k: torch.Tensor
+                       ) -> torch.Tensor:
+    """d plackett_luce_logp / d scores in closed form, (B, n) in agent order.
+
+    In draw order, position m is drawn at step m (if counted) and is a candidate at every
+    counted step j <= m, so d/ds_m = [m counted] - sum_{j <= m, counted} exp(s_m - lse_j).
+    """
+    s_sorted, lse, counted = plackett_luce_terms(scores, order, k)
+    neg = (-lse).masked_fill(~counted, float("-inf"))
+    log_c = torch.logcumsumexp(neg, dim=1)  # log sum_{j <= m, counted} exp(-lse_j)
+    g_sorted = counted.to(scores.dtype) - torch.exp(s_sorted + log_c)
+    return torch.zeros_like(scores).scatter_(1, order, g_sorted)

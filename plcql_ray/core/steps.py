@@ -10,6 +10,7 @@ import torch
 from torch import nn
 
 from plcql_ray.core import losses as L
+from plcql_ray.core import par as P
 from plcql_ray.core.batch import Batch
 from plcql_ray.core.config import CoreConfig
 from plcql_ray.core.networks import PARPolicy, PLCQLNetworks
@@ -19,7 +20,8 @@ from plcql_ray.core.spec import AgentSpec
 def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Tensor,
                    k: torch.Tensor, logp_old: torch.Tensor, r_par: torch.Tensor,
                    valid: torch.Tensor | None, cfg: CoreConfig,
-                   step: Callable[[], None] | None = None
+                   step: Callable[[], None] | None = None,
+                   order: torch.Tensor | None = None
                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """[PLCQL Alg. 1 l.19, 26-27] PPO on the contextual bandit over k, plus the value baseline.
 
@@ -27,7 +29,10 @@ def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Te
     (B,) rows whose k was drawn from pi_par. No transitions, so no GAE or discounting:
     A = r_par - V_par(s'), normalised over the batch; ``ppo_epochs`` full-batch epochs of
     the clipped surrogate, the value loss and the entropy bonus. Returns the last epoch's
-    (policy loss, value loss, clip fraction), detached.
+    (policy loss, value loss, clip fraction), detached. ``order`` (B, n) (``par_agents:
+    scored``): the replaced subset's draw order; the action is then (k, that subset) and
+    its log-probability adds the Plackett-Luce term of the agent scores (``core.par``),
+    and ``par_score_reg`` times the scores' variance over agents joins the loss.
 
     The same math as ``par_ppo_update_reference`` (autograd), written out: both heads are
     tanh MLPs, so each epoch is their forward pass, the losses' gradients at the outputs
@@ -53,10 +58,13 @@ def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Te
             hp = _mlp_forward(pol, x)
             if epoch:
                 hv = _mlp_forward(val, x)
-            logits, v = hp[-1], hv[-1][:, 0]
+            logits, v = hp[-1][:, :par.n_agents], hv[-1][:, 0]
             logp_all = torch.log_softmax(logits, -1)
             p = logp_all.exp()
             logp = (logp_all * onehot).sum(-1)
+            if order is not None:
+                scores = hp[-1][:, par.n_agents:]
+                logp = logp + P.plackett_luce_logp(scores, order, k)
             ratio = torch.exp(logp - logp_old)
             unclipped = ratio * adv
             surr = torch.minimum(unclipped, ratio.clamp(lo, hi) * adv)
@@ -72,6 +80,13 @@ def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Te
             if cfg.par_entropy:
                 ent = -(p * logp_all).sum(-1)
                 g_logits += (cfg.par_entropy * scale)[:, None] * p * (logp_all + ent[:, None])
+            if order is not None:
+                g_scores = g_logp[:, None] * P.plackett_luce_grad(scores, order, k)
+                if cfg.par_score_reg:  # d/ds of reg * masked_mean(var(s)), var over agents
+                    centred = scores - scores.mean(1, keepdim=True)
+                    g_scores = g_scores + (2.0 * cfg.par_score_reg / par.n_agents) * \
+                        scale[:, None] * centred
+                g_logits = torch.cat([g_logits, g_scores], 1)
             g_v = (2.0 * v_err * scale)[:, None]
             grads = _mlp_backward(pol, hp, g_logits) + _mlp_backward(val, hv, g_v)
             for lin_grads, mod in zip(grads, pol + val):
@@ -111,7 +126,8 @@ def _mlp_backward(linears: list[nn.Linear], hs: list[torch.Tensor], g: torch.Ten
 def par_ppo_update_reference(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Tensor,
                    k: torch.Tensor, logp_old: torch.Tensor, r_par: torch.Tensor,
                    valid: torch.Tensor | None, cfg: CoreConfig,
-                   step: Callable[[], None] | None = None
+                   step: Callable[[], None] | None = None,
+                   order: torch.Tensor | None = None
                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """[PLCQL Alg. 1 l.19, 26-27] PPO on the contextual bandit over k, plus the value
     baseline, through autograd: the reference ``par_ppo_update`` must equal.
@@ -127,13 +143,19 @@ def par_ppo_update_reference(par: PARPolicy, opt: torch.optim.Optimizer, context
         if cfg.normalize_advantage:
             adv = L.normalise_advantage(adv, valid)
     for _ in range(cfg.ppo_epochs):
-        logits = par.logits(context, x)
+        logits, scores = par.logits_and_scores(context, x)
         logp = torch.log_softmax(logits, -1).gather(1, (k - 1)[:, None])[:, 0]
+        if order is not None:
+            logp = logp + P.plackett_luce_logp(scores, order, k)
         pg_loss, clip_frac = L.ppo_clip_loss(logp, logp_old, adv, cfg.ppo_clip, valid)
         v_loss = L.value_loss(par.v(context, x), r_par, valid)
         ent = L.masked_mean(L.categorical_entropy(logits), valid)
+        loss = pg_loss + v_loss - cfg.par_entropy * ent
+        if order is not None and cfg.par_score_reg:
+            loss = loss + cfg.par_score_reg * L.masked_mean(scores.var(1, unbiased=False),
+                                                            valid)
         opt.zero_grad(set_to_none=True)
-        (pg_loss + v_loss - cfg.par_entropy * ent).backward()
+        loss.backward()
         step() if step is not None else opt.step()
     return pg_loss.detach(), v_loss.detach(), clip_frac.detach()
 

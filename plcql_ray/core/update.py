@@ -51,6 +51,7 @@ class ParTarget(NamedTuple):
     target_evals: int  # target-ensemble evaluations per transition
     spacql_w: torch.Tensor | None = None  # (B, n) SPaCQL's weights w_k
     spacql_u: torch.Tensor | None = None  # (n, B) SPaCQL's target uncertainty u_k
+    order: torch.Tensor | None = None  # (B, n) par_agents scored: the subset's draw order
 
 
 def optimizer_groups(nets: PLCQLNetworks, cfg: CoreConfig) -> list[tuple[str, nn.Module, float]]:
@@ -206,6 +207,7 @@ class PLCQLUpdater:
             pg_loss, v_loss, clip_frac = par_ppo_update(
                 nets.par, self.par_opt, b.next_state, k, logp_old, r_par, b.has_next, cfg,
                 step=lambda: self._step(self.par_opt, list(nets.par.parameters()), "par"),
+                order=tgt.order,
             )
 
         # (6) metrics, left on the device ---------------------------------------------------
@@ -310,15 +312,19 @@ class PLCQLUpdater:
         cfg, spec, nets, g = self.cfg, self.spec, self.nets, self.gen
         n, B = spec.n_agents, b.size
         reward = b.reward * self.reward_scale
-        logp_old = None
+        logp_old = scores = None
         if cfg.uses_par_policy:
-            par_logits = nets.par.logits(b.next_state)  # (B, n)
+            par_logits, scores = nets.par.logits_and_scores(b.next_state)  # (B, n) each
             k = P.sample_categorical(par_logits, g) + 1  # (B,) in 1..n
             logp_old = torch.log_softmax(par_logits, -1).gather(1, (k - 1)[:, None])[:, 0]
         else:
             kk = cfg.k if cfg.spec.target == "fixed" else n  # "full": every agent
             k = torch.full((B,), kk, device=self.device, dtype=torch.int64)
         k = torch.where(b.has_next, k, torch.full_like(k, n))  # no logged a' -> k = n
+        order = None
+        if scores is not None:  # par_agents scored: which k agents, from the scores
+            subset, order = P.scored_subset(k, scores, g)
+            logp_old = logp_old + P.plackett_luce_logp(scores, order, k)
         pi_next = self._target_actions(b)  # (B, n, A) encoded
         logged_next = encode_actions(b.next_actions, spec)
         if cfg.spec.target == "every-k":
@@ -335,11 +341,13 @@ class PLCQLUpdater:
             u_k = q_t.std(dim=1, unbiased=False)  # (n, B)
             # the bandit-reward/log path uses the k = n configuration
             return ParTarget(k, logp_old, masks[-1], a_next_all[-1], y, n, w_k, u_k)
-        mask = P.force_full_replacement(P.subset_mask(k, n, g), b.has_next)
+        if order is None:
+            subset = P.subset_mask(k, n, g)
+        mask = P.force_full_replacement(subset, b.has_next)
         a_next = P.replace_actions(logged_next, pi_next, mask)  # (B, n, A)
         q_t = nets.critic_target(b.next_state, a_next)  # (E, B)
         y = L.td_target(reward, b.terminated, q_t, cfg.gamma)
-        return ParTarget(k, logp_old, mask, a_next, y, 1)
+        return ParTarget(k, logp_old, mask, a_next, y, 1, order=order)
 
     def _step(self, opt: torch.optim.Optimizer, params: list[nn.Parameter],
               group: str) -> torch.Tensor:

@@ -21,7 +21,16 @@ risky state:
   near the data and stays safe; replacing all walks into the trap.
 
 So the best fixed k is 1 in sparse episodes and n in covered ones, and a PAR policy that
-picks k per state beats both. A deterministic policy's true value is exact
+picks k per state beats both.
+
+``toy/par-agents`` adds a third kind where coverage differs by *agent*:
+
+- ``uneven``: r = mean_{i >= 1} a_i; agent 0's action does not matter. Agents 1..n-1
+  behave as in ``covered`` (the good corner only together), agent 0 always at one point
+  (a_0 ~ N(0, 0.03)), so the critic never sees agent 0's action vary and whatever it says
+  of a_0 elsewhere is extrapolation. The best target replaces agents 1..n-1 and keeps
+  agent 0's logged action: a uniformly random subset of n - 1 agents includes agent 0 in
+  n - 1 draws of n, and k = n always does. A deterministic policy's true value is exact
 (``exact_values``): the episode is deterministic given its kind.
 """
 
@@ -38,6 +47,7 @@ SLOPE = 6.0  # P(risky | start) = sigmoid(SLOPE mean_i a_i): 0.9975 at every a_i
 # the sparse risky reward: base + gain sum_i d_i - clash sum_{i<j} d_i d_j
 SPARSE_BASE, SPARSE_GAIN, SPARSE_CLASH = 0.15, 0.28, 0.5
 KINDS = ("covered", "sparse")
+AGENT_KINDS = ("covered", "sparse", "uneven")  # toy/par-agents
 POSITIONS = ("start", "safe", "risky")
 COVERED_MODE = -0.5
 
@@ -47,6 +57,8 @@ def risky_reward(kind: str, a: np.ndarray) -> np.ndarray:
     a = np.asarray(a, np.float64)
     if kind == "covered":
         return a.mean(-1)
+    if kind == "uneven":
+        return a[..., 1:].mean(-1)
     if kind == "sparse":
         d = np.maximum(a, 0.0)
         s = d.sum(-1)
@@ -58,7 +70,7 @@ def risky_reward(kind: str, a: np.ndarray) -> np.ndarray:
 def optimal_value(kind: str, n: int) -> float:
     """max over policies of the episode's return, by kind (the second step's reward)."""
     p = float(p_risky(np.ones(n)))
-    if kind == "covered":  # go risky as surely as the start allows, every agent to 1
+    if kind in ("covered", "uneven"):  # go risky as surely as the start allows, every agent to 1
         return p * 1.0 + (1 - p) * SAFE
     # sparse: the best risky joint action (one full deviation, SPARSE_BASE + SPARSE_GAIN)
     # is below SAFE, so stay safe as surely as the start allows
@@ -73,7 +85,7 @@ def p_risky(a_start: np.ndarray) -> np.ndarray:
 def random_value(kind: str, n: int) -> float:
     """Expected return of the uniform-random policy: P(risky) is 1/2 by symmetry of the
     mean action, and E[d] = 1/4, E[d_i d_j] = 1/16 for independent uniform a."""
-    if kind == "covered":
+    if kind in ("covered", "uneven"):
         risky = 0.0
     else:
         risky = (SPARSE_BASE + SPARSE_GAIN * n / 4
@@ -152,7 +164,8 @@ def coverage_policy(n: int, kinds: tuple[str, ...] = KINDS
                                   np.ndarray]:
     """The data's behaviour (``Policy``): uniform at start and in the safe state; in
     covered risky states 70% of joint actions near the poor mode (each a_i ~ N(-0.5, 0.3))
-    and 30% uniform; in sparse risky states the joint mode (a_i ~ N(0, 0.03)) with one
+    and 30% uniform (in uneven ones the same for agents 1..n-1, agent 0 at
+    N(0, 0.03)); in sparse risky states the joint mode (a_i ~ N(0, 0.03)) with one
     agent, drawn uniformly, deviating to U(-1, 1) in 80% of them."""
     P = len(POSITIONS)
 
@@ -161,9 +174,11 @@ def coverage_policy(n: int, kinds: tuple[str, ...] = KINDS
         kind, pos = kinds[hot // P], POSITIONS[hot % P]
         if pos != "risky":
             a = rng.uniform(-1, 1, n)
-        elif kind == "covered":
+        elif kind in ("covered", "uneven"):
             a = (np.clip(rng.normal(COVERED_MODE, 0.3, n), -1, 1) if rng.random() < 0.7
                  else rng.uniform(-1, 1, n))
+            if kind == "uneven":  # agent 0 at one point whatever the others do
+                a[0] = np.clip(rng.normal(0.0, 0.03), -1, 1)
         else:
             a = np.clip(rng.normal(0.0, 0.03, n), -1, 1)
             if rng.random() < 0.8:
@@ -210,7 +225,9 @@ class ParCoverageTask(Task):
         return (coverage_policy(self.n, self.kinds),
                 "coverage: uniform at start and safe; covered risky states around a poor "
                 "mode (70%) or uniform (30%); sparse risky states at one joint mode with "
-                "one agent's own deviation (80%)")
+                "one agent's own deviation (80%)"
+                + ("; uneven risky states as covered for agents 1..n-1, agent 0 at one "
+                   "point" if "uneven" in self.kinds else ""))
 
     # ---- exact evaluation ---------------------------------------------------------------
     def observation(self, kind: str, position: str) -> np.ndarray:
@@ -242,3 +259,8 @@ class ParCoverageTask(Task):
 register_task(r"toy/par-coverage", "toy/par-coverage", lambda m: ParCoverageTask(3))
 register_task(r"toy/par-coverage-n(?P<n>[1-9][0-9]*)", "toy/par-coverage-n6",
               lambda m: ParCoverageTask(int(m["n"]), task_id=f"toy/par-coverage-n{m['n']}"))
+register_task(r"toy/par-agents", "toy/par-agents",
+              lambda m: ParCoverageTask(3, AGENT_KINDS, task_id="toy/par-agents"))
+register_task(r"toy/par-agents-n(?P<n>[2-9]|[1-9][0-9]+)", "toy/par-agents-n6",
+              lambda m: ParCoverageTask(int(m["n"]), AGENT_KINDS,
+                                        task_id=f"toy/par-agents-n{m['n']}"))

@@ -103,7 +103,7 @@ def read_trial(trial_dir: Path) -> RunRecord | None:
     for kind, v in (ev.get("per_kind") or {}).items():  # the testbed's exact values
         rec.final[f"value/{kind}"] = float(v)
     for k, v in lm.items():
-        if k.startswith("par/expected_k_") and isinstance(v, int | float):
+        if k.startswith(("par/expected_k_", "par/replaced_")) and isinstance(v, int | float):
             rec.final[k] = float(v)
     exp = last.get("experiment") or {}
     rec.iterations = int(last["training_iteration"])
@@ -416,8 +416,13 @@ def per_kind(records: list[RunRecord], cells: list[Cell]) -> list[dict[str, Any]
             m, lo, hi = stats.bootstrap_mean_ci(vals)
             ks = [r.final[f"par/expected_k_{kind}"] for r in runs
                   if f"par/expected_k_{kind}" in r.final]
+            rates = []  # P(agent i replaced) in the kind's risky state, mean over seeds
+            while all(f"par/replaced_{kind}_{len(rates)}" in r.final for r in runs):
+                rates.append(float(np.mean([r.final[f"par/replaced_{kind}_{len(rates)}"]
+                                            for r in runs])))
             row["kinds"][kind] = {"mean": m, "low": lo, "high": hi,
-                                  "expected_k": float(np.mean(ks)) if ks else math.nan}
+                                  "expected_k": float(np.mean(ks)) if ks else math.nan,
+                                  "replaced": rates}
         out.append(row)
     return out
 
@@ -445,6 +450,16 @@ def _per_kind_lines(records: list[RunRecord], cells: list[Cell]) -> list[str]:
         lines.append(f"| {r['task']} | {r['variant']} | {r['seeds']} | " + " | ".join(cellv)
                      + (f" | {mv['mean']:.3f} [{mv['low']:.3f}, {mv['high']:.3f}] |"
                         if mv else " | — |"))
+    if any(r["kinds"][k]["replaced"] for r in rows for k in kinds):
+        lines += ["", "Which agents the target replaces: P(agent i is replaced) in each "
+                  "kind's risky state, agents 0, 1, ... (E[k] / n each for a uniformly "
+                  "random subset), mean over seeds.", "",
+                  "| task | variant | " + " | ".join(f"{k}: P(replaced)" for k in kinds)
+                  + " |", "|---|---|" + "---|" * len(kinds)]
+        for r in rows:
+            lines.append(f"| {r['task']} | {r['variant']} | " + " | ".join(
+                " / ".join(f"{v:.2f}" for v in r["kinds"][k]["replaced"]) or "—"
+                for k in kinds) + " |")
     return lines
 
 

@@ -72,6 +72,8 @@ class TestbedTrial:
         metrics["num_updates"] = self.updates
         values = self.evaluate()
         metrics.update({f"par/expected_k_{k}": v for k, v in self.expected_k().items()})
+        for kind, rates in self.replacement_rates().items():
+            metrics.update({f"par/replaced_{kind}_{i}": v for i, v in enumerate(rates)})
         self.seconds += time.perf_counter() - t0
         return {"values": values, "metrics": metrics, "seconds": self.seconds}
 
@@ -96,6 +98,28 @@ class TestbedTrial:
                 out[kind] = float((p * torch.arange(1, n + 1)).sum())
             else:
                 out[kind] = float(self.cfg.k if self.cfg.spec.target == "fixed" else n)
+        return out
+
+
+    @torch.no_grad()
+    def replacement_rates(self, draws: int = 8192) -> dict[str, list[float]]:
+        """P(agent i is replaced) in each kind's risky state: E[k] / n for a uniform
+        subset (and the fixed variants); for ``par_agents: scored`` the share of
+        ``draws`` draws of (k, subset) from the PAR policy (a fixed generator, so a
+        standard error of at most 0.006)."""
+        from plcql_ray.core import par as P
+
+        n = self.up.spec.n_agents
+        if self.cfg.par_agents != "scored":
+            return {kind: [ek / n] * n for kind, ek in self.expected_k().items()}
+        g = torch.Generator().manual_seed(0)
+        out = {}
+        for kind in self.task.kinds:
+            s = torch.as_tensor(self.task.risky_state(kind))[None]
+            logits, scores = self.up.nets.par.logits_and_scores(s)
+            k = P.sample_categorical(logits.expand(draws, n), g) + 1
+            mask, _ = P.scored_subset(k, scores.expand(draws, n), g)
+            out[kind] = [float(v) for v in mask.float().mean(0)]
         return out
 
 

@@ -79,17 +79,23 @@ def test_cli_writes_every_output_and_resumes(spread_dataset, tmp_path):
 def test_coverage_priced_reward_trains_and_checkpoints_its_optimiser(spread_dataset, tmp_path):
     """The coverage model's optimiser is registered with RLlib, so it is checkpointed with
     the others (resuming restores every registered optimiser by name, as the test above
-    checks), and the run logs the targets' novelty."""
+    checks), and the run logs the targets' novelty. With scored agents (one run for both
+    options): the PAR policy's network carries the n agent scores."""
     import pickle
 
     out = tmp_path / "run"
     r = _run("--dataset", str(spread_dataset), "--num-updates", "20", "--set",
-             "bandit_reward=coverage-priced", "--set", "par_warmup=10", "--eval-every", "0",
+             "bandit_reward=coverage-priced", "--set", "par_warmup=10", "--set",
+             "par_agents=scored", "--eval-every", "0",
              "--checkpoint-every", "20", "--output", str(out), *SMALL)
     assert r.returncode == 0, r.stderr[-3000:]
     state = pickle.loads((out / "checkpoints" / "update_00000020" / "learner_group" /
                           "learner" / "state.pkl").read_bytes())
     assert any("coverage" in k for k in state["optimizer"])
+    module = pickle.loads((out / "checkpoints" / "update_00000020" / "learner_group" /
+                           "learner" / "rl_module" / "default_policy" /
+                           "module_state.pkl").read_bytes())
+    assert tuple(module["nets.par.policy.net.4.bias"].shape) == (6,)  # 3 k-logits, 3 scores
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r_["num_updates"] for r_ in rows] == [10, 20]
     assert all(r_["par/novelty"] > 0 for r_ in rows)

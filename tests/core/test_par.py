@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
@@ -120,3 +121,105 @@ def test_the_written_out_ppo_step_equals_autograd_after_several_updates(entropy,
         torch.testing.assert_close(a, b, rtol=1e-5, atol=2e-7, msg=name)
     for sa, sb in zip(opt_r.state.values(), opt_f.state.values()):
         torch.testing.assert_close(sa["exp_avg_sq"], sb["exp_avg_sq"], rtol=1e-4, atol=1e-12)
+
+
+# ---- par_agents: scored (which agents, a Plackett-Luce draw over agent scores) ----------
+
+def _pl_reference(scores, order, k):
+    """The ordered draw's probability by the definition, one row at a time (NumPy)."""
+    out = []
+    for s, o, kk in zip(scores.tolist(), order.tolist(), k.tolist()):
+        if kk == len(s):
+            out.append(0.0)
+            continue
+        left, lp = list(range(len(s))), 0.0
+        for j in range(kk):
+            w = np.exp(np.array([s[m] for m in left]))
+            lp += np.log(np.exp(s[o[j]]) / w.sum())
+            left.remove(o[j])
+        out.append(lp)
+    return np.array(out)
+
+
+def test_plackett_luce_logp_and_its_closed_form_gradient():
+    """log P(ordered first k) against the definition, 0 at k = n, and the closed-form
+    gradient against autograd's."""
+    torch.manual_seed(0)
+    B, n = 64, 5
+    scores = torch.randn(B, n, dtype=torch.float64) * 2
+    k = torch.randint(1, n + 1, (B,))
+    mask, order = P.scored_subset(k, scores)
+    assert (mask.sum(1) == k).all()
+    # the mask is the first k of the order
+    first = torch.zeros_like(mask).scatter_(1, order, torch.arange(n)[None].expand(B, n) <
+                                            k[:, None])
+    assert torch.equal(first, mask)
+    lp = P.plackett_luce_logp(scores, order, k)
+    np.testing.assert_allclose(lp.numpy(), _pl_reference(scores, order, k), rtol=1e-10)
+    assert (lp[k == n] == 0).all()
+    s = scores.clone().requires_grad_(True)
+    P.plackett_luce_logp(s, order, k).sum().backward()
+    torch.testing.assert_close(P.plackett_luce_grad(scores, order, k), s.grad)
+
+
+def test_scored_subset_draws_follow_plackett_luce():
+    """The Gumbel-top-k draw's subset frequencies match the Plackett-Luce probabilities of
+    each 2-subset of 3 agents (the sum over both orders), and equal scores give every
+    subset alike (the uniform draw)."""
+    g = torch.Generator().manual_seed(1)
+    N = 200_000
+    s = torch.tensor([1.0, 0.0, -1.0])
+    mask, _ = P.scored_subset(torch.full((N,), 2), s.expand(N, 3), g)
+    w = np.exp(s.numpy())
+
+    def p_ordered(i, j):
+        return w[i] / w.sum() * w[j] / (w.sum() - w[i])
+
+    for left_out in range(3):
+        i, j = [a for a in range(3) if a != left_out]
+        freq = float((~mask[:, left_out]).float().mean())
+        assert abs(freq - (p_ordered(i, j) + p_ordered(j, i))) < 0.005
+    mask, _ = P.scored_subset(torch.full((N,), 1), torch.zeros(N, 3), g)
+    np.testing.assert_allclose(mask.float().mean(0).numpy(), 1 / 3, atol=0.005)
+
+
+def test_the_written_out_ppo_step_equals_autograd_with_scored_agents():
+    """par_ppo_update against the autograd reference when the action is (k, the subset):
+    the Plackett-Luce term's and the score variance's closed-form gradients included,
+    after 6 updates."""
+    import copy
+
+    from plcql_ray.core.config import CoreConfig
+    from plcql_ray.core.networks import PARPolicy
+    from plcql_ray.core.steps import par_ppo_update, par_ppo_update_reference
+
+    torch.manual_seed(0)
+    cfg = CoreConfig(par_lr=3e-3, par_agents="scored", par_score_reg=0.3)
+    B, S, n = 256, 10, 4
+    ref = PARPolicy(S, n, (32, 16), scored=True)
+    fast = copy.deepcopy(ref)
+    opt_r = torch.optim.Adam(ref.parameters(), lr=cfg.par_lr, foreach=True)
+    opt_f = torch.optim.Adam(fast.parameters(), lr=cfg.par_lr, foreach=True)
+    moved = []
+    for _ in range(6):
+        ctx = torch.randn(B, S)
+        with torch.no_grad():
+            logits, scores = ref.logits_and_scores(ctx)
+            k = torch.multinomial(torch.softmax(logits, -1), 1)[:, 0] + 1
+            _, order = P.scored_subset(k, scores)
+            logp_old = torch.log_softmax(logits, -1).gather(1, (k - 1)[:, None])[:, 0] + \
+                P.plackett_luce_logp(scores, order, k) - 0.3
+        # the reward prefers subsets without agent 0: the scores must learn it
+        r = 5 * torch.randn(B) - 3.0 * (order[:, 0] == 0).float()
+        valid = torch.rand(B) > 0.2
+        out_r = par_ppo_update_reference(ref, opt_r, ctx, k, logp_old, r, valid, cfg,
+                                         order=order)
+        out_f = par_ppo_update(fast, opt_f, ctx, k, logp_old, r, valid, cfg, order=order)
+        for a, b in zip(out_r, out_f):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+        moved.append(float(ref.policy.net[-1].weight[n:].detach().abs().max()))
+    assert moved[-1] > 2 * moved[0]  # the score head was trained, not left at its start
+    # atol: Adam divides each gradient by its own running size, so float rounding in a
+    # near-zero gradient element moves that weight by a few 1e-7 (it does not grow)
+    for (name, a), b in zip(ref.named_parameters(), fast.parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=5e-7, msg=name)

@@ -97,3 +97,34 @@ def test_coverage_dataset_holds_what_the_design_says(tmp_path):
     # the start's mean action picks the next position: both are in the data
     nxt = a["next_state"].argmax(-1)[hot % 3 == 0] % 3
     assert 0.4 < (nxt == 2).mean() < 0.6
+
+
+def test_the_agents_testbed_adds_an_uneven_kind_where_agent_0_does_not_count(tmp_path):
+    """toy/par-agents: the uneven kind's reward ignores agent 0; its exact value and
+    reference returns by hand; its dataset keeps agent 0 at one point while agents 1..n-1
+    reach the good corner together."""
+    from plcql_ray.data.collect import collect
+    from plcql_ray.data.reader import load_arrays
+
+    np.testing.assert_allclose(risky_reward("uneven", np.array([[-1.0, 1, 1], [1, 1, -0.5]])),
+                               [1.0, 0.25])
+    task = get_task("toy/par-agents")
+    assert task.kinds == ("covered", "sparse", "uneven") and task.spec.n_agents == 3
+    assert get_task("toy/par-agents-n5").spec.n_agents == 5
+    p1 = float(p_risky(np.ones(3)))
+    best = ((p1 + (1 - p1) * SAFE) * 2 + ((1 - p1) * 0.43 + p1 * SAFE)) / 3
+    assert task.spec.reference_returns["expert"] == pytest.approx(best)
+
+    def act(obs):  # go risky; there agent 0 at -1, the others at 1
+        out = np.ones(obs.shape[:2] + (1,))
+        out[obs[:, 0].argmax(-1) % 3 == 2, 0] = -1.0
+        return out
+    assert task.exact_values(act)["uneven"] == pytest.approx(p1 + (1 - p1) * SAFE)
+
+    collect("toy/par-agents", "coverage", 6000, tmp_path / "d", progress=False)
+    a = load_arrays(tmp_path / "d")
+    hot = a["state"].argmax(-1)
+    uneven = a["actions"][..., 0][hot == 8]  # uneven kind, risky position
+    assert len(uneven) > 400
+    assert np.abs(uneven[:, 0]).max() < 0.2  # agent 0 never moves
+    assert (uneven[:, 1:] > 0).all(1).mean() > 0.05  # the others reach the corner together

@@ -75,3 +75,41 @@ def test_the_coverage_priced_reward_chooses_per_state_and_beats_both_fixed_k(fin
     assert v["covered"] > 0.9  # it takes the covered corner, which k = 1 cannot see
     assert v["sparse"] > 0.0  # and does not walk into the trap k = n walks into
     assert v["mean"] > max(finals["k1"]["values"]["mean"], finals["kn"]["values"]["mean"]) + 0.05
+
+
+@pytest.fixture(scope="module")
+def agent_finals():
+    """toy/par-agents (an uneven kind where agent 0's action is always at one point): the
+    coverage-priced PAR policy with a uniform subset and with scored agents (seed 0)."""
+    from plcql_ray.data.cache import ensure_dataset
+
+    ds = str(ensure_dataset("toy/par-agents", "coverage", progress=False))
+    out = {}
+    for name, extra in {"uniform": {}, "scored": {"par_agents": "scored"}}.items():
+        cfg = {**BASE, "variant": "plcql", "bandit_reward": "coverage-priced", **extra}
+        *_, out[name] = run_trial("toy/par-agents", ds, cfg, 0, UPDATES, UPDATES,
+                                  batch_size=128)
+    return out
+
+
+def keeps_agent_0(final) -> bool:
+    """Item 5's property in the uneven state: agent 0 (never moved in the data) is rarely
+    replaced, and less than half as often as either of agents 1 and 2 (covered)."""
+    m = final["metrics"]
+    p0, others = m["par/replaced_uneven_0"], min(m["par/replaced_uneven_1"],
+                                                 m["par/replaced_uneven_2"])
+    return p0 < 0.2 and p0 < 0.5 * others
+
+
+def test_scored_agents_replace_the_covered_agents_and_beat_a_uniform_subset(agent_finals):
+    """Item 5: with par_agents scored the PAR policy replaces agents 1 and 2 and keeps
+    agent 0's logged action in the uneven state, so the start's actors see the corner's
+    value and go there; a uniform subset includes agent 0 (whose novelty the price counts)
+    and the PAR policy retreats to k = 1, which cannot see the corner."""
+    scored, uniform = agent_finals["scored"], agent_finals["uniform"]
+    assert keeps_agent_0(scored)
+    assert not keeps_agent_0(uniform)  # a uniform subset cannot have the property
+    m = uniform["metrics"]
+    assert m["par/replaced_uneven_0"] == pytest.approx(m["par/replaced_uneven_1"])
+    assert scored["values"]["uneven"] > 0.9
+    assert scored["values"]["uneven"] > uniform["values"]["uneven"] + 0.2

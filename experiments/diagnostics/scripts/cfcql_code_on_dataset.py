@@ -8,16 +8,17 @@ updates). Get their code with the search tool's fetch (github:thu-rllab/CFCQL), 
 `git --git-dir=<mirror> archive HEAD continuous | tar -x -C "$SCRATCH"`. It is only
 imported to be measured, never copied into the project.
 
-    python experiments/diagnostics/scripts/cfcql_code_on_dataset.py CFCQL_CONTINUOUS_DIR DATASET_DIR \
-        [--rounds 300] [--eval-every 50] [--episodes 100] [--alpha 1.0] [--seed 0]
+    python experiments/diagnostics/scripts/cfcql_code_on_dataset.py \
+        CFCQL_CONTINUOUS_DIR DATASET_DIR [--rounds 300] [--eval-every 50] \
+        [--episodes 100] [--alpha 1.0] [--seed 0]
 
 One round is CFCQL's: 1 full update + 4 critic-only updates + a target update, so 300
 rounds are our `small` protocol's 1,500 critic updates and 2,000 rounds CFCQL's 10,000.
 CFCQL's central critic reads rews[0], agent 0's own reward (OMAR's MPE has
 ``shared_reward=False``), which is the default ``--reward agent0``. Prints, per
-evaluation, the mean return over ``--episodes`` deterministic episodes, its normalised score against the dataset card's
-references, and the fraction of action components within 0.02 of the bound at 4,096
-dataset observations (1.0: every actor saturated).
+evaluation, the mean return over ``--episodes`` deterministic episodes, its normalised
+score against the dataset card's references, and the fraction of action components
+within 0.02 of the bound at 4,096 dataset observations (1.0: every actor saturated).
 """
 
 from __future__ import annotations
