@@ -183,6 +183,8 @@ def cmd_core(args) -> int:
           f"threads, {args.device}); one update {flops['update'] / 1e9:.2f} GFLOP of matmuls")
     runs = []
     impls = {"fast": [False], "reference": [True], "both": [False, True]}[args.impl]
+    if args.versus:
+        return _core_versus(args, cfg, spec, shapes, peak, flops)
     for ref in impls:
         r = time_update(cfg, spec, args.batch, args.iters, args.warmup, args.device, ref)
         runs.append(r)
@@ -210,6 +212,55 @@ def cmd_core(args) -> int:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=2)
+    return 0
+
+
+def _core_versus(args, cfg: CoreConfig, spec: AgentSpec, shapes: dict, peak: float,
+                 flops: dict[str, int]) -> int:
+    """``--versus FIELD=VALUE``: this configuration against the same with one core field
+    changed, their updates alternated in one loop (so a busy host slows both alike) and
+    the ratio of the medians reported."""
+    import dataclasses
+
+    field, _, raw = args.versus.partition("=")
+    known = {f.name for f in dataclasses.fields(CoreConfig)}
+    if field not in known or not raw:
+        raise SystemExit(f"bench core --versus: expected FIELD=VALUE with FIELD a core "
+                         f"training field, got {args.versus!r}")
+    import yaml
+
+    other = CoreConfig.from_dict({**dataclasses.asdict(cfg), field: yaml.safe_load(raw)})
+    other = other.validate(spec.n_agents)
+    ups = [PLCQLUpdater(c, spec, device=args.device, seed=0) for c in (cfg, other)]
+    for up in ups:
+        up.prepare(args.batch)
+    b = random_batch(spec, args.batch, args.device)
+    for _ in range(args.warmup):
+        for up in ups:
+            up.update(b)
+    times: list[list[float]] = [[], []]
+    for i in range(2 * args.iters):
+        order = (0, 1) if i % 2 == 0 else (1, 0)
+        for j in order:
+            _sync(args.device)
+            t0 = time.perf_counter()
+            ups[j].update(b)
+            _sync(args.device)
+            times[j].append(time.perf_counter() - t0)
+    med = [1e3 * statistics.median(t) for t in times]
+    other_flops = update_flops(other, spec, args.batch, args.device)["update"]
+    names = ["as given", f"{field}={raw}"]
+    for name, ms, fl in zip(names, med, (flops["update"], other_flops)):
+        print(f"{args.variant:9s} n={args.agents:<3d} {name:24s} {ms:8.2f} ms/update  "
+              f"{_rate(fl / 1e9, ms, peak)}")
+    ratio = med[1] / med[0]
+    print(f"{field}={raw} against as given: {ratio:.3f}x the time per update "
+          f"({2 * args.iters} updates each, alternated)")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"variant": args.variant, "shapes": shapes, "peak_gflops": peak,
+                       "versus": args.versus, "ms_per_update": med, "ratio": ratio}, f,
+                      indent=2)
     return 0
 
 
@@ -612,6 +663,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--compile", nargs="?", const=True, default=False, type=_compile_arg,
                    help="torch.compile the penalty (`--compile auto`: where measured faster)")
     c.add_argument("--json", default=None, help="write the figures to this file")
+    c.add_argument("--versus", default=None, metavar="FIELD=VALUE",
+                   help="time against the same configuration with one core training field "
+                        "changed (e.g. par_agents=scored), updates alternated in one loop")
     c.set_defaults(fn=cmd_core)
 
     sc = sub.add_parser("scaling", help="update cost against the number of agents")

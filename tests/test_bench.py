@@ -35,6 +35,25 @@ def test_scaling_reports_every_combination_phases_and_goals(tmp_path):
     assert (tmp_path / "s.png").stat().st_size > 5000
 
 
+def test_core_versus_times_both_configurations_alternated(tmp_path, capsys):
+    """``bench core --versus FIELD=VALUE``: both settings timed in one loop, the ratio
+    of their medians reported; an unknown field is refused by name."""
+    out = tmp_path / "versus.json"
+    rc = bench.main(["core", "--variant", "plcql", "--agents", "3", "--batch", "32",
+                     "--ensemble", "2", "--hidden", "8", "--samples", "2", "--iters", "3",
+                     "--warmup", "1", "--threads", "1", "--versus", "par_agents=scored",
+                     "--json", str(out)])
+    assert rc == 0
+    d = json.loads(out.read_text())
+    assert len(d["ms_per_update"]) == 2 and all(ms > 0 for ms in d["ms_per_update"])
+    assert d["ratio"] == d["ms_per_update"][1] / d["ms_per_update"][0]
+    assert "par_agents=scored against as given" in capsys.readouterr().out
+    import pytest
+
+    with pytest.raises(SystemExit, match="FIELD a core training field"):
+        bench.main(["core", "--batch", "32", "--iters", "1", "--versus", "alhpa=1"])
+
+
 def test_scaling_refuses_unknown_variants(capsys):
     assert bench.main(["scaling", "--variants", "plcql,nope"]) == 2
     assert "unknown variant 'nope'" in capsys.readouterr().err

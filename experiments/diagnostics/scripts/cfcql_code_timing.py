@@ -9,14 +9,14 @@ fetch (github:thu-rllab/CFCQL), then `git --git-dir=<mirror> archive HEAD contin
 tar -x -C "$SCRATCH"`. It is only imported to be timed, never copied into the project.
 
     python experiments/diagnostics/scripts/cfcql_code_timing.py CFCQL_CONTINUOUS_DIR \\
-        [--pairs 4] [--act 2] [--threads 2] [--rounds 12]
+        [--pairs 4] [--act 2] [--threads 2] [--rounds 12] [--precision float32]
 
 One pair is one fresh process timing CFCQL's round (1 full update + 4 critic-only
 updates + the target update, CFCQL's schedule; reported per update) and one fresh process
 of `python -m plcql_ray.bench core --variant cfcql --act A --precision float32 --compile
-true --threads T`. Prints each pair's times and ratio, then the median ratio. Absolute
-times differ 2x between machines of one kind and with the host's load: quote ratios of
-one sitting.
+true --threads T` (``--precision bfloat16``: our bf16 penalty instead). Prints each
+pair's times and ratio, then the median ratio. Absolute times differ 2x between
+machines of one kind and with the host's load: quote ratios of one sitting.
 """
 
 from __future__ import annotations
@@ -74,12 +74,12 @@ def time_cfcql_code(src: str, act: int, threads: int, rounds: int, batch: int = 
     return 1e3 * statistics.median(times) / 5
 
 
-def time_ours(act: int, threads: int) -> float:
+def time_ours(act: int, threads: int, precision: str = "float32") -> float:
     """ms per update of `bench core --variant cfcql`, in a fresh process."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.json"
         subprocess.run([sys.executable, "-m", "plcql_ray.bench", "core", "--variant", "cfcql",
-                        "--act", str(act), "--precision", "float32", "--compile", "true",
+                        "--act", str(act), "--precision", precision, "--compile", "true",
                         "--threads", str(threads), "--iters", "20", "--json", str(out)],
                        cwd=ROOT, check=True, capture_output=True, text=True)
         return float(json.loads(out.read_text())["runs"][0]["ms_per_update"])
@@ -92,6 +92,9 @@ def main() -> None:
     p.add_argument("--act", type=int, default=2)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--rounds", type=int, default=12)
+    p.add_argument("--precision", choices=["float32", "bfloat16"], default="float32",
+                   help="our penalty's precision (float32: the same math as theirs; "
+                        "bfloat16: our penalty_precision option, 0.2-0.6%% gradient error)")
     p.add_argument("--only-theirs", action="store_true", help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.only_theirs:  # the child process of one pair
@@ -104,7 +107,7 @@ def main() -> None:
                            check=True, capture_output=True, text=True,
                            env={**os.environ, "PYTHONWARNINGS": "ignore"})
         theirs = float(re.search(r"theirs_ms=([0-9.]+)", r.stdout).group(1))
-        ours = time_ours(a.act, a.threads)
+        ours = time_ours(a.act, a.threads, a.precision)
         ratios.append(theirs / ours)
         print(f"pair {i + 1}: CFCQL's code {theirs:.1f} ms/update, ours {ours:.2f} ms/update: "
               f"{ratios[-1]:.2f}x", flush=True)
