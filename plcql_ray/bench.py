@@ -382,28 +382,37 @@ def cmd_scaling(args) -> int:
     peak = matmul_peak_gflops(args.device)
     print(f"machine peak: {peak:.1f} GFLOP/s (a 2048^3 fp32 matmul, {torch.get_num_threads()} "
           f"threads, {args.device}); per phase: ms, then GFLOP/s and its % of that peak")
+    ctx = mp.get_context("spawn")
+    points = [(n, v, p) for n in agents for v in variants for p in penalties]
+    rounds: dict[tuple, list[dict]] = {pt: [] for pt in points}
+    for i in range(args.rounds):  # every point once per round: a busy spell hits them alike
+        for pt in points:
+            with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as ex:
+                r = ex.submit(scaling_point, *pt, a).result()
+            rounds[pt].append(r)
+            print(f"  round {i + 1}/{args.rounds}: n={pt[0]} {pt[1]} {pt[2]}: "
+                  f"{r['ms_per_update']:.1f} ms/update", flush=True)
+    print("each point's median round:" if args.rounds > 1 else "")
     print(f"{'n':>3} {'variant':8} {'penalty':8} {'ms/upd':>8} {'target':>7} {'penalty':>8} "
           f"{'actor':>7} {'PAR':>6} {'peak MB':>8} {'evals':>5}  speed")
-    ctx = mp.get_context("spawn")
-    for n in agents:
-        for v in variants:
-            for p in penalties:
-                with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as ex:
-                    r = ex.submit(scaling_point, n, v, p, a).result()
-                rows.append(r)
-                print(f"{n:>3} {v:8} {p:8} {r['ms_per_update']:8.1f} {r['target_ms']:7.1f} "
-                      f"{r['penalty_ms']:8.1f} {r['actor_ms']:7.1f} {r['par_ms']:6.1f} "
-                      f"{r['peak_mb']:8.0f} {r['target_evals_per_transition']:>5}  {r['speed']}",
-                      flush=True)
-                g = r["gflop"]
-                phases = [("update", r["ms_per_update"]), ("target", r["target_ms"]),
-                          ("penalty", r["penalty_ms"]), ("actor", r["actor_ms"]),
-                          ("par", r["par_ms"])]
-                r["gflops"] = {k: g[k] / (t / 1e3) for k, t in phases if k in g and t > 0}
-                r["fraction_of_peak"] = {k: v / peak for k, v in r["gflops"].items()}
-                print("      " + "; ".join(
-                    f"{k} {r['gflops'][k]:.1f} GFLOP/s ({100 * r['fraction_of_peak'][k]:.0f}%)"
-                    for k in r["gflops"]), flush=True)
+    for n, v, p in points:
+        runs = sorted(rounds[(n, v, p)], key=lambda r: r["ms_per_update"])
+        r = runs[(len(runs) - 1) // 2]
+        r["ms_per_update_rounds"] = [x["ms_per_update"] for x in rounds[(n, v, p)]]
+        rows.append(r)
+        print(f"{n:>3} {v:8} {p:8} {r['ms_per_update']:8.1f} {r['target_ms']:7.1f} "
+              f"{r['penalty_ms']:8.1f} {r['actor_ms']:7.1f} {r['par_ms']:6.1f} "
+              f"{r['peak_mb']:8.0f} {r['target_evals_per_transition']:>5}  {r['speed']}",
+              flush=True)
+        g = r["gflop"]
+        phases = [("update", r["ms_per_update"]), ("target", r["target_ms"]),
+                  ("penalty", r["penalty_ms"]), ("actor", r["actor_ms"]),
+                  ("par", r["par_ms"])]
+        r["gflops"] = {k: g[k] / (t / 1e3) for k, t in phases if k in g and t > 0}
+        r["fraction_of_peak"] = {k: v / peak for k, v in r["gflops"].items()}
+        print("      " + "; ".join(
+            f"{k} {r['gflops'][k]:.1f} GFLOP/s ({100 * r['fraction_of_peak'][k]:.0f}%)"
+            for k in r["gflops"]), flush=True)
     goals = scaling_goals(rows)
     for line in goals["lines"]:
         print(line)
@@ -440,6 +449,25 @@ def scaling_goals(rows: list[dict]) -> dict:
                 out[f"spacql_over_plcql_n12_{p}"] = s / q
                 out["lines"].append(f"n = 12 ({p}): spacql / plcql = {s / q:.2f}x"
                                     + (" (goal >= 3x)" if p == "sampled" else ""))
+    # per n: PLCQL against SPaCQL and against k = n, and the PAR step's time and share
+    for n in ns:
+        for p in ("exact", "sampled"):
+            q, s, kn = ms(n, "plcql", p), ms(n, "spacql", p), ms(n, "k-n", p)
+            par = next((r["par_ms"] for r in rows if (r["agents"], r["variant"], r["penalty"])
+                        == (n, "plcql", p)), None)
+            parts = []
+            if q and s:
+                out[f"spacql_over_plcql_n{n}_{p}"] = s / q
+                parts.append(f"spacql / plcql {s / q:.2f}x")
+            if q and kn:
+                out[f"plcql_over_kn_n{n}_{p}"] = q / kn
+                parts.append(f"plcql / k-n {q / kn:.2f}x (goal <= 1.1x)")
+            if q and par:
+                out[f"par_share_n{n}_{p}"] = par / q
+                parts.append(f"PAR step {par:.1f} ms = {100 * par / q:.0f}% of the update "
+                             "(goals <= 3 ms, <= 10%)")
+            if parts:
+                out["lines"].append(f"n = {n} ({p}): " + "; ".join(parts))
     return out
 
 
@@ -686,6 +714,9 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--device", default="cpu")
     sc.add_argument("--precision", default="auto", choices=("auto", "float32", "bfloat16"))
     sc.add_argument("--compile", type=_compile_arg, default="auto")
+    sc.add_argument("--rounds", type=int, default=1,
+                    help="measure every point this many times, the points interleaved, and "
+                         "report each point's median round (for a busy host)")
     sc.add_argument("--json")
     sc.add_argument("--plot")
     sc.set_defaults(fn=cmd_scaling)

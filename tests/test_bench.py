@@ -54,6 +54,25 @@ def test_core_versus_times_both_configurations_alternated(tmp_path, capsys):
         bench.main(["core", "--batch", "32", "--iters", "1", "--versus", "alhpa=1"])
 
 
+def test_scaling_rounds_report_each_points_median_round(tmp_path, capsys):
+    """``--rounds 3``: every point measured three times, the reported row is the round
+    with the median time, and the per-n goal lines name the PAR step's share."""
+    out = tmp_path / "rounds.json"
+    rc = bench.main(["scaling", "--agents", "2", "--variants", "plcql,k-n",
+                     "--penalty", "sampled", "--batch", "32", "--ensemble", "2",
+                     "--hidden", "8", "--samples", "2", "--iters", "2", "--warmup", "1",
+                     "--precision", "float32", "--compile", "false", "--threads", "1",
+                     "--rounds", "3", "--json", str(out)])
+    assert rc == 0
+    d = json.loads(out.read_text())
+    assert len(d["rows"]) == 2
+    for r in d["rows"]:
+        assert len(r["ms_per_update_rounds"]) == 3
+        assert r["ms_per_update"] == sorted(r["ms_per_update_rounds"])[1]
+    assert set(d["goals"]) >= {"plcql_over_kn_n2_sampled", "par_share_n2_sampled"}
+    assert "PAR step" in capsys.readouterr().out
+
+
 def test_scaling_refuses_unknown_variants(capsys):
     assert bench.main(["scaling", "--variants", "plcql,nope"]) == 2
     assert "unknown variant 'nope'" in capsys.readouterr().err
