@@ -80,6 +80,20 @@ def test_smoothed_target_actions_stay_in_bounds_and_padding_zero():
     assert (out - a).abs().max() <= 0.1 * 1.0 + 1e-6  # clip * half-range (max 1)
 
 
+def _ppo_twins(cfg, S: int, n: int):
+    """A PAR policy (seeded), an exact copy, and an Adam for each: the reference step and
+    the written-out one start from the same parameters."""
+    import copy
+
+    from plcql_ray.core.networks import PARPolicy
+
+    torch.manual_seed(0)
+    ref = PARPolicy(S, n, (32, 16), scored=cfg.par_agents == "scored")
+    fast = copy.deepcopy(ref)
+    return (ref, fast, torch.optim.Adam(ref.parameters(), lr=cfg.par_lr, foreach=True),
+            torch.optim.Adam(fast.parameters(), lr=cfg.par_lr, foreach=True))
+
+
 @pytest.mark.parametrize("entropy,masked,normalise,epochs",
                          [(0.0, True, True, 4), (0.05, False, True, 4), (0.01, True, False, 2)])
 def test_the_written_out_ppo_step_equals_autograd_after_several_updates(entropy, masked,
@@ -88,20 +102,14 @@ def test_the_written_out_ppo_step_equals_autograd_after_several_updates(entropy,
     par_ppo_update_reference (autograd through the losses): the same parameters and
     optimiser state after 6 updates of 4 epochs, with clipping active (rewards large
     against the advantage scale and a ratio far from 1) and masked rows."""
-    import copy
 
     from plcql_ray.core.config import CoreConfig
-    from plcql_ray.core.networks import PARPolicy
     from plcql_ray.core.steps import par_ppo_update, par_ppo_update_reference
 
-    torch.manual_seed(0)
     cfg = CoreConfig(par_entropy=entropy, normalize_advantage=normalise, ppo_epochs=epochs,
                      par_lr=3e-3)
     B, S, n = 256, 10, 4
-    ref = PARPolicy(S, n, (32, 16))
-    fast = copy.deepcopy(ref)
-    opt_r = torch.optim.Adam(ref.parameters(), lr=cfg.par_lr, foreach=True)
-    opt_f = torch.optim.Adam(fast.parameters(), lr=cfg.par_lr, foreach=True)
+    ref, fast, opt_r, opt_f = _ppo_twins(cfg, S, n)
     clipped = []
     for _ in range(6):
         ctx = torch.randn(B, S)
@@ -187,19 +195,13 @@ def test_the_written_out_ppo_step_equals_autograd_with_scored_agents():
     """par_ppo_update against the autograd reference when the action is (k, the subset):
     the Plackett-Luce term's and the score variance's closed-form gradients included,
     after 6 updates."""
-    import copy
 
     from plcql_ray.core.config import CoreConfig
-    from plcql_ray.core.networks import PARPolicy
     from plcql_ray.core.steps import par_ppo_update, par_ppo_update_reference
 
-    torch.manual_seed(0)
     cfg = CoreConfig(par_lr=3e-3, par_agents="scored", par_score_reg=0.3)
     B, S, n = 256, 10, 4
-    ref = PARPolicy(S, n, (32, 16), scored=True)
-    fast = copy.deepcopy(ref)
-    opt_r = torch.optim.Adam(ref.parameters(), lr=cfg.par_lr, foreach=True)
-    opt_f = torch.optim.Adam(fast.parameters(), lr=cfg.par_lr, foreach=True)
+    ref, fast, opt_r, opt_f = _ppo_twins(cfg, S, n)
     moved = []
     for _ in range(6):
         ctx = torch.randn(B, S)
