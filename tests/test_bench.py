@@ -32,6 +32,9 @@ def test_scaling_reports_every_combination_phases_and_goals(tmp_path):
             assert v > 0 and r["fraction_of_peak"][k] == v / d["peak_gflops"]
     assert d["peak_gflops"] > 0
     assert "plcql_sampled_n4_over_n2" in d["goals"]
+    ms = {(r["agents"], r["variant"], r["penalty"]): r["ms_per_update"] for r in d["rows"]}
+    assert d["goals"]["spacql_over_plcql_n4_sampled"] == \
+        ms[(4, "spacql", "sampled")] / ms[(4, "plcql", "sampled")]
     assert (tmp_path / "s.png").stat().st_size > 5000
 
 
@@ -58,18 +61,19 @@ def test_scaling_rounds_report_each_points_median_round(tmp_path, capsys):
     """``--rounds 3``: every point measured three times, the reported row is the round
     with the median time, and the per-n goal lines name the PAR step's share."""
     out = tmp_path / "rounds.json"
-    rc = bench.main(["scaling", "--agents", "2", "--variants", "plcql,k-n",
+    rc = bench.main(["scaling", "--agents", "2", "--variants", "plcql",
                      "--penalty", "sampled", "--batch", "32", "--ensemble", "2",
                      "--hidden", "8", "--samples", "2", "--iters", "2", "--warmup", "1",
                      "--precision", "float32", "--compile", "false", "--threads", "1",
                      "--rounds", "3", "--json", str(out)])
     assert rc == 0
     d = json.loads(out.read_text())
-    assert len(d["rows"]) == 2
+    assert len(d["rows"]) == 1
     for r in d["rows"]:
         assert len(r["ms_per_update_rounds"]) == 3
         assert r["ms_per_update"] == sorted(r["ms_per_update_rounds"])[1]
-    assert set(d["goals"]) >= {"plcql_over_kn_n2_sampled", "par_share_n2_sampled"}
+    assert d["goals"]["par_share_n2_sampled"] == d["rows"][0]["par_ms"] / \
+        d["rows"][0]["ms_per_update"]
     assert "PAR step" in capsys.readouterr().out
 
 
