@@ -115,15 +115,23 @@ def plackett_luce_logp(scores: torch.Tensor, order: torch.Tensor, k: torch.Tenso
     return ((s_sorted - lse) * counted).sum(1)
 
 
-def plackett_luce_grad(scores: torch.Tensor, order: torch.Tensor, k: torch.Tensor
-                       ) -> torch.Tensor:
-    """d plackett_luce_logp / d scores in closed form, (B, n) in agent order.
+def plackett_luce_logp_and_grad(scores: torch.Tensor, order: torch.Tensor, k: torch.Tensor
+                                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``plackett_luce_logp`` (B,) and its gradient in the scores (B, n), in closed form
+    from one pass over the shared terms (the written-out PPO step needs both per epoch).
 
     In draw order, position m is drawn at step m (if counted) and is a candidate at every
     counted step j <= m, so d/ds_m = [m counted] - sum_{j <= m, counted} exp(s_m - lse_j).
     """
     s_sorted, lse, counted = plackett_luce_terms(scores, order, k)
+    logp = ((s_sorted - lse) * counted).sum(1)
     neg = (-lse).masked_fill(~counted, float("-inf"))
     log_c = torch.logcumsumexp(neg, dim=1)  # log sum_{j <= m, counted} exp(-lse_j)
     g_sorted = counted.to(scores.dtype) - torch.exp(s_sorted + log_c)
-    return torch.zeros_like(scores).scatter_(1, order, g_sorted)
+    return logp, torch.zeros_like(scores).scatter_(1, order, g_sorted)
+
+
+def plackett_luce_grad(scores: torch.Tensor, order: torch.Tensor, k: torch.Tensor
+                       ) -> torch.Tensor:
+    """d plackett_luce_logp / d scores in closed form, (B, n) in agent order."""
+    return plackett_luce_logp_and_grad(scores, order, k)[1]

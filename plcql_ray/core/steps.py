@@ -64,7 +64,8 @@ def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Te
             logp = (logp_all * onehot).sum(-1)
             if order is not None:
                 scores = hp[-1][:, par.n_agents:]
-                logp = logp + P.plackett_luce_logp(scores, order, k)
+                logp_pl, g_pl = P.plackett_luce_logp_and_grad(scores, order, k)
+                logp = logp + logp_pl
             ratio = torch.exp(logp - logp_old)
             unclipped = ratio * adv
             surr = torch.minimum(unclipped, ratio.clamp(lo, hi) * adv)
@@ -81,7 +82,7 @@ def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Te
                 ent = -(p * logp_all).sum(-1)
                 g_logits += (cfg.par_entropy * scale)[:, None] * p * (logp_all + ent[:, None])
             if order is not None:
-                g_scores = g_logp[:, None] * P.plackett_luce_grad(scores, order, k)
+                g_scores = g_logp[:, None] * g_pl
                 if cfg.par_score_reg:  # d/ds of reg * masked_mean(var(s)), var over agents
                     centred = scores - scores.mean(1, keepdim=True)
                     g_scores = g_scores + (2.0 * cfg.par_score_reg / par.n_agents) * \
