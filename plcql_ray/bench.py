@@ -418,6 +418,14 @@ def cmd_scaling(args) -> int:
         print(line)
     out = {"shapes": {**a, "torch": torch.__version__}, "peak_gflops": peak, "rows": rows,
            "goals": {k: v for k, v in goals.items() if k != "lines"}}
+    if args.rounds > 1:  # a busy host only ever adds time: the fastest round is the floor
+        fastest = scaling_goals([{**r, "ms_per_update": min(r["ms_per_update_rounds"])}
+                                 for r in rows])
+        print("the same ratios from each point's fastest round (PAR step: its median "
+              "round's):")
+        for line in fastest["lines"]:
+            print(line)
+        out["goals_fastest_round"] = {k: v for k, v in fastest.items() if k != "lines"}
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=2)
@@ -716,7 +724,8 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--compile", type=_compile_arg, default="auto")
     sc.add_argument("--rounds", type=int, default=1,
                     help="measure every point this many times, the points interleaved, and "
-                         "report each point's median round (for a busy host)")
+                         "report each point's median round (for a busy host); the goal "
+                         "ratios are printed again from each point's fastest round")
     sc.add_argument("--json")
     sc.add_argument("--plot")
     sc.set_defaults(fn=cmd_scaling)

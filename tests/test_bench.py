@@ -59,7 +59,8 @@ def test_core_versus_times_both_configurations_alternated(tmp_path, capsys):
 
 def test_scaling_rounds_report_each_points_median_round(tmp_path, capsys):
     """``--rounds 3``: every point measured three times, the reported row is the round
-    with the median time, and the per-n goal lines name the PAR step's share."""
+    with the median time, the per-n goal lines name the PAR step's share, and the goals
+    are given again from each point's fastest round."""
     out = tmp_path / "rounds.json"
     rc = bench.main(["scaling", "--agents", "2", "--variants", "plcql",
                      "--penalty", "sampled", "--batch", "32", "--ensemble", "2",
@@ -74,6 +75,9 @@ def test_scaling_rounds_report_each_points_median_round(tmp_path, capsys):
         assert r["ms_per_update"] == sorted(r["ms_per_update_rounds"])[1]
     assert d["goals"]["par_share_n2_sampled"] == d["rows"][0]["par_ms"] / \
         d["rows"][0]["ms_per_update"]
+    # and again from the fastest round
+    assert d["goals_fastest_round"]["par_share_n2_sampled"] == d["rows"][0]["par_ms"] / \
+        min(d["rows"][0]["ms_per_update_rounds"])
     assert "PAR step" in capsys.readouterr().out
 
 

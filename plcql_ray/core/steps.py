@@ -51,10 +51,12 @@ def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Te
         adv = r_par - hv[-1][:, 0]
         if cfg.normalize_advantage:
             adv = L.normalise_advantage(adv, valid)
+        adv_scaled, adv_pos = adv * scale, adv >= 0
         onehot = torch.zeros(B, par.n_agents, dtype=x.dtype, device=x.device)
         onehot.scatter_(1, (k - 1)[:, None], 1.0)
         lo, hi = 1.0 - cfg.ppo_clip, 1.0 + cfg.ppo_clip
         for epoch in range(cfg.ppo_epochs):
+            last = epoch == cfg.ppo_epochs - 1
             hp = _mlp_forward(pol, x)
             if epoch:
                 hv = _mlp_forward(val, x)
@@ -67,16 +69,16 @@ def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Te
                 logp_pl, g_pl = P.plackett_luce_logp_and_grad(scores, order, k)
                 logp = logp + logp_pl
             ratio = torch.exp(logp - logp_old)
-            unclipped = ratio * adv
-            surr = torch.minimum(unclipped, ratio.clamp(lo, hi) * adv)
-            pg_loss = -(surr * scale).sum()
-            clip_frac = (((ratio - 1.0).abs() > cfg.ppo_clip).to(x.dtype) * scale).sum()
             v_err = v - r_par
-            v_loss = (v_err * v_err * scale).sum()
+            if last:  # the losses returned (the gradients below need none of them)
+                surr = torch.minimum(ratio * adv, ratio.clamp(lo, hi) * adv)
+                pg_loss = -(surr * scale).sum()
+                clip_frac = (((ratio - 1.0).abs() > cfg.ppo_clip).to(x.dtype) * scale).sum()
+                v_loss = (v_err * v_err * scale).sum()
             # d pg / d logp: -A rho where the unclipped term is the minimum (ties count
             # whole, as minimum's and clamp's gradients add up there), else 0
-            flows = (adv >= 0) & (ratio <= hi) | (adv < 0) & (ratio >= lo)
-            g_logp = -(unclipped * scale) * flows.to(x.dtype)
+            flows = torch.where(adv_pos, ratio <= hi, ratio >= lo)
+            g_logp = torch.where(flows, -(ratio * adv_scaled), 0.0)
             g_logits = g_logp[:, None] * (onehot - p)
             if cfg.par_entropy:
                 ent = -(p * logp_all).sum(-1)
