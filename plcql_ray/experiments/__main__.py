@@ -43,7 +43,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--dry-run", action="store_true", help="list the cells and exit")
     r.add_argument("--only", metavar="KEY=VALUE[,...]",
                    help="run only the cells that match, e.g. task=mpe/tag-omar,variant=bc|plcql "
-                        "(keys: task, quality, variant, seed; | separates alternatives)")
+                        "(keys: task, quality, variant, seed; | separates alternatives); with "
+                        "--resume into a grid's output, the cells it names that have not run "
+                        "join that grid and its report")
     r.add_argument("--plan", action="store_true",
                    help="print every trial with its estimated CPU-hours, measured on this "
                         "machine (a few updates and episodes per distinct learner), and exit")
@@ -78,11 +80,12 @@ def main(argv: list[str] | None = None) -> int:
     from plcql_ray.paths import results_dir
 
     try:
-        exp = select_cells(load_experiment(args.file, args.protocol), args.only)
+        whole = load_experiment(args.file, args.protocol)
         if args.protocol:  # another budget is another grid: its own output directory
             from dataclasses import replace
 
-            exp = replace(exp, name=f"{exp.name}-{args.protocol}")
+            whole = replace(whole, name=f"{whole.name}-{args.protocol}")
+        exp = select_cells(whole, args.only)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -112,7 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         run_experiment(exp, out, address=args.address, resume=args.resume,
                        max_concurrent=args.max_concurrent,
-                       resume_or_start=args.resume_or_start, verify=args.verify)
+                       resume_or_start=args.resume_or_start, verify=args.verify,
+                       only=args.only, file_cells=whole.cells)
     except (ConfigError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

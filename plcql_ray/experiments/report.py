@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from plcql_ray.experiments import stats
-from plcql_ray.experiments.spec import GRID_FILE, Cell
+from plcql_ray.experiments.spec import GRID_FILE, Cell, grid_parts
 
 
 @dataclass
@@ -287,8 +287,9 @@ def write_report(directory: str | Path) -> Path:
     rel = os.path.relpath(d.resolve())
     shown = rel if not rel.startswith("..") else str(d)
     cells = [Cell.from_dict(c) for c in meta["cells"]]
-    exp_dir = d / meta["name"]
-    records = [r for p in sorted(exp_dir.glob("*/")) if (r := read_trial(p)) is not None]
+    parts = grid_parts(meta)
+    records = [r for part in parts for p in sorted((d / part["dir"]).glob("*/"))
+               if (r := read_trial(p)) is not None]
     last = cells[0].trial["last_evals"] if cells else 3
     rows = summarise(records, cells, last)
 
@@ -320,9 +321,12 @@ def write_report(directory: str | Path) -> Path:
     lines = [f"# Experiment `{meta['name']}`", "",
              f"- file: `{meta['file']}`; protocol `{meta['protocol']}`: "
              f"{meta.get('protocol_describe', '')}",
-             "- made by: `python -m plcql_ray.experiments run "
-             f"{meta['file']} --output {shown}` then `python -m plcql_ray.experiments report "
-             f"{shown}`",
+             "- made by: " + ", ".join(
+                 f"`python -m plcql_ray.experiments run {meta['file']} --output {shown}"
+                 + (f" --resume --only '{p['only']}'" if p.get("only") and i else
+                    " --resume" if i else f" --only '{p['only']}'" if p.get("only") else "")
+                 + "`" for i, p in enumerate(parts))
+             + f" then `python -m plcql_ray.experiments report {shown}`",
              f"- machine: {meta.get('machine', platform.processor() or platform.machine())}",
              (f"- evaluation: the deterministic actors' exact value every "
               f"{t0.get('eval_every')} updates, per state kind and their mean (normalised: "

@@ -1,11 +1,13 @@
 """Run an experiment's grid as Ray Tune trials of the RLlib ``PLCQL`` algorithm.
 
-One Tuner for the whole grid (grid search over the cells, no search algorithm): Tune
-runs as many trials at once as the cluster's resources allow, checkpoints each after
-every evaluation, retries a failed trial from its last checkpoint (``FailureConfig``),
-and ``--resume`` (``Tuner.restore``) continues an interrupted grid without rerunning the
-finished trials. Each trial is exactly the algorithm ``python -m plcql_ray.train`` runs:
-the same ``PLCQLConfig`` fields, with one evaluation at the end of every iteration of
+One Tuner per part of the grid (a grid search over its cells, no search algorithm): the
+whole grid is one part, and each later ``--only`` or cell added to the file with
+``--resume`` one more, all in one output and one report. Tune runs as many trials at once
+as the cluster's resources allow, checkpoints each after every evaluation, retries a
+failed trial from its last checkpoint (``FailureConfig``), and ``--resume``
+(``Tuner.restore``) continues an interrupted part without rerunning the finished
+trials. Each trial is exactly the algorithm ``python -m plcql_ray.train`` runs: the same
+``PLCQLConfig`` fields, with one evaluation at the end of every iteration of
 ``eval_every`` updates.
 """
 
@@ -19,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from plcql_ray.algorithm.plcql import PLCQL
-from plcql_ray.experiments.spec import GRID_FILE, Cell, Experiment
+from plcql_ray.experiments.spec import GRID_FILE, Cell, Experiment, grid_parts
 
 # DATA_CPUS: kept free outside every trial. Ray Data's tasks never run inside a trial's
 # placement group, and the file listing asks for a whole CPU (the reserve `train` checks)
@@ -130,26 +132,74 @@ def concurrent_trials(cluster_cpus: float, per_trial_cpus: float) -> int:
     return n
 
 
+def plan_parts(out: Path, before: dict[str, Any], exp: Experiment, file_cells: list[Cell],
+               only: str | None = None) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """(every part of the grid in ``out`` after this run, the parts to run now) for the
+    selected ``exp.cells``, given the grid file written before (``{}``: a fresh start).
+
+    The parts to run: every part holding a selected cell that has not finished (it
+    resumes whole), then a new part for the selected cells no part holds (``<name>`` for
+    the first part, ``<name>-part<i>`` after it). A cell run before whose settings are
+    no longer in ``file_cells`` is a ``ConfigError``."""
+    from plcql_ray.core.config import ConfigError
+
+    parts = grid_parts(before) if before else []
+
+    def key(c: dict) -> str:
+        return json.dumps(c, sort_keys=True)
+
+    known = {key(c.to_dict()) for c in file_cells}
+    gone = [Cell.from_dict(c).name for c in before.get("cells") or [] if key(c) not in known]
+    if gone:
+        raise ConfigError(f"{out / GRID_FILE}: the experiment file changed since this grid "
+                          f"started ({exp.path}): {gone[0]}"
+                          + (f" (and {len(gone) - 1} more)" if len(gone) > 1 else "")
+                          + " ran with settings it no longer has; resume it unchanged, add "
+                          "cells only, or use a new --output")
+    by_name = {c.name: c for c in file_cells}
+    selected = {c.name for c in exp.cells}
+    held = {n for p in parts for n in p["cells"]}
+    todo = [p for p in parts if not _all_finished(
+        [by_name[n] for n in p["cells"] if n in selected], out / p["dir"])]
+    new_cells = [c for c in exp.cells if c.name not in held]
+    if new_cells:
+        dir_name = exp.name
+        if parts:  # a further part: the next free <name>-part<i>
+            taken, i = {p["dir"] for p in parts}, len(parts) + 1
+            while f"{exp.name}-part{i}" in taken or (out / f"{exp.name}-part{i}").exists():
+                i += 1
+            dir_name = f"{exp.name}-part{i}"
+        elif (out / dir_name).exists() and any((out / dir_name).iterdir()):
+            raise ConfigError(f"--output {out}: {dir_name}/ exists (use --resume to "
+                              "continue it, or to add the cells --only names)")
+        todo.append({"dir": dir_name, "only": only, "cells": [c.name for c in new_cells]})
+        parts.append(todo[-1])
+    return parts, todo
+
+
 def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
                    resume: bool = False, verbose: int = 1,
                    max_concurrent: int | None = None, resume_or_start: bool = False,
-                   verify: str = "full") -> Path:
-    """Run (or continue) the grid; returns Tune's experiment directory.
+                   verify: str = "full", only: str | None = None,
+                   file_cells: list[Cell] | None = None) -> Path:
+    """Run (or continue) the grid in ``out``; returns ``out``.
 
-    ``resume``: continue the grid in ``out`` (refused when there is none);
-    ``resume_or_start``: continue it if it is there, else start it. Every dataset is
-    verified once (``verify``: full, size or none; rows checked unless none) before any
-    trial starts."""
-    from ray import tune
-    from ray.tune import CheckpointConfig, FailureConfig, RunConfig
-
-    from plcql_ray import ray_setup
+    ``exp.cells`` are the cells to run (``only``, the ``--only`` that selected them from
+    the file's ``file_cells``; all of them by default). ``resume``: continue the grid in
+    ``out`` (refused when there is none); ``resume_or_start``: continue it if it is
+    there, else start it. A grid's output holds one or more *parts*, each one Tune
+    experiment: resuming continues every unfinished part that holds a selected cell (a
+    part resumes whole) and starts one more part for the selected cells no part holds
+    yet (those a new ``--only`` names, or seeds and variants added to the file), so the
+    report covers them all. A cell already run whose settings the file no longer has is
+    refused. Every dataset is verified once (``verify``: full, size or none; rows checked
+    unless none) before any trial starts."""
     from plcql_ray.data.cache import ensure_dataset
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    exp_dir = (out / exp.name).resolve()
     grid_file = out / GRID_FILE
+    file_cells = list(file_cells) if file_cells is not None else list(exp.cells)
     if resume and not resume_or_start and not grid_file.exists():
         from plcql_ray.core.config import ConfigError
 
@@ -157,27 +207,18 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
                           f"({GRID_FILE} missing; check --output, or use --resume-or-start "
                           "to start it there)")
     resume = resume or resume_or_start
-    if resume and grid_file.exists():
-        before = json.loads(grid_file.read_text())
-        def key(c: dict) -> str:
-            return json.dumps(c, sort_keys=True)
+    before = json.loads(grid_file.read_text()) if resume and grid_file.exists() else {}
+    parts, todo = plan_parts(out, before, exp, file_cells, only)
+    by_name = {c.name: c for c in file_cells}
+    if before and not todo:
+        # nothing to run: no Ray start-up, no Tune restore (the report is rewritten)
+        print(f"{out}: all {len(exp.cells)} trials finished; nothing to resume", flush=True)
+        return out
+    run_cells = [by_name[n] for p in todo for n in p["cells"]]
 
-        now = [c.to_dict() for c in exp.cells]
-        # as sets: grids started before the seed-major cell order resume unchanged
-        if sorted(map(key, before.get("cells") or [])) != sorted(map(key, now)):
-            from plcql_ray.core.config import ConfigError
-
-            raise ConfigError(f"{grid_file}: the experiment file changed since this grid "
-                              f"started ({exp.path}); resume it unchanged or use a new "
-                              "--output")
-        if _all_finished(exp, exp_dir):
-            # nothing to run: no Ray start-up, no Tune restore (the report is rewritten)
-            print(f"{exp_dir}: all {len(exp.cells)} trials finished; nothing to resume",
-                  flush=True)
-            return exp_dir
     # datasets first, in this process: trials never build the same dataset at once
     datasets: dict[tuple[str, str], str] = {}
-    for c in exp.cells:
+    for c in run_cells:
         key = (c.task, c.quality)
         if key not in datasets and c.trial.get("dataset"):
             datasets[key] = c.trial["dataset"]
@@ -194,20 +235,40 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
         from plcql_ray.envs import get_task
         from plcql_ray.experiments.testbed import _tune_trainable, testbed_training
 
-        for c in exp.cells:
+        for c in run_cells:
             testbed_training(c.training).validate(get_task(c.task).spec.n_agents)
         per_trial, trainable = 1.0, _tune_trainable()
     else:
-        configs = [cell_config(c, datasets[(c.task, c.quality)]) for c in exp.cells]
+        configs = [cell_config(c, datasets[(c.task, c.quality)]) for c in run_cells]
         for cfg in configs:  # every cell's own checks (variant against the data's agents)
             cfg.check()
         per_trial, trainable = max(footprint(cfg)["cpus"] for cfg in configs), ExperimentTrial
+    ran = {n for p in parts for n in p["cells"]}
     grid_file.write_text(json.dumps({
         "name": exp.name, "file": exp.path, "protocol": exp.protocol.name,
-        "protocol_describe": exp.protocol.describe, "started": time.time(),
-        "machine": machine_description(),
-        "datasets": {f"{t}|{q}": p for (t, q), p in datasets.items()},
-        "cells": [c.to_dict() for c in exp.cells]}, indent=1))
+        "protocol_describe": exp.protocol.describe,
+        "started": before.get("started", time.time()), "machine": machine_description(),
+        "datasets": {**before.get("datasets", {}),
+                     **{f"{t}|{q}": p for (t, q), p in datasets.items()}},
+        # the cells of every part, in the file's order
+        "cells": [c.to_dict() for c in file_cells if c.name in ran],
+        "parts": parts}, indent=1))
+    _run_parts(exp, out, todo, by_name, datasets, per_trial, trainable, testbed,
+               address=address, verbose=verbose, max_concurrent=max_concurrent)
+    return out
+
+
+def _run_parts(exp: Experiment, out: Path, todo: list[dict[str, Any]],
+               by_name: dict[str, Cell], datasets: dict[tuple[str, str], str],
+               per_trial: float, trainable, testbed: bool, *, address: str | None,
+               verbose: int, max_concurrent: int | None) -> None:
+    """One Tuner per part, one after the other: ``Tuner.restore`` where Tune's state is
+    there (finished trials are kept, the rest continue from their last checkpoint), a
+    new grid search over the part's cells where it is not."""
+    from ray import tune
+    from ray.tune import CheckpointConfig, FailureConfig, RunConfig
+
+    from plcql_ray import ray_setup
 
     os.environ.setdefault("RAY_DATA_DISABLE_PROGRESS_BARS", "1")
     # a checkpoint per evaluation is the point here, not a bottleneck worth a warning
@@ -220,53 +281,54 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
 
     fits = concurrent_trials(float(ray.cluster_resources().get("CPU", 0.0)), per_trial)
     at_once = min(fits, max_concurrent) if max_concurrent else fits
-    print(f"{len(exp.cells)} trials, {at_once} at once ({per_trial:g} CPUs each, "
-          f"{DATA_CPUS:g} kept for data tasks)", flush=True)
-    param_space = {"cell": tune.grid_search(
-        [{**c.to_dict(), "dataset": datasets[(c.task, c.quality)]} for c in exp.cells])}
-    max_failures = max(c.trial["max_failures"] for c in exp.cells)
-    if resume and tune.Tuner.can_restore(str(exp_dir)):
-        print(f"resuming {exp_dir}: finished trials are kept, the rest continue from "
-              "their last checkpoint", flush=True)
-        tuner = tune.Tuner.restore(str(exp_dir), trainable=trainable,
-                                   param_space=param_space, resume_errored=True,
-                                   restart_errored=False)
-    else:
-        if exp_dir.exists() and any(exp_dir.iterdir()) and not resume:
-            from plcql_ray.core.config import ConfigError
+    for part in todo:
+        cells = [by_name[n] for n in part["cells"]]
+        exp_dir = (out / part["dir"]).resolve()
+        print(f"{part['dir']}: {len(cells)} trials" +
+              (f" (--only {part['only']})" if part.get("only") else "") +
+              f", {at_once} at once ({per_trial:g} CPUs each, {DATA_CPUS:g} kept for data "
+              "tasks)", flush=True)
+        param_space = {"cell": tune.grid_search(
+            [{**c.to_dict(), "dataset": datasets[(c.task, c.quality)]} for c in cells])}
+        if tune.Tuner.can_restore(str(exp_dir)):
+            print(f"resuming {exp_dir}: finished trials are kept, the rest continue from "
+                  "their last checkpoint", flush=True)
+            tuner = tune.Tuner.restore(str(exp_dir), trainable=trainable,
+                                       param_space=param_space, resume_errored=True,
+                                       restart_errored=False)
+        else:
+            tuner = tune.Tuner(
+                trainable,
+                param_space=param_space,
+                tune_config=tune.TuneConfig(max_concurrent_trials=at_once,
+                                            trial_name_creator=_trial_name,
+                                            trial_dirname_creator=_trial_name,
+                                            # testbed trials take seconds: one process per
+                                            # slot for the whole grid, not one per trial
+                                            reuse_actors=testbed),
+                run_config=RunConfig(
+                    name=part["dir"], storage_path=str(out.resolve()), stop=_stop,
+                    failure_config=FailureConfig(
+                        max_failures=max(c.trial["max_failures"] for c in cells)),
+                    checkpoint_config=CheckpointConfig(checkpoint_frequency=1, num_to_keep=1,
+                                                       checkpoint_at_end=True),
+                    verbose=verbose),
+            )
+        tuner.fit()
 
-            raise ConfigError(f"--output {out}: {exp_dir.name}/ exists (use --resume to "
-                              "continue it)")
-        tuner = tune.Tuner(
-            trainable,
-            param_space=param_space,
-            tune_config=tune.TuneConfig(max_concurrent_trials=at_once,
-                                        trial_name_creator=_trial_name,
-                                        trial_dirname_creator=_trial_name,
-                                        # testbed trials take seconds: one process per
-                                        # slot for the whole grid, not one per trial
-                                        reuse_actors=testbed),
-            run_config=RunConfig(
-                name=exp.name, storage_path=str(out.resolve()), stop=_stop,
-                failure_config=FailureConfig(max_failures=max_failures),
-                checkpoint_config=CheckpointConfig(checkpoint_frequency=1, num_to_keep=1,
-                                                   checkpoint_at_end=True),
-                verbose=verbose),
-        )
-    tuner.fit()
-    return exp_dir
 
-
-def _all_finished(exp: Experiment, exp_dir: Path) -> bool:
-    """Whether every cell of ``exp`` has a trial in ``exp_dir`` that ran all its
+def _all_finished(cells: list[Cell], exp_dir: Path) -> bool:
+    """Whether every one of ``cells`` has a trial in ``exp_dir`` that ran all its
     iterations (as the report counts them)."""
     from plcql_ray.experiments.report import read_trial
 
+    if not cells:
+        return True
     if not exp_dir.is_dir():
         return False
     done = {r.cell.name for p in exp_dir.glob("*/")
             if (r := read_trial(p)) is not None and r.finished}
-    return all(c.name in done for c in exp.cells)
+    return all(c.name in done for c in cells)
 
 
 def _trial_name(trial) -> str:

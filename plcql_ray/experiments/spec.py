@@ -129,6 +129,18 @@ class Cell:
                    dict(d.get("training") or {}), dict(d.get("trial") or {}))
 
 
+def grid_parts(meta: dict[str, Any]) -> list[dict[str, Any]]:
+    """The parts of a grid's output (``experiment.json``'s ``parts``): each one Tune
+    experiment, ``{"dir": its folder, "only": the --only that started it or None,
+    "cells": cell names}``. A grid run as a whole, or written before parts existed, is
+    one part in the folder named after the grid."""
+    parts = meta.get("parts")
+    if parts:
+        return [dict(p) for p in parts]
+    return [{"dir": meta["name"], "only": None,
+             "cells": [Cell.from_dict(c).name for c in meta.get("cells") or []]}]
+
+
 @dataclass
 class Experiment:
     name: str

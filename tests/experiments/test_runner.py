@@ -40,10 +40,18 @@ def _smoke_file(tmp_path, dataset, **changes):
 def test_smoke_experiment_runs_reports_and_resumes(tmp_path, spread_dataset):
     spec, f, env = _smoke_file(tmp_path, spread_dataset)
     out = tmp_path / "out"
-    p = _run(["run", str(f), "--output", str(out)], env)
+    # in two parts: the cells --only names, then the rest of the file with --resume
+    p = _run(["run", str(f), "--output", str(out), "--only", "variant=cfcql"], env)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    assert [d.name.split("_")[0] for d in (out / "smoke").glob("mpe-*")] == \
+        ["mpe-spread-random-cfcql-s0"]
+    p = _run(["run", str(f), "--output", str(out), "--resume"], env)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    assert "smoke-part2: 1 trials" in p.stdout
+    assert [d.name.split("_")[0] for d in (out / "smoke-part2").glob("mpe-*")] == \
+        ["mpe-spread-random-plcql-s0"]
 
-    trials = sorted((out / "smoke").glob("mpe-spread-random-*"))
+    trials = sorted(out.glob("smoke*/mpe-spread-random-*"))
     assert len(trials) == 2
     scores = {}
     for d in trials:
@@ -64,6 +72,7 @@ def test_smoke_experiment_runs_reports_and_resumes(tmp_path, spread_dataset):
         assert float(table[label]["cpu_hours"]) > 0
     md = (out / "results.md").read_text()
     assert "mean of its last 3 evaluations" in md and "SHA-256" in md
+    assert "--only 'variant=cfcql'`, `python -m plcql_ray.experiments run" in md
     from plcql_ray.experiments.report import dataset_digest
 
     digests = dataset_digest(spread_dataset), dataset_digest(spread_dataset, "content_sha256")
@@ -81,8 +90,8 @@ def test_smoke_experiment_runs_reports_and_resumes(tmp_path, spread_dataset):
     assert {d.name: (d / "result.json").read_text() for d in trials} == before
     assert (out / "results.csv").exists()  # the report is rewritten all the same
 
-    # a changed file does not resume into the old grid
-    spec["seeds"] = [0, 1]
+    # a file whose settings changed does not resume into the old grid
+    spec["training"]["ensemble_size"] = 3
     f.write_text(yaml.safe_dump(spec))
     p = _run(["run", str(f), "--output", str(out), "--resume"], env)
     assert p.returncode == 2 and "experiment file changed" in p.stderr
