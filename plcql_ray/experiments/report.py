@@ -327,6 +327,7 @@ def write_report(directory: str | Path) -> Path:
                     " --resume" if i else f" --only '{p['only']}'" if p.get("only") else "")
                  + "`" for i, p in enumerate(parts))
              + f" then `python -m plcql_ray.experiments report {shown}`",
+             *_not_run_line(meta, cells),
              f"- machine: {meta.get('machine', platform.processor() or platform.machine())}",
              (f"- evaluation: the deterministic actors' exact value every "
               f"{t0.get('eval_every')} updates, per state kind and their mean (normalised: "
@@ -399,6 +400,17 @@ def write_report(directory: str | Path) -> Path:
     md = d / "results.md"
     md.write_text("\n".join(lines))
     return md
+
+
+def _not_run_line(meta: dict[str, Any], cells: list[Cell]) -> list[str]:
+    """The file's cells that no part of the grid holds (a grid run with ``--only``)."""
+    ran = {c.name for c in cells}
+    rest = [n for n in meta.get("file_cells") or [] if n not in ran]
+    if not rest:
+        return []
+    return [f"- not run: {len(rest)} of the file's {len(meta['file_cells'])} cells "
+            f"({', '.join(rest[:6])}{', ...' if len(rest) > 6 else ''}); "
+            "`--resume` with the file, or with an `--only` naming them, adds them here"]
 
 
 def per_kind(records: list[RunRecord], cells: list[Cell]) -> list[dict[str, Any]]:

@@ -252,6 +252,7 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
                      **{f"{t}|{q}": p for (t, q), p in datasets.items()}},
         # the cells of every part, in the file's order
         "cells": [c.to_dict() for c in file_cells if c.name in ran],
+        "file_cells": [c.name for c in file_cells],  # what the report names as not run
         "parts": parts}, indent=1))
     _run_parts(exp, out, todo, by_name, datasets, per_trial, trainable, testbed,
                address=address, verbose=verbose, max_concurrent=max_concurrent)

@@ -23,7 +23,8 @@ def _grid(out: Path, exp, parts) -> dict:
     ran = {n for p in parts for n in p["cells"]}
     meta = {"name": exp.name, "file": exp.path, "protocol": exp.protocol.name,
             "datasets": {"mpe/tag-omar|expert": "/data/expert-small"},
-            "cells": [c.to_dict() for c in exp.cells if c.name in ran], "parts": parts}
+            "cells": [c.to_dict() for c in exp.cells if c.name in ran], "parts": parts,
+            "file_cells": [c.name for c in exp.cells]}
     (out / GRID_FILE).write_text(json.dumps(meta))
     return meta
 
@@ -123,5 +124,7 @@ def test_the_report_reads_every_part_and_names_each_command(tmp_path):
     assert set(rows) == {"cfcql", "cfcql-bc"}  # plcql never ran: not in the report
     assert "| 3/3 | 70.0 ± 0.0 |" in rows["cfcql"]
     assert "| 3/3 | 110.0 ± 0.0 |" in rows["cfcql-bc"]
+    assert ("- not run: 3 of the file's 9 cells (mpe-tag-omar-expert-plcql-s0, "
+            "mpe-tag-omar-expert-plcql-s1, mpe-tag-omar-expert-plcql-s2)" in md)
     assert (f"--output {tmp_path} --only 'variant=cfcql'`, " in md
             and f"--output {tmp_path} --resume --only 'variant=cfcql-bc'` then" in md)
