@@ -320,7 +320,7 @@ def write_report(directory: str | Path) -> Path:
     t0 = cells[0].trial if cells else {}
     lines = [f"# Experiment `{meta['name']}`", "",
              f"- file: `{meta['file']}`; protocol `{meta['protocol']}`: "
-             f"{meta.get('protocol_describe', '')}",
+             f"{meta.get('protocol_describe', '')}" + _scale_override(meta, cells),
              "- made by: " + ", ".join(
                  f"`python -m plcql_ray.experiments run {meta['file']} --output {shown}"
                  + (f" --resume --only '{p['only']}'" if p.get("only") and i else
@@ -400,6 +400,18 @@ def write_report(directory: str | Path) -> Path:
     md = d / "results.md"
     md.write_text("\n".join(lines))
     return md
+
+
+def _scale_override(meta: dict[str, Any], cells: list[Cell]) -> str:
+    """Where the file's ``trial`` sets another dataset scale than its protocol's."""
+    from plcql_ray.experiments.spec import PROTOCOLS
+
+    proto = PROTOCOLS.get(meta.get("protocol", ""))
+    scales = sorted({c.trial.get("dataset_scale") for c in cells} - {None})
+    if proto is None or scales in ([], [proto.scale]):
+        return ""
+    return (f"; this grid's datasets: scale {', '.join(f'`{x}`' for x in scales)} "
+            "(the file's `trial` override)")
 
 
 def _not_run_line(meta: dict[str, Any], cells: list[Cell]) -> list[str]:

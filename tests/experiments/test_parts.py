@@ -124,6 +124,7 @@ def test_the_report_reads_every_part_and_names_each_command(tmp_path):
     assert set(rows) == {"cfcql", "cfcql-bc"}  # plcql never ran: not in the report
     assert "| 3/3 | 70.0 ± 0.0 |" in rows["cfcql"]
     assert "| 3/3 | 110.0 ± 0.0 |" in rows["cfcql-bc"]
+    assert "this grid's datasets: scale `small` (the file's `trial` override)" in md
     assert ("- not run: 3 of the file's 9 cells (mpe-tag-omar-expert-plcql-s0, "
             "mpe-tag-omar-expert-plcql-s1, mpe-tag-omar-expert-plcql-s2)" in md)
     assert (f"--output {tmp_path} --only 'variant=cfcql'`, " in md
