@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from plcql_ray.experiments import stats
-from plcql_ray.experiments.spec import GRID_FILE, Cell, grid_parts
+from plcql_ray.experiments.spec import GRID_FILE, PROTOCOLS, Cell, grid_parts
 
 
 @dataclass
@@ -323,9 +323,9 @@ def write_report(directory: str | Path) -> Path:
              f"{meta.get('protocol_describe', '')}" + _scale_override(meta, cells),
              "- made by: " + ", ".join(
                  f"`python -m plcql_ray.experiments run {meta['file']} --output {shown}"
-                 + (f" --resume --only '{p['only']}'" if p.get("only") and i else
-                    " --resume" if i else f" --only '{p['only']}'" if p.get("only") else "")
-                 + "`" for i, p in enumerate(parts))
+                 + (" --resume" if i else "")  # every part after the first
+                 + (f" --only '{p['only']}'" if p.get("only") else "") + "`"
+                 for i, p in enumerate(parts))
              + f" then `python -m plcql_ray.experiments report {shown}`",
              *_not_run_line(meta, cells),
              f"- machine: {meta.get('machine', platform.processor() or platform.machine())}",
@@ -404,8 +404,6 @@ def write_report(directory: str | Path) -> Path:
 
 def _scale_override(meta: dict[str, Any], cells: list[Cell]) -> str:
     """Where the file's ``trial`` sets another dataset scale than its protocol's."""
-    from plcql_ray.experiments.spec import PROTOCOLS
-
     proto = PROTOCOLS.get(meta.get("protocol", ""))
     scales = sorted({c.trial.get("dataset_scale") for c in cells} - {None})
     if proto is None or scales in ([], [proto.scale]):

@@ -254,12 +254,12 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
         "cells": [c.to_dict() for c in file_cells if c.name in ran],
         "file_cells": [c.name for c in file_cells],  # what the report names as not run
         "parts": parts}, indent=1))
-    _run_parts(exp, out, todo, by_name, datasets, per_trial, trainable, testbed,
+    _run_parts(out, todo, by_name, datasets, per_trial, trainable, testbed,
                address=address, verbose=verbose, max_concurrent=max_concurrent)
     return out
 
 
-def _run_parts(exp: Experiment, out: Path, todo: list[dict[str, Any]],
+def _run_parts(out: Path, todo: list[dict[str, Any]],
                by_name: dict[str, Cell], datasets: dict[tuple[str, str], str],
                per_trial: float, trainable, testbed: bool, *, address: str | None,
                verbose: int, max_concurrent: int | None) -> None:
