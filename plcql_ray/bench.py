@@ -413,14 +413,14 @@ def cmd_scaling(args) -> int:
         print("      " + "; ".join(
             f"{k} {r['gflops'][k]:.1f} GFLOP/s ({100 * r['fraction_of_peak'][k]:.0f}%)"
             for k in r["gflops"]), flush=True)
-    goals = scaling_goals(rows)
+    goals = scaling_goals(rows, peak)
     for line in goals["lines"]:
         print(line)
     out = {"shapes": {**a, "torch": torch.__version__}, "peak_gflops": peak, "rows": rows,
            "goals": {k: v for k, v in goals.items() if k != "lines"}}
     if args.rounds > 1:  # a busy host only ever adds time: the fastest round is the floor
         fastest = scaling_goals([{**r, "ms_per_update": min(r["ms_per_update_rounds"])}
-                                 for r in rows])
+                                 for r in rows], peak)
         print("the same ratios from each point's fastest round (PAR step: its median "
               "round's):")
         for line in fastest["lines"]:
@@ -434,13 +434,40 @@ def cmd_scaling(args) -> int:
     return 0
 
 
-def scaling_goals(rows: list[dict]) -> dict:
-    """The scale issue's ratios, from one run's rows."""
+def scaling_goals(rows: list[dict], peak: float | None = None) -> dict:
+    """The scale issue's ratios, from one run's rows.
+
+    Beside each time ratio stands the same ratio of the two updates' counted work
+    (``gflop``): at equal matmul efficiency the time ratio is the work ratio, so it is
+    the most a ratio can reach unless one side runs nearer the machine's peak than the
+    other. With ``peak`` (GFLOP/s) the PAR step's line gives its floor, its counted work
+    at that peak."""
+    def row(n, v, p):
+        return next((r for r in rows if (r["agents"], r["variant"], r["penalty"])
+                     == (n, v, p)), None)
+
     def ms(n, v, p):
-        for r in rows:
-            if (r["agents"], r["variant"], r["penalty"]) == (n, v, p):
-                return r["ms_per_update"]
-        return None
+        r = row(n, v, p)
+        return r["ms_per_update"] if r else None
+
+    def work(n, v, p):
+        r = row(n, v, p)
+        return (r.get("gflop") or {}).get("update") if r else None
+
+    def ratio(num, den, name, text, goal=""):
+        """``num / den`` of time (and of work where both rows counted it)."""
+        t_num, t_den = ms(*num), ms(*den)
+        if not (t_num and t_den):
+            return None
+        out[name] = t_num / t_den
+        w_num, w_den = work(*num), work(*den)
+        extra = []
+        if w_num and w_den:
+            out[name.replace("_over_", "_over_work_", 1)] = w_num / w_den
+            extra.append(f"work {w_num / w_den:.2f}x")
+        if goal:
+            extra.append(goal)
+        return f"{text} {t_num / t_den:.2f}x" + (f" ({'; '.join(extra)})" if extra else "")
 
     ns = sorted({r["agents"] for r in rows})
     out: dict = {"lines": []}
@@ -452,31 +479,57 @@ def scaling_goals(rows: list[dict]) -> dict:
             out["lines"].append(f"plcql ({p}): n = {hi} costs {b / a:.2f}x n = {lo}"
                                 + (" (goal <= 3x)" if p == "sampled" else ""))
         if 12 in ns:
-            s, q = ms(12, "spacql", p), ms(12, "plcql", p)
-            if s and q:
-                out[f"spacql_over_plcql_n12_{p}"] = s / q
-                out["lines"].append(f"n = 12 ({p}): spacql / plcql = {s / q:.2f}x"
-                                    + (" (goal >= 3x)" if p == "sampled" else ""))
+            line = ratio((12, "spacql", p), (12, "plcql", p), f"spacql_over_plcql_n12_{p}",
+                         f"n = 12 ({p}): spacql / plcql =",
+                         "goal >= 3x" if p == "sampled" else "")
+            if line:
+                out["lines"].append(line)
     # per n: PLCQL against SPaCQL and against k = n, and the PAR step's time and share
     for n in ns:
         for p in ("exact", "sampled"):
-            q, s, kn = ms(n, "plcql", p), ms(n, "spacql", p), ms(n, "k-n", p)
-            par = next((r["par_ms"] for r in rows if (r["agents"], r["variant"], r["penalty"])
-                        == (n, "plcql", p)), None)
-            parts = []
-            if q and s:
-                out[f"spacql_over_plcql_n{n}_{p}"] = s / q
-                parts.append(f"spacql / plcql {s / q:.2f}x")
-            if q and kn:
-                out[f"plcql_over_kn_n{n}_{p}"] = q / kn
-                parts.append(f"plcql / k-n {q / kn:.2f}x (goal <= 1.1x)")
+            parts = [x for x in (
+                ratio((n, "spacql", p), (n, "plcql", p), f"spacql_over_plcql_n{n}_{p}",
+                      "spacql / plcql"),
+                ratio((n, "plcql", p), (n, "k-n", p), f"plcql_over_kn_n{n}_{p}",
+                      "plcql / k-n", "goal <= 1.1x")) if x]
+            q, r = ms(n, "plcql", p), row(n, "plcql", p)
+            par = r.get("par_ms") if r else None
             if q and par:
                 out[f"par_share_n{n}_{p}"] = par / q
-                parts.append(f"PAR step {par:.1f} ms = {100 * par / q:.0f}% of the update "
-                             "(goals <= 3 ms, <= 10%)")
+                floor = ""
+                par_work = (r.get("gflop") or {}).get("par")
+                if peak and par_work:
+                    out[f"par_floor_ms_n{n}_{p}"] = 1e3 * par_work / peak
+                    floor = f", its work at the peak {1e3 * par_work / peak:.1f} ms"
+                parts.append(f"PAR step {par:.1f} ms = {100 * par / q:.0f}% of the update"
+                             f"{floor} (goals <= 3 ms, <= 10%)")
             if parts:
                 out["lines"].append(f"n = {n} ({p}): " + "; ".join(parts))
     return out
+
+
+def cmd_goals(args) -> int:
+    """The goal ratios of a saved ``bench scaling --json`` run, printed again (with the
+    work ratios beside them), without measuring anything."""
+    try:
+        with open(args.file) as f:
+            d = json.load(f)
+        rows, peak = d["rows"], d.get("peak_gflops")
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        print(f"error: {args.file}: expected the JSON of `bench scaling --json` "
+              f"(with 'rows'): {e}", file=sys.stderr)
+        return 2
+    print(f"{args.file}: machine peak {peak:.1f} GFLOP/s" if peak else args.file)
+    print("each point's median round:" if any("ms_per_update_rounds" in r for r in rows)
+          else "")
+    for line in scaling_goals(rows, peak)["lines"]:
+        print(line)
+    if all(r.get("ms_per_update_rounds") for r in rows):
+        print("from each point's fastest round:")
+        for line in scaling_goals([{**r, "ms_per_update": min(r["ms_per_update_rounds"])}
+                                   for r in rows], peak)["lines"]:
+            print(line)
+    return 0
 
 
 def plot_scaling(rows: list[dict], path: str) -> None:
@@ -729,6 +782,10 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--json")
     sc.add_argument("--plot")
     sc.set_defaults(fn=cmd_scaling)
+    gl = sub.add_parser("goals", help="a saved `bench scaling --json` run's goal ratios, "
+                        "with the work ratios that bound them")
+    gl.add_argument("file", help="e.g. docs/scaling_epyc_avx512.json")
+    gl.set_defaults(fn=cmd_goals)
     g = sub.add_parser("algo", help="updates/s through algo.train() vs the core, same shapes")
     g.add_argument("--variant", choices=VARIANTS, default="plcql")
     g.add_argument("--batch", type=int, default=1024)

@@ -35,7 +35,35 @@ def test_scaling_reports_every_combination_phases_and_goals(tmp_path):
     ms = {(r["agents"], r["variant"], r["penalty"]): r["ms_per_update"] for r in d["rows"]}
     assert d["goals"]["spacql_over_plcql_n4_sampled"] == \
         ms[(4, "spacql", "sampled")] / ms[(4, "plcql", "sampled")]
+    # beside each time ratio, the same ratio of the counted work, and the PAR step's floor
+    work = {(r["agents"], r["variant"], r["penalty"]): r["gflop"]["update"] for r in d["rows"]}
+    assert d["goals"]["spacql_over_work_plcql_n4_sampled"] == \
+        work[(4, "spacql", "sampled")] / work[(4, "plcql", "sampled")]
+    par = next(r for r in d["rows"] if (r["agents"], r["variant"], r["penalty"])
+               == (2, "plcql", "exact"))
+    assert d["goals"]["par_floor_ms_n2_exact"] == 1e3 * par["gflop"]["par"] / d["peak_gflops"]
     assert (tmp_path / "s.png").stat().st_size > 5000
+
+
+def test_goals_reprints_a_saved_runs_ratios_and_refuses_other_files(tmp_path, capsys):
+    """``bench goals FILE``: a saved scaling run's goal lines, work ratios included, from
+    its JSON alone; a file that is not one is refused by name."""
+    rows = [{"agents": 3, "variant": v, "penalty": "sampled", "ms_per_update": ms,
+             "par_ms": 5.0 if v == "plcql" else float("nan"), "ms_per_update_rounds": [ms],
+             "gflop": {"update": w, **({"par": 0.3} if v == "plcql" else {})}}
+            for v, ms, w in (("plcql", 50.0, 4.0), ("spacql", 45.0, 3.8), ("k-n", 40.0, 3.6))]
+    f = tmp_path / "run.json"
+    f.write_text(json.dumps({"rows": rows, "peak_gflops": 150.0}))
+    assert bench.main(["goals", str(f)]) == 0
+    out = capsys.readouterr().out
+    assert "spacql / plcql 0.90x (work 0.95x)" in out
+    assert "plcql / k-n 1.25x (work 1.11x; goal <= 1.1x)" in out
+    assert "PAR step 5.0 ms = 10% of the update, its work at the peak 2.0 ms" in out
+    assert "from each point's fastest round:" in out
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"shapes": {}}')
+    assert bench.main(["goals", str(bad)]) == 2
+    assert f"{bad}: expected the JSON of `bench scaling --json`" in capsys.readouterr().err
 
 
 def test_core_versus_times_both_configurations_alternated(tmp_path, capsys):
