@@ -130,3 +130,32 @@ def test_flop_count_of_a_matmul_and_of_an_update():
     # the penalty scales with the batch (twice the rows, twice the work)
     f2 = bench.update_flops(cfg, spec, 32)
     assert 1.9 < f2["penalty"] / f["penalty"] < 2.1
+
+
+def test_performance_pages_work_table_is_the_saved_runs():
+    """docs/performance.md's table of time and work ratios is what `bench goals` computes
+    from the scaling run it cites (fastest rounds, sampled terms), to its rounding."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).parents[1]
+    d = json.loads((root / "docs/scaling_epyc_avx512.json").read_text())
+    rows = [{**r, "ms_per_update": min(r["ms_per_update_rounds"])} for r in d["rows"]]
+    g = bench.scaling_goals(rows, d["peak_gflops"])
+    page = (root / "docs/performance.md").read_text()
+    table = page[page.index("**What the counted work allows.**"):]
+    found = re.findall(r"^\| (\d+) \| ([\d.]+)x \(([\d.]+)x\) \| ([\d.]+)x \(([\d.]+)x\) \| "
+                       r"([\d.]+) \(([\d.]+)\) \| ([\d.]+)% \|$", table, re.M)
+    assert [int(f[0]) for f in found] == [3, 6, 12, 24]
+    for f in found:
+        n = int(f[0])
+        kn = next(r for r in rows if (r["agents"], r["variant"], r["penalty"])
+                  == (n, "k-n", "sampled"))
+        par = next(r for r in rows if (r["agents"], r["variant"], r["penalty"])
+                   == (n, "plcql", "sampled"))
+        want = [g[f"spacql_over_plcql_n{n}_sampled"], g[f"spacql_over_work_plcql_n{n}_sampled"],
+                g[f"plcql_over_kn_n{n}_sampled"], g[f"plcql_over_work_kn_n{n}_sampled"],
+                par["par_ms"], g[f"par_floor_ms_n{n}_sampled"]]
+        assert [float(x) for x in f[1:7]] == [round(w, 2 if i < 4 else 1)
+                                              for i, w in enumerate(want)], n
+        assert float(f[7]) == round(100 * par["gflop"]["par"] / kn["gflop"]["update"], 1)
