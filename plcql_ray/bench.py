@@ -419,8 +419,7 @@ def cmd_scaling(args) -> int:
     out = {"shapes": {**a, "torch": torch.__version__}, "peak_gflops": peak, "rows": rows,
            "goals": {k: v for k, v in goals.items() if k != "lines"}}
     if args.rounds > 1:  # a busy host only ever adds time: the fastest round is the floor
-        fastest = scaling_goals([{**r, "ms_per_update": min(r["ms_per_update_rounds"])}
-                                 for r in rows], peak)
+        fastest = scaling_goals(fastest_rounds(rows), peak)
         print("the same ratios from each point's fastest round (PAR step: its median "
               "round's):")
         for line in fastest["lines"]:
@@ -432,6 +431,11 @@ def cmd_scaling(args) -> int:
     if args.plot:
         plot_scaling(rows, args.plot)
     return 0
+
+
+def fastest_rounds(rows: list[dict]) -> list[dict]:
+    """The rows with each point's fastest round as its time (a busy host only adds)."""
+    return [{**r, "ms_per_update": min(r["ms_per_update_rounds"])} for r in rows]
 
 
 def scaling_goals(rows: list[dict], peak: float | None = None) -> dict:
@@ -526,8 +530,7 @@ def cmd_goals(args) -> int:
         print(line)
     if all(r.get("ms_per_update_rounds") for r in rows):
         print("from each point's fastest round:")
-        for line in scaling_goals([{**r, "ms_per_update": min(r["ms_per_update_rounds"])}
-                                   for r in rows], peak)["lines"]:
+        for line in scaling_goals(fastest_rounds(rows), peak)["lines"]:
             print(line)
     return 0
 
