@@ -32,8 +32,12 @@ $(SMAX): $(STAMP)
 train: $(STAMP)
 	$(BIN)/python -m plcql_ray.train
 
+# two pytest workers (pytest-xdist), tests handed out as workers free up: the tests run one
+# torch thread each and many wait on Ray or a subprocess, so one process leaves a core idle;
+# TEST_WORKERS=0 runs them in this process (each worker starts its own local Ray instances)
+TEST_WORKERS ?= 2
 test: $(SMAX)
-	$(BIN)/python -m pytest -m "not slow" -q --durations=25
+	$(BIN)/python -m pytest -m "not slow" -q --durations=25 -n $(TEST_WORKERS) --dist worksteal
 
 # the edit loop: unit tests of core, data and envs, no Ray (well under a minute)
 test-fast: $(STAMP)

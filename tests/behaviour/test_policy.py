@@ -35,9 +35,12 @@ def test_shared_td3_actor_ships_as_the_same_per_agent_function():
     # NumPy weights must compute the same actions for every agent
     task, team, lrn = _learner("mpe/spread-n6", share_actor=True)
     assert settings_for("mpe/spread-n6").share_actor and not settings_for("mpe/spread").share_actor
+    # random weights from a seeded generator (the global one's state depends on which tests
+    # ran before), small enough that the outputs do not saturate at the action bounds
+    g = torch.Generator().manual_seed(0)
     with torch.no_grad():
         for p in lrn.actors.parameters():
-            p.normal_(0, 0.5)
+            p.normal_(0, 0.2, generator=g)
     obs = np.random.default_rng(0).normal(size=(6, task.spec.obs_sizes[0])).astype(np.float32)
     with torch.no_grad():
         ref = lrn.actors(torch.from_numpy(obs)[None])[0][0].numpy()
