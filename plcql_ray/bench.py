@@ -4,8 +4,11 @@
 median over iterations after warm-up, with the PAR-target phase timed on its own and
 the target-ensemble evaluations per transition. ``--impl both`` also times the plain
 vectorised reference (full concatenated critic input, unchunked) in the same run and
-reports the ratio. ``soak``: training under random learner and driver kills, each run
-checked against an uninterrupted one (``plcql_ray/soak.py``).
+reports the ratio. ``scaling``: the update against the number of agents (``goals``
+reprints a saved run's goal ratios). ``par``: the PAR policy's PPO step against its own
+matmuls replayed alone, beside the machine's measured peak. ``soak``: training under
+random learner and driver kills, each run checked against an uninterrupted one
+(``plcql_ray/soak.py``).
 """
 
 from __future__ import annotations
@@ -535,6 +538,99 @@ def cmd_goals(args) -> int:
     return 0
 
 
+def par_matmul_replay(par, x: torch.Tensor, epochs: int):
+    """The matmuls of ``core.steps.par_ppo_update`` alone, on copies of the PAR policy's
+    own weights and the same contexts: per epoch each head's forward (``addmm``), its
+    weight gradients (``g.t() @ h``) and its hidden gradients (``g @ W``), and nothing
+    else (no activations, losses or optimiser). The time of the step's matmuls at their
+    own shapes, the most the step could be reduced to with its math unchanged."""
+    from torch import nn
+
+    heads = []
+    for net in (par.policy.net, par.value.net):
+        lins = [m for m in net if isinstance(m, nn.Linear)]
+        heads.append([(m.weight.detach().clone(), m.bias.detach().clone()) for m in lins])
+    xs = x.detach().clone()
+
+    def replay():
+        for _ in range(epochs):
+            for layers in heads:
+                hs = [xs]
+                for w, b in layers:
+                    hs.append(torch.addmm(b, hs[-1], w.t()))
+                g = hs[-1]
+                for i in range(len(layers) - 1, -1, -1):
+                    g.t() @ hs[i]
+                    if i:
+                        g = g @ layers[i][0]
+    return replay
+
+
+def _par_point(n: int, args, peak: float) -> dict:
+    """One ``bench par`` point: the step and its replay at n agents, alternated."""
+    from plcql_ray.core.steps import par_ppo_update
+
+    spec = AgentSpec.continuous(n, n * args.obs, args.obs, args.act, low=0.0, high=1.0)
+    cfg = CoreConfig(ensemble_size=args.ensemble, critic_hidden=(args.hidden,) * 2,
+                     actor_hidden=(args.hidden,) * 2, cql_samples=args.samples,
+                     penalty_agents=1, actor_agents=1, compile=False,
+                     penalty_precision="float32").validate(n)
+    up = PLCQLUpdater(cfg, spec, device=args.device, seed=0)
+    b = random_batch(spec, args.batch, args.device)
+    for _ in range(2):
+        up.update(b)
+    tgt = up.par_target(b)
+    r = torch.randn(args.batch, device=args.device)
+
+    def step():
+        par_ppo_update(up.nets.par, up.par_opt, b.next_state, tgt.k, tgt.logp_old, r,
+                       b.has_next, cfg, order=tgt.order)
+    replay = par_matmul_replay(up.nets.par, up.nets.par.features(b.next_state), cfg.ppo_epochs)
+    gflop, replay_gflop = count_flops(step) / 1e9, count_flops(replay) / 1e9
+    best = {"step": float("inf"), "matmuls": float("inf")}
+    for _ in range(args.reps):
+        for name, fn in (("step", step), ("matmuls", replay)):
+            _sync(args.device)
+            t0 = time.perf_counter()
+            fn()
+            _sync(args.device)
+            best[name] = min(best[name], 1e3 * (time.perf_counter() - t0))
+    return {"agents": n, "step_ms": best["step"], "matmuls_ms": best["matmuls"],
+            "gflop": gflop, "replay_gflop": replay_gflop, "floor_ms": 1e3 * gflop / peak}
+
+
+def cmd_par(args) -> int:
+    """The PAR policy's PPO step at ``bench scaling``'s shapes against its own matmuls
+    replayed alone, the two alternated, each point's fastest of ``--reps``; with the step's
+    counted work, each one's GFLOP/s and fraction of the machine's peak (measured in the
+    same run), and the step's floor at that peak."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    # the peak before and after the points (a shared host's speed drifts within minutes);
+    # every fraction is of the higher, so a drift can only understate them
+    before = max(matmul_peak_gflops(args.device) for _ in range(3))
+    pts = [int(v) for v in args.agents.split(",")]
+    rows = [_par_point(n, args, before) for n in pts]
+    after = max(matmul_peak_gflops(args.device) for _ in range(3))
+    peak = max(before, after)
+    print(f"peak: {peak:.1f} GFLOP/s (a 2048^3 fp32 matmul, {torch.get_num_threads()} "
+          f"threads, best of 3 before the points ({before:.1f}) and after ({after:.1f})); "
+          f"fastest of {args.reps} alternated reps, ms:")
+    for row in rows:
+        row["floor_ms"] = 1e3 * row["gflop"] / peak
+        print(f"n = {row['agents']}: PAR step {row['step_ms']:.2f} "
+              f"({_rate(row['gflop'], row['step_ms'], peak)}); its matmuls alone "
+              f"{row['matmuls_ms']:.2f} ({_rate(row['replay_gflop'], row['matmuls_ms'], peak)}), "
+              f"{row['matmuls_ms'] / row['step_ms']:.0%} of the step; "
+              f"the step's work at the peak {row['floor_ms']:.2f}", flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"peak_gflops": peak, "peak_before": before, "peak_after": after,
+                       "threads": torch.get_num_threads(),
+                       "reps": args.reps, "rows": rows}, f, indent=1)
+    return 0
+
+
 def plot_scaling(rows: list[dict], path: str) -> None:
     import matplotlib
 
@@ -789,6 +885,20 @@ def build_parser() -> argparse.ArgumentParser:
                         "with the work ratios that bound them")
     gl.add_argument("file", help="e.g. docs/scaling_epyc_avx512.json")
     gl.set_defaults(fn=cmd_goals)
+    pp = sub.add_parser("par", help="the PAR policy's PPO step against its own matmuls "
+                        "replayed alone, beside the machine's peak")
+    pp.add_argument("--agents", default="3,6,12,24")
+    pp.add_argument("--batch", type=int, default=1024)
+    pp.add_argument("--ensemble", type=int, default=10)
+    pp.add_argument("--hidden", type=int, default=64)
+    pp.add_argument("--samples", type=int, default=10)
+    pp.add_argument("--obs", type=int, default=18)
+    pp.add_argument("--act", type=int, default=5)
+    pp.add_argument("--reps", type=int, default=50)
+    pp.add_argument("--threads", type=int, default=0)
+    pp.add_argument("--device", default="cpu")
+    pp.add_argument("--json")
+    pp.set_defaults(fn=cmd_par)
     g = sub.add_parser("algo", help="updates/s through algo.train() vs the core, same shapes")
     g.add_argument("--variant", choices=VARIANTS, default="plcql")
     g.add_argument("--batch", type=int, default=1024)

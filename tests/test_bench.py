@@ -159,3 +159,20 @@ def test_performance_pages_work_table_is_the_saved_runs():
         assert [float(x) for x in f[1:7]] == [round(w, 2 if i < 4 else 1)
                                               for i, w in enumerate(want)], n
         assert float(f[7]) == round(100 * par["gflop"]["par"] / kn["gflop"]["update"], 1)
+
+
+def test_par_replays_exactly_the_steps_matmuls(tmp_path, capsys):
+    # the replay is the step's arithmetic without the rest: the same counted work, at
+    # every n; the figures come with the machine's peak
+    out = tmp_path / "par.json"
+    assert bench.main(["par", "--agents", "2,5", "--batch", "64", "--ensemble", "2",
+                       "--hidden", "8", "--samples", "2", "--reps", "2", "--threads", "1",
+                       "--json", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert [r["agents"] for r in d["rows"]] == [2, 5] and d["peak_gflops"] > 0
+    for r in d["rows"]:
+        assert r["gflop"] > 0 and r["replay_gflop"] == r["gflop"]
+        assert r["step_ms"] > 0 and r["matmuls_ms"] > 0
+        assert r["floor_ms"] == 1e3 * r["gflop"] / d["peak_gflops"]
+    assert d["rows"][1]["gflop"] > d["rows"][0]["gflop"]  # the context grows with n
+    assert "its matmuls alone" in capsys.readouterr().out
