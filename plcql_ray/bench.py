@@ -542,8 +542,8 @@ def par_matmul_replay(par, x: torch.Tensor, epochs: int):
     """The matmuls of ``core.steps.par_ppo_update`` alone, on copies of the PAR policy's
     own weights and the same contexts: per epoch each head's forward (``addmm``), its
     weight gradients (``g.t() @ h``) and its hidden gradients (``g @ W``), and nothing
-    else (no activations, losses or optimiser). The time of the step's matmuls at their
-    own shapes, the most the step could be reduced to with its math unchanged."""
+    else (no activations, losses or optimiser). Its time bounds the step's from below
+    while the step's math (epochs, full batch, both heads) stays as it is."""
     from torch import nn
 
     heads = []
@@ -566,7 +566,7 @@ def par_matmul_replay(par, x: torch.Tensor, epochs: int):
     return replay
 
 
-def _par_point(n: int, args, peak: float) -> dict:
+def _par_point(n: int, args) -> dict:
     """One ``bench par`` point: the step and its replay at n agents, alternated."""
     from plcql_ray.core.steps import par_ppo_update
 
@@ -596,7 +596,7 @@ def _par_point(n: int, args, peak: float) -> dict:
             _sync(args.device)
             best[name] = min(best[name], 1e3 * (time.perf_counter() - t0))
     return {"agents": n, "step_ms": best["step"], "matmuls_ms": best["matmuls"],
-            "gflop": gflop, "replay_gflop": replay_gflop, "floor_ms": 1e3 * gflop / peak}
+            "gflop": gflop, "replay_gflop": replay_gflop}
 
 
 def cmd_par(args) -> int:
@@ -610,7 +610,7 @@ def cmd_par(args) -> int:
     # every fraction is of the higher, so a drift can only understate them
     before = max(matmul_peak_gflops(args.device) for _ in range(3))
     pts = [int(v) for v in args.agents.split(",")]
-    rows = [_par_point(n, args, before) for n in pts]
+    rows = [_par_point(n, args) for n in pts]
     after = max(matmul_peak_gflops(args.device) for _ in range(3))
     peak = max(before, after)
     print(f"peak: {peak:.1f} GFLOP/s (a 2048^3 fp32 matmul, {torch.get_num_threads()} "
