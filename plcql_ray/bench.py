@@ -314,6 +314,18 @@ def phase_ms(up: PLCQLUpdater, b, reps: int, device: str) -> dict[str, float]:
     return out
 
 
+def _point_setup(n: int, variant: str, m, a: dict, precision, compile_
+                 ) -> tuple[AgentSpec, CoreConfig]:
+    """The spec and configuration of one ``bench scaling`` (or ``bench par``) point: n
+    agents of ``a``'s shapes, the penalty and actor sums over ``m`` agents."""
+    spec = AgentSpec.continuous(n, n * a["obs"], a["obs"], a["act"], low=0.0, high=1.0)
+    cfg = CoreConfig(variant=variant, ensemble_size=a["ensemble"],
+                     critic_hidden=(a["hidden"],) * 2, actor_hidden=(a["hidden"],) * 2,
+                     cql_samples=a["samples"], penalty_precision=precision,
+                     compile=compile_, penalty_agents=m, actor_agents=m).validate(n)
+    return spec, cfg
+
+
 def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
     """One (n, variant, estimator) point, run in a fresh process: ms per update and its
     phases, peak memory, target evaluations per transition."""
@@ -322,12 +334,8 @@ def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
     if a["threads"]:
         torch.set_num_threads(a["threads"])
     device = a["device"]
-    spec = AgentSpec.continuous(n, n * a["obs"], a["obs"], a["act"], low=0.0, high=1.0)
-    m = "all" if penalty == "exact" else a["sampled_m"]
-    cfg = CoreConfig(variant=variant, ensemble_size=a["ensemble"],
-                     critic_hidden=(a["hidden"],) * 2, actor_hidden=(a["hidden"],) * 2,
-                     cql_samples=a["samples"], penalty_precision=a["precision"],
-                     compile=a["compile"], penalty_agents=m, actor_agents=m).validate(n)
+    spec, cfg = _point_setup(n, variant, "all" if penalty == "exact" else a["sampled_m"], a,
+                             a["precision"], a["compile"])
     up = PLCQLUpdater(cfg, spec, device=device, seed=0)
     B = a["batch"]
     speed = up.prepare(B)
@@ -570,11 +578,8 @@ def _par_point(n: int, args) -> dict:
     """One ``bench par`` point: the step and its replay at n agents, alternated."""
     from plcql_ray.core.steps import par_ppo_update
 
-    spec = AgentSpec.continuous(n, n * args.obs, args.obs, args.act, low=0.0, high=1.0)
-    cfg = CoreConfig(ensemble_size=args.ensemble, critic_hidden=(args.hidden,) * 2,
-                     actor_hidden=(args.hidden,) * 2, cql_samples=args.samples,
-                     penalty_agents=1, actor_agents=1, compile=False,
-                     penalty_precision="float32").validate(n)
+    # the step does not depend on the penalty's precision or compilation
+    spec, cfg = _point_setup(n, "plcql", 1, vars(args), "float32", False)
     up = PLCQLUpdater(cfg, spec, device=args.device, seed=0)
     b = random_batch(spec, args.batch, args.device)
     for _ in range(2):
@@ -815,6 +820,16 @@ def cmd_smax_eval(args) -> int:
     return 0
 
 
+def _add_point_shapes(p: argparse.ArgumentParser) -> None:
+    """The shapes of a ``bench scaling`` point, shared by ``bench par``."""
+    p.add_argument("--batch", type=int, default=1024)
+    p.add_argument("--ensemble", type=int, default=10)
+    p.add_argument("--hidden", type=int, default=64)
+    p.add_argument("--samples", type=int, default=10)
+    p.add_argument("--obs", type=int, default=18)
+    p.add_argument("--act", type=int, default=5)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m plcql_ray.bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -862,12 +877,7 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--penalty", default="exact,sampled",
                     help="exact and/or sampled (penalty_agents = actor_agents = --sampled-m)")
     sc.add_argument("--sampled-m", type=int, default=1)
-    sc.add_argument("--batch", type=int, default=1024)
-    sc.add_argument("--ensemble", type=int, default=10)
-    sc.add_argument("--hidden", type=int, default=64)
-    sc.add_argument("--samples", type=int, default=10)
-    sc.add_argument("--obs", type=int, default=18)
-    sc.add_argument("--act", type=int, default=5)
+    _add_point_shapes(sc)
     sc.add_argument("--iters", type=int, default=10)
     sc.add_argument("--warmup", type=int, default=3)
     sc.add_argument("--threads", type=int, default=0)
@@ -888,12 +898,7 @@ def build_parser() -> argparse.ArgumentParser:
     pp = sub.add_parser("par", help="the PAR policy's PPO step against its own matmuls "
                         "replayed alone, beside the machine's peak")
     pp.add_argument("--agents", default="3,6,12,24")
-    pp.add_argument("--batch", type=int, default=1024)
-    pp.add_argument("--ensemble", type=int, default=10)
-    pp.add_argument("--hidden", type=int, default=64)
-    pp.add_argument("--samples", type=int, default=10)
-    pp.add_argument("--obs", type=int, default=18)
-    pp.add_argument("--act", type=int, default=5)
+    _add_point_shapes(pp)
     pp.add_argument("--reps", type=int, default=50)
     pp.add_argument("--threads", type=int, default=0)
     pp.add_argument("--device", default="cpu")
