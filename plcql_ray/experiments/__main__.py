@@ -1,14 +1,16 @@
 """``python -m plcql_ray.experiments``: run an experiment grid, or report on one.
 
     python -m plcql_ray.experiments run experiments/paper/ablation_spread.yaml [--output DIR]
-        [--address auto] [--resume]
+        [--address auto] [--resume] [--only KEY=VALUE] [--adopt TRIALS_JSONL]
     python -m plcql_ray.experiments report DIR
 
 ``run`` trains every cell of the file as a Ray Tune trial of the RLlib PLCQL algorithm
 (as many at once as the cluster's resources allow, each checkpointed and retried from
 its checkpoint on failure) and then writes the report; ``--resume`` continues an
-interrupted grid without rerunning finished trials. ``report`` (re)writes
-``results.md``, ``results.csv`` and the curves from what the trials recorded.
+interrupted grid without rerunning finished trials; ``--adopt`` takes the finished
+trials another output's report recorded (``trials.jsonl``, published beside the report)
+so that a grid can go on on another machine. ``report`` (re)writes ``results.md``,
+``results.csv``, ``trials.jsonl`` and the curves from what the trials recorded.
 """
 
 from __future__ import annotations
@@ -46,6 +48,11 @@ def main(argv: list[str] | None = None) -> int:
                         "(keys: task, quality, variant, seed; | separates alternatives); with "
                         "--resume into a grid's output, the cells it names that have not run "
                         "join that grid and its report")
+    r.add_argument("--adopt", metavar="TRIALS_JSONL",
+                   help="take the finished trials a report recorded (its trials.jsonl, e.g. "
+                        "a published docs/results/<purpose>/<name>/trials.jsonl) into this "
+                        "grid instead of running them again: same cells and settings, and "
+                        "the same dataset values, checked before anything runs")
     r.add_argument("--plan", action="store_true",
                    help="print every trial with its estimated CPU-hours, measured on this "
                         "machine (a few updates and episodes per distinct learner), and exit")
@@ -116,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         run_experiment(exp, out, address=args.address, resume=args.resume,
                        max_concurrent=args.max_concurrent,
                        resume_or_start=args.resume_or_start, verify=args.verify,
-                       only=args.only, file_cells=whole.cells)
+                       only=args.only, file_cells=whole.cells, adopt=args.adopt)
     except (ConfigError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

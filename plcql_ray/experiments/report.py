@@ -27,6 +27,10 @@ import numpy as np
 from plcql_ray.experiments import stats
 from plcql_ray.experiments.spec import GRID_FILE, PROTOCOLS, Cell, grid_parts
 
+# every finished trial's record, written beside the report and published with it:
+# what ``run --adopt`` takes into another output (another machine's, a later session's)
+TRIALS_FILE = "trials.jsonl"
+
 
 @dataclass
 class RunRecord:
@@ -42,6 +46,30 @@ class RunRecord:
     gpus: float = 0.0
     metric: str = "score"  # "score" (normalised), "win_rate" (SMAX) or "return"
     final: dict[str, float] = field(default_factory=dict)  # learner metrics, last iteration
+    machine: str = ""  # the machine it ran on, as its grid file describes it
+    dataset_sha256: str = ""  # SHA-256 of the decoded values of the dataset it trained on
+
+    def to_dict(self) -> dict[str, Any]:
+        """The record as one line of ``trials.jsonl`` holds it."""
+        return {"cell": self.cell.to_dict(), "evals": [list(e) for e in self.evals],
+                "expected_k": [list(e) for e in self.expected_k],
+                "iterations": self.iterations, "target_iterations": self.target_iterations,
+                "time_s": self.time_s, "cpus": self.cpus, "gpus": self.gpus,
+                "metric": self.metric, "final": dict(self.final), "machine": self.machine,
+                "dataset_sha256": self.dataset_sha256}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RunRecord:
+        return cls(cell=Cell.from_dict(d["cell"]),
+                   evals=[(float(u), float(v)) for u, v in d.get("evals") or []],
+                   expected_k=[(float(u), float(v)) for u, v in d.get("expected_k") or []],
+                   iterations=int(d["iterations"]),
+                   target_iterations=int(d["target_iterations"]),
+                   time_s=float(d.get("time_s", 0.0)), cpus=float(d.get("cpus", 0.0)),
+                   gpus=float(d.get("gpus", 0.0)), metric=str(d.get("metric", "score")),
+                   final={k: float(v) for k, v in (d.get("final") or {}).items()},
+                   machine=str(d.get("machine", "")),
+                   dataset_sha256=str(d.get("dataset_sha256", "")))
 
     @property
     def finished(self) -> bool:
@@ -54,6 +82,32 @@ class RunRecord:
     @property
     def last_eval(self) -> float:
         return self.evals[-1][1] if self.evals else float("nan")
+
+
+def read_records(path: str | Path) -> list[RunRecord]:
+    """The records of a ``trials.jsonl`` (one JSON object per line), each line checked:
+    a line that is not a trial's record is a ConfigError naming the file and the line."""
+    from plcql_ray.core.config import ConfigError
+
+    path = Path(path)
+    out = []
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            out.append(RunRecord.from_dict(json.loads(line)))
+        except (ValueError, KeyError, TypeError) as e:
+            raise ConfigError(f"{path}:{i}: not a trial record as `report` writes them "
+                              f"({TRIALS_FILE}: cell, evals, iterations, "
+                              f"target_iterations, ...): {type(e).__name__}: {e}") from None
+    return out
+
+
+def write_records(records: list[RunRecord], path: Path) -> None:
+    """``records`` into ``path``, one line each, replacing it whole or not at all."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(json.dumps(r.to_dict()) + "\n" for r in records))
+    os.replace(tmp, path)
 
 
 def _learner(row: dict[str, Any]) -> dict[str, Any]:
@@ -288,8 +342,21 @@ def write_report(directory: str | Path) -> Path:
     shown = rel if not rel.startswith("..") else str(d)
     cells = [Cell.from_dict(c) for c in meta["cells"]]
     parts = grid_parts(meta)
-    records = [r for part in parts for p in sorted((d / part["dir"]).glob("*/"))
-               if (r := read_trial(p)) is not None]
+    digests = {key: dataset_digest(path, "content_sha256") or ""
+               for key, path in meta.get("datasets", {}).items()}
+    records: list[RunRecord] = []
+    for part in parts:
+        if part.get("adopted_from"):  # records taken from another output's trials.jsonl
+            records += read_records(d / part["dir"] / TRIALS_FILE)
+            continue
+        for p in sorted((d / part["dir"]).glob("*/")):
+            if (r := read_trial(p)) is not None:
+                r.machine = meta.get("machine", "")
+                r.dataset_sha256 = digests.get(f"{r.cell.task}|{r.cell.quality}", "")
+                records.append(r)
+    order = {c.name: i for i, c in enumerate(cells)}
+    write_records(sorted((r for r in records if r.finished and r.cell.name in order),
+                         key=lambda r: order[r.cell.name]), d / TRIALS_FILE)
     last = cells[0].trial["last_evals"] if cells else 3
     rows = summarise(records, cells, last)
 
@@ -321,14 +388,11 @@ def write_report(directory: str | Path) -> Path:
     lines = [f"# Experiment `{meta['name']}`", "",
              f"- file: `{meta['file']}`; protocol `{meta['protocol']}`: "
              f"{meta.get('protocol_describe', '')}" + _scale_override(meta, cells),
-             "- made by: " + ", ".join(
-                 f"`python -m plcql_ray.experiments run {meta['file']} --output {shown}"
-                 + (" --resume" if i else "")  # every part after the first
-                 + (f" --only '{p['only']}'" if p.get("only") else "") + "`"
-                 for i, p in enumerate(parts))
+             "- made by: " + ", ".join(_commands(meta, parts, shown))
              + f" then `python -m plcql_ray.experiments report {shown}`",
              *_not_run_line(meta, cells),
              f"- machine: {meta.get('machine', platform.processor() or platform.machine())}",
+             *_adopted_line(parts, records),
              (f"- evaluation: the deterministic actors' exact value every "
               f"{t0.get('eval_every')} updates, per state kind and their mean (normalised: "
               "the score); a run's score is the mean of its last "
@@ -400,6 +464,37 @@ def write_report(directory: str | Path) -> Path:
     md = d / "results.md"
     md.write_text("\n".join(lines))
     return md
+
+
+def _commands(meta: dict[str, Any], parts: list[dict[str, Any]], shown: str) -> list[str]:
+    """The commands that made the grid's parts: one per ``run``, ``--resume`` after the
+    first, with the ``--only`` and ``--adopt`` each was given (an adopted part and the
+    part started in the same command are one command)."""
+    out = []
+    for j, p in enumerate(parts):
+        src = p.get("adopted_from") or p.get("adopt")
+        if p.get("adopted_from") and j + 1 < len(parts) and parts[j + 1].get("adopt") == src:
+            continue  # the next part's command adopted these
+        out.append(f"`python -m plcql_ray.experiments run {meta['file']} --output {shown}"
+                   + (" --resume" if out else "")
+                   + (f" --adopt {src}" if src else "")
+                   + (f" --only '{p['only']}'" if p.get("only") else "") + "`")
+    return out
+
+
+def _adopted_line(parts: list[dict[str, Any]], records: list[RunRecord]) -> list[str]:
+    """Which trials came from another output, and the machines they ran on."""
+    lines = []
+    for p in parts:
+        if not p.get("adopted_from"):
+            continue
+        names = set(p["cells"])
+        machines = sorted({r.machine for r in records if r.cell.name in names} - {""})
+        lines.append(f"- adopted: {len(names)} finished trial{'s' * (len(names) != 1)} "
+                     f"from `{p['adopted_from']}`, "
+                     "not rerun (their settings and their dataset's decoded values equal "
+                     "this grid's), run on: " + ("; ".join(machines) or "not recorded"))
+    return lines
 
 
 def _scale_override(meta: dict[str, Any], cells: list[Cell]) -> str:
@@ -518,6 +613,8 @@ def publish(directory: str | Path, docs: str | Path) -> Path:
         shutil.copy2(png, pics / png.name)
         text = text.replace(f"]({png.name})", f"]({name}/{png.name})")
     shutil.copy2(d / "results.csv", pics / "results.csv")
+    if (d / TRIALS_FILE).exists():  # what a later `run --adopt` continues from
+        shutil.copy2(d / TRIALS_FILE, pics / TRIALS_FILE)
     out = docs / f"{name}.md"
     out.write_text("<!-- generated by `python -m plcql_ray.experiments report --publish`; "
                    "do not edit -->\n" + text)

@@ -133,9 +133,11 @@ def concurrent_trials(cluster_cpus: float, per_trial_cpus: float) -> int:
 
 
 def plan_parts(out: Path, before: dict[str, Any], exp: Experiment, file_cells: list[Cell],
-               only: str | None = None) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+               only: str | None = None, adopted: list[dict[str, Any]] | None = None,
+               ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """(every part of the grid in ``out`` after this run, the parts to run now) for the
-    selected ``exp.cells``, given the grid file written before (``{}``: a fresh start).
+    selected ``exp.cells``, given the grid file written before (``{}``: a fresh start)
+    and the part ``adopted`` from another output in this run (finished: never run).
 
     The parts to run: every part holding a selected cell that has not finished (it
     resumes whole), then a new part for the selected cells no part holds (``<name>`` for
@@ -143,7 +145,7 @@ def plan_parts(out: Path, before: dict[str, Any], exp: Experiment, file_cells: l
     no longer in ``file_cells`` is a ``ConfigError``."""
     from plcql_ray.core.config import ConfigError
 
-    parts = grid_parts(before) if before else []
+    parts = (grid_parts(before) if before else []) + list(adopted or [])
 
     def key(c: dict) -> str:
         return json.dumps(c, sort_keys=True)
@@ -159,7 +161,7 @@ def plan_parts(out: Path, before: dict[str, Any], exp: Experiment, file_cells: l
     by_name = {c.name: c for c in file_cells}
     selected = {c.name for c in exp.cells}
     held = {n for p in parts for n in p["cells"]}
-    todo = [p for p in parts if not _all_finished(
+    todo = [p for p in parts if not p.get("adopted_from") and not _all_finished(
         [by_name[n] for n in p["cells"] if n in selected], out / p["dir"])]
     new_cells = [c for c in exp.cells if c.name not in held]
     if new_cells:
@@ -173,15 +175,54 @@ def plan_parts(out: Path, before: dict[str, Any], exp: Experiment, file_cells: l
             raise ConfigError(f"--output {out}: {dir_name}/ exists (use --resume to "
                               "continue it, or to add the cells --only names)")
         todo.append({"dir": dir_name, "only": only, "cells": [c.name for c in new_cells]})
+        if adopted:  # the command that adopted those trials started this part
+            todo[-1]["adopt"] = adopted[-1]["adopted_from"]
         parts.append(todo[-1])
     return parts, todo
+
+
+def adopt_records(src: str | Path, exp: Experiment, file_cells: list[Cell],
+                  held: set[str]) -> list:
+    """The finished trials recorded in ``src`` (a report's ``trials.jsonl``) of the
+    selected ``exp.cells`` that no part in ``held`` has yet. A record of a cell the file
+    has under other settings is a ``ConfigError`` naming it (it is another experiment);
+    records of cells the file does not have, or not selected, are left out."""
+    from plcql_ray.core.config import ConfigError
+    from plcql_ray.experiments.report import TRIALS_FILE, read_records
+
+    path = Path(src)
+    if not path.is_file():
+        raise ConfigError(f"--adopt {src}: no such file (a report's {TRIALS_FILE}: "
+                          f"results/experiments/<name>/{TRIALS_FILE}, or a published one "
+                          f"in docs/results/<purpose>/<name>/{TRIALS_FILE})")
+    by_name = {c.name: c for c in file_cells}
+    selected = {c.name for c in exp.cells}
+    chosen: dict[str, Any] = {}
+    for r in read_records(path):
+        mine = by_name.get(r.cell.name)
+        if mine is None or r.cell.name not in selected or r.cell.name in held:
+            continue
+        if json.dumps(mine.to_dict(), sort_keys=True) != json.dumps(r.cell.to_dict(),
+                                                                     sort_keys=True):
+            changed = [f"{group}.{k}" for group in ("training", "trial")
+                       for a, b in [(getattr(mine, group), getattr(r.cell, group))]
+                       for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+            raise ConfigError(f"--adopt {src}: {r.cell.name} ran with other settings than "
+                              f"{exp.path} gives it ({', '.join(changed) or 'its cell'}); "
+                              "adopt only trials of the same experiment")
+        if r.cell.name in chosen:
+            raise ConfigError(f"--adopt {src}: {r.cell.name} is recorded twice")
+        if r.finished:
+            chosen[r.cell.name] = r
+    return [chosen[c.name] for c in exp.cells if c.name in chosen]
 
 
 def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
                    resume: bool = False, verbose: int = 1,
                    max_concurrent: int | None = None, resume_or_start: bool = False,
                    verify: str = "full", only: str | None = None,
-                   file_cells: list[Cell] | None = None) -> Path:
+                   file_cells: list[Cell] | None = None,
+                   adopt: str | Path | None = None) -> Path:
     """Run (or continue) the grid in ``out``; returns ``out``.
 
     ``exp.cells`` are the cells to run (``only``, the ``--only`` that selected them from
@@ -192,8 +233,11 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
     part resumes whole) and starts one more part for the selected cells no part holds
     yet (those a new ``--only`` names, or seeds and variants added to the file), so the
     report covers them all. A cell already run whose settings the file no longer has is
-    refused. Every dataset is verified once (``verify``: full, size or none; rows checked
-    unless none) before any trial starts."""
+    refused. ``adopt``: a report's ``trials.jsonl`` whose finished trials of the selected
+    cells join the grid as a part of their own and are not run again (same settings and
+    the same dataset values, checked, or a ``ConfigError`` before anything is written).
+    Every dataset is verified once (``verify``: full, size or none; rows checked unless
+    none) before any trial starts."""
     from plcql_ray.data.cache import ensure_dataset
 
     out = Path(out)
@@ -207,10 +251,29 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
                           f"({GRID_FILE} missing; check --output, or use --resume-or-start "
                           "to start it there)")
     resume = resume or resume_or_start
+    if adopt and not resume and grid_file.exists():
+        from plcql_ray.core.config import ConfigError
+
+        raise ConfigError(f"--adopt into {out}: it holds a grid already; add --resume to "
+                          "adopt into it, or use a new --output")
     before = json.loads(grid_file.read_text()) if resume and grid_file.exists() else {}
-    parts, todo = plan_parts(out, before, exp, file_cells, only)
+    adopted, adopted_part = [], []
+    if adopt:
+        earlier = grid_parts(before) if before else []
+        adopted = adopt_records(adopt, exp, file_cells,
+                                held={n for p in earlier for n in p["cells"]})
+        taken = {p["dir"] for p in earlier}
+        name, i = f"{exp.name}-adopted", 2
+        while name in taken or (out / name).exists():
+            name, i = f"{exp.name}-adopted{i}", i + 1
+        if adopted:
+            adopted_part = [{"dir": name, "adopted_from": str(adopt), "only": only,
+                             "cells": [r.cell.name for r in adopted]}]
+        print(f"--adopt {adopt}: {len(adopted)} finished trials of the selected cells "
+              "adopted, not rerun", flush=True)
+    parts, todo = plan_parts(out, before, exp, file_cells, only, adopted_part)
     by_name = {c.name: c for c in file_cells}
-    if before and not todo:
+    if before and not todo and not adopted:
         # nothing to run: no Ray start-up, no Tune restore (the report is rewritten)
         print(f"{out}: all {len(exp.cells)} trials finished; nothing to resume", flush=True)
         return out
@@ -218,7 +281,7 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
 
     # datasets first, in this process: trials never build the same dataset at once
     datasets: dict[tuple[str, str], str] = {}
-    for c in run_cells:
+    for c in run_cells + [r.cell for r in adopted]:
         key = (c.task, c.quality)
         if key not in datasets and c.trial.get("dataset"):
             datasets[key] = c.trial["dataset"]
@@ -230,19 +293,26 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
 
     verify_grid_datasets(datasets.values(), verify,  # once per dataset, not per trial
                          log=lambda m: verbose and print(m, flush=True))
+    _check_adopted_data(adopted, datasets, adopt)
     testbed = exp.protocol.name == "testbed"
-    if testbed:  # in-process core trials: one CPU each
+    per_trial, trainable = 1.0, None
+    if testbed and run_cells:  # in-process core trials: one CPU each
         from plcql_ray.envs import get_task
         from plcql_ray.experiments.testbed import _tune_trainable, testbed_training
 
         for c in run_cells:
             testbed_training(c.training).validate(get_task(c.task).spec.n_agents)
         per_trial, trainable = 1.0, _tune_trainable()
-    else:
+    elif run_cells:
         configs = [cell_config(c, datasets[(c.task, c.quality)]) for c in run_cells]
         for cfg in configs:  # every cell's own checks (variant against the data's agents)
             cfg.check()
         per_trial, trainable = max(footprint(cfg)["cpus"] for cfg in configs), ExperimentTrial
+    if adopted:  # their records, in the part's own folder, before the grid file names it
+        from plcql_ray.experiments.report import TRIALS_FILE, write_records
+
+        (out / adopted_part[0]["dir"]).mkdir(parents=True, exist_ok=True)
+        write_records(adopted, out / adopted_part[0]["dir"] / TRIALS_FILE)
     ran = {n for p in parts for n in p["cells"]}
     grid_file.write_text(json.dumps({
         "name": exp.name, "file": exp.path, "protocol": exp.protocol.name,
@@ -254,6 +324,9 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
         "cells": [c.to_dict() for c in file_cells if c.name in ran],
         "file_cells": [c.name for c in file_cells],  # what the report names as not run
         "parts": parts}, indent=1))
+    if not todo:
+        print(f"{out}: every selected trial adopted; nothing to run", flush=True)
+        return out
     _run_parts(out, todo, by_name, datasets, per_trial, trainable, testbed,
                address=address, verbose=verbose, max_concurrent=max_concurrent)
     return out
@@ -316,6 +389,26 @@ def _run_parts(out: Path, todo: list[dict[str, Any]],
                     verbose=verbose),
             )
         tuner.fit()
+
+
+def _check_adopted_data(adopted: list, datasets: dict[tuple[str, str], str],
+                        src: str | Path | None) -> None:
+    """Each adopted trial trained on the values this grid's dataset holds (the SHA-256 of
+    the decoded values, from the cards), or a ``ConfigError`` naming both digests."""
+    from plcql_ray.core.config import ConfigError
+    from plcql_ray.experiments.report import dataset_digest
+
+    here: dict[tuple[str, str], str | None] = {}
+    for r in adopted:
+        key = (r.cell.task, r.cell.quality)
+        if key not in here:
+            here[key] = dataset_digest(datasets[key], "content_sha256")
+        if not r.dataset_sha256 or r.dataset_sha256 != here[key]:
+            raise ConfigError(
+                f"--adopt {src}: {r.cell.name} trained on data whose decoded values have "
+                f"SHA-256 {r.dataset_sha256 or '(not recorded)'}; this grid's "
+                f"{datasets[key]} has {here[key] or '(not recorded in its card)'}: not the "
+                "same data, so the trial is not adopted (run it here instead)")
 
 
 def _all_finished(cells: list[Cell], exp_dir: Path) -> bool:

@@ -129,3 +129,100 @@ def test_the_report_reads_every_part_and_names_each_command(tmp_path):
             "mpe-tag-omar-expert-plcql-s1, mpe-tag-omar-expert-plcql-s2)" in md)
     assert (f"--output {tmp_path} --only 'variant=cfcql'`, " in md
             and f"--output {tmp_path} --resume --only 'variant=cfcql-bc'` then" in md)
+
+
+def _card(path: Path, content: str) -> Path:
+    """A dataset folder whose card records one shard's decoded-value digest."""
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "card.json").write_text(json.dumps(
+        {"shards": [{"file": "part-00000.parquet", "sha256": "a" * 64,
+                     "content_sha256": content}]}))
+    return path
+
+
+def test_a_report_records_its_trials_and_another_output_adopts_them(tmp_path):
+    """``report`` writes every finished trial to trials.jsonl; ``--adopt`` of that file
+    in a new output keeps those trials as a part of their own (never run again), runs
+    only the rest, and the new report gives the adopted cells the same numbers."""
+    from dataclasses import replace
+
+    from plcql_ray.experiments.report import (
+        TRIALS_FILE,
+        RunRecord,
+        dataset_digest,
+        read_records,
+        write_records,
+        write_report,
+    )
+    from plcql_ray.experiments.runner import _check_adopted_data, adopt_records
+
+    whole = load_experiment(FILE)
+    target = whole.cells[0].trial["num_updates"] // whole.cells[0].trial["eval_every"]
+    first, second = tmp_path / "first", tmp_path / "second"
+    first.mkdir()
+    data = _card(tmp_path / "expert-small", "c" * 64)
+    cfcql = [c for c in whole.cells if c.label == "cfcql"]
+    parts = [{"dir": whole.name, "only": "variant=cfcql|cfcql-bc",
+              "cells": [c.name for c in whole.cells if c.label != "plcql"]}]
+    meta = _grid(first, whole, parts)
+    meta["datasets"] = {"mpe/tag-omar|expert": str(data)}
+    meta["machine"] = "machine A"
+    (first / GRID_FILE).write_text(json.dumps(meta))
+    for c, score in zip(cfcql, (60.0, 70.0, 80.0)):
+        _trial(first, whole.name, c, target, score)
+    bc0 = next(c for c in whole.cells if c.label == "cfcql-bc")
+    _trial(first, whole.name, bc0, target - 1)  # unfinished: not recorded
+    write_report(first)
+    recs = read_records(first / TRIALS_FILE)
+    assert [r.cell.name for r in recs] == [c.name for c in cfcql]
+    digest = dataset_digest(str(data), "content_sha256")
+    assert {(r.machine, r.dataset_sha256) for r in recs} == {("machine A", digest)}
+    assert [r.score(3) for r in recs] == [60.0, 70.0, 80.0]
+    assert RunRecord.from_dict(recs[0].to_dict()) == recs[0]  # the line round-trips
+
+    # a new output: the finished cfcql trials are adopted, the rest is one part to run
+    adopted = adopt_records(first / TRIALS_FILE, whole, whole.cells, held=set())
+    assert [r.cell.name for r in adopted] == [c.name for c in cfcql]
+    assert adopt_records(first / TRIALS_FILE, whole, whole.cells,
+                         held={cfcql[0].name})[0].cell.name == cfcql[1].name
+    _check_adopted_data(adopted, {("mpe/tag-omar", "expert"): str(data)}, "src")
+    part = {"dir": f"{whole.name}-adopted", "adopted_from": str(first / TRIALS_FILE),
+            "only": None, "cells": [r.cell.name for r in adopted]}
+    second.mkdir()
+    parts, todo = plan_parts(second, {}, whole, whole.cells, None, [part])
+    assert [p["dir"] for p in todo] == [f"{whole.name}-part2"]  # the adopted part: never
+    assert todo[0]["cells"] == [c.name for c in whole.cells if c.label != "cfcql"]
+    assert todo[0]["adopt"] == str(first / TRIALS_FILE)
+    meta2 = _grid(second, whole, parts)
+    meta2["datasets"] = {"mpe/tag-omar|expert": str(data)}
+    (second / GRID_FILE).write_text(json.dumps(meta2))
+    (second / part["dir"]).mkdir()
+    write_records(adopted, second / part["dir"] / TRIALS_FILE)
+    for c in whole.cells:
+        if c.label != "cfcql":
+            _trial(second, f"{whole.name}-part2", c, target, 100.0)
+    md = write_report(second).read_text()
+    row = next(line for line in md.splitlines() if "| cfcql |" in line)
+    assert "| 3/3 | 70.0 ± 10.0 |" in row and "| 60.0 70.0 80.0 |" in row
+    assert f"--output {second} --adopt {first / TRIALS_FILE}` then" in md  # one command
+    assert "- adopted: 3 finished trials from" in md and "run on: machine A" in md
+    assert len(read_records(second / TRIALS_FILE)) == 9  # adopted ones carried on too
+    # a finished grid with nothing new: plan_parts runs nothing, the adopted part included
+    assert plan_parts(second, meta2, whole, whole.cells)[1] == []
+
+    # other data, or a cell the file now has under other settings: refused, named
+    other = str(_card(tmp_path / "other", "d" * 64))
+    with pytest.raises(ConfigError, match=rf"trained on data whose decoded values have "
+                       rf"SHA-256 {digest}; .* has {dataset_digest(other, 'content_sha256')}"):
+        _check_adopted_data(adopted, {("mpe/tag-omar", "expert"): other}, "src")
+    changed = [replace(c, training={**c.training, "alpha": 5.0}) if c.label == "cfcql" else c
+               for c in whole.cells]
+    with pytest.raises(ConfigError, match=r"mpe-tag-omar-expert-cfcql-s0 ran with other "
+                                          r"settings .*\(training.alpha\)"):
+        adopt_records(first / TRIALS_FILE, replace(whole, cells=changed), changed, set())
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text((first / TRIALS_FILE).read_text() + '{"cell": 1}\n')
+    with pytest.raises(ConfigError, match=r"bad.jsonl:4: not a trial record"):
+        read_records(bad)
+    with pytest.raises(ConfigError, match=r"--adopt .*missing.jsonl: no such file"):
+        adopt_records(tmp_path / "missing.jsonl", whole, whole.cells, set())
