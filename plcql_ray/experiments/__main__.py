@@ -97,6 +97,21 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(exp.describe() + (f"; --only {args.only}" if args.only else ""), flush=True)
+    if args.adopt and (args.plan or args.dry_run):  # what would run: the rest
+        from dataclasses import replace
+
+        from plcql_ray.experiments.runner import adopt_records
+
+        try:
+            kept = {r.cell.name for r in adopt_records(args.adopt, exp, whole.cells, set())}
+        except ConfigError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        exp = replace(exp, cells=[c for c in exp.cells if c.name not in kept])
+        print(f"--adopt {args.adopt}: {len(kept)} finished trials kept; "
+              f"{len(exp.cells)} to run", flush=True)
+        if not exp.cells:
+            return 0
     if args.plan:
         import os
 

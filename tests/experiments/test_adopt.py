@@ -47,6 +47,10 @@ def test_a_grid_goes_on_in_another_output_from_the_recorded_trials(tmp_path):
     recorded = read_records(tmp_path / "first" / TRIALS_FILE)
     assert [r.cell.seed for r in recorded] == [0] and recorded[0].finished
 
+    dry = _run(tmp_path, "--dry-run", "--adopt", f"first/{TRIALS_FILE}")  # what would run
+    assert dry.returncode == 0 and "1 finished trials kept; 1 to run" in dry.stdout
+    assert "fixed-k1-s1:" in dry.stdout and "fixed-k1-s0:" not in dry.stdout
+
     second = _run(tmp_path, "--output", "second", "--adopt", f"first/{TRIALS_FILE}")
     assert second.returncode == 0, second.stderr[-3000:]
     assert "1 finished trials of the selected cells adopted" in second.stdout
