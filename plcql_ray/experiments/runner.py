@@ -132,6 +132,11 @@ def concurrent_trials(cluster_cpus: float, per_trial_cpus: float) -> int:
     return n
 
 
+def _cell_key(cell: dict[str, Any]) -> str:
+    """A cell's settings as one comparable string: equal only for the same trial."""
+    return json.dumps(cell, sort_keys=True)
+
+
 def plan_parts(out: Path, before: dict[str, Any], exp: Experiment, file_cells: list[Cell],
                only: str | None = None, adopted: list[dict[str, Any]] | None = None,
                ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
@@ -146,10 +151,7 @@ def plan_parts(out: Path, before: dict[str, Any], exp: Experiment, file_cells: l
     from plcql_ray.core.config import ConfigError
 
     parts = (grid_parts(before) if before else []) + list(adopted or [])
-
-    def key(c: dict) -> str:
-        return json.dumps(c, sort_keys=True)
-
+    key = _cell_key
     known = {key(c.to_dict()) for c in file_cells}
     gone = [Cell.from_dict(c).name for c in before.get("cells") or [] if key(c) not in known]
     if gone:
@@ -202,8 +204,7 @@ def adopt_records(src: str | Path, exp: Experiment, file_cells: list[Cell],
         mine = by_name.get(r.cell.name)
         if mine is None or r.cell.name not in selected or r.cell.name in held:
             continue
-        if json.dumps(mine.to_dict(), sort_keys=True) != json.dumps(r.cell.to_dict(),
-                                                                     sort_keys=True):
+        if _cell_key(mine.to_dict()) != _cell_key(r.cell.to_dict()):
             changed = [f"{group}.{k}" for group in ("training", "trial")
                        for a, b in [(getattr(mine, group), getattr(r.cell, group))]
                        for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
