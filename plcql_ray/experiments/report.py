@@ -312,7 +312,7 @@ def plot_task(records: list[RunRecord], labels: list[str], path: Path, title: st
     a1.set_xlabel("critic updates")
     a1.set_ylabel({"score": "normalised score", "win_rate": "win rate"}.get(
         metric, "episode return"))
-    a1.set_title(f"{title}: evaluation, mean and 95% CI over seeds")
+    a1.set_title(f"{title}\nevaluation, mean and 95% CI over seeds")
     a1.legend(fontsize=7, loc="best")
     a2.set_xlabel("critic updates")
     a2.set_ylabel("E[k | s']")
