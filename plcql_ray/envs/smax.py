@@ -338,4 +338,4 @@ def _factory(m):
 
 
 register_task(r"smax/(?P<map>[A-Za-z0-9_]+)", "smax/2s3z", _factory,
-              unavailable=lambda: None if smax_available() else INSTALL, rank=900)
+              unavailable=lambda: None if smax_available() else INSTALL)

@@ -129,7 +129,8 @@ class Task:
 _Factory = Callable[[re.Match[str]], Task]
 FAMILIES: list[tuple[re.Pattern[str], str, _Factory]] = []
 UNAVAILABLE: dict[str, Callable[[], str | None]] = {}  # example -> why not (or None)
-_RANKS: dict[str, int] = {}
+_RANKS: dict[str, tuple[int, int]] = {}
+BUILTIN_ORDER = ("mpe", "mamujoco", "smax", "toy")  # task-id prefixes, as listings show them
 BUILT: dict[str, Task] = {}
 
 
@@ -138,10 +139,15 @@ def register_task(pattern: str, example: str, factory: _Factory,
                   rank: int | None = None) -> None:
     """Register a task family: ``pattern`` is a full-match regex over task ids.
     ``unavailable``: for a family behind an optional extra, says how to install it
-    (None when it is installed). ``rank``: its place in listings (the built-in families
-    keep theirs whichever module is imported first); later registrations follow."""
+    (None when it is installed). ``rank``: its place among its prefix's families in listings
+    (default: the order of registration); prefixes list in ``BUILTIN_ORDER``, others
+    after them."""
     entry = (re.compile(pattern), example, factory)
-    _RANKS[example] = rank if rank is not None else len(FAMILIES)
+    # the built-in families list in one order whichever module a process imports first;
+    # within a family prefix, and for any other prefix, in the order of registration
+    prefix = example.split("/", 1)[0]
+    group = BUILTIN_ORDER.index(prefix) if prefix in BUILTIN_ORDER else len(BUILTIN_ORDER)
+    _RANKS[example] = (group, rank if rank is not None else len(FAMILIES))
     FAMILIES.append(entry)
     FAMILIES.sort(key=lambda e: _RANKS[e[1]])
     if unavailable is not None:

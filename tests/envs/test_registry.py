@@ -36,6 +36,25 @@ def test_unknown_task_lists_known_ones():
     assert "mpe/spread-discrete" in list_tasks()
 
 
+def test_listing_order_does_not_depend_on_which_module_registered_first():
+    """A process that imports the PAR testbed (or SMAX) before the registry lists the
+    tasks as one that imports nothing first: what a test sees never depends on what
+    another test imported."""
+    import subprocess
+    import sys
+
+    code = ("import {m}\nfrom plcql_ray.envs import list_tasks\n"
+            "print(','.join(list_tasks()))")
+    seen = {m: subprocess.run([sys.executable, "-c", code.format(m=m)], capture_output=True,
+                              text=True, check=True).stdout.strip()
+            for m in ("plcql_ray.envs.toy", "plcql_ray.envs.smax", "plcql_ray.envs.registry")}
+    assert len(set(seen.values())) == 1, seen
+    order = seen["plcql_ray.envs.registry"].split(",")
+    assert order[0] == "mpe/spread" and order[-1].startswith("toy/")
+    assert [t.split("/")[0] for t in order] == sorted(
+        (t.split("/")[0] for t in order), key=["mpe", "mamujoco", "smax", "toy"].index)
+
+
 def test_tag_predators_learn_prey_is_fixed():
     task = get_task("mpe/tag")
     spec = task.spec
