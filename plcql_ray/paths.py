@@ -2,7 +2,9 @@
 
 - Cache (datasets built on first use, behaviour-policy rollouts): ``$PLCQL_RAY_CACHE``,
   else ``$XDG_CACHE_HOME/plcql_ray``, else ``~/.cache/plcql_ray``.
-- Results (training runs, sweeps): ``$PLCQL_RAY_RESULTS``, else ``./results``.
+- Results (training runs, sweeps, experiment grids): ``$PLCQL_RAY_RESULTS``, else
+  ``./results``; a URI there (``s3://bucket/results``) sends every command's outputs to
+  object storage.
 
 Nothing here is ever written inside the git checkout unless a user points it there.
 """
@@ -23,9 +25,13 @@ def cache_dir() -> Path:
     return base / "plcql_ray"
 
 
-def results_dir() -> Path:
-    """Root of training and sweep outputs."""
-    return Path(os.environ.get("PLCQL_RAY_RESULTS", "results")).expanduser()
+def results_location(*parts: str) -> str:
+    """Where an output goes when ``--output`` is not given: ``parts`` under the results
+    root, a local path or a URI (joined with "/")."""
+    root = os.environ.get("PLCQL_RAY_RESULTS") or "results"
+    if "://" in root and not root.startswith("file://"):
+        return "/".join([root.rstrip("/"), *parts])
+    return str(Path(root.removeprefix("file://")).expanduser().joinpath(*parts))
 
 
 def dataset_cache_path(task: str, quality: str, scale: str = "default") -> Path:

@@ -257,14 +257,19 @@ def build_parser():
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from plcql_ray.paths import results_dir
+    from plcql_ray.paths import results_location
 
     if args.num_updates % args.updates_per_iteration or \
             args.checkpoint_every % args.updates_per_iteration:
         print("error: --num-updates and --checkpoint-every must be multiples of "
               "--updates-per-iteration", file=sys.stderr)
         return 2
-    out = Path(args.output) if args.output else results_dir() / "soak"
+    target = args.output or results_location("soak")
+    if "://" in target:  # its rounds kill and restart local runs; results stay here
+        print(f"error: --output {target}: the soak writes to a local directory",
+              file=sys.stderr)
+        return 2
+    out = Path(target)
     rep = soak(args.minutes, args.seed, out, args.num_updates, args.updates_per_iteration,
                args.checkpoint_every, tuple(args.delay),
                log=lambda m: print(m, flush=True))

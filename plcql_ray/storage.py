@@ -22,7 +22,10 @@ import contextlib
 import hashlib
 import os
 import shutil
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from plcql_ray.core.config import ConfigError
 
@@ -131,14 +134,16 @@ def delete_prefix(uri: str) -> None:
         fs.delete_file(f"{root}/{rel}")
 
 
-def download_dir(uri: str, local: str | os.PathLike) -> int:
-    """Copy every file under ``uri`` into ``local`` (replacing it); returns the count."""
+def download_dir(uri: str, local: str | os.PathLike,
+                 keep: Callable[[str], bool] | None = None) -> int:
+    """Copy every file under ``uri`` (those ``keep`` accepts, by relative path) into
+    ``local`` (replacing it); returns the count."""
     fs, root = resolve(uri)
     root = root.rstrip("/")
     local = Path(local)
     if local.exists():
         shutil.rmtree(local)
-    files = listing(uri)
+    files = [rel for rel in listing(uri) if keep is None or keep(rel)]
     for rel in files:
         dst = local / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
@@ -186,3 +191,94 @@ def staging_dir(uri: str) -> Path:
     tag = hashlib.sha256(uri.encode()).hexdigest()[:12]
     name = uri.split("://", 1)[1].strip("/").replace("/", "-")[-60:]
     return cache_dir() / "staging" / f"{name}-{tag}"
+
+
+def _not_a_checkpoint(rel: str) -> bool:
+    """Files outside Tune's ``checkpoint_*`` directories (what a report or a resume reads
+    here; Tune reads its checkpoints from the storage itself)."""
+    return not any(part.startswith("checkpoint_") for part in rel.split("/"))
+
+
+@dataclass(frozen=True)
+class Output:
+    """Where a command's outputs go: a local directory, or a URI (``s3://bucket/prefix``).
+
+    ``local`` is the directory this process reads and writes: the directory itself, or
+    for a URI a staging copy under the cache, filled by ``pull`` and sent by ``push``.
+    Ray Tune writes its trials straight to the storage (``tune_storage``), so a grid's
+    checkpoints never depend on the machine that started it."""
+
+    local: Path
+    uri: str | None = None
+
+    @classmethod
+    def of(cls, target: str | os.PathLike) -> Output:
+        s = str(target)
+        if s.startswith("file://"):
+            return cls(Path(s[len("file://"):]))
+        if is_uri(s):
+            uri = s.rstrip("/")
+            return cls(staging_dir(uri), uri)
+        return cls(Path(s).expanduser())
+
+    def __str__(self) -> str:
+        return self.uri or str(self.local)
+
+    def check(self, flag: str = "--output") -> None:
+        """A usable location: the bucket exists, or the local path is not a file."""
+        if self.uri:
+            require_bucket(self.uri)
+        elif self.local.exists() and not self.local.is_dir():
+            raise ConfigError(f"{flag} {self.local}: is a file, not a directory")
+
+    def has(self, rel: str) -> bool:
+        """Whether the file ``rel`` (relative to the output) is there."""
+        if self.uri is None:
+            return (self.local / rel).is_file()
+        import pyarrow.fs as pafs
+
+        fs, root = resolve(self.uri)
+        return fs.get_file_info(f"{root.rstrip('/')}/{rel}").type == pafs.FileType.File
+
+    def is_empty(self) -> bool:
+        if self.uri is None:
+            return not self.local.is_dir() or not any(self.local.iterdir())
+        return not listing(self.uri)
+
+    def pull(self) -> None:
+        """Refresh the staging copy from the storage, Tune's checkpoints left out (no-op
+        for a local output)."""
+        if self.uri is not None:
+            download_dir(self.uri, self.local, keep=_not_a_checkpoint)
+
+    def push(self, files: Iterable[str]) -> None:
+        """Upload these files of the staging copy (relative paths, markers last); never
+        deletes, so what Tune wrote to the storage meanwhile stays (no-op locally)."""
+        if self.uri is None:
+            return
+        fs, root = resolve(self.uri)
+        root = root.rstrip("/")
+        for rel in _ordered([f for f in files if (self.local / f).is_file()]):
+            try:
+                _upload(fs, self.local, rel, root)
+            except OSError as e:
+                raise StorageError(f"{self.uri}/{rel}: upload failed ({e})") from None
+
+    def push_top(self, also: Iterable[str] = ()) -> None:
+        """Push the files directly in the output (the command's own: grid file, report,
+        tables, pictures) and ``also``; Tune's experiment folders are left alone."""
+        if self.uri is not None and self.local.is_dir():
+            self.push([p.name for p in self.local.iterdir() if p.is_file()] + list(also))
+
+    def tune_storage(self) -> tuple[str, Any]:
+        """``(storage_path, storage_filesystem)`` for Tune's ``RunConfig``."""
+        if self.uri is None:
+            return str(self.local.resolve()), None
+        fs, root = resolve(self.uri)
+        return root.rstrip("/"), fs
+
+    def tune_experiment(self, name: str) -> tuple[str, Any]:
+        """``(path, filesystem)`` of the Tune experiment ``name`` in this output, as
+        ``Tuner.can_restore`` and ``Tuner.restore`` take them."""
+        root, fs = self.tune_storage()
+        return f"{root}/{name}", fs

@@ -36,7 +36,7 @@ from plcql_ray.data.schema import DatasetError
 from plcql_ray.data.verify import VERIFY_MODES, describe_verification, verify_dataset
 from plcql_ray.defaults import SPEED_TRAINING, TRAIN_DEFAULTS
 from plcql_ray.errors import in_chain, innermost
-from plcql_ray.paths import results_dir
+from plcql_ray.paths import results_location
 
 DEBUG_ENV = "PLCQL_RAY_DEBUG"
 DEFAULT_TASK = "mpe/spread"
@@ -350,13 +350,13 @@ def prepare_run(s: dict[str, Any], args: argparse.Namespace) -> Run:
     s["task"], s["quality"] = card.task, card.quality  # the data decides, whatever the flags
     variant = cfg.core_config().variant
     resume = args.resume or args.resume_or_start
-    remote = _remote_output(args.output, resume)
-    if remote is not None:  # object storage: work in a local staging copy, mirrored up
-        out = storage.staging_dir(remote)
-    else:
-        out = Path(args.output) if args.output else results_dir() / (
-            f"{card.task.replace('/', '-')}-{card.quality}-{variant}-"
-            f"{datetime.now().strftime('%Y%m%d-%H%M%S')}")
+    target = args.output or results_location(
+        f"{card.task.replace('/', '-')}-{card.quality}-{variant}-"
+        f"{datetime.now().strftime('%Y%m%d-%H%M%S')}")
+    storage.Output.of(target).check()
+    remote = _remote_output(target, resume)
+    # object storage: work in a local staging copy, mirrored up
+    out = storage.staging_dir(remote) if remote is not None else storage.Output.of(target).local
     if out.exists() and not resume and any(out.iterdir()):
         raise ConfigError(f"--output {out} exists and is not empty (use --resume to continue)")
     if args.resume and runstate.latest_intact(out, warn=lambda m: None) is None:

@@ -29,6 +29,8 @@ from plcql_ray.core.config import ConfigError, CoreConfig, read_yaml_mapping
 from plcql_ray.data.verify import VERIFY_MODES
 from plcql_ray.defaults import SPEED_TRAINING
 from plcql_ray.defaults import TRIAL_DEFAULTS as _TRIAL_DEFAULTS
+from plcql_ray.paths import results_location
+from plcql_ray.storage import Output
 
 SEARCH_TYPES = ("loguniform", "uniform", "choice", "randint", "quniform")
 DONE_FILE = "SWEEP_TASK_DONE"
@@ -181,7 +183,7 @@ def task_dataset(sweep: Sweep, entry: TaskEntry) -> str:
     return entry.dataset or str(ensure_dataset(entry.task, entry.quality, seed=sweep.seed))
 
 
-def run_task(sweep: Sweep, entry: TaskEntry, out: Path, resume: bool,
+def run_task(sweep: Sweep, entry: TaskEntry, out: Output, resume: bool,
              dataset: str | None = None) -> list[dict[str, Any]]:
     """One task's search; returns a row per trial."""
     from ray import tune
@@ -199,15 +201,15 @@ def run_task(sweep: Sweep, entry: TaskEntry, out: Path, resume: bool,
     trial_config(sweep, entry, dataset, {}).check()  # fixed fields; spaces are Tune's
     metric, metric_desc = _metric_for(config.dataset_card)
     iters = sweep.trial["num_updates"] // sweep.trial["updates_per_iteration"]
-    exp_dir = out / entry.name
-    storage = str(out.resolve()) if "://" not in str(out) else str(out)
+    exp_dir, fs = out.tune_experiment(entry.name)
 
-    if resume and tune.Tuner.can_restore(str(exp_dir.resolve())):
-        print(f"[{entry.name}] resuming the interrupted search in {exp_dir}", flush=True)
+    if resume and tune.Tuner.can_restore(exp_dir, storage_filesystem=fs):
+        print(f"[{entry.name}] resuming the interrupted search in {out}/{entry.name}",
+              flush=True)
         # param_space again: Tune stored object references (module classes) as placeholders
-        tuner = tune.Tuner.restore(str(exp_dir.resolve()), trainable=PLCQL,
-                                   param_space=config, resume_errored=True,
-                                   restart_errored=False)
+        tuner = tune.Tuner.restore(exp_dir, trainable=PLCQL, param_space=config,
+                                   resume_errored=True, restart_errored=False,
+                                   storage_filesystem=fs)
     else:
         scheduler = None
         if sweep.scheduler["type"] == "asha":
@@ -224,7 +226,7 @@ def run_task(sweep: Sweep, entry: TaskEntry, out: Path, resume: bool,
                                         trial_name_creator=_trial_name,
                                         trial_dirname_creator=_trial_name),
             run_config=RunConfig(
-                name=entry.name, storage_path=storage,
+                name=entry.name, storage_path=out.tune_storage()[0], storage_filesystem=fs,
                 stop={"training_iteration": iters},
                 failure_config=FailureConfig(max_failures=sweep.trial["max_failures"]),
                 checkpoint_config=CheckpointConfig(checkpoint_frequency=1, num_to_keep=1,
@@ -366,9 +368,19 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    out = Path(args.output or Path("results") / "sweeps" / sweep.name)
-    if args.resume and not args.resume_or_start and "://" not in str(out) and not any(
-            (out / e.name).is_dir() for e in sweep.tasks):
+    out = Output.of(args.output or results_location("sweeps", sweep.name))
+    try:
+        out.check()
+        if out.uri is not None and not (args.resume or args.resume_or_start) \
+                and not out.is_empty():
+            raise ConfigError(f"--output {out} exists and is not empty (use --resume to "
+                              "continue the sweep there, or a new --output)")
+        out.pull()  # a sweep on object storage: its files here, Tune's checkpoints there
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.resume and not args.resume_or_start and not any(
+            (out.local / e.name).is_dir() for e in sweep.tasks):
         print(f"error: --resume: {out} holds no sweep of {sweep.name!r} to resume (check "
               "--output, or use --resume-or-start to start it there)", file=sys.stderr)
         return 2
@@ -385,9 +397,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    out.mkdir(parents=True, exist_ok=True)
+    out.local.mkdir(parents=True, exist_ok=True)
     print(f"sweep {sweep.name!r}: {len(sweep.tasks)} task(s), {sweep.num_samples} trials each; "
-          f"outputs: {out.resolve()}", flush=True)
+          f"outputs: {out.uri or out.local.resolve()}", flush=True)
 
     from plcql_ray import ray_setup
 
@@ -402,10 +414,10 @@ def main(argv: list[str] | None = None) -> int:
                       local_cpus=math.ceil(per_trial * sweep.max_concurrent_trials))
 
     all_rows: list[dict[str, Any]] = []
-    state_file = out / "sweep_rows.json"
+    state_file = out.local / "sweep_rows.json"
     done_rows = json.loads(state_file.read_text()) if (args.resume and state_file.exists()) else {}
     for entry in sweep.tasks:
-        task_dir = out / entry.name
+        task_dir = out.local / entry.name
         if args.resume and (task_dir / DONE_FILE).exists() and entry.name in done_rows:
             print(f"[{entry.name}] finished earlier; skipped", flush=True)
             all_rows += done_rows[entry.name]
@@ -418,18 +430,22 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         task_dir.mkdir(parents=True, exist_ok=True)
         best = write_best_yaml(sweep, entry, rows, specs, dataset,
-                               out / f"best_{entry.name}.yaml")
-        optuna_plots(rows, specs, task_dir, entry.name)
+                               out.local / f"best_{entry.name}.yaml")
+        plots = optuna_plots(rows, specs, task_dir, entry.name)
         all_rows += rows
         done_rows[entry.name] = rows
         state_file.write_text(json.dumps(done_rows, default=str))
         (task_dir / DONE_FILE).write_text("done\n")
+        # the task's files beside Tune's experiment on the storage, its done-marker last
+        out.push_top([f"{entry.name}/{p.name}" for p in plots] + [f"{entry.name}/{DONE_FILE}"])
         if best:
             print(f"[{entry.name}] best {best['metric']} {best['score']:.3f} with "
                   + ", ".join(f"{k}={best[k]}" for k in specs), flush=True)
-    write_tables(all_rows, out)
-    print(f"results: {out / 'results.csv'}, {out / 'results.md'}; best configs: "
-          f"{', '.join(str(p.name) for p in sorted(out.glob('best_*.yaml')))}")
+    write_tables(all_rows, out.local)
+    out.push_top()
+    where = out.uri or out.local
+    print(f"results: {where}/results.csv, {where}/results.md; best configs: "
+          f"{', '.join(str(p.name) for p in sorted(out.local.glob('best_*.yaml')))}")
     return 0
 
 

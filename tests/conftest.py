@@ -122,6 +122,48 @@ def ray_2cpu():
 
 
 
+@pytest.fixture(scope="module")
+def s3():
+    """A moto S3 server on a free port; the environment every child process inherits
+    (pyarrow reads AWS_ENDPOINT_URL), and one bucket, ``plcql``."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    moto_server = pytest.importorskip("moto.server", reason="moto[server] (the test extra)")
+    import logging
+
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)  # a line per request otherwise
+    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    env = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing",
+           "AWS_DEFAULT_REGION": "us-east-1", "AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}",
+           "AWS_EC2_METADATA_DISABLED": "true"}
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    import boto3
+
+    client = boto3.client("s3")
+    client.create_bucket(Bucket="plcql")
+    try:
+        yield client
+    finally:
+        server.stop()
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def s3_keys(client, prefix: str) -> list[str]:
+    """The objects under ``prefix`` (not the empty "dir/" markers pyarrow keeps)."""
+    r = client.list_objects_v2(Bucket="plcql", Prefix=prefix)
+    return sorted(o["Key"][len(prefix):] for o in r.get("Contents", [])
+                  if not o["Key"].endswith("/"))
+
+
 @pytest.fixture(scope="session")
 def spread_dataset(tmp_path_factory):
     """2000 real mpe/spread transitions from the uniform-random policy (80 episodes)."""

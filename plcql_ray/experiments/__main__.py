@@ -17,11 +17,11 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 from plcql_ray.core.config import ConfigError
 from plcql_ray.data.schema import DatasetError
 from plcql_ray.data.verify import VERIFY_MODES
+from plcql_ray.storage import Output
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -70,21 +70,25 @@ def main(argv: list[str] | None = None) -> int:
     from plcql_ray.experiments.report import write_report
 
     if args.cmd == "report":
+        out = Output.of(args.dir)
         try:
-            md = write_report(args.dir)
+            out.check("report")
+            out.pull()  # an output on object storage: its files, Tune's checkpoints left out
+            md = write_report(out.local, shown=out.uri)
+            out.push_top()
         except ConfigError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
-        print(f"report: {md}")
+        print(f"report: {out.uri + '/' + md.name if out.uri else md}")
         if args.publish:
             from plcql_ray.experiments.report import publish
 
-            print(f"published: {publish(args.dir, args.publish)}")
+            print(f"published: {publish(out.local, args.publish)}")
         return 0
 
     from plcql_ray.experiments.runner import run_experiment
     from plcql_ray.experiments.spec import load_experiment, select_cells
-    from plcql_ray.paths import results_dir
+    from plcql_ray.paths import results_location
 
     try:
         whole = load_experiment(args.file, args.protocol)
@@ -133,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {c.name}: {t['num_updates']} updates, {t['eval_episodes']} episodes "
                   f"every {t['eval_every']}, batch {t['batch_size']}")
         return 0
-    out = Path(args.output) if args.output else results_dir() / "experiments" / exp.name
+    out = Output.of(args.output or results_location("experiments", exp.name))
     try:
         run_experiment(exp, out, address=args.address, resume=args.resume,
                        max_concurrent=args.max_concurrent,
@@ -142,8 +146,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    md = write_report(out)
-    print(f"report: {md}")
+    md = write_report(out.local, shown=out.uri)
+    out.push_top()
+    print(f"report: {out.uri + '/' + md.name if out.uri else md}")
     return 0
 
 

@@ -324,8 +324,9 @@ def plot_task(records: list[RunRecord], labels: list[str], path: Path, title: st
     plt.close(fig)
 
 
-def write_report(directory: str | Path) -> Path:
-    """Write results.md, results.csv and the PNGs into ``directory``; returns results.md."""
+def write_report(directory: str | Path, shown: str | None = None) -> Path:
+    """Write results.md, results.csv and the PNGs into ``directory``; returns results.md.
+    ``shown``: how the report's commands name the output (its URI, for a staging copy)."""
     from plcql_ray.core.config import CoreConfig
 
     d = Path(directory)
@@ -333,13 +334,13 @@ def write_report(directory: str | Path) -> Path:
     if not meta_file.exists():
         from plcql_ray.core.config import ConfigError
 
-        raise ConfigError(f"{d}: no {GRID_FILE}; not an experiment directory made by "
+        raise ConfigError(f"{shown or d}: no {GRID_FILE}; not an experiment directory made by "
                           "`python -m plcql_ray.experiments run`")
     meta = json.loads(meta_file.read_text())
     # the directory as the commands should name it: relative to here when it is below here,
     # so a published report names no path of the machine that made it
     rel = os.path.relpath(d.resolve())
-    shown = rel if not rel.startswith("..") else str(d)
+    shown = shown or (rel if not rel.startswith("..") else str(d))
     cells = [Cell.from_dict(c) for c in meta["cells"]]
     parts = grid_parts(meta)
     digests = {key: dataset_digest(path, "content_sha256") or ""

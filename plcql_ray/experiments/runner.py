@@ -26,6 +26,7 @@ from plcql_ray.experiments.spec import GRID_FILE, Cell, Experiment, grid_parts
 # DATA_CPUS: kept free outside every trial. Ray Data's tasks never run inside a trial's
 # placement group, and the file listing asks for a whole CPU (the reserve `train` checks)
 from plcql_ray.runstate import DATA_CPUS
+from plcql_ray.storage import Output
 
 
 def cell_config(cell: Cell, dataset: str):
@@ -218,7 +219,7 @@ def adopt_records(src: str | Path, exp: Experiment, file_cells: list[Cell],
     return [chosen[c.name] for c in exp.cells if c.name in chosen]
 
 
-def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
+def run_experiment(exp: Experiment, out: Path | Output, *, address: str | None = None,
                    resume: bool = False, verbose: int = 1,
                    max_concurrent: int | None = None, resume_or_start: bool = False,
                    verify: str = "full", only: str | None = None,
@@ -239,22 +240,26 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
     the same dataset values, checked, or a ``ConfigError`` before anything is written).
     Every dataset is verified once (``verify``: full, size or none; rows checked unless
     none) before any trial starts."""
+    from plcql_ray.core.config import ConfigError
     from plcql_ray.data.cache import ensure_dataset
 
-    out = Path(out)
+    output = out if isinstance(out, Output) else Output.of(out)
+    output.check()
+    if output.uri is not None:  # the grid's files as the storage holds them
+        if not (resume or resume_or_start) and not output.is_empty():
+            raise ConfigError(f"--output {output} exists and is not empty (use --resume to "
+                              "continue the grid there, or a new --output)")
+        output.pull()
+    out = output.local
     out.mkdir(parents=True, exist_ok=True)
     grid_file = out / GRID_FILE
     file_cells = list(file_cells) if file_cells is not None else list(exp.cells)
     if resume and not resume_or_start and not grid_file.exists():
-        from plcql_ray.core.config import ConfigError
-
-        raise ConfigError(f"--resume: {out} holds no grid of {exp.name} to resume "
+        raise ConfigError(f"--resume: {output} holds no grid of {exp.name} to resume "
                           f"({GRID_FILE} missing; check --output, or use --resume-or-start "
                           "to start it there)")
     resume = resume or resume_or_start
     if adopt and not resume and grid_file.exists():
-        from plcql_ray.core.config import ConfigError
-
         raise ConfigError(f"--adopt into {out}: it holds a grid already; add --resume to "
                           "adopt into it, or use a new --output")
     before = json.loads(grid_file.read_text()) if resume and grid_file.exists() else {}
@@ -309,8 +314,9 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
         for cfg in configs:  # every cell's own checks (variant against the data's agents)
             cfg.check()
         per_trial, trainable = max(footprint(cfg)["cpus"] for cfg in configs), ExperimentTrial
+    from plcql_ray.experiments.report import TRIALS_FILE, write_records
+
     if adopted:  # their records, in the part's own folder, before the grid file names it
-        from plcql_ray.experiments.report import TRIALS_FILE, write_records
 
         (out / adopted_part[0]["dir"]).mkdir(parents=True, exist_ok=True)
         write_records(adopted, out / adopted_part[0]["dir"] / TRIALS_FILE)
@@ -325,15 +331,17 @@ def run_experiment(exp: Experiment, out: Path, *, address: str | None = None,
         "cells": [c.to_dict() for c in file_cells if c.name in ran],
         "file_cells": [c.name for c in file_cells],  # what the report names as not run
         "parts": parts}, indent=1))
+    output.push_top([f"{p['dir']}/{TRIALS_FILE}" for p in adopted_part])
     if not todo:
-        print(f"{out}: every selected trial adopted; nothing to run", flush=True)
+        print(f"{output}: every selected trial adopted; nothing to run", flush=True)
         return out
-    _run_parts(out, todo, by_name, datasets, per_trial, trainable, testbed,
+    _run_parts(output, todo, by_name, datasets, per_trial, trainable, testbed,
                address=address, verbose=verbose, max_concurrent=max_concurrent)
+    output.pull()  # what the trials wrote to the storage, for the report
     return out
 
 
-def _run_parts(out: Path, todo: list[dict[str, Any]],
+def _run_parts(output: Output, todo: list[dict[str, Any]],
                by_name: dict[str, Cell], datasets: dict[tuple[str, str], str],
                per_trial: float, trainable, testbed: bool, *, address: str | None,
                verbose: int, max_concurrent: int | None) -> None:
@@ -358,19 +366,19 @@ def _run_parts(out: Path, todo: list[dict[str, Any]],
     at_once = min(fits, max_concurrent) if max_concurrent else fits
     for part in todo:
         cells = [by_name[n] for n in part["cells"]]
-        exp_dir = (out / part["dir"]).resolve()
+        exp_dir, fs = output.tune_experiment(part["dir"])
         print(f"{part['dir']}: {len(cells)} trials" +
               (f" (--only {part['only']})" if part.get("only") else "") +
               f", {at_once} at once ({per_trial:g} CPUs each, {DATA_CPUS:g} kept for data "
               "tasks)", flush=True)
         param_space = {"cell": tune.grid_search(
             [{**c.to_dict(), "dataset": datasets[(c.task, c.quality)]} for c in cells])}
-        if tune.Tuner.can_restore(str(exp_dir)):
-            print(f"resuming {exp_dir}: finished trials are kept, the rest continue from "
-                  "their last checkpoint", flush=True)
-            tuner = tune.Tuner.restore(str(exp_dir), trainable=trainable,
-                                       param_space=param_space, resume_errored=True,
-                                       restart_errored=False)
+        if tune.Tuner.can_restore(exp_dir, storage_filesystem=fs):
+            print(f"resuming {output}/{part['dir']}: finished trials are kept, the rest "
+                  "continue from their last checkpoint", flush=True)
+            tuner = tune.Tuner.restore(exp_dir, trainable=trainable, param_space=param_space,
+                                       resume_errored=True, restart_errored=False,
+                                       storage_filesystem=fs)
         else:
             tuner = tune.Tuner(
                 trainable,
@@ -382,7 +390,8 @@ def _run_parts(out: Path, todo: list[dict[str, Any]],
                                             # slot for the whole grid, not one per trial
                                             reuse_actors=testbed),
                 run_config=RunConfig(
-                    name=part["dir"], storage_path=str(out.resolve()), stop=_stop,
+                    name=part["dir"], storage_path=output.tune_storage()[0],
+                    storage_filesystem=fs, stop=_stop,
                     failure_config=FailureConfig(
                         max_failures=max(c.trial["max_failures"] for c in cells)),
                     checkpoint_config=CheckpointConfig(checkpoint_frequency=1, num_to_keep=1,

@@ -14,12 +14,14 @@ import numpy as np
 import pytest
 import yaml
 
+from tests.conftest import s3_keys
+
 ROOT = Path(__file__).parents[2]
 pytestmark = [pytest.mark.ray, pytest.mark.timeout(900)]
 
 
-def _run(args, env):
-    return subprocess.run([sys.executable, "-m", "plcql_ray.experiments", *args], cwd=ROOT,
+def _run(args, env, cwd=ROOT):
+    return subprocess.run([sys.executable, "-m", "plcql_ray.experiments", *args], cwd=cwd,
                           env=env, capture_output=True, text=True, timeout=800)
 
 
@@ -37,24 +39,49 @@ def _smoke_file(tmp_path, dataset, **changes):
     return spec, f, env
 
 
-def test_smoke_experiment_runs_reports_and_resumes(tmp_path, spread_dataset):
+def test_smoke_experiment_on_object_storage_runs_reports_and_resumes(s3, tmp_path,
+                                                                    spread_dataset):
+    """The grid in a bucket (moto's S3 server): Tune's trials and the runner's files go
+    there and nothing under the working directory; with the local Ray and Tune state and
+    the staging copy deleted, ``--resume`` from the bucket finishes the grid, each trial
+    run once; ``report`` reads the bucket."""
+    import shutil
+    import tempfile
+
+    from plcql_ray import storage
+
     spec, f, env = _smoke_file(tmp_path, spread_dataset)
-    out = tmp_path / "out"
+    work = tmp_path / "work"  # the commands' working directory: nothing may appear here
+    work.mkdir()
+    env["PLCQL_RAY_CACHE"] = str(tmp_path / "cache")  # the staging copies
+    ray_tmp = tempfile.mkdtemp(prefix="rt", dir="/tmp")  # short: Ray's socket paths
+    env["RAY_TMPDIR"] = ray_tmp
+    uri = "s3://plcql/grids/smoke"
     # in two parts: the cells --only names, then the rest of the file with --resume
-    p = _run(["run", str(f), "--output", str(out), "--only", "variant=cfcql"], env)
+    p = _run(["run", str(f), "--output", uri, "--only", "variant=cfcql"], env, cwd=work)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
-    assert [d.name.split("_")[0] for d in (out / "smoke").glob("mpe-*")] == \
-        ["mpe-spread-random-cfcql-s0"]
-    p = _run(["run", str(f), "--output", str(out), "--resume"], env)
+    assert f"report: {uri}/results.md" in p.stdout
+    keys = s3_keys(s3, "grids/smoke/")
+    assert {"experiment.json", "results.md", "results.csv", "trials.jsonl"} <= set(keys)
+    assert any(k.startswith("smoke/mpe-spread-random-cfcql-s0_") and "/checkpoint_" in k
+               for k in keys)
+    shutil.rmtree(ray_tmp)  # the driver's Ray session and Tune's local experiment state
+    shutil.rmtree(tmp_path / "cache" / "staging")
+    p = _run(["run", str(f), "--output", uri, "--resume"], env, cwd=work)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     assert "smoke-part2: 1 trials" in p.stdout
+    assert list(work.iterdir()) == []
+
+    out = tmp_path / "bucket"  # what the bucket holds, to look at
+    storage.download_dir(uri, out)
+    assert [d.name.split("_")[0] for d in (out / "smoke").glob("mpe-*")] == \
+        ["mpe-spread-random-cfcql-s0"]
     assert [d.name.split("_")[0] for d in (out / "smoke-part2").glob("mpe-*")] == \
         ["mpe-spread-random-plcql-s0"]
-
     trials = sorted(out.glob("smoke*/mpe-spread-random-*"))
     assert len(trials) == 2
     scores = {}
-    for d in trials:
+    for d in trials:  # each trial ran once: one row per iteration, no repeats
         rows = [json.loads(x) for x in (d / "result.json").read_text().splitlines() if x]
         assert [r["training_iteration"] for r in rows] == [1, 2, 3]
         # one fresh evaluation per iteration, after 20, 40, 60 updates
@@ -73,6 +100,7 @@ def test_smoke_experiment_runs_reports_and_resumes(tmp_path, spread_dataset):
     md = (out / "results.md").read_text()
     assert "mean of its last 3 evaluations" in md and "SHA-256" in md
     assert "--only 'variant=cfcql'`, `python -m plcql_ray.experiments run" in md
+    assert f"experiments report {uri}`" in md  # the commands name the bucket
     from plcql_ray.experiments.report import dataset_digest
 
     digests = dataset_digest(spread_dataset), dataset_digest(spread_dataset, "content_sha256")
@@ -82,28 +110,38 @@ def test_smoke_experiment_runs_reports_and_resumes(tmp_path, spread_dataset):
 
     # --resume on a finished grid reruns nothing, and starts no Ray to find that out
     before = {d.name: (d / "result.json").read_text() for d in trials}
-    (out / "results.csv").unlink()
-    p = _run(["run", str(f), "--output", str(out), "--resume"], env)
+    s3.delete_object(Bucket="plcql", Key="grids/smoke/results.csv")
+    p = _run(["run", str(f), "--output", uri, "--resume"], env, cwd=work)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     assert "all 2 trials finished; nothing to resume" in p.stdout
     assert "Started a local Ray" not in p.stdout + p.stderr
-    assert {d.name: (d / "result.json").read_text() for d in trials} == before
-    assert (out / "results.csv").exists()  # the report is rewritten all the same
+    again = tmp_path / "again"
+    storage.download_dir(uri, again)
+    assert {d.name: (again / d.relative_to(out) / "result.json").read_text()
+            for d in trials} == before
+    assert (again / "results.csv").exists()  # the report is rewritten all the same
+    # a new grid into the used prefix is refused, as a non-empty directory is
+    p = _run(["run", str(f), "--output", uri], env, cwd=work)
+    assert p.returncode == 2 and "exists and is not empty" in p.stderr
 
     # a file whose settings changed does not resume into the old grid
     spec["training"]["ensemble_size"] = 3
     f.write_text(yaml.safe_dump(spec))
-    p = _run(["run", str(f), "--output", str(out), "--resume"], env)
+    p = _run(["run", str(f), "--output", uri, "--resume"], env, cwd=work)
     assert p.returncode == 2 and "experiment file changed" in p.stderr
 
-    # report alone rewrites the same table, and publishes it for the docs
-    (out / "results.csv").unlink()
+    # report alone, from the bucket with no staging copy, rewrites the table there and
+    # publishes it for the docs
+    s3.delete_object(Bucket="plcql", Key="grids/smoke/results.csv")
+    shutil.rmtree(tmp_path / "cache" / "staging")
     docs = tmp_path / "docs"
-    p = _run(["report", str(out), "--publish", str(docs)], env)
-    assert p.returncode == 0 and (out / "results.csv").exists()
+    p = _run(["report", uri, "--publish", str(docs)], env, cwd=work)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    assert "results.csv" in s3_keys(s3, "grids/smoke/")
     pub = (docs / "smoke.md").read_text()
     assert "(smoke/curves_mpe-spread_random.png)" in pub and "do not edit" in pub
     assert (docs / "smoke" / "curves_mpe-spread_random.png").exists()
+    assert list(work.iterdir()) == []
 
 
 def _descendants_named(pid: int, name: str) -> list[int]:
