@@ -224,3 +224,33 @@ def test_a_grid_on_s3_checks_its_datasets_rows_once_before_any_trial(s3, tmp_pat
     assert err.startswith("error: s3://plcql/bad/spread-nan/part-00001.parquet: column "
                           "'reward': NaN or inf at row 3"), err
     assert not (tmp_path / "out" / "smoke").exists()
+
+
+@pytest.mark.parametrize("args", [
+    ["plcql_ray.train", "--dataset", "{ds}", "--quiet"],
+    ["plcql_ray.tune", str(ROOT / "tune_configs" / "smoke.yaml"), "--verify", "none"],
+    ["plcql_ray.experiments", "run", str(ROOT / "experiments" / "smoke.yaml"),
+     "--verify", "none"],
+])
+def test_results_location_from_the_environment_is_every_commands_default(
+        s3, args, monkeypatch, capsys, synthetic_dataset):
+    """$PLCQL_RAY_RESULTS as a URI is where train, tune and experiments write when no
+    --output is given: a missing bucket there is refused before anything runs."""
+    import importlib
+
+    import ray
+
+    monkeypatch.setenv("PLCQL_RAY_RESULTS", "s3://nobucket/results")
+    module = {"plcql_ray.experiments": "plcql_ray.experiments.__main__"}.get(args[0], args[0])
+    if args[0] == "plcql_ray.tune":  # no dataset build: the smoke sweep's task as a file
+        monkeypatch.setattr("plcql_ray.tune.task_dataset",
+                            lambda sweep, entry: str(synthetic_dataset[0]))
+    if args[0] == "plcql_ray.experiments":
+        monkeypatch.setattr("plcql_ray.data.cache.ensure_dataset",
+                            lambda *a, **k: synthetic_dataset[0])
+    argv = [a.replace("{ds}", str(synthetic_dataset[0])) for a in args[1:]]
+    rc = importlib.import_module(module).main(argv)
+    err = capsys.readouterr().err.strip()
+    assert rc == 2, err[-2000:]
+    assert "s3://nobucket/results" in err and "bucket 'nobucket' does not exist" in err, err
+    assert not ray.is_initialized()

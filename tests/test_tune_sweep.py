@@ -80,3 +80,58 @@ def test_sweep_resume_after_killed_driver(tmp_path, spread_dataset):
     assert len(rows) == 1 + 3
     assert (out / "best_mpe-spread-random.yaml").exists()
     assert (exp / "optuna_history.png").exists()
+
+
+def test_sweep_on_object_storage_writes_only_to_the_bucket(s3, tmp_path, spread_dataset):
+    """A sweep with ``--output s3://...`` (moto's S3 server): Tune's trials, the tables,
+    the best config and Optuna's plots land in the bucket, nothing under the working
+    directory; ``--resume`` from the bucket alone (staging copy deleted) finds the task
+    finished and reruns nothing."""
+    import shutil
+
+    from tests.conftest import s3_keys
+
+    sweep = {
+        "name": "s3sweep", "defaults": str(ROOT / "tune_configs" / "defaults.yaml"),
+        "num_samples": 2, "max_concurrent_trials": 1, "seed": 0,
+        "scheduler": {"type": "none"},
+        "trial": {"num_updates": 20, "updates_per_iteration": 10, "batch_size": 64,
+                  "eval_episodes": 2, "eval_workers": 1},
+        "training": {"critic_hidden": [16, 16], "actor_hidden": [16], "par_hidden": [16],
+                     "compile": False, "penalty_precision": "float32"},
+        "search": {"temperature": {"type": "loguniform", "low": 0.1, "high": 10.0}},
+        "tasks": [{"task": "mpe/spread", "quality": "random",
+                   "dataset": str(spread_dataset)}],
+    }
+    f = tmp_path / "sweep.yaml"
+    f.write_text(yaml.safe_dump(sweep))
+    work = tmp_path / "work"
+    work.mkdir()
+    env = {**os.environ, "RAY_DATA_DISABLE_PROGRESS_BARS": "1",
+           "PLCQL_RAY_CACHE": str(tmp_path / "cache")}
+    env.pop("RAY_ADDRESS", None)
+    uri = "s3://plcql/sweeps/s3sweep"
+    cmd = [sys.executable, "-m", "plcql_ray.tune", str(f), "--output", uri]
+    r = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert f"outputs: {uri}" in r.stdout and f"results: {uri}/results.csv" in r.stdout
+    keys = s3_keys(s3, "sweeps/s3sweep/")
+    for k in ("results.csv", "results.md", "sweep_rows.json", "best_mpe-spread-random.yaml",
+              "mpe-spread-random/optuna_history.png", "mpe-spread-random/SWEEP_TASK_DONE"):
+        assert k in keys, (k, keys)
+    trials = {k.split("/")[1] for k in keys if k.startswith("mpe-spread-random/plcql_")}
+    assert len(trials) == 2
+    assert all(any(k.startswith(f"mpe-spread-random/{t}/checkpoint_") for k in keys)
+               for t in trials)
+    body = s3.get_object(Bucket="plcql", Key="sweeps/s3sweep/results.csv")["Body"].read()
+    assert len(body.decode().splitlines()) == 1 + 2
+    assert list(work.iterdir()) == []
+
+    shutil.rmtree(tmp_path / "cache" / "staging")
+    r = subprocess.run([*cmd, "--resume"], cwd=work, env=env, capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "finished earlier; skipped" in r.stdout
+    assert {k.split("/")[1] for k in s3_keys(s3, "sweeps/s3sweep/")
+            if k.startswith("mpe-spread-random/plcql_")} == trials
+    assert list(work.iterdir()) == []
