@@ -349,7 +349,7 @@ def write_tables(rows: list[dict[str, Any]], out: Path) -> None:
     (out / "results.md").write_text("\n".join(lines) + "\n")
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m plcql_ray.tune", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("sweep", help="sweep YAML, e.g. tune_configs/smoke.yaml")
@@ -362,7 +362,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="check each task's dataset against its card once before any trial: "
                         "full (SHA-256 and every row's values), size, none")
     p.add_argument("--address", help="Ray cluster address (default: running cluster or local)")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     try:
         sweep = load_sweep(args.sweep)
     except ConfigError as e:

@@ -64,6 +64,17 @@ def same_size_edit(path: Path) -> None:
     f.write_bytes(bytes(b))
 
 
+def renamed_column(path: Path) -> None:
+    """One shard's ``reward`` column renamed ``rewards``, the card's size and checksum
+    made to match (a converter that wrote the wrong column name)."""
+    f = path / SHARD
+    table = pq.read_table(f)
+    names = ["rewards" if n == "reward" else n for n in table.schema.names]
+    pq.write_table(table.rename_columns(names).replace_schema_metadata(table.schema.metadata),
+                   f)
+    refresh_checksums(path)
+
+
 def truncated(path: Path) -> None:
     f = path / SHARD
     f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])

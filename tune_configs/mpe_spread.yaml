@@ -1,6 +1,6 @@
 # mpe/spread (cooperative navigation) with CFCQL's published settings (docs/algorithm.md):
-# batch 1024, hidden 64, tau 0.01, gamma 0.95; lr 1e-3 (CFCQL's 0.01 diverges here: README,
-# "Learning rate"). CFCQL's alpha per quality:
+# batch 1024, hidden 64, tau 0.01, gamma 0.95; lr 1e-3 (CFCQL's 0.01 diverges here:
+# docs/algorithm.md, "CFCQL's published settings"). CFCQL's alpha per quality:
 # random 0.5, medium-replay 1.0, medium 5.0, expert 2.5 (pick with --set alpha=...).
 # Usage: python -m plcql_ray.train --config tune_configs/mpe_spread.yaml
 task: mpe/spread

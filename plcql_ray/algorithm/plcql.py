@@ -351,6 +351,7 @@ class PLCQL(Algorithm):
 
     @override(Algorithm)
     def setup(self, config) -> None:
+        _ensure_ray(self.config)
         super().setup(config)
         self._last_eval = None
         self.updates_next_iteration: int | None = None
@@ -454,3 +455,27 @@ class PLCQL(Algorithm):
         self.metrics.log_value((EVAL_RESULTS, "episodes"), res.episodes, window=1)
         # which train() iteration the numbers come from (they are the latest, not the best)
         self.metrics.log_value((EVAL_RESULTS, "iteration"), self._last_eval_iteration, window=1)
+
+
+def _ensure_ray(cfg: PLCQLConfig) -> None:
+    """Ray as the command line sets it up, for a driver that builds the algorithm from
+    Python: a local instance sized for the learners, the evaluation workers and Ray
+    Data's tasks, which run outside the learners (RLlib's own ``ray.init`` gives the
+    physical cores only, and the data's file listing then waits for good for a CPU the
+    learners hold). A Ray already running is checked instead: a clear error naming what
+    is short. Inside a Tune trial the runner has sized the cluster already."""
+    import math
+
+    import ray
+
+    from plcql_ray import ray_setup, runstate
+
+    cpl = cfg.num_cpus_per_learner  # RLlib's "auto": one CPU, none beside a GPU
+    cpl = (0.0 if cfg.num_gpus_per_learner else 1.0) if cpl == "auto" else float(cpl)
+    s = {"num_learners": cfg.num_learners, "num_cpus_per_learner": cpl,
+         "num_gpus_per_learner": cfg.num_gpus_per_learner}
+    if not ray.is_initialized():
+        ray_setup.connect(local_cpus=math.ceil(cfg.num_learners * cpl) + cfg.eval_workers + 2)
+    elif ray.get_runtime_context().get_actor_id() is not None:
+        return  # a Tune trial (or another actor): its placement group was sized for it
+    runstate.check_resources(s, [n["Resources"] for n in ray.nodes() if n.get("Alive")])

@@ -6,9 +6,11 @@ local directories and object-store prefixes alike:
 
 - ``full`` (the default): the card parses and has this package's format version; the
   directory holds exactly the shards the card names (none missing, none extra); each has
-  the recorded size and SHA-256, hashed by streaming the file.
+  the recorded size and SHA-256, hashed by streaming the file, and the format's columns
+  with their types (its Parquet footer's schema).
 - ``size``: the same without hashing: names, sizes, and each shard's Parquet footer
-  (row count against the card), for datasets just validated or too large to hash often.
+  (columns, and row count against the card), for datasets just validated or too large
+  to hash often.
 - ``none``: the card only.
 
 Every failing shard is named on a line of its own with what was expected and what was
@@ -91,13 +93,38 @@ class _Files:
                 return pq.read_table(f)
         return pq.read_table(str(Path(self.base) / name))
 
-    def footer_rows(self, name: str) -> int:
+    def footer(self, name: str):
+        """The shard's Parquet metadata (row count and schema), read from its footer."""
         import pyarrow.parquet as pq
 
         if self.remote:
             with self.fs.open_input_file(f"{self.root}/{name}") as f:
-                return pq.read_metadata(f).num_rows
-        return pq.read_metadata(str(Path(self.base) / name)).num_rows
+                return pq.read_metadata(f)
+        return pq.read_metadata(str(Path(self.base) / name))
+
+    def footer_rows(self, name: str) -> int:
+        return self.footer(name).num_rows
+
+
+def schema_problem(found, card: DatasetCard) -> str | None:
+    """How a shard's Arrow schema differs from the format's columns for ``card`` (None
+    when it has every column, with its type, and no other)."""
+    from plcql_ray.data.schema import arrow_schema
+
+    want = arrow_schema(card)
+    names, have = list(want.names), list(found.names)
+    missing = [n for n in names if n not in have]
+    extra = [n for n in have if n not in names]
+    if missing or extra:
+        return ("columns: " + "; ".join(
+            ([f"missing {missing}"] if missing else []) +
+            ([f"not in the format {extra}"] if extra else []))
+            + f" (the format's columns: {names})")
+    for n in names:
+        if not found.field(n).type.equals(want.field(n).type):
+            return (f"column {n!r}: expected type {want.field(n).type}, "
+                    f"found {found.field(n).type}")
+    return None
 
 
 def _sha256(files: _Files, name: str) -> str:
@@ -157,11 +184,13 @@ def verify_dataset(path: str | Path, mode: str = "full",
                 if got != s.get("sha256"):
                     problems.append(f"{name}: sha256: expected {_short(s.get('sha256'))}, "
                                     f"found {_short(got)} (contents changed)")
-            else:
-                in_footer = files.footer_rows(name)
-                if in_footer != s.get("rows"):
-                    problems.append(f"{name}: rows: expected {s.get('rows')}, "
-                                    f"Parquet footer says {in_footer}")
+                    continue
+            footer = files.footer(name)  # the columns, and (size mode) the row count
+            if (why := schema_problem(footer.schema.to_arrow_schema(), card)) is not None:
+                problems.append(f"{name}: {why}")
+            elif mode == "size" and footer.num_rows != s.get("rows"):
+                problems.append(f"{name}: rows: expected {s.get('rows')}, "
+                                f"Parquet footer says {footer.num_rows}")
         except Exception as e:  # unreadable footer, I/O error, permission
             problems.append(f"{name}: unreadable: {_reason(e)}")
     if not problems and rows:

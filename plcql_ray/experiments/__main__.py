@@ -24,7 +24,7 @@ from plcql_ray.data.verify import VERIFY_MODES
 from plcql_ray.storage import Output
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m plcql_ray.experiments", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -65,7 +65,11 @@ def main(argv: list[str] | None = None) -> int:
     rep.add_argument("--publish", metavar="DOCS_DIR",
                      help="also copy the report and its pictures to DOCS_DIR/<name>.md "
                           "(e.g. docs/results), links rewritten")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
 
     from plcql_ray.experiments.report import write_report
 
@@ -146,9 +150,18 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    from plcql_ray.experiments.report import failed_trials
+
     md = write_report(out.local, shown=out.uri)
     out.push_top()
     print(f"report: {out.uri + '/' + md.name if out.uri else md}")
+    failed = failed_trials(out.local)
+    if failed:  # the report marks them; the command says so and fails
+        print(f"error: {len(failed)} trial(s) failed (the report marks them):",
+              file=sys.stderr)
+        for r in failed:
+            print(f"  {r.cell.name}: {r.error}", file=sys.stderr)
+        return 1
     return 0
 
 

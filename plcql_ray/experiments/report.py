@@ -17,6 +17,7 @@ import json
 import math
 import os
 import platform
+import re
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,6 +49,7 @@ class RunRecord:
     final: dict[str, float] = field(default_factory=dict)  # learner metrics, last iteration
     machine: str = ""  # the machine it ran on, as its grid file describes it
     dataset_sha256: str = ""  # SHA-256 of the decoded values of the dataset it trained on
+    error: str = ""  # the one-line cause, for a trial that failed for good (Tune gave up)
 
     def to_dict(self) -> dict[str, Any]:
         """The record as one line of ``trials.jsonl`` holds it."""
@@ -74,6 +76,10 @@ class RunRecord:
     @property
     def finished(self) -> bool:
         return self.target_iterations > 0 and self.iterations >= self.target_iterations
+
+    @property
+    def failed(self) -> bool:
+        return bool(self.error) and not self.finished
 
     def score(self, last: int) -> float:
         vals = [v for _, v in self.evals[-last:]]
@@ -114,21 +120,36 @@ def _learner(row: dict[str, Any]) -> dict[str, Any]:
     return (row.get("learners") or {}).get("default_policy") or {}
 
 
-def read_trial(trial_dir: Path) -> RunRecord | None:
-    """A trial directory's record (None if it has no result rows yet)."""
+def error_cause(text: str) -> str:
+    """The one-line cause in a traceback Tune saved (its last ``SomeError: ...`` line)."""
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    causes = [ln for ln in lines if re.match(r"^[\w.]+(Error|Exception|Exit)\b.*", ln)]
+    return (causes or lines or ["unknown error"])[-1][:300]
+
+
+def read_trial(trial_dir: Path, cells: dict[str, Cell] | None = None) -> RunRecord | None:
+    """A trial directory's record (None if it has neither result rows nor an error).
+    ``cells``: the grid's cells by name, for a trial that failed before Tune wrote its
+    parameters (its directory is named after its cell)."""
     params = trial_dir / "params.json"
     results = trial_dir / "result.json"
-    if not params.exists() or not results.exists():
+    err = trial_dir / "error.txt"  # Tune's record of the trial's last failure
+    if params.exists():
+        cell = Cell.from_dict(json.loads(params.read_text())["cell"])
+    elif err.exists() and (cell := (cells or {}).get(trial_dir.name.rsplit("_", 1)[0])):
+        pass
+    else:
         return None
-    cell = Cell.from_dict(json.loads(params.read_text())["cell"])
     rows: dict[int, dict[str, Any]] = {}
-    for line in results.read_text().splitlines():
+    for line in (results.read_text().splitlines() if results.exists() else []):
         if line.strip():
             r = json.loads(line)
             rows[int(r["training_iteration"])] = r  # a retried iteration: its last report
+    error = error_cause(err.read_text()) if err.exists() else ""
     if not rows:
-        return None
-    rec = RunRecord(cell=cell)
+        return RunRecord(cell=cell, target_iterations=cell.trial["num_updates"]
+                         // cell.trial["eval_every"], error=error) if error else None
+    rec = RunRecord(cell=cell, error=error)
     for it in sorted(rows):
         r = rows[it]
         ev = r.get("eval") or {}
@@ -252,10 +273,23 @@ def summarise(records: list[RunRecord], cells: list[Cell], last: int) -> list[di
                 f"{s:.{2 if done and done[0].metric == 'win_rate' else 1}f}" for s in scores),
             "cpu_hours": sum(r.time_s * r.cpus for r in runs) / 3600.0,
             "gpu_hours": sum(r.time_s * r.gpus for r in runs) / 3600.0,
-            "status": ("done" if len(done) == expected[key] else
-                       "not run" if not runs else f"{len(done)}/{expected[key]} seeds done"),
+            "status": _status(runs, len(done), expected[key]),
         })
     return rows
+
+
+def _status(runs: list[RunRecord], done: int, expected: int) -> str:
+    failed = sum(r.failed for r in runs)
+    if failed and failed == len(runs) == expected:
+        return "failed"
+    status = ("done" if done == expected else "not run" if not runs else
+              f"{done}/{expected} seeds done")
+    return f"{status}, {failed} failed" if failed else status
+
+
+def failures(records: list[RunRecord]) -> list[RunRecord]:
+    """The trials that failed for good, in the order given."""
+    return [r for r in records if r.failed]
 
 
 def aggregate(rows_runs: dict[str, list[list[float]]]) -> list[dict[str, Any]]:
@@ -324,6 +358,31 @@ def plot_task(records: list[RunRecord], labels: list[str], path: Path, title: st
     plt.close(fig)
 
 
+def grid_records(d: Path, meta: dict[str, Any]) -> list[RunRecord]:
+    """Every trial of the grid in ``d`` (``meta``: its grid file): those its Tune parts
+    ran (finished, running or failed) and those adopted from another output."""
+    digests = {key: dataset_digest(path, "content_sha256") or ""
+               for key, path in meta.get("datasets", {}).items()}
+    cells = {c.name: c for c in map(Cell.from_dict, meta.get("cells", []))}
+    records: list[RunRecord] = []
+    for part in grid_parts(meta):
+        if part.get("adopted_from"):  # records taken from another output's trials.jsonl
+            records += read_records(d / part["dir"] / TRIALS_FILE)
+            continue
+        for p in sorted((d / part["dir"]).glob("*/")):
+            if (r := read_trial(p, cells)) is not None:
+                r.machine = meta.get("machine", "")
+                r.dataset_sha256 = digests.get(f"{r.cell.task}|{r.cell.quality}", "")
+                records.append(r)
+    return records
+
+
+def failed_trials(directory: str | Path) -> list[RunRecord]:
+    """The trials of the grid in ``directory`` that failed for good."""
+    d = Path(directory)
+    return failures(grid_records(d, json.loads((d / GRID_FILE).read_text())))
+
+
 def write_report(directory: str | Path, shown: str | None = None) -> Path:
     """Write results.md, results.csv and the PNGs into ``directory``; returns results.md.
     ``shown``: how the report's commands name the output (its URI, for a staging copy)."""
@@ -343,18 +402,7 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
     shown = shown or (rel if not rel.startswith("..") else str(d))
     cells = [Cell.from_dict(c) for c in meta["cells"]]
     parts = grid_parts(meta)
-    digests = {key: dataset_digest(path, "content_sha256") or ""
-               for key, path in meta.get("datasets", {}).items()}
-    records: list[RunRecord] = []
-    for part in parts:
-        if part.get("adopted_from"):  # records taken from another output's trials.jsonl
-            records += read_records(d / part["dir"] / TRIALS_FILE)
-            continue
-        for p in sorted((d / part["dir"]).glob("*/")):
-            if (r := read_trial(p)) is not None:
-                r.machine = meta.get("machine", "")
-                r.dataset_sha256 = digests.get(f"{r.cell.task}|{r.cell.quality}", "")
-                records.append(r)
+    records = grid_records(d, meta)
     order = {c.name: i for i, c in enumerate(cells)}
     write_records(sorted((r for r in records if r.finished and r.cell.name in order),
                          key=lambda r: order[r.cell.name]), d / TRIALS_FILE)
@@ -456,6 +504,10 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
                          f"{_fmt(g['penalty'], 3)} | {_fmt(g['penalty_share'], 2)} | "
                          f"{_fmt(g['saturation'], 3)} |")
     lines += _per_kind_lines(records, cells)
+    if failures(records):
+        lines += ["", "## Failed trials", "", "| trial | iterations | cause |", "|---|---|---|"]
+        lines += [f"| {r.cell.name} | {r.iterations}/{r.target_iterations} | "
+                  f"{r.error.replace('|', '/')} |" for r in failures(records)]
     total_cpu = sum(r["cpu_hours"] for r in rows)
     total_gpu = sum(r["gpu_hours"] for r in rows)
     lines += ["", f"Compute: {total_cpu:.2f} CPU-hours, {total_gpu:.2f} GPU-hours "

@@ -5,6 +5,7 @@ data, before the first update, and reported as the dataset's, in one line."""
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -113,6 +114,26 @@ def test_bad_rows_and_unreadable_shards_stop_training_before_its_first_update(cl
         ray.shutdown()
 
 
+def test_a_shard_with_other_columns_fails_verification_before_ray_starts(clean, tmp_path,
+                                                                      capsys):
+    """Checksums that match a shard whose columns are not the format's: verification reads
+    each shard's footer schema, so train stops with exit 2 and one line for the shard."""
+    import ray
+
+    from plcql_ray import train
+
+    ds = damage.copy_damaged(clean, tmp_path / "ds", damage.renamed_column)
+    out = tmp_path / "run"
+    assert train.main(["--dataset", str(ds), "--output", str(out), *TINY]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[0].startswith("error: ") and "dataset failed verification (full; 1 problem" \
+        in err[0] and len(err) == 2, err
+    assert err[1].strip().startswith(f"{ds}/part-00001.parquet: columns: missing ['reward']; "
+                                     "not in the format ['rewards']"), err
+    assert "Traceback" not in "\n".join(err)
+    assert not out.exists() and not ray.is_initialized()
+
+
 @pytest.fixture(scope="module")
 def spread(tmp_path_factory):
     """400 real mpe/spread transitions in 4 shards (a grid's cells need a real task)."""
@@ -159,3 +180,62 @@ def test_grid_resume_with_no_grid_is_refused(spread, tmp_path, capsys):
                  "--resume"]) == 2
     err = _one_error_line(capsys.readouterr().err)
     assert "holds no grid of smoke to resume" in err and "--resume-or-start" in err
+
+
+@pytest.mark.ray
+@pytest.mark.timeout(900)
+def test_a_grid_whose_every_trial_fails_exits_non_zero_naming_each(spread, tmp_path):
+    """Data whose columns are not the format's, run with --verify none, so each trial fails
+    as it reads (no retries): the command exits 1, names every failed trial with a
+    one-line cause, and the report marks them failed."""
+    import subprocess
+    import sys
+
+    ds = damage.copy_damaged(spread, tmp_path / "ds", damage.renamed_column)
+    spec = yaml.safe_load(_grid(tmp_path, ds).read_text())
+    spec["trial"]["max_failures"] = 0
+    f = tmp_path / "failing.yaml"
+    f.write_text(yaml.safe_dump(spec))
+    out = tmp_path / "out"
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    p = subprocess.run([sys.executable, "-m", "plcql_ray.experiments", "run", str(f),
+                        "--output", str(out), "--verify", "none"], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=800)
+    assert p.returncode == 1, p.stdout[-3000:] + p.stderr[-3000:]
+    tail = p.stderr[p.stderr.index("error: 2 trial(s) failed"):].splitlines()
+    assert sorted(ln.split(":")[0].strip() for ln in tail[1:3]) == [
+        "mpe-spread-random-cfcql-s0", "mpe-spread-random-plcql-s0"]
+    for ln in tail[1:3]:
+        cause = ln.split(": ", 1)[1]
+        assert cause and "\n" not in cause and "reward" in cause, tail
+    md = (out / "results.md").read_text()
+    assert "## Failed trials" in md and md.count("| mpe-spread-random-") == 2
+    with open(out / "results.csv") as fh:
+        import csv
+
+        status = {r["variant"]: r["status"] for r in csv.DictReader(fh)}
+    assert status == {"plcql": "failed", "cfcql": "failed"}, status
+
+
+@pytest.mark.parametrize("command", ["train", "tune", "experiments"])
+def test_an_output_that_is_a_file_is_one_line_and_exit_2(clean, spread, tmp_path, capsys,
+                                                         command):
+    import ray
+
+    taken = tmp_path / "notes.txt"
+    taken.write_text("a user's file\n")
+    if command == "train":
+        from plcql_ray.train import main
+
+        rc = main(["--dataset", str(clean), "--output", str(taken), *TINY])
+    elif command == "tune":
+        from plcql_ray.tune import main
+
+        rc = main([str(ROOT / "tune_configs" / "smoke.yaml"), "--output", str(taken)])
+    else:
+        from plcql_ray.experiments.__main__ import main
+
+        rc = main(["run", str(_grid(tmp_path, spread)), "--output", str(taken)])
+    err = _one_error_line(capsys.readouterr().err)
+    assert rc == 2 and f"--output {taken}: is a file, not a directory" in err, err
+    assert taken.read_text() == "a user's file\n" and not ray.is_initialized()

@@ -36,6 +36,8 @@ def test_a_sound_dataset_passes_every_mode_and_says_what_it_checked(ds):
                                          r"found \d+ \(truncated"),
     (damage.missing, ("full", "size"), r"part-00001\.parquet: missing: listed in card\.json"),
     (damage.extra, ("full", "size"), r"part-00099\.parquet: extra shard: on disk"),
+    (damage.renamed_column, ("full", "size"),
+     r"part-00001\.parquet: columns: missing \['reward'\]; not in the format \['rewards'\]"),
 ])
 def test_each_failing_shard_is_named_with_what_was_expected_and_found(ds, hurt, modes, pattern):
     hurt(ds)
