@@ -1,10 +1,12 @@
 # Two entry points (README quickstart): `make train` and `make test`.
-# Each creates .venv on first use with Python 3.11 and installs the package: torch with
-# pip (a CPU wheel where one is on disk, never an accidental CUDA pull), the rest with uv
-# from the package registry where it installs, plain pip otherwise (INSTALLER=pip forces it).
+# Each creates .venv on first use with Python 3.11 and installs the package: torch's CPU
+# build with pip (a wheel on this machine's disk where pip's find-links hold one, else from
+# PyTorch's CPU index, TORCH_INDEX; never a multi-GB CUDA build by accident), the rest with
+# uv from the package registry where it installs, plain pip otherwise (INSTALLER=pip).
 PYTHON    ?= python3.11
 VENV      ?= .venv
 INSTALLER ?= uv
+TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
 BIN       := $(VENV)/bin
 STAMP     := $(VENV)/.installed
 SMAX      := $(VENV)/.installed-smax
@@ -14,7 +16,8 @@ SMAX      := $(VENV)/.installed-smax
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q torch==2.13.0
+	$(BIN)/python -m pip install -q --no-index --no-deps torch==2.13.0+cpu 2>/dev/null || \
+	  $(BIN)/python -m pip install -q torch==2.13.0 --index-url $(TORCH_INDEX)
 	@if [ "$(INSTALLER)" = uv ] && $(BIN)/python -m pip install -q uv 2>/dev/null; then \
 	  echo "installing with uv"; $(BIN)/uv pip install -q --python $(BIN)/python -e '.[test]'; \
 	else \
