@@ -36,7 +36,8 @@ from plcql_ray.data.schema import DatasetError
 from plcql_ray.data.verify import VERIFY_MODES, describe_verification, verify_dataset
 from plcql_ray.defaults import SPEED_TRAINING, TRAIN_DEFAULTS
 from plcql_ray.errors import in_chain, innermost
-from plcql_ray.paths import results_location
+from plcql_ray.paths import find_shipped, is_sweep, missing_shipped, results_location
+from plcql_ray.tracking import Tracked, Tracking, add_track_arguments
 
 DEBUG_ENV = "PLCQL_RAY_DEBUG"
 DEFAULT_TASK = "mpe/spread"
@@ -73,7 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     a("--checkpoint-every", type=int, help="checkpoint every N updates")
     a("--updates-per-iteration", type=int, help="updates per algo.train() call")
     a("--seed", type=int)
-    a("--config", help="YAML file: run keys and a `training:` mapping of PLCQL fields")
+    a("--config", help="YAML file (or a shipped one's name: mpe_spread) of run keys and a "
+                       "`training:` mapping of PLCQL fields")
     a("--set", action="append", default=[], metavar="FIELD=VALUE",
       help="override one PLCQL field, e.g. --set alpha=2.5 (repeatable)")
     a("--output", help="output directory (default results/<task>-<quality>-<variant>-<time>)")
@@ -91,6 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
       help="restart dead learners from the last checkpoint up to this many times")
     a("--autoscaling", action="store_true",
       help="the cluster autoscales: wait for resources it lacks now instead of refusing")
+    add_track_arguments(p)
     a("--dry-run", action="store_true",
       help="print the fully resolved configuration as YAML and exit (no Ray, no data read "
            "beyond the dataset card, nothing built)")
@@ -112,9 +115,19 @@ def resolve_settings(args: argparse.Namespace) -> dict[str, Any]:
     """Defaults <- YAML --config <- command-line flags. Validates names up front."""
     s = dict(DEFAULTS)
     training: dict[str, Any] = dict(DEFAULT_TRAINING)
+    track = Tracking()
     if args.config:
-        y = read_yaml_mapping(args.config, f"--config {args.config}", known=list(RUN_KEYS))
+        try:
+            config = find_shipped("configs", args.config)
+        except ValueError as e:
+            raise ConfigError(f"--config {e}") from None
+        if is_sweep(read_yaml_mapping(config, f"--config {args.config}",
+                                      missing_shipped("configs", sweeps=False))):
+            raise ConfigError(f"--config {config}: a tune sweep (it has tasks:), not a "
+                              f"training configuration; run it with plcql-tune {args.config}")
+        y = read_yaml_mapping(config, f"--config {args.config}", known=[*RUN_KEYS, "track"])
         training.update(y.pop("training", None) or {})
+        track = Tracking.of(y.pop("track", None), f"--config {args.config}: track")
         s.update(y)
     for key in RUN_KEYS:
         v = getattr(args, key, None)
@@ -134,6 +147,10 @@ def resolve_settings(args: argparse.Namespace) -> dict[str, Any]:
     if unknown:
         raise ConfigError(f"training field(s) {unknown} unknown; known: {sorted(known)}")
     s["training"] = training
+    track = track.override(getattr(args, "track", None), getattr(args, "track_project", None),
+                           getattr(args, "track_uri", None))
+    track.check()
+    s["track"] = track
     return s
 
 
@@ -173,7 +190,8 @@ def dry_run(s: dict[str, Any]) -> dict[str, Any]:
     from plcql_ray.data.cache import cached_path, is_complete
     from plcql_ray.envs.registry import task_training_defaults
 
-    run = {k: v for k, v in s.items() if k != "training"}
+    run = {k: v for k, v in s.items() if k not in ("training", "track")}
+    run["track"] = s["track"].to_dict()
     dataset = s.get("dataset")
     status = "given"
     if not dataset:
@@ -296,6 +314,7 @@ class Run:
     start: int = 0  # updates at the start of this process (after a resume)
     train_time: float = 0.0
     t_start: float = field(default_factory=time.time)
+    tracked: Tracked = field(default_factory=Tracked)  # MLflow / W&B runs (--track)
 
     @property
     def card(self):
@@ -448,11 +467,21 @@ def restore(run: Run, resume: bool) -> None:
 
 
 def _tensorboard(out: Path):
-    try:
-        from tensorboardX import SummaryWriter
-    except ImportError:  # pragma: no cover
-        return None
+    from tensorboardX import SummaryWriter
+
     return SummaryWriter(str(out / "tb"))
+
+
+def start_tracking(run: Run, resume: bool) -> None:
+    """The run in MLflow / W&B (``--track``): its resolved configuration as parameters
+    (a resumed run continues the tracked run it began)."""
+    track: Tracking = run.s["track"]
+    if track:
+        run.tracked = track.start(run.out.name, _config_record(run), run.out,
+                                  group=f"{run.card.task}/{run.card.quality}", resume=resume)
+        if resume and run.done:  # the rows up to the checkpoint, as a fresh run logged them
+            for r in run.rows:
+                run.tracked.log(r, r["num_updates"])
 
 
 class Stopped(Exception):
@@ -559,10 +588,10 @@ def train_loop(run: Run, quiet: bool = False) -> None:
             run.rows.append(row)
             with run.metrics_path.open("a") as f:
                 f.write(json.dumps(row) + "\n")
-            if writer is not None:
-                for k, v in row.items():
-                    if isinstance(v, float) and math.isfinite(v):
-                        writer.add_scalar(k, v, run.done)
+            for k, v in row.items():
+                if isinstance(v, float) and math.isfinite(v):
+                    writer.add_scalar(k, v, run.done)
+            run.tracked.log(row, run.done)
             bar.update(n)
             bar.set_postfix_str(
                 f"{row.get('perf/updates_per_s', float('nan')):.1f} upd/s "
@@ -576,8 +605,7 @@ def train_loop(run: Run, quiet: bool = False) -> None:
                 raise Stopped(run.stop_signal, run.done, ck)
     finally:
         bar.close()
-        if writer is not None:
-            writer.close()
+        writer.close()
 
 
 def write_outputs(run: Run) -> dict[str, Any]:
@@ -610,8 +638,7 @@ def write_outputs(run: Run) -> dict[str, Any]:
         "dataset_verification": run.verification,
         "speed": run.speed,
         "ray": run.mode,
-        "config": {**{k: v for k, v in run.s.items() if k != "training"},
-                   "training": resolved_training(run.cfg)},
+        "config": _config_record(run),
     }
     tmp = run.out / "result.json.tmp"
     try:
@@ -621,6 +648,12 @@ def write_outputs(run: Run) -> dict[str, Any]:
         raise
     os.replace(tmp, run.out / "result.json")
     return result
+
+
+def _config_record(run: Run) -> dict[str, Any]:
+    """The run's settings with its resolved PLCQL fields (result.json, tracked params)."""
+    return {**{k: v for k, v in run.s.items() if k not in ("training", "track")},
+            "training": resolved_training(run.cfg)}
 
 
 def _final_line(result: dict[str, Any], card) -> str:
@@ -669,12 +702,17 @@ def main(argv: list[str] | None = None) -> int:
             shutil.rmtree(run.out, ignore_errors=True)
         return 2
     _install_stop_handlers(run)
+    status = "FAILED"
     try:
         restore(run, args.resume or args.resume_or_start)
+        start_tracking(run, args.resume or args.resume_or_start)
         train_loop(run, quiet=args.quiet)
         result = write_outputs(run)
+        run.tracked.files([run.out / f for f in ("curves.png", "result.json", "metrics.csv")])
+        status = "FINISHED"
         sync_outputs(run)
     except Stopped as st:
+        status = "KILLED"
         print(f"stopped at update {st.updates}: checkpoint {st.checkpoint}; continue with "
               f"--resume --output {run.remote or run.out}", file=sys.stderr, flush=True)
         return 128 + st.signum
@@ -696,6 +734,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{last[0] if last else 'none'}", file=sys.stderr, flush=True)
         return 3
     finally:
+        run.tracked.finish(status)
         run.algo.stop()
     print(f"done: {run.done} updates in {result['wall_time_s']:.0f} s; "
           f"{_final_line(result, run.card)}")

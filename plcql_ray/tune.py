@@ -29,8 +29,9 @@ from plcql_ray.core.config import ConfigError, CoreConfig, read_yaml_mapping
 from plcql_ray.data.verify import VERIFY_MODES
 from plcql_ray.defaults import SPEED_TRAINING
 from plcql_ray.defaults import TRIAL_DEFAULTS as _TRIAL_DEFAULTS
-from plcql_ray.paths import results_location
+from plcql_ray.paths import find_shipped, is_sweep, missing_shipped, results_location
 from plcql_ray.storage import Output
+from plcql_ray.tracking import Tracking, add_track_arguments
 
 SEARCH_TYPES = ("loguniform", "uniform", "choice", "randint", "quniform")
 DONE_FILE = "SWEEP_TASK_DONE"
@@ -59,6 +60,7 @@ class Sweep:
     scheduler: dict[str, Any] = field(default_factory=dict)
     trial: dict[str, Any] = field(default_factory=dict)
     training: dict[str, Any] = field(default_factory=dict)
+    track: Tracking = field(default_factory=Tracking)  # MLflow / W&B (``track:``)
 
 
 TRIAL_DEFAULTS = {k: v for k, v in _TRIAL_DEFAULTS.items() if k != "seed"}  # seed: sweep-wide
@@ -85,12 +87,20 @@ def _check_space(name: str, spec: Any, where: str) -> None:
 
 
 def load_sweep(path: str | Path) -> Sweep:
-    """Parse and validate a sweep YAML; every error names the file and the key."""
-    path = Path(path)
+    """Parse and validate a sweep YAML (a path, or a shipped sweep's name such as
+    ``mpe_spread``); every error names the file and the key."""
+    try:
+        path = find_shipped("configs", path)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     where = str(path)
     known = sorted({"name", "tasks", "search", "num_samples", "max_concurrent_trials", "seed",
-                    "scheduler", "trial", "training", "defaults"})
-    y = read_yaml_mapping(path, where, "no such sweep file", known)
+                    "scheduler", "trial", "training", "defaults", "track"})
+    y = read_yaml_mapping(path, where, missing_shipped("configs", sweeps=True))
+    if not is_sweep(y) and {"task", "quality"} & set(y):
+        raise ConfigError(f"{where}: a training configuration (task:, no tasks:), not a "
+                          f"sweep; run it with plcql-train --config {path.stem}")
+    y = read_yaml_mapping(path, where, known=known)
     training = {**SPEED_TRAINING, **(y.get("training") or {})}
     if y.get("defaults"):  # a file of base training settings, relative to the sweep file
         base = yaml.safe_load((path.parent / y["defaults"]).read_text()) or {}
@@ -129,7 +139,8 @@ def load_sweep(path: str | Path) -> Sweep:
     return Sweep(name=y.get("name", path.stem), tasks=tasks, search=search,
                  num_samples=int(y.get("num_samples", 8)),
                  max_concurrent_trials=int(y.get("max_concurrent_trials", 2)),
-                 seed=int(y.get("seed", 0)), scheduler=sched, trial=trial, training=training)
+                 seed=int(y.get("seed", 0)), scheduler=sched, trial=trial, training=training,
+                 track=Tracking.of(y.get("track"), f"{where}: track"))
 
 
 def _space(spec: dict[str, Any]):
@@ -228,6 +239,7 @@ def run_task(sweep: Sweep, entry: TaskEntry, out: Output, resume: bool,
             run_config=RunConfig(
                 name=entry.name, storage_path=out.tune_storage()[0], storage_filesystem=fs,
                 stop={"training_iteration": iters},
+                callbacks=sweep.track.tune_callbacks(f"{sweep.name}/{entry.name}") or None,
                 failure_config=FailureConfig(max_failures=sweep.trial["max_failures"]),
                 checkpoint_config=CheckpointConfig(checkpoint_frequency=1, num_to_keep=1,
                                                    checkpoint_at_end=True),
@@ -352,7 +364,8 @@ def write_tables(rows: list[dict[str, Any]], out: Path) -> None:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m plcql_ray.tune", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("sweep", help="sweep YAML, e.g. tune_configs/smoke.yaml")
+    p.add_argument("sweep", help="sweep YAML (tune_configs/smoke.yaml) or a shipped sweep's "
+                                  "name (smoke, mpe_spread)")
     p.add_argument("--output", help="storage directory or URI (default results/sweeps/<name>)")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted sweep (refused when --output holds none)")
@@ -362,17 +375,39 @@ def build_parser() -> argparse.ArgumentParser:
                    help="check each task's dataset against its card once before any trial: "
                         "full (SHA-256 and every row's values), size, none")
     p.add_argument("--address", help="Ray cluster address (default: running cluster or local)")
+    p.add_argument("--dry-run", action="store_true",
+                   help="print the sweep as read (file, tasks, search space, trials, output) "
+                        "and exit; no Ray, no data read")
+    add_track_arguments(p)
     return p
+
+
+def describe(sweep: Sweep, path: str, out: str) -> str:
+    """The sweep as read, as YAML (``--dry-run``)."""
+    record = {"sweep": sweep.name, "file": path, "output": out,
+              "tasks": [{"task": t.task, "quality": t.quality, "dataset": t.dataset,
+                         **({"search": t.search} if t.search else {})} for t in sweep.tasks],
+              "search": sweep.search, "num_samples": sweep.num_samples,
+              "trials": sweep.num_samples * len(sweep.tasks),
+              "max_concurrent_trials": sweep.max_concurrent_trials, "seed": sweep.seed,
+              "scheduler": sweep.scheduler, "trial": sweep.trial, "training": sweep.training,
+              "track": sweep.track.to_dict()}
+    return yaml.safe_dump(record, sort_keys=False)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         sweep = load_sweep(args.sweep)
+        sweep.track = sweep.track.override(args.track, args.track_project, args.track_uri)
+        sweep.track.check()
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     out = Output.of(args.output or results_location("sweeps", sweep.name))
+    if args.dry_run:
+        print(describe(sweep, str(find_shipped("configs", args.sweep)), str(out)), end="")
+        return 0
     try:
         out.check()
         if out.uri is not None and not (args.resume or args.resume_or_start) \
@@ -446,6 +481,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[{entry.name}] best {best['metric']} {best['score']:.3f} with "
                   + ", ".join(f"{k}={best[k]}" for k in specs), flush=True)
     write_tables(all_rows, out.local)
+    if sweep.track:  # the sweep's tables and best settings as one more tracked run
+        summary = sweep.track.start(f"{sweep.name}-results", {
+            "sweep": sweep.name, "tasks": [e.name for e in sweep.tasks],
+            "num_samples": sweep.num_samples, "search": sweep.search}, out.local,
+            group=sweep.name, resume=True)
+        summary.files(sorted(out.local.glob("results.*")) + sorted(out.local.glob("best_*.yaml")))
+        summary.finish()
     out.push_top()
     where = out.uri or out.local
     print(f"results: {where}/results.csv, {where}/results.md; best configs: "

@@ -29,6 +29,7 @@ LAYERS = {
     "algorithm": 7,
     "ray_setup": 7,
     "runstate": 7,
+    "tracking": 7, "tracking_tune": 7,
     "train": 8, "tune": 8, "bench": 8, "soak": 8, "data.__main__": 8, "experiments": 8,
 }
 

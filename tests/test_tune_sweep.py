@@ -110,8 +110,16 @@ def test_sweep_on_object_storage_writes_only_to_the_bucket(s3, tmp_path, spread_
     env = {**os.environ, "RAY_DATA_DISABLE_PROGRESS_BARS": "1",
            "PLCQL_RAY_CACHE": str(tmp_path / "cache")}
     env.pop("RAY_ADDRESS", None)
+    from mlflow.tracking import MlflowClient
+
+    from tests.tracked import mlflow_runs
+
+    ml_uri = f"sqlite:///{tmp_path / 'mlflow.db'}"  # tracked in MLflow: a SQLite store
+    MlflowClient(ml_uri).create_experiment("sweeps",
+                                           artifact_location=(tmp_path / "mlruns").as_uri())
     uri = "s3://plcql/sweeps/s3sweep"
-    cmd = [sys.executable, "-m", "plcql_ray.tune", str(f), "--output", uri]
+    cmd = [sys.executable, "-m", "plcql_ray.tune", str(f), "--output", uri,
+           "--track", "mlflow", "--track-uri", ml_uri, "--track-project", "sweeps"]
     r = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert f"outputs: {uri}" in r.stdout and f"results: {uri}/results.csv" in r.stdout
@@ -126,6 +134,18 @@ def test_sweep_on_object_storage_writes_only_to_the_bucket(s3, tmp_path, spread_
     body = s3.get_object(Bucket="plcql", Key="sweeps/s3sweep/results.csv")["Body"].read()
     assert len(body.decode().splitlines()) == 1 + 2
     assert list(work.iterdir()) == []
+    # one MLflow run per trial (the searched temperature a parameter, the evaluations
+    # metrics, the trial's files artifacts) and one holding the sweep's tables
+    runs = {r["name"]: r for r in mlflow_runs(ml_uri, "sweeps")}
+    assert set(runs) == {*trials, "s3sweep-results"}
+    temps = sorted(float(runs[t]["params"]["temperature"]) for t in trials)
+    assert len(set(temps)) == 2 and all(0.1 <= x <= 10.0 for x in temps)
+    for t in trials:
+        assert runs[t]["status"] == "FINISHED"
+        assert sorted(runs[t]["metrics"]["eval/score_mean"]) == [1, 2]
+        assert "result.json" in runs[t]["artifacts"]
+    assert {"results.csv", "results.md", "best_mpe-spread-random.yaml"} <= set(
+        runs["s3sweep-results"]["artifacts"])
 
     shutil.rmtree(tmp_path / "cache" / "staging")
     r = subprocess.run([*cmd, "--resume"], cwd=work, env=env, capture_output=True, text=True,

@@ -17,11 +17,13 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 
 from plcql_ray.core.config import ConfigError
 from plcql_ray.data.schema import DatasetError
 from plcql_ray.data.verify import VERIFY_MODES
 from plcql_ray.storage import Output
+from plcql_ray.tracking import add_track_arguments
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -29,7 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run", help="run (or --resume) an experiment grid, then report")
-    r.add_argument("file", help="experiment YAML, e.g. experiments/smoke.yaml")
+    r.add_argument("file", help="experiment YAML (experiments/smoke.yaml) or a shipped "
+                                "experiment's name (smoke, paper/ablation_spread)")
     r.add_argument("--output", help="directory or URI (default results/experiments/<name>)")
     r.add_argument("--address", help="Ray cluster address (default: running cluster or local)")
     r.add_argument("--resume", action="store_true",
@@ -58,6 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "machine (a few updates and episodes per distinct learner), and exit")
     r.add_argument("--protocol", help="run (or --plan) the grid under this protocol instead "
                    "of the file's (small, paper); the output gets the protocol's suffix")
+    add_track_arguments(r)
     r.add_argument("--plan-device", default="cpu",
                    help="device the plan measures updates on (cuda: GPU-hours)")
     rep = sub.add_parser("report", help="write results.md/results.csv/curves for DIR")
@@ -97,17 +101,16 @@ def main(argv: list[str] | None = None) -> int:
     try:
         whole = load_experiment(args.file, args.protocol)
         if args.protocol:  # another budget is another grid: its own output directory
-            from dataclasses import replace
-
             whole = replace(whole, name=f"{whole.name}-{args.protocol}")
         exp = select_cells(whole, args.only)
+        exp = replace(exp, track=exp.track.override(args.track, args.track_project,
+                                                    args.track_uri))
+        exp.track.check()
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(exp.describe() + (f"; --only {args.only}" if args.only else ""), flush=True)
     if args.adopt and (args.plan or args.dry_run):  # what would run: the rest
-        from dataclasses import replace
-
         from plcql_ray.experiments.runner import adopt_records
 
         try:
@@ -153,9 +156,17 @@ def main(argv: list[str] | None = None) -> int:
     from plcql_ray.experiments.report import failed_trials
 
     md = write_report(out.local, shown=out.uri)
+    failed = failed_trials(out.local)
+    if exp.track:  # the grid's report as one more tracked run
+        report = exp.track.start(f"{exp.name}-report", {
+            "experiment": exp.name, "file": exp.path, "protocol": exp.protocol.name,
+            "trials": len(exp.cells), "only": args.only}, out.local, group=exp.name,
+            resume=True)
+        report.files(sorted(p for p in out.local.iterdir()
+                            if p.suffix in (".md", ".csv", ".jsonl", ".png")))
+        report.finish("FAILED" if failed else "FINISHED")
     out.push_top()
     print(f"report: {out.uri + '/' + md.name if out.uri else md}")
-    failed = failed_trials(out.local)
     if failed:  # the report marks them; the command says so and fails
         print(f"error: {len(failed)} trial(s) failed (the report marks them):",
               file=sys.stderr)

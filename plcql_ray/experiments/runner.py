@@ -54,6 +54,13 @@ def _from_param_space(config):
     return config
 
 
+def resolved_cell(config: dict[str, Any]) -> dict[str, Any]:
+    """A trial's resolved PLCQL fields (for the trackers' parameters)."""
+    from plcql_ray.train import resolved_training
+
+    return resolved_training(_from_param_space(config))
+
+
 def footprint(cfg) -> dict[str, float]:
     """CPUs and GPUs one trial holds (its placement group), for the compute column."""
     pgf = PLCQL.default_resource_request(cfg)
@@ -335,8 +342,11 @@ def run_experiment(exp: Experiment, out: Path | Output, *, address: str | None =
     if not todo:
         print(f"{output}: every selected trial adopted; nothing to run", flush=True)
         return out
+    exp.track.check()
     _run_parts(output, todo, by_name, datasets, per_trial, trainable, testbed,
-               address=address, verbose=verbose, max_concurrent=max_concurrent)
+               address=address, verbose=verbose, max_concurrent=max_concurrent,
+               callbacks=exp.track.tune_callbacks(
+                   exp.name, resolve=None if testbed else resolved_cell))
     output.pull()  # what the trials wrote to the storage, for the report
     return out
 
@@ -344,7 +354,8 @@ def run_experiment(exp: Experiment, out: Path | Output, *, address: str | None =
 def _run_parts(output: Output, todo: list[dict[str, Any]],
                by_name: dict[str, Cell], datasets: dict[tuple[str, str], str],
                per_trial: float, trainable, testbed: bool, *, address: str | None,
-               verbose: int, max_concurrent: int | None) -> None:
+               verbose: int, max_concurrent: int | None,
+               callbacks: list | None = None) -> None:
     """One Tuner per part, one after the other: ``Tuner.restore`` where Tune's state is
     there (finished trials are kept, the rest continue from their last checkpoint), a
     new grid search over the part's cells where it is not."""
@@ -391,7 +402,7 @@ def _run_parts(output: Output, todo: list[dict[str, Any]],
                                             reuse_actors=testbed),
                 run_config=RunConfig(
                     name=part["dir"], storage_path=output.tune_storage()[0],
-                    storage_filesystem=fs, stop=_stop,
+                    storage_filesystem=fs, stop=_stop, callbacks=callbacks or None,
                     failure_config=FailureConfig(
                         max_failures=max(c.trial["max_failures"] for c in cells)),
                     checkpoint_config=CheckpointConfig(checkpoint_frequency=1, num_to_keep=1,

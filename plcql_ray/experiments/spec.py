@@ -30,6 +30,8 @@ from typing import Any
 
 from plcql_ray.core.config import ConfigError, CoreConfig, read_yaml_mapping
 from plcql_ray.defaults import SPEED_TRAINING
+from plcql_ray.paths import find_shipped, missing_shipped
+from plcql_ray.tracking import Tracking
 
 GRID_FILE = "experiment.json"  # the experiment as run (cells, protocol), beside Tune's state
 
@@ -152,6 +154,7 @@ class Experiment:
     training: dict[str, Any]
     trial: dict[str, Any]
     cells: list[Cell]
+    track: Tracking = field(default_factory=Tracking)  # MLflow / W&B (``track:``)
 
     def describe(self) -> str:
         return (f"experiment {self.name!r} ({self.path}): {len(self.tasks)} task(s) x "
@@ -159,7 +162,7 @@ class Experiment:
                 f"{len(self.cells)} trials, protocol {self.protocol.name!r}")
 
 
-KNOWN_KEYS = ("name", "protocol", "seeds", "tasks", "variants", "training", "trial")
+KNOWN_KEYS = ("name", "protocol", "seeds", "tasks", "variants", "training", "trial", "track")
 
 
 def _check_training(fields: dict[str, Any], where: str) -> None:
@@ -172,18 +175,13 @@ def _check_training(fields: dict[str, Any], where: str) -> None:
 
 
 def find_experiment(path: str | Path) -> Path:
-    """``path`` itself where it exists; else a bare name (``ablation_spread`` or
-    ``ablation_spread.yaml``) looked up in ``experiments/`` and its purpose folders
-    (paper, studies, diagnostics) under the current directory."""
-    path = Path(path)
-    if path.exists() or len(path.parts) > 1:
-        return path
-    name = path.name if path.suffix == ".yaml" else f"{path.name}.yaml"
-    found = sorted(Path("experiments").glob(f"**/{name}"))
-    if len(found) > 1:
-        raise ConfigError(f"{path}: several experiment files have that name: "
-                          f"{', '.join(map(str, found))}; give the path")
-    return found[0] if found else path
+    """``path`` itself where it exists; else a name (``paper/ablation_spread``, or a bare
+    ``ablation_spread``, ``.yaml`` optional) looked up in ``experiments/`` under the current
+    directory, then in the checkout's or the installed package's shipped files."""
+    try:
+        return find_shipped("experiments", path)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
 
 
 def load_experiment(path: str | Path, protocol: str | None = None) -> Experiment:
@@ -194,7 +192,7 @@ def load_experiment(path: str | Path, protocol: str | None = None) -> Experiment
 
     path = find_experiment(path)
     where = str(path)
-    y = read_yaml_mapping(path, where, "no such experiment file", list(KNOWN_KEYS))
+    y = read_yaml_mapping(path, where, missing_shipped("experiments"), list(KNOWN_KEYS))
     proto_name = protocol or y.get("protocol", "small")
     if proto_name not in PROTOCOLS:
         raise ConfigError(f"{where}: protocol: expected one of {sorted(PROTOCOLS)}, "
@@ -267,7 +265,8 @@ def load_experiment(path: str | Path, protocol: str | None = None) -> Experiment
              for seed in seeds for task, quality, label, train, run in grid]
     return Experiment(name=str(y.get("name", path.stem)), path=where, protocol=protocol,
                       seeds=list(seeds), tasks=tasks, variants=variants, training=training,
-                      trial=trial, cells=cells)
+                      trial=trial, cells=cells, track=Tracking.of(y.get("track"),
+                                                                   f"{where}: track"))
 
 
 FILTER_KEYS = {"task": "task", "quality": "quality", "variant": "label", "seed": "seed"}

@@ -34,11 +34,28 @@ SMALL = ["--set", "critic_hidden=[32,32]", "--set", "ensemble_size=4", "--batch-
          "--quiet"]
 
 
+def _tracking_env(tmp_path):
+    """MLflow in a SQLite store under tmp_path (its artifacts there too), W&B offline."""
+    from mlflow.tracking import MlflowClient
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    MlflowClient(uri).create_experiment("plcql_ray",
+                                        artifact_location=(tmp_path / "mlruns").as_uri())
+    return uri, {"MLFLOW_TRACKING_URI": uri, "WANDB_MODE": "offline",
+                 "WANDB_DIR": str(tmp_path / "wandb"), "WANDB_SILENT": "true"}
+
+
 def test_cli_writes_every_output_and_resumes(spread_dataset, tmp_path):
+    """Every output, and the same run in MLflow and W&B (offline), continued by --resume."""
+    from tests.tracked import mlflow_runs, wandb_offline_runs
+
     out = tmp_path / "run"
+    uri, env = _tracking_env(tmp_path)
+    track = ["--track", "mlflow", "--track", "wandb"]
     # --resume-or-start on an empty --output: a fresh run (plain --resume would refuse)
     r = _run("--dataset", str(spread_dataset), "--num-updates", "20", "--eval-every", "10",
-             "--checkpoint-every", "10", "--output", str(out), "--resume-or-start", *SMALL)
+             "--checkpoint-every", "10", "--output", str(out), "--resume-or-start", *SMALL,
+             *track, env_extra=env)
     assert r.returncode == 0, r.stderr[-3000:]
     assert f"outputs: {out.resolve()}" in r.stdout
     assert "no checkpoint to resume from; starting fresh" in r.stdout
@@ -66,13 +83,37 @@ def test_cli_writes_every_output_and_resumes(spread_dataset, tmp_path):
     cks = sorted(p.name for p in (out / "checkpoints").iterdir())
     assert cks == ["update_00000010", "update_00000020"]
     # resume continues from the last checkpoint to the new budget
+    (ml,) = mlflow_runs(uri)
+    assert ml["name"] == "run" and ml["status"] == "FINISHED"
+    assert ml["params"]["training.ensemble_size"] == "4"  # the resolved configuration
+    assert ml["params"]["training.variant"] == "plcql" and ml["params"]["seed"] == "0"
+    assert ml["metrics"]["eval/return_mean"] == {
+        r_["num_updates"]: pytest.approx(r_["eval/return_mean"]) for r_ in rows}
+    assert set(ml["metrics"]["losses/critic_td"]) == {10, 20}
+    assert sorted(ml["artifacts"]) == ["curves.png", "metrics.csv", "result.json"]
+    (wb,) = wandb_offline_runs(tmp_path / "wandb")
+    assert wb["name"] == "run" and wb["exit"] == 0
+    assert wb["config"]["training"]["ensemble_size"] == 4
+    assert [h["_step"] for h in wb["history"]] == [10, 20]
+    assert [h["eval/return_mean"] for h in wb["history"]] == pytest.approx(
+        [r_["eval/return_mean"] for r_ in rows])
+    assert {"curves.png", "result.json", "metrics.csv"} <= set(wb["files"])
+    # resume continues from the last checkpoint to the new budget, in the same tracked runs
     r2 = _run("--dataset", str(spread_dataset), "--num-updates", "30", "--eval-every", "10",
-              "--checkpoint-every", "10", "--output", str(out), "--resume", *SMALL)
+              "--checkpoint-every", "10", "--output", str(out), "--resume", *SMALL, *track,
+              env_extra=env)
     assert r2.returncode == 0, r2.stderr[-3000:]
     assert "resumed from" in r2.stdout and "at update 20" in r2.stdout
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r_["num_updates"] for r_ in rows] == [10, 20, 30]
     assert json.loads((out / "result.json").read_text())["updates"] == 30
+    (ml2,) = mlflow_runs(uri)
+    assert ml2["id"] == ml["id"] and ml2["status"] == "FINISHED"
+    assert set(ml2["metrics"]["losses/critic_td"]) == {10, 20, 30}
+    assert ml2["metrics"]["eval/return_mean"][30] == pytest.approx(rows[-1]["eval/return_mean"])
+    runs = wandb_offline_runs(tmp_path / "wandb")
+    assert len(runs) == 2 and runs[1]["id"] == wb["id"]  # W&B: the same run id, resumed
+    assert 30 in [h["_step"] for h in runs[1]["history"]]
 
 
 

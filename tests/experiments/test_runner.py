@@ -48,9 +48,18 @@ def test_smoke_experiment_on_object_storage_runs_reports_and_resumes(s3, tmp_pat
     import shutil
     import tempfile
 
-    from plcql_ray import storage
+    from mlflow.tracking import MlflowClient
 
-    spec, f, env = _smoke_file(tmp_path, spread_dataset)
+    from plcql_ray import storage
+    from tests.tracked import mlflow_runs, wandb_offline_runs
+
+    # tracked in MLflow (a SQLite store here) and W&B (offline), as the file asks
+    spec, f, env = _smoke_file(tmp_path, spread_dataset, track=["mlflow", "wandb"])
+    ml_uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    MlflowClient(ml_uri).create_experiment("plcql_ray",
+                                           artifact_location=(tmp_path / "mlruns").as_uri())
+    env.update(MLFLOW_TRACKING_URI=ml_uri, WANDB_MODE="offline", WANDB_SILENT="true",
+               WANDB_DIR=str(tmp_path / "wandb"))
     work = tmp_path / "work"  # the commands' working directory: nothing may appear here
     work.mkdir()
     env["PLCQL_RAY_CACHE"] = str(tmp_path / "cache")  # the staging copies
@@ -71,6 +80,28 @@ def test_smoke_experiment_on_object_storage_runs_reports_and_resumes(s3, tmp_pat
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     assert "smoke-part2: 1 trials" in p.stdout
     assert list(work.iterdir()) == []
+    # one tracked run per trial (its cell, resolved fields, results and files) and one
+    # for the report, continued by --resume
+    runs = {r["name"]: r for r in mlflow_runs(ml_uri)}
+    assert set(runs) == {"smoke-report"} | {n for n in runs if n.startswith("mpe-spread-")}
+    trial_runs = [r for n, r in runs.items() if n != "smoke-report"]
+    assert sorted(r["params"]["cell/label"] for r in trial_runs) == ["cfcql", "plcql"]
+    for r in trial_runs:
+        assert r["status"] == "FINISHED"
+        assert r["params"]["resolved/ensemble_size"] == str(spec["training"]["ensemble_size"])
+        assert sorted(r["metrics"]["eval/score_mean"]) == [1, 2, 3]
+        assert "result.json" in r["artifacts"] and "params.json" in r["artifacts"]
+    assert {"results.md", "results.csv", "trials.jsonl"} <= set(
+        runs["smoke-report"]["artifacts"])
+    wb = wandb_offline_runs(tmp_path / "wandb")
+    trial_wb = [w for w in wb if w["name"] != "smoke-report"]
+    assert sorted(w["config"]["cell"]["label"] for w in trial_wb) == ["cfcql", "plcql"]
+    assert all(len(w["history"]) == 3 and w["group"] == "smoke" for w in trial_wb)
+    assert all(w["config"]["resolved"]["ensemble_size"] == spec["training"]["ensemble_size"]
+               for w in trial_wb)
+    reports = [w for w in wb if w["name"] == "smoke-report"]
+    assert len(reports) == 2 and len({w["id"] for w in reports}) == 1  # resumed, one run
+    assert "results.md" in reports[-1]["files"]
 
     out = tmp_path / "bucket"  # what the bucket holds, to look at
     storage.download_dir(uri, out)
