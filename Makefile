@@ -11,7 +11,7 @@ BIN       := $(VENV)/bin
 STAMP     := $(VENV)/.installed
 SMAX      := $(VENV)/.installed-smax
 
-.PHONY: train test test-fast test-all lint bench clean
+.PHONY: train test test-fast test-all lint bench clean render-deps
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -30,7 +30,17 @@ $(STAMP): pyproject.toml
 $(SMAX): $(STAMP)
 	@if [ -x $(BIN)/uv ]; then $(BIN)/uv pip install -q --python $(BIN)/python -e '.[test,smax,og-marl]'; \
 	else $(BIN)/python -m pip install -q -e '.[test,smax,og-marl]'; fi
+	-@$(MAKE) --no-print-directory render-deps
 	touch $(SMAX)
+
+# headless MuJoCo frames (evaluate --render on MaMuJoCo tasks) go through EGL: Mesa's EGL
+# and its software GL from the system's packages (Debian/Ubuntu), installed where missing
+# (as root, or with sudo); MPE renders without it
+render-deps:
+	@if ldconfig -p | grep -q libEGL_mesa; then echo "Mesa EGL: present"; \
+	else echo "installing Mesa EGL (libegl1 libegl-mesa0 libgl1-mesa-dri)"; \
+	  $$([ "$$(id -u)" = 0 ] || echo sudo) apt-get install -y -q --no-install-recommends \
+	    libegl1 libegl-mesa0 libgl1-mesa-dri; fi
 
 train: $(STAMP)
 	$(BIN)/python -m plcql_ray.train

@@ -20,7 +20,7 @@ from plcql_ray.core.config import CoreConfig
 from plcql_ray.core.networks import ContinuousActors, DiscreteActors
 from plcql_ray.core.spec import AgentSpec
 from plcql_ray.envs import get_task
-from plcql_ray.envs.rollout import episode_outcomes, vector_outcomes
+from plcql_ray.envs.rollout import episode_records, vector_outcomes
 
 
 @dataclass(frozen=True)
@@ -34,9 +34,20 @@ class EvalResult:
     # tasks with a win flag (SMAX): the fraction of episodes won and its 95% Wilson CI
     win_rate: float | None = None
     win_ci: tuple[float, float] | None = None
+    lengths: tuple[int, ...] = ()  # each episode's steps, in the order of ``returns``
+    wins: tuple[bool, ...] | None = None
+    seed: int | None = None  # the evaluation's seed (worker i plays from seed + 1000 i)
+    workers: int = 1
+
+    PER_EPISODE = ("returns", "lengths", "wins")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    def summary(self) -> dict[str, Any]:
+        """The figures without the per-episode lists (a metrics row's ``eval/`` keys)."""
+        return {k: v for k, v in self.to_dict().items()
+                if k not in self.PER_EPISODE and v is not None}
 
 
 def binomial_ci(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -62,9 +73,10 @@ def build_actors(spec: AgentSpec, cfg: CoreConfig, state: dict[str, Any]) -> tor
 
 
 def actor_outcomes(task_id: str, spec: AgentSpec, cfg: CoreConfig, actor_state: dict,
-                    episodes: int, seed: int) -> tuple[list[float], list[bool] | None]:
-    """Episode returns (and win flags where the task has them) of the deterministic
-    decentralised actors (one process)."""
+                   episodes: int, seed: int
+                   ) -> tuple[list[float], list[bool] | None, list[int]]:
+    """Episode returns, win flags where the task has them (else None) and lengths of the
+    deterministic decentralised actors (one process)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one env, batch-1 inference: more threads only add overhead
     try:
@@ -73,7 +85,7 @@ def actor_outcomes(task_id: str, spec: AgentSpec, cfg: CoreConfig, actor_state: 
         torch.set_num_threads(threads)  # inline in a learner's process: leave it as it was
 
 
-def _actor_outcomes(task_id, spec, cfg, actor_state, episodes, seed) -> list[float]:
+def _actor_outcomes(task_id, spec, cfg, actor_state, episodes, seed):
     task = get_task(task_id)
     actor = build_actors(spec, cfg, actor_state)
 
@@ -92,34 +104,61 @@ def _actor_outcomes(task_id, spec, cfg, actor_state, episodes, seed) -> list[flo
             return actor(torch.as_tensor(obs), torch.as_tensor(legal)).argmax(-1).numpy()
 
         vec = task.make_vec_env(min(episodes, VECTOR_ENVS), seed=seed)
-        returns, wins, _ = vector_outcomes(vec, batch_policy, episodes, seed)
-        return returns.tolist(), wins.tolist()
+        lengths: list[int] = []
+        returns, wins, _ = vector_outcomes(vec, batch_policy, episodes, seed, lengths=lengths)
+        return returns.tolist(), wins.tolist(), lengths
     tenv = task_env(task)  # the task's shipped frozen agents play the fixed side
     try:
-        returns, wins = episode_outcomes(tenv, policy, episodes, seed)
-        return returns.tolist(), (None if wins is None else wins.tolist())
+        returns, lengths, wins = episode_records(tenv, policy, episodes, seed)
+        return returns.tolist(), (None if wins is None else wins.tolist()), lengths.tolist()
     finally:
         tenv.close()
 
 
-def evaluate(task_id: str, spec: AgentSpec, cfg: CoreConfig, actor_state: dict,
-             episodes: int, workers: int, seed: int, card=None,
-             num_cpus_per_worker: float = 1.0) -> EvalResult:
-    """Play ``episodes`` episodes over ``workers`` parallel Ray tasks (inline without Ray)."""
-    import ray
-
+def eval_parts(episodes: int, workers: int, seed: int) -> list[tuple[int, int]]:
+    """(episodes, seed) of each worker's share: worker i plays its share from
+    ``seed + 1000 i``. The split alone decides which episodes are played, so the same
+    (episodes, workers, seed) gives the same returns however the shares are run."""
     workers = max(1, min(workers, episodes))
     per = [episodes // workers + (1 if i < episodes % workers else 0) for i in range(workers)]
-    if ray.is_initialized() and workers > 1:
+    return [(m, seed + 1000 * i) for i, m in enumerate(per) if m > 0]
+
+
+def evaluate(task_id: str, spec: AgentSpec, cfg: CoreConfig, actor_state: dict,
+             episodes: int, workers: int, seed: int, card=None,
+             num_cpus_per_worker: float = 1.0, run_parts=None) -> EvalResult:
+    """Play ``episodes`` episodes over ``workers`` parallel shares: Ray tasks where Ray
+    is running, else ``run_parts(fn, [args...])`` (e.g. a process pool), else one after
+    another in this process; every way gives the same result. ``card`` (anything with
+    ``normalised_score``) turns returns into normalised scores."""
+    parts_args = [(task_id, spec, cfg, actor_state, m, s)
+                  for m, s in eval_parts(episodes, workers, seed)]
+    ray = _ray_if_running()
+    if ray is not None and len(parts_args) > 1:
         fn = ray.remote(num_cpus=num_cpus_per_worker)(actor_outcomes)
         state_ref = ray.put(actor_state)
-        refs = [fn.remote(task_id, spec, cfg, state_ref, m, seed + 1000 * i)
-                for i, m in enumerate(per) if m > 0]
-        parts = ray.get(refs)
+        parts = ray.get([fn.remote(t, sp, c, state_ref, m, s)
+                         for t, sp, c, _, m, s in parts_args])
+    elif run_parts is not None and len(parts_args) > 1:
+        parts = run_parts(actor_outcomes, parts_args)
     else:
-        parts = [actor_outcomes(task_id, spec, cfg, actor_state, episodes, seed)]
-    returns = [r for part, _ in parts for r in part]
-    wins = None if any(w is None for _, w in parts) else [w for _, ws in parts for w in ws]
+        parts = [actor_outcomes(*a) for a in parts_args]
+    return summarise(parts, card, seed, len(parts_args))
+
+
+def _ray_if_running():
+    """Ray, where it is imported and initialised (evaluating never imports it)."""
+    import sys
+
+    ray = sys.modules.get("ray")
+    return ray if ray is not None and ray.is_initialized() else None
+
+
+def summarise(parts, card, seed: int | None = None, workers: int = 1) -> EvalResult:
+    """An EvalResult from the workers' (returns, wins, lengths), in worker order."""
+    returns = [r for part in parts for r in part[0]]
+    lengths = [x for part in parts for x in part[2]]
+    wins = None if any(p[1] is None for p in parts) else [w for p in parts for w in p[1]]
     r = np.asarray(returns)
     scores = None
     if card is not None and card.normalised_score(0.0) is not None:
@@ -130,5 +169,7 @@ def evaluate(task_id: str, spec: AgentSpec, cfg: CoreConfig, actor_state: dict,
         score_std=None if scores is None else float(scores.std()),
         returns=tuple(float(x) for x in r),
         **({} if wins is None else {"win_rate": float(np.mean(wins)),
-                                    "win_ci": binomial_ci(int(np.sum(wins)), len(wins))}),
+                                    "win_ci": binomial_ci(int(np.sum(wins)), len(wins)),
+                                    "wins": tuple(bool(w) for w in wins)}),
+        lengths=tuple(int(x) for x in lengths), seed=seed, workers=workers,
     )

@@ -5,8 +5,10 @@ it connects to a running Ray cluster when there is one (RAY_ADDRESS, or ``ray st
 on this machine) and starts a local one otherwise.
 
 Writes under --output: result.json, metrics.jsonl and metrics.csv (one row per
-iteration), TensorBoard events, checkpoints/ (every --checkpoint-every updates and at
-the end, written atomically) and curves.png (score/return and E[k|s'] against updates).
+iteration), evaluations.jsonl (each evaluation's per-episode returns and lengths),
+TensorBoard events, checkpoints/ (every --checkpoint-every updates and at the end,
+written atomically, each with the policy.json that ``plcql_ray.Policy.load`` reads) and
+curves.png (score/return and E[k|s'] against updates, redrawn at every evaluation).
 """
 
 from __future__ import annotations
@@ -463,6 +465,7 @@ def restore(run: Run, resume: bool) -> None:
         else:
             print("no checkpoint to resume from; starting fresh")
     run.metrics_path.write_text("".join(json.dumps(r) + "\n" for r in run.rows))
+    _trim_evaluations(run)
     run.start = run.done
 
 
@@ -543,6 +546,7 @@ def recover_learners(run: Run, err: BaseException) -> None:
         run.done = 0
     run.rows = [r for r in run.rows if r.get("num_updates", 0) <= run.done]
     run.metrics_path.write_text("".join(json.dumps(r) + "\n" for r in run.rows))
+    _trim_evaluations(run)
     print(f"restarted at update {run.done}", file=sys.stderr, flush=True)
 
 
@@ -579,9 +583,11 @@ def train_loop(run: Run, quiet: bool = False) -> None:
             run.done += n
             row = {"num_updates": run.done, **_flat_metrics(result)}
             if run.can_eval and (run.done % eval_every == 0 or run.done >= total):
+                t_eval = time.time()
                 ev = algo.evaluate_actors()
-                row.update({f"eval/{k}": v for k, v in ev.to_dict().items()
-                            if k != "returns" and v is not None})
+                row["time/eval_s"] = time.time() - t_eval
+                row.update({f"eval/{k}": v for k, v in ev.summary().items()})
+                _keep_evaluation(run, ev)
                 last_score = (f"{ev.score_mean:.1f}" if ev.score_mean is not None
                               else f"R={ev.return_mean:.1f}")
             row["time/wall_s"] = time.time() - run.t_start
@@ -598,6 +604,10 @@ def train_loop(run: Run, quiet: bool = False) -> None:
                 f"td {row.get('losses/critic_td', float('nan')):.3g} "
                 f"pen {row.get('losses/penalty', float('nan')):.3g} "
                 f"k {row.get('par/mean_k', float('nan')):.2f} score {last_score}")
+            if "eval/return_mean" in row:  # the curves so far, at every evaluation
+                plot_curves(run.rows, run.out / "curves.png",
+                            run.card.normalised_score(0.0) is not None,
+                            run.card.returns.get("mean"))
             if run.done % ck_every == 0 or run.done >= total or run.stop_signal:
                 ck = _save_checkpoint(algo, run.out, run.done)
                 sync_outputs(run)
@@ -606,6 +616,25 @@ def train_loop(run: Run, quiet: bool = False) -> None:
     finally:
         bar.close()
         writer.close()
+
+
+EVALUATIONS = "evaluations.jsonl"  # every evaluation's per-episode returns and lengths
+
+
+def _trim_evaluations(run: Run) -> None:
+    """The evaluations up to the checkpoint the run continues from (a fresh run: none)."""
+    path = run.out / EVALUATIONS
+    keep = [r for r in runstate.read_metrics(path) if r.get("num_updates", 0) <= run.done] \
+        if run.done else []
+    path.write_text("".join(json.dumps(r) + "\n" for r in keep))
+
+
+def _keep_evaluation(run: Run, ev) -> None:
+    """One line per evaluation: its update, seed and workers, and each episode's return,
+    length (and win flag), so any figure can be recomputed and ``evaluate`` checked."""
+    rec = {"num_updates": run.done, **ev.to_dict()}
+    with (run.out / EVALUATIONS).open("a") as f:
+        f.write(json.dumps(rec) + "\n")
 
 
 def write_outputs(run: Run) -> dict[str, Any]:
@@ -738,9 +767,13 @@ def main(argv: list[str] | None = None) -> int:
         run.algo.stop()
     print(f"done: {run.done} updates in {result['wall_time_s']:.0f} s; "
           f"{_final_line(result, run.card)}")
-    print(f"outputs: {run.remote or run.out.resolve()}  (result.json, metrics.jsonl/csv, "
-          "curves.png, "
-          "checkpoints/)")
+    where = run.remote or run.out.resolve()
+    print(f"outputs: {where}  (result.json, metrics.jsonl/csv, evaluations.jsonl, "
+          "curves.png, checkpoints/)")
+    if run.can_eval:
+        print(f"next: python -m plcql_ray.evaluate {where} --episodes 100   "
+              f"(add --render {Path(str(where)).name}.gif to watch it; "
+              f"python -m plcql_ray.export {where} --format onnx to export it)")
     return 0
 
 

@@ -25,12 +25,13 @@ LAYERS = {
     "behaviour.policy": 3, "behaviour.store": 3, "behaviour.rollout": 3,
     "behaviour": 3,
     "data": 4,
-    "evaluation": 6,
+    "evaluation": 6, "render": 6,
     "algorithm": 7,
-    "ray_setup": 7,
+    "ray_setup": 7, "policy": 7,
     "runstate": 7,
     "tracking": 7, "tracking_tune": 7,
     "train": 8, "tune": 8, "bench": 8, "soak": 8, "data.__main__": 8, "experiments": 8,
+    "evaluate": 8, "export": 8,
 }
 
 

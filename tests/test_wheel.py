@@ -19,7 +19,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SCRIPTS = ("plcql-train", "plcql-tune", "plcql-experiments", "plcql-data", "plcql-bench")
+SCRIPTS = ("plcql-train", "plcql-tune", "plcql-experiments", "plcql-data", "plcql-bench",
+           "plcql-evaluate", "plcql-export")
 
 
 def _uv() -> str | None:

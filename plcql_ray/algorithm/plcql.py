@@ -354,6 +354,7 @@ class PLCQL(Algorithm):
         _ensure_ray(self.config)
         super().setup(config)
         self._last_eval = None
+        self._eval_fresh = False  # the last evaluation played the current weights
         self.updates_next_iteration: int | None = None
         splits = self.offline_data.splits(max(1, self.config.num_learners))
         # "batch" normalises the critic per call, but the actors, the PAR policy and the
@@ -394,6 +395,7 @@ class PLCQL(Algorithm):
         # of a budget) without touching the frozen config
         n = self.updates_next_iteration or self.config.updates_per_iteration
         self.updates_next_iteration = None
+        self._eval_fresh = False
         B = self.config.train_batch_size_per_learner
         results = self.learner_group.foreach_learner(
             lambda learner, n=n, B=B: learner.run_updates(n, B))
@@ -435,13 +437,42 @@ class PLCQL(Algorithm):
         cfg = self.config
         res = evaluate(cfg.dataset_card.task, cfg.agent_spec(), cfg.core_config(),
                        self.actor_state(), episodes or cfg.eval_episodes, cfg.eval_workers,
-                       seed=int(cfg.eval_seed if cfg.eval_seed is not None else cfg.seed or 0)
-                       + 100_003 * (self.iteration + 1),
+                       seed=self.eval_seed(self.iteration + 1),
                        card=cfg.dataset_card, num_cpus_per_worker=cfg.eval_num_cpus)
         self._last_eval = res
         self._last_eval_iteration = self.iteration + 1
+        self._eval_fresh = True
         self._log_eval()
         return res
+
+    def eval_seed(self, iteration: int) -> int:
+        """The seed of the evaluation after ``iteration`` train() calls: the evaluation
+        seed (default the training seed) plus a step per iteration, the same for every
+        variant and seed of a grid that shares ``eval_seed``."""
+        cfg = self.config
+        return int(cfg.eval_seed if cfg.eval_seed is not None else cfg.seed or 0) \
+            + 100_003 * iteration
+
+    @override(Checkpointable)
+    def save_to_path(self, path=None, *, state=None, filesystem=None, use_msgpack=False):
+        """RLlib's checkpoint plus ``policy.json`` (``plcql_ray.policy``): what loading the
+        actors without Ray or the dataset needs (the task, the agents' spaces, the actor
+        settings, the reference returns, this checkpoint's evaluation)."""
+        import json
+
+        path = super().save_to_path(path, state=state, filesystem=filesystem,
+                                    use_msgpack=use_msgpack)
+        from plcql_ray.policy import POLICY_FILE, policy_record
+
+        text = json.dumps(policy_record(self), indent=1, default=float) + "\n"
+        if filesystem is None:
+            from pathlib import Path
+
+            Path(path, POLICY_FILE).write_text(text)
+        else:
+            with filesystem.open_output_stream(f"{path}/{POLICY_FILE}") as f:
+                f.write(text.encode())
+        return path
 
     def _log_eval(self) -> None:
         res = self._last_eval

@@ -276,6 +276,16 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _cmd_render(args) -> int:
+    from plcql_ray import render
+
+    render.check_target(args.out)
+    frames, ret = render.replay_dataset(args.dataset, args.episode)
+    render.write(frames, args.out, args.fps)
+    print(f"episode {args.episode}: {len(frames) - 1} steps, return {ret:.2f}: {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m plcql_ray.data", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -364,6 +374,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="write into the package's weights directory (maintainers)")
     tb.add_argument("--quiet", action="store_true")
     tb.set_defaults(fn=_cmd_train_behaviour)
+
+    rd = sub.add_parser("render", help="watch one of the dataset's episodes (its logged "
+                                       "actions replayed in the environment) as a GIF/MP4")
+    rd.add_argument("dataset", help="dataset directory or URI")
+    rd.add_argument("--episode", type=int, default=0, help="episode index (default 0)")
+    rd.add_argument("--out", required=True, help="output file (.gif, or .mp4 with the "
+                                                 "[render] extra)")
+    rd.add_argument("--fps", type=int, default=10)
+    rd.set_defaults(fn=_cmd_render)
 
     r = sub.add_parser("reference", help="measure a reference return (random, medium, expert)")
     r.add_argument("--task", required=True)

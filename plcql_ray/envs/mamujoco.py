@@ -44,12 +44,19 @@ class MaMuJoCoTask(Task):
         )
         env.close()
 
-    def make_env(self, seed: int | None = None):
+    def make_env(self, seed: int | None = None, render_mode: str | None = None):
+        """``render_mode="rgb_array"``: MuJoCo's offscreen renderer; headless it needs a GL
+        back end (``MUJOCO_GL=egl``, Mesa's EGL, is set where none is chosen)."""
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
+            if render_mode is not None:
+                import os
+
+                os.environ.setdefault("MUJOCO_GL", "egl")
             from gymnasium_robotics import mamujoco_v1
 
-            return mamujoco_v1.parallel_env(**self._kwargs)
+            extra = {} if render_mode is None else {"render_mode": render_mode}
+            return mamujoco_v1.parallel_env(**self._kwargs, **extra)
 
     def state(self, env, obs: dict[str, np.ndarray]) -> np.ndarray:
         return np.asarray(env.state(), np.float32)

@@ -35,8 +35,11 @@ class MPETask(Task):
         it (tag and world store ``env.state()``)."""
         return {"reward_scale": 1.0 / self.spec.n_agents, "state_source": "obs"}
 
-    def make_env(self, seed: int | None = None):
-        return self._module.parallel_env(**self._kwargs)
+    def make_env(self, seed: int | None = None, render_mode: str | None = None):
+        """``render_mode="rgb_array"``: frames from mpe2's own renderer (pygame, off
+        screen)."""
+        extra = {} if render_mode is None else {"render_mode": render_mode}
+        return self._module.parallel_env(**self._kwargs, **extra)
 
     def package_versions(self) -> dict[str, str]:
         return {p: version(p) for p in ("mpe2", "pettingzoo", "gymnasium")}

@@ -219,18 +219,29 @@ def episode_outcomes(tenv: TaskEnv, policy: Policy, episodes: int, seed: int,
                      ) -> tuple[np.ndarray, np.ndarray | None]:
     """Team returns as ``episode_returns``, plus each episode's win flag on tasks whose
     environment reports one (``env.won``, e.g. SMAX); None elsewhere."""
+    returns, _, wins = episode_records(tenv, policy, episodes, seed, rng)
+    return returns, wins
+
+
+def episode_records(tenv: TaskEnv, policy: Policy, episodes: int, seed: int,
+                    rng: np.random.Generator | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``episode_outcomes`` with each episode's length (steps) as well: (returns,
+    lengths, wins or None)."""
     rng = np.random.default_rng(seed) if rng is None else rng
-    returns, wins = [], []
+    returns, lengths, wins = [], [], []
     for i in range(episodes):
         ep = run_episode(tenv, policy, rng, seed=seed if i == 0 else None, record=False)
         returns.append(float(ep["reward"].sum()))
+        lengths.append(len(ep["reward"]))
         wins.append(getattr(tenv.env, "won", None))
     has = all(w is not None for w in wins)
-    return np.array(returns), (np.array(wins, dtype=bool) if has else None)
+    return (np.array(returns), np.array(lengths, np.int64),
+            np.array(wins, dtype=bool) if has else None)
 
 
 def vector_outcomes(vec, policy, episodes: int, seed: int,
-                    rng: np.random.Generator | None = None
+                    rng: np.random.Generator | None = None, lengths: list | None = None
                     ) -> tuple[np.ndarray, np.ndarray, int]:
     """Returns and win flags of ``episodes`` episodes played ``vec.num_envs`` at a time on
     a vectorised env (``task.make_vec_env``, e.g. ``SMAXVecEnv``: ``reset(seed)`` ->
@@ -240,24 +251,30 @@ def vector_outcomes(vec, policy, episodes: int, seed: int,
     ``policy(obs (B, n, O), avail (B, n, K), rng) -> (B, n)`` actions. Each env plays a
     fixed share of the episodes (so short battles are not over-represented); envs that
     have played theirs keep stepping, unrecorded, until all are done. Returns
-    (returns, wins, env steps taken).
+    (returns, wins, env steps taken); ``lengths``, a list, receives each recorded
+    episode's length in the same order.
     """
     B = vec.num_envs
     rng = np.random.default_rng(seed) if rng is None else rng
     quota = np.array([episodes // B + (1 if i < episodes % B else 0) for i in range(B)])
-    per_env: list[list[tuple[float, bool]]] = [[] for _ in range(B)]
+    per_env: list[list[tuple[float, bool, int]]] = [[] for _ in range(B)]
     o, _, av = vec.reset(seed)
     ret = np.zeros(B)
+    length = np.zeros(B, np.int64)
     steps = 0
     while any(len(per_env[i]) < quota[i] for i in range(B)):
         o, _, av, r, term, trunc, won = vec.step(policy(o, av, rng))
         steps += B
         ret += r
+        length += 1
         for i in np.flatnonzero(term | trunc):
             if len(per_env[i]) < quota[i]:
-                per_env[i].append((float(ret[i]), bool(won[i])))
+                per_env[i].append((float(ret[i]), bool(won[i]), int(length[i])))
             ret[i] = 0.0
+            length[i] = 0
     rows = [x for env_rows in per_env for x in env_rows]
+    if lengths is not None:
+        lengths.extend(x[2] for x in rows)
     return (np.array([x[0] for x in rows]), np.array([x[1] for x in rows], bool), steps)
 
 

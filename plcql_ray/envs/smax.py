@@ -104,8 +104,9 @@ class SMAXParallelEnv:
     """A PettingZoo-style parallel env over JaxMARL's ``HeuristicEnemySMAX`` (no
     auto-reset: the terminal step is returned as such)."""
 
-    def __init__(self, map_name: str, max_steps: int = 100):
+    def __init__(self, map_name: str, max_steps: int = 100, render_mode: str | None = None):
         jax, jnp = _import_jax()
+        self.render_mode = render_mode
         make, map_name_to_scenario = _jaxmarl()
 
         self._jax, self._jnp = jax, jnp
@@ -181,6 +182,49 @@ class SMAXParallelEnv:
                 {a: terminated for a in self.possible_agents},
                 {a: truncated for a in self.possible_agents},
                 {a: dict(info) for a in self.possible_agents})
+
+    FRAME = 480  # rendered frame size (pixels, square)
+
+    def render(self) -> np.ndarray | None:
+        """A plain drawing of the battle (``render_mode="rgb_array"``), the middle half
+        of the map: allies blue, enemies red, each unit a disc sized by its type with a
+        health bar; dead units grey crosses. (H, W, 3) uint8."""
+        if self.render_mode != "rgb_array" or self._state is None:
+            return None
+        from PIL import Image, ImageDraw
+
+        st = self._state.state
+        pos = np.asarray(st.unit_positions, float)
+        alive = np.asarray(st.unit_alive, bool)
+        health = np.asarray(st.unit_health, float)
+        types = np.asarray(st.unit_types, int)
+        max_health = np.asarray(self._env._env.unit_type_health, float)[types]
+        radius = np.asarray(self._env._env.unit_type_radiuses, float)[types]
+        W, H = float(self._env._env.map_width), float(self._env._env.map_height)
+        size = self.FRAME
+        img = Image.new("RGB", (size, size), (245, 242, 232))
+        draw = ImageDraw.Draw(img)
+
+        # the middle half of the map, where the battles are fought
+        x0, y0, w, h = W / 4, H / 4, W / 2, H / 2
+
+        def px(x, y):
+            return (x - x0) / w * size, size - (y - y0) / h * size
+
+        for i in range(len(pos)):
+            x, y = px(*pos[i])
+            r = max(4.0, radius[i] / w * size)
+            colour = (40, 90, 200) if i < self.num_allies else (200, 50, 40)
+            if not alive[i]:
+                draw.line((x - r, y - r, x + r, y + r), fill=(150, 150, 150), width=2)
+                draw.line((x - r, y + r, x + r, y - r), fill=(150, 150, 150), width=2)
+                continue
+            draw.ellipse((x - r, y - r, x + r, y + r), fill=colour)
+            frac = float(np.clip(health[i] / max(max_health[i], 1e-6), 0, 1))
+            draw.rectangle((x - r, y - r - 6, x + r, y - r - 3), fill=(200, 200, 200))
+            draw.rectangle((x - r, y - r - 6, x - r + 2 * r * frac, y - r - 3),
+                           fill=(60, 170, 60))
+        return np.asarray(img)
 
     def close(self) -> None:
         self._state = None
@@ -299,8 +343,10 @@ class SMAXTask(Task):
         )
         env.close()
 
-    def make_env(self, seed: int | None = None) -> SMAXParallelEnv:
-        return SMAXParallelEnv(self.map_name, self.max_steps)
+    def make_env(self, seed: int | None = None, render_mode: str | None = None
+                 ) -> SMAXParallelEnv:
+        """``render_mode="rgb_array"``: a plain drawing of the units (``render``)."""
+        return SMAXParallelEnv(self.map_name, self.max_steps, render_mode)
 
     def make_vec_env(self, num_envs: int, seed: int = 0) -> SMAXVecEnv:
         """``num_envs`` battles stepped together (evaluation, behaviour training)."""

@@ -69,8 +69,10 @@ class Task:
 
     spec: TaskSpec
 
-    def make_env(self, seed: int | None = None):
-        """A fresh PettingZoo ParallelEnv (not yet reset)."""
+    def make_env(self, seed: int | None = None, render_mode: str | None = None):
+        """A fresh PettingZoo ParallelEnv (not yet reset); ``render_mode="rgb_array"``
+        where the task can draw its frames (``render()`` then returns an (H, W, 3)
+        uint8 array)."""
         raise NotImplementedError
 
     def state(self, env, obs: dict[str, np.ndarray]) -> np.ndarray:
