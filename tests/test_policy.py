@@ -127,6 +127,23 @@ def test_policy_loads_and_acts_without_ray(spread_run):
         assert got["checkpoint"].endswith(ck) and got["task"] == "mpe/spread"
 
 
+def test_the_readmes_policy_example_runs(spread_run):
+    """The README's "Using a trained policy" Python lines as written (the path pointed at
+    the run trained here, the observations an environment's)."""
+    import re
+
+    readme = (ROOT / "README.md").read_text()
+    (code,) = [b for b in re.findall(r"```python\n(.*?)```", readme, re.S)
+               if "Policy.load" in b]
+    code = code.replace('"results/run1"', repr(str(spread_run[0])))
+    setup = ("from plcql_ray.envs import get_task\n"
+             "observations, _ = get_task('mpe/spread').make_env().reset(seed=0)\n")
+    scope: dict = {}
+    exec(setup + code, scope)
+    assert sorted(scope["actions"]) == ["agent_0", "agent_1", "agent_2"]
+    assert all(a.shape == (5,) for a in scope["actions"].values())
+
+
 def test_act_checks_its_input_and_batches(spread_run):
     from plcql_ray import Policy
     from plcql_ray.policy import PolicyInputError

@@ -166,7 +166,7 @@ def test_the_python_example_runs_on_two_cpus(spread_dataset, tmp_path):
     """The README's Python example as written (the dataset line pointed at a small
     dataset): two learners on a 2-CPU machine, no Ray running; it used to wait for good
     for a CPU the learners held."""
-    (code,) = _blocks("python")
+    (code,) = [b for b in _blocks("python") if "build_algo()" in b]
     lines = code.splitlines()
     at = [i for i, ln in enumerate(lines) if ln.startswith("path = ")]
     assert len(at) == 1

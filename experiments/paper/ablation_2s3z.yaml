@@ -1,6 +1,7 @@
 # The 2s3z column of the paper's Table 1 (ablation) on SMAX 2s3z medium (extra [smax]):
-# PLCQL, fixed k = 1, k = n, w = 1 and the sign-aware bandit reward, five seeds, the
-# `small` protocol; the measure is the win rate. CFCQL's discrete training settings.
+# PLCQL, fixed k = 1, k = n, w = 1 and the sign-aware and coverage-priced bandit rewards,
+# five seeds, the `small` protocol; the measure is the win rate. CFCQL's discrete training
+# settings.
 name: ablation_2s3z
 protocol: small
 seeds: [0, 1, 2, 3, 4]
@@ -14,3 +15,4 @@ variants:
   k-n: {variant: k-n}
   w1: {variant: plcql-w1}
   plcql-sign-aware: {variant: plcql, bandit_reward: sign-aware}
+  plcql-coverage-priced: {variant: plcql, bandit_reward: coverage-priced}
