@@ -246,6 +246,10 @@ def test_evaluate_renders_an_mpe_episode(spread_run, tmp_path):
 
 
 def test_evaluate_renders_a_mamujoco_episode_headless(cheetah_run, tmp_path):
+    import ctypes.util
+
+    if ctypes.util.find_library("EGL") is None:
+        pytest.skip("no EGL library for headless MuJoCo frames: make render-deps")
     gif = tmp_path / "cheetah.gif"
     r = _py("plcql_ray.evaluate", cheetah_run, "--episodes", 1, "--render", gif,
             "--render-steps", 30)

@@ -3,10 +3,11 @@
 Reads only what the runs wrote (Tune's per-trial ``result.json`` and the runner's
 ``experiment.json``); no number is typed in. Per cell (task, quality, variant label):
 the run score over seeds as mean ± standard deviation and a 95% percentile-bootstrap CI
-of the mean, the last evaluation alone beside it, and the compute the cell used. Across
-tasks: each variant's IQM with a 95% stratified-bootstrap CI (``stats``). Pictures: per
-task, the evaluation curves (mean and 95% CI over seeds, one line per variant) and the
-PAR policy's ``E[k | s']`` for the variants that learn k.
+of the mean (the seeds' range below ``stats.MIN_CI_SEEDS`` seeds, said so), the last
+evaluation alone beside it, and the compute the cell used. Across tasks: each variant's
+IQM with a 95% stratified-bootstrap CI (``stats``). Pictures: per task, the evaluation
+curves (mean and the same interval over seeds, one line per variant) and the PAR
+policy's ``E[k | s']`` for the variants that learn k.
 """
 
 from __future__ import annotations
@@ -261,13 +262,13 @@ def summarise(records: list[RunRecord], cells: list[Cell], last: int) -> list[di
         done = [r for r in runs if r.finished and r.evals]
         scores = [r.score(last) for r in done]
         lasts = [r.last_eval for r in done]
-        m, lo, hi = stats.bootstrap_mean_ci(scores) if scores else (math.nan,) * 3
+        m, lo, hi, interval = stats.seed_interval(scores)
         rows.append({
             "task": key[0], "quality": key[1], "variant": key[2],
             "seeds_done": len(done), "seeds": expected[key],
             "metric": done[0].metric if done else "",
             "score_mean": m, "score_std": float(np.std(scores, ddof=1)) if len(scores) > 1
-            else math.nan, "ci_low": lo, "ci_high": hi,
+            else math.nan, "ci_low": lo, "ci_high": hi, "interval": interval,
             "last_mean": float(np.mean(lasts)) if lasts else math.nan,
             "seed_scores": " ".join(
                 f"{s:.{2 if done and done[0].metric == 'win_rate' else 1}f}" for s in scores),
@@ -307,7 +308,8 @@ def aggregate(rows_runs: dict[str, list[list[float]]]) -> list[dict[str, Any]]:
 
 
 def _curve_band(runs: list[list[tuple[float, float]]]):
-    """Updates, mean and 95% bootstrap CI over runs at the updates every run reached."""
+    """Updates, mean and interval over runs at the updates every run reached (95%
+    bootstrap CI from ``stats.MIN_CI_SEEDS`` runs, else their range)."""
     if not runs:
         return None
     common = sorted(set.intersection(*[{u for u, _ in r} for r in runs]))
@@ -316,7 +318,7 @@ def _curve_band(runs: list[list[tuple[float, float]]]):
     xs, ms, los, his = [], [], [], []
     for u in common:
         vals = [dict(r)[u] for r in runs]
-        m, lo, hi = stats.bootstrap_mean_ci(vals, reps=500)
+        m, lo, hi, _ = stats.seed_interval(vals, reps=500)
         xs.append(u), ms.append(m), los.append(lo), his.append(hi)
     return np.array(xs), np.array(ms), np.array(los), np.array(his)
 
@@ -346,7 +348,8 @@ def plot_task(records: list[RunRecord], labels: list[str], path: Path, title: st
     a1.set_xlabel("critic updates")
     a1.set_ylabel({"score": "normalised score", "win_rate": "win rate"}.get(
         metric, "episode return"))
-    a1.set_title(f"{title}\nevaluation, mean and 95% CI over seeds")
+    a1.set_title(f"{title}\nevaluation, mean and 95% CI over seeds (range below "
+                 f"{stats.MIN_CI_SEEDS})")
     a1.legend(fontsize=7, loc="best")
     a2.set_xlabel("critic updates")
     a2.set_ylabel("E[k | s']")
@@ -453,8 +456,11 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
               f"the mean of its last {last} evaluations (on SMAX maps: the win rate, the "
               "fraction of evaluation battles won, SMAC's measure); 'last' is the final "
               "evaluation alone"),
-             "- statistics: mean ± standard deviation over seeds; 95% percentile-bootstrap CI "
-             "of the mean over seeds (2,000 resamples); across tasks the IQM and the mean "
+             "- statistics: mean ± standard deviation over seeds; from "
+             f"{stats.MIN_CI_SEEDS} seeds a 95% percentile-bootstrap CI of the mean over "
+             "seeds (2,000 resamples), with fewer the seeds' range [min, max] (marked "
+             "'range'; a bootstrap of 3 values is their range, not a 95% interval); across "
+             "tasks the IQM and the mean "
              "with 95% stratified-bootstrap CIs (rliable's definitions, "
              "`plcql_ray/experiments/stats.py`)", ""]
     lines += ["## Datasets", "", "| task | quality | path | SHA-256 of shard checksums | "
@@ -465,7 +471,7 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
         lines.append(f"| {t} | {q} | `{Path(path).name}` | `{dataset_digest(path) or '?'}` | "
                      + (f"`{content}` |" if content else "— (card predates it) |"))
     lines += ["", "## Per task", "",
-              "| task | quality | variant | seeds | score mean ± std | 95% CI | last | "
+              "| task | quality | variant | seeds | score mean ± std | 95% CI or range | last | "
               "per-seed scores | CPU-h | GPU-h | status |",
               "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -473,6 +479,7 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
         lines.append(
             f"| {r['task']} | {r['quality']} | {r['variant']} | {r['seeds_done']}/{r['seeds']} "
             f"| {_fmt(r['score_mean'], nd)} ± {_fmt(r['score_std'], nd)} | "
+            f"{'range ' if r['interval'] == 'range' else ''}"
             f"[{_fmt(r['ci_low'], nd)}, {_fmt(r['ci_high'], nd)}] | {_fmt(r['last_mean'], nd)} | "
             f"{r['seed_scores'] or '—'} | {r['cpu_hours']:.2f} | {r['gpu_hours']:.2f} | "
             f"{r['status']} |")
@@ -573,7 +580,7 @@ def _not_run_line(meta: dict[str, Any], cells: list[Cell]) -> list[str]:
 
 def per_kind(records: list[RunRecord], cells: list[Cell]) -> list[dict[str, Any]]:
     """The PAR testbed's final exact value and E[k | s'] per state kind, per (task,
-    quality, label): mean and 95% bootstrap CI over finished seeds."""
+    quality, label): mean and interval over finished seeds (``stats.seed_interval``)."""
     order = list(dict.fromkeys((c.task, c.quality, c.label) for c in cells))
     out = []
     for key in order:
@@ -587,7 +594,7 @@ def per_kind(records: list[RunRecord], cells: list[Cell]) -> list[dict[str, Any]
                                "seeds": len(runs), "kinds": {}}
         for kind in kinds:
             vals = [r.final[f"value/{kind}"] for r in runs]
-            m, lo, hi = stats.bootstrap_mean_ci(vals)
+            m, lo, hi, row["interval"] = stats.seed_interval(vals)
             ks = [r.final[f"par/expected_k_{kind}"] for r in runs
                   if f"par/expected_k_{kind}" in r.final]
             rates = []  # P(agent i replaced) in the kind's risky state, mean over seeds
@@ -608,21 +615,23 @@ def _per_kind_lines(records: list[RunRecord], cells: list[Cell]) -> list[str]:
     kinds = [k for k in rows[0]["kinds"] if k != "mean"]
     lines = ["", "## Per state kind (exact values at the end of training)", "",
              "The actors' exact return per kind of episode (the testbed's evaluation has no "
-             "noise: the episode is deterministic given its kind) with its 95% bootstrap CI "
-             "over seeds, and the PAR policy's E[k | s'] in that kind's risky state (the "
+             "noise: the episode is deterministic given its kind) with its interval over "
+             f"seeds (a 95% bootstrap CI from {stats.MIN_CI_SEEDS} seeds, else the range, "
+             "marked), and the PAR policy's E[k | s'] in that kind's risky state (the "
              "fixed variants' own k).", "",
              "| task | variant | seeds | " + " | ".join(
                  f"{k} value | E[k \\| {k}]" for k in kinds) + " | mean value |",
              "|---|---|---|" + "---|---|" * len(kinds) + "---|"]
     for r in rows:
         cellv = []
+        tag = "range " if r.get("interval") == "range" else ""
         for k in kinds:
             v = r["kinds"][k]
-            cellv.append(f"{v['mean']:.3f} [{v['low']:.3f}, {v['high']:.3f}] | "
+            cellv.append(f"{v['mean']:.3f} {tag}[{v['low']:.3f}, {v['high']:.3f}] | "
                          f"{_fmt(v['expected_k'], 2)}")
         mv = r["kinds"].get("mean")
         lines.append(f"| {r['task']} | {r['variant']} | {r['seeds']} | " + " | ".join(cellv)
-                     + (f" | {mv['mean']:.3f} [{mv['low']:.3f}, {mv['high']:.3f}] |"
+                     + (f" | {mv['mean']:.3f} {tag}[{mv['low']:.3f}, {mv['high']:.3f}] |"
                         if mv else " | — |"))
     if any(r["kinds"][k]["replaced"] for r in rows for k in kinds):
         lines += ["", "Which agents the target replaces: P(agent i is replaced) in each "

@@ -64,6 +64,25 @@ def bootstrap_mean_ci(scores: Sequence[float], reps: int = 2000, confidence: flo
                                    confidence=confidence, seed=seed)
 
 
+MIN_CI_SEEDS = 5  # below this many seeds a cell's interval is the seeds' range
+
+
+def seed_interval(scores: Sequence[float], reps: int = 2000, seed: int = 0
+                  ) -> tuple[float, float, float, str]:
+    """(mean, low, high, what the interval is) of one cell over seeds: the 95% percentile
+    bootstrap interval of the mean from ``MIN_CI_SEEDS`` seeds on ("95% CI"), else the
+    seeds' own [min, max] ("range"). With 3 seeds the bootstrap's percentiles are the
+    extreme seeds anyway; calling that a 95% interval would claim what 3 values cannot
+    show."""
+    x = [float(v) for v in scores]
+    if not x:
+        return float("nan"), float("nan"), float("nan"), "range"
+    if len(x) < MIN_CI_SEEDS:
+        return float(np.mean(x)), min(x), max(x), "range"
+    m, lo, hi = bootstrap_mean_ci(x, reps=reps, seed=seed)
+    return m, lo, hi, "95% CI"
+
+
 def binomial_ci(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
     """Wilson score interval of a success rate (e.g. a win rate over episodes); the one
     evaluation reports with."""

@@ -58,3 +58,8 @@ def test_report_of_a_partial_grid_names_no_machine_path(tmp_path, monkeypatch, r
     assert done["status"] == "done" and done["seeds_done"] == "1"
     assert float(done["cpu_hours"]) == pytest.approx(36.0 * len(rows) / 3600)
     assert missing["status"] == "not run" and missing["seeds_done"] == "0"
+    # one seed: its interval is the range (a point), and the table says so
+    assert done["interval"] == "range"
+    assert float(done["ci_low"]) == float(done["ci_high"]) == pytest.approx(want)
+    assert f"range [{want:.1f}, {want:.1f}]" in md
+    assert "with fewer the seeds' range [min, max]" in md

@@ -58,3 +58,13 @@ def test_wilson_interval_against_hand_values():
 def test_empty_inputs_are_nan_not_errors():
     assert math.isnan(stats.iqm([]))
     assert all(math.isnan(x) for x in stats.stratified_bootstrap_ci([[], []]))
+
+
+def test_below_five_seeds_the_interval_is_the_range_and_says_so():
+    assert stats.seed_interval([3.0, 1.0, 2.0]) == (2.0, 1.0, 3.0, "range")
+    assert stats.seed_interval([4.0]) == (4.0, 4.0, 4.0, "range")
+    m, lo, hi, what = stats.seed_interval([0.0, 1.0, 2.0, 3.0, 10.0])
+    assert what == "95% CI" and m == 3.2
+    # a bootstrap interval of the mean: inside the seeds' range, narrower than it
+    assert 0.0 <= lo < m < hi <= 10.0 and hi - lo < 10.0
+    assert all(math.isnan(x) for x in stats.seed_interval([])[:3])
