@@ -244,15 +244,19 @@ def _fmt(x: float, nd: int = 1) -> str:
     return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
 
 
-def summarise(records: list[RunRecord], cells: list[Cell], last: int) -> list[dict[str, Any]]:
-    """One row per (task, quality, label) in the experiment's order."""
-    by: dict[tuple[str, str, str], list[RunRecord]] = defaultdict(list)
+def summarise(records: list[RunRecord], cells: list[Cell], last: int,
+              roles: dict[int, str] | None = None) -> list[dict[str, Any]]:
+    """One row per (task, quality, label) in the experiment's order; with seed ``roles``
+    (seed -> "chose"/"confirm") one per role as well, the seeds that chose a setting
+    apart from the fresh ones that confirm it."""
+    roles = roles or {}
+    by: dict[tuple[str, str, str, str], list[RunRecord]] = defaultdict(list)
     for r in records:
-        by[(r.cell.task, r.cell.quality, r.cell.label)].append(r)
-    order: list[tuple[str, str, str]] = []
-    expected: dict[tuple[str, str, str], int] = defaultdict(int)
+        by[(r.cell.task, r.cell.quality, r.cell.label, roles.get(r.cell.seed, ""))].append(r)
+    order: list[tuple[str, str, str, str]] = []
+    expected: dict[tuple[str, str, str, str], int] = defaultdict(int)
     for c in cells:
-        key = (c.task, c.quality, c.label)
+        key = (c.task, c.quality, c.label, roles.get(c.seed, ""))
         if key not in expected:
             order.append(key)
         expected[key] += 1
@@ -264,7 +268,7 @@ def summarise(records: list[RunRecord], cells: list[Cell], last: int) -> list[di
         lasts = [r.last_eval for r in done]
         m, lo, hi, interval = stats.seed_interval(scores)
         rows.append({
-            "task": key[0], "quality": key[1], "variant": key[2],
+            "task": key[0], "quality": key[1], "variant": key[2], "seed_role": key[3],
             "seeds_done": len(done), "seeds": expected[key],
             "metric": done[0].metric if done else "",
             "score_mean": m, "score_std": float(np.std(scores, ddof=1)) if len(scores) > 1
@@ -410,7 +414,8 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
     write_records(sorted((r for r in records if r.finished and r.cell.name in order),
                          key=lambda r: order[r.cell.name]), d / TRIALS_FILE)
     last = cells[0].trial["last_evals"] if cells else 3
-    rows = summarise(records, cells, last)
+    roles = {int(k): v for k, v in (meta.get("seed_roles") or {}).items()}
+    rows = summarise(records, cells, last, roles)
 
     labels = list(dict.fromkeys(c.label for c in cells))
     tasks = list(dict.fromkeys((c.task, c.quality) for c in cells))
@@ -443,6 +448,7 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
              "- made by: " + ", ".join(_commands(meta, parts, shown))
              + f" then `python -m plcql_ray.experiments report {shown}`",
              *_not_run_line(meta, cells),
+             *_roles_line(roles),
              f"- machine: {meta.get('machine', platform.processor() or platform.machine())}",
              *_adopted_line(parts, records),
              (f"- evaluation: the deterministic actors' exact value every "
@@ -477,7 +483,8 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
     for r in rows:
         nd = 2 if r["metric"] == "win_rate" else 1  # win rates are fractions
         lines.append(
-            f"| {r['task']} | {r['quality']} | {r['variant']} | {r['seeds_done']}/{r['seeds']} "
+            f"| {r['task']} | {r['quality']} | {r['variant']} | {r['seeds_done']}/{r['seeds']}"
+            f"{' ' + r['seed_role'] if r['seed_role'] else ''} "
             f"| {_fmt(r['score_mean'], nd)} ± {_fmt(r['score_std'], nd)} | "
             f"{'range ' if r['interval'] == 'range' else ''}"
             f"[{_fmt(r['ci_low'], nd)}, {_fmt(r['ci_high'], nd)}] | {_fmt(r['last_mean'], nd)} | "
@@ -555,6 +562,32 @@ def _adopted_line(parts: list[dict[str, Any]], records: list[RunRecord]) -> list
                      "not rerun (their settings and their dataset's decoded values equal "
                      "this grid's), run on: " + ("; ".join(machines) or "not recorded"))
     return lines
+
+
+def _ranges(seeds: list[int]) -> str:
+    """0, 1, 2, 5 -> "0-2, 5"."""
+    out, run = [], []
+    for s in sorted(seeds):
+        if run and s == run[-1] + 1:
+            run.append(s)
+            continue
+        if run:
+            out.append(f"{run[0]}-{run[-1]}" if len(run) > 1 else str(run[0]))
+        run = [s]
+    if run:
+        out.append(f"{run[0]}-{run[-1]}" if len(run) > 1 else str(run[0]))
+    return ", ".join(out)
+
+
+def _roles_line(roles: dict[int, str]) -> list[str]:
+    if not roles:
+        return []
+    chose = [s for s, r in roles.items() if r == "chose"]
+    confirm = [s for s, r in roles.items() if r == "confirm"]
+    return [f"- seeds: the settings were chosen on seeds {_ranges(chose) or '(elsewhere)'} "
+            f"(rows marked 'chose'); seeds {_ranges(confirm)} are fresh and confirm them "
+            "(rows marked 'confirm'): a chosen setting's figure is its confirm row, not "
+            "the seeds that chose it"]
 
 
 def _scale_override(meta: dict[str, Any], cells: list[Cell]) -> str:

@@ -337,6 +337,9 @@ def run_experiment(exp: Experiment, out: Path | Output, *, address: str | None =
         # the cells of every part, in the file's order
         "cells": [c.to_dict() for c in file_cells if c.name in ran],
         "file_cells": [c.name for c in file_cells],  # what the report names as not run
+        # which seeds chose the file's settings and which confirm them (report rows each)
+        "seed_roles": {**before.get("seed_roles", {}),
+                       **{str(k): v for k, v in exp.seed_roles.items()}},
         "parts": parts}, indent=1))
     output.push_top([f"{p['dir']}/{TRIALS_FILE}" for p in adopted_part])
     if not todo:

@@ -155,6 +155,8 @@ class Experiment:
     trial: dict[str, Any]
     cells: list[Cell]
     track: Tracking = field(default_factory=Tracking)  # MLflow / W&B (``track:``)
+    # seed -> "chose" or "confirm" (``seeds: {chose: [...], confirm: [...]}``); empty: one set
+    seed_roles: dict[int, str] = field(default_factory=dict)
 
     def describe(self) -> str:
         return (f"experiment {self.name!r} ({self.path}): {len(self.tasks)} task(s) x "
@@ -198,13 +200,7 @@ def load_experiment(path: str | Path, protocol: str | None = None) -> Experiment
         raise ConfigError(f"{where}: protocol: expected one of {sorted(PROTOCOLS)}, "
                           f"found {proto_name!r}")
     protocol = PROTOCOLS[proto_name]
-    seeds = y.get("seeds", [0])
-    if (not isinstance(seeds, list) or not seeds
-            or not all(isinstance(s, int) and s >= 0 for s in seeds)):
-        raise ConfigError(f"{where}: seeds: expected a non-empty list of integers >= 0, "
-                          f"found {seeds!r}")
-    if len(set(seeds)) != len(seeds):
-        raise ConfigError(f"{where}: seeds: {seeds} repeats a seed")
+    seeds, seed_roles = _seeds(y.get("seeds", [0]), where)
     tasks = []
     task_training: dict[tuple[str, str], dict[str, Any]] = {}
     task_datasets: dict[tuple[str, str], str] = {}
@@ -266,7 +262,40 @@ def load_experiment(path: str | Path, protocol: str | None = None) -> Experiment
     return Experiment(name=str(y.get("name", path.stem)), path=where, protocol=protocol,
                       seeds=list(seeds), tasks=tasks, variants=variants, training=training,
                       trial=trial, cells=cells, track=Tracking.of(y.get("track"),
-                                                                   f"{where}: track"))
+                                                                   f"{where}: track"),
+                      seed_roles=seed_roles)
+
+
+SEED_ROLES = ("chose", "confirm")
+
+
+def _seeds(value: Any, where: str) -> tuple[list[int], dict[int, str]]:
+    """``seeds``: a list, or ``{chose: [...], confirm: [...]}``: the seeds a setting was
+    chosen on and the fresh ones that confirm it (the report gives each its own rows).
+    Returns every seed (chose first) and each seed's role (empty for a plain list)."""
+    roles: dict[int, str] = {}
+    if isinstance(value, dict):
+        bad = sorted(set(value) - set(SEED_ROLES))
+        if bad or not value.get("confirm"):
+            raise ConfigError(f"{where}: seeds: a mapping needs 'confirm' (and may have "
+                              f"'chose'), found keys {sorted(value)}")
+        for role in SEED_ROLES:
+            for s_ in value.get(role) or []:
+                if s_ in roles:
+                    raise ConfigError(f"{where}: seeds: seed {s_} is in both 'chose' and "
+                                      "'confirm' (a confirming seed must be fresh)")
+                roles[s_] = role
+        seeds = list(roles)
+    else:
+        seeds = value
+    if (not isinstance(seeds, list) or not seeds
+            or not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0
+                       for x in seeds)):
+        raise ConfigError(f"{where}: seeds: expected a non-empty list of integers >= 0 (or "
+                          f"{{chose: [...], confirm: [...]}}), found {value!r}")
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"{where}: seeds: {seeds} repeats a seed")
+    return seeds, roles
 
 
 FILTER_KEYS = {"task": "task", "quality": "quality", "variant": "label", "seed": "seed"}

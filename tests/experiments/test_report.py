@@ -63,3 +63,20 @@ def test_report_of_a_partial_grid_names_no_machine_path(tmp_path, monkeypatch, r
     assert float(done["ci_low"]) == float(done["ci_high"]) == pytest.approx(want)
     assert f"range [{want:.1f}, {want:.1f}]" in md
     assert "with fewer the seeds' range [min, max]" in md
+
+
+
+def test_confirming_seeds_get_rows_of_their_own(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cells, rows = _grid(tmp_path / "out")
+    meta_file = tmp_path / "out" / GRID_FILE
+    meta = json.loads(meta_file.read_text())
+    meta["seed_roles"] = {"0": "confirm"}
+    meta_file.write_text(json.dumps(meta))
+    md = write_report("out").read_text()
+    with open(tmp_path / "out" / "results.csv") as fh:
+        table = {r["variant"]: r for r in csv.DictReader(fh)}
+    assert table[cells[0].label]["seed_role"] == "confirm"
+    assert f"| {cells[0].label} | 1/1 confirm |" in md
+    assert "seeds 0 are fresh and confirm them" in md
+    assert "a chosen setting's figure is its confirm row" in md

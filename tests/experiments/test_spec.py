@@ -116,6 +116,9 @@ BASE = {"name": "t", "seeds": [0], "tasks": [{"task": "mpe/spread", "quality": "
     ({"protocol": "huge"}, r"protocol: expected one of"),
     ({"seeds": [0, 0]}, r"seeds: \[0, 0\] repeats a seed"),
     ({"seeds": "0"}, r"seeds: expected a non-empty list"),
+    ({"seeds": {"chose": [0, 1]}}, r"seeds: a mapping needs 'confirm'"),
+    ({"seeds": {"chose": [0], "confirm": [0, 1]}}, r"seed 0 is in both 'chose' and 'confirm'"),
+    ({"seeds": {"confirm": [1], "chosen": [0]}}, r"found keys \['chosen', 'confirm'\]"),
     ({"tasks": [{"task": "mpe/nope", "quality": "random"}]}, r"tasks\[0\]\.task: unknown task"),
     ({"tasks": [{"task": "mpe/spread"}]}, r"tasks\[0\]: expected"),
     ({"variants": {"x": {"alhpa": 1}}}, r"variants\.x: unknown PLCQL field"),
@@ -131,3 +134,14 @@ def test_bad_files_are_refused_with_the_key(tmp_path, change, message):
     with pytest.raises(ConfigError, match=message) as e:
         load_experiment(f)
     assert str(f) in str(e.value)
+
+
+def test_seeds_can_say_which_chose_a_setting_and_which_confirm_it(tmp_path):
+    f = tmp_path / "exp.yaml"
+    f.write_text(yaml.safe_dump({**BASE, "seeds": {"chose": [0, 1], "confirm": [10, 11]}}))
+    exp = load_experiment(f)
+    assert exp.seeds == [0, 1, 10, 11]
+    assert exp.seed_roles == {0: "chose", 1: "chose", 10: "confirm", 11: "confirm"}
+    assert [c.seed for c in exp.cells] == [0, 1, 10, 11]  # seed-major, as ever
+    # a plain list: one set of seeds, no roles
+    assert load_experiment(ROOT / "experiments" / "smoke.yaml").seed_roles == {}
