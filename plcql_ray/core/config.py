@@ -141,7 +141,7 @@ class CoreConfig:
     @property
     def par_warmup_updates(self) -> int:
         """``par_warmup`` resolved: 0 for the paper's reward forms, 750 for coverage-priced
-        (the best of 0, 500, 750 and 1,000 on the PAR testbed, docs/par-testbed.md)."""
+        (chosen on the PAR testbed; docs/par-testbed.md gives it on fresh seeds too)."""
         if self.par_warmup is not None:
             return int(self.par_warmup)
         return 750 if self.bandit_reward == "coverage-priced" else 0

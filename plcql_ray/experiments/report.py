@@ -517,7 +517,7 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
                          f"{_fmt(g['eval_return'], 2)} | {_fmt(g['td'], 3)} | "
                          f"{_fmt(g['penalty'], 3)} | {_fmt(g['penalty_share'], 2)} | "
                          f"{_fmt(g['saturation'], 3)} |")
-    lines += _per_kind_lines(records, cells)
+    lines += _per_kind_lines(records, cells, roles)
     if failures(records):
         lines += ["", "## Failed trials", "", "| trial | iterations | cause |", "|---|---|---|"]
         lines += [f"| {r.cell.name} | {r.iterations}/{r.target_iterations} | "
@@ -611,20 +611,26 @@ def _not_run_line(meta: dict[str, Any], cells: list[Cell]) -> list[str]:
             "`--resume` with the file, or with an `--only` naming them, adds them here"]
 
 
-def per_kind(records: list[RunRecord], cells: list[Cell]) -> list[dict[str, Any]]:
+def per_kind(records: list[RunRecord], cells: list[Cell],
+             roles: dict[int, str] | None = None) -> list[dict[str, Any]]:
     """The PAR testbed's final exact value and E[k | s'] per state kind, per (task,
-    quality, label): mean and interval over finished seeds (``stats.seed_interval``)."""
-    order = list(dict.fromkeys((c.task, c.quality, c.label) for c in cells))
+    quality, label, seed role): mean and interval over finished seeds
+    (``stats.seed_interval``)."""
+    roles = roles or {}
+
+    def key_of(c: Cell) -> tuple[str, str, str, str]:
+        return c.task, c.quality, c.label, roles.get(c.seed, "")
+
+    order = list(dict.fromkeys(key_of(c) for c in cells))
     out = []
     for key in order:
-        runs = [r for r in records if (r.cell.task, r.cell.quality, r.cell.label) == key
-                and r.finished]
+        runs = [r for r in records if key_of(r.cell) == key and r.finished]
         kinds = [k[len("value/"):] for k in (runs[0].final if runs else {})
                  if k.startswith("value/")]
         if not kinds:
             continue
         row: dict[str, Any] = {"task": key[0], "quality": key[1], "variant": key[2],
-                               "seeds": len(runs), "kinds": {}}
+                               "seeds": len(runs), "seed_role": key[3], "kinds": {}}
         for kind in kinds:
             vals = [r.final[f"value/{kind}"] for r in runs]
             m, lo, hi, row["interval"] = stats.seed_interval(vals)
@@ -641,8 +647,9 @@ def per_kind(records: list[RunRecord], cells: list[Cell]) -> list[dict[str, Any]
     return out
 
 
-def _per_kind_lines(records: list[RunRecord], cells: list[Cell]) -> list[str]:
-    rows = per_kind(records, cells)
+def _per_kind_lines(records: list[RunRecord], cells: list[Cell],
+                    roles: dict[int, str] | None = None) -> list[str]:
+    rows = per_kind(records, cells, roles)
     if not rows:
         return []
     kinds = [k for k in rows[0]["kinds"] if k != "mean"]
@@ -663,7 +670,8 @@ def _per_kind_lines(records: list[RunRecord], cells: list[Cell]) -> list[str]:
             cellv.append(f"{v['mean']:.3f} {tag}[{v['low']:.3f}, {v['high']:.3f}] | "
                          f"{_fmt(v['expected_k'], 2)}")
         mv = r["kinds"].get("mean")
-        lines.append(f"| {r['task']} | {r['variant']} | {r['seeds']} | " + " | ".join(cellv)
+        seeds = f"{r['seeds']}" + (f" {r['seed_role']}" if r["seed_role"] else "")
+        lines.append(f"| {r['task']} | {r['variant']} | {seeds} | " + " | ".join(cellv)
                      + (f" | {mv['mean']:.3f} {tag}[{mv['low']:.3f}, {mv['high']:.3f}] |"
                         if mv else " | — |"))
     if any(r["kinds"][k]["replaced"] for r in rows for k in kinds):
@@ -673,7 +681,8 @@ def _per_kind_lines(records: list[RunRecord], cells: list[Cell]) -> list[str]:
                   "| task | variant | " + " | ".join(f"{k}: P(replaced)" for k in kinds)
                   + " |", "|---|---|" + "---|" * len(kinds)]
         for r in rows:
-            lines.append(f"| {r['task']} | {r['variant']} | " + " | ".join(
+            role = f" ({r['seed_role']})" if r["seed_role"] else ""
+            lines.append(f"| {r['task']} | {r['variant']}{role} | " + " | ".join(
                 " / ".join(f"{v:.2f}" for v in r["kinds"][k]["replaced"]) or "—"
                 for k in kinds) + " |")
     return lines
