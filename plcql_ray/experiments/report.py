@@ -486,7 +486,7 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
             f"| {r['task']} | {r['quality']} | {r['variant']} | {r['seeds_done']}/{r['seeds']}"
             f"{' ' + r['seed_role'] if r['seed_role'] else ''} "
             f"| {_fmt(r['score_mean'], nd)} ± {_fmt(r['score_std'], nd)} | "
-            f"{'range ' if r['interval'] == 'range' else ''}"
+            f"{'range ' if r['interval'] == 'range' and r['seeds_done'] else ''}"
             f"[{_fmt(r['ci_low'], nd)}, {_fmt(r['ci_high'], nd)}] | {_fmt(r['last_mean'], nd)} | "
             f"{r['seed_scores'] or '—'} | {r['cpu_hours']:.2f} | {r['gpu_hours']:.2f} | "
             f"{r['status']} |")
