@@ -657,8 +657,8 @@ def _per_kind_lines(records: list[RunRecord], cells: list[Cell],
              "The actors' exact return per kind of episode (the testbed's evaluation has no "
              "noise: the episode is deterministic given its kind) with its interval over "
              f"seeds (a 95% bootstrap CI from {stats.MIN_CI_SEEDS} seeds, else the range, "
-             "marked), and the PAR policy's E[k | s'] in that kind's risky state (the "
-             "fixed variants' own k).", "",
+             "marked), and E[k | s'], the agents the target replaces in that kind's risky "
+             "state (the PAR policy's, or the fixed variants' k).", "",
              "| task | variant | seeds | " + " | ".join(
                  f"{k} value | E[k \\| {k}]" for k in kinds) + " | mean value |",
              "|---|---|---|" + "---|---|" * len(kinds) + "---|"]

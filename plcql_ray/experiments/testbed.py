@@ -53,6 +53,7 @@ class TestbedTrial:
         self.batch_size = batch_size
         self.updates = 0
         self.seconds = 0.0
+        self._risky_rows: dict[str, int] = {}
 
     def step(self, updates: int) -> dict[str, Any]:
         """``updates`` more updates, then the exact evaluation and the learner's metrics
@@ -86,41 +87,40 @@ class TestbedTrial:
         return self.task.exact_values(act)
 
     @torch.no_grad()
+    def target_draws(self, kind: str, draws: int = 8192) -> torch.Tensor:
+        """(draws, n) bool: which agents the updater's own PAR target replaces at
+        ``draws`` copies of a dataset transition whose next state is ``kind``'s risky
+        state (where k matters): the variant's k, drawn by ``pi_par`` or fixed, and its
+        subset, through ``PLCQLUpdater.par_target`` itself. Measured, never configured;
+        the updater's generator is put back, so training is not touched."""
+        if kind not in self._risky_rows:
+            risky = self.task.risky_state(kind).astype(np.float32)
+            hit = np.flatnonzero(np.all(np.isclose(self.a["next_state"], risky), axis=1)
+                                 & ~self.a["terminated"].astype(bool))
+            if not len(hit):
+                raise ValueError(f"{self.task.spec.task_id}: no transition reaches the "
+                                 f"{kind} kind's risky state")
+            self._risky_rows[kind] = int(hit[0])
+        row = self._risky_rows[kind]
+        b = Batch.from_arrays({k: np.repeat(v[row:row + 1], draws, axis=0)
+                               for k, v in self.a.items()})
+        state = self.up.gen.get_state()
+        try:
+            return self.up.par_target(b).mask.bool()
+        finally:
+            self.up.gen.set_state(state)
+
     def expected_k(self) -> dict[str, float]:
-        """E[k | s'] of the PAR policy in each kind's risky state (where k matters); the
-        fixed-k variants' own k."""
-        n = self.up.spec.n_agents
-        out = {}
-        for kind in self.task.kinds:
-            s = torch.as_tensor(self.task.risky_state(kind))[None]
-            if self.cfg.uses_par_policy:
-                p = torch.softmax(self.up.nets.par.logits(s), -1)[0]
-                out[kind] = float((p * torch.arange(1, n + 1)).sum())
-            else:
-                out[kind] = float(self.cfg.k if self.cfg.spec.target == "fixed" else n)
-        return out
+        """E[k | s'] in each kind's risky state, measured from the target's draws."""
+        return {kind: float(self.target_draws(kind).sum(-1).float().mean())
+                for kind in self.task.kinds}
 
-
-    @torch.no_grad()
-    def replacement_rates(self, draws: int = 8192) -> dict[str, list[float]]:
-        """P(agent i is replaced) in each kind's risky state: E[k] / n for a uniform
-        subset (and the fixed variants); for ``par_agents: scored`` the share of
-        ``draws`` draws of (k, subset) from the PAR policy (a fixed generator, so a
-        standard error of at most 0.006)."""
-        from plcql_ray.core import par as P
-
-        n = self.up.spec.n_agents
-        if self.cfg.par_agents != "scored":
-            return {kind: [ek / n] * n for kind, ek in self.expected_k().items()}
-        g = torch.Generator().manual_seed(0)
-        out = {}
-        for kind in self.task.kinds:
-            s = torch.as_tensor(self.task.risky_state(kind))[None]
-            logits, scores = self.up.nets.par.logits_and_scores(s)
-            k = P.sample_categorical(logits.expand(draws, n), g) + 1
-            mask, _ = P.scored_subset(k, scores.expand(draws, n), g)
-            out[kind] = [float(v) for v in mask.float().mean(0)]
-        return out
+    def replacement_rates(self) -> dict[str, list[float]]:
+        """P(agent i is replaced) in each kind's risky state, measured from the target's
+        draws (8,192 of them from a fixed point of the generator: a standard error of at
+        most 0.006)."""
+        return {kind: [float(v) for v in self.target_draws(kind).float().mean(0)]
+                for kind in self.task.kinds}
 
 
 def run_trial(task_id: str, dataset: str, training: dict[str, Any], seed: int,

@@ -61,9 +61,32 @@ def test_the_papers_reward_collapses_pi_par_to_k_equals_n(finals):
 
 
 def test_forced_k_fails_the_choice_property(finals):
-    """Item 4's property is false for a PAR policy forced to either end (and for the
-    paper's reward above): it can only hold for a reward that picks k per state."""
-    assert not chooses_per_state(finals["kn"]) and not chooses_per_state(finals["k1"])
+    """Item 4's property is false for a target forced to either end (and for the paper's
+    reward above): it can only hold for a reward that picks k per state. E[k] is measured
+    from the updater's own target draws in each risky state, not read from the config."""
+    for name, n_replaced in (("kn", 3.0), ("k1", 1.0)):
+        ek = finals[name]["metrics"]
+        assert ek["par/expected_k_covered"] == ek["par/expected_k_sparse"] == n_replaced
+        assert not chooses_per_state(finals[name])
+
+
+def test_e_k_and_who_is_replaced_are_measured_from_the_targets_draws(dataset):
+    """Through ``PLCQLUpdater.par_target`` itself, leaving the training RNG where it was:
+    k = 2 of 3 replaces each agent two times in three; an untrained PAR policy (near
+    uniform over k = 1..3) replaces two agents on average, each about as often."""
+    from plcql_ray.experiments.testbed import TestbedTrial
+
+    t = TestbedTrial(TASK, dataset, {**BASE, "variant": "fixed-k", "k": 2}, 0, 128)
+    before = t.up.gen.get_state()
+    draws = t.target_draws("sparse")
+    assert (t.up.gen.get_state() == before).all()
+    assert draws.shape == (8192, 3) and (draws.sum(-1) == 2).all()
+    rates = t.replacement_rates()["covered"]
+    assert all(abs(r - 2 / 3) < 0.02 for r in rates)
+    p = TestbedTrial(TASK, dataset, {**BASE, "variant": "plcql"}, 0, 128)
+    ek = p.expected_k()
+    assert all(abs(v - 2.0) < 0.1 for v in ek.values())
+    assert all(abs(r - ek["covered"] / 3) < 0.03 for r in p.replacement_rates()["covered"])
 
 
 def test_the_coverage_priced_reward_chooses_per_state_and_beats_both_fixed_k(finals):
@@ -110,6 +133,7 @@ def test_scored_agents_replace_the_covered_agents_and_beat_a_uniform_subset(agen
     assert keeps_agent_0(scored)
     assert not keeps_agent_0(uniform)  # a uniform subset cannot have the property
     m = uniform["metrics"]
-    assert m["par/replaced_uneven_0"] == pytest.approx(m["par/replaced_uneven_1"])
+    # measured over 8,192 draws (standard error <= 0.006 each): equal within sampling
+    assert m["par/replaced_uneven_0"] == pytest.approx(m["par/replaced_uneven_1"], abs=0.03)
     assert scored["values"]["uneven"] > 0.9
     assert scored["values"]["uneven"] > uniform["values"]["uneven"] + 0.2
