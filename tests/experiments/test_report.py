@@ -73,7 +73,16 @@ def test_confirming_seeds_get_rows_of_their_own(tmp_path, monkeypatch):
     meta = json.loads(meta_file.read_text())
     meta["seed_roles"] = {"0": "confirm"}
     meta_file.write_text(json.dumps(meta))
+    # exact values per state kind, as testbed trials report them
+    res = next((tmp_path / "out").glob(f"*/{cells[0].name}_*/result.json"))
+    for r in rows:
+        r["eval"]["per_kind"] = {"covered": 0.9, "sparse": 0.2, "mean": 0.55}
+        r["learners"]["default_policy"].update({"par/expected_k_covered": 2.8,
+                                                "par/expected_k_sparse": 1.0})
+    res.write_text("".join(json.dumps(r) + "\n" for r in rows))
     md = write_report("out").read_text()
+    assert (f"| {cells[0].task} | {cells[0].label} | 1 confirm | "
+            "0.900 range [0.900, 0.900] | 2.80 |") in md
     with open(tmp_path / "out" / "results.csv") as fh:
         table = {r["variant"]: r for r in csv.DictReader(fh)}
     assert table[cells[0].label]["seed_role"] == "confirm"
