@@ -19,14 +19,14 @@ from __future__ import annotations
 import json
 import tempfile
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from plcql_ray.core.config import ConfigError, CoreConfig
+from plcql_ray.core.config import CoreConfig
 from plcql_ray.core.spec import AgentSpec
 from plcql_ray.core.spec import normalised_score as _normalised
 from plcql_ray.runstate import CheckpointError, latest_intact, module_state, verify
@@ -54,7 +54,7 @@ def policy_record(algo) -> dict[str, Any]:
                    "action_sizes": list(card.action_sizes),
                    "action_low": card.action_low, "action_high": card.action_high,
                    "num_actions": card.num_actions},
-        "spec": _spec_dict(cfg.agent_spec()),
+        "spec": asdict(cfg.agent_spec()),
         "core": cfg.core_config().to_dict(),
         "reference_returns": dict(card.reference_returns),
         "dataset_return_mean": card.returns.get("mean"),
@@ -75,12 +75,6 @@ def _fixed_ids(task_id: str) -> list[str]:
     from plcql_ray.envs import get_task, is_registered
 
     return list(get_task(task_id).opponent_ids or ()) if is_registered(task_id) else []
-
-
-def _spec_dict(spec: AgentSpec) -> dict[str, Any]:
-    from dataclasses import asdict
-
-    return asdict(spec)
 
 
 def _spec_of(d: Mapping[str, Any]) -> AgentSpec:
@@ -338,9 +332,4 @@ def _download(uri: str, into: Path) -> Path:
     raise CheckpointError(f"{uri}: no intact checkpoint")
 
 
-def load(path: str | Path) -> Policy:
-    """``Policy.load``."""
-    return Policy.load(path)
-
-
-__all__ = ["Policy", "PolicyInputError", "load", "ConfigError"]
+__all__ = ["Policy", "PolicyInputError"]
