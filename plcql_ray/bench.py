@@ -2,18 +2,19 @@
 
 ``core``: one full update of the chosen variant on random tensors at the given shapes,
 median over iterations after warm-up, with the PAR-target phase timed on its own and
-the target-ensemble evaluations per transition. ``--impl both`` also times the plain
-vectorised reference (full concatenated critic input, unchunked) in the same run and
-reports the ratio. ``scaling``: the update against the number of agents (``goals``
-reprints a saved run's goal ratios). ``par``: the PAR policy's PPO step against its own
-matmuls replayed alone, beside the machine's measured peak. ``soak``: training under
-random learner and driver kills, each run checked against an uninterrupted one
-(``plcql_ray/soak.py``).
+the target-ensemble evaluations per transition. ``--impl both`` also times Algorithm 1's
+plain path (``core.algorithm``: every counterfactual joint action materialised, autograd
+PPO) in the same run and reports the ratio. ``scaling``: the update against the number
+of agents (``goals`` reprints a saved run's goal ratios). ``par``: the PAR policy's PPO
+step against its own matmuls replayed alone, beside the machine's measured peak.
+``soak``: training under random learner and driver kills, each run checked against an
+uninterrupted one (``plcql_ray/soak.py``).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import sys
@@ -22,7 +23,7 @@ import time
 import torch
 
 from plcql_ray.core.batch import random_batch  # noqa: F401 (re-exported for callers)
-from plcql_ray.core.config import VARIANTS, CoreConfig
+from plcql_ray.core.config import VARIANTS, ConfigError, CoreConfig, check_fields
 from plcql_ray.core.spec import AgentSpec
 from plcql_ray.core.update import PLCQLUpdater
 
@@ -81,10 +82,8 @@ def update_flops(cfg: CoreConfig, spec: AgentSpec, batch: int, device: str = "cp
                  ) -> dict[str, int]:
     """FLOPs of one update and of its phases at these shapes (an eager float32 twin; the
     actor step counts once per ``policy_delay`` updates, as the update runs it)."""
-    import dataclasses
-
     from plcql_ray.core.batch import encode_actions
-    from plcql_ray.core.steps import par_ppo_update
+    from plcql_ray.core.speed.ppo import par_ppo_update
 
     twin = dataclasses.replace(cfg, compile=False, penalty_precision="float32")
     up = PLCQLUpdater(twin, spec, device=device, seed=0)
@@ -97,12 +96,9 @@ def update_flops(cfg: CoreConfig, spec: AgentSpec, batch: int, device: str = "cp
            "target": count_flops(lambda: up.par_target(b))}
 
     def penalty():
-        _, hs, leaf = up.shared_state_block(b, a_enc)
-        up.penalty_backward(b, a_enc, hs=leaf)
-        if hs is not None:
-            hs.backward(leaf.grad)
+        _penalty_backward(up, b, a_enc)
     out["penalty"] = count_flops(penalty)
-    out["actor"] = count_flops(lambda: up.actor_loss(b, a_enc)[0].backward())
+    out["actor"] = count_flops(lambda: up.actor_objective.loss(b, a_enc)[0].backward())
     if cfg.uses_par_policy:
         tgt = up.par_target(b)
         r = torch.randn(batch, device=device)
@@ -113,13 +109,26 @@ def update_flops(cfg: CoreConfig, spec: AgentSpec, batch: int, device: str = "cp
     return out
 
 
+def _penalty_backward(up: PLCQLUpdater, b, a_enc) -> None:
+    """The fast path's penalty forward and backward, on the state block it shares with the
+    TD step (``FastPath.critic_backward`` without the TD loss)."""
+    path = up.path
+    _, hs, leaf = path.penalty.state_block(b, a_enc)
+    path.penalty.backward(b, a_enc, path.precision, path.compiled, None, leaf)
+    hs.backward(leaf.grad)
+
+
 def time_update(cfg: CoreConfig, spec: AgentSpec, batch: int, iters: int, warmup: int,
-                device: str = "cpu", reference: bool = False) -> dict:
-    up = PLCQLUpdater(cfg, spec, device=device, seed=0, reference=reference)
+                device: str = "cpu", plain: bool = False) -> dict:
+    """Median (and p90) ms per update, the target phase's and each phase's, on the fast path
+    or (``plain``) Algorithm 1's plain path."""
+    if plain:
+        cfg = dataclasses.replace(cfg, implementation="plain")
+    up = PLCQLUpdater(cfg, spec, device=device, seed=0)
     t_prep = time.perf_counter()
     speed = up.prepare(batch)
     t_prep = time.perf_counter() - t_prep
-    if not reference and ("auto" in (cfg.penalty_precision, cfg.compile) or cfg.compile):
+    if not plain and ("auto" in (cfg.penalty_precision, cfg.compile) or cfg.compile):
         print(f"  {speed.summary()}  [set-up {t_prep:.1f} s]")
     b = random_batch(spec, batch, device)
     for _ in range(warmup):
@@ -139,10 +148,10 @@ def time_update(cfg: CoreConfig, spec: AgentSpec, batch: int, iters: int, warmup
         _sync(device)
         tgt.append(time.perf_counter() - t0)
     med = statistics.median(full)
-    phases = {} if reference or not cfg.spec.critic else \
+    phases = {} if plain or not cfg.method.critic else \
         phase_ms(up, b, max(3, iters // 2), device)
     return {
-        "impl": "reference" if reference else "fast",
+        "impl": "plain" if plain else "fast",
         "phase_ms": phases,
         "ms_per_update": 1e3 * med,
         "ms_p90": 1e3 * sorted(full)[int(0.9 * (len(full) - 1))],
@@ -185,14 +194,14 @@ def cmd_core(args) -> int:
     print(f"machine peak: {peak:.1f} GFLOP/s (a 2048^3 fp32 matmul, {torch.get_num_threads()} "
           f"threads, {args.device}); one update {flops['update'] / 1e9:.2f} GFLOP of matmuls")
     runs = []
-    impls = {"fast": [False], "reference": [True], "both": [False, True]}[args.impl]
+    impls = {"fast": [False], "plain": [True], "both": [False, True]}[args.impl]
     if args.versus:
         return _core_versus(args, cfg, spec, shapes, peak, flops)
     for ref in impls:
         r = time_update(cfg, spec, args.batch, args.iters, args.warmup, args.device, ref)
         runs.append(r)
         sp = r["speed"]
-        tag = r["impl"] if r["impl"] == "reference" else (
+        tag = r["impl"] if r["impl"] == "plain" else (
             f"fast{'+compile' if sp['compile'] else ''}"
             f"{'+bf16' if sp['penalty_precision'] == 'bfloat16' else ''}")
         print(f"{args.variant:9s} n={args.agents:<3d} B={args.batch} E={cfg.ensemble} "
@@ -210,8 +219,8 @@ def cmd_core(args) -> int:
     out = {"variant": args.variant, "shapes": shapes, "runs": runs,
            "peak_gflops": peak, "gflop_per_update": flops["update"] / 1e9}
     if len(runs) == 2:
-        out["speedup_vs_reference"] = runs[1]["ms_per_update"] / runs[0]["ms_per_update"]
-        print(f"speed-up over the plain vectorised reference: {out['speedup_vs_reference']:.2f}x")
+        out["speedup_vs_plain"] = runs[1]["ms_per_update"] / runs[0]["ms_per_update"]
+        print(f"speed-up over Algorithm 1's plain path: {out['speedup_vs_plain']:.2f}x")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=2)
@@ -226,10 +235,12 @@ def _core_versus(args, cfg: CoreConfig, spec: AgentSpec, shapes: dict, peak: flo
     import dataclasses
 
     field, _, raw = args.versus.partition("=")
-    known = {f.name for f in dataclasses.fields(CoreConfig)}
-    if field not in known or not raw:
-        raise SystemExit(f"bench core --versus: expected FIELD=VALUE with FIELD a core "
-                         f"training field, got {args.versus!r}")
+    if not raw:
+        raise SystemExit(f"bench core --versus: expected FIELD=VALUE, got {args.versus!r}")
+    try:
+        check_fields([field], "bench core --versus")
+    except ConfigError as e:
+        raise SystemExit(str(e)) from None
     import yaml
 
     other = CoreConfig.from_dict({**dataclasses.asdict(cfg), field: yaml.safe_load(raw)})
@@ -285,22 +296,19 @@ def phase_ms(up: PLCQLUpdater, b, reps: int, device: str) -> dict[str, float]:
     block it shares with the TD step), one actor step's loss and backward, and the PAR
     policy's PPO step (NaN without one)."""
     from plcql_ray.core.batch import encode_actions
-    from plcql_ray.core.steps import par_ppo_update
+    from plcql_ray.core.speed.ppo import par_ppo_update
 
     cfg, a_enc = up.cfg, encode_actions(b.actions, up.spec)
     out = {"target": _median_ms(lambda: up.par_target(b), reps, device)}
 
     def penalty_phase():  # as the update runs it: the state block shared with the TD step
-        _, hs, leaf = up.shared_state_block(b, a_enc)
-        up.penalty_backward(b, a_enc, hs=leaf)
-        if hs is not None:
-            hs.backward(leaf.grad)
+        _penalty_backward(up, b, a_enc)
         up.nets.critic.zero_grad(set_to_none=True)
 
     out["penalty"] = _median_ms(penalty_phase, reps, device)
 
     def actor_phase():
-        up.actor_loss(b, a_enc)[0].backward()
+        up.actor_objective.loss(b, a_enc)[0].backward()
         up.nets.zero_grad(set_to_none=True)
 
     out["actor"] = _median_ms(actor_phase, reps, device)
@@ -547,7 +555,7 @@ def cmd_goals(args) -> int:
 
 
 def par_matmul_replay(par, x: torch.Tensor, epochs: int):
-    """The matmuls of ``core.steps.par_ppo_update`` alone, on copies of the PAR policy's
+    """The matmuls of ``core.speed.ppo.par_ppo_update`` alone, on copies of the PAR policy's
     own weights and the same contexts: per epoch each head's forward (``addmm``), its
     weight gradients (``g.t() @ h``) and its hidden gradients (``g @ W``), and nothing
     else (no activations, losses or optimiser). Its time bounds the step's from below
@@ -576,7 +584,7 @@ def par_matmul_replay(par, x: torch.Tensor, epochs: int):
 
 def _par_point(n: int, args) -> dict:
     """One ``bench par`` point: the step and its replay at n agents, alternated."""
-    from plcql_ray.core.steps import par_ppo_update
+    from plcql_ray.core.speed.ppo import par_ppo_update
 
     # the step does not depend on the penalty's precision or compilation
     spec, cfg = _point_setup(n, "plcql", 1, vars(args), "float32", False)
@@ -860,7 +868,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--warmup", type=int, default=3)
     c.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
     c.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    c.add_argument("--impl", choices=["fast", "reference", "both"], default="fast")
+    c.add_argument("--impl", choices=["fast", "plain", "both"], default="fast")
     c.add_argument("--precision", choices=["auto", "float32", "bfloat16"], default="float32",
                    help="penalty matmul precision (auto: bf16 where native and faster)")
     c.add_argument("--compile", nargs="?", const=True, default=False, type=_compile_arg,

@@ -10,7 +10,7 @@ from typing import Any
 
 # Speed settings of every job: resolved for the machine at start-up (bf16 penalty matmuls
 # only where the device has native bf16 and they measured faster; compiled only where
-# that measured faster). Same math; see plcql_ray/core/speed.py.
+# that measured faster). Same math; see plcql_ray/core/speed/choice.py.
 SPEED_TRAINING: dict[str, Any] = {"compile": "auto", "penalty_precision": "auto"}
 
 # What every job runs with unless told otherwise: the one table `train`, `tune` and

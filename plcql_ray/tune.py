@@ -25,7 +25,7 @@ from typing import Any
 
 import yaml
 
-from plcql_ray.core.config import ConfigError, CoreConfig, read_yaml_mapping
+from plcql_ray.core.config import ConfigError, check_fields, read_yaml_mapping
 from plcql_ray.data.verify import VERIFY_MODES
 from plcql_ray.defaults import SPEED_TRAINING
 from plcql_ray.defaults import TRIAL_DEFAULTS as _TRIAL_DEFAULTS
@@ -68,9 +68,7 @@ SCHEDULER_DEFAULTS = {"type": "asha", "grace_period": 1, "reduction_factor": 2}
 
 
 def _check_space(name: str, spec: Any, where: str) -> None:
-    core_fields = set(CoreConfig.__dataclass_fields__)
-    if name not in core_fields:
-        raise ConfigError(f"{where}: search field {name!r} is not a PLCQL field")
+    check_fields([name], f"{where}: search")
     if not isinstance(spec, dict) or spec.get("type") not in SEARCH_TYPES:
         raise ConfigError(f"{where}: search.{name}: expected a mapping with type in "
                           f"{SEARCH_TYPES}, found {spec!r}")
@@ -108,10 +106,7 @@ def load_sweep(path: str | Path) -> Sweep:
         # the sweep's own training mapping wins over both
         training = {**(base.get("training") or base), **SPEED_TRAINING,
                     **(y.get("training") or {})}
-    core_fields = set(CoreConfig.__dataclass_fields__)
-    bad = sorted(set(training) - core_fields)
-    if bad:
-        raise ConfigError(f"{where}: training field(s) {bad} unknown")
+    check_fields(training, f"{where}: training")
     search = dict(y.get("search") or {})
     for k, v in search.items():
         _check_space(k, v, where)

@@ -81,7 +81,8 @@ def test_core_versus_times_both_configurations_alternated(tmp_path, capsys):
     assert "par_agents=scored against as given" in capsys.readouterr().out
     import pytest
 
-    with pytest.raises(SystemExit, match="FIELD a core training field"):
+    with pytest.raises(SystemExit,
+                       match=r"--versus: unknown field\(s\) .alhpa. \(did you mean .alpha.\?\)"):
         bench.main(["core", "--batch", "32", "--iters", "1", "--versus", "alhpa=1"])
 
 

@@ -65,7 +65,8 @@ def test_task_file_is_accepted_by_train():
       "search": {"alpha": {"type": "loguniform", "low": 0, "high": 1}}},
      "loguniform needs low > 0"),
     ({"tasks": [{"task": "mpe/spread", "quality": "random"}],
-      "search": {"alfa": {"type": "uniform", "low": 0, "high": 1}}}, "'alfa' is not a PLCQL field"),
+      "search": {"alfa": {"type": "uniform", "low": 0, "high": 1}}},
+     r"search: unknown field\(s\) 'alfa' \(did you mean 'alpha'\?\)"),
     ({"tasks": [{"task": "mpe/spread", "quality": "random"}], "trail": {}}, r"unknown key\(s\)"),
 ])
 def test_bad_sweep_files_fail_clearly(tmp_path, doc, msg):
@@ -75,3 +76,36 @@ def test_bad_sweep_files_fail_clearly(tmp_path, doc, msg):
     f.write_text(yaml.safe_dump(doc))
     with pytest.raises(ConfigError, match=msg):
         load_sweep(f)
+
+
+def test_every_field_is_documented_and_the_page_is_current():
+    """The field documentation comes from CoreConfig's source comments, one non-empty text
+    per field, and docs/configuration.md is exactly what ``train --fields`` prints."""
+    from plcql_ray.core.config import field_docs
+    from plcql_ray.train import fields_page
+
+    docs = field_docs()
+    assert list(docs) == [f.name for f in fields(CoreConfig)]
+    assert all(len(d) >= 5 and not d.startswith("---") for d in docs.values()), docs
+    # a comment continued below its field, and a block above a field without one
+    assert "coverage-priced" in docs["bandit_reward"] and "lcb_beta" in docs["bandit_reward"]
+    assert docs["par_warmup"].startswith("updates before the PAR policy's first PPO step")
+    assert "Bernoulli" not in docs["actor_bc"]
+    page = (CONFIGS.parent / "docs" / "configuration.md").read_text()
+    assert page == fields_page()
+
+
+def test_plcql_config_training_takes_every_core_field_and_rejects_others():
+    from plcql_ray.algorithm import PLCQLConfig
+    from plcql_ray.core.config import ConfigError, field_docs
+
+    values = {f.name: getattr(CoreConfig(alpha=0.5, implementation="plain"), f.name)
+              for f in fields(CoreConfig)}
+    cfg = PLCQLConfig().training(**values, train_batch_size_per_learner=32,
+                                 updates_per_iteration=7)
+    assert cfg.core_config().alpha == 0.5 and cfg.core_config().implementation == "plain"
+    assert cfg.train_batch_size_per_learner == 32 and cfg.updates_per_iteration == 7
+    assert all(f"    {name} (" in PLCQLConfig.training.__doc__ for name in field_docs())
+    with pytest.raises(ConfigError, match=r"PLCQLConfig.training: unknown field\(s\) "
+                                          r"'temprature' \(did you mean 'temperature'\?\)"):
+        PLCQLConfig().training(temprature=2.0)

@@ -50,3 +50,4 @@ training:
   penalty_chunk: 0  # transitions per penalty chunk; 0 -> auto (CPU: cache-sized)
   penalty_precision: float32  # "auto" (bf16 where native and faster), float32, bfloat16
   compile: false  # torch.compile the penalty: true, false or "auto" (where faster)
+  implementation: fast  # "fast": the speed package (core/speed); "plain": Algorithm 1 on autograd (core/algorithm.py)

@@ -17,7 +17,7 @@ trial:
   num_learners: 0
   num_gpus_per_learner: 0          # 1 on a GPU cluster
 training:
-  compile: auto                    # where it measured faster (core/speed.py)
+  compile: auto                    # where it measured faster (core/speed/choice.py)
   penalty_precision: auto          # bf16 only where native and measured faster
 search:
   temperature: {type: loguniform, low: 0.05, high: 20.0}

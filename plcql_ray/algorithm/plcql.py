@@ -8,6 +8,7 @@ fails fast with clear messages before Ray starts anything, and the algorithm's
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import asdict, fields, replace
 from typing import Any
 
@@ -20,13 +21,15 @@ from ray.rllib.utils.annotations import override
 from ray.rllib.utils.checkpoints import Checkpointable
 from ray.rllib.utils.metrics import LEARNER_RESULTS
 
-from plcql_ray.core.config import ConfigError, CoreConfig
+from plcql_ray.core.config import ConfigError, CoreConfig, check_fields, field_listing
 from plcql_ray.core.spec import AgentSpec
 from plcql_ray.data.schema import DatasetCard, DatasetError
 from plcql_ray.defaults import RUN_DEFAULTS
 
 EVAL_RESULTS = "eval"  # the same prefix as train's metrics rows: eval/score_mean, ...
 _CORE_FIELDS = tuple(f.name for f in fields(CoreConfig))
+# the keyword arguments of RLlib's own AlgorithmConfig.training
+_RLLIB_TRAINING = frozenset(inspect.signature(AlgorithmConfig.training).parameters) - {"self"}
 
 
 class PLCQLConfig(AlgorithmConfig):
@@ -65,130 +68,26 @@ class PLCQLConfig(AlgorithmConfig):
 
     # ---- builders -----------------------------------------------------------------------
     @override(AlgorithmConfig)
-    def training(
-        self,
-        *,
-        variant=NotProvided,
-        k=NotProvided,
-        ensemble_size=NotProvided,
-        critic_hidden=NotProvided,
-        actor_hidden=NotProvided,
-        par_hidden=NotProvided,
-        share_actor=NotProvided,
-        gamma=NotProvided,
-        tau=NotProvided,
-        critic_lr=NotProvided,
-        actor_lr=NotProvided,
-        target_noise=NotProvided,
-        target_noise_clip=NotProvided,
-        policy_delay=NotProvided,
-        target_update=NotProvided,
-        actor_reg=NotProvided,
-        actor_reg_on=NotProvided,
-        actor_entropy=NotProvided,
-        actor_bc=NotProvided,
-        max_grad_norm=NotProvided,
-        input_norm=NotProvided,
-        reward_scale=NotProvided,
-        state_source=NotProvided,
-        alpha=NotProvided,
-        cql_samples=NotProvided,
-        cql_sampling=NotProvided,
-        cql_policy_noise=NotProvided,
-        penalty_form=NotProvided,
-        lse_temperature=NotProvided,
-        cf_weights=NotProvided,
-        temperature=NotProvided,
-        bandit_reward=NotProvided,
-        lcb_beta=NotProvided,
-        coverage_price=NotProvided,
-        par_warmup=NotProvided,
-        par_agents=NotProvided,
-        par_score_reg=NotProvided,
-        critic_bootstrap=NotProvided,
-        par_lr=NotProvided,
-        ppo_clip=NotProvided,
-        ppo_epochs=NotProvided,
-        par_entropy=NotProvided,
-        normalize_advantage=NotProvided,
-        penalty_agents=NotProvided,
-        actor_agents=NotProvided,
-        penalty_chunk=NotProvided,
-        penalty_precision=NotProvided,
-        compile=NotProvided,
-        updates_per_iteration=NotProvided,
-        **kwargs,
-    ) -> PLCQLConfig:
-        """PLCQL's hyper-parameters (see ``plcql_ray.core.config.CoreConfig``).
+    def training(self, *, updates_per_iteration=NotProvided, **kwargs) -> PLCQLConfig:
+        """PLCQL's hyper-parameters: any field of ``plcql_ray.core.config.CoreConfig`` by
+        keyword (listed below, from its field documentation), RLlib's own ``training``
+        arguments (``train_batch_size_per_learner``, ...), and ``updates_per_iteration``
+        (PLCQL updates per learner per ``train()`` call). A name that is neither is a
+        ``ConfigError`` naming the nearest field.
 
-        Args:
-            variant: one of VARIANTS
-            k: fixed-k only: agents replaced per transition (1..n)
-            ensemble_size: Q members E; None -> 10 (2 for cfcql, its twin Q)
-            critic_hidden: Q-ensemble hidden widths
-            actor_hidden: per-agent actor hidden widths
-            par_hidden: PAR policy and value baseline hidden widths
-            share_actor: one actor for all agents with an agent-id input
-            gamma: discount
-            tau: Polyak rate of target critic and target actors
-            critic_lr: Adam learning rate of the Q ensemble
-            actor_lr: Adam learning rate of the actors
-            target_noise: target-policy smoothing sigma (fraction of half-range)
-            target_noise_clip: clip of that noise (same units)
-            policy_delay: critic updates per actor update (CFCQL's ca_ratio: a round)
-            target_update: critic targets move "with-actor" (CFCQL) or "every-step"
-            actor_reg: actor regulariser: weight x sum_i mean(tanh output_i^2) (CFCQL)
-            actor_reg_on: "tanh": CFCQL's (bounded); "pre-tanh": unbounded, no saturation
-            actor_entropy: discrete actors: entropy bonus beta
-            actor_bc: behaviour-regularised actor (TD3+BC's form, alpha = 1 /
-                actor_bc; not the paper's): 0, Algorithm 1's actor; None, the variant's
-                (0; ma-td3bc 0.4)
-            max_grad_norm: clip critic (ensemble) and each actor's grad norm
-            input_norm: "dataset": fixed mean/std of states, obs, actions; "batch": the
-                critic's per call (CFCQL's BatchNorm in training mode); "none"
-            reward_scale: training reward x this; None: the task's CFCQL scale
-            state_source: critic state "obs" (concatenated) or "env"; None: task's
-            alpha: weight of the penalty xi_c
-            cql_samples: M samples per agent and sampling scheme (continuous)
-            cql_sampling: "uniform" (MPE) or "uniform+policy" (MaMuJoCo, 3M samples)
-            cql_policy_noise: std of the Gaussian around policy samples (uniform+policy)
-            penalty_form: "logsumexp" (CFCQL) or "expectation" (eq. 5)
-            lse_temperature: temperature of the logsumexp
-            cf_weights: lambda_i per agent; None -> uniform 1/n
-            temperature: T in w = sigmoid(-u_Q T) + 0.5 (CQL's LSE one: lse_temperature)
-            bandit_reward: "paper": w Q_1; "sign-aware": Q_1 - |Q_1| (1 - w);
-                "lower-confidence": mean_E Q - lcb_beta x std_E Q; "coverage-priced":
-                mean_E Q - coverage_price x the target's novelty (docs/par-testbed.md)
-            lcb_beta: lower-confidence only: ensemble standard deviations subtracted
-            coverage_price: coverage-priced only: value per unit of relative novelty
-            par_warmup: updates before the PAR policy's first PPO step (None: 0, or 750
-                under coverage-priced)
-            par_agents: which agents a'(k) replaces: "uniform" (Algorithm 1) or
-                "scored" (the PAR policy scores them; a Plackett-Luce draw of k)
-            par_score_reg: scored only: weight of the agent scores' variance in the PAR
-                loss (holds the draw near uniform where the reward does not tell agents
-                apart)
-            critic_bootstrap: each Q member's TD loss over its own Bernoulli(p) share of
-                the batch (0: every row, Algorithm 1)
-            par_lr: Adam learning rate of PAR policy and value baseline
-            ppo_clip: PPO clip epsilon
-            ppo_epochs: PPO passes over each batch
-            par_entropy: entropy bonus of the PAR policy
-            normalize_advantage: batch-normalise the bandit advantage
-            penalty_agents: penalty over every agent, or m sampled per transition
-            actor_agents: actor loss over every agent, or m sampled per transition
-            penalty_chunk: transitions per penalty chunk; 0 -> auto (CPU: cache-sized)
-            penalty_precision: "auto" (bf16 where native and faster), float32, bfloat16
-            compile: torch.compile the penalty: true, false or "auto" (where faster)
-            updates_per_iteration: PLCQL updates per learner per ``train()`` call.
+        Fields:
         """
-        if gamma is not NotProvided:
-            kwargs["gamma"] = gamma
-        super().training(**kwargs)
-        given = locals()
-        for name in _CORE_FIELDS:  # every core field, as RLlib's builders do one by one
-            if name != "gamma" and given[name] is not NotProvided:
-                setattr(self, name, given[name])
+        core = {k: v for k, v in kwargs.items() if k in _CORE_FIELDS}
+        rest = {k: v for k, v in kwargs.items() if k not in _CORE_FIELDS}
+        unknown = [k for k in rest if k not in _RLLIB_TRAINING]
+        if unknown:
+            check_fields(unknown, "PLCQLConfig.training")
+        if "gamma" in core:  # RLlib keeps its own gamma as well
+            rest["gamma"] = core["gamma"]
+        super().training(**rest)
+        for name, value in core.items():
+            if value is not NotProvided:
+                setattr(self, name, value)
         if updates_per_iteration is not NotProvided:
             self.updates_per_iteration = updates_per_iteration
         return self
@@ -318,6 +217,10 @@ def _values(results) -> list:
             raise err if isinstance(err, BaseException) else RuntimeError(str(err))
         out.append(r.get())
     return out
+
+
+PLCQLConfig.training.__doc__ = inspect.cleandoc(PLCQLConfig.training.__doc__) + "\n" + \
+    field_listing("text", indent="    ")
 
 
 class PLCQL(Algorithm):

@@ -2,40 +2,15 @@
 
 from __future__ import annotations
 
+import difflib
+import functools
+import re
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
-
-@dataclass(frozen=True)
-class Variant:
-    """What one variant does: the one table every module reads (no string comparisons)."""
-
-    target: str  # "par": k ~ pi_par(.|s'); "fixed": k = config k; "full": k = n;
-    #              "every-k": one subset per k = 1..n, weighted (SPaCQL)
-    par_policy: bool  # trains the PAR policy (the contextual bandit over k)
-    uncertainty_weight: bool  # the bandit reward carries w (False: the w = 1 ablation)
-    default_ensemble: int  # E when ensemble_size is None
-    min_ensemble: int  # smallest E the variant is defined for (its uncertainty needs 2)
-    penalty: bool = True  # the counterfactual conservative penalty (False: alpha unused)
-    critic: bool = True  # trains a critic (False: behaviour cloning, the actors alone)
-    actor_bc: float = 0.0  # the behaviour-cloning weight when actor_bc is None
-
-
-VARIANT_TABLE: dict[str, Variant] = {
-    "plcql": Variant("par", True, True, 10, 2),
-    "plcql-w1": Variant("par", True, False, 10, 1),
-    "fixed-k": Variant("fixed", False, True, 10, 1),
-    "k-n": Variant("full", False, True, 10, 1),
-    "spacql": Variant("every-k", False, True, 10, 2),
-    "cfcql": Variant("full", False, True, 2, 1),  # CFCQL's twin Q
-    # reference learners (Table 2's MA-TD3+BC; behaviour cloning): what the data allows
-    # MA-TD3+BC: twin Q, every agent's next action from the target actors, no penalty,
-    # TD3+BC's actor with its alpha 2.5 (actor_bc = 1 / alpha); actor_bc 0 is MA-TD3
-    "ma-td3bc": Variant("full", False, True, 2, 1, penalty=False, actor_bc=0.4),
-    "bc": Variant("full", False, True, 1, 1, penalty=False, critic=False),
-}
-VARIANTS = tuple(VARIANT_TABLE)
+from plcql_ray.core.variants import METHODS, VARIANTS, Variant
 
 
 class ConfigError(ValueError):
@@ -47,7 +22,8 @@ class CoreConfig:
     """Hyper-parameters of the PLCQL update (docs/algorithm.md). Defaults: MPE spread (CFCQL)."""
 
     # --- which algorithm ---
-    variant: str = "plcql"  # one of VARIANTS
+    variant: str = "plcql"  # the method (core/variants.py): plcql, plcql-w1, fixed-k,
+    # k-n, spacql, cfcql, ma-td3bc or bc
     k: int | None = None  # fixed-k only: agents replaced per transition (1..n)
     ensemble_size: int | None = None  # Q members E; None -> 10 (2 for cfcql, its twin Q)
     # --- networks ---
@@ -121,22 +97,25 @@ class CoreConfig:
     penalty_chunk: int = 0  # transitions per penalty chunk; 0 -> auto (CPU: cache-sized)
     penalty_precision: str = "float32"  # "auto" (bf16 where native and faster), float32, bfloat16
     compile: bool | str = False  # torch.compile the penalty: true, false or "auto" (where faster)
+    # "fast": the speed package's path (core/speed); "plain": Algorithm 1 stated plainly on
+    # autograd (core/algorithm.py), the specification: the same math, slower
+    implementation: str = "fast"
 
     # ---- derived ----------------------------------------------------------------------
     @property
-    def spec(self) -> Variant:
-        """This variant's row of ``VARIANT_TABLE``."""
-        return VARIANT_TABLE[self.variant]
+    def method(self) -> Variant:
+        """The variant's method object (``core.variants.METHODS``)."""
+        return METHODS[self.variant]
 
     @property
     def ensemble(self) -> int:
         if self.ensemble_size is not None:
             return self.ensemble_size
-        return self.spec.default_ensemble
+        return self.method.default_ensemble
 
     @property
     def uses_par_policy(self) -> bool:
-        return self.spec.par_policy
+        return self.method.par_policy
 
     @property
     def par_warmup_updates(self) -> int:
@@ -154,12 +133,12 @@ class CoreConfig:
     @property
     def bc_weight(self) -> float:
         """The actor's behaviour-cloning weight (``actor_bc``, or the variant's)."""
-        return self.spec.actor_bc if self.actor_bc is None else float(self.actor_bc)
+        return self.method.actor_bc if self.actor_bc is None else float(self.actor_bc)
 
     @property
     def penalty_weight(self) -> float:
         """alpha where the variant has the conservative penalty, else 0."""
-        return self.alpha if self.spec.penalty else 0.0
+        return self.alpha if self.method.penalty else 0.0
 
     def validate(self, n_agents: int | None = None, discrete: bool | None = None) -> CoreConfig:
         """Raise ``ConfigError`` naming the field; return self for chaining."""
@@ -169,6 +148,7 @@ class CoreConfig:
                    "bandit_reward": ("paper", "sign-aware", "lower-confidence",
                                      "coverage-priced"),
                    "par_agents": ("uniform", "scored"),
+                   "implementation": ("fast", "plain"),
                    "state_source": (None, "obs", "env")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -185,7 +165,7 @@ class CoreConfig:
                               "'logsumexp' over legal actions")
         if self.variant not in VARIANTS:
             raise ConfigError(f"variant: unknown {self.variant!r}; expected one of {VARIANTS}")
-        if self.spec.target == "fixed":
+        if self.method.uses_k:
             if self.k is None:
                 raise ConfigError("k: variant 'fixed-k' needs k (agents replaced, 1..n)")
             if self.k < 1 or (n_agents is not None and self.k > n_agents):
@@ -194,9 +174,9 @@ class CoreConfig:
             raise ConfigError(f"k: only used by variant 'fixed-k', not {self.variant!r}")
         if self.ensemble < 1:
             raise ConfigError(f"ensemble_size: must be >= 1, got {self.ensemble}")
-        if self.ensemble < self.spec.min_ensemble:
+        if self.ensemble < self.method.min_ensemble:
             raise ConfigError(
-                f"ensemble_size: variant {self.variant!r} needs E >= {self.spec.min_ensemble} "
+                f"ensemble_size: variant {self.variant!r} needs E >= {self.method.min_ensemble} "
                 f"(its uncertainty is the ensemble's standard deviation), got {self.ensemble}"
             )
         if not 0.0 <= self.critic_bootstrap < 1.0:
@@ -290,10 +270,7 @@ class CoreConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> CoreConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ConfigError(f"unknown config field(s): {unknown}; known: {sorted(known)}")
+        check_fields(d, "config")
         kw = dict(d)
         for name in ("critic_hidden", "actor_hidden", "par_hidden", "cf_weights"):
             if kw.get(name) is not None:
@@ -302,6 +279,69 @@ class CoreConfig:
 
     def replace(self, **kw: Any) -> CoreConfig:
         return replace(self, **kw)
+
+
+def check_fields(names: Iterable[str], where: str) -> None:
+    """Raise ``ConfigError`` naming ``where`` for any name that is not a ``CoreConfig``
+    field, with the nearest field names: the one check of a field name (``--set``, YAML
+    ``training:`` blocks, ``PLCQLConfig.training``, checkpoints)."""
+    known = [f.name for f in fields(CoreConfig)]
+    unknown = sorted(set(names) - set(known))
+    if unknown:
+        hints = [f"{u!r} (did you mean {close[0]!r}?)" if (close := difflib.get_close_matches(
+            u, known, n=1)) else repr(u) for u in unknown]
+        raise ConfigError(f"{where}: unknown field(s) {', '.join(hints)}; known: "
+                          f"{', '.join(known)}")
+
+
+@functools.cache
+def field_docs() -> dict[str, str]:
+    """Each ``CoreConfig`` field's documentation, read from the comments on and around its
+    line in this file's source: its trailing comment, continued by the comment lines
+    below it when the next field has a trailing comment of its own; a field without a
+    trailing comment takes the comment lines above it. Section headers (``# --- ... ---``)
+    are not documentation."""
+    import inspect
+
+    names = {f.name for f in fields(CoreConfig)}
+    docs: dict[str, str] = {}
+    block: list[str] = []  # comment lines since the last field line
+    last: str | None = None  # the previous field, where it had a trailing comment
+    for line in inspect.getsource(CoreConfig).splitlines():
+        text = line.strip()
+        head = re.match(r"(\w+)\s*:", text)
+        if head and head.group(1) in names:
+            trailing = text.split("  # ", 1)[1] if "  # " in text else ""
+            if trailing and last is not None and block:  # the block continued ``last``
+                docs[last] = " ".join([docs[last], *block])
+            docs[head.group(1)] = trailing or " ".join(block)
+            block, last = [], head.group(1) if trailing else None
+        elif text.startswith("# ---") or not text.startswith("#"):
+            if last is not None and block:
+                docs[last] = " ".join([docs[last], *block])
+            block, last = [], None
+        else:
+            block.append(text.lstrip("# "))
+    return docs
+
+
+def field_listing(fmt: str = "markdown", indent: str = "") -> str:
+    """Every ``CoreConfig`` field with its default and ``field_docs``: a Markdown table
+    (docs/configuration.md) or indented text (``PLCQLConfig.training``'s docstring)."""
+    import textwrap
+
+    docs, out = field_docs(), []
+    if fmt == "markdown":
+        out += ["| field | default | meaning |", "|---|---|---|"]
+    for f in fields(CoreConfig):
+        default = "null" if f.default is None else repr(f.default)
+        if fmt == "markdown":
+            out.append(f"| `{f.name}` | `{default}` | {docs[f.name].replace('|', '/')} |")
+        else:
+            out.append(f"{indent}{f.name} ({default}):")
+            out += textwrap.wrap(docs[f.name], 88 - 2 * len(indent),
+                                 initial_indent=2 * indent, subsequent_indent=2 * indent)
+    return "\n".join(out)
 
 
 def read_yaml_mapping(path, where: str, missing: str = "no such file",

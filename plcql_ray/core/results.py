@@ -3,7 +3,8 @@ update's ``UpdateResult`` over them. Every value is a device tensor (no host syn
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import torch
 
@@ -156,3 +157,35 @@ class UpdateResult:
     @property
     def target_evals_per_transition(self) -> int:
         return self.target.evals_per_transition
+
+
+@dataclass(frozen=True)
+class SpeedChoice:
+    """The resolved speed settings of one learner, why, and what was measured."""
+
+    penalty_precision: str  # "float32" or "bfloat16"
+    compile: bool
+    reason: str  # one line: why this precision and why (not) compiled
+    hardware: dict[str, Any] = field(default_factory=dict)
+    # microseconds of penalty forward+backward per transition, per setting measured,
+    # plus "compile_s" (seconds the first compiled call took) where compiled
+    measured: dict[str, float] = field(default_factory=dict)
+    requested: dict[str, Any] = field(default_factory=dict)  # what the config asked for
+    warnings: tuple[str, ...] = ()
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["warnings"] = list(self.warnings)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> SpeedChoice:
+        d = dict(d)
+        d["warnings"] = tuple(d.get("warnings", ()))
+        return cls(**d)
+
+    def summary(self) -> str:
+        times = ", ".join(f"{k} {v:.3g}" for k, v in self.measured.items())
+        return (f"speed: penalty {self.penalty_precision}, "
+                f"{'compiled' if self.compile else 'eager'} ({self.reason})"
+                + (f"; measured [us/transition] {times}" if times else ""))

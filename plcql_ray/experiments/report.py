@@ -420,7 +420,7 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
     labels = list(dict.fromkeys(c.label for c in cells))
     tasks = list(dict.fromkeys((c.task, c.quality) for c in cells))
     par_labels = {c.label for c in cells
-                  if CoreConfig.from_dict(c.training).spec.target == "par"}
+                  if CoreConfig.from_dict(c.training).method.par_policy}
     groups: dict[str, list[list[float]]] = {lb: [] for lb in labels}
     for (task, quality) in tasks:
         for lb in labels:

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from plcql_ray.core.config import ConfigError, CoreConfig, read_yaml_mapping
+from plcql_ray.core.config import ConfigError, CoreConfig, check_fields, read_yaml_mapping
 from plcql_ray.defaults import SPEED_TRAINING
 from plcql_ray.paths import find_shipped, missing_shipped
 from plcql_ray.tracking import Tracking
@@ -168,12 +168,9 @@ KNOWN_KEYS = ("name", "protocol", "seeds", "tasks", "variants", "training", "tri
 
 
 def _check_training(fields: dict[str, Any], where: str) -> None:
-    core = set(CoreConfig.__dataclass_fields__)
     if not isinstance(fields, dict):
         raise ConfigError(f"{where}: expected a mapping of PLCQL fields, found {fields!r}")
-    bad = sorted(set(fields) - core)
-    if bad:
-        raise ConfigError(f"{where}: unknown PLCQL field(s) {bad}")
+    check_fields(fields, where)
 
 
 def find_experiment(path: str | Path) -> Path:

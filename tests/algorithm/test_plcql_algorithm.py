@@ -150,20 +150,20 @@ def test_rl_module_inference_uses_only_local_observations(spread_dataset, ray_lo
 
 
 def test_training_builder_covers_every_core_field():
-    """Every CoreConfig field is a keyword of PLCQLConfig.training() and round-trips."""
-    import inspect
+    """Every CoreConfig field is a keyword of PLCQLConfig.training() (documented in its
+    docstring) and round-trips."""
     from dataclasses import fields
 
     from plcql_ray.core.config import CoreConfig
 
-    params = inspect.signature(PLCQLConfig.training).parameters
     names = [f.name for f in fields(CoreConfig)]
-    assert [n for n in names if n not in params] == []
+    assert [n for n in names if f"    {n} (" not in PLCQLConfig.training.__doc__] == []
     values = {"variant": "fixed-k", "k": 2, "temperature": 3.5, "alpha": 0.25,
               "compile": True, "penalty_precision": "bfloat16", "gamma": 0.9}
     cfg = PLCQLConfig().training(**values)
     core = cfg.core_config()
     assert all(getattr(core, k) == v for k, v in values.items())
+    assert cfg.gamma == 0.9  # RLlib's own gamma follows
 
 
 def _train_one_iteration_with_finite_losses(algo) -> None:

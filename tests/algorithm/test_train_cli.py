@@ -147,7 +147,8 @@ BAD_INPUT = [
     (["--task", "mpe/nope"], "unknown task 'mpe/nope'"),
     (["--variant", "fixed-k", "--k", "9"], r"k: must be within 1..n \(n = 3\)"),
     (["--set", "temperature=0"], "temperature: must be > 0"),
-    (["--set", "alhpa=1"], r"training field\(s\) \['alhpa'\] unknown"),
+    (["--set", "alhpa=1"],
+     r"training \(--set, --config\): unknown field\(s\) 'alhpa' \(did you mean 'alpha'\?\)"),
 ]
 
 

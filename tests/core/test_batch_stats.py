@@ -13,6 +13,7 @@ from plcql_ray.core.config import CoreConfig
 from plcql_ray.core.networks import QEnsemble
 from plcql_ray.core.spec import AgentSpec
 from plcql_ray.core.update import PLCQLUpdater
+from tests.core.oracles import concatenated_forward
 
 E, S, n, A, H = 3, 7, 3, 2, (16, 8)
 
@@ -61,7 +62,7 @@ def test_forward_is_batchnorm_over_the_calls_rows():
     q = _q()
     s, a = torch.randn(20, S) * 2 + 1, torch.rand(20, n, A)
     torch.testing.assert_close(q(s, a), _bn_reference(q, s, a), rtol=1e-4, atol=1e-4)
-    torch.testing.assert_close(q(s, a), q.naive_forward(s, a), rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(q(s, a), concatenated_forward(q, s, a), rtol=1e-4, atol=1e-4)
     # a different batch of the same rows plus others normalises differently
     s2, a2 = torch.cat([s, s * 3]), torch.cat([a, a - 1])
     assert not torch.allclose(q(s2, a2)[:, :20], q(s, a), atol=1e-3)

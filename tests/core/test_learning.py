@@ -9,7 +9,7 @@ from plcql_ray.core.config import CoreConfig
 from plcql_ray.core.networks import PARPolicy
 from plcql_ray.core.par import sample_categorical
 from plcql_ray.core.spec import AgentSpec
-from plcql_ray.core.steps import par_ppo_update
+from plcql_ray.core.speed.ppo import par_ppo_update
 from plcql_ray.core.update import PLCQLUpdater
 
 
@@ -70,7 +70,7 @@ def _train_actors(up: PLCQLUpdater, b: Batch) -> None:
     """The real actor loss against the frozen critic, then the target actors copied."""
     for _ in range(60):
         up.actor_opt.zero_grad()
-        up.actor_loss(b, torch.nn.functional.one_hot(b.actions, 2).float())[0].backward()
+        up.actor_objective.loss(b, torch.nn.functional.one_hot(b.actions, 2).float())[0].backward()
         up.actor_opt.step()
     up.nets.actor_target.load_state_dict(up.nets.actor.state_dict())
 

@@ -7,6 +7,10 @@ import torch
 
 from plcql_ray.core.networks import ContinuousActors, DiscreteActors, QEnsemble
 from plcql_ray.core.spec import AgentSpec
+from tests.core.oracles import (
+    concatenated_counterfactual,
+    concatenated_forward,
+)
 
 
 def _q(E=4, S=7, n=3, A=2, H=(16, 8)):
@@ -17,7 +21,7 @@ def _q(E=4, S=7, n=3, A=2, H=(16, 8)):
 def test_forward_equals_concatenated_reference():
     q = _q()
     s, a = torch.randn(11, 7), torch.randn(11, 3, 2)
-    torch.testing.assert_close(q(s, a), q.naive_forward(s, a), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(q(s, a), concatenated_forward(q, s, a), rtol=1e-5, atol=1e-5)
 
 
 def test_members_are_independent_networks():
@@ -40,9 +44,10 @@ def test_counterfactual_equals_materialised_joint_inputs():
         for x in range(X):
             joint = a.clone()
             joint[:, i] = cand[i, :, x]
-            torch.testing.assert_close(got[:, i, :, x], q.naive_forward(s, joint),
+            torch.testing.assert_close(got[:, i, :, x], concatenated_forward(q, s, joint),
                                        rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(got, q.naive_counterfactual(s, a, cand), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(got, concatenated_counterfactual(q, s, a, cand), rtol=1e-5,
+                               atol=1e-5)
 
 
 def test_counterfactual_onehot_enumerates_every_action():
@@ -55,7 +60,8 @@ def test_counterfactual_onehot_enumerates_every_action():
     got = q.counterfactual_onehot(s, a)  # (E, n, B, K)
     eye = torch.eye(K)
     cand = eye[None, None].expand(n, B, K, K)
-    torch.testing.assert_close(got, q.naive_counterfactual(s, a, cand), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(got, concatenated_counterfactual(q, s, a, cand), rtol=1e-5,
+                               atol=1e-5)
 
 
 def test_gradients_of_split_layer_match_reference():
@@ -64,7 +70,7 @@ def test_gradients_of_split_layer_match_reference():
     q.counterfactual(s, a, cand).logsumexp(-1).sum().backward()
     g_fast = [p.grad.clone() for p in q.parameters()]
     q.zero_grad()
-    q.naive_counterfactual(s, a, cand).logsumexp(-1).sum().backward()
+    concatenated_counterfactual(q, s, a, cand).logsumexp(-1).sum().backward()
     for gf, p in zip(g_fast, q.parameters()):
         torch.testing.assert_close(gf, p.grad, rtol=1e-4, atol=1e-5)
 

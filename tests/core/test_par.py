@@ -99,12 +99,13 @@ def _ppo_twins(cfg, S: int, n: int):
 def test_the_written_out_ppo_step_equals_autograd_after_several_updates(entropy, masked,
                                                                         normalise, epochs):
     """par_ppo_update (closed-form gradients, no autograd graph) against
-    par_ppo_update_reference (autograd through the losses): the same parameters and
+    the plain path's par_ppo_epochs (autograd through the losses): the same parameters and
     optimiser state after 6 updates of 4 epochs, with clipping active (rewards large
     against the advantage scale and a ratio far from 1) and masked rows."""
 
+    from plcql_ray.core.algorithm import par_ppo_epochs
     from plcql_ray.core.config import CoreConfig
-    from plcql_ray.core.steps import par_ppo_update, par_ppo_update_reference
+    from plcql_ray.core.speed.ppo import par_ppo_update
 
     cfg = CoreConfig(par_entropy=entropy, normalize_advantage=normalise, ppo_epochs=epochs,
                      par_lr=3e-3)
@@ -119,7 +120,7 @@ def test_the_written_out_ppo_step_equals_autograd_after_several_updates(entropy,
             logp_old = torch.log_softmax(logits, -1).gather(1, (k - 1)[:, None])[:, 0] - 0.3
         r = 5 * torch.randn(B)
         valid = torch.rand(B) > 0.2 if masked else None
-        out_r = par_ppo_update_reference(ref, opt_r, ctx, k, logp_old, r, valid, cfg)
+        out_r = par_ppo_epochs(ref, opt_r, ctx, k, logp_old, r, valid, cfg)
         out_f = par_ppo_update(fast, opt_f, ctx, k, logp_old, r, valid, cfg)
         for a, b in zip(out_r, out_f):
             torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
@@ -196,8 +197,9 @@ def test_the_written_out_ppo_step_equals_autograd_with_scored_agents():
     the Plackett-Luce term's and the score variance's closed-form gradients included,
     after 6 updates."""
 
+    from plcql_ray.core.algorithm import par_ppo_epochs
     from plcql_ray.core.config import CoreConfig
-    from plcql_ray.core.steps import par_ppo_update, par_ppo_update_reference
+    from plcql_ray.core.speed.ppo import par_ppo_update
 
     cfg = CoreConfig(par_lr=3e-3, par_agents="scored", par_score_reg=0.3)
     B, S, n = 256, 10, 4
@@ -214,7 +216,7 @@ def test_the_written_out_ppo_step_equals_autograd_with_scored_agents():
         # the reward prefers subsets without agent 0: the scores must learn it
         r = 5 * torch.randn(B) - 3.0 * (order[:, 0] == 0).float()
         valid = torch.rand(B) > 0.2
-        out_r = par_ppo_update_reference(ref, opt_r, ctx, k, logp_old, r, valid, cfg,
+        out_r = par_ppo_epochs(ref, opt_r, ctx, k, logp_old, r, valid, cfg,
                                          order=order)
         out_f = par_ppo_update(fast, opt_f, ctx, k, logp_old, r, valid, cfg, order=order)
         for a, b in zip(out_r, out_f):

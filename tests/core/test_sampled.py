@@ -91,7 +91,7 @@ def test_rows_equal_the_full_counterfactual_at_the_chosen_agents(spec):
             full = critic.counterfactual_onehot(b.state, a)  # (E, n, B, K)
             q = critic.counterfactual_rows(b.state[rows.idx], a[rows.idx], None)
         else:
-            cand, _ = up.penalty.candidates(b, torch.Generator().manual_seed(2))
+            cand, _ = up.path.penalty.candidates(b, torch.Generator().manual_seed(2))
             full = critic.counterfactual(b.state, a, cand)
             q = critic.counterfactual_rows(b.state[rows.idx], a[rows.idx], _rows_of(cand, rows))
     E = full.shape[0]
@@ -112,11 +112,11 @@ def test_candidates_drawn_for_the_chosen_rows_only(sampling):
     b = random_batch(SPEC, 12)
     every = torch.arange(12).repeat(N, 1)
     with torch.no_grad():
-        full, lf = up.penalty.candidates(b, _gen(4))
-        rows, lr = up.penalty.candidates(b, _gen(4), every)
+        full, lf = up.path.penalty.candidates(b, _gen(4))
+        rows, lr = up.path.penalty.candidates(b, _gen(4), every)
         assert torch.equal(full, rows) and torch.equal(torch.as_tensor(lf), torch.as_tensor(lr))
         idx = L.agent_rows(N, 1, 12, _gen(5)).idx  # (N, R), R = 3
-        cand, logd = up.penalty.candidates(b, _gen(6), idx)
+        cand, logd = up.path.penalty.candidates(b, _gen(6), idx)
         M = up.cfg.cql_samples
         assert cand.shape == (N, idx.shape[1], M * (3 if sampling != "uniform" else 1), 2)
         assert logd.shape == cand.shape[:3]
@@ -137,10 +137,10 @@ def test_sampled_penalty_with_every_row_at_weight_lambda_is_the_exact_term(spec)
     a = _encode(b.actions, spec)
     every = L.AgentRows(torch.arange(16).repeat(N, 1), torch.ones(N, 16))
     with torch.no_grad():
-        c0, l0 = (None, 0.0) if spec.discrete else up.penalty.candidates(b, _gen(9))
+        c0, l0 = (None, 0.0) if spec.discrete else up.path.penalty.candidates(b, _gen(9))
         lg = b.legal.transpose(0, 1) if spec.discrete else None
-        exact = float(up.penalty.term(b.state, a, c0, l0, lg))
-        rows = float(up.penalty.term(
+        exact = float(up.path.penalty.term(b.state, a, c0, l0, lg))
+        rows = float(up.path.penalty.term(
             b.state[every.idx], a[every.idx], None if c0 is None else _rows_of(c0, every),
             l0 if isinstance(l0, float) else _rows_of(l0, every),
             None if lg is None else _rows_of(lg, every),
@@ -161,11 +161,11 @@ def test_sampled_penalty_is_unbiased_over_random_draws(m):
     s_vals, e_vals = [], []
     with torch.no_grad():
         for d in range(draws):
-            p = up_s.penalty.inputs(b, a, _gen(d))
+            p = up_s.path.penalty.inputs(b, a, _gen(d))
             assert p.w_rows is not None and p.s.shape[:2] == p.w_rows.shape
-            s_vals.append(float(up_s.penalty.term(*p[:5], p.w_rows)))
-            p = up_e.penalty.inputs(b, a, _gen(d))
-            e_vals.append(float(up_e.penalty.term(*p[:5])))
+            s_vals.append(float(up_s.path.penalty.term(*p[:5], p.w_rows)))
+            p = up_e.path.penalty.inputs(b, a, _gen(d))
+            e_vals.append(float(up_e.path.penalty.term(*p[:5])))
     s, e = torch.tensor(s_vals), torch.tensor(e_vals)
     se = math.sqrt(float(s.var()) / draws + float(e.var()) / draws)
     assert float(s.var()) > 0  # it is a random estimator
@@ -181,7 +181,7 @@ def test_sampled_penalty_gradient_sums_its_chunks_exactly():
     for chunk in (7, 0):  # 0: the whole batch in one chunk
         up = _updater(SPEC, penalty_agents=2, penalty_chunk=chunk or 10_000)
         up.nets.critic.zero_grad(set_to_none=True)
-        up.penalty_backward(b, a, _gen(3))
+        up.path.penalty.backward(b, a, "float32", False, _gen(3))
         grads.append(torch.cat([p.grad.flatten() for p in up.nets.critic.parameters()
                                 if p.grad is not None]))
     torch.testing.assert_close(grads[0], grads[1], rtol=1e-5, atol=1e-6)
@@ -190,12 +190,12 @@ def test_sampled_penalty_gradient_sums_its_chunks_exactly():
 def test_sampled_actor_loss_is_unbiased_and_routes_gradients_to_chosen_agents():
     b = random_batch(SPEC, 8)
     a = _encode(b.actions, SPEC)
-    exact = float(_updater(SPEC).actor_loss(b, a)[0].detach())
+    exact = float(_updater(SPEC).actor_objective.loss(b, a)[0].detach())
     # many draws of the update's sampler average to the exact loss (the regulariser is
     # over all agents in both; only the Q term is sampled)
     up = _updater(SPEC, actor_agents=1)
     with torch.no_grad():
-        vals = torch.tensor([float(up.actor_loss(b, a)[0]) for _ in range(600)])
+        vals = torch.tensor([float(up.actor_objective.loss(b, a)[0]) for _ in range(600)])
     se = float(vals.std()) / math.sqrt(len(vals))
     assert float(vals.std()) > 0 and abs(float(vals.mean()) - exact) < 4 * se
     # gradients (regulariser off, it reaches every actor): exactly the drawn agents'
@@ -207,7 +207,7 @@ def test_sampled_actor_loss_is_unbiased_and_routes_gradients_to_chosen_agents():
     chosen = {i for i in range(N) if float(rows.weight[i].sum()) > 0}
     up.gen.manual_seed(7)  # the update's sampler makes the same draw
     up.nets.zero_grad(set_to_none=True)
-    up.actor_loss(b, a)[0].backward()
+    up.actor_objective.loss(b, a)[0].backward()
     assert all(p.grad is None or float(p.grad.abs().sum()) == 0
                for p in up.nets.critic.parameters())
     w_first = up.nets.actor.net.layers[0].weight.grad  # one block per agent

@@ -15,6 +15,7 @@ from plcql_ray.core.spec import AgentSpec
 from plcql_ray.core.steps import clip_grad_norm_per_group
 from plcql_ray.core.update import PLCQLUpdater
 from plcql_ray.data.prelearn import moments, prelearn_batch
+from tests.core.oracles import concatenated_counterfactual, concatenated_forward
 
 SPEC = AgentSpec.continuous(3, 12, 4, 2, low=0.0, high=1.0)
 SMALL = dict(critic_hidden=(16, 16), actor_hidden=(16,), par_hidden=(16,), ensemble_size=4,
@@ -142,9 +143,10 @@ def test_action_normalisation_is_folded_into_the_first_layer_exactly():
     cand = torch.rand(3, 16, 5, 2, generator=g)
     critic = up.nets.critic
     fast = critic.counterfactual(b.state, b.actions, cand)
-    plain = critic.naive_counterfactual(b.state, b.actions, cand)
+    plain = concatenated_counterfactual(critic, b.state, b.actions, cand)
     torch.testing.assert_close(fast, plain, rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(critic(b.state, b.actions), critic.naive_forward(b.state, b.actions),
+    torch.testing.assert_close(critic(b.state, b.actions),
+                               concatenated_forward(critic, b.state, b.actions),
                                rtol=1e-4, atol=1e-5)
     # and the normalisation really acts: the same critic without stats differs
     raw = PLCQLUpdater(CoreConfig(**SMALL), SPEC, seed=0).nets.critic

@@ -7,10 +7,10 @@ import os
 import pytest
 import torch
 
-from plcql_ray.core import speed as S
 from plcql_ray.core.batch import random_batch
 from plcql_ray.core.config import ConfigError, CoreConfig
 from plcql_ray.core.spec import AgentSpec
+from plcql_ray.core.speed import choice as S
 from plcql_ray.core.update import PLCQLUpdater
 
 NATIVE = S.Hardware("cpu", "test CPU", "AVX512", True, "CPU has amx_bf16")
@@ -143,7 +143,7 @@ def test_resume_keeps_the_stored_choice():
     state = up.state_dict()
     again = PLCQLUpdater(_small(penalty_precision="auto", compile=False), SPEC, seed=0)
     again.load_state_dict(state)
-    assert again.penalty_precision == "bfloat16"
+    assert again.path.precision == "bfloat16"
     # an explicit setting in the resumed run's config wins over the stored one
     explicit = PLCQLUpdater(_small(penalty_precision="float32", compile=False), SPEC, seed=0)
     explicit.load_state_dict(state)
@@ -206,7 +206,7 @@ def test_compile_cache_is_separate_per_imitated_cpu_level(monkeypatch, tmp_path)
     """torch.compile's caches are not keyed by ATEN_CPU_CAPABILITY: a graph cached at the
     machine's own kernel level and reused under an imitated AVX2 level gave NaNs, so the
     imitated level gets a directory of its own; without the variable nothing changes."""
-    from plcql_ray.core.speed import separate_compile_cache
+    from plcql_ray.core.speed.choice import separate_compile_cache
 
     monkeypatch.delenv("ATEN_CPU_CAPABILITY", raising=False)
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "inductor"))

@@ -11,6 +11,7 @@ from plcql_ray.core.batch import random_batch
 from plcql_ray.core.config import ConfigError, CoreConfig
 from plcql_ray.core.spec import AgentSpec
 from plcql_ray.core.update import PLCQLUpdater
+from tests.core.oracles import concatenated_forward
 
 SPEC = AgentSpec.continuous(3, 12, 4, 2, low=0.0, high=1.0)
 DSPEC = AgentSpec.discrete_agents(3, 12, 4, 5)
@@ -115,7 +116,7 @@ def test_par_losses_do_not_change_critic_or_actor():
     tgt = up.par_target(b)
     before = [p.detach().clone() for p in [*up.nets.critic.parameters(),
                                            *up.nets.actor.parameters()]]
-    from plcql_ray.core.steps import par_ppo_update
+    from plcql_ray.core.speed.ppo import par_ppo_update
 
     par_ppo_update(up.nets.par, up.par_opt, b.next_state, tgt.k, tgt.logp_old,
                    torch.randn(64), b.has_next, up.cfg)
@@ -124,11 +125,11 @@ def test_par_losses_do_not_change_critic_or_actor():
 
 
 @pytest.mark.parametrize("variant", ["plcql", "spacql", "cfcql"])
-def test_fast_path_equals_plain_reference_implementation(variant):
+def test_fast_path_equals_the_plain_path(variant):
     cfgs = dict(variant=variant, ensemble_size=None if variant == "cfcql" else 4,
                 penalty_chunk=5)
     fast = PLCQLUpdater(_cfg(**cfgs), SPEC, seed=7)
-    ref = PLCQLUpdater(_cfg(**cfgs), SPEC, seed=7, reference=True)
+    ref = PLCQLUpdater(_cfg(**cfgs, implementation="plain"), SPEC, seed=7)
     b = random_batch(SPEC, 48)
     for _ in range(3):
         rf, rr = fast.update(b), ref.update(b)
@@ -144,7 +145,8 @@ def test_fast_path_equals_plain_reference_implementation(variant):
 @pytest.mark.parametrize("agents", ["all", 1, 2], ids=["exact", "sampled", "sampled-m2"])
 def test_shared_state_block_gives_the_critic_the_same_gradient(spec, norm, agents):
     """The fast path computes the critic's state block once and lets the TD step and
-    every penalty chunk read it; the plain reference recomputes it in each. The critic's
+    every penalty chunk read it; the plain path evaluates every counterfactual joint
+    action through the critic's forward. The critic's
     gradient after both backward passes must be the same, parameter by parameter
     (BatchNorm's scale and shift and the first layer included). Each chunk's part of
     the block's gradient is added into the batch's (m = 2: a chunk holds some
@@ -152,8 +154,9 @@ def test_shared_state_block_gives_the_critic_the_same_gradient(spec, norm, agent
     grads = {}
     b = random_batch(spec, 40)
     for ref in (False, True):
-        cfg = _cfg(penalty_chunk=7, input_norm=norm, penalty_agents=agents, alpha=2.0)
-        up = PLCQLUpdater(cfg, spec, seed=4, reference=ref)
+        cfg = _cfg(penalty_chunk=7, input_norm=norm, penalty_agents=agents, alpha=2.0,
+                   implementation="plain" if ref else "fast")
+        up = PLCQLUpdater(cfg, spec, seed=4)
         got = []
         up.grad_hook = lambda ps, got=got, up=up: got.append(
             {n: p.grad.clone() for n, p in up.nets.critic.named_parameters()
@@ -238,8 +241,9 @@ def test_penalty_against_an_independent_oracle(sampling):
                penalty_chunk=3)
     up = PLCQLUpdater(cfg, SPEC, seed=0)
     b = random_batch(SPEC, 8)
-    fast = float(up.penalty_backward(b, b.actions, gen=torch.Generator().manual_seed(5)))
-    cand, logd = up.penalty.candidates(b, torch.Generator().manual_seed(5))  # the same draws
+    fast = float(up.path.penalty.backward(b, b.actions, "float32", False,
+                                          torch.Generator().manual_seed(5)))
+    cand, logd = up.path.penalty.candidates(b, torch.Generator().manual_seed(5))  # the same draws
     n, B, X = cand.shape[0], b.size, cand.shape[2]
     logd = logd.expand(n, B, X) if torch.is_tensor(logd) else torch.zeros(n, B, X)
     critic, lam = up.nets.critic, np.full(n, 1 / n)
@@ -252,7 +256,7 @@ def test_penalty_against_an_independent_oracle(sampling):
                     for m in range(X):
                         joint = b.actions[t].clone()
                         joint[i] = cand[i, t, m]
-                        q = critic.naive_forward(b.state[t:t + 1], joint[None])[j, 0]
+                        q = concatenated_forward(critic, b.state[t:t + 1], joint[None])[j, 0]
                         vals.append(float(q) - float(logd[i, t, m]))
                     total += lam[i] * float(np.log(np.sum(np.exp(vals))))  # LSE_i, T = 1
     assert fast == pytest.approx(total / B, rel=1e-4)

@@ -19,10 +19,12 @@ import os
 import platform
 import warnings
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import torch
+
+from plcql_ray.core.results import SpeedChoice
 
 # bf16 must beat fp32 (and compiled must beat eager) by this factor to be chosen: a
 # near-tie stays on the simpler, deterministic-across-machines setting.
@@ -161,38 +163,6 @@ def retain_freed_memory() -> bool:
             except (OSError, AttributeError):
                 _ALLOCATOR = False
     return _ALLOCATOR
-
-
-@dataclass(frozen=True)
-class SpeedChoice:
-    """The resolved speed settings of one learner, why, and what was measured."""
-
-    penalty_precision: str  # "float32" or "bfloat16"
-    compile: bool
-    reason: str  # one line: why this precision and why (not) compiled
-    hardware: dict[str, Any] = field(default_factory=dict)
-    # microseconds of penalty forward+backward per transition, per setting measured,
-    # plus "compile_s" (seconds the first compiled call took) where compiled
-    measured: dict[str, float] = field(default_factory=dict)
-    requested: dict[str, Any] = field(default_factory=dict)  # what the config asked for
-    warnings: tuple[str, ...] = ()
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["warnings"] = list(self.warnings)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> SpeedChoice:
-        d = dict(d)
-        d["warnings"] = tuple(d.get("warnings", ()))
-        return cls(**d)
-
-    def summary(self) -> str:
-        times = ", ".join(f"{k} {v:.3g}" for k, v in self.measured.items())
-        return (f"speed: penalty {self.penalty_precision}, "
-                f"{'compiled' if self.compile else 'eager'} ({self.reason})"
-                + (f"; measured [us/transition] {times}" if times else ""))
 
 
 # measure(precision, compiled) -> microseconds per transition; raises if compiling fails
