@@ -842,6 +842,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m plcql_ray.bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
+    _add_update_commands(sub)
+    _add_other_commands(sub)
+    return p
+
+
+def _add_update_commands(sub) -> None:
+    """The update's timings: core and scaling."""
     c = sub.add_parser("core", help="time one core update at given shapes")
     c.add_argument("--agents", type=int, default=3)
     c.add_argument("--variant", choices=VARIANTS, default="plcql")
@@ -899,6 +906,10 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--json")
     sc.add_argument("--plot")
     sc.set_defaults(fn=cmd_scaling)
+
+
+def _add_other_commands(sub) -> None:
+    """The rest: goals, the PAR step, algo.train() and the comparisons."""
     gl = sub.add_parser("goals", help="a saved `bench scaling --json` run's goal ratios, "
                         "with the work ratios that bound them")
     gl.add_argument("file", help="e.g. docs/scaling_epyc_avx512.json")
@@ -941,7 +952,6 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("--episodes-single", type=int, default=32)
     se.add_argument("--json", help="write the rows here")
     se.set_defaults(fn=cmd_smax_eval)
-    return p
 
 
 def main(argv: list[str] | None = None) -> int:

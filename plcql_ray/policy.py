@@ -44,7 +44,7 @@ def policy_record(algo) -> dict[str, Any]:
     """What ``Policy.load`` needs, from a PLCQL Algorithm (written at each checkpoint)."""
     cfg = algo.config
     card = cfg.dataset_card
-    ev = algo._last_eval if getattr(algo, "_eval_fresh", False) else None
+    ev = algo.fresh_evaluation()
     return {
         "format": POLICY_FORMAT,
         "task": card.task, "quality": card.quality,

@@ -101,7 +101,7 @@ class Round:
         rows = runstate.read_metrics(self.out / "metrics.jsonl")
         return int(rows[-1]["num_updates"]) if rows else 0
 
-    def _tail(self) -> str:
+    def tail(self) -> str:
         self.logfile.flush()
         return Path(self.logfile.name).read_text()[-1500:]
 
@@ -131,7 +131,7 @@ class Round:
                 # a run that died of its own accord (not a fault we injected): resumed
                 # too, and recorded: the verdict counts it as a failure
                 self.faults.append({"kind": "unplanned exit", "rc": p.returncode,
-                                    "tail": self._tail()})
+                                    "tail": self.tail()})
                 p, restarts = self._start(True), restarts + 1
                 continue
             kind = self.rng.choice(("learner", "driver"))
@@ -213,7 +213,7 @@ def soak(minutes: float, seed: int, output: Path, num_updates: int, per_iter: in
         t1 = time.time()
         rc = rd.run()
         diff = compare(out, ref, num_updates, per_iter) if rc == 0 else [
-            f"exit {rc}: {rd._tail()}"]
+            f"exit {rc}: {rd.tail()}"]
         unplanned = [f for f in rd.faults if f["kind"] == "unplanned exit"]
         ok = not diff and not unplanned
         rounds.append({"round": i, "ok": ok, "wall_s": round(time.time() - t1, 1),

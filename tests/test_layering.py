@@ -172,3 +172,53 @@ def test_no_import_cycle_between_the_modules_of_a_package():
         if node not in done:
             visit(node, [], set(), done)
     assert not cycles, "\n".join(cycles)
+
+
+# ---- the code's shape ---------------------------------------------------------------------
+MAX_FUNCTION_LINES = 100
+
+# ``obj._name`` on objects this package does not own, each with its reason
+PRIVATE_ALLOWED = {
+    ("core/algorithm.py", "torch._foreach_lerp_"): "torch's one-kernel Polyak over a list",
+    ("envs/smax.py", "self._env._env"): "jaxmarl's wrapped environment (no public accessor)",
+}
+
+
+def _sources():
+    for p in sorted(PKG.rglob("*.py")):
+        yield p.relative_to(PKG).as_posix(), ast.parse(p.read_text())
+
+
+def test_no_function_is_longer_than_a_hundred_lines():
+    long = [f"{rel}:{n.lineno} {n.name} ({n.end_lineno - n.lineno + 1} lines)"
+            for rel, tree in _sources() for n in ast.walk(tree)
+            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))
+            and n.end_lineno - n.lineno + 1 > MAX_FUNCTION_LINES]
+    assert not long, "\n".join(long)
+
+
+def test_no_private_attribute_is_read_across_objects():
+    """``x._name`` only on ``self``, ``cls`` or ``super()``: another object's private parts
+    (another module's classes above all) are reached through their public interface."""
+    bad = []
+    for rel, tree in _sources():
+        for n in ast.walk(tree):
+            if not (isinstance(n, ast.Attribute) and n.attr.startswith("_")
+                    and not n.attr.startswith("__")):
+                continue
+            v = n.value
+            if (isinstance(v, ast.Name) and v.id in ("self", "cls")) or (
+                    isinstance(v, ast.Call) and isinstance(v.func, ast.Name)
+                    and v.func.id == "super"):
+                continue
+            if (rel, ast.unparse(n)) not in PRIVATE_ALLOWED:
+                bad.append(f"{rel}:{n.lineno} {ast.unparse(n)}")
+    assert not bad, "\n".join(bad)
+
+
+def test_no_module_imports_another_modules_private_names():
+    bad = [f"{rel}:{n.lineno} from {n.module} import {a.name}"
+           for rel, tree in _sources() for n in ast.walk(tree)
+           if isinstance(n, ast.ImportFrom) and (n.module or "").startswith("plcql_ray")
+           for a in n.names if a.name.startswith("_") and not a.name.startswith("__")]
+    assert not bad, "\n".join(bad)

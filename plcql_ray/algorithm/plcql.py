@@ -377,6 +377,11 @@ class PLCQL(Algorithm):
                 f.write(text.encode())
         return path
 
+    def fresh_evaluation(self):
+        """The evaluation this ``train()`` iteration ran (an ``EvalResult``), or None where
+        it ran none (the latest one is still in the metrics, but not this iteration's)."""
+        return self._last_eval if self._eval_fresh else None
+
     def _log_eval(self) -> None:
         res = self._last_eval
         for k in ("return_mean", "return_std", "score_mean", "score_std", "win_rate"):

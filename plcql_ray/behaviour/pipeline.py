@@ -79,50 +79,21 @@ def train_behaviour(task_id: str, out_dir: Path, settings: TrainSettings | None 
     if expert <= rand:
         raise RuntimeError(f"{task_id}: the trained policy ({expert:.2f}) is not better than "
                            f"random ({rand:.2f}); train longer (--steps)")
-    # medium: the snapshots nearest 50 by their training evaluation, re-measured
     earlier = main.snapshots[:-1]
-    order = sorted(range(len(earlier)),
-                   key=lambda i: abs(normalised_score(earlier[i].eval_return, rand, expert) - 50))
-    best, best_gap, cand_rows = None, None, []
-    for i in order[:medium_candidates]:
-        r, won = measure(earlier[i].policy, max(50, n_ref // 2), seed=2)
-        gap = abs(normalised_score(r, rand, expert) - 50)
-        cand_rows.append({"step": earlier[i].step, "return": r,
-                          "normalised": normalised_score(r, rand, expert),
-                          **({"win_rate": won["win_rate"]} if won else {})})
-        if best_gap is None or gap < best_gap:
-            best, best_gap, medium_return, medium_won = i, gap, r, won
-    medium = earlier[best]
+    medium, medium_return, medium_won, cand_rows = _pick_medium(
+        earlier, measure, rand, expert, max(50, n_ref // 2), medium_candidates)
     if medium_won:
         wins["medium"] = medium_won
-
-    # medium-replay schedule: warm-up, then snapshots up to the medium one
-    acted = [s for s in earlier if s.step <= medium.step]
-    keep = sorted(set(np.linspace(0, len(acted) - 1, min(max_replay_snapshots, len(acted)))
-                      .round().astype(int).tolist()))
-    schedule = [{"policy": "random", "steps": int(main.start_steps)}]
-    arrays: dict[str, np.ndarray] = {}
-    for j, k in enumerate(keep):
-        end = acted[keep[j + 1]].step if j + 1 < len(keep) else medium.step
-        if end > acted[k].step:
-            schedule.append({"policy": f"r{j}", "steps": int(end - acted[k].step),
-                             "from_step": int(acted[k].step)})
-            arrays.update(acted[k].policy.to_arrays(f"r{j}"))
+    schedule, arrays = _replay_schedule(earlier, medium, int(main.start_steps),
+                                        max_replay_snapshots)
     arrays.update(final.policy.to_arrays("expert"))
     arrays.update(medium.policy.to_arrays("medium"))
     if frozen is not None:
         arrays.update(frozen.to_arrays("opponents"))
 
-    if isinstance(st, PPOSettings):
-        trainer = ("plcql_ray.behaviour.ppo (PPO over vectorised battles, per-agent "
-                   "categorical actors on legal actions, centralised value)")
-    else:
-        trainer = ("plcql_ray.behaviour.trainer (TD3, per-agent actors, twin centralised "
-                   "critics" + (", Gumbel-softmax actors" if task.spec.action_kind ==
-                                "discrete" else "") + ")")
     meta = {
         "task": task_id,
-        "trainer": trainer,
+        "trainer": _trainer_description(st, task),
         "settings": st.to_dict(),
         "noise": st.noise,
         "train_wall_s": round(train_s, 1),
@@ -152,13 +123,58 @@ def train_behaviour(task_id: str, out_dir: Path, settings: TrainSettings | None 
     return path
 
 
+def _pick_medium(earlier: list, measure, rand: float, expert: float, episodes: int,
+                 candidates: int):
+    """The medium policy: of the snapshots nearest 50 (normalised) by their training
+    evaluation, the one nearest 50 re-measured over ``episodes``. Returns (snapshot, its
+    return, its win rate or None, the candidates' rows)."""
+    order = sorted(range(len(earlier)),
+                   key=lambda i: abs(normalised_score(earlier[i].eval_return, rand, expert) - 50))
+    best, best_gap, rows = None, None, []
+    for i in order[:candidates]:
+        r, won = measure(earlier[i].policy, episodes, seed=2)
+        gap = abs(normalised_score(r, rand, expert) - 50)
+        rows.append({"step": earlier[i].step, "return": r,
+                     "normalised": normalised_score(r, rand, expert),
+                     **({"win_rate": won["win_rate"]} if won else {})})
+        if best_gap is None or gap < best_gap:
+            best, best_gap, medium_return, medium_won = i, gap, r, won
+    return earlier[best], medium_return, medium_won, rows
+
+
+def _replay_schedule(earlier: list, medium, start_steps: int, max_snapshots: int
+                     ) -> tuple[list[dict], dict[str, np.ndarray]]:
+    """The medium-replay data's schedule: the random warm-up, then up to ``max_snapshots``
+    snapshots up to the medium one, each acting until the next; and their weights."""
+    acted = [s for s in earlier if s.step <= medium.step]
+    keep = sorted(set(np.linspace(0, len(acted) - 1, min(max_snapshots, len(acted)))
+                      .round().astype(int).tolist()))
+    schedule = [{"policy": "random", "steps": start_steps}]
+    arrays: dict[str, np.ndarray] = {}
+    for j, k in enumerate(keep):
+        end = acted[keep[j + 1]].step if j + 1 < len(keep) else medium.step
+        if end > acted[k].step:
+            schedule.append({"policy": f"r{j}", "steps": int(end - acted[k].step),
+                             "from_step": int(acted[k].step)})
+            arrays.update(acted[k].policy.to_arrays(f"r{j}"))
+    return schedule, arrays
+
+
+def _trainer_description(st, task) -> str:
+    if isinstance(st, PPOSettings):
+        return ("plcql_ray.behaviour.ppo (PPO over vectorised battles, per-agent "
+                "categorical actors on legal actions, centralised value)")
+    return ("plcql_ray.behaviour.trainer (TD3, per-agent actors, twin centralised critics"
+            + (", Gumbel-softmax actors" if task.spec.action_kind == "discrete" else "") + ")")
+
+
 def remeasure_references(task_id: str, episodes: int, directory: Path | None = None,
                          seed: int = 1, log=print) -> dict:
     """Re-measure the expert and medium returns with ``episodes`` episodes each and rewrite
     the bundle's JSON (weights unchanged). More episodes, smaller reference error."""
     import json
 
-    from plcql_ray.behaviour.store import _CACHE, load_bundle
+    from plcql_ray.behaviour.store import forget_bundle, load_bundle
     from plcql_ray.envs import get_task
 
     b = load_bundle(task_id, directory)
@@ -176,7 +192,7 @@ def remeasure_references(task_id: str, episodes: int, directory: Path | None = N
     tmp = js.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
     tmp.replace(js)
-    _CACHE.pop(b.path, None)
+    forget_bundle(b.path)
     log(f"{task_id}: random {rand:.2f}  medium {medium:.2f} ({meta['medium']['normalised']:.1f})"
         f"  expert {expert:.2f}  ({episodes} episodes each) -> {js}")
     return meta

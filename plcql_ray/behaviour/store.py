@@ -61,6 +61,11 @@ class Bundle:
 _CACHE: dict[Path, Bundle] = {}
 
 
+def forget_bundle(path: Path) -> None:
+    """Drop the cached copy of the bundle at ``path`` (after its files were rewritten)."""
+    _CACHE.pop(path, None)
+
+
 class MissingBundleError(FileNotFoundError):
     """No shipped behaviour policies for a task (the message says how to train them)."""
 

@@ -142,6 +142,13 @@ class CoreConfig:
 
     def validate(self, n_agents: int | None = None, discrete: bool | None = None) -> CoreConfig:
         """Raise ``ConfigError`` naming the field; return self for chaining."""
+        self._check_method(n_agents, discrete)
+        self._check_training()
+        self._check_penalty_and_speed(n_agents)
+        return self
+
+    def _check_method(self, n_agents: int | None, discrete: bool | None) -> None:
+        """The choices among named options, the variant, k and the ensemble."""
         choices = {"target_update": ("with-actor", "every-step"),
                    "actor_reg_on": ("tanh", "pre-tanh"),
                    "input_norm": ("dataset", "batch", "none"),
@@ -179,6 +186,9 @@ class CoreConfig:
                 f"ensemble_size: variant {self.variant!r} needs E >= {self.method.min_ensemble} "
                 f"(its uncertainty is the ensemble's standard deviation), got {self.ensemble}"
             )
+
+    def _check_training(self) -> None:
+        """The TD, actor and PAR policy fields."""
         if not 0.0 <= self.critic_bootstrap < 1.0:
             raise ConfigError(f"critic_bootstrap: expected a row share in [0, 1) (0: off), "
                               f"got {self.critic_bootstrap}")
@@ -211,6 +221,9 @@ class CoreConfig:
         if self.actor_bc is not None and not self.actor_bc >= 0:  # NaN fails too
             raise ConfigError(f"actor_bc: must be >= 0 (0: the paper's actor), got "
                               f"{self.actor_bc}")
+
+    def _check_penalty_and_speed(self, n_agents: int | None) -> None:
+        """The penalty's fields, the network sizes and the speed settings."""
         if self.cql_samples < 1:
             raise ConfigError(f"cql_samples: must be >= 1, got {self.cql_samples}")
         if self.cql_sampling not in ("uniform", "uniform+policy"):
@@ -257,7 +270,6 @@ class CoreConfig:
             if n_agents is not None and v > n_agents:
                 raise ConfigError(f"{name}: {v} sampled agents, but the task has "
                                   f"{n_agents}")
-        return self
 
     def sampled_agents(self, name: str, n_agents: int) -> int | None:
         """m for a sampled estimator (``penalty_agents``/``actor_agents``), None for the

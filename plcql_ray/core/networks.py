@@ -599,8 +599,8 @@ class CoverageModel(nn.Module):
         self.predictor = MLP(in_dim, hidden, features, activation=nn.ReLU)
         target = MLP(in_dim, hidden, features, activation=nn.ReLU)
         for mod in target.modules():  # parameters -> buffers: fixed, but saved and moved
-            for name, p in list(mod._parameters.items()):
-                del mod._parameters[name]
+            for name, p in list(mod.named_parameters(recurse=False)):
+                delattr(mod, name)
                 mod.register_buffer(name, p.detach().clone())
         self.target = target
 

@@ -142,8 +142,8 @@ class UpdateResult:
     }
 
     def __getattr__(self, name: str) -> float:
-        if name in UpdateResult._HOST:
-            return float(UpdateResult._HOST[name](self))
+        if name in self._HOST:
+            return float(self._HOST[name](self))
         raise AttributeError(name)
 
     @property

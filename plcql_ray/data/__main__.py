@@ -291,6 +291,13 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
 
+    _add_making_commands(sub)
+    _add_other_commands(sub)
+    return p
+
+
+def _add_making_commands(sub) -> None:
+    """The commands that make datasets: collect, build, convert."""
     c = sub.add_parser("collect", help="roll out a behaviour policy and write a dataset")
     c.add_argument("--task", required=True, help="task id, e.g. mpe/spread")
     c.add_argument("--quality", required=True,
@@ -335,6 +342,9 @@ def build_parser() -> argparse.ArgumentParser:
     cv.add_argument("--overwrite", action="store_true")
     cv.set_defaults(fn=_cmd_convert)
 
+
+def _add_other_commands(sub) -> None:
+    """The commands that export, check, show, train behaviour policies and render."""
     ex = sub.add_parser("export", help="write a dataset as an OG-MARL vault (flashbax's Vault)")
     ex.add_argument("--to", dest="target", required=True, choices=("og-marl",))
     ex.add_argument("dataset", help="dataset directory or URI")
@@ -393,7 +403,6 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--episodes", type=int, default=1000)
     r.add_argument("--seed", type=int, default=0)
     r.set_defaults(fn=_cmd_reference)
-    return p
 
 
 def main(argv: list[str] | None = None) -> int:

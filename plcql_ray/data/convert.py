@@ -29,7 +29,7 @@ from plcql_ray.data.writer import DatasetWriter
 from plcql_ray.envs import UnknownTaskError, get_task
 
 
-def _registered(task: str | None):
+def registered(task: str | None):
     if task is None:
         return None
     try:
@@ -38,7 +38,7 @@ def _registered(task: str | None):
         return None
 
 
-def _check_against(task, where: str, n: int, obs_sizes, discrete: bool, act_sizes) -> None:
+def check_against(task, where: str, n: int, obs_sizes, discrete: bool, act_sizes) -> None:
     spec = task.spec
     problems = []
     if n != spec.n_agents:
@@ -89,37 +89,17 @@ def convert_omar(src: str | Path, out: str | Path, task: str | None = None,
         raise DatasetError(f"{src}: no obs_0.npy (expected obs_i.npy, acs_i.npy, rews_i.npy, "
                            "next_obs_i.npy, dones_i.npy per agent i)")
     has_states = (src / "states_0.npy").exists()
-    keys = ["obs", "acs", "rews", "next_obs", "dones"] + (["states", "next_states"]
-                                                          if has_states else [])
-    d: dict[str, list[np.ndarray]] = {k: [] for k in keys}
-    N = None
-    for i in range(n):
-        for k in keys:
-            a = _load(src, f"{k}_{i}.npy")
-            if k in ("rews", "dones"):
-                a = a.reshape(len(a), -1)
-                if a.shape[1] != 1:
-                    raise DatasetError(f"{src / f'{k}_{i}.npy'}: expected shape [N] or [N, 1], "
-                                       f"got {list(a.shape)}")
-                a = a[:, 0]
-            else:
-                a = _as2d(a, str(src / f"{k}_{i}.npy"))
-            if N is None:
-                N = len(a)
-            if len(a) != N:
-                raise DatasetError(f"{src / f'{k}_{i}.npy'}: {len(a)} rows, obs_0.npy has {N}")
-            if not np.all(np.isfinite(a)):
-                raise DatasetError(f"{src / f'{k}_{i}.npy'}: contains NaN or inf")
-            d[k].append(a)
+    d = _read_omar_arrays(src, n, has_states)
+    N = len(d["obs"][0])
     for i in range(n):
         if d["next_obs"][i].shape[1] != d["obs"][i].shape[1]:
             raise DatasetError(f"{src / f'next_obs_{i}.npy'}: width {d['next_obs'][i].shape[1]}"
                                f", obs_{i}.npy has {d['obs'][i].shape[1]}")
     obs_sizes = [d["obs"][i].shape[1] for i in range(n)]
     act_sizes = [d["acs"][i].shape[1] for i in range(n)]
-    reg = _registered(task)
+    reg = registered(task)
     if reg is not None:
-        _check_against(reg, str(src), n, obs_sizes, False, act_sizes)
+        check_against(reg, str(src), n, obs_sizes, False, act_sizes)
         for i, (lo_i, hi_i) in enumerate(zip(reg.spec.action_low, reg.spec.action_high)):
             a_i = d["acs"][i]
             if (a_i < np.asarray(lo_i) - 1e-5).any() or (a_i > np.asarray(hi_i) + 1e-5).any():
@@ -150,24 +130,7 @@ def convert_omar(src: str | Path, out: str | Path, task: str | None = None,
         team = rews.sum(axis=1)
     if reg is not None:
         team = np.array([reg.team_reward(r) for r in rews], np.float32)
-    # episode ends: done, a break in continuity, or the episode length
-    cont = np.zeros(N, bool)
-    cont[:-1] = np.all(np.isclose(nobs[:-1], obs[1:], atol=1e-5), axis=(1, 2))
-    ends = dones | ~cont
-    starts, t_in = [], 0
-    at_limit = np.zeros(N, bool)  # the row is an episode's L-th step
-    for r in range(N):
-        if t_in == 0:
-            starts.append(r)
-        t_in += 1
-        at_limit[r] = L is not None and t_in >= L
-        if ends[r] or at_limit[r]:
-            ends[r], t_in = True, 0
-    ends[-1] = True
-    # OMAR's (and CFCQL's) `dones` is also set when an episode hits its time limit; these
-    # tasks have no terminal states, so a done at the limit is a truncation: the row must
-    # still bootstrap. Only a done before the limit is a termination.
-    dones = dones & ~at_limit
+    starts, dones = _omar_episodes(obs, nobs, dones, L)
     flat = [np.asarray(x, np.float32) for x in d["acs"]]
     lo = min(float(x.min()) for x in flat)
     hi = max(float(x.max()) for x in flat)
@@ -189,6 +152,56 @@ def convert_omar(src: str | Path, out: str | Path, task: str | None = None,
                 terminated=dones[s:e], truncated=np.r_[np.zeros(T - 1, bool), ~dones[e - 1]],
             )
     return w.card
+
+
+def _read_omar_arrays(src: Path, n: int, has_states: bool) -> dict[str, list[np.ndarray]]:
+    """Every agent's arrays (obs, acs, rews, next_obs, dones, and the states where the
+    data has them), each checked: 2-D (rews and dones flattened), finite, one row count."""
+    keys = ["obs", "acs", "rews", "next_obs", "dones"] + (["states", "next_states"]
+                                                          if has_states else [])
+    d: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    N = None
+    for i in range(n):
+        for k in keys:
+            a = _load(src, f"{k}_{i}.npy")
+            if k in ("rews", "dones"):
+                a = a.reshape(len(a), -1)
+                if a.shape[1] != 1:
+                    raise DatasetError(f"{src / f'{k}_{i}.npy'}: expected shape [N] or [N, 1], "
+                                       f"got {list(a.shape)}")
+                a = a[:, 0]
+            else:
+                a = _as2d(a, str(src / f"{k}_{i}.npy"))
+            if N is None:
+                N = len(a)
+            if len(a) != N:
+                raise DatasetError(f"{src / f'{k}_{i}.npy'}: {len(a)} rows, obs_0.npy has {N}")
+            if not np.all(np.isfinite(a)):
+                raise DatasetError(f"{src / f'{k}_{i}.npy'}: contains NaN or inf")
+            d[k].append(a)
+    return d
+
+
+def _omar_episodes(obs: np.ndarray, nobs: np.ndarray, dones: np.ndarray, L: int | None
+                   ) -> tuple[list[int], np.ndarray]:
+    """(episode start rows, terminations): an episode ends at a done, a break in
+    continuity (next_obs differs from the next row's obs) or its L-th step; a done at the
+    time limit is a truncation (OMAR's and CFCQL's ``dones`` is also set there, and these
+    tasks have no terminal states), so only a done before the limit terminates."""
+    N = len(obs)
+    cont = np.zeros(N, bool)
+    cont[:-1] = np.all(np.isclose(nobs[:-1], obs[1:], atol=1e-5), axis=(1, 2))
+    ends = dones | ~cont
+    starts, t_in = [], 0
+    at_limit = np.zeros(N, bool)  # the row is an episode's L-th step
+    for r in range(N):
+        if t_in == 0:
+            starts.append(r)
+        t_in += 1
+        at_limit[r] = L is not None and t_in >= L
+        if ends[r] or at_limit[r]:
+            ends[r], t_in = True, 0
+    return starts, dones & ~at_limit
 
 
 def convert_cfcql_smac(src: str | Path, out: str | Path, task: str | None = None,
@@ -228,9 +241,9 @@ def convert_cfcql_smac(src: str | Path, out: str | Path, task: str | None = None
     if a["avail_actions"].shape[2] != n:
         raise DatasetError(f"{src}: 'avail_actions' has {a['avail_actions'].shape[2]} agents, "
                            f"'obs' has {n}")
-    reg = _registered(task)
+    reg = registered(task)
     if reg is not None:
-        _check_against(reg, str(src), n, [O] * n, True, [1] * n)
+        check_against(reg, str(src), n, [O] * n, True, [1] * n)
     filled = a["filled"][..., 0].astype(bool)
     lengths = filled.sum(axis=1)
     name = task or f"external/cfcql-smac-{src.stem}"

@@ -43,7 +43,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -194,19 +194,19 @@ def _per_agent(a: np.ndarray, name: str, where: str, B: int, T: int, N: int) -> 
 def _link(task: str | None, name: str, n: int, obs_size: int, discrete: bool, act_size: int,
           num_actions: int | None, state_size: int | None, where: str):
     """(registered task or None, card task name, why it is not linked or None)."""
-    from plcql_ray.data.convert import _check_against, _registered
+    from plcql_ray.data.convert import check_against, registered
 
     explicit = task is not None
     candidate = task or VAULT_TASKS.get(name)
     if candidate is None:
         return None, f"external/og-marl-{name}", f"no task here plays OG-MARL's {name!r}"
-    reg = _registered(candidate)
+    reg = registered(candidate)
     if reg is None:
         why = (f"task {candidate!r} is not registered here" if explicit else
                f"{candidate} is not installed ({_install_hint(candidate)})")
         return None, candidate if explicit else f"external/og-marl-{name}", why
     try:
-        _check_against(reg, where, n, [obs_size] * n, discrete, [act_size] * n)
+        check_against(reg, where, n, [obs_size] * n, discrete, [act_size] * n)
         spec = reg.spec
         if discrete and num_actions is not None and list(spec.num_actions) != [num_actions] * n:
             raise DatasetError(f"{where}: does not match task {spec.task_id!r}: {num_actions} "
@@ -251,15 +251,27 @@ def convert_og_marl(vault_dir: str | Path, out: str | Path, uid: str | None = No
     return results
 
 
-def _convert_one(vault_dir: Path, uid: str, out: Path, task: str | None, overwrite: bool,
-                 shard_rows: int) -> tuple[DatasetCard, str | None]:
-    where = str(vault_dir / uid)
-    f, meta = read_vault(vault_dir, uid)
+class _Vault(NamedTuple):
+    """A vault's fields, checked and reshaped (B episodes of T steps, N agents)."""
+
+    obs: np.ndarray  # (B, T, N, O)
+    acts: np.ndarray  # (B, T, N) discrete, (B, T, N, dim) continuous
+    discrete: bool
+    rewards: np.ndarray  # (B, T, N)
+    term: np.ndarray  # (B, T, N) bool
+    trunc: np.ndarray  # (B, T, N) bool
+    state: np.ndarray | None  # (B, T, state) or None
+    legals: np.ndarray | None  # (B, T, N, K) bool on discrete vaults
+    K: int | None
+
+
+def _read_fields(f: dict, where: str) -> _Vault:
+    """The vault's fields with their shapes and values checked; errors name the field."""
     obs = f["observations"]
     if obs.ndim != 4:
         raise DatasetError(f"{where}: field 'observations' has shape {list(obs.shape)}, "
                            "expected [B, T, agents, obs]")
-    B, T, N, O = obs.shape
+    B, T, N, _ = obs.shape
     if B * T == 0:
         raise DatasetError(f"{where}: the vault is empty")
     acts = f["actions"]
@@ -290,6 +302,31 @@ def _convert_one(vault_dir: Path, uid: str, out: Path, task: str | None, overwri
         if acts.min() < 0 or acts.max() >= K:
             raise DatasetError(f"{where}: field 'actions' holds {int(acts.min())}..."
                                f"{int(acts.max())}, outside the {K} legal-action slots")
+    return _Vault(obs, acts, discrete, rewards, term, trunc, state, legals, K)
+
+
+def _team_reward(f: dict, v: _Vault, card: DatasetCard, reg, extras: bool) -> np.ndarray:
+    """(B, T) team reward: the exported one, the linked task's, the agents' shared one, or
+    their sum (the card says which)."""
+    B, T = v.obs.shape[:2]
+    if extras:
+        return f[f"infos.{EXTRA_PREFIX}reward"].astype(np.float32).reshape(B, T)
+    if reg is not None:
+        return np.array([[reg.team_reward(r) for r in rb] for rb in v.rewards], np.float32)
+    if np.all(v.rewards == v.rewards[..., :1]):
+        card.reward = "the agents' shared reward (every agent's is equal in the vault)"
+        return v.rewards[..., 0].copy()
+    card.reward = "sum of the agents' rewards"
+    return v.rewards.sum(axis=2)
+
+
+def _convert_one(vault_dir: Path, uid: str, out: Path, task: str | None, overwrite: bool,
+                 shard_rows: int) -> tuple[DatasetCard, str | None]:
+    where = str(vault_dir / uid)
+    f, meta = read_vault(vault_dir, uid)
+    v = _read_fields(f, where)
+    B, T, N, O = v.obs.shape
+    discrete, acts, state = v.discrete, v.acts, v.state
     ours = meta.get(CARD_KEY)
     extras = ours is not None and f"infos.{EXTRA_PREFIX}next_observations" in f
 
@@ -297,26 +334,16 @@ def _convert_one(vault_dir: Path, uid: str, out: Path, task: str | None, overwri
     vault_name = vault_dir.name.removesuffix(".vlt")
     why = None
     if extras:
-        card = DatasetCard.from_dict({k: v for k, v in ours.items() if k != "shards"},
+        card = DatasetCard.from_dict({k: x for k, x in ours.items() if k != "shards"},
                                      where=f"{where}/{METADATA_FILE}: {CARD_KEY}")
         reg = None
     else:
         reg, name, why = _link(task, vault_name, N, O, discrete,
-                               1 if discrete else acts.shape[3], K,
+                               1 if discrete else acts.shape[3], v.K,
                                None if state is None else state.shape[2], where)
-        card = _card(reg, name, N, O, state, discrete, acts, K, uid, vault_name,
-                     _longest_episode(term.all(axis=2), trunc.any(axis=2)))
-    # team reward
-    if extras:
-        team = f[f"infos.{EXTRA_PREFIX}reward"].astype(np.float32).reshape(B, T)
-    elif reg is not None:
-        team = np.array([[reg.team_reward(r) for r in rb] for rb in rewards], np.float32)
-    elif np.all(rewards == rewards[..., :1]):
-        team = rewards[..., 0].copy()
-        card.reward = "the agents' shared reward (every agent's is equal in the vault)"
-    else:
-        team = rewards.sum(axis=2)
-        card.reward = "sum of the agents' rewards"
+        card = _card(reg, name, N, O, state, discrete, acts, v.K, uid, vault_name,
+                     _longest_episode(v.term.all(axis=2), v.trunc.any(axis=2)))
+    team = _team_reward(f, v, card, reg, extras)
     if not extras and not discrete and reg is not None:
         lo, hi = reg.spec.padded_bounds()
         if (acts < lo - 1e-5).any() or (acts > hi + 1e-5).any():
@@ -326,67 +353,22 @@ def _convert_one(vault_dir: Path, uid: str, out: Path, task: str | None, overwri
         if not np.all(np.isfinite(f[k])):
             raise DatasetError(f"{where}: field {k!r} contains NaN or inf")
 
-    if state is None:
-        state = obs.reshape(B, T, N * O)
-    state = state.astype(np.float32)
-    terminated = term.all(axis=2)
-    truncated = trunc.any(axis=2) & ~terminated
+    state = (v.obs.reshape(B, T, N * O) if state is None else state).astype(np.float32)
+    terminated = v.term.all(axis=2)
+    truncated = v.trunc.any(axis=2) & ~terminated
+    if not discrete and acts.shape[3] > card.act_max:  # padded past every agent's size
+        acts = acts[..., :card.act_max]
+    steps = v._replace(acts=acts, state=state)
     dropped = 0
-    width = card.obs_max
-    A = card.act_max
-    if not discrete and acts.shape[3] > A:  # padded past every agent's size: keep the real
-        acts = acts[..., :A]
     with DatasetWriter(out, card, shard_rows=shard_rows, overwrite=overwrite) as w:
         for b in range(B):
-            ends = terminated[b] | truncated[b]
             if extras:
-                ends[-1] = True
-                nxt = {k: f[f"infos.{EXTRA_PREFIX}{k}"][b] for k in ("next_observations",
-                                                                    "next_state")}
-                starts = np.r_[0, np.flatnonzero(ends[:-1]) + 1]
-                stops = np.r_[starts[1:], T]
-                for s, e in zip(starts, stops):
-                    ep = dict(state=state[b, s:e], obs=obs[b, s:e, :, :width],
-                              actions=acts[b, s:e], reward=team[b, s:e],
-                              next_state=nxt["next_state"][s:e].astype(np.float32),
-                              next_obs=nxt["next_observations"][s:e, :, :width],
-                              terminated=terminated[b, s:e], truncated=truncated[b, s:e])
-                    if card.has_agent_rewards:
-                        ep["agent_rewards"] = rewards[b, s:e]
-                    if discrete:
-                        ep["legal_actions"] = legals[b, s:e].astype(np.uint8)
-                        ep["next_legal_actions"] = (
-                            f[f"infos.{EXTRA_PREFIX}next_legals"][b, s:e] > 0.5).astype(np.uint8)
-                    w.add_episode(**ep)
-                continue
-            ends[-1] = True
-            starts = np.r_[0, np.flatnonzero(ends[:-1]) + 1]
-            stops = np.r_[starts[1:], T]
-            for s, e in zip(starts, stops):
-                last = e - 1
-                if not terminated[b, last]:  # truncated or cut by the vault's end
-                    dropped += 1
-                    e, last = e - 1, e - 2  # no next state for the old last step
-                    if e <= s:
-                        continue
-                idx = np.arange(s, e)
-                nx = np.minimum(idx + 1, T - 1)
-                if terminated[b, last]:
-                    nx[-1] = last  # no bootstrap from a terminal: any in-range row
-                ep = dict(state=state[b, s:e], obs=obs[b, s:e].astype(np.float32),
-                          actions=acts[b, s:e].astype(np.int64 if discrete else np.float32),
-                          reward=team[b, s:e], next_state=state[b, nx],
-                          next_obs=obs[b, nx].astype(np.float32),
-                          terminated=terminated[b, s:e],
-                          truncated=np.r_[np.zeros(e - s - 1, bool), not terminated[b, last]],
-                          agent_rewards=rewards[b, s:e])
-                if discrete:
-                    ep["legal_actions"] = legals[b, s:e].astype(np.uint8)
-                    ep["next_legal_actions"] = legals[b, nx].astype(np.uint8)
-                w.add_episode(**ep)
+                _write_exported(w, f, steps, b, team, terminated, truncated, card)
+            else:
+                dropped += _write_vault_episodes(w, steps, b, team, terminated, truncated)
         og = {"vault": vault_name, "uid": uid, "sha256": _vault_sha256(vault_dir / uid),
-              "metadata": {k: v for k, v in meta.items() if k != CARD_KEY},
-              "fields": {k: list(v.shape) for k, v in f.items()},
+              "metadata": {k: x for k, x in meta.items() if k != CARD_KEY},
+              "fields": {k: list(x.shape) for k, x in f.items()},
               "field_mapping": _mapping(f, extras), "dropped_steps": dropped,
               "linked_task": None if extras else (None if reg is None else reg.spec.task_id),
               "not_linked_because": why}
@@ -394,6 +376,67 @@ def _convert_one(vault_dir: Path, uid: str, out: Path, task: str | None, overwri
             w.card.generator.update({"converted_from": "og-marl", "source": vault_name})
         w.card.generator["og_marl"] = og
     return w.card, why
+
+
+def _write_exported(w: DatasetWriter, f: dict, v: _Vault, b: int, team: np.ndarray,
+                    terminated: np.ndarray, truncated: np.ndarray, card: DatasetCard) -> None:
+    """Vault episode row ``b`` of a vault exported here: its next observations, states and
+    legal actions are stored, so every step is kept."""
+    T, width = v.obs.shape[1], card.obs_max
+    ends = terminated[b] | truncated[b]
+    ends[-1] = True
+    nxt = {k: f[f"infos.{EXTRA_PREFIX}{k}"][b] for k in ("next_observations", "next_state")}
+    starts = np.r_[0, np.flatnonzero(ends[:-1]) + 1]
+    stops = np.r_[starts[1:], T]
+    for s, e in zip(starts, stops):
+        ep = dict(state=v.state[b, s:e], obs=v.obs[b, s:e, :, :width],
+                  actions=v.acts[b, s:e], reward=team[b, s:e],
+                  next_state=nxt["next_state"][s:e].astype(np.float32),
+                  next_obs=nxt["next_observations"][s:e, :, :width],
+                  terminated=terminated[b, s:e], truncated=truncated[b, s:e])
+        if card.has_agent_rewards:
+            ep["agent_rewards"] = v.rewards[b, s:e]
+        if v.discrete:
+            ep["legal_actions"] = v.legals[b, s:e].astype(np.uint8)
+            ep["next_legal_actions"] = (
+                f[f"infos.{EXTRA_PREFIX}next_legals"][b, s:e] > 0.5).astype(np.uint8)
+        w.add_episode(**ep)
+
+
+def _write_vault_episodes(w: DatasetWriter, v: _Vault, b: int, team: np.ndarray,
+                          terminated: np.ndarray, truncated: np.ndarray) -> int:
+    """Vault episode row ``b`` of an OG-MARL vault: the next observation is the next
+    step's, so an episode that does not terminate loses its last step (no next state).
+    Returns the steps dropped."""
+    T = v.obs.shape[1]
+    ends = terminated[b] | truncated[b]
+    ends[-1] = True
+    starts = np.r_[0, np.flatnonzero(ends[:-1]) + 1]
+    stops = np.r_[starts[1:], T]
+    dropped = 0
+    for s, e in zip(starts, stops):
+        last = e - 1
+        if not terminated[b, last]:  # truncated or cut by the vault's end
+            dropped += 1
+            e, last = e - 1, e - 2  # no next state for the old last step
+            if e <= s:
+                continue
+        idx = np.arange(s, e)
+        nx = np.minimum(idx + 1, T - 1)
+        if terminated[b, last]:
+            nx[-1] = last  # no bootstrap from a terminal: any in-range row
+        ep = dict(state=v.state[b, s:e], obs=v.obs[b, s:e].astype(np.float32),
+                  actions=v.acts[b, s:e].astype(np.int64 if v.discrete else np.float32),
+                  reward=team[b, s:e], next_state=v.state[b, nx],
+                  next_obs=v.obs[b, nx].astype(np.float32),
+                  terminated=terminated[b, s:e],
+                  truncated=np.r_[np.zeros(e - s - 1, bool), not terminated[b, last]],
+                  agent_rewards=v.rewards[b, s:e])
+        if v.discrete:
+            ep["legal_actions"] = v.legals[b, s:e].astype(np.uint8)
+            ep["next_legal_actions"] = v.legals[b, nx].astype(np.uint8)
+        w.add_episode(**ep)
+    return dropped
 
 
 def _mapping(f: dict, extras: bool) -> dict[str, str]:

@@ -78,21 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     from plcql_ray.experiments.report import write_report
 
     if args.cmd == "report":
-        out = Output.of(args.dir)
-        try:
-            out.check("report")
-            out.pull()  # an output on object storage: its files, Tune's checkpoints left out
-            md = write_report(out.local, shown=out.uri)
-            out.push_top()
-        except ConfigError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        print(f"report: {out.uri + '/' + md.name if out.uri else md}")
-        if args.publish:
-            from plcql_ray.experiments.report import publish
-
-            print(f"published: {publish(out.local, args.publish)}")
-        return 0
+        return _report(args)
 
     from plcql_ray.experiments.runner import run_experiment
     from plcql_ray.experiments.spec import load_experiment, select_cells
@@ -124,19 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         if not exp.cells:
             return 0
     if args.plan:
-        import os
-
-        from plcql_ray.experiments.plan import format_plan, plan
-        from plcql_ray.experiments.runner import concurrent_trials, machine_description
-        from plcql_ray.runstate import DATA_CPUS
-
-        costs = plan(exp, device=args.plan_device)
-        # as the runner's local instance fits them: the cores plus the data tasks' CPU
-        per_trial = max(c.trial["num_cpus_per_learner"] * max(1, c.trial["num_learners"])
-                        for c in exp.cells)
-        at_once = args.max_concurrent or concurrent_trials(
-            float((os.cpu_count() or 2) + DATA_CPUS), float(per_trial))
-        print(format_plan(exp, costs, at_once, args.plan_device, machine_description()))
+        print(_plan(exp, args))
         return 0
     if args.dry_run:
         for c in exp.cells:
@@ -157,14 +131,8 @@ def main(argv: list[str] | None = None) -> int:
 
     md = write_report(out.local, shown=out.uri)
     failed = failed_trials(out.local)
-    if exp.track:  # the grid's report as one more tracked run
-        report = exp.track.start(f"{exp.name}-report", {
-            "experiment": exp.name, "file": exp.path, "protocol": exp.protocol.name,
-            "trials": len(exp.cells), "only": args.only}, out.local, group=exp.name,
-            resume=True)
-        report.files(sorted(p for p in out.local.iterdir()
-                            if p.suffix in (".md", ".csv", ".jsonl", ".png")))
-        report.finish("FAILED" if failed else "FINISHED")
+    if exp.track:
+        _track_report(exp, out, args.only, failed)
     out.push_top()
     print(f"report: {out.uri + '/' + md.name if out.uri else md}")
     if failed:  # the report marks them; the command says so and fails
@@ -174,6 +142,54 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {r.cell.name}: {r.error}", file=sys.stderr)
         return 1
     return 0
+
+
+def _report(args) -> int:
+    """``report DIR``: rewrite the grid's report (from object storage too), and publish it."""
+    from plcql_ray.experiments.report import write_report
+
+    out = Output.of(args.dir)
+    try:
+        out.check("report")
+        out.pull()  # an output on object storage: its files, Tune's checkpoints left out
+        md = write_report(out.local, shown=out.uri)
+        out.push_top()
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"report: {out.uri + '/' + md.name if out.uri else md}")
+    if args.publish:
+        from plcql_ray.experiments.report import publish
+
+        print(f"published: {publish(out.local, args.publish)}")
+    return 0
+
+
+def _plan(exp, args) -> str:
+    """``--plan``: each cell's cost and the grid's, at the trials the runner would run at
+    once on this machine (its cores plus the data tasks' CPU)."""
+    import os
+
+    from plcql_ray.experiments.plan import format_plan, plan
+    from plcql_ray.experiments.runner import concurrent_trials, machine_description
+    from plcql_ray.runstate import DATA_CPUS
+
+    costs = plan(exp, device=args.plan_device)
+    per_trial = max(c.trial["num_cpus_per_learner"] * max(1, c.trial["num_learners"])
+                    for c in exp.cells)
+    at_once = args.max_concurrent or concurrent_trials(
+        float((os.cpu_count() or 2) + DATA_CPUS), float(per_trial))
+    return format_plan(exp, costs, at_once, args.plan_device, machine_description())
+
+
+def _track_report(exp, out: Output, only: str | None, failed: list) -> None:
+    """The grid's report as one more tracked run (continued by a later --resume)."""
+    report = exp.track.start(f"{exp.name}-report", {
+        "experiment": exp.name, "file": exp.path, "protocol": exp.protocol.name,
+        "trials": len(exp.cells), "only": only}, out.local, group=exp.name, resume=True)
+    report.files(sorted(p for p in out.local.iterdir()
+                        if p.suffix in (".md", ".csv", ".jsonl", ".png")))
+    report.finish("FAILED" if failed else "FINISHED")
 
 
 if __name__ == "__main__":

@@ -441,8 +441,31 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
             plot_task(recs, labels, d / name, f"{task} {quality}", par_labels)
             pictures.append(name)
 
+    lines = _header_lines(meta, parts, shown, cells, records, roles, last)
+    lines += _dataset_lines(meta)
+    lines += _per_task_lines(rows)
+    lines += _aggregate_lines(agg)
+    lines += _diagnostic_lines(records, cells)
+    lines += _per_kind_lines(records, cells, roles)
+    if failures(records):
+        lines += ["", "## Failed trials", "", "| trial | iterations | cause |", "|---|---|---|"]
+        lines += [f"| {r.cell.name} | {r.iterations}/{r.target_iterations} | "
+                  f"{r.error.replace('|', '/')} |" for r in failures(records)]
+    total_cpu = sum(r["cpu_hours"] for r in rows)
+    total_gpu = sum(r["gpu_hours"] for r in rows)
+    lines += ["", f"Compute: {total_cpu:.2f} CPU-hours, {total_gpu:.2f} GPU-hours "
+              "(trial wall time x the CPUs/GPUs its placement group held).", ""]
+    for p in pictures:
+        lines += [f"![{p}]({p})", ""]
+    md = d / "results.md"
+    md.write_text("\n".join(lines))
+    return md
+
+
+def _header_lines(meta, parts, shown, cells, records, roles, last) -> list[str]:
+    """The report's title and its list: file, commands, machine, evaluation, statistics."""
     t0 = cells[0].trial if cells else {}
-    lines = [f"# Experiment `{meta['name']}`", "",
+    return [f"# Experiment `{meta['name']}`", "",
              f"- file: `{meta['file']}`; protocol `{meta['protocol']}`: "
              f"{meta.get('protocol_describe', '')}" + _scale_override(meta, cells),
              "- made by: " + ", ".join(_commands(meta, parts, shown))
@@ -469,6 +492,11 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
              "tasks the IQM and the mean "
              "with 95% stratified-bootstrap CIs (rliable's definitions, "
              "`plcql_ray/experiments/stats.py`)", ""]
+
+
+def _dataset_lines(meta: dict[str, Any]) -> list[str]:
+    """Each dataset with the digests that identify it."""
+    lines: list[str] = []
     lines += ["## Datasets", "", "| task | quality | path | SHA-256 of shard checksums | "
               "SHA-256 of the decoded values |", "|---|---|---|---|---|"]
     for key, path in meta.get("datasets", {}).items():
@@ -476,6 +504,12 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
         content = dataset_digest(path, "content_sha256")
         lines.append(f"| {t} | {q} | `{Path(path).name}` | `{dataset_digest(path) or '?'}` | "
                      + (f"`{content}` |" if content else "— (card predates it) |"))
+    return lines
+
+
+def _per_task_lines(rows: list[dict[str, Any]]) -> list[str]:
+    """One row per (task, quality, variant[, seed role])."""
+    lines: list[str] = []
     lines += ["", "## Per task", "",
               "| task | quality | variant | seeds | score mean ± std | 95% CI or range | last | "
               "per-seed scores | CPU-h | GPU-h | status |",
@@ -490,6 +524,12 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
             f"[{_fmt(r['ci_low'], nd)}, {_fmt(r['ci_high'], nd)}] | {_fmt(r['last_mean'], nd)} | "
             f"{r['seed_scores'] or '—'} | {r['cpu_hours']:.2f} | {r['gpu_hours']:.2f} | "
             f"{r['status']} |")
+    return lines
+
+
+def _aggregate_lines(agg: list[dict[str, Any]]) -> list[str]:
+    """IQM and mean of the normalised scores across tasks, per variant."""
+    lines: list[str] = []
     if agg:
         lines += ["", "## Across tasks (normalised scores)", "",
                   "| variant | tasks | runs | IQM | 95% CI | mean | 95% CI |",
@@ -498,6 +538,12 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
             lines.append(f"| {a['variant']} | {a['tasks']} | {a['runs']} | {_fmt(a['iqm'])} | "
                          f"[{_fmt(a['iqm_low'])}, {_fmt(a['iqm_high'])}] | {_fmt(a['mean'])} "
                          f"| [{_fmt(a['mean_low'])}, {_fmt(a['mean_high'])}] |")
+    return lines
+
+
+def _diagnostic_lines(records, cells) -> list[str]:
+    """The runs' state at the end of training, per variant."""
+    lines: list[str] = []
     diag = diagnostics(records, cells)
     if diag:
         lines += ["", "## Diagnostics at the end of training (means over finished seeds)", "",
@@ -517,20 +563,7 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
                          f"{_fmt(g['eval_return'], 2)} | {_fmt(g['td'], 3)} | "
                          f"{_fmt(g['penalty'], 3)} | {_fmt(g['penalty_share'], 2)} | "
                          f"{_fmt(g['saturation'], 3)} |")
-    lines += _per_kind_lines(records, cells, roles)
-    if failures(records):
-        lines += ["", "## Failed trials", "", "| trial | iterations | cause |", "|---|---|---|"]
-        lines += [f"| {r.cell.name} | {r.iterations}/{r.target_iterations} | "
-                  f"{r.error.replace('|', '/')} |" for r in failures(records)]
-    total_cpu = sum(r["cpu_hours"] for r in rows)
-    total_gpu = sum(r["gpu_hours"] for r in rows)
-    lines += ["", f"Compute: {total_cpu:.2f} CPU-hours, {total_gpu:.2f} GPU-hours "
-              "(trial wall time x the CPUs/GPUs its placement group held).", ""]
-    for p in pictures:
-        lines += [f"![{p}]({p})", ""]
-    md = d / "results.md"
-    md.write_text("\n".join(lines))
-    return md
+    return lines
 
 
 def _commands(meta: dict[str, Any], parts: list[dict[str, Any]], shown: str) -> list[str]:

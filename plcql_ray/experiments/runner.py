@@ -248,7 +248,6 @@ def run_experiment(exp: Experiment, out: Path | Output, *, address: str | None =
     Every dataset is verified once (``verify``: full, size or none; rows checked unless
     none) before any trial starts."""
     from plcql_ray.core.config import ConfigError
-    from plcql_ray.data.cache import ensure_dataset
 
     output = out if isinstance(out, Output) else Output.of(out)
     output.check()
@@ -270,20 +269,8 @@ def run_experiment(exp: Experiment, out: Path | Output, *, address: str | None =
         raise ConfigError(f"--adopt into {out}: it holds a grid already; add --resume to "
                           "adopt into it, or use a new --output")
     before = json.loads(grid_file.read_text()) if resume and grid_file.exists() else {}
-    adopted, adopted_part = [], []
-    if adopt:
-        earlier = grid_parts(before) if before else []
-        adopted = adopt_records(adopt, exp, file_cells,
-                                held={n for p in earlier for n in p["cells"]})
-        taken = {p["dir"] for p in earlier}
-        name, i = f"{exp.name}-adopted", 2
-        while name in taken or (out / name).exists():
-            name, i = f"{exp.name}-adopted{i}", i + 1
-        if adopted:
-            adopted_part = [{"dir": name, "adopted_from": str(adopt), "only": only,
-                             "cells": [r.cell.name for r in adopted]}]
-        print(f"--adopt {adopt}: {len(adopted)} finished trials of the selected cells "
-              "adopted, not rerun", flush=True)
+    adopted, adopted_part = _adopt(adopt, exp, file_cells, before, out, only) if adopt \
+        else ([], [])
     parts, todo = plan_parts(out, before, exp, file_cells, only, adopted_part)
     by_name = {c.name: c for c in file_cells}
     if before and not todo and not adopted:
@@ -292,35 +279,10 @@ def run_experiment(exp: Experiment, out: Path | Output, *, address: str | None =
         return out
     run_cells = [by_name[n] for p in todo for n in p["cells"]]
 
-    # datasets first, in this process: trials never build the same dataset at once
-    datasets: dict[tuple[str, str], str] = {}
-    for c in run_cells + [r.cell for r in adopted]:
-        key = (c.task, c.quality)
-        if key not in datasets and c.trial.get("dataset"):
-            datasets[key] = c.trial["dataset"]
-        elif key not in datasets:
-            datasets[key] = str(ensure_dataset(
-                c.task, c.quality, seed=c.trial["dataset_seed"],
-                scale=c.trial["dataset_scale"], progress=verbose > 0))
-    from plcql_ray.data.verify import verify_grid_datasets
-
-    verify_grid_datasets(datasets.values(), verify,  # once per dataset, not per trial
-                         log=lambda m: verbose and print(m, flush=True))
+    datasets = _grid_datasets(run_cells + [r.cell for r in adopted], verify, verbose)
     _check_adopted_data(adopted, datasets, adopt)
     testbed = exp.protocol.name == "testbed"
-    per_trial, trainable = 1.0, None
-    if testbed and run_cells:  # in-process core trials: one CPU each
-        from plcql_ray.envs import get_task
-        from plcql_ray.experiments.testbed import _tune_trainable, testbed_training
-
-        for c in run_cells:
-            testbed_training(c.training).validate(get_task(c.task).spec.n_agents)
-        per_trial, trainable = 1.0, _tune_trainable()
-    elif run_cells:
-        configs = [cell_config(c, datasets[(c.task, c.quality)]) for c in run_cells]
-        for cfg in configs:  # every cell's own checks (variant against the data's agents)
-            cfg.check()
-        per_trial, trainable = max(footprint(cfg)["cpus"] for cfg in configs), ExperimentTrial
+    per_trial, trainable = _trainable(run_cells, datasets, testbed)
     from plcql_ray.experiments.report import TRIALS_FILE, write_records
 
     if adopted:  # their records, in the part's own folder, before the grid file names it
@@ -352,6 +314,61 @@ def run_experiment(exp: Experiment, out: Path | Output, *, address: str | None =
                    exp.name, resolve=None if testbed else resolved_cell))
     output.pull()  # what the trials wrote to the storage, for the report
     return out
+
+
+def _adopt(adopt, exp: Experiment, file_cells: list[Cell], before: dict[str, Any], out: Path,
+           only: str | None) -> tuple[list, list[dict[str, Any]]]:
+    """``--adopt``: the report's finished records of the selected cells, and the grid part
+    that holds them (none where nothing was adopted)."""
+    earlier = grid_parts(before) if before else []
+    adopted = adopt_records(adopt, exp, file_cells,
+                            held={n for p in earlier for n in p["cells"]})
+    taken = {p["dir"] for p in earlier}
+    name, i = f"{exp.name}-adopted", 2
+    while name in taken or (out / name).exists():
+        name, i = f"{exp.name}-adopted{i}", i + 1
+    part = [{"dir": name, "adopted_from": str(adopt), "only": only,
+             "cells": [r.cell.name for r in adopted]}] if adopted else []
+    print(f"--adopt {adopt}: {len(adopted)} finished trials of the selected cells "
+          "adopted, not rerun", flush=True)
+    return adopted, part
+
+
+def _grid_datasets(cells: list[Cell], verify: str, verbose: int) -> dict[tuple[str, str], str]:
+    """Every (task, quality)'s dataset, built here where it is not cached (in this
+    process: trials never build the same dataset at once), then verified once each."""
+    from plcql_ray.data.cache import ensure_dataset
+    from plcql_ray.data.verify import verify_grid_datasets
+
+    datasets: dict[tuple[str, str], str] = {}
+    for c in cells:
+        key = (c.task, c.quality)
+        if key not in datasets and c.trial.get("dataset"):
+            datasets[key] = c.trial["dataset"]
+        elif key not in datasets:
+            datasets[key] = str(ensure_dataset(
+                c.task, c.quality, seed=c.trial["dataset_seed"],
+                scale=c.trial["dataset_scale"], progress=verbose > 0))
+    verify_grid_datasets(datasets.values(), verify,  # once per dataset, not per trial
+                         log=lambda m: verbose and print(m, flush=True))
+    return datasets
+
+
+def _trainable(run_cells: list[Cell], datasets: dict[tuple[str, str], str], testbed: bool):
+    """(CPUs per trial, the Tune trainable) with every cell's settings checked first."""
+    if testbed and run_cells:  # in-process core trials: one CPU each
+        from plcql_ray.envs import get_task
+        from plcql_ray.experiments.testbed import testbed_training, tune_trainable
+
+        for c in run_cells:
+            testbed_training(c.training).validate(get_task(c.task).spec.n_agents)
+        return 1.0, tune_trainable()
+    if run_cells:
+        configs = [cell_config(c, datasets[(c.task, c.quality)]) for c in run_cells]
+        for cfg in configs:  # every cell's own checks (variant against the data's agents)
+            cfg.check()
+        return max(footprint(cfg)["cpus"] for cfg in configs), ExperimentTrial
+    return 1.0, None
 
 
 def _run_parts(output: Output, todo: list[dict[str, Any]],

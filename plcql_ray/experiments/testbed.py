@@ -136,7 +136,7 @@ def testbed_training(cell_training: dict[str, Any]) -> CoreConfig:
     return CoreConfig.from_dict({**TESTBED_TRAINING, **cell_training, **_FIXED})
 
 
-def _tune_trainable():
+def tune_trainable():
     """``TestbedTrainable``: a Tune trainable running one testbed cell, one evaluation per
     iteration, reporting in the rows ``experiments.report`` reads (``eval``,
     ``learners/default_policy``, ``experiment``), with the exact value per state kind."""
