@@ -61,6 +61,7 @@ test-all: $(SMAX)
 
 lint: $(STAMP)
 	$(BIN)/ruff check plcql_ray tests
+	$(BIN)/ruff format --check plcql_ray tests
 
 bench: $(STAMP)
 	$(BIN)/python -m plcql_ray.bench core

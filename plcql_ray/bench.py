@@ -78,8 +78,9 @@ def _rate(gflop: float, ms: float, peak: float) -> str:
     return f"{gflop:.2f} GFLOP, {rate:.1f} GFLOP/s ({100 * rate / peak:.0f}% of peak)"
 
 
-def update_flops(cfg: CoreConfig, spec: AgentSpec, batch: int, device: str = "cpu"
-                 ) -> dict[str, int]:
+def update_flops(
+    cfg: CoreConfig, spec: AgentSpec, batch: int, device: str = "cpu"
+) -> dict[str, int]:
     """FLOPs of one update and of its phases at these shapes (an eager float32 twin; the
     actor step counts once per ``policy_delay`` updates, as the update runs it)."""
     from plcql_ray.core.batch import encode_actions
@@ -92,19 +93,29 @@ def update_flops(cfg: CoreConfig, spec: AgentSpec, batch: int, device: str = "cp
     a_enc = encode_actions(b.actions, spec)
     # a whole round of policy_delay updates: the last one also steps the actors
     round_ = count_flops(lambda: [up.update(b) for _ in range(cfg.policy_delay)])
-    out = {"update": round_ // cfg.policy_delay,
-           "target": count_flops(lambda: up.par_target(b))}
+    out = {"update": round_ // cfg.policy_delay, "target": count_flops(lambda: up.par_target(b))}
 
     def penalty():
         _penalty_backward(up, b, a_enc)
+
     out["penalty"] = count_flops(penalty)
     out["actor"] = count_flops(lambda: up.actor_objective.loss(b, a_enc)[0].backward())
     if cfg.uses_par_policy:
         tgt = up.par_target(b)
         r = torch.randn(batch, device=device)
-        out["par"] = count_flops(lambda: par_ppo_update(
-            up.nets.par, up.par_opt, b.next_state, tgt.k, tgt.logp_old, r, b.has_next, twin,
-            order=tgt.order))
+        out["par"] = count_flops(
+            lambda: par_ppo_update(
+                up.nets.par,
+                up.par_opt,
+                b.next_state,
+                tgt.k,
+                tgt.logp_old,
+                r,
+                b.has_next,
+                twin,
+                order=tgt.order,
+            )
+        )
     up.nets.zero_grad(set_to_none=True)
     return out
 
@@ -118,8 +129,15 @@ def _penalty_backward(up: PLCQLUpdater, b, a_enc) -> None:
     hs.backward(leaf.grad)
 
 
-def time_update(cfg: CoreConfig, spec: AgentSpec, batch: int, iters: int, warmup: int,
-                device: str = "cpu", plain: bool = False) -> dict:
+def time_update(
+    cfg: CoreConfig,
+    spec: AgentSpec,
+    batch: int,
+    iters: int,
+    warmup: int,
+    device: str = "cpu",
+    plain: bool = False,
+) -> dict:
     """Median (and p90) ms per update, the target phase's and each phase's, on the fast path
     or (``plain``) Algorithm 1's plain path."""
     if plain:
@@ -148,8 +166,7 @@ def time_update(cfg: CoreConfig, spec: AgentSpec, batch: int, iters: int, warmup
         _sync(device)
         tgt.append(time.perf_counter() - t0)
     med = statistics.median(full)
-    phases = {} if plain or not cfg.method.critic else \
-        phase_ms(up, b, max(3, iters // 2), device)
+    phases = {} if plain or not cfg.method.critic else phase_ms(up, b, max(3, iters // 2), device)
     return {
         "impl": "plain" if plain else "fast",
         "phase_ms": phases,
@@ -167,32 +184,56 @@ def cmd_core(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.discrete:
-        spec = AgentSpec.discrete_agents(args.agents, args.agents * args.obs,
-                                         args.obs, args.num_actions)
+        spec = AgentSpec.discrete_agents(
+            args.agents, args.agents * args.obs, args.obs, args.num_actions
+        )
     else:
-        spec = AgentSpec.continuous(args.agents, args.agents * args.obs, args.obs, args.act,
-                                    low=0.0, high=1.0)
-    kw = dict(variant=args.variant, ensemble_size=args.ensemble,
-              critic_hidden=(args.hidden, args.hidden), actor_hidden=(args.hidden, args.hidden),
-              cql_samples=args.samples, cql_sampling=args.sampling, share_actor=args.share_actor,
-              penalty_precision=args.precision, compile=args.compile,
-              input_norm=args.input_norm, bandit_reward=args.bandit_reward,
-              par_agents=args.par_agents)
+        spec = AgentSpec.continuous(
+            args.agents, args.agents * args.obs, args.obs, args.act, low=0.0, high=1.0
+        )
+    kw = dict(
+        variant=args.variant,
+        ensemble_size=args.ensemble,
+        critic_hidden=(args.hidden, args.hidden),
+        actor_hidden=(args.hidden, args.hidden),
+        cql_samples=args.samples,
+        cql_sampling=args.sampling,
+        share_actor=args.share_actor,
+        penalty_precision=args.precision,
+        compile=args.compile,
+        input_norm=args.input_norm,
+        bandit_reward=args.bandit_reward,
+        par_agents=args.par_agents,
+    )
     if args.variant == "fixed-k":
         kw["k"] = args.k or 1
     kw["par_warmup"] = 0  # steady state: the PAR policy's PPO step in every timed update
     cfg = CoreConfig(**kw).validate(spec.n_agents)
-    shapes = dict(agents=args.agents, batch=args.batch, ensemble=cfg.ensemble,
-                  hidden=args.hidden, samples=args.samples, sampling=args.sampling,
-                  obs=args.obs, act=args.act, discrete=args.discrete,
-                  threads=torch.get_num_threads(), device=args.device,
-                  precision=args.precision, compile=args.compile,
-                  input_norm=args.input_norm, bandit_reward=args.bandit_reward,
-                  par_agents=args.par_agents, torch=torch.__version__)
+    shapes = dict(
+        agents=args.agents,
+        batch=args.batch,
+        ensemble=cfg.ensemble,
+        hidden=args.hidden,
+        samples=args.samples,
+        sampling=args.sampling,
+        obs=args.obs,
+        act=args.act,
+        discrete=args.discrete,
+        threads=torch.get_num_threads(),
+        device=args.device,
+        precision=args.precision,
+        compile=args.compile,
+        input_norm=args.input_norm,
+        bandit_reward=args.bandit_reward,
+        par_agents=args.par_agents,
+        torch=torch.__version__,
+    )
     peak = matmul_peak_gflops(args.device)
     flops = update_flops(cfg, spec, args.batch, args.device)
-    print(f"machine peak: {peak:.1f} GFLOP/s (a 2048^3 fp32 matmul, {torch.get_num_threads()} "
-          f"threads, {args.device}); one update {flops['update'] / 1e9:.2f} GFLOP of matmuls")
+    print(
+        f"machine peak: {peak:.1f} GFLOP/s (a 2048^3 fp32 matmul, {torch.get_num_threads()} "
+        f"threads, {args.device}); one update {flops['update'] / 1e9:.2f} GFLOP of matmuls"
+    )
     runs = []
     impls = {"fast": [False], "plain": [True], "both": [False, True]}[args.impl]
     if args.versus:
@@ -201,23 +242,37 @@ def cmd_core(args) -> int:
         r = time_update(cfg, spec, args.batch, args.iters, args.warmup, args.device, ref)
         runs.append(r)
         sp = r["speed"]
-        tag = r["impl"] if r["impl"] == "plain" else (
-            f"fast{'+compile' if sp['compile'] else ''}"
-            f"{'+bf16' if sp['penalty_precision'] == 'bfloat16' else ''}")
-        print(f"{args.variant:9s} n={args.agents:<3d} B={args.batch} E={cfg.ensemble} "
-              f"H={args.hidden} M={args.samples} [{tag:17s}] "
-              f"{r['ms_per_update']:8.2f} ms/update (p90 {r['ms_p90']:.2f})  "
-              f"{r['updates_per_s']:7.2f} updates/s  target phase {r['target_phase_ms']:.2f} ms  "
-              f"target evals/transition {r['target_evals_per_transition']}")
+        tag = (
+            r["impl"]
+            if r["impl"] == "plain"
+            else (
+                f"fast{'+compile' if sp['compile'] else ''}"
+                f"{'+bf16' if sp['penalty_precision'] == 'bfloat16' else ''}"
+            )
+        )
+        print(
+            f"{args.variant:9s} n={args.agents:<3d} B={args.batch} E={cfg.ensemble} "
+            f"H={args.hidden} M={args.samples} [{tag:17s}] "
+            f"{r['ms_per_update']:8.2f} ms/update (p90 {r['ms_p90']:.2f})  "
+            f"{r['updates_per_s']:7.2f} updates/s  target phase {r['target_phase_ms']:.2f} ms  "
+            f"target evals/transition {r['target_evals_per_transition']}"
+        )
         r["gflop"] = {k: v / 1e9 for k, v in flops.items()}
-        print(f"  update: {_rate(flops['update'] / 1e9, r['ms_per_update'], peak)}; "
-              f"target: {_rate(flops['target'] / 1e9, r['target_phase_ms'], peak)}")
+        print(
+            f"  update: {_rate(flops['update'] / 1e9, r['ms_per_update'], peak)}; "
+            f"target: {_rate(flops['target'] / 1e9, r['target_phase_ms'], peak)}"
+        )
         for name, ms in r["phase_ms"].items():
             if name in flops and name != "target" and ms == ms:  # NaN: no such phase
                 per = " (once per policy_delay updates)" if name == "actor" else ""
                 print(f"  {name}: {ms:.2f} ms, {_rate(flops[name] / 1e9, ms, peak)}{per}")
-    out = {"variant": args.variant, "shapes": shapes, "runs": runs,
-           "peak_gflops": peak, "gflop_per_update": flops["update"] / 1e9}
+    out = {
+        "variant": args.variant,
+        "shapes": shapes,
+        "runs": runs,
+        "peak_gflops": peak,
+        "gflop_per_update": flops["update"] / 1e9,
+    }
     if len(runs) == 2:
         out["speedup_vs_plain"] = runs[1]["ms_per_update"] / runs[0]["ms_per_update"]
         print(f"speed-up over Algorithm 1's plain path: {out['speedup_vs_plain']:.2f}x")
@@ -227,8 +282,9 @@ def cmd_core(args) -> int:
     return 0
 
 
-def _core_versus(args, cfg: CoreConfig, spec: AgentSpec, shapes: dict, peak: float,
-                 flops: dict[str, int]) -> int:
+def _core_versus(
+    args, cfg: CoreConfig, spec: AgentSpec, shapes: dict, peak: float, flops: dict[str, int]
+) -> int:
     """``--versus FIELD=VALUE``: this configuration against the same with one core field
     changed, their updates alternated in one loop (so a busy host slows both alike) and
     the ratio of the medians reported."""
@@ -265,16 +321,29 @@ def _core_versus(args, cfg: CoreConfig, spec: AgentSpec, shapes: dict, peak: flo
     other_flops = update_flops(other, spec, args.batch, args.device)["update"]
     names = ["as given", f"{field}={raw}"]
     for name, ms, fl in zip(names, med, (flops["update"], other_flops)):
-        print(f"{args.variant:9s} n={args.agents:<3d} {name:24s} {ms:8.2f} ms/update  "
-              f"{_rate(fl / 1e9, ms, peak)}")
+        print(
+            f"{args.variant:9s} n={args.agents:<3d} {name:24s} {ms:8.2f} ms/update  "
+            f"{_rate(fl / 1e9, ms, peak)}"
+        )
     ratio = med[1] / med[0]
-    print(f"{field}={raw} against as given: {ratio:.3f}x the time per update "
-          f"({2 * args.iters} updates each, alternated)")
+    print(
+        f"{field}={raw} against as given: {ratio:.3f}x the time per update "
+        f"({2 * args.iters} updates each, alternated)"
+    )
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"variant": args.variant, "shapes": shapes, "peak_gflops": peak,
-                       "versus": args.versus, "ms_per_update": med, "ratio": ratio}, f,
-                      indent=2)
+            json.dump(
+                {
+                    "variant": args.variant,
+                    "shapes": shapes,
+                    "peak_gflops": peak,
+                    "versus": args.versus,
+                    "ms_per_update": med,
+                    "ratio": ratio,
+                },
+                f,
+                indent=2,
+            )
     return 0
 
 
@@ -316,21 +385,41 @@ def phase_ms(up: PLCQLUpdater, b, reps: int, device: str) -> dict[str, float]:
     if cfg.uses_par_policy:
         tgt = up.par_target(b)
         r = torch.randn(b.size, device=device)
-        out["par"] = _median_ms(lambda: par_ppo_update(up.nets.par, up.par_opt, b.next_state,
-                                                         tgt.k, tgt.logp_old, r, b.has_next,
-                                                         cfg, order=tgt.order), reps, device)
+        out["par"] = _median_ms(
+            lambda: par_ppo_update(
+                up.nets.par,
+                up.par_opt,
+                b.next_state,
+                tgt.k,
+                tgt.logp_old,
+                r,
+                b.has_next,
+                cfg,
+                order=tgt.order,
+            ),
+            reps,
+            device,
+        )
     return out
 
 
-def _point_setup(n: int, variant: str, m, a: dict, precision, compile_
-                 ) -> tuple[AgentSpec, CoreConfig]:
+def _point_setup(
+    n: int, variant: str, m, a: dict, precision, compile_
+) -> tuple[AgentSpec, CoreConfig]:
     """The spec and configuration of one ``bench scaling`` (or ``bench par``) point: n
     agents of ``a``'s shapes, the penalty and actor sums over ``m`` agents."""
     spec = AgentSpec.continuous(n, n * a["obs"], a["obs"], a["act"], low=0.0, high=1.0)
-    cfg = CoreConfig(variant=variant, ensemble_size=a["ensemble"],
-                     critic_hidden=(a["hidden"],) * 2, actor_hidden=(a["hidden"],) * 2,
-                     cql_samples=a["samples"], penalty_precision=precision,
-                     compile=compile_, penalty_agents=m, actor_agents=m).validate(n)
+    cfg = CoreConfig(
+        variant=variant,
+        ensemble_size=a["ensemble"],
+        critic_hidden=(a["hidden"],) * 2,
+        actor_hidden=(a["hidden"],) * 2,
+        cql_samples=a["samples"],
+        penalty_precision=precision,
+        compile=compile_,
+        penalty_agents=m,
+        actor_agents=m,
+    ).validate(n)
     return spec, cfg
 
 
@@ -342,8 +431,9 @@ def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
     if a["threads"]:
         torch.set_num_threads(a["threads"])
     device = a["device"]
-    spec, cfg = _point_setup(n, variant, "all" if penalty == "exact" else a["sampled_m"], a,
-                             a["precision"], a["compile"])
+    spec, cfg = _point_setup(
+        n, variant, "all" if penalty == "exact" else a["sampled_m"], a, a["precision"], a["compile"]
+    )
     up = PLCQLUpdater(cfg, spec, device=device, seed=0)
     B = a["batch"]
     speed = up.prepare(B)
@@ -367,11 +457,21 @@ def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
     else:  # the process's peak resident set (this point ran in a fresh process)
         peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     fl = {k: v / 1e9 for k, v in update_flops(cfg, spec, B, device).items()}
-    return {"agents": n, "variant": variant, "penalty": penalty, "gflop": fl,
-            "ms_per_update": ms, "target_ms": target, "penalty_ms": pen,
-            "actor_ms": act, "actor_ms_per_update": act / cfg.policy_delay, "par_ms": par,
-            "peak_mb": peak_mb, "target_evals_per_transition": res.target_evals_per_transition,
-            "speed": f"{speed.penalty_precision}{'+compiled' if speed.compile else ''}"}
+    return {
+        "agents": n,
+        "variant": variant,
+        "penalty": penalty,
+        "gflop": fl,
+        "ms_per_update": ms,
+        "target_ms": target,
+        "penalty_ms": pen,
+        "actor_ms": act,
+        "actor_ms_per_update": act / cfg.policy_delay,
+        "par_ms": par,
+        "peak_mb": peak_mb,
+        "target_evals_per_transition": res.target_evals_per_transition,
+        "speed": f"{speed.penalty_precision}{'+compiled' if speed.compile else ''}",
+    }
 
 
 def cmd_scaling(args) -> int:
@@ -385,22 +485,40 @@ def cmd_scaling(args) -> int:
     penalties = args.penalty.split(",")
     for v in variants:
         if v not in VARIANTS:
-            print(f"error: --variants: unknown variant {v!r}; known: {', '.join(VARIANTS)}",
-                  file=sys.stderr)
+            print(
+                f"error: --variants: unknown variant {v!r}; known: {', '.join(VARIANTS)}",
+                file=sys.stderr,
+            )
             return 2
     for p in penalties:
         if p not in ("exact", "sampled"):
             print(f"error: --penalty: expected exact and/or sampled, got {p!r}", file=sys.stderr)
             return 2
-    a = {k: getattr(args, k) for k in ("threads", "device", "obs", "act", "ensemble",
-                                       "hidden", "samples", "precision", "compile", "batch",
-                                       "warmup", "iters", "sampled_m")}
-    rows = []
+    a = {
+        k: getattr(args, k)
+        for k in (
+            "threads",
+            "device",
+            "obs",
+            "act",
+            "ensemble",
+            "hidden",
+            "samples",
+            "precision",
+            "compile",
+            "batch",
+            "warmup",
+            "iters",
+            "sampled_m",
+        )
+    }
     if args.threads:
         torch.set_num_threads(args.threads)
     peak = matmul_peak_gflops(args.device)
-    print(f"machine peak: {peak:.1f} GFLOP/s (a 2048^3 fp32 matmul, {torch.get_num_threads()} "
-          f"threads, {args.device}); per phase: ms, then GFLOP/s and its % of that peak")
+    print(
+        f"machine peak: {peak:.1f} GFLOP/s (a 2048^3 fp32 matmul, {torch.get_num_threads()} "
+        f"threads, {args.device}); per phase: ms, then GFLOP/s and its % of that peak"
+    )
     ctx = mp.get_context("spawn")
     points = [(n, v, p) for n in agents for v in variants for p in penalties]
     rounds: dict[tuple, list[dict]] = {pt: [] for pt in points}
@@ -409,38 +527,25 @@ def cmd_scaling(args) -> int:
             with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as ex:
                 r = ex.submit(scaling_point, *pt, a).result()
             rounds[pt].append(r)
-            print(f"  round {i + 1}/{args.rounds}: n={pt[0]} {pt[1]} {pt[2]}: "
-                  f"{r['ms_per_update']:.1f} ms/update", flush=True)
+            print(
+                f"  round {i + 1}/{args.rounds}: n={pt[0]} {pt[1]} {pt[2]}: "
+                f"{r['ms_per_update']:.1f} ms/update",
+                flush=True,
+            )
     print("each point's median round:" if args.rounds > 1 else "")
-    print(f"{'n':>3} {'variant':8} {'penalty':8} {'ms/upd':>8} {'target':>7} {'penalty':>8} "
-          f"{'actor':>7} {'PAR':>6} {'peak MB':>8} {'evals':>5}  speed")
-    for n, v, p in points:
-        runs = sorted(rounds[(n, v, p)], key=lambda r: r["ms_per_update"])
-        r = runs[(len(runs) - 1) // 2]
-        r["ms_per_update_rounds"] = [x["ms_per_update"] for x in rounds[(n, v, p)]]
-        rows.append(r)
-        print(f"{n:>3} {v:8} {p:8} {r['ms_per_update']:8.1f} {r['target_ms']:7.1f} "
-              f"{r['penalty_ms']:8.1f} {r['actor_ms']:7.1f} {r['par_ms']:6.1f} "
-              f"{r['peak_mb']:8.0f} {r['target_evals_per_transition']:>5}  {r['speed']}",
-              flush=True)
-        g = r["gflop"]
-        phases = [("update", r["ms_per_update"]), ("target", r["target_ms"]),
-                  ("penalty", r["penalty_ms"]), ("actor", r["actor_ms"]),
-                  ("par", r["par_ms"])]
-        r["gflops"] = {k: g[k] / (t / 1e3) for k, t in phases if k in g and t > 0}
-        r["fraction_of_peak"] = {k: v / peak for k, v in r["gflops"].items()}
-        print("      " + "; ".join(
-            f"{k} {r['gflops'][k]:.1f} GFLOP/s ({100 * r['fraction_of_peak'][k]:.0f}%)"
-            for k in r["gflops"]), flush=True)
+    rows = _median_rounds(points, rounds, peak)
     goals = scaling_goals(rows, peak)
     for line in goals["lines"]:
         print(line)
-    out = {"shapes": {**a, "torch": torch.__version__}, "peak_gflops": peak, "rows": rows,
-           "goals": {k: v for k, v in goals.items() if k != "lines"}}
+    out = {
+        "shapes": {**a, "torch": torch.__version__},
+        "peak_gflops": peak,
+        "rows": rows,
+        "goals": {k: v for k, v in goals.items() if k != "lines"},
+    }
     if args.rounds > 1:  # a busy host only ever adds time: the fastest round is the floor
         fastest = scaling_goals(fastest_rounds(rows), peak)
-        print("the same ratios from each point's fastest round (PAR step: its median "
-              "round's):")
+        print("the same ratios from each point's fastest round (PAR step: its median round's):")
         for line in fastest["lines"]:
             print(line)
         out["goals_fastest_round"] = {k: v for k, v in fastest.items() if k != "lines"}
@@ -450,6 +555,45 @@ def cmd_scaling(args) -> int:
     if args.plot:
         plot_scaling(rows, args.plot)
     return 0
+
+
+def _median_rounds(points: list[tuple], rounds: dict[tuple, list[dict]], peak: float) -> list[dict]:
+    """Each point's median round, printed with its phases' GFLOP/s and share of ``peak``."""
+    print(
+        f"{'n':>3} {'variant':8} {'penalty':8} {'ms/upd':>8} {'target':>7} {'penalty':>8} "
+        f"{'actor':>7} {'PAR':>6} {'peak MB':>8} {'evals':>5}  speed"
+    )
+    rows = []
+    for n, v, p in points:
+        runs = sorted(rounds[(n, v, p)], key=lambda r: r["ms_per_update"])
+        r = runs[(len(runs) - 1) // 2]
+        r["ms_per_update_rounds"] = [x["ms_per_update"] for x in rounds[(n, v, p)]]
+        rows.append(r)
+        print(
+            f"{n:>3} {v:8} {p:8} {r['ms_per_update']:8.1f} {r['target_ms']:7.1f} "
+            f"{r['penalty_ms']:8.1f} {r['actor_ms']:7.1f} {r['par_ms']:6.1f} "
+            f"{r['peak_mb']:8.0f} {r['target_evals_per_transition']:>5}  {r['speed']}",
+            flush=True,
+        )
+        g = r["gflop"]
+        phases = [
+            ("update", r["ms_per_update"]),
+            ("target", r["target_ms"]),
+            ("penalty", r["penalty_ms"]),
+            ("actor", r["actor_ms"]),
+            ("par", r["par_ms"]),
+        ]
+        r["gflops"] = {k: g[k] / (t / 1e3) for k, t in phases if k in g and t > 0}
+        r["fraction_of_peak"] = {k: v / peak for k, v in r["gflops"].items()}
+        print(
+            "      "
+            + "; ".join(
+                f"{k} {r['gflops'][k]:.1f} GFLOP/s ({100 * r['fraction_of_peak'][k]:.0f}%)"
+                for k in r["gflops"]
+            ),
+            flush=True,
+        )
+    return rows
 
 
 def fastest_rounds(rows: list[dict]) -> list[dict]:
@@ -465,9 +609,11 @@ def scaling_goals(rows: list[dict], peak: float | None = None) -> dict:
     the most a ratio can reach unless one side runs nearer the machine's peak than the
     other. With ``peak`` (GFLOP/s) the PAR step's line gives its floor, its counted work
     at that peak."""
+
     def row(n, v, p):
-        return next((r for r in rows if (r["agents"], r["variant"], r["penalty"])
-                     == (n, v, p)), None)
+        return next(
+            (r for r in rows if (r["agents"], r["variant"], r["penalty"]) == (n, v, p)), None
+        )
 
     def ms(n, v, p):
         r = row(n, v, p)
@@ -499,22 +645,42 @@ def scaling_goals(rows: list[dict], peak: float | None = None) -> dict:
         a, b = ms(lo, "plcql", p), ms(hi, "plcql", p)
         if a and b:
             out[f"plcql_{p}_n{hi}_over_n{lo}"] = b / a
-            out["lines"].append(f"plcql ({p}): n = {hi} costs {b / a:.2f}x n = {lo}"
-                                + (" (goal <= 3x)" if p == "sampled" else ""))
+            out["lines"].append(
+                f"plcql ({p}): n = {hi} costs {b / a:.2f}x n = {lo}"
+                + (" (goal <= 3x)" if p == "sampled" else "")
+            )
         if 12 in ns:
-            line = ratio((12, "spacql", p), (12, "plcql", p), f"spacql_over_plcql_n12_{p}",
-                         f"n = 12 ({p}): spacql / plcql =",
-                         "goal >= 3x" if p == "sampled" else "")
+            line = ratio(
+                (12, "spacql", p),
+                (12, "plcql", p),
+                f"spacql_over_plcql_n12_{p}",
+                f"n = 12 ({p}): spacql / plcql =",
+                "goal >= 3x" if p == "sampled" else "",
+            )
             if line:
                 out["lines"].append(line)
     # per n: PLCQL against SPaCQL and against k = n, and the PAR step's time and share
     for n in ns:
         for p in ("exact", "sampled"):
-            parts = [x for x in (
-                ratio((n, "spacql", p), (n, "plcql", p), f"spacql_over_plcql_n{n}_{p}",
-                      "spacql / plcql"),
-                ratio((n, "plcql", p), (n, "k-n", p), f"plcql_over_kn_n{n}_{p}",
-                      "plcql / k-n", "goal <= 1.1x")) if x]
+            parts = [
+                x
+                for x in (
+                    ratio(
+                        (n, "spacql", p),
+                        (n, "plcql", p),
+                        f"spacql_over_plcql_n{n}_{p}",
+                        "spacql / plcql",
+                    ),
+                    ratio(
+                        (n, "plcql", p),
+                        (n, "k-n", p),
+                        f"plcql_over_kn_n{n}_{p}",
+                        "plcql / k-n",
+                        "goal <= 1.1x",
+                    ),
+                )
+                if x
+            ]
             q, r = ms(n, "plcql", p), row(n, "plcql", p)
             par = r.get("par_ms") if r else None
             if q and par:
@@ -524,8 +690,10 @@ def scaling_goals(rows: list[dict], peak: float | None = None) -> dict:
                 if peak and par_work:
                     out[f"par_floor_ms_n{n}_{p}"] = 1e3 * par_work / peak
                     floor = f", its work at the peak {1e3 * par_work / peak:.1f} ms"
-                parts.append(f"PAR step {par:.1f} ms = {100 * par / q:.0f}% of the update"
-                             f"{floor} (goals <= 3 ms, <= 10%)")
+                parts.append(
+                    f"PAR step {par:.1f} ms = {100 * par / q:.0f}% of the update"
+                    f"{floor} (goals <= 3 ms, <= 10%)"
+                )
             if parts:
                 out["lines"].append(f"n = {n} ({p}): " + "; ".join(parts))
     return out
@@ -539,12 +707,13 @@ def cmd_goals(args) -> int:
             d = json.load(f)
         rows, peak = d["rows"], d.get("peak_gflops")
     except (OSError, ValueError, KeyError, TypeError) as e:
-        print(f"error: {args.file}: expected the JSON of `bench scaling --json` "
-              f"(with 'rows'): {e}", file=sys.stderr)
+        print(
+            f"error: {args.file}: expected the JSON of `bench scaling --json` (with 'rows'): {e}",
+            file=sys.stderr,
+        )
         return 2
     print(f"{args.file}: machine peak {peak:.1f} GFLOP/s" if peak else args.file)
-    print("each point's median round:" if any("ms_per_update_rounds" in r for r in rows)
-          else "")
+    print("each point's median round:" if any("ms_per_update_rounds" in r for r in rows) else "")
     for line in scaling_goals(rows, peak)["lines"]:
         print(line)
     if all(r.get("ms_per_update_rounds") for r in rows):
@@ -579,6 +748,7 @@ def par_matmul_replay(par, x: torch.Tensor, epochs: int):
                     g.t() @ hs[i]
                     if i:
                         g = g @ layers[i][0]
+
     return replay
 
 
@@ -596,8 +766,18 @@ def _par_point(n: int, args) -> dict:
     r = torch.randn(args.batch, device=args.device)
 
     def step():
-        par_ppo_update(up.nets.par, up.par_opt, b.next_state, tgt.k, tgt.logp_old, r,
-                       b.has_next, cfg, order=tgt.order)
+        par_ppo_update(
+            up.nets.par,
+            up.par_opt,
+            b.next_state,
+            tgt.k,
+            tgt.logp_old,
+            r,
+            b.has_next,
+            cfg,
+            order=tgt.order,
+        )
+
     replay = par_matmul_replay(up.nets.par, up.nets.par.features(b.next_state), cfg.ppo_epochs)
     gflop, replay_gflop = count_flops(step) / 1e9, count_flops(replay) / 1e9
     best = {"step": float("inf"), "matmuls": float("inf")}
@@ -608,8 +788,13 @@ def _par_point(n: int, args) -> dict:
             fn()
             _sync(args.device)
             best[name] = min(best[name], 1e3 * (time.perf_counter() - t0))
-    return {"agents": n, "step_ms": best["step"], "matmuls_ms": best["matmuls"],
-            "gflop": gflop, "replay_gflop": replay_gflop}
+    return {
+        "agents": n,
+        "step_ms": best["step"],
+        "matmuls_ms": best["matmuls"],
+        "gflop": gflop,
+        "replay_gflop": replay_gflop,
+    }
 
 
 def cmd_par(args) -> int:
@@ -626,21 +811,35 @@ def cmd_par(args) -> int:
     rows = [_par_point(n, args) for n in pts]
     after = max(matmul_peak_gflops(args.device) for _ in range(3))
     peak = max(before, after)
-    print(f"peak: {peak:.1f} GFLOP/s (a 2048^3 fp32 matmul, {torch.get_num_threads()} "
-          f"threads, best of 3 before the points ({before:.1f}) and after ({after:.1f})); "
-          f"fastest of {args.reps} alternated reps, ms:")
+    print(
+        f"peak: {peak:.1f} GFLOP/s (a 2048^3 fp32 matmul, {torch.get_num_threads()} "
+        f"threads, best of 3 before the points ({before:.1f}) and after ({after:.1f})); "
+        f"fastest of {args.reps} alternated reps, ms:"
+    )
     for row in rows:
         row["floor_ms"] = 1e3 * row["gflop"] / peak
-        print(f"n = {row['agents']}: PAR step {row['step_ms']:.2f} "
-              f"({_rate(row['gflop'], row['step_ms'], peak)}); its matmuls alone "
-              f"{row['matmuls_ms']:.2f} ({_rate(row['replay_gflop'], row['matmuls_ms'], peak)}), "
-              f"{row['matmuls_ms'] / row['step_ms']:.0%} of the step; "
-              f"the step's work at the peak {row['floor_ms']:.2f}", flush=True)
+        print(
+            f"n = {row['agents']}: PAR step {row['step_ms']:.2f} "
+            f"({_rate(row['gflop'], row['step_ms'], peak)}); its matmuls alone "
+            f"{row['matmuls_ms']:.2f} ({_rate(row['replay_gflop'], row['matmuls_ms'], peak)}), "
+            f"{row['matmuls_ms'] / row['step_ms']:.0%} of the step; "
+            f"the step's work at the peak {row['floor_ms']:.2f}",
+            flush=True,
+        )
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"peak_gflops": peak, "peak_before": before, "peak_after": after,
-                       "threads": torch.get_num_threads(),
-                       "reps": args.reps, "rows": rows}, f, indent=1)
+            json.dump(
+                {
+                    "peak_gflops": peak,
+                    "peak_before": before,
+                    "peak_after": after,
+                    "threads": torch.get_num_threads(),
+                    "reps": args.reps,
+                    "rows": rows,
+                },
+                f,
+                indent=1,
+            )
     return 0
 
 
@@ -653,8 +852,11 @@ def plot_scaling(rows: list[dict], path: str) -> None:
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
     for v in dict.fromkeys(r["variant"] for r in rows):
         for p, ls in (("exact", "-"), ("sampled", "--")):
-            pts = sorted((r["agents"], r["ms_per_update"]) for r in rows
-                         if r["variant"] == v and r["penalty"] == p)
+            pts = sorted(
+                (r["agents"], r["ms_per_update"])
+                for r in rows
+                if r["variant"] == v and r["penalty"] == p
+            )
             if pts:
                 ax.plot(*zip(*pts), ls, marker="o", label=f"{v} ({p})")
     ax.set_xscale("log", base=2)
@@ -685,17 +887,32 @@ def cmd_algo(args) -> int:
     tmp = tempfile.mkdtemp(prefix="plcql-bench-")
     path = os.path.join(tmp, "spread-random")
     collect("mpe/spread", "random", args.transitions, path, seed=0, progress=False)
-    training = dict(variant=args.variant, ensemble_size=args.ensemble,
-                    penalty_precision=args.precision, compile=args.compile)
-    ray.init(address="local", num_cpus=max(4, args.num_learners + 2),
-             include_dashboard=False, log_to_driver=False)
+    training = dict(
+        variant=args.variant,
+        ensemble_size=args.ensemble,
+        penalty_precision=args.precision,
+        compile=args.compile,
+    )
+    ray.init(
+        address="local",
+        num_cpus=max(4, args.num_learners + 2),
+        include_dashboard=False,
+        log_to_driver=False,
+    )
     from ray.data import DataContext
 
     DataContext.get_current().enable_progress_bars = False
-    cfg = (PLCQLConfig().dataset(path)
-           .training(train_batch_size_per_learner=args.batch,
-                     updates_per_iteration=args.updates_per_iteration, **training)
-           .learners(num_learners=args.num_learners).debugging(seed=0))
+    cfg = (
+        PLCQLConfig()
+        .dataset(path)
+        .training(
+            train_batch_size_per_learner=args.batch,
+            updates_per_iteration=args.updates_per_iteration,
+            **training,
+        )
+        .learners(num_learners=args.num_learners)
+        .debugging(seed=0)
+    )
     algo = cfg.build_algo()
     algo.train()  # warm-up (and compilation, if any)
     t0 = time.perf_counter()
@@ -710,15 +927,27 @@ def cmd_algo(args) -> int:
     algo.stop()
     ray.shutdown()
     core_cfg = CoreConfig(**training).validate(spec.n_agents)
-    core = time_update(core_cfg, spec, args.batch, max(10, args.updates_per_iteration),
-                       3 if args.compile else 2)
-    out = {"algo_updates_per_s": algo_rate, "core_updates_per_s": core["updates_per_s"],
-           "ratio": algo_rate / core["updates_per_s"], "data_wait_frac": wait,
-           "shapes": {"batch": args.batch, "ensemble": core_cfg.ensemble, "agents": spec.n_agents,
-                      "num_learners": args.num_learners, "compile": args.compile,
-                      "precision": args.precision}}
-    print(f"algo.train(): {algo_rate:.2f} updates/s   core update: {core['updates_per_s']:.2f} "
-          f"updates/s   ratio {out['ratio']:.2f}   data wait {100 * wait:.2f}% of learner time")
+    core = time_update(
+        core_cfg, spec, args.batch, max(10, args.updates_per_iteration), 3 if args.compile else 2
+    )
+    out = {
+        "algo_updates_per_s": algo_rate,
+        "core_updates_per_s": core["updates_per_s"],
+        "ratio": algo_rate / core["updates_per_s"],
+        "data_wait_frac": wait,
+        "shapes": {
+            "batch": args.batch,
+            "ensemble": core_cfg.ensemble,
+            "agents": spec.n_agents,
+            "num_learners": args.num_learners,
+            "compile": args.compile,
+            "precision": args.precision,
+        },
+    }
+    print(
+        f"algo.train(): {algo_rate:.2f} updates/s   core update: {core['updates_per_s']:.2f} "
+        f"updates/s   ratio {out['ratio']:.2f}   data wait {100 * wait:.2f}% of learner time"
+    )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=2)
@@ -743,14 +972,24 @@ def cmd_behaviour_rllib(args) -> int:
     learners = set(task.spec.agent_ids)
     register_env("plcql-bench-env", lambda _: ParallelPettingZooEnv(task.make_env()))
     ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
-    cfg = (PPOConfig().environment("plcql-bench-env")
-           .env_runners(num_env_runners=1, num_envs_per_env_runner=4)
-           .multi_agent(policies={"learn", "other"},
-                        policy_mapping_fn=lambda aid, *a, **k: "learn" if aid in learners
-                        else "other", policies_to_train=["learn"])
-           .training(train_batch_size_per_learner=4000, minibatch_size=500, num_epochs=10,
-                     lr=3e-4, gamma=0.99)
-           .debugging(seed=args.seed))
+    cfg = (
+        PPOConfig()
+        .environment("plcql-bench-env")
+        .env_runners(num_env_runners=1, num_envs_per_env_runner=4)
+        .multi_agent(
+            policies={"learn", "other"},
+            policy_mapping_fn=lambda aid, *a, **k: "learn" if aid in learners else "other",
+            policies_to_train=["learn"],
+        )
+        .training(
+            train_batch_size_per_learner=4000,
+            minibatch_size=500,
+            num_epochs=10,
+            lr=3e-4,
+            gamma=0.99,
+        )
+        .debugging(seed=args.seed)
+    )
     algo = cfg.build_algo()
     t0 = time.perf_counter()
     rows = []
@@ -758,11 +997,19 @@ def cmd_behaviour_rllib(args) -> int:
         r = algo.train()
         env = r.get("env_runners", {})
         per_module = env.get("module_episode_returns_mean", {})
-        rows.append({"wall_s": round(time.perf_counter() - t0, 1),
-                     "env_steps": int(r.get("num_env_steps_sampled_lifetime",
-                                            env.get("num_env_steps_sampled_lifetime", 0))),
-                     "learner_return_per_agent": per_module.get("learn"),
-                     "episode_return_mean": env.get("episode_return_mean")})
+        rows.append(
+            {
+                "wall_s": round(time.perf_counter() - t0, 1),
+                "env_steps": int(
+                    r.get(
+                        "num_env_steps_sampled_lifetime",
+                        env.get("num_env_steps_sampled_lifetime", 0),
+                    )
+                ),
+                "learner_return_per_agent": per_module.get("learn"),
+                "episode_return_mean": env.get("episode_return_mean"),
+            }
+        )
         print(json.dumps(rows[-1]), flush=True)
     algo.stop()
     ray.shutdown()
@@ -788,8 +1035,9 @@ def cmd_smax_eval(args) -> int:
     torch.set_num_threads(1)
     task = get_task(f"smax/{args.map}")
     sp = task.spec
-    spec = AgentSpec.discrete_agents(sp.n_agents, sp.state_size, max(sp.obs_sizes),
-                                     max(sp.num_actions))
+    spec = AgentSpec.discrete_agents(
+        sp.n_agents, sp.state_size, max(sp.obs_sizes), max(sp.num_actions)
+    )
     actor = DiscreteActors(spec, (64, 64)).eval()
 
     @torch.no_grad()
@@ -806,22 +1054,31 @@ def cmd_smax_eval(args) -> int:
     t = time.perf_counter()
     r, _ = episode_outcomes(tenv, one, args.episodes_single, seed=1)
     dt = time.perf_counter() - t
-    rows.append({"envs": 1, "loop": "one env", "episodes": len(r),
-                 "episodes_per_s": round(len(r) / dt, 2)})
+    rows.append(
+        {"envs": 1, "loop": "one env", "episodes": len(r), "episodes_per_s": round(len(r) / dt, 2)}
+    )
     for b in args.envs:
         vec = task.make_vec_env(b, seed=0)
         vector_outcomes(vec, batch, b, seed=0)
         t = time.perf_counter()
         r, _, steps = vector_outcomes(vec, batch, args.episodes, seed=1)
         dt = time.perf_counter() - t
-        rows.append({"envs": b, "loop": "vectorised", "episodes": len(r),
-                     "episodes_per_s": round(len(r) / dt, 2),
-                     "env_steps_per_s": round(steps / dt)})
+        rows.append(
+            {
+                "envs": b,
+                "loop": "vectorised",
+                "episodes": len(r),
+                "episodes_per_s": round(len(r) / dt, 2),
+                "env_steps_per_s": round(steps / dt),
+            }
+        )
     base = rows[0]["episodes_per_s"]
     print(f"{'loop':<11} {'envs':>5} {'episodes':>9} {'episodes/s':>11} {'vs one env':>11}")
     for x in rows:
-        print(f"{x['loop']:<11} {x['envs']:>5} {x['episodes']:>9} {x['episodes_per_s']:>11} "
-              f"{x['episodes_per_s'] / base:>10.1f}x")
+        print(
+            f"{x['loop']:<11} {x['envs']:>5} {x['episodes']:>9} {x['episodes_per_s']:>11} "
+            f"{x['episodes_per_s'] / base:>10.1f}x"
+        )
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"map": args.map, "rows": rows}, f, indent=2)
@@ -839,8 +1096,11 @@ def _add_point_shapes(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m plcql_ray.bench", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m plcql_ray.bench",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     sub = p.add_subparsers(dest="cmd", required=True)
     _add_update_commands(sub)
     _add_other_commands(sub)
@@ -863,34 +1123,62 @@ def _add_update_commands(sub) -> None:
     c.add_argument("--discrete", action="store_true")
     c.add_argument("--num-actions", type=int, default=10)
     c.add_argument("--share-actor", action="store_true")
-    c.add_argument("--bandit-reward", default="paper",
-                   choices=["paper", "sign-aware", "lower-confidence", "coverage-priced"],
-                   help="the PAR policy's reward (coverage-priced adds its coverage model)")
-    c.add_argument("--par-agents", choices=["uniform", "scored"], default="uniform",
-                   help="which agents a'(k) replaces: a uniform k-subset, or one the PAR "
-                        "policy scores (Plackett-Luce)")
-    c.add_argument("--input-norm", choices=["dataset", "batch", "none"], default="dataset",
-                   help="critic/actor input normalisation (batch: CFCQL's BatchNorm)")
+    c.add_argument(
+        "--bandit-reward",
+        default="paper",
+        choices=["paper", "sign-aware", "lower-confidence", "coverage-priced"],
+        help="the PAR policy's reward (coverage-priced adds its coverage model)",
+    )
+    c.add_argument(
+        "--par-agents",
+        choices=["uniform", "scored"],
+        default="uniform",
+        help="which agents a'(k) replaces: a uniform k-subset, or one the PAR "
+        "policy scores (Plackett-Luce)",
+    )
+    c.add_argument(
+        "--input-norm",
+        choices=["dataset", "batch", "none"],
+        default="dataset",
+        help="critic/actor input normalisation (batch: CFCQL's BatchNorm)",
+    )
     c.add_argument("--iters", type=int, default=20)
     c.add_argument("--warmup", type=int, default=3)
     c.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
     c.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     c.add_argument("--impl", choices=["fast", "plain", "both"], default="fast")
-    c.add_argument("--precision", choices=["auto", "float32", "bfloat16"], default="float32",
-                   help="penalty matmul precision (auto: bf16 where native and faster)")
-    c.add_argument("--compile", nargs="?", const=True, default=False, type=_compile_arg,
-                   help="torch.compile the penalty (`--compile auto`: where measured faster)")
+    c.add_argument(
+        "--precision",
+        choices=["auto", "float32", "bfloat16"],
+        default="float32",
+        help="penalty matmul precision (auto: bf16 where native and faster)",
+    )
+    c.add_argument(
+        "--compile",
+        nargs="?",
+        const=True,
+        default=False,
+        type=_compile_arg,
+        help="torch.compile the penalty (`--compile auto`: where measured faster)",
+    )
     c.add_argument("--json", default=None, help="write the figures to this file")
-    c.add_argument("--versus", default=None, metavar="FIELD=VALUE",
-                   help="time against the same configuration with one core training field "
-                        "changed (e.g. par_agents=scored), updates alternated in one loop")
+    c.add_argument(
+        "--versus",
+        default=None,
+        metavar="FIELD=VALUE",
+        help="time against the same configuration with one core training field "
+        "changed (e.g. par_agents=scored), updates alternated in one loop",
+    )
     c.set_defaults(fn=cmd_core)
 
     sc = sub.add_parser("scaling", help="update cost against the number of agents")
     sc.add_argument("--agents", default="3,6,12,24")
     sc.add_argument("--variants", default="plcql,spacql,k-n")
-    sc.add_argument("--penalty", default="exact,sampled",
-                    help="exact and/or sampled (penalty_agents = actor_agents = --sampled-m)")
+    sc.add_argument(
+        "--penalty",
+        default="exact,sampled",
+        help="exact and/or sampled (penalty_agents = actor_agents = --sampled-m)",
+    )
     sc.add_argument("--sampled-m", type=int, default=1)
     _add_point_shapes(sc)
     sc.add_argument("--iters", type=int, default=10)
@@ -899,10 +1187,14 @@ def _add_update_commands(sub) -> None:
     sc.add_argument("--device", default="cpu")
     sc.add_argument("--precision", default="auto", choices=("auto", "float32", "bfloat16"))
     sc.add_argument("--compile", type=_compile_arg, default="auto")
-    sc.add_argument("--rounds", type=int, default=1,
-                    help="measure every point this many times, the points interleaved, and "
-                         "report each point's median round (for a busy host); the goal "
-                         "ratios are printed again from each point's fastest round")
+    sc.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="measure every point this many times, the points interleaved, and "
+        "report each point's median round (for a busy host); the goal "
+        "ratios are printed again from each point's fastest round",
+    )
     sc.add_argument("--json")
     sc.add_argument("--plot")
     sc.set_defaults(fn=cmd_scaling)
@@ -910,12 +1202,18 @@ def _add_update_commands(sub) -> None:
 
 def _add_other_commands(sub) -> None:
     """The rest: goals, the PAR step, algo.train() and the comparisons."""
-    gl = sub.add_parser("goals", help="a saved `bench scaling --json` run's goal ratios, "
-                        "with the work ratios that bound them")
+    gl = sub.add_parser(
+        "goals",
+        help="a saved `bench scaling --json` run's goal ratios, "
+        "with the work ratios that bound them",
+    )
     gl.add_argument("file", help="e.g. docs/scaling_epyc_avx512.json")
     gl.set_defaults(fn=cmd_goals)
-    pp = sub.add_parser("par", help="the PAR policy's PPO step against its own matmuls "
-                        "replayed alone, beside the machine's peak")
+    pp = sub.add_parser(
+        "par",
+        help="the PAR policy's PPO step against its own matmuls "
+        "replayed alone, beside the machine's peak",
+    )
     pp.add_argument("--agents", default="3,6,12,24")
     _add_point_shapes(pp)
     pp.add_argument("--reps", type=int, default=50)
@@ -936,18 +1234,25 @@ def _add_other_commands(sub) -> None:
     g.add_argument("--threads", type=int, default=0)
     g.add_argument("--json", default=None)
     g.set_defaults(fn=cmd_algo)
-    b = sub.add_parser("behaviour-rllib",
-                       help="RLlib PPO on a task's env for a time budget (behaviour-policy study)")
+    b = sub.add_parser(
+        "behaviour-rllib",
+        help="RLlib PPO on a task's env for a time budget (behaviour-policy study)",
+    )
     b.add_argument("--task", default="mpe/spread")
     b.add_argument("--minutes", type=float, default=5.0)
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--json", help="write the rows here")
     b.set_defaults(fn=cmd_behaviour_rllib)
-    se = sub.add_parser("smax-eval", help="SMAX evaluation episodes/s: one env against "
-                        "vectorised battles")
+    se = sub.add_parser(
+        "smax-eval", help="SMAX evaluation episodes/s: one env against vectorised battles"
+    )
     se.add_argument("--map", default="2s3z")
-    se.add_argument("--envs", type=lambda v: [int(x) for x in v.split(",")],
-                    default=[16, 64, 128], help="batch sizes, comma-separated")
+    se.add_argument(
+        "--envs",
+        type=lambda v: [int(x) for x in v.split(",")],
+        default=[16, 64, 128],
+        help="batch sizes, comma-separated",
+    )
     se.add_argument("--episodes", type=int, default=256, help="per vectorised setting")
     se.add_argument("--episodes-single", type=int, default=32)
     se.add_argument("--json", help="write the rows here")

@@ -6,8 +6,9 @@ from __future__ import annotations
 from collections.abc import Callable
 
 
-def in_chain(e: BaseException | None,
-             match: Callable[[BaseException], bool]) -> BaseException | None:
+def in_chain(
+    e: BaseException | None, match: Callable[[BaseException], bool]
+) -> BaseException | None:
     """The first exception in ``e``'s chain (itself, a Ray task error's ``cause``, then
     ``__cause__`` and ``__context__``) that ``match`` accepts."""
     seen = set()

@@ -27,24 +27,46 @@ DEBUG_ENV = "PLCQL_RAY_DEBUG"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m plcql_ray.evaluate", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m plcql_ray.evaluate",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("path", help="run directory, checkpoint directory, or a URI of either")
     p.add_argument("--episodes", type=int, default=100, help="episodes to play (default 100)")
-    p.add_argument("--seed", type=int, help="first episode's seed (default: the seed of "
-                   "training's evaluation of this checkpoint)")
-    p.add_argument("--workers", type=int, help="parallel worker processes (default: "
-                   "training's evaluation workers)")
-    p.add_argument("--json", action="store_true", help="print the result as JSON, with "
-                   "per-episode returns and lengths")
-    p.add_argument("--out", help="write the JSON result (per-episode returns and lengths) "
-                   "to this file")
-    p.add_argument("--render", metavar="FILE", help="also record episodes to FILE: .gif, "
-                   ".mp4 (with the [render] extra), or .png (a strip of a few frames)")
-    p.add_argument("--render-episodes", type=int, default=1, metavar="K",
-                   help="episodes to record (default 1)")
-    p.add_argument("--render-steps", type=int, metavar="N",
-                   help="record at most N steps of each episode (default: all)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        help="first episode's seed (default: the seed of training's evaluation of this checkpoint)",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        help="parallel worker processes (default: training's evaluation workers)",
+    )
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print the result as JSON, with per-episode returns and lengths",
+    )
+    p.add_argument(
+        "--out", help="write the JSON result (per-episode returns and lengths) to this file"
+    )
+    p.add_argument(
+        "--render",
+        metavar="FILE",
+        help="also record episodes to FILE: .gif, "
+        ".mp4 (with the [render] extra), or .png (a strip of a few frames)",
+    )
+    p.add_argument(
+        "--render-episodes", type=int, default=1, metavar="K", help="episodes to record (default 1)"
+    )
+    p.add_argument(
+        "--render-steps",
+        type=int,
+        metavar="N",
+        help="record at most N steps of each episode (default: all)",
+    )
     p.add_argument("--fps", type=int, default=10, help="frames per second of the recording")
     p.add_argument("--debug", action="store_true", help="tracebacks instead of one-line errors")
     return p
@@ -71,8 +93,9 @@ def _pool_runner(workers: int):
     method = "fork" if sys.platform.startswith("linux") else "spawn"
 
     def run(fn, args_list):
-        with ProcessPoolExecutor(max_workers=min(workers, len(args_list)),
-                                 mp_context=multiprocessing.get_context(method)) as pool:
+        with ProcessPoolExecutor(
+            max_workers=min(workers, len(args_list)), mp_context=multiprocessing.get_context(method)
+        ) as pool:
             futures = [pool.submit(fn, *a) for a in args_list]
             return [f.result() for f in futures]
 
@@ -83,23 +106,41 @@ def evaluate_policy(policy, episodes: int, seed: int, workers: int):
     """The EvalResult of ``episodes`` episodes from ``seed`` over ``workers`` shares."""
     from plcql_ray.evaluation import evaluate
 
-    return evaluate(policy.task, policy.spec, policy.core, policy.actor_state, episodes,
-                    workers, seed, card=policy.references,
-                    run_parts=_pool_runner(workers) if workers > 1 else None)
+    return evaluate(
+        policy.task,
+        policy.spec,
+        policy.core,
+        policy.actor_state,
+        episodes,
+        workers,
+        seed,
+        card=policy.references,
+        run_parts=_pool_runner(workers) if workers > 1 else None,
+    )
 
 
 def report(policy, res) -> dict[str, Any]:
     """The result as printed and kept: figures with their 95% CIs, per-episode values."""
     lo, hi = mean_ci(res.returns)
     out: dict[str, Any] = {
-        "checkpoint": policy.checkpoint, "task": policy.task, "quality": policy.quality,
-        "episodes": res.episodes, "seed": res.seed, "workers": res.workers,
-        "return_mean": res.return_mean, "return_std": res.return_std,
-        "return_ci95": [lo, hi], "score_mean": res.score_mean, "score_std": res.score_std,
-        "score_ci95": None if res.score_mean is None else sorted(
-            [policy.normalised_score(lo), policy.normalised_score(hi)]),
-        "win_rate": res.win_rate, "win_ci95": res.win_ci,
-        "returns": list(res.returns), "lengths": list(res.lengths),
+        "checkpoint": policy.checkpoint,
+        "task": policy.task,
+        "quality": policy.quality,
+        "episodes": res.episodes,
+        "seed": res.seed,
+        "workers": res.workers,
+        "return_mean": res.return_mean,
+        "return_std": res.return_std,
+        "return_ci95": [lo, hi],
+        "score_mean": res.score_mean,
+        "score_std": res.score_std,
+        "score_ci95": None
+        if res.score_mean is None
+        else sorted([policy.normalised_score(lo), policy.normalised_score(hi)]),
+        "win_rate": res.win_rate,
+        "win_ci95": res.win_ci,
+        "returns": list(res.returns),
+        "lengths": list(res.lengths),
         "wins": None if res.wins is None else list(res.wins),
     }
     ev = policy.record.get("evaluated")
@@ -110,11 +151,13 @@ def report(policy, res) -> dict[str, Any]:
 
 def _lines(r: dict[str, Any]) -> list[str]:
     lo, hi = r["return_ci95"]
-    lines = [f"policy: {r['checkpoint']} ({r['task']} {r['quality']})",
-             f"episodes: {r['episodes']} from seed {r['seed']} over {r['workers']} worker(s) "
-             f"in {r['seconds']:.1f} s",
-             f"return: {r['return_mean']:.2f} (95% CI [{lo:.2f}, {hi:.2f}]; std "
-             f"{r['return_std']:.2f}; mean length {sum(r['lengths']) / len(r['lengths']):.1f})"]
+    lines = [
+        f"policy: {r['checkpoint']} ({r['task']} {r['quality']})",
+        f"episodes: {r['episodes']} from seed {r['seed']} over {r['workers']} worker(s) "
+        f"in {r['seconds']:.1f} s",
+        f"return: {r['return_mean']:.2f} (95% CI [{lo:.2f}, {hi:.2f}]; std "
+        f"{r['return_std']:.2f}; mean length {sum(r['lengths']) / len(r['lengths']):.1f})",
+    ]
     if r["score_mean"] is not None:
         slo, shi = r["score_ci95"]
         lines.append(f"normalised score: {r['score_mean']:.1f} (95% CI [{slo:.1f}, {shi:.1f}])")
@@ -125,11 +168,16 @@ def _lines(r: dict[str, Any]) -> list[str]:
         lines.append(f"win rate: {r['win_rate']:.3f} (95% Wilson CI [{wlo:.3f}, {whi:.3f}])")
     ev = r.get("training_evaluation")
     if ev is not None:
-        same = ev["seed"] == r["seed"] and ev["episodes"] == r["episodes"] \
+        same = (
+            ev["seed"] == r["seed"]
+            and ev["episodes"] == r["episodes"]
             and ev["workers"] == r["workers"]
-        lines.append(f"training's evaluation of this checkpoint: return {ev['return_mean']:.2f}"
-                     f" ({ev['episodes']} episodes from seed {ev['seed']}, {ev['workers']} "
-                     f"worker(s)" + ("; the same episodes)" if same else ")"))
+        )
+        lines.append(
+            f"training's evaluation of this checkpoint: return {ev['return_mean']:.2f}"
+            f" ({ev['episodes']} episodes from seed {ev['seed']}, {ev['workers']} "
+            f"worker(s)" + ("; the same episodes)" if same else ")")
+        )
     return lines
 
 
@@ -168,9 +216,14 @@ def main(argv: list[str] | None = None) -> int:
         r = report(policy, res)
         r["seconds"] = time.perf_counter() - t0
         if args.render is not None:
-            frames, _ = render.play(get_task(policy.task), lambda o, lg: policy.act(
-                o, legal=None if lg is None else lg), args.render_episodes, seed,
-                label=f"{policy.task}  ", max_steps=args.render_steps)
+            frames, _ = render.play(
+                get_task(policy.task),
+                lambda o, lg: policy.act(o, legal=None if lg is None else lg),
+                args.render_episodes,
+                seed,
+                label=f"{policy.task}  ",
+                max_steps=args.render_steps,
+            )
             render.write(frames, args.render, args.fps)
             r["render"] = {"file": str(args.render), "frames": len(frames)}
     except (ConfigError, PolicyInputError) as e:

@@ -46,8 +46,9 @@ class EvalResult:
 
     def summary(self) -> dict[str, Any]:
         """The figures without the per-episode lists (a metrics row's ``eval/`` keys)."""
-        return {k: v for k, v in self.to_dict().items()
-                if k not in self.PER_EPISODE and v is not None}
+        return {
+            k: v for k, v in self.to_dict().items() if k not in self.PER_EPISODE and v is not None
+        }
 
 
 def binomial_ci(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -66,15 +67,16 @@ def binomial_ci(successes: int, trials: int, confidence: float = 0.95) -> tuple[
 
 def build_actors(spec: AgentSpec, cfg: CoreConfig, state: dict[str, Any]) -> torch.nn.Module:
     cls = DiscreteActors if spec.discrete else ContinuousActors
-    actor = cls(spec, tuple(cfg.actor_hidden), cfg.share_actor,
-                batch_norm=cfg.input_norm == "batch")
+    actor = cls(
+        spec, tuple(cfg.actor_hidden), cfg.share_actor, batch_norm=cfg.input_norm == "batch"
+    )
     actor.load_state_dict({k: torch.as_tensor(v) for k, v in state.items()})
     return actor.eval()
 
 
-def actor_outcomes(task_id: str, spec: AgentSpec, cfg: CoreConfig, actor_state: dict,
-                   episodes: int, seed: int
-                   ) -> tuple[list[float], list[bool] | None, list[int]]:
+def actor_outcomes(
+    task_id: str, spec: AgentSpec, cfg: CoreConfig, actor_state: dict, episodes: int, seed: int
+) -> tuple[list[float], list[bool] | None, list[int]]:
     """Episode returns, win flags where the task has them (else None) and lengths of the
     deterministic decentralised actors (one process)."""
     threads = torch.get_num_threads()
@@ -124,21 +126,30 @@ def eval_parts(episodes: int, workers: int, seed: int) -> list[tuple[int, int]]:
     return [(m, seed + 1000 * i) for i, m in enumerate(per) if m > 0]
 
 
-def evaluate(task_id: str, spec: AgentSpec, cfg: CoreConfig, actor_state: dict,
-             episodes: int, workers: int, seed: int, card=None,
-             num_cpus_per_worker: float = 1.0, run_parts=None) -> EvalResult:
+def evaluate(
+    task_id: str,
+    spec: AgentSpec,
+    cfg: CoreConfig,
+    actor_state: dict,
+    episodes: int,
+    workers: int,
+    seed: int,
+    card=None,
+    num_cpus_per_worker: float = 1.0,
+    run_parts=None,
+) -> EvalResult:
     """Play ``episodes`` episodes over ``workers`` parallel shares: Ray tasks where Ray
     is running, else ``run_parts(fn, [args...])`` (e.g. a process pool), else one after
     another in this process; every way gives the same result. ``card`` (anything with
     ``normalised_score``) turns returns into normalised scores."""
-    parts_args = [(task_id, spec, cfg, actor_state, m, s)
-                  for m, s in eval_parts(episodes, workers, seed)]
+    parts_args = [
+        (task_id, spec, cfg, actor_state, m, s) for m, s in eval_parts(episodes, workers, seed)
+    ]
     ray = _ray_if_running()
     if ray is not None and len(parts_args) > 1:
         fn = ray.remote(num_cpus=num_cpus_per_worker)(actor_outcomes)
         state_ref = ray.put(actor_state)
-        parts = ray.get([fn.remote(t, sp, c, state_ref, m, s)
-                         for t, sp, c, _, m, s in parts_args])
+        parts = ray.get([fn.remote(t, sp, c, state_ref, m, s) for t, sp, c, _, m, s in parts_args])
     elif run_parts is not None and len(parts_args) > 1:
         parts = run_parts(actor_outcomes, parts_args)
     else:
@@ -164,12 +175,22 @@ def summarise(parts, card, seed: int | None = None, workers: int = 1) -> EvalRes
     if card is not None and card.normalised_score(0.0) is not None:
         scores = np.asarray([card.normalised_score(x) for x in r])
     return EvalResult(
-        episodes=len(r), return_mean=float(r.mean()), return_std=float(r.std()),
+        episodes=len(r),
+        return_mean=float(r.mean()),
+        return_std=float(r.std()),
         score_mean=None if scores is None else float(scores.mean()),
         score_std=None if scores is None else float(scores.std()),
         returns=tuple(float(x) for x in r),
-        **({} if wins is None else {"win_rate": float(np.mean(wins)),
-                                    "win_ci": binomial_ci(int(np.sum(wins)), len(wins)),
-                                    "wins": tuple(bool(w) for w in wins)}),
-        lengths=tuple(int(x) for x in lengths), seed=seed, workers=workers,
+        **(
+            {}
+            if wins is None
+            else {
+                "win_rate": float(np.mean(wins)),
+                "win_ci": binomial_ci(int(np.sum(wins)), len(wins)),
+                "wins": tuple(bool(w) for w in wins),
+            }
+        ),
+        lengths=tuple(int(x) for x in lengths),
+        seed=seed,
+        workers=workers,
     )

@@ -48,25 +48,47 @@ class ExportedActors(nn.Module):
 def spaces(policy) -> dict[str, Any]:
     rec = policy.record["agents"]
     n, O = policy.n_agents, policy.spec.obs_dim
-    inputs = [{"name": "obs", "shape": ["batch", n, O], "dtype": "float32",
-               "layout": "agent i's observation in obs[:, i, :obs_sizes[i]], zeros after"}]
+    inputs = [
+        {
+            "name": "obs",
+            "shape": ["batch", n, O],
+            "dtype": "float32",
+            "layout": "agent i's observation in obs[:, i, :obs_sizes[i]], zeros after",
+        }
+    ]
     if policy.discrete:
         K = policy.spec.n_actions_max
-        inputs.append({"name": "legal", "shape": ["batch", n, K], "dtype": "bool",
-                       "layout": "legal[:, i, j]: agent i may take action j (j < "
-                                 "num_actions[i])"})
+        inputs.append(
+            {
+                "name": "legal",
+                "shape": ["batch", n, K],
+                "dtype": "bool",
+                "layout": "legal[:, i, j]: agent i may take action j (j < num_actions[i])",
+            }
+        )
         output = {"name": "actions", "shape": ["batch", n], "dtype": "int64"}
     else:
-        output = {"name": "actions", "shape": ["batch", n, policy.spec.act_dim],
-                  "dtype": "float32", "layout": "agent i's action in actions[:, i, "
-                                                ":action_sizes[i]], within its bounds"}
-    return {"task": policy.task, "quality": policy.quality, "agents": list(policy.agent_ids),
-            "obs_sizes": list(policy.obs_sizes), "action_kind": rec["action_kind"],
-            "action_sizes": list(policy.action_sizes), "action_low": rec["action_low"],
-            "action_high": rec["action_high"], "num_actions": rec["num_actions"],
-            "inputs": inputs, "output": output,
-            "normalisation": "the dataset's input statistics, inside the module",
-            "checkpoint": policy.checkpoint}
+        output = {
+            "name": "actions",
+            "shape": ["batch", n, policy.spec.act_dim],
+            "dtype": "float32",
+            "layout": "agent i's action in actions[:, i, :action_sizes[i]], within its bounds",
+        }
+    return {
+        "task": policy.task,
+        "quality": policy.quality,
+        "agents": list(policy.agent_ids),
+        "obs_sizes": list(policy.obs_sizes),
+        "action_kind": rec["action_kind"],
+        "action_sizes": list(policy.action_sizes),
+        "action_low": rec["action_low"],
+        "action_high": rec["action_high"],
+        "num_actions": rec["num_actions"],
+        "inputs": inputs,
+        "output": output,
+        "normalisation": "the dataset's input statistics, inside the module",
+        "checkpoint": policy.checkpoint,
+    }
 
 
 def example_inputs(policy, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -106,12 +128,18 @@ def export(policy, fmt: str, out: Path) -> Path:
             traced.save(str(path))
         else:
             names = ["obs", "legal"][: len(args)]
-            torch.onnx.export(module, args, str(path), input_names=names,
-                              output_names=["actions"], dynamo=False,
-                              dynamic_axes={**{k: {0: "batch"} for k in names},
-                                            "actions": {0: "batch"}})
-        (tmp / "spaces.json").write_text(json.dumps({**spaces(policy), "format": fmt,
-                                                     "file": path.name}, indent=1) + "\n")
+            torch.onnx.export(
+                module,
+                args,
+                str(path),
+                input_names=names,
+                output_names=["actions"],
+                dynamo=False,
+                dynamic_axes={**{k: {0: "batch"} for k in names}, "actions": {0: "batch"}},
+            )
+        (tmp / "spaces.json").write_text(
+            json.dumps({**spaces(policy), "format": fmt, "file": path.name}, indent=1) + "\n"
+        )
         if out.exists():
             shutil.rmtree(out)
         os.replace(tmp, out)
@@ -144,14 +172,24 @@ def check(policy, path: Path, batch: int = 1000) -> float:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m plcql_ray.export", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m plcql_ray.export",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("path", help="run directory, checkpoint directory, or a URI of either")
     p.add_argument("--format", choices=sorted(FORMATS), default="torchscript")
-    p.add_argument("--out", help="output directory (default <run or checkpoint>/export-FORMAT;"
-                   " for a URI, ./export-FORMAT)")
-    p.add_argument("--no-check", dest="check", action="store_false",
-                   help="skip comparing the file's actions with Policy.act's")
+    p.add_argument(
+        "--out",
+        help="output directory (default <run or checkpoint>/export-FORMAT;"
+        " for a URI, ./export-FORMAT)",
+    )
+    p.add_argument(
+        "--no-check",
+        dest="check",
+        action="store_false",
+        help="skip comparing the file's actions with Policy.act's",
+    )
     p.add_argument("--debug", action="store_true", help="tracebacks instead of one-line errors")
     return p
 
@@ -168,8 +206,10 @@ def main(argv: list[str] | None = None) -> int:
 
             missing = [m for m in ("onnx", "onnxruntime") if importlib.util.find_spec(m) is None]
             if missing:
-                raise ConfigError(f"--format onnx: needs {' and '.join(missing)} (pip install "
-                                  "'plcql_ray[export]')")
+                raise ConfigError(
+                    f"--format onnx: needs {' and '.join(missing)} (pip install "
+                    "'plcql_ray[export]')"
+                )
         policy = Policy.load(args.path)
         if args.out:
             out = Path(args.out)
@@ -185,14 +225,18 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     path = export(policy, args.format, out)
-    print(f"exported {policy.task} actors ({policy.n_agents} agents) from "
-          f"{policy.checkpoint}: {path} and {out / 'spaces.json'}")
+    print(
+        f"exported {policy.task} actors ({policy.n_agents} agents) from "
+        f"{policy.checkpoint}: {path} and {out / 'spaces.json'}"
+    )
     if args.check:
         diff = check(policy, path)
         what = "fraction of actions that differ" if policy.discrete else "largest difference"
         ok = diff <= (0.0 if policy.discrete else TOLERANCE)
-        print(f"check against Policy.act on 1000 observations: {what} {diff:.2e} "
-              + ("(ok)" if ok else f"(more than {TOLERANCE:g})"))
+        print(
+            f"check against Policy.act on 1000 observations: {what} {diff:.2e} "
+            + ("(ok)" if ok else f"(more than {TOLERANCE:g})")
+        )
         if not ok:
             return 1
     return 0

@@ -78,9 +78,11 @@ def find_shipped(kind: str, path: str | Path) -> Path:
         for root in shipped_roots(kind):
             found = sorted(root.glob(f"**/{rel.name}"))
             if len(found) > 1:
-                raise ValueError(f"{path}: several {kind} files have that name: "
-                                 f"{', '.join(str(f.relative_to(root)) for f in found)}; "
-                                 "give the path")
+                raise ValueError(
+                    f"{path}: several {kind} files have that name: "
+                    f"{', '.join(str(f.relative_to(root)) for f in found)}; "
+                    "give the path"
+                )
             if found:
                 return found[0]
     return path

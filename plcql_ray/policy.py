@@ -47,25 +47,39 @@ def policy_record(algo) -> dict[str, Any]:
     ev = algo.fresh_evaluation()
     return {
         "format": POLICY_FORMAT,
-        "task": card.task, "quality": card.quality,
-        "agents": {"ids": list(card.agent_ids), "obs_sizes": list(card.obs_sizes),
-                   "fixed_ids": _fixed_ids(card.task),
-                   "action_kind": card.action_kind,
-                   "action_sizes": list(card.action_sizes),
-                   "action_low": card.action_low, "action_high": card.action_high,
-                   "num_actions": card.num_actions},
+        "task": card.task,
+        "quality": card.quality,
+        "agents": {
+            "ids": list(card.agent_ids),
+            "obs_sizes": list(card.obs_sizes),
+            "fixed_ids": _fixed_ids(card.task),
+            "action_kind": card.action_kind,
+            "action_sizes": list(card.action_sizes),
+            "action_low": card.action_low,
+            "action_high": card.action_high,
+            "num_actions": card.num_actions,
+        },
         "spec": asdict(cfg.agent_spec()),
         "core": cfg.core_config().to_dict(),
         "reference_returns": dict(card.reference_returns),
         "dataset_return_mean": card.returns.get("mean"),
         "iteration": int(algo.iteration),
-        "evaluation": {"seed_base": int(algo.eval_seed(0)), "episodes": cfg.eval_episodes,
-                       "workers": cfg.eval_workers},
+        "evaluation": {
+            "seed_base": int(algo.eval_seed(0)),
+            "episodes": cfg.eval_episodes,
+            "workers": cfg.eval_workers,
+        },
         # the evaluation of exactly these weights, where one was played
-        "evaluated": None if ev is None else {
-            "seed": ev.seed, "episodes": ev.episodes, "workers": ev.workers,
-            "return_mean": ev.return_mean, "score_mean": ev.score_mean,
-            "win_rate": ev.win_rate},
+        "evaluated": None
+        if ev is None
+        else {
+            "seed": ev.seed,
+            "episodes": ev.episodes,
+            "workers": ev.workers,
+            "return_mean": ev.return_mean,
+            "score_mean": ev.score_mean,
+            "win_rate": ev.win_rate,
+        },
         "module": MODULE_PATH,
     }
 
@@ -132,8 +146,11 @@ class Policy:
             with tempfile.TemporaryDirectory(prefix="plcql-policy-") as tmp:
                 local = _download(text, Path(tmp))
                 policy = cls._from_local(local)
-            policy.checkpoint = text if local.name == Path(text.rstrip("/")).name else \
-                f"{text.rstrip('/')}/checkpoints/{local.name}"
+            policy.checkpoint = (
+                text
+                if local.name == Path(text.rstrip("/")).name
+                else f"{text.rstrip('/')}/checkpoints/{local.name}"
+            )
             return policy
         return cls._from_local(Path(text.removeprefix("file://")))
 
@@ -142,32 +159,46 @@ class Policy:
         ckpt = checkpoint_of(path)
         rec_path = ckpt / POLICY_FILE
         if not rec_path.is_file():
-            raise CheckpointError(f"{ckpt}: no {POLICY_FILE}; this checkpoint was written "
-                                  "by a version of plcql_ray that did not record its policy "
-                                  "(retrain, or resume it for one iteration to write one)")
+            raise CheckpointError(
+                f"{ckpt}: no {POLICY_FILE}; this checkpoint was written "
+                "by a version of plcql_ray that did not record its policy "
+                "(retrain, or resume it for one iteration to write one)"
+            )
         try:
             rec = json.loads(rec_path.read_text())
         except json.JSONDecodeError as e:
             raise CheckpointError(f"{rec_path}: not valid JSON ({e})") from None
         fmt = rec.get("format")
         if fmt != POLICY_FORMAT:
-            raise CheckpointError(f"{rec_path}: policy format {fmt!r}; this version reads "
-                                  f"format {POLICY_FORMAT} (use the plcql_ray that wrote it)")
+            raise CheckpointError(
+                f"{rec_path}: policy format {fmt!r}; this version reads "
+                f"format {POLICY_FORMAT} (use the plcql_ray that wrote it)"
+            )
         flat = module_state(ckpt)
         prefix = next((k[: k.index("nets.actor.")] for k in flat if "nets.actor." in k), None)
         if prefix is None:
             raise CheckpointError(f"{ckpt}: the module state holds no actor weights")
-        state = {k[len(prefix) + len("nets.actor."):]: torch.as_tensor(np.asarray(v))
-                 for k, v in flat.items() if k.startswith(prefix + "nets.actor.")}
+        state = {
+            k[len(prefix) + len("nets.actor.") :]: torch.as_tensor(np.asarray(v))
+            for k, v in flat.items()
+            if k.startswith(prefix + "nets.actor.")
+        }
         ag = rec["agents"]
         refs = rec.get("reference_returns") or {}
-        return cls(task=rec["task"], quality=rec["quality"], agent_ids=tuple(ag["ids"]),
-                   obs_sizes=tuple(ag["obs_sizes"]),
-                   discrete=ag["action_kind"] == "discrete",
-                   action_sizes=tuple(ag["action_sizes"]), spec=_spec_of(rec["spec"]),
-                   core=CoreConfig.from_dict(rec["core"]), actor_state=state, record=rec,
-                   checkpoint=str(ckpt),
-                   references=References(refs.get("random"), refs.get("expert")))
+        return cls(
+            task=rec["task"],
+            quality=rec["quality"],
+            agent_ids=tuple(ag["ids"]),
+            obs_sizes=tuple(ag["obs_sizes"]),
+            discrete=ag["action_kind"] == "discrete",
+            action_sizes=tuple(ag["action_sizes"]),
+            spec=_spec_of(rec["spec"]),
+            core=CoreConfig.from_dict(rec["core"]),
+            actor_state=state,
+            record=rec,
+            checkpoint=str(ckpt),
+            references=References(refs.get("random"), refs.get("expert")),
+        )
 
     @property
     def n_agents(self) -> int:
@@ -182,8 +213,14 @@ class Policy:
         return self.references.normalised_score(episode_return)
 
     # ---- acting ---------------------------------------------------------------------
-    def act(self, observations, deterministic: bool = True, legal=None,
-            rng: np.random.Generator | None = None, noise: float = 0.1):
+    def act(
+        self,
+        observations,
+        deterministic: bool = True,
+        legal=None,
+        rng: np.random.Generator | None = None,
+        noise: float = 0.1,
+    ):
         """Actions for per-agent observations.
 
         ``observations``: a dict keyed by the environment's agent ids (each agent's own
@@ -217,8 +254,11 @@ class Policy:
             else:
                 a = self.actors(o)[0].numpy()
                 if not deterministic:
-                    a = np.clip(a + rng.normal(0, noise, a.shape) * (self.high - self.low) / 2,
-                                self.low, self.high).astype(np.float32)
+                    a = np.clip(
+                        a + rng.normal(0, noise, a.shape) * (self.high - self.low) / 2,
+                        self.low,
+                        self.high,
+                    ).astype(np.float32)
                     a = a * (self.high > self.low)
         a = a[0] if single else a
         if not as_dict:
@@ -229,21 +269,31 @@ class Policy:
 
     def _obs_array(self, obs: Mapping[str, Any]) -> np.ndarray:
         # the environment's other agents (its frozen opponents) may be in the dict
-        got, want = set(obs) - set(self.record["agents"].get("fixed_ids") or ()), \
-            set(self.agent_ids)
+        got, want = (
+            set(obs) - set(self.record["agents"].get("fixed_ids") or ()),
+            set(self.agent_ids),
+        )
         if got != want:
             missing, unknown = sorted(want - got), sorted(got - want)
             raise PolicyInputError(
-                "observations: agent ids " + "; ".join(
-                    x for x in (f"missing {missing}" if missing else "",
-                                f"unknown {unknown}" if unknown else "") if x)
-                + f" (the policy's agents: {list(self.agent_ids)})")
+                "observations: agent ids "
+                + "; ".join(
+                    x
+                    for x in (
+                        f"missing {missing}" if missing else "",
+                        f"unknown {unknown}" if unknown else "",
+                    )
+                    if x
+                )
+                + f" (the policy's agents: {list(self.agent_ids)})"
+            )
         out = np.zeros((self.n_agents, self.spec.obs_dim), np.float32)
         for i, ag in enumerate(self.agent_ids):
             x = np.asarray(obs[ag], np.float32)
             if x.shape != (self.obs_sizes[i],):
-                raise PolicyInputError(f"observations[{ag!r}]: shape {x.shape}, expected "
-                                       f"({self.obs_sizes[i]},)")
+                raise PolicyInputError(
+                    f"observations[{ag!r}]: shape {x.shape}, expected ({self.obs_sizes[i]},)"
+                )
             out[i, : self.obs_sizes[i]] = x
         return out
 
@@ -251,10 +301,12 @@ class Policy:
         x = np.asarray(obs, np.float32)
         want = (self.n_agents, self.spec.obs_dim)
         if x.ndim not in (2, 3) or x.shape[-2:] != want:
-            raise PolicyInputError(f"observations: shape {x.shape}, expected {want} or "
-                                   f"(batch, {want[0]}, {want[1]}) (agents {list(self.agent_ids)}"
-                                   ", zero-padded to the widest observation), or a dict keyed "
-                                   "by agent id")
+            raise PolicyInputError(
+                f"observations: shape {x.shape}, expected {want} or "
+                f"(batch, {want[0]}, {want[1]}) (agents {list(self.agent_ids)}"
+                ", zero-padded to the widest observation), or a dict keyed "
+                "by agent id"
+            )
         return x
 
     def _legal(self, legal, B: int, as_dict: bool, single: bool) -> torch.Tensor | None:
@@ -263,23 +315,26 @@ class Policy:
         K = self.spec.n_actions_max
         if isinstance(legal, Mapping):
             if set(legal) != set(self.agent_ids):
-                raise PolicyInputError(f"legal: agent ids {sorted(legal)}, expected "
-                                       f"{list(self.agent_ids)}")
+                raise PolicyInputError(
+                    f"legal: agent ids {sorted(legal)}, expected {list(self.agent_ids)}"
+                )
             m = np.zeros((self.n_agents, K), bool)
             for i, ag in enumerate(self.agent_ids):
                 x = np.asarray(legal[ag], bool)
                 if x.shape != (self.spec.num_actions[i],):
-                    raise PolicyInputError(f"legal[{ag!r}]: shape {x.shape}, expected "
-                                           f"({self.spec.num_actions[i]},)")
+                    raise PolicyInputError(
+                        f"legal[{ag!r}]: shape {x.shape}, expected ({self.spec.num_actions[i]},)"
+                    )
                 m[i, : x.shape[0]] = x
             m = m[None]
         else:
             m = np.asarray(legal, bool)
             m = m[None] if m.ndim == 2 else m
             if m.shape[1:] != (self.n_agents, K) or m.shape[0] != B:
-                raise PolicyInputError(f"legal: shape {np.asarray(legal).shape}, expected "
-                                       f"({self.n_agents}, {K})" + ("" if single else
-                                                                    f" with batch {B}"))
+                raise PolicyInputError(
+                    f"legal: shape {np.asarray(legal).shape}, expected "
+                    f"({self.n_agents}, {K})" + ("" if single else f" with batch {B}")
+                )
         return torch.as_tensor(m)
 
 
@@ -295,8 +350,10 @@ def checkpoint_of(path: Path) -> Path:
         return path
     found = latest_intact(path)
     if found is None:
-        raise CheckpointError(f"{path}: no checkpoint (expected a run directory with "
-                              "checkpoints/update_N/, or one checkpoint directory)")
+        raise CheckpointError(
+            f"{path}: no checkpoint (expected a run directory with "
+            "checkpoints/update_N/, or one checkpoint directory)"
+        )
     return found[0]
 
 
@@ -317,16 +374,24 @@ def _download(uri: str, into: Path) -> Path:
         ckpts = [root]
     else:
         sel = pafs.FileSelector(f"{root}/checkpoints", allow_not_found=True)
-        ckpts = sorted((i.path for i in fs.get_file_info(sel)
-                        if i.type == pafs.FileType.Directory
-                        and i.base_name.startswith("update_")), reverse=True)
+        ckpts = sorted(
+            (
+                i.path
+                for i in fs.get_file_info(sel)
+                if i.type == pafs.FileType.Directory and i.base_name.startswith("update_")
+            ),
+            reverse=True,
+        )
         if not ckpts:
-            raise CheckpointError(f"{uri}: no checkpoint (expected a run with "
-                                  "checkpoints/update_N/, or one checkpoint)")
+            raise CheckpointError(
+                f"{uri}: no checkpoint (expected a run with "
+                "checkpoints/update_N/, or one checkpoint)"
+            )
     for ck in ckpts:
         local = into / ck.rstrip("/").rsplit("/", 1)[-1]
-        pafs.copy_files(ck, str(local), source_filesystem=fs,
-                        destination_filesystem=pafs.LocalFileSystem())
+        pafs.copy_files(
+            ck, str(local), source_filesystem=fs, destination_filesystem=pafs.LocalFileSystem()
+        )
         if verify(local) is None:
             return local
     raise CheckpointError(f"{uri}: no intact checkpoint")

@@ -24,8 +24,11 @@ def _ray_start_cluster_address() -> str | None:
     if addr and not _reachable(addr):
         # `ray start` leaves its address behind when its processes are killed rather
         # than stopped; joining it would wait forever
-        print(f"warning: the `ray start` cluster recorded at {addr} does not answer; "
-              "starting a local instance instead", flush=True)
+        print(
+            f"warning: the `ray start` cluster recorded at {addr} does not answer; "
+            "starting a local instance instead",
+            flush=True,
+        )
         return None
     return addr
 
@@ -59,6 +62,10 @@ def connect(address: str | None = None, *, local_cpus: int = 2) -> str:
         return "cluster"
     # address="local": without it ray.init reads the recorded `ray start` address itself
     # and, finding one (even the dead one skipped above), refuses num_cpus
-    ray.init(address="local", num_cpus=max(os.cpu_count() or 2, local_cpus),
-             include_dashboard=False, log_to_driver=False)
+    ray.init(
+        address="local",
+        num_cpus=max(os.cpu_count() or 2, local_cpus),
+        include_dashboard=False,
+        log_to_driver=False,
+    )
     return "local"

@@ -31,15 +31,21 @@ def check_target(path: str | Path) -> Path:
     any episode is played)."""
     path = Path(path)
     if path.suffix.lower() not in FORMATS:
-        raise ConfigError(f"--render {path}: unknown format {path.suffix or '(none)'!r}; "
-                          f"expected one of {', '.join(FORMATS)}")
+        raise ConfigError(
+            f"--render {path}: unknown format {path.suffix or '(none)'!r}; "
+            f"expected one of {', '.join(FORMATS)}"
+        )
     if path.suffix.lower() == ".mp4":
         import importlib.util
 
-        if importlib.util.find_spec("imageio") is None or \
-                importlib.util.find_spec("imageio_ffmpeg") is None:
-            raise ConfigError(f"--render {path}: an MP4 needs imageio and imageio-ffmpeg "
-                              "(pip install 'plcql_ray[render]'); a .gif needs nothing more")
+        if (
+            importlib.util.find_spec("imageio") is None
+            or importlib.util.find_spec("imageio_ffmpeg") is None
+        ):
+            raise ConfigError(
+                f"--render {path}: an MP4 needs imageio and imageio-ffmpeg "
+                "(pip install 'plcql_ray[render]'); a .gif needs nothing more"
+            )
     if path.parent and not path.parent.exists():
         raise ConfigError(f"--render {path}: no such directory {path.parent}")
     return path
@@ -52,8 +58,9 @@ def render_env(task):
     except TypeError:
         env = None
     if env is None:
-        raise NotRenderable(f"task {task.spec.task_id}: cannot render (its environment has "
-                            "no rgb_array renderer)")
+        raise NotRenderable(
+            f"task {task.spec.task_id}: cannot render (its environment has no rgb_array renderer)"
+        )
     return env
 
 
@@ -74,8 +81,9 @@ def caption(frame: np.ndarray, text: str) -> np.ndarray:
     return np.asarray(img)
 
 
-def play(task, act: Callable, episodes: int, seed: int, label: str = "",
-         max_steps: int | None = None) -> tuple[list[np.ndarray], list[float]]:
+def play(
+    task, act: Callable, episodes: int, seed: int, label: str = "", max_steps: int | None = None
+) -> tuple[list[np.ndarray], list[float]]:
     """Frames of ``episodes`` episodes from ``seed`` (the first reset seeded, as
     evaluation does, so they are the evaluation's first episodes), each captioned with
     ``label``, the episode, the step and the return so far; and each episode's return
@@ -126,10 +134,15 @@ def write(frames: list[np.ndarray], path: str | Path, fps: int = 10) -> Path:
 
             pick = np.linspace(0, len(frames) - 1, min(STRIP_FRAMES, len(frames)))
             imgs = [Image.fromarray(frames[int(round(i))]) for i in pick]
-            imgs = [im.resize((round(im.width * STRIP_HEIGHT / im.height), STRIP_HEIGHT),
-                              Image.LANCZOS) for im in imgs]
-            strip = Image.new("RGB", (sum(im.width for im in imgs) + 4 * (len(imgs) - 1),
-                                      STRIP_HEIGHT), (90, 90, 90))
+            imgs = [
+                im.resize((round(im.width * STRIP_HEIGHT / im.height), STRIP_HEIGHT), Image.LANCZOS)
+                for im in imgs
+            ]
+            strip = Image.new(
+                "RGB",
+                (sum(im.width for im in imgs) + 4 * (len(imgs) - 1), STRIP_HEIGHT),
+                (90, 90, 90),
+            )
             x = 0
             for im in imgs:
                 strip.paste(im, (x, 0))
@@ -139,13 +152,25 @@ def write(frames: list[np.ndarray], path: str | Path, fps: int = 10) -> Path:
             from PIL import Image
 
             imgs = [Image.fromarray(f) for f in frames]
-            imgs[0].save(tmp, save_all=True, append_images=imgs[1:], loop=0,
-                         duration=max(1, round(1000 / fps)), optimize=False)
+            imgs[0].save(
+                tmp,
+                save_all=True,
+                append_images=imgs[1:],
+                loop=0,
+                duration=max(1, round(1000 / fps)),
+                optimize=False,
+            )
         else:
             import imageio.v2 as imageio
 
-            with imageio.get_writer(tmp, fps=fps, codec="libx264", quality=7,
-                                    macro_block_size=1, ffmpeg_log_level="error") as w:
+            with imageio.get_writer(
+                tmp,
+                fps=fps,
+                codec="libx264",
+                quality=7,
+                macro_block_size=1,
+                ffmpeg_log_level="error",
+            ) as w:
                 for f in frames:
                     w.append_data(f)
         os.replace(tmp, path)
@@ -171,8 +196,10 @@ def replay_dataset(path: str, episode: int) -> tuple[list[np.ndarray], float]:
     if not is_registered(card.task):
         raise NotRenderable(f"{path}: task {card.task!r} is not a registered environment")
     if card.seed is None:
-        raise NotRenderable(f"{path}: the card records no collection seed (a converted "
-                            "dataset): its episodes cannot be replayed in the environment")
+        raise NotRenderable(
+            f"{path}: the card records no collection seed (a converted "
+            "dataset): its episodes cannot be replayed in the environment"
+        )
     if not 0 <= episode < card.episodes:
         raise ConfigError(f"--episode {episode}: the dataset has episodes 0..{card.episodes - 1}")
     cols = load_arrays(path, ["episode_id", "obs", "actions", "reward"])
@@ -180,8 +207,7 @@ def replay_dataset(path: str, episode: int) -> tuple[list[np.ndarray], float]:
     order = np.unique(ids)  # collection order
     task = get_task(card.task)
     env = render_env(task)
-    tenv = TaskEnv(task, opponent=shipped_opponent(task) if task.opponent_ids else None,
-                   env=env)
+    tenv = TaskEnv(task, opponent=shipped_opponent(task) if task.opponent_ids else None, env=env)
     frames: list[np.ndarray] = []
     ret = 0.0
     try:
@@ -192,17 +218,18 @@ def replay_dataset(path: str, episode: int) -> tuple[list[np.ndarray], float]:
             if e == episode:
                 frames.append(caption(_frame(env), f"{label}step 0  return 0.00"))
             for t, r in enumerate(rows):
-                if e == episode and not np.allclose(tenv.observe(), cols["obs"][r],
-                                                    atol=1e-4, rtol=1e-4):
+                if e == episode and not np.allclose(
+                    tenv.observe(), cols["obs"][r], atol=1e-4, rtol=1e-4
+                ):
                     raise NotRenderable(
                         f"{path}: episode {episode} does not replay (the environment's "
                         f"observation differs from the data's at step {t}); the data was not "
-                        "collected with these environment versions and seed")
+                        "collected with these environment versions and seed"
+                    )
                 tenv.step(cols["actions"][r])
                 if e == episode:
                     ret += float(cols["reward"][r])
-                    frames.append(caption(_frame(env), f"{label}step {t + 1}  return "
-                                                       f"{ret:.2f}"))
+                    frames.append(caption(_frame(env), f"{label}step {t + 1}  return {ret:.2f}"))
     finally:
         tenv.close()
     return frames, ret

@@ -102,7 +102,7 @@ def save_checkpoint(algo, out: Path, updates: int, keep: int = 3) -> Path:
     if final.exists():
         shutil.rmtree(final)
     os.replace(tmp, final)
-    for old in sorted(p for p in root.glob("update_*") if p != final)[:-keep or None]:
+    for old in sorted(p for p in root.glob("update_*") if p != final)[: -keep or None]:
         shutil.rmtree(old, ignore_errors=True)
     return final
 
@@ -115,11 +115,19 @@ def save_checkpoint(algo, out: Path, updates: int, keep: int = 3) -> Path:
 # torch.load(weights_only=True), for RLlib's files.
 _PLAIN_DATA = {
     ("collections", "OrderedDict"),
-    ("builtins", "set"), ("builtins", "frozenset"), ("builtins", "complex"),
-    ("builtins", "bytearray"), ("builtins", "slice"), ("builtins", "range"),
-    ("numpy", "dtype"), ("numpy", "ndarray"),
-    *((m, n) for m in ("numpy._core.multiarray", "numpy.core.multiarray")
-      for n in ("scalar", "_reconstruct")),
+    ("builtins", "set"),
+    ("builtins", "frozenset"),
+    ("builtins", "complex"),
+    ("builtins", "bytearray"),
+    ("builtins", "slice"),
+    ("builtins", "range"),
+    ("numpy", "dtype"),
+    ("numpy", "ndarray"),
+    *(
+        (m, n)
+        for m in ("numpy._core.multiarray", "numpy.core.multiarray")
+        for n in ("scalar", "_reconstruct")
+    ),
     *((m, "_frombuffer") for m in ("numpy._core.numeric", "numpy.core.numeric")),
 }
 
@@ -134,7 +142,8 @@ class _StateUnpickler(pickle.Unpickler):
             return super().find_class(module, name)
         raise UnsafeCheckpointError(
             f"needs {module}.{name}, which is not plain data (unpickling it could run "
-            "code); refused")
+            "code); refused"
+        )
 
 
 def load_state(f) -> Any:
@@ -199,7 +208,9 @@ def latest_intact(out: Path, warn=None) -> tuple[Path, int] | None:
     if bad:
         raise CheckpointError(
             f"{root}: no intact checkpoint to resume from ("
-            + "; ".join(f"{b.name}: {r}" for b, r in bad) + ")")
+            + "; ".join(f"{b.name}: {r}" for b, r in bad)
+            + ")"
+        )
     return None
 
 
@@ -249,18 +260,38 @@ def module_state(ckpt: Path) -> dict[str, Any]:
 # ---- run identity ---------------------------------------------------------------------
 RUN_FILE = "run.json"
 # settings that may change between a run and its resume (budgets, logging, placement)
-SAFE_TO_CHANGE = ("num_updates", "eval_every", "eval_episodes", "eval_workers",
-                  "checkpoint_every", "quiet", "num_cpus_per_learner")
+SAFE_TO_CHANGE = (
+    "num_updates",
+    "eval_every",
+    "eval_episodes",
+    "eval_workers",
+    "checkpoint_every",
+    "quiet",
+    "num_cpus_per_learner",
+)
 # PLCQL fields that only change how fast, not what, is computed
 SAFE_TRAINING = ("compile", "penalty_precision", "penalty_chunk")
 
 
 def run_identity(s: dict[str, Any], card, training: dict[str, Any]) -> dict[str, Any]:
-    return {"task": card.task, "quality": card.quality, "dataset": s.get("dataset"),
-            "dataset_shards": [sh.get("sha256") for sh in card.shards],
-            **{k: s[k] for k in ("batch_size", "num_learners", "seed",
-                                 "updates_per_iteration", *SAFE_TO_CHANGE) if k in s},
-            "training": training}
+    return {
+        "task": card.task,
+        "quality": card.quality,
+        "dataset": s.get("dataset"),
+        "dataset_shards": [sh.get("sha256") for sh in card.shards],
+        **{
+            k: s[k]
+            for k in (
+                "batch_size",
+                "num_learners",
+                "seed",
+                "updates_per_iteration",
+                *SAFE_TO_CHANGE,
+            )
+            if k in s
+        },
+        "training": training,
+    }
 
 
 def check_resume(out: Path, now: dict[str, Any]) -> list[str]:
@@ -272,10 +303,22 @@ def check_resume(out: Path, now: dict[str, Any]) -> list[str]:
     before = json.loads(f.read_text())
     changed: list[str] = []
     run_keys = (set(before) | set(now)) - {"training", "dataset", "resumes"}
-    _compare(out, {k: before.get(k) for k in run_keys}, {k: now.get(k) for k in run_keys},
-             SAFE_TO_CHANGE, "", changed)
-    _compare(out, before.get("training", {}), now.get("training", {}), SAFE_TRAINING,
-             "training.", changed)
+    _compare(
+        out,
+        {k: before.get(k) for k in run_keys},
+        {k: now.get(k) for k in run_keys},
+        SAFE_TO_CHANGE,
+        "",
+        changed,
+    )
+    _compare(
+        out,
+        before.get("training", {}),
+        now.get("training", {}),
+        SAFE_TRAINING,
+        "training.",
+        changed,
+    )
     return changed
 
 
@@ -288,7 +331,8 @@ def _compare(out: Path, before: dict, now: dict, safe, prefix: str, changed: lis
             continue
         raise ConfigError(
             f"--resume {out}: {prefix}{key} was {before.get(key)!r}, now {now.get(key)!r}; "
-            "a checkpoint only continues the run that wrote it (use a new --output)")
+            "a checkpoint only continues the run that wrote it (use a new --output)"
+        )
 
 
 def write_identity(out: Path, ident: dict[str, Any], changes: list[str]) -> None:
@@ -323,21 +367,26 @@ def check_resources(s: dict[str, Any], nodes: list[dict[str, float]]) -> None:
         fit = int(total_gpu // gpl)
         raise ConfigError(
             f"resources: {L} learners x {gpl:g} GPU = {L * gpl:g} GPUs asked, the cluster "
-            f"has {total_gpu:g}; fits: --num-learners {fit}" if fit else
-            f"resources: {L * gpl:g} GPUs asked, the cluster has none; use "
-            "--num-gpus-per-learner 0")
+            f"has {total_gpu:g}; fits: --num-learners {fit}"
+            if fit
+            else f"resources: {L * gpl:g} GPUs asked, the cluster has none; use "
+            "--num-gpus-per-learner 0"
+        )
     if need_cpu > total_cpu:
         fit = int((total_cpu - DATA_CPUS) // cpl) if cpl else 0
-        hint = (f"--num-learners {fit}" if fit >= 1 else
-                "--num-learners 0 (learn in this process)")
+        hint = f"--num-learners {fit}" if fit >= 1 else "--num-learners 0 (learn in this process)"
         raise ConfigError(
             f"resources: {L} learners x {cpl:g} CPU + {DATA_CPUS:g} for the data tasks = "
             f"{need_cpu:g} CPUs asked, the cluster has {total_cpu:g}; fits: {hint}"
-            + (" or --num-cpus-per-learner "
-               f"{max(0.5, (total_cpu - DATA_CPUS) / L):g}" if L and total_cpu > DATA_CPUS
-               else ""))
+            + (
+                f" or --num-cpus-per-learner {max(0.5, (total_cpu - DATA_CPUS) / L):g}"
+                if L and total_cpu > DATA_CPUS
+                else ""
+            )
+        )
     biggest = max((n.get("CPU", 0.0) for n in nodes), default=0.0)
     if cpl > biggest:
         raise ConfigError(
             f"resources: a learner asks for {cpl:g} CPUs on one node, the largest node has "
-            f"{biggest:g}; use --num-cpus-per-learner {biggest:g}")
+            f"{biggest:g}; use --num-cpus-per-learner {biggest:g}"
+        )

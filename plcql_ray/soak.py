@@ -27,10 +27,27 @@ import numpy as np
 
 from plcql_ray import runstate
 
-SMALL = ["--set", "critic_hidden=[32,32]", "--set", "actor_hidden=[32]", "--set",
-         "par_hidden=[16]", "--set", "ensemble_size=2", "--batch-size", "64",
-         "--set", "compile=false", "--set", "penalty_precision=float32",
-         "--eval-episodes", "2", "--eval-workers", "1", "--quiet"]
+SMALL = [
+    "--set",
+    "critic_hidden=[32,32]",
+    "--set",
+    "actor_hidden=[32]",
+    "--set",
+    "par_hidden=[16]",
+    "--set",
+    "ensemble_size=2",
+    "--batch-size",
+    "64",
+    "--set",
+    "compile=false",
+    "--set",
+    "penalty_precision=float32",
+    "--eval-episodes",
+    "2",
+    "--eval-workers",
+    "1",
+    "--quiet",
+]
 COMPARED = ("losses/critic_td", "losses/penalty", "losses/actor", "q/mean", "par/expected_k")
 
 
@@ -60,8 +77,11 @@ def _session_processes(sid: int) -> list:
 
 def _learners(sid: int) -> list[int]:
     """The driver's remote learner processes (RLlib's ``_WrappedExecutable`` actors)."""
-    return [p.pid for p in _session_processes(sid)
-            if "_WrappedExecutable" in " ".join(p.info["cmdline"] or [])]
+    return [
+        p.pid
+        for p in _session_processes(sid)
+        if "_WrappedExecutable" in " ".join(p.info["cmdline"] or [])
+    ]
 
 
 def _kill_session(sid: int) -> None:
@@ -72,8 +92,9 @@ def _kill_session(sid: int) -> None:
     pat = re.compile(rf"session_[0-9_-]+_{sid}\b")  # Ray's session dir names its driver
     for p in _procs():
         try:
-            if p.pid != os.getpid() and (os.getsid(p.pid) == sid
-                                         or pat.search(" ".join(p.info["cmdline"] or []))):
+            if p.pid != os.getpid() and (
+                os.getsid(p.pid) == sid or pat.search(" ".join(p.info["cmdline"] or []))
+            ):
                 p.kill()
         except (OSError, psutil.Error):
             pass
@@ -82,8 +103,9 @@ def _kill_session(sid: int) -> None:
 class Round:
     """One run from start to its last update, faults injected on the way."""
 
-    def __init__(self, cmd: list[str], out: Path, rng: random.Random, delays: tuple[float,
-                 float], log):
+    def __init__(
+        self, cmd: list[str], out: Path, rng: random.Random, delays: tuple[float, float], log
+    ):
         self.cmd, self.out, self.rng, self.delays, self.log = cmd, out, rng, delays, log
         self.faults: list[dict[str, Any]] = []
         self.logfile: Any = None
@@ -94,8 +116,9 @@ class Round:
         self.logfile.flush()
         # output to a file, never a pipe: a pipe nobody reads while we wait would fill up
         # and stall the run
-        return subprocess.Popen(args, env=_env(), stdout=self.logfile, stderr=subprocess.STDOUT,
-                                start_new_session=True)
+        return subprocess.Popen(
+            args, env=_env(), stdout=self.logfile, stderr=subprocess.STDOUT, start_new_session=True
+        )
 
     def _done_updates(self) -> int:
         rows = runstate.read_metrics(self.out / "metrics.jsonl")
@@ -130,8 +153,9 @@ class Round:
                     return p.returncode
                 # a run that died of its own accord (not a fault we injected): resumed
                 # too, and recorded: the verdict counts it as a failure
-                self.faults.append({"kind": "unplanned exit", "rc": p.returncode,
-                                    "tail": self.tail()})
+                self.faults.append(
+                    {"kind": "unplanned exit", "rc": p.returncode, "tail": self.tail()}
+                )
                 p, restarts = self._start(True), restarts + 1
                 continue
             kind = self.rng.choice(("learner", "driver"))
@@ -171,32 +195,58 @@ def compare(out: Path, ref: Path, total: int, per_iter: int) -> list[str]:
     last = sorted((out / "checkpoints").glob("update_*"))
     if not last:
         return [*bad, "no final checkpoint"]
-    p, q = runstate.module_state(last[-1]), runstate.module_state(
-        sorted((ref / "checkpoints").glob("update_*"))[-1])
-    diff = [k for k in q if k not in p or not np.array_equal(np.asarray(p[k]),
-                                                            np.asarray(q[k]))]
+    p, q = (
+        runstate.module_state(last[-1]),
+        runstate.module_state(sorted((ref / "checkpoints").glob("update_*"))[-1]),
+    )
+    diff = [k for k in q if k not in p or not np.array_equal(np.asarray(p[k]), np.asarray(q[k]))]
     if diff:
         bad.append(f"final parameters differ in {len(diff)} tensors, e.g. {diff[0]}")
     return bad
 
 
-def soak(minutes: float, seed: int, output: Path, num_updates: int, per_iter: int,
-         checkpoint_every: int, delays: tuple[float, float], log=print) -> dict[str, Any]:
+def soak(
+    minutes: float,
+    seed: int,
+    output: Path,
+    num_updates: int,
+    per_iter: int,
+    checkpoint_every: int,
+    delays: tuple[float, float],
+    log=print,
+) -> dict[str, Any]:
     from plcql_ray.data.collect import collect
 
     output.mkdir(parents=True, exist_ok=True)
     data = output / "spread-random"
     if not (data / "card.json").exists():
         collect("mpe/spread", "random", 3000, data, seed=0, progress=False)
-    cmd = [sys.executable, "-m", "plcql_ray.train", "--dataset", str(data),
-           "--num-updates", str(num_updates), "--updates-per-iteration", str(per_iter),
-           "--checkpoint-every", str(checkpoint_every), "--eval-every", str(num_updates),
-           "--num-learners", "1", "--max-failures", "1000", "--seed", str(seed), *SMALL]
+    cmd = [
+        sys.executable,
+        "-m",
+        "plcql_ray.train",
+        "--dataset",
+        str(data),
+        "--num-updates",
+        str(num_updates),
+        "--updates-per-iteration",
+        str(per_iter),
+        "--checkpoint-every",
+        str(checkpoint_every),
+        "--eval-every",
+        str(num_updates),
+        "--num-learners",
+        "1",
+        "--max-failures",
+        "1000",
+        "--seed",
+        str(seed),
+        *SMALL,
+    ]
     ref = output / "reference"
     if not (ref / "result.json").exists():
         log("reference run (uninterrupted)")
-        r = subprocess.run([*cmd, "--output", str(ref)], env=_env(), capture_output=True,
-                           text=True)
+        r = subprocess.run([*cmd, "--output", str(ref)], env=_env(), capture_output=True, text=True)
         if r.returncode != 0:
             raise RuntimeError(f"the reference run failed:\n{r.stderr[-3000:]}")
     rng = random.Random(seed)
@@ -212,14 +262,22 @@ def soak(minutes: float, seed: int, output: Path, num_updates: int, per_iter: in
         rd = Round(cmd, out, rng, delays, log)
         t1 = time.time()
         rc = rd.run()
-        diff = compare(out, ref, num_updates, per_iter) if rc == 0 else [
-            f"exit {rc}: {rd.tail()}"]
+        diff = compare(out, ref, num_updates, per_iter) if rc == 0 else [f"exit {rc}: {rd.tail()}"]
         unplanned = [f for f in rd.faults if f["kind"] == "unplanned exit"]
         ok = not diff and not unplanned
-        rounds.append({"round": i, "ok": ok, "wall_s": round(time.time() - t1, 1),
-                       "faults": rd.faults, "differences": diff})
-        log(f"  round {i}: {len(rd.faults)} faults, "
-            + ("identical to the reference" if ok else f"DIFFERS: {diff or unplanned}"))
+        rounds.append(
+            {
+                "round": i,
+                "ok": ok,
+                "wall_s": round(time.time() - t1, 1),
+                "faults": rd.faults,
+                "differences": diff,
+            }
+        )
+        log(
+            f"  round {i}: {len(rd.faults)} faults, "
+            + ("identical to the reference" if ok else f"DIFFERS: {diff or unplanned}")
+        )
         report = summary(rounds, minutes, seed, time.time() - t0)
         (output / "soak.json").write_text(json.dumps(report, indent=1) + "\n")
     return summary(rounds, minutes, seed, time.time() - t0)
@@ -228,8 +286,11 @@ def soak(minutes: float, seed: int, output: Path, num_updates: int, per_iter: in
 def summary(rounds: list[dict], minutes: float, seed: int, wall: float) -> dict[str, Any]:
     faults = [f for r in rounds for f in r["faults"]]
     return {
-        "minutes_asked": minutes, "wall_s": round(wall, 1), "seed": seed,
-        "rounds": len(rounds), "rounds_identical": sum(r["ok"] for r in rounds),
+        "minutes_asked": minutes,
+        "wall_s": round(wall, 1),
+        "seed": seed,
+        "rounds": len(rounds),
+        "rounds_identical": sum(r["ok"] for r in rounds),
         "faults": len(faults),
         "learner_kills": sum(f["kind"] == "learner" for f in faults),
         "driver_kills": sum(f["kind"] == "driver" for f in faults),
@@ -242,16 +303,25 @@ def summary(rounds: list[dict], minutes: float, seed: int, wall: float) -> dict[
 def build_parser():
     import argparse
 
-    k = argparse.ArgumentParser(prog="python -m plcql_ray.soak", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    k = argparse.ArgumentParser(
+        prog="python -m plcql_ray.soak",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     k.add_argument("--minutes", type=float, default=30.0, help="keep starting rounds until")
     k.add_argument("--seed", type=int, default=0, help="seeds the fault schedule and runs")
     k.add_argument("--output", help="working directory (default: <results>/soak)")
     k.add_argument("--num-updates", type=int, default=3000, help="updates per round")
     k.add_argument("--updates-per-iteration", type=int, default=10)
     k.add_argument("--checkpoint-every", type=int, default=100)
-    k.add_argument("--delay", type=float, nargs=2, default=(10.0, 40.0),
-                   metavar=("MIN", "MAX"), help="seconds between faults, uniform")
+    k.add_argument(
+        "--delay",
+        type=float,
+        nargs=2,
+        default=(10.0, 40.0),
+        metavar=("MIN", "MAX"),
+        help="seconds between faults, uniform",
+    )
     return k
 
 
@@ -259,24 +329,37 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from plcql_ray.paths import results_location
 
-    if args.num_updates % args.updates_per_iteration or \
-            args.checkpoint_every % args.updates_per_iteration:
-        print("error: --num-updates and --checkpoint-every must be multiples of "
-              "--updates-per-iteration", file=sys.stderr)
+    if (
+        args.num_updates % args.updates_per_iteration
+        or args.checkpoint_every % args.updates_per_iteration
+    ):
+        print(
+            "error: --num-updates and --checkpoint-every must be multiples of "
+            "--updates-per-iteration",
+            file=sys.stderr,
+        )
         return 2
     target = args.output or results_location("soak")
     if "://" in target:  # its rounds kill and restart local runs; results stay here
-        print(f"error: --output {target}: the soak writes to a local directory",
-              file=sys.stderr)
+        print(f"error: --output {target}: the soak writes to a local directory", file=sys.stderr)
         return 2
     out = Path(target)
-    rep = soak(args.minutes, args.seed, out, args.num_updates, args.updates_per_iteration,
-               args.checkpoint_every, tuple(args.delay),
-               log=lambda m: print(m, flush=True))
-    print(f"soak: {rep['rounds']} rounds in {rep['wall_s'] / 60:.1f} min, {rep['faults']} "
-          f"faults ({rep['learner_kills']} learner kills, {rep['driver_kills']} driver "
-          f"kills); {rep['rounds_identical']} of {rep['rounds']} rounds identical to the "
-          f"uninterrupted run ({out / 'soak.json'})")
+    rep = soak(
+        args.minutes,
+        args.seed,
+        out,
+        args.num_updates,
+        args.updates_per_iteration,
+        args.checkpoint_every,
+        tuple(args.delay),
+        log=lambda m: print(m, flush=True),
+    )
+    print(
+        f"soak: {rep['rounds']} rounds in {rep['wall_s'] / 60:.1f} min, {rep['faults']} "
+        f"faults ({rep['learner_kills']} learner kills, {rep['driver_kills']} driver "
+        f"kills); {rep['rounds_identical']} of {rep['rounds']} rounds identical to the "
+        f"uninterrupted run ({out / 'soak.json'})"
+    )
     return 0 if rep["ok"] else 1
 
 

@@ -68,8 +68,10 @@ def require_bucket(uri: str) -> None:
     except OSError as e:
         raise StorageError(f"{uri}: cannot reach bucket {bucket!r} ({e})") from None
     if info.type == pafs.FileType.NotFound:
-        raise StorageError(f"{uri}: bucket {bucket!r} does not exist (create it first; "
-                           "check AWS_ENDPOINT_URL and the credentials if it does)")
+        raise StorageError(
+            f"{uri}: bucket {bucket!r} does not exist (create it first; "
+            "check AWS_ENDPOINT_URL and the credentials if it does)"
+        )
 
 
 def listing(uri: str) -> dict[str, int]:
@@ -82,7 +84,7 @@ def listing(uri: str) -> dict[str, int]:
         infos = fs.get_file_info(pafs.FileSelector(root, recursive=True, allow_not_found=True))
     except OSError as e:
         raise StorageError(f"{uri}: cannot list ({e})") from None
-    return {i.path[len(root) + 1:]: i.size for i in infos if i.type == pafs.FileType.File}
+    return {i.path[len(root) + 1 :]: i.size for i in infos if i.type == pafs.FileType.File}
 
 
 def require_file(uri: str, what: str = "file") -> None:
@@ -122,8 +124,7 @@ def upload_dir(local: str | os.PathLike, uri: str) -> None:
         for sent in reversed(done):  # markers first: what is left never looks complete
             with contextlib.suppress(OSError):
                 fs.delete_file(f"{root}/{sent}")
-        raise StorageError(f"{uri}/{rel}: upload failed ({e}); nothing was left there") \
-            from None
+        raise StorageError(f"{uri}/{rel}: upload failed ({e}); nothing was left there") from None
 
 
 def delete_prefix(uri: str) -> None:
@@ -134,8 +135,9 @@ def delete_prefix(uri: str) -> None:
         fs.delete_file(f"{root}/{rel}")
 
 
-def download_dir(uri: str, local: str | os.PathLike,
-                 keep: Callable[[str], bool] | None = None) -> int:
+def download_dir(
+    uri: str, local: str | os.PathLike, keep: Callable[[str], bool] | None = None
+) -> int:
     """Copy every file under ``uri`` (those ``keep`` accepts, by relative path) into
     ``local`` (replacing it); returns the count."""
     fs, root = resolve(uri)
@@ -162,8 +164,11 @@ def sync_up(local: str | os.PathLike, uri: str, always: tuple[str, ...] = ()) ->
     root = root.rstrip("/")
     local = Path(local)
     remote = listing(uri)
-    here = {str(p.relative_to(local)): p.stat().st_size for p in local.rglob("*")
-            if p.is_file() and not p.name.endswith(".tmp")}
+    here = {
+        str(p.relative_to(local)): p.stat().st_size
+        for p in local.rglob("*")
+        if p.is_file() and not p.name.endswith(".tmp")
+    }
     gone = [r for r in remote if r not in here]
     for rel in reversed(_ordered(gone)):
         with contextlib.suppress(OSError):
@@ -174,8 +179,7 @@ def sync_up(local: str | os.PathLike, uri: str, always: tuple[str, ...] = ()) ->
         if not (local / d).exists():
             with contextlib.suppress(OSError):
                 fs.delete_dir(f"{root}/{d}")
-    send = [r for r, size in here.items()
-            if remote.get(r) != size or Path(r).name in always]
+    send = [r for r, size in here.items() if remote.get(r) != size or Path(r).name in always]
     for rel in _ordered(send):
         try:
             _upload(fs, local, rel, root)
@@ -215,7 +219,7 @@ class Output:
     def of(cls, target: str | os.PathLike) -> Output:
         s = str(target)
         if s.startswith("file://"):
-            return cls(Path(s[len("file://"):]))
+            return cls(Path(s[len("file://") :]))
         if is_uri(s):
             uri = s.rstrip("/")
             return cls(staging_dir(uri), uri)

@@ -56,15 +56,16 @@ class Tracking:
         if isinstance(value, Mapping):
             bad = sorted(set(value) - {"backends", "project", "uri"})
             if bad:
-                raise ConfigError(f"{where}: unknown key(s) {bad}; known: backends, project, "
-                                  "uri")
+                raise ConfigError(f"{where}: unknown key(s) {bad}; known: backends, project, uri")
             project = str(value.get("project") or DEFAULT_PROJECT)
             uri = value.get("uri")
             value = value.get("backends") or []
         items = value.split(",") if isinstance(value, str) else value
         if not isinstance(items, list | tuple):
-            raise ConfigError(f"{where}: expected a tracker name ({', '.join(BACKENDS)}), a "
-                              f"list of them or a mapping, got {value!r}")
+            raise ConfigError(
+                f"{where}: expected a tracker name ({', '.join(BACKENDS)}), a "
+                f"list of them or a mapping, got {value!r}"
+            )
         names = tuple(dict.fromkeys(str(x).strip() for x in items if str(x).strip()))
         bad = [n for n in names if n not in BACKENDS]
         if bad:
@@ -77,8 +78,9 @@ class Tracking:
             return None
         return {"backends": list(self.backends), "project": self.project, "uri": self.uri}
 
-    def override(self, backends: list[str] | None, project: str | None = None,
-                 uri: str | None = None) -> Tracking:
+    def override(
+        self, backends: list[str] | None, project: str | None = None, uri: str | None = None
+    ) -> Tracking:
         """The command line over the file: flags given replace the file's values."""
         t = Tracking.of(backends, "--track") if backends else self
         return Tracking(t.backends, project or self.project, uri or self.uri)
@@ -89,8 +91,9 @@ class Tracking:
 
         for b in self.backends:
             if importlib.util.find_spec(_MODULES[b]) is None:
-                raise ConfigError(f"--track {b}: the {b} package is not installed (pip "
-                                  f"install 'plcql_ray[{b}]')")
+                raise ConfigError(
+                    f"--track {b}: the {b} package is not installed (pip install 'plcql_ray[{b}]')"
+                )
 
     def env(self) -> None:
         """MLflow's URI for the processes Ray starts (Tune's callbacks run in this one, but
@@ -99,8 +102,7 @@ class Tracking:
             os.environ["MLFLOW_TRACKING_URI"] = self.uri
 
     # -- Tune: Ray's integrations ------------------------------------------------------
-    def tune_callbacks(self, group: str,
-                       resolve: Callable[[dict], dict] | None = None) -> list:
+    def tune_callbacks(self, group: str, resolve: Callable[[dict], dict] | None = None) -> list:
         """Ray Tune's logger callbacks, one tracked run per trial; ``resolve(config)``
         adds the trial's resolved configuration to the parameters it logs."""
         from plcql_ray.tracking_tune import MlflowCallback, WandbCallback
@@ -108,16 +110,28 @@ class Tracking:
         self.env()
         out: list = []
         if "mlflow" in self.backends:
-            out.append(MlflowCallback(resolve, tracking_uri=self.uri,
-                                      experiment_name=self.project,
-                                      tags={"plcql_ray.group": group}, save_artifact=True))
+            out.append(
+                MlflowCallback(
+                    resolve,
+                    tracking_uri=self.uri,
+                    experiment_name=self.project,
+                    tags={"plcql_ray.group": group},
+                    save_artifact=True,
+                )
+            )
         if "wandb" in self.backends:
             out.append(WandbCallback(resolve, project=self.project, group=group))
         return out
 
     # -- one run driven from this process ----------------------------------------------
-    def start(self, name: str, config: Mapping[str, Any], directory: Path,
-              group: str | None = None, resume: bool = False) -> Tracked:
+    def start(
+        self,
+        name: str,
+        config: Mapping[str, Any],
+        directory: Path,
+        group: str | None = None,
+        resume: bool = False,
+    ) -> Tracked:
         """A tracked run in every backend; with ``resume`` the one whose ids
         ``directory/tracking.json`` holds continues."""
         ids_path = Path(directory) / IDS_FILE
@@ -127,7 +141,8 @@ class Tracking:
         sinks: list[_Sink] = []
         for b in self.backends:
             sink = (_MlflowSink if b == "mlflow" else _WandbSink)(
-                self, name, config, Path(directory), group, ids.get(b))
+                self, name, config, Path(directory), group, ids.get(b)
+            )
             sinks.append(sink)
             ids[b] = sink.run_id
         if sinks:
@@ -149,8 +164,11 @@ def flatten(d: Mapping[str, Any], prefix: str = "", sep: str = ".") -> dict[str,
 
 def numeric(row: Mapping[str, Any]) -> dict[str, float]:
     """The finite numbers of a metrics row (booleans, strings and lists dropped)."""
-    return {k: float(v) for k, v in flatten(row, sep="/").items()
-            if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)}
+    return {
+        k: float(v)
+        for k, v in flatten(row, sep="/").items()
+        if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+    }
 
 
 class _Sink:
@@ -201,17 +219,22 @@ class _MlflowSink(_Sink):
             self.client.update_run(run_id, status="RUNNING")
             return
         exp = self.client.get_experiment_by_name(t.project)
-        exp_id = exp.experiment_id if exp is not None else self.client.create_experiment(
-            t.project)
+        exp_id = exp.experiment_id if exp is not None else self.client.create_experiment(t.project)
         tags = {"plcql_ray.output": str(directory)}
         if group:
             tags["plcql_ray.group"] = group
         self.run_id = self.client.create_run(exp_id, run_name=name, tags=tags).info.run_id
-        params = [Param(k, json.dumps(v, default=str)[: self._MAX_VALUE]
-                        if not isinstance(v, str) else v[: self._MAX_VALUE])
-                  for k, v in flatten(config).items()]
+        params = [
+            Param(
+                k,
+                json.dumps(v, default=str)[: self._MAX_VALUE]
+                if not isinstance(v, str)
+                else v[: self._MAX_VALUE],
+            )
+            for k, v in flatten(config).items()
+        ]
         for i in range(0, len(params), 100):  # MLflow takes at most 100 per batch
-            self.client.log_batch(self.run_id, params=params[i:i + 100])
+            self.client.log_batch(self.run_id, params=params[i : i + 100])
 
     def log(self, metrics, step):
         from mlflow.entities import Metric
@@ -219,7 +242,7 @@ class _MlflowSink(_Sink):
         ts = int(time.time() * 1000)
         ms = [Metric(k, v, ts, step) for k, v in metrics.items()]
         for i in range(0, len(ms), 1000):
-            self.client.log_batch(self.run_id, metrics=ms[i:i + 1000])
+            self.client.log_batch(self.run_id, metrics=ms[i : i + 1000])
 
     def files(self, paths):
         for p in paths:
@@ -238,10 +261,16 @@ class _WandbSink(_Sink):
         import wandb
 
         self.directory = directory
-        self.run = wandb.init(project=t.project, name=name, group=group,
-                              config=dict(config), id=run_id, resume="allow",
-                              dir=os.environ.get("WANDB_DIR") or str(directory),
-                              reinit="create_new")
+        self.run = wandb.init(
+            project=t.project,
+            name=name,
+            group=group,
+            config=dict(config),
+            id=run_id,
+            resume="allow",
+            dir=os.environ.get("WANDB_DIR") or str(directory),
+            reinit="create_new",
+        )
         self.run_id = self.run.id
 
     def log(self, metrics, step):
@@ -257,9 +286,17 @@ class _WandbSink(_Sink):
 
 def add_track_arguments(p) -> None:
     """``--track``, ``--track-project``, ``--track-uri`` (train, tune, experiments)."""
-    p.add_argument("--track", action="append", choices=BACKENDS, metavar="{mlflow,wandb}",
-                   help="also log to MLflow or Weights & Biases (repeatable; YAML: track:)")
-    p.add_argument("--track-project", help="MLflow experiment / W&B project (default "
-                                           f"{DEFAULT_PROJECT})")
-    p.add_argument("--track-uri", help="MLflow tracking URI (default $MLFLOW_TRACKING_URI, "
-                                       "else MLflow's own default)")
+    p.add_argument(
+        "--track",
+        action="append",
+        choices=BACKENDS,
+        metavar="{mlflow,wandb}",
+        help="also log to MLflow or Weights & Biases (repeatable; YAML: track:)",
+    )
+    p.add_argument(
+        "--track-project", help=f"MLflow experiment / W&B project (default {DEFAULT_PROJECT})"
+    )
+    p.add_argument(
+        "--track-uri",
+        help="MLflow tracking URI (default $MLFLOW_TRACKING_URI, else MLflow's own default)",
+    )

@@ -22,8 +22,10 @@ class MlflowCallback(MLflowLoggerCallback):
     def log_trial_start(self, trial):
         super().log_trial_start(trial)
         if self.resolve is not None:
-            self.mlflow_util.log_params(run_id=self._trial_runs[trial],
-                                        params_to_log={"resolved": self.resolve(trial.config)})
+            self.mlflow_util.log_params(
+                run_id=self._trial_runs[trial],
+                params_to_log={"resolved": self.resolve(trial.config)},
+            )
 
 
 class WandbCallback(WandbLoggerCallback):

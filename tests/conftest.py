@@ -72,10 +72,13 @@ def synthetic_episode(card: DatasetCard, T: int, rng: np.random.Generator, trunc
         for i, s in enumerate(card.action_sizes):
             actions[:, i, :s] = rng.uniform(-1, 1, (T, s))
     ep = dict(
-        state=state[:-1], obs=obs[:-1], actions=actions,
+        state=state[:-1],
+        obs=obs[:-1],
+        actions=actions,
         reward=rng.standard_normal(T).astype(np.float32),
         agent_rewards=rng.standard_normal((T, n)).astype(np.float32),
-        next_state=state[1:], next_obs=obs[1:],
+        next_state=state[1:],
+        next_obs=obs[1:],
         terminated=np.r_[np.zeros(T - 1, bool), [not truncated]],
         truncated=np.r_[np.zeros(T - 1, bool), [truncated]],
     )
@@ -110,8 +113,13 @@ def ray_2cpu():
     import ray
 
     if not ray.is_initialized():
-        ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
-                 configure_logging=False)
+        ray.init(
+            address="local",
+            num_cpus=2,
+            include_dashboard=False,
+            log_to_driver=False,
+            configure_logging=False,
+        )
     from ray.data import DataContext
 
     ctx = DataContext.get_current()
@@ -119,7 +127,6 @@ def ray_2cpu():
     ctx.print_on_execution_start = False
     yield ray
     ray.shutdown()
-
 
 
 @pytest.fixture(scope="module")
@@ -137,9 +144,13 @@ def s3():
     logging.getLogger("werkzeug").setLevel(logging.ERROR)  # a line per request otherwise
     server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
     server.start()
-    env = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing",
-           "AWS_DEFAULT_REGION": "us-east-1", "AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}",
-           "AWS_EC2_METADATA_DISABLED": "true"}
+    env = {
+        "AWS_ACCESS_KEY_ID": "testing",
+        "AWS_SECRET_ACCESS_KEY": "testing",
+        "AWS_DEFAULT_REGION": "us-east-1",
+        "AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}",
+        "AWS_EC2_METADATA_DISABLED": "true",
+    }
     saved = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
     import boto3
@@ -160,8 +171,9 @@ def s3():
 def s3_keys(client, prefix: str) -> list[str]:
     """The objects under ``prefix`` (not the empty "dir/" markers pyarrow keeps)."""
     r = client.list_objects_v2(Bucket="plcql", Prefix=prefix)
-    return sorted(o["Key"][len(prefix):] for o in r.get("Contents", [])
-                  if not o["Key"].endswith("/"))
+    return sorted(
+        o["Key"][len(prefix) :] for o in r.get("Contents", []) if not o["Key"].endswith("/")
+    )
 
 
 @pytest.fixture(scope="session")
@@ -194,6 +206,7 @@ def kill_processes(match) -> int:
 def in_session(sid: int):
     """Selects the processes of session ``sid`` (a subprocess started with
     ``start_new_session=True`` and everything it spawned, Ray's daemons included)."""
+
     def match(p):
         return os.getsid(p.pid) == sid
 

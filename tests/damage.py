@@ -70,8 +70,7 @@ def renamed_column(path: Path) -> None:
     f = path / SHARD
     table = pq.read_table(f)
     names = ["rewards" if n == "reward" else n for n in table.schema.names]
-    pq.write_table(table.rename_columns(names).replace_schema_metadata(table.schema.metadata),
-                   f)
+    pq.write_table(table.rename_columns(names).replace_schema_metadata(table.schema.metadata), f)
     refresh_checksums(path)
 
 
@@ -125,4 +124,3 @@ def copy_damaged(src: Path, dst: Path, damage) -> Path:
     shutil.copytree(src, dst)
     damage(dst)
     return dst
-

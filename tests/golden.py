@@ -30,15 +30,18 @@ from plcql_ray.core.update import PLCQLUpdater
 
 CONT = AgentSpec.continuous(3, 12, 4, 2, low=-2.0, high=1.0)
 DISC = AgentSpec.discrete_agents(3, 12, 4, 5)
-SMALL = dict(critic_hidden=(16, 16), actor_hidden=(16,), par_hidden=(16,), ensemble_size=4,
-             par_warmup=3)
+SMALL = dict(
+    critic_hidden=(16, 16), actor_hidden=(16,), par_hidden=(16,), ensemble_size=4, par_warmup=3
+)
 UPDATES = 12  # two actor rounds (policy_delay 5) and PPO steps after the warm-up
 
 # (name, spec, config fields): every variant, then the options that change the update's path
 CASES: list[tuple[str, AgentSpec, dict]] = [
-    *[(f"{v}-{kind}", spec, {"variant": v, **({"k": 2} if v == "fixed-k" else {})})
-      for v in ("plcql", "plcql-w1", "fixed-k", "k-n", "spacql", "cfcql", "ma-td3bc", "bc")
-      for kind, spec in (("cont", CONT), ("disc", DISC))],
+    *[
+        (f"{v}-{kind}", spec, {"variant": v, **({"k": 2} if v == "fixed-k" else {})})
+        for v in ("plcql", "plcql-w1", "fixed-k", "k-n", "spacql", "cfcql", "ma-td3bc", "bc")
+        for kind, spec in (("cont", CONT), ("disc", DISC))
+    ],
     ("plcql-scored", CONT, {"par_agents": "scored"}),
     ("plcql-sign-aware", CONT, {"bandit_reward": "sign-aware"}),
     ("plcql-lower-confidence", CONT, {"bandit_reward": "lower-confidence"}),
@@ -47,8 +50,11 @@ CASES: list[tuple[str, AgentSpec, dict]] = [
     ("plcql-sampled-agents", CONT, {"penalty_agents": 2, "actor_agents": 2}),
     ("plcql-sampled-agents-disc", DISC, {"penalty_agents": 2, "actor_agents": 2}),
     ("plcql-batch-norm", CONT, {"input_norm": "batch"}),
-    ("plcql-batch-norm-sampled", CONT, {"input_norm": "batch", "penalty_agents": 2,
-                                        "actor_agents": 2}),
+    (
+        "plcql-batch-norm-sampled",
+        CONT,
+        {"input_norm": "batch", "penalty_agents": 2, "actor_agents": 2},
+    ),
     ("plcql-expectation", CONT, {"penalty_form": "expectation"}),
     ("plcql-uniform+policy", CONT, {"cql_sampling": "uniform+policy"}),
     ("plcql-bootstrap", CONT, {"critic_bootstrap": 0.5}),
@@ -66,8 +72,11 @@ def _digest(up: PLCQLUpdater) -> str:
 
     def add(x):
         if isinstance(x, torch.Tensor):
-            h.update(x.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes()
-                     if x.numel() else b"")
+            h.update(
+                x.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes()
+                if x.numel()
+                else b""
+            )
         elif isinstance(x, dict):
             for k in sorted(x, key=str):
                 h.update(str(k).encode())
@@ -94,8 +103,13 @@ def run_case(spec: AgentSpec, fields: dict, updates: int = UPDATES, seed: int = 
     rows = []
     for _ in range(updates):
         m = up.update(random_batch(spec, 64, seed=g)).metrics()
-        rows.append({k: (None if math.isnan(v) else float(v).hex()) for k, v in sorted(m.items())
-                     if not k.startswith("perf/")})
+        rows.append(
+            {
+                k: (None if math.isnan(v) else float(v).hex())
+                for k, v in sorted(m.items())
+                if not k.startswith("perf/")
+            }
+        )
     return {"metrics": rows, "digest": _digest(up)}
 
 
@@ -116,14 +130,20 @@ def compare(a_path: str, b_path: str) -> int:
             print(f"{name}: only in {'the first' if name in a else 'the second'}")
             continue  # a case added or removed is not a changed number
         ra, rb = a[name], b[name]
-        diffs = [(i, k) for i, (x, y) in enumerate(zip(ra["metrics"], rb["metrics"]))
-                 for k in sorted(set(x) | set(y)) if x.get(k) != y.get(k)]
+        diffs = [
+            (i, k)
+            for i, (x, y) in enumerate(zip(ra["metrics"], rb["metrics"]))
+            for k in sorted(set(x) | set(y))
+            if x.get(k) != y.get(k)
+        ]
         same_digest = ra["digest"] == rb["digest"]
         if diffs or not same_digest:
             bad += 1
             first = diffs[0] if diffs else None
-            print(f"{name}: DIFFERS ({len(diffs)} metric values; parameters "
-                  f"{'same' if same_digest else 'differ'}; first: {first})")
+            print(
+                f"{name}: DIFFERS ({len(diffs)} metric values; parameters "
+                f"{'same' if same_digest else 'differ'}; first: {first})"
+            )
     print(f"{len(set(a) & set(b)) - bad} of {len(set(a) & set(b))} cases bit-identical")
     return 1 if bad else 0
 

@@ -10,21 +10,49 @@ from plcql_ray import bench
 
 def test_scaling_reports_every_combination_phases_and_goals(tmp_path):
     out = tmp_path / "scaling.json"
-    rc = bench.main(["scaling", "--agents", "2,4", "--variants", "plcql,spacql",
-                     "--penalty", "exact,sampled", "--batch", "32", "--ensemble", "2",
-                     "--hidden", "8", "--samples", "2", "--iters", "2", "--warmup", "1",
-                     "--precision", "float32", "--compile", "false", "--threads", "1",
-                     "--json", str(out), "--plot", str(tmp_path / "s.png")])
+    rc = bench.main(
+        [
+            "scaling",
+            "--agents",
+            "2,4",
+            "--variants",
+            "plcql,spacql",
+            "--penalty",
+            "exact,sampled",
+            "--batch",
+            "32",
+            "--ensemble",
+            "2",
+            "--hidden",
+            "8",
+            "--samples",
+            "2",
+            "--iters",
+            "2",
+            "--warmup",
+            "1",
+            "--precision",
+            "float32",
+            "--compile",
+            "false",
+            "--threads",
+            "1",
+            "--json",
+            str(out),
+            "--plot",
+            str(tmp_path / "s.png"),
+        ]
+    )
     assert rc == 0
     d = json.loads(out.read_text())
     combos = {(r["agents"], r["variant"], r["penalty"]) for r in d["rows"]}
-    assert combos == {(n, v, p) for n in (2, 4) for v in ("plcql", "spacql")
-                      for p in ("exact", "sampled")}
+    assert combos == {
+        (n, v, p) for n in (2, 4) for v in ("plcql", "spacql") for p in ("exact", "sampled")
+    }
     for r in d["rows"]:
         assert r["ms_per_update"] > 0 and r["penalty_ms"] > 0 and r["peak_mb"] > 0
         # the target's evaluations per transition: 1 for PLCQL, n for SPaCQL
-        assert r["target_evals_per_transition"] == (1 if r["variant"] == "plcql"
-                                                    else r["agents"])
+        assert r["target_evals_per_transition"] == (1 if r["variant"] == "plcql" else r["agents"])
         # every phase's work and its rate beside the machine's measured peak
         assert set(r["gflops"]) >= {"update", "target", "penalty", "actor"}
         assert ("par" in r["gflops"]) == (r["variant"] == "plcql")
@@ -33,14 +61,19 @@ def test_scaling_reports_every_combination_phases_and_goals(tmp_path):
     assert d["peak_gflops"] > 0
     assert "plcql_sampled_n4_over_n2" in d["goals"]
     ms = {(r["agents"], r["variant"], r["penalty"]): r["ms_per_update"] for r in d["rows"]}
-    assert d["goals"]["spacql_over_plcql_n4_sampled"] == \
-        ms[(4, "spacql", "sampled")] / ms[(4, "plcql", "sampled")]
+    assert (
+        d["goals"]["spacql_over_plcql_n4_sampled"]
+        == ms[(4, "spacql", "sampled")] / ms[(4, "plcql", "sampled")]
+    )
     # beside each time ratio, the same ratio of the counted work, and the PAR step's floor
     work = {(r["agents"], r["variant"], r["penalty"]): r["gflop"]["update"] for r in d["rows"]}
-    assert d["goals"]["spacql_over_work_plcql_n4_sampled"] == \
-        work[(4, "spacql", "sampled")] / work[(4, "plcql", "sampled")]
-    par = next(r for r in d["rows"] if (r["agents"], r["variant"], r["penalty"])
-               == (2, "plcql", "exact"))
+    assert (
+        d["goals"]["spacql_over_work_plcql_n4_sampled"]
+        == work[(4, "spacql", "sampled")] / work[(4, "plcql", "sampled")]
+    )
+    par = next(
+        r for r in d["rows"] if (r["agents"], r["variant"], r["penalty"]) == (2, "plcql", "exact")
+    )
     assert d["goals"]["par_floor_ms_n2_exact"] == 1e3 * par["gflop"]["par"] / d["peak_gflops"]
     assert (tmp_path / "s.png").stat().st_size > 5000
 
@@ -48,10 +81,18 @@ def test_scaling_reports_every_combination_phases_and_goals(tmp_path):
 def test_goals_reprints_a_saved_runs_ratios_and_refuses_other_files(tmp_path, capsys):
     """``bench goals FILE``: a saved scaling run's goal lines, work ratios included, from
     its JSON alone; a file that is not one is refused by name."""
-    rows = [{"agents": 3, "variant": v, "penalty": "sampled", "ms_per_update": ms,
-             "par_ms": 5.0 if v == "plcql" else float("nan"), "ms_per_update_rounds": [ms],
-             "gflop": {"update": w, **({"par": 0.3} if v == "plcql" else {})}}
-            for v, ms, w in (("plcql", 50.0, 4.0), ("spacql", 45.0, 3.8), ("k-n", 40.0, 3.6))]
+    rows = [
+        {
+            "agents": 3,
+            "variant": v,
+            "penalty": "sampled",
+            "ms_per_update": ms,
+            "par_ms": 5.0 if v == "plcql" else float("nan"),
+            "ms_per_update_rounds": [ms],
+            "gflop": {"update": w, **({"par": 0.3} if v == "plcql" else {})},
+        }
+        for v, ms, w in (("plcql", 50.0, 4.0), ("spacql", 45.0, 3.8), ("k-n", 40.0, 3.6))
+    ]
     f = tmp_path / "run.json"
     f.write_text(json.dumps({"rows": rows, "peak_gflops": 150.0}))
     assert bench.main(["goals", str(f)]) == 0
@@ -70,10 +111,33 @@ def test_core_versus_times_both_configurations_alternated(tmp_path, capsys):
     """``bench core --versus FIELD=VALUE``: both settings timed in one loop, the ratio
     of their medians reported; an unknown field is refused by name."""
     out = tmp_path / "versus.json"
-    rc = bench.main(["core", "--variant", "plcql", "--agents", "3", "--batch", "32",
-                     "--ensemble", "2", "--hidden", "8", "--samples", "2", "--iters", "3",
-                     "--warmup", "1", "--threads", "1", "--versus", "par_agents=scored",
-                     "--json", str(out)])
+    rc = bench.main(
+        [
+            "core",
+            "--variant",
+            "plcql",
+            "--agents",
+            "3",
+            "--batch",
+            "32",
+            "--ensemble",
+            "2",
+            "--hidden",
+            "8",
+            "--samples",
+            "2",
+            "--iters",
+            "3",
+            "--warmup",
+            "1",
+            "--threads",
+            "1",
+            "--versus",
+            "par_agents=scored",
+            "--json",
+            str(out),
+        ]
+    )
     assert rc == 0
     d = json.loads(out.read_text())
     assert len(d["ms_per_update"]) == 2 and all(ms > 0 for ms in d["ms_per_update"])
@@ -81,8 +145,9 @@ def test_core_versus_times_both_configurations_alternated(tmp_path, capsys):
     assert "par_agents=scored against as given" in capsys.readouterr().out
     import pytest
 
-    with pytest.raises(SystemExit,
-                       match=r"--versus: unknown field\(s\) .alhpa. \(did you mean .alpha.\?\)"):
+    with pytest.raises(
+        SystemExit, match=r"--versus: unknown field\(s\) .alhpa. \(did you mean .alpha.\?\)"
+    ):
         bench.main(["core", "--batch", "32", "--iters", "1", "--versus", "alhpa=1"])
 
 
@@ -91,22 +156,52 @@ def test_scaling_rounds_report_each_points_median_round(tmp_path, capsys):
     with the median time, the per-n goal lines name the PAR step's share, and the goals
     are given again from each point's fastest round."""
     out = tmp_path / "rounds.json"
-    rc = bench.main(["scaling", "--agents", "2", "--variants", "plcql",
-                     "--penalty", "sampled", "--batch", "32", "--ensemble", "2",
-                     "--hidden", "8", "--samples", "2", "--iters", "2", "--warmup", "1",
-                     "--precision", "float32", "--compile", "false", "--threads", "1",
-                     "--rounds", "3", "--json", str(out)])
+    rc = bench.main(
+        [
+            "scaling",
+            "--agents",
+            "2",
+            "--variants",
+            "plcql",
+            "--penalty",
+            "sampled",
+            "--batch",
+            "32",
+            "--ensemble",
+            "2",
+            "--hidden",
+            "8",
+            "--samples",
+            "2",
+            "--iters",
+            "2",
+            "--warmup",
+            "1",
+            "--precision",
+            "float32",
+            "--compile",
+            "false",
+            "--threads",
+            "1",
+            "--rounds",
+            "3",
+            "--json",
+            str(out),
+        ]
+    )
     assert rc == 0
     d = json.loads(out.read_text())
     assert len(d["rows"]) == 1
     for r in d["rows"]:
         assert len(r["ms_per_update_rounds"]) == 3
         assert r["ms_per_update"] == sorted(r["ms_per_update_rounds"])[1]
-    assert d["goals"]["par_share_n2_sampled"] == d["rows"][0]["par_ms"] / \
-        d["rows"][0]["ms_per_update"]
+    assert (
+        d["goals"]["par_share_n2_sampled"] == d["rows"][0]["par_ms"] / d["rows"][0]["ms_per_update"]
+    )
     # and again from the fastest round
-    assert d["goals_fastest_round"]["par_share_n2_sampled"] == d["rows"][0]["par_ms"] / \
-        min(d["rows"][0]["ms_per_update_rounds"])
+    assert d["goals_fastest_round"]["par_share_n2_sampled"] == d["rows"][0]["par_ms"] / min(
+        d["rows"][0]["ms_per_update_rounds"]
+    )
     assert "PAR step" in capsys.readouterr().out
 
 
@@ -124,8 +219,9 @@ def test_flop_count_of_a_matmul_and_of_an_update():
     from plcql_ray.core.spec import AgentSpec
 
     spec = AgentSpec.continuous(3, 12, 4, 2, low=0.0, high=1.0)
-    cfg = CoreConfig(ensemble_size=2, critic_hidden=(8, 8), actor_hidden=(8,),
-                     par_hidden=(8,), cql_samples=2)
+    cfg = CoreConfig(
+        ensemble_size=2, critic_hidden=(8, 8), actor_hidden=(8,), par_hidden=(8,), cql_samples=2
+    )
     f = bench.update_flops(cfg, spec, 16)
     assert f["penalty"] > f["target"] > 0 and f["update"] > f["penalty"]
     # the penalty scales with the batch (twice the rows, twice the work)
@@ -144,21 +240,33 @@ def test_performance_pages_work_table_is_the_saved_runs():
     rows = [{**r, "ms_per_update": min(r["ms_per_update_rounds"])} for r in d["rows"]]
     g = bench.scaling_goals(rows, d["peak_gflops"])
     page = (root / "docs/performance.md").read_text()
-    table = page[page.index("**What the counted work allows.**"):]
-    found = re.findall(r"^\| (\d+) \| ([\d.]+)x \(([\d.]+)x\) \| ([\d.]+)x \(([\d.]+)x\) \| "
-                       r"([\d.]+) \(([\d.]+)\) \| ([\d.]+)% \|$", table, re.M)
+    table = page[page.index("**What the counted work allows.**") :]
+    found = re.findall(
+        r"^\| (\d+) \| ([\d.]+)x \(([\d.]+)x\) \| ([\d.]+)x \(([\d.]+)x\) \| "
+        r"([\d.]+) \(([\d.]+)\) \| ([\d.]+)% \|$",
+        table,
+        re.M,
+    )
     assert [int(f[0]) for f in found] == [3, 6, 12, 24]
     for f in found:
         n = int(f[0])
-        kn = next(r for r in rows if (r["agents"], r["variant"], r["penalty"])
-                  == (n, "k-n", "sampled"))
-        par = next(r for r in rows if (r["agents"], r["variant"], r["penalty"])
-                   == (n, "plcql", "sampled"))
-        want = [g[f"spacql_over_plcql_n{n}_sampled"], g[f"spacql_over_work_plcql_n{n}_sampled"],
-                g[f"plcql_over_kn_n{n}_sampled"], g[f"plcql_over_work_kn_n{n}_sampled"],
-                par["par_ms"], g[f"par_floor_ms_n{n}_sampled"]]
-        assert [float(x) for x in f[1:7]] == [round(w, 2 if i < 4 else 1)
-                                              for i, w in enumerate(want)], n
+        kn = next(
+            r for r in rows if (r["agents"], r["variant"], r["penalty"]) == (n, "k-n", "sampled")
+        )
+        par = next(
+            r for r in rows if (r["agents"], r["variant"], r["penalty"]) == (n, "plcql", "sampled")
+        )
+        want = [
+            g[f"spacql_over_plcql_n{n}_sampled"],
+            g[f"spacql_over_work_plcql_n{n}_sampled"],
+            g[f"plcql_over_kn_n{n}_sampled"],
+            g[f"plcql_over_work_kn_n{n}_sampled"],
+            par["par_ms"],
+            g[f"par_floor_ms_n{n}_sampled"],
+        ]
+        assert [float(x) for x in f[1:7]] == [
+            round(w, 2 if i < 4 else 1) for i, w in enumerate(want)
+        ], n
         assert float(f[7]) == round(100 * par["gflop"]["par"] / kn["gflop"]["update"], 1)
 
 
@@ -166,9 +274,30 @@ def test_par_replays_exactly_the_steps_matmuls(tmp_path, capsys):
     # the replay is the step's arithmetic without the rest: the same counted work, at
     # every n; the figures come with the machine's peak
     out = tmp_path / "par.json"
-    assert bench.main(["par", "--agents", "2,5", "--batch", "64", "--ensemble", "2",
-                       "--hidden", "8", "--samples", "2", "--reps", "2", "--threads", "1",
-                       "--json", str(out)]) == 0
+    assert (
+        bench.main(
+            [
+                "par",
+                "--agents",
+                "2,5",
+                "--batch",
+                "64",
+                "--ensemble",
+                "2",
+                "--hidden",
+                "8",
+                "--samples",
+                "2",
+                "--reps",
+                "2",
+                "--threads",
+                "1",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     d = json.loads(out.read_text())
     assert [r["agents"] for r in d["rows"]] == [2, 5] and d["peak_gflops"] > 0
     for r in d["rows"]:

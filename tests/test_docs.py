@@ -15,8 +15,13 @@ WRITTEN = {"results.md"}
 
 
 def _tracked(*patterns: str) -> list[Path]:
-    out = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard",
-                          *patterns], cwd=ROOT, capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        ["git", "ls-files", "--cached", "--others", "--exclude-standard", *patterns],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     return [ROOT / p for p in out.stdout.split() if (ROOT / p).is_file()]
 
 
@@ -44,17 +49,25 @@ def test_every_markdown_file_cited_in_code_and_yaml_exists():
 
 
 def test_no_file_refers_to_material_outside_the_repository():
-    outside = re.compile(r"\b(ALGORITHM\.md|BENCHMARKS\.md|ARCHITECTURE\.md|"
-                         r"cfcql_timing\.py|\.\./shared|shared/)")
-    hits = [f"{f.relative_to(ROOT)}: {m.group(0)}"
-            for f in _tracked("*.md", "*.py", "*.yaml", "*.sh")
-            if f.name != "test_docs.py" for m in outside.finditer(f.read_text())]
+    outside = re.compile(
+        r"\b(ALGORITHM\.md|BENCHMARKS\.md|ARCHITECTURE\.md|"
+        r"cfcql_timing\.py|\.\./shared|shared/)"
+    )
+    hits = [
+        f"{f.relative_to(ROOT)}: {m.group(0)}"
+        for f in _tracked("*.md", "*.py", "*.yaml", "*.sh")
+        if f.name != "test_docs.py"
+        for m in outside.finditer(f.read_text())
+    ]
     assert not hits, "\n".join(hits)
 
 
 def test_the_readme_is_a_guide_without_dates_or_commit_ids():
     text = (ROOT / "README.md").read_text()
     assert len(text.splitlines()) <= 420
-    assert not re.search(r"\b20\d\d-\d\d-\d\d\b|\b(January|February|March|April|May|June|"
-                         r"July|August|September|October|November|December) 20\d\d\b", text)
+    assert not re.search(
+        r"\b20\d\d-\d\d-\d\d\b|\b(January|February|March|April|May|June|"
+        r"July|August|September|October|November|December) 20\d\d\b",
+        text,
+    )
     assert not re.search(r"\b[0-9a-f]{7,40}\b", text.replace("sha256", ""))

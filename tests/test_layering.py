@@ -19,19 +19,35 @@ CORE = PKG / "core"
 
 # module (dotted, without "plcql_ray.") or package prefix -> layer; the most specific wins
 LAYERS = {
-    "paths": 0, "defaults": 0, "errors": 0,
+    "paths": 0,
+    "defaults": 0,
+    "errors": 0,
     "core": 1,
-    "envs": 2, "storage": 2,
-    "behaviour.policy": 3, "behaviour.store": 3, "behaviour.rollout": 3,
+    "envs": 2,
+    "storage": 2,
+    "behaviour.policy": 3,
+    "behaviour.store": 3,
+    "behaviour.rollout": 3,
     "behaviour": 3,
     "data": 4,
-    "evaluation": 6, "render": 6,
+    "evaluation": 6,
+    "render": 6,
     "algorithm": 7,
-    "ray_setup": 7, "policy": 7,
+    "ray_setup": 7,
+    "policy": 7,
     "runstate": 7,
-    "tracking": 7, "tracking_tune": 7,
-    "train": 8, "tune": 8, "bench": 8, "soak": 8, "data.__main__": 8, "experiments": 8,
-    "evaluate": 8, "export": 8,
+    "tracking": 7,
+    "tracking_tune": 7,
+    "train": 8,
+    "train_run": 8,
+    "train_loop": 8,
+    "tune": 8,
+    "bench": 8,
+    "soak": 8,
+    "data.__main__": 8,
+    "experiments": 8,
+    "evaluate": 8,
+    "export": 8,
 }
 
 
@@ -60,7 +76,7 @@ def _imports(path: pathlib.Path):
         if isinstance(node, ast.Import):
             for a in node.names:
                 if a.name.startswith("plcql_ray."):
-                    yield node.lineno, a.name[len("plcql_ray."):]
+                    yield node.lineno, a.name[len("plcql_ray.") :]
         elif isinstance(node, ast.ImportFrom):
             mod = node.module or ""
             if node.level:  # relative import
@@ -68,15 +84,20 @@ def _imports(path: pathlib.Path):
                 base = base[: len(base) - (node.level - 1)]
                 mod = ".".join([*base, mod] if mod else base)
             elif mod.startswith("plcql_ray."):
-                mod = mod[len("plcql_ray."):]
+                mod = mod[len("plcql_ray.") :]
             elif mod == "plcql_ray":
                 mod = ""
             else:
                 continue
             for a in node.names:  # `from plcql_ray.data import collect` imports a module
                 sub = f"{mod}.{a.name}" if mod else a.name
-                yield node.lineno, sub if (PKG / (sub.replace(".", "/") + ".py")).exists() \
-                    or (PKG / sub.replace(".", "/")).is_dir() else mod
+                yield (
+                    node.lineno,
+                    sub
+                    if (PKG / (sub.replace(".", "/") + ".py")).exists()
+                    or (PKG / sub.replace(".", "/")).is_dir()
+                    else mod,
+                )
 
 
 def test_every_import_points_down_the_layers():
@@ -90,8 +111,10 @@ def test_every_import_points_down_the_layers():
             if not other or other == me or me.startswith(other + ".") and f.name == "__init__.py":
                 continue
             if layer_of(other) > mine:
-                offenders.append(f"plcql_ray/{f.relative_to(PKG)}:{line} imports "
-                                 f"plcql_ray.{other} (layer {layer_of(other)} > {mine})")
+                offenders.append(
+                    f"plcql_ray/{f.relative_to(PKG)}:{line} imports "
+                    f"plcql_ray.{other} (layer {layer_of(other)} > {mine})"
+                )
     assert not offenders, "\n".join(offenders)
 
 
@@ -145,8 +168,12 @@ def _module_graph() -> dict[str, set[str]]:
             continue
         pkg = me.rsplit(".", 1)[0] if f.name != "__init__.py" else me
         for _, other in _imports(f):
-            if other and other != me and other.startswith(pkg + ".") and \
-                    (PKG / (other.replace(".", "/") + ".py")).exists():
+            if (
+                other
+                and other != me
+                and other.startswith(pkg + ".")
+                and (PKG / (other.replace(".", "/") + ".py")).exists()
+            ):
                 graph.setdefault(me, set()).add(other)
     return graph
 
@@ -160,7 +187,7 @@ def test_no_import_cycle_between_the_modules_of_a_package():
         path.append(node)
         for nxt in sorted(graph.get(node, ())):
             if nxt in on_path:
-                cycles.append(" -> ".join(path[path.index(nxt):] + [nxt]))
+                cycles.append(" -> ".join(path[path.index(nxt) :] + [nxt]))
             elif nxt not in done:
                 visit(nxt, path, on_path, done)
         path.pop()
@@ -177,6 +204,8 @@ def test_no_import_cycle_between_the_modules_of_a_package():
 # ---- the code's shape ---------------------------------------------------------------------
 MAX_FUNCTION_LINES = 100
 
+# a named tuple's public methods carry an underscore so as not to clash with its fields
+NAMEDTUPLE_API = {"_replace", "_asdict", "_fields", "_make"}
 # ``obj._name`` on objects this package does not own, each with its reason
 PRIVATE_ALLOWED = {
     ("core/algorithm.py", "torch._foreach_lerp_"): "torch's one-kernel Polyak over a list",
@@ -190,10 +219,13 @@ def _sources():
 
 
 def test_no_function_is_longer_than_a_hundred_lines():
-    long = [f"{rel}:{n.lineno} {n.name} ({n.end_lineno - n.lineno + 1} lines)"
-            for rel, tree in _sources() for n in ast.walk(tree)
-            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))
-            and n.end_lineno - n.lineno + 1 > MAX_FUNCTION_LINES]
+    long = [
+        f"{rel}:{n.lineno} {n.name} ({n.end_lineno - n.lineno + 1} lines)"
+        for rel, tree in _sources()
+        for n in ast.walk(tree)
+        if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))
+        and n.end_lineno - n.lineno + 1 > MAX_FUNCTION_LINES
+    ]
     assert not long, "\n".join(long)
 
 
@@ -203,13 +235,19 @@ def test_no_private_attribute_is_read_across_objects():
     bad = []
     for rel, tree in _sources():
         for n in ast.walk(tree):
-            if not (isinstance(n, ast.Attribute) and n.attr.startswith("_")
-                    and not n.attr.startswith("__")):
+            if (
+                not (
+                    isinstance(n, ast.Attribute)
+                    and n.attr.startswith("_")
+                    and not n.attr.startswith("__")
+                )
+                or n.attr in NAMEDTUPLE_API
+            ):
                 continue
             v = n.value
             if (isinstance(v, ast.Name) and v.id in ("self", "cls")) or (
-                    isinstance(v, ast.Call) and isinstance(v.func, ast.Name)
-                    and v.func.id == "super"):
+                isinstance(v, ast.Call) and isinstance(v.func, ast.Name) and v.func.id == "super"
+            ):
                 continue
             if (rel, ast.unparse(n)) not in PRIVATE_ALLOWED:
                 bad.append(f"{rel}:{n.lineno} {ast.unparse(n)}")
@@ -217,8 +255,22 @@ def test_no_private_attribute_is_read_across_objects():
 
 
 def test_no_module_imports_another_modules_private_names():
-    bad = [f"{rel}:{n.lineno} from {n.module} import {a.name}"
-           for rel, tree in _sources() for n in ast.walk(tree)
-           if isinstance(n, ast.ImportFrom) and (n.module or "").startswith("plcql_ray")
-           for a in n.names if a.name.startswith("_") and not a.name.startswith("__")]
+    bad = [
+        f"{rel}:{n.lineno} from {n.module} import {a.name}"
+        for rel, tree in _sources()
+        for n in ast.walk(tree)
+        if isinstance(n, ast.ImportFrom) and (n.module or "").startswith("plcql_ray")
+        for a in n.names
+        if a.name.startswith("_") and not a.name.startswith("__")
+    ]
     assert not bad, "\n".join(bad)
+
+
+def test_the_code_passes_ruff_check_and_format():
+    """``make lint`` in the default suite: ruff's rules (pyproject.toml) and its format."""
+    root = PKG.parent
+    for cmd in (["check", "plcql_ray", "tests"], ["format", "--check", "plcql_ray", "tests"]):
+        p = subprocess.run(
+            [sys.executable, "-m", "ruff", *cmd], cwd=root, capture_output=True, text=True
+        )
+        assert p.returncode == 0, f"ruff {' '.join(cmd)}:\n{p.stdout[-3000:]}{p.stderr[-2000:]}"

@@ -17,9 +17,21 @@ import pytest
 ROOT = Path(__file__).parents[1]
 pytestmark = [pytest.mark.ray, pytest.mark.timeout(900)]
 
-SMALL = ["--set", "critic_hidden=[32,32]", "--set", "ensemble_size=4", "--batch-size", "64",
-         "--set", "compile=false", "--set", "penalty_precision=float32",
-         "--updates-per-iteration", "10", "--quiet"]
+SMALL = [
+    "--set",
+    "critic_hidden=[32,32]",
+    "--set",
+    "ensemble_size=4",
+    "--batch-size",
+    "64",
+    "--set",
+    "compile=false",
+    "--set",
+    "penalty_precision=float32",
+    "--updates-per-iteration",
+    "10",
+    "--quiet",
+]
 
 
 def _env():
@@ -29,8 +41,14 @@ def _env():
 
 
 def _py(module: str, *args, timeout=600, cwd=ROOT):
-    return subprocess.run([sys.executable, "-m", module, *map(str, args)], cwd=cwd,
-                          capture_output=True, text=True, timeout=timeout, env=_env())
+    return subprocess.run(
+        [sys.executable, "-m", module, *map(str, args)],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=_env(),
+    )
 
 
 def _train(dataset: Path, out: Path, *extra) -> subprocess.CompletedProcess:
@@ -47,8 +65,20 @@ def spread_run(spread_dataset, tmp_path_factory):
     data = tmp / "data"
     shutil.copytree(spread_dataset, data)
     out = tmp / "run"
-    r = _train(data, out, "--num-updates", 20, "--eval-every", 10, "--checkpoint-every", 10,
-               "--eval-episodes", 6, "--eval-workers", 2)
+    r = _train(
+        data,
+        out,
+        "--num-updates",
+        20,
+        "--eval-every",
+        10,
+        "--checkpoint-every",
+        10,
+        "--eval-episodes",
+        6,
+        "--eval-workers",
+        2,
+    )
     shutil.rmtree(data)
     return out, r.stdout
 
@@ -62,8 +92,18 @@ def cheetah_run(tmp_path_factory):
     data = tmp / "data"
     collect("mamujoco/halfcheetah-2x3", "random", 2000, data, seed=0, progress=False)
     out = tmp / "run"
-    _train(data, out, "--num-updates", 10, "--eval-every", 10, "--eval-episodes", 1,
-           "--eval-workers", 1)
+    _train(
+        data,
+        out,
+        "--num-updates",
+        10,
+        "--eval-every",
+        10,
+        "--eval-episodes",
+        1,
+        "--eval-workers",
+        1,
+    )
     shutil.rmtree(data)
     return out
 
@@ -116,10 +156,18 @@ print(json.dumps({
 
 def test_policy_loads_and_acts_without_ray(spread_run):
     out, _ = spread_run
-    for path, ck in ((out, "update_00000020"), (out / "checkpoints" / "update_00000010",
-                                                "update_00000010")):
-        r = subprocess.run([sys.executable, "-c", _NO_RAY, str(path)], capture_output=True,
-                           text=True, timeout=300, cwd=ROOT, env=_env())
+    for path, ck in (
+        (out, "update_00000020"),
+        (out / "checkpoints" / "update_00000010", "update_00000010"),
+    ):
+        r = subprocess.run(
+            [sys.executable, "-c", _NO_RAY, str(path)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            cwd=ROOT,
+            env=_env(),
+        )
         assert r.returncode == 0, r.stderr[-3000:]
         got = json.loads(r.stdout.strip().splitlines()[-1])
         assert got["ray"] == []  # neither loading nor acting imports Ray
@@ -133,11 +181,12 @@ def test_the_readmes_policy_example_runs(spread_run):
     import re
 
     readme = (ROOT / "README.md").read_text()
-    (code,) = [b for b in re.findall(r"```python\n(.*?)```", readme, re.S)
-               if "Policy.load" in b]
+    (code,) = [b for b in re.findall(r"```python\n(.*?)```", readme, re.S) if "Policy.load" in b]
     code = code.replace('"results/run1"', repr(str(spread_run[0])))
-    setup = ("from plcql_ray.envs import get_task\n"
-             "observations, _ = get_task('mpe/spread').make_env().reset(seed=0)\n")
+    setup = (
+        "from plcql_ray.envs import get_task\n"
+        "observations, _ = get_task('mpe/spread').make_env().reset(seed=0)\n"
+    )
     scope: dict = {}
     exec(setup + code, scope)
     assert sorted(scope["actions"]) == ["agent_0", "agent_1", "agent_2"]
@@ -156,8 +205,11 @@ def test_act_checks_its_input_and_batches(spread_run):
     assert (batch >= 0).all() and (batch <= 1).all()  # mpe2's Box(0, 1)
     noisy = p.act(obs, deterministic=False, rng=np.random.default_rng(1))
     assert not np.allclose(noisy, batch) and (noisy >= 0).all() and (noisy <= 1).all()
-    with pytest.raises(PolicyInputError, match=r"observations: shape \(3, 4\), expected "
-                                               r"\(3, 18\)"):
+    with pytest.raises(
+        PolicyInputError,
+        match=r"observations: shape \(3, 4\), expected "
+        r"\(3, 18\)",
+    ):
         p.act(np.zeros((3, 4)))
     good = {a: np.zeros(18) for a in p.agent_ids}
     with pytest.raises(PolicyInputError, match=r"missing \['agent_2'\]; unknown \['x'\]"):
@@ -222,8 +274,7 @@ def test_evaluate_reports_what_training_reported(spread_run, tmp_path):
     assert lo < got["return_mean"] < hi
     assert "the same episodes" in r.stdout and "normalised score:" in r.stdout
     # another seed: other episodes, the same agents
-    other = _py("plcql_ray.evaluate", out, "--episodes", 4, "--seed", 7, "--workers", 1,
-                "--json")
+    other = _py("plcql_ray.evaluate", out, "--episodes", 4, "--seed", 7, "--workers", 1, "--json")
     assert other.returncode == 0, other.stderr[-3000:]
     o = json.loads(other.stdout)
     assert o["seed"] == 7 and o["episodes"] == 4 and o["returns"] != last["returns"][:4]
@@ -238,8 +289,7 @@ def _gif(path: Path) -> tuple[int, tuple[int, int]]:
 
 def test_evaluate_renders_an_mpe_episode(spread_run, tmp_path):
     gif = tmp_path / "spread.gif"
-    r = _py("plcql_ray.evaluate", spread_run[0], "--episodes", 2, "--workers", 1,
-            "--render", gif)
+    r = _py("plcql_ray.evaluate", spread_run[0], "--episodes", 2, "--workers", 1, "--render", gif)
     assert r.returncode == 0, r.stderr[-3000:]
     assert _gif(gif) == (26, (700, 700))  # 25 steps + the first frame, mpe2's size
     assert "recording:" in r.stdout and not list(tmp_path.glob(".*tmp*"))
@@ -251,8 +301,9 @@ def test_evaluate_renders_a_mamujoco_episode_headless(cheetah_run, tmp_path):
     if ctypes.util.find_library("EGL") is None:
         pytest.skip("no EGL library for headless MuJoCo frames: make render-deps")
     gif = tmp_path / "cheetah.gif"
-    r = _py("plcql_ray.evaluate", cheetah_run, "--episodes", 1, "--render", gif,
-            "--render-steps", 30)
+    r = _py(
+        "plcql_ray.evaluate", cheetah_run, "--episodes", 1, "--render", gif, "--render-steps", 30
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     assert _gif(gif) == (31, (480, 480))  # MuJoCo's offscreen frames, through EGL
 
@@ -324,8 +375,9 @@ np.save(obs_file + ".out.npy", out)
 
 
 @pytest.mark.parametrize("fmt", ["torchscript", "onnx"])
-def test_export_gives_the_policys_actions_without_plcql_ray(fmt, spread_run, spread_dataset,
-                                                           tmp_path):
+def test_export_gives_the_policys_actions_without_plcql_ray(
+    fmt, spread_run, spread_dataset, tmp_path
+):
     from plcql_ray import Policy
     from plcql_ray.data.reader import load_arrays
 
@@ -339,9 +391,20 @@ def test_export_gives_the_policys_actions_without_plcql_ray(fmt, spread_run, spr
     assert spaces["action_low"] == [[0.0] * 5] * 3 and spaces["inputs"][0]["name"] == "obs"
     obs = load_arrays(spread_dataset, ["obs"])["obs"][:1000].astype(np.float32)
     np.save(tmp_path / "obs.npy", obs)
-    p = subprocess.run([sys.executable, "-c", _NO_PLCQL, fmt, str(dest / spaces["file"]),
-                        str(tmp_path / "obs.npy")], capture_output=True, text=True,
-                       timeout=300, cwd=tmp_path)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            _NO_PLCQL,
+            fmt,
+            str(dest / spaces["file"]),
+            str(tmp_path / "obs.npy"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
     assert p.returncode == 0, p.stderr[-3000:]
     got = np.load(tmp_path / "obs.npy.out.npy")
     want = Policy.load(out).act(obs)
@@ -357,8 +420,9 @@ def test_policy_loads_from_object_storage(spread_run, s3, tmp_path):
 
     out, _ = spread_run
     fs, root = resolve("s3://plcql/runs/spread")
-    pafs.copy_files(str(out), root, source_filesystem=pafs.LocalFileSystem(),
-                    destination_filesystem=fs)
+    pafs.copy_files(
+        str(out), root, source_filesystem=pafs.LocalFileSystem(), destination_filesystem=fs
+    )
     here = Policy.load(out)
     there = Policy.load("s3://plcql/runs/spread")
     assert there.checkpoint == "s3://plcql/runs/spread/checkpoints/update_00000020"

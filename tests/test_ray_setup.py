@@ -46,12 +46,15 @@ def test_a_job_starts_locally_beside_a_dead_recorded_cluster():
         (ray_tmp / "ray_current_cluster").write_text(f"127.0.0.1:{s.getsockname()[1]}")
     env = {**os.environ, "RAY_TMPDIR": str(root), "RAY_USAGE_STATS_ENABLED": "0"}
     env.pop("RAY_ADDRESS", None)
-    code = ("import ray; from plcql_ray import ray_setup; "
-            "print('mode', ray_setup.connect(local_cpus=2)); "
-            "print('cpus', ray.cluster_resources()['CPU']); ray.shutdown()")
+    code = (
+        "import ray; from plcql_ray import ray_setup; "
+        "print('mode', ray_setup.connect(local_cpus=2)); "
+        "print('cpus', ray.cluster_resources()['CPU']); ray.shutdown()"
+    )
     try:
-        r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
-                           text=True, timeout=300)
+        r = subprocess.run(
+            [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
+        )
     finally:
         shutil.rmtree(root, ignore_errors=True)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -69,7 +72,8 @@ def test_address_local_starts_its_own_instance_without_looking_for_one(monkeypat
     monkeypatch.setenv("RAY_ADDRESS", "10.0.0.1:6379")
     monkeypatch.setattr(ray, "is_initialized", lambda: False)
     monkeypatch.setattr(ray, "init", lambda **kw: calls.append(kw))
-    monkeypatch.setattr(ray_setup, "_ray_start_cluster_address",
-                        lambda: pytest.fail("looked for a running cluster"))
+    monkeypatch.setattr(
+        ray_setup, "_ray_start_cluster_address", lambda: pytest.fail("looked for a running cluster")
+    )
     assert ray_setup.connect("local", local_cpus=5) == "local"
     assert calls and calls[0]["address"] == "local" and calls[0]["num_cpus"] >= 5

@@ -53,8 +53,9 @@ def _commands() -> list[tuple[str, list[str]]]:
 
 def _console_scripts() -> dict[str, str]:
     meta = tomllib.loads((ROOT / "pyproject.toml").read_text())
-    return {name: target.split(":")[0]
-            for name, target in meta["project"].get("scripts", {}).items()}
+    return {
+        name: target.split(":")[0] for name, target in meta["project"].get("scripts", {}).items()
+    }
 
 
 def _parser_of(module: str):
@@ -91,13 +92,19 @@ def check_command(words: list[str]) -> list[str]:
     problems = []
     for op in ("|", "||", ";", "&", "&&"):
         if op in words:  # the README's commands are single commands
-            after = words[words.index(op) + 1:]
-            problems.append(f"an unquoted {op!r}: the shell ends the command there"
-                            + (f" (and runs {after[0]!r})" if after else ""))
-    words = words[:min((words.index(op) for op in ("|", "||", ";", "&", "&&") if op in words),
-                       default=len(words))]
+            after = words[words.index(op) + 1 :]
+            problems.append(
+                f"an unquoted {op!r}: the shell ends the command there"
+                + (f" (and runs {after[0]!r})" if after else "")
+            )
+    words = words[
+        : min(
+            (words.index(op) for op in ("|", "||", ";", "&", "&&") if op in words),
+            default=len(words),
+        )
+    ]
     if words[:2] == ["ray", "job"] and "--" in words:  # the job's own command
-        words = words[words.index("--") + 1:]
+        words = words[words.index("--") + 1 :]
     scripts = _console_scripts()
     module, args = None, []
     if words[0] in ("python", "python3") and words[1:2] == ["-m"]:
@@ -106,13 +113,17 @@ def check_command(words: list[str]) -> list[str]:
         module, args = scripts[words[0]], words[1:]
     elif words[0] == "make":
         targets = [w for w in words[1:] if "=" not in w]
-        problems += [f"make target {t!r} not in the Makefile" for t in targets
-                     if t not in _make_targets()]
+        problems += [
+            f"make target {t!r} not in the Makefile" for t in targets if t not in _make_targets()
+        ]
     elif words[0] == "pip":
         for w in words:
             if m := re.fullmatch(r"\.\[([\w,-]+)\]", w):
-                problems += [f"extra {x!r} not in pyproject.toml" for x in m.group(1).split(",")
-                             if x not in _extras()]
+                problems += [
+                    f"extra {x!r} not in pyproject.toml"
+                    for x in m.group(1).split(",")
+                    if x not in _extras()
+                ]
     if module is not None:
         if not module.startswith("plcql_ray"):
             return [f"{module}: not one of the package's entry points"]
@@ -136,27 +147,35 @@ def test_every_readme_command_names_what_exists():
     assert not bad, "\n".join(bad)
 
 
-@pytest.mark.parametrize("words,expected", [
-    (["python", "-m", "plcql_ray.train", "--no-such-flag"], "unrecognized arguments"),
-    (["python", "-m", "plcql_ray.experiments", "rerun", "x.yaml"], "invalid choice"),
-    (["python", "-m", "plcql_ray.experiments", "run", "experiments/nope.yaml"],
-     "experiments/nope.yaml: no such path"),
-    (["make", "trian"], "make target 'trian' not in the Makefile"),
-    (["pip", "install", "-e", ".[smaxx]"], "extra 'smaxx' not in pyproject.toml"),
-    (["python", "-m", "plcql_ray.nothing"], "No module named"),
-])
+@pytest.mark.parametrize(
+    "words,expected",
+    [
+        (["python", "-m", "plcql_ray.train", "--no-such-flag"], "unrecognized arguments"),
+        (["python", "-m", "plcql_ray.experiments", "rerun", "x.yaml"], "invalid choice"),
+        (
+            ["python", "-m", "plcql_ray.experiments", "run", "experiments/nope.yaml"],
+            "experiments/nope.yaml: no such path",
+        ),
+        (["make", "trian"], "make target 'trian' not in the Makefile"),
+        (["pip", "install", "-e", ".[smaxx]"], "extra 'smaxx' not in pyproject.toml"),
+        (["python", "-m", "plcql_ray.nothing"], "No module named"),
+    ],
+)
 def test_the_check_finds_what_does_not_exist(words, expected):
     assert any(expected in p for p in check_command(words)), check_command(words)
 
 
 def test_an_unquoted_alternative_is_caught():
     """``--only variant=plcql|cfcql`` unquoted pipes into a command named ``cfcql``."""
-    words = _split("python -m plcql_ray.experiments run experiments/smoke.yaml "
-                   "--only variant=plcql|cfcql")
-    assert "an unquoted '|': the shell ends the command there (and runs 'cfcql')" in \
-        check_command(words)
-    quoted = _split("python -m plcql_ray.experiments run experiments/smoke.yaml "
-                    "--only 'variant=plcql|cfcql'")
+    words = _split(
+        "python -m plcql_ray.experiments run experiments/smoke.yaml --only variant=plcql|cfcql"
+    )
+    assert "an unquoted '|': the shell ends the command there (and runs 'cfcql')" in check_command(
+        words
+    )
+    quoted = _split(
+        "python -m plcql_ray.experiments run experiments/smoke.yaml --only 'variant=plcql|cfcql'"
+    )
     assert check_command(quoted) == []
 
 
@@ -172,21 +191,29 @@ def test_the_python_example_runs_on_two_cpus(spread_dataset, tmp_path):
     assert len(at) == 1
     lines[at[0]] = f"path = {str(spread_dataset)!r}"
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
-    p = subprocess.run([sys.executable, "-c", "\n".join(lines)], cwd=tmp_path, env=env,
-                       capture_output=True, text=True, timeout=500)
+    p = subprocess.run(
+        [sys.executable, "-c", "\n".join(lines)],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=500,
+    )
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
     assert "return_mean" in p.stdout, p.stdout[-2000:]
 
 
 @pytest.mark.ray
-def test_the_python_path_on_a_running_ray_refuses_what_does_not_fit(ray_2cpu,
-                                                                    synthetic_dataset):
+def test_the_python_path_on_a_running_ray_refuses_what_does_not_fit(ray_2cpu, synthetic_dataset):
     """Two learners on a running 2-CPU Ray leave no CPU for Ray Data's tasks: a clear
     error naming what is short, before any learner starts (not a wait for good)."""
     from plcql_ray.algorithm import PLCQLConfig
     from plcql_ray.core.config import ConfigError
 
     config = PLCQLConfig().dataset(str(synthetic_dataset[0])).learners(num_learners=2)
-    with pytest.raises(ConfigError, match=r"resources: 2 learners x 1 CPU \+ 1 for the data "
-                                          r"tasks = 3 CPUs asked, the cluster has 2"):
+    with pytest.raises(
+        ConfigError,
+        match=r"resources: 2 learners x 1 CPU \+ 1 for the data "
+        r"tasks = 3 CPUs asked, the cluster has 2",
+    ):
         config.build_algo()

@@ -43,9 +43,14 @@ def test_a_task_without_a_renderer_says_so():
         render.render_env(get_task("toy/par-coverage"))
 
 
-@pytest.mark.parametrize("name, expected", [("x.avi", "unknown format '.avi'"),
-                                            ("x", r"unknown format '\(none\)'"),
-                                            ("nodir/x.gif", "no such directory")])
+@pytest.mark.parametrize(
+    "name, expected",
+    [
+        ("x.avi", "unknown format '.avi'"),
+        ("x", r"unknown format '\(none\)'"),
+        ("nodir/x.gif", "no such directory"),
+    ],
+)
 def test_render_targets_are_checked_first(name, expected, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(ConfigError, match=expected):

@@ -27,12 +27,16 @@ def test_upload_sync_download_round_trip_keeps_markers_last(s3, tmp_path, monkey
     (local / "metrics.jsonl").write_text("a\n")
     order = []
     real = storage._upload
-    monkeypatch.setattr(storage, "_upload",
-                        lambda fs, lo, rel, root: (order.append(rel), real(fs, lo, rel, root)))
+    monkeypatch.setattr(
+        storage, "_upload", lambda fs, lo, rel, root: (order.append(rel), real(fs, lo, rel, root))
+    )
     assert storage.sync_up(local, "s3://plcql/u/run") == 3
     assert order[-1] == "checkpoints/update_1/.complete"  # the marker after its files
-    assert _keys(s3, "u/run/") == ["checkpoints/update_1/.complete",
-                                   "checkpoints/update_1/w.bin", "metrics.jsonl"]
+    assert _keys(s3, "u/run/") == [
+        "checkpoints/update_1/.complete",
+        "checkpoints/update_1/w.bin",
+        "metrics.jsonl",
+    ]
     # unchanged files are not sent again; grown or rewritten ones are; pruned ones go
     order.clear()
     (local / "metrics.jsonl").write_text("a\nb\n")
@@ -43,10 +47,16 @@ def test_upload_sync_download_round_trip_keeps_markers_last(s3, tmp_path, monkey
 
     shutil.rmtree(local / "checkpoints" / "update_1")
     assert storage.sync_up(local, "s3://plcql/u/run") == 3
-    assert sorted(order) == ["checkpoints/update_2/.complete", "checkpoints/update_2/w.bin",
-                             "metrics.jsonl"]
-    assert _keys(s3, "u/run/") == ["checkpoints/update_2/.complete",
-                                   "checkpoints/update_2/w.bin", "metrics.jsonl"]
+    assert sorted(order) == [
+        "checkpoints/update_2/.complete",
+        "checkpoints/update_2/w.bin",
+        "metrics.jsonl",
+    ]
+    assert _keys(s3, "u/run/") == [
+        "checkpoints/update_2/.complete",
+        "checkpoints/update_2/w.bin",
+        "metrics.jsonl",
+    ]
     back = tmp_path / "back"
     assert storage.download_dir("s3://plcql/u/run", back) == 3
     assert (back / "metrics.jsonl").read_text() == "a\nb\n"
@@ -83,15 +93,43 @@ def test_missing_bucket_and_key_are_named(s3):
 def _py(*args, timeout=600):
     env = {**os.environ, "RAY_DATA_DISABLE_PROGRESS_BARS": "1", "TQDM_DISABLE": "1"}
     env.pop("RAY_ADDRESS", None)
-    return subprocess.run([sys.executable, "-m", *args], cwd=ROOT, capture_output=True,
-                          text=True, timeout=timeout, env=env)
+    return subprocess.run(
+        [sys.executable, "-m", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
 
 
-SMALL = ["--set", "critic_hidden=[16,16]", "--set", "actor_hidden=[16]", "--set",
-         "par_hidden=[16]", "--set", "ensemble_size=2", "--batch-size", "64",
-         "--set", "compile=false", "--set", "penalty_precision=float32",
-         "--eval-episodes", "2", "--eval-workers", "1", "--updates-per-iteration", "10",
-         "--eval-every", "20", "--checkpoint-every", "10", "--quiet"]
+SMALL = [
+    "--set",
+    "critic_hidden=[16,16]",
+    "--set",
+    "actor_hidden=[16]",
+    "--set",
+    "par_hidden=[16]",
+    "--set",
+    "ensemble_size=2",
+    "--batch-size",
+    "64",
+    "--set",
+    "compile=false",
+    "--set",
+    "penalty_precision=float32",
+    "--eval-episodes",
+    "2",
+    "--eval-workers",
+    "1",
+    "--updates-per-iteration",
+    "10",
+    "--eval-every",
+    "20",
+    "--checkpoint-every",
+    "10",
+    "--quiet",
+]
 
 
 @pytest.mark.slow  # two learners and a resume against the S3 server, ~2 min: make test-all
@@ -100,8 +138,19 @@ SMALL = ["--set", "critic_hidden=[16,16]", "--set", "actor_hidden=[16]", "--set"
 def test_build_train_with_two_learners_and_resume_on_s3(s3, monkeypatch, tmp_path):
     monkeypatch.setenv("PLCQL_RAY_CACHE", str(tmp_path / "cache"))  # the staging copies
     ds = "s3://plcql/datasets/spread-random"
-    r = _py("plcql_ray.data", "collect", "--task", "mpe/spread", "--quality", "random",
-            "--transitions", "600", "--out", ds, "--quiet")
+    r = _py(
+        "plcql_ray.data",
+        "collect",
+        "--task",
+        "mpe/spread",
+        "--quality",
+        "random",
+        "--transitions",
+        "600",
+        "--out",
+        ds,
+        "--quiet",
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     keys = _keys(s3, "datasets/spread-random/")
     assert "card.json" in keys and any(k.endswith(".parquet") for k in keys)
@@ -109,18 +158,45 @@ def test_build_train_with_two_learners_and_resume_on_s3(s3, monkeypatch, tmp_pat
     r = _py("plcql_ray.data", "validate", ds)
     assert r.returncode == 0 and "OK (" in r.stdout, r.stderr[-2000:]
     # the same location again is refused, as a local directory would be
-    r = _py("plcql_ray.data", "collect", "--task", "mpe/spread", "--quality", "random",
-            "--transitions", "100", "--out", ds, "--quiet")
+    r = _py(
+        "plcql_ray.data",
+        "collect",
+        "--task",
+        "mpe/spread",
+        "--quality",
+        "random",
+        "--transitions",
+        "100",
+        "--out",
+        ds,
+        "--quiet",
+    )
     assert r.returncode == 2 and "exists and is not empty" in r.stderr
 
     out = "s3://plcql/runs/r1"
-    r = _py("plcql_ray.train", "--dataset", ds, "--num-learners", "2", "--num-updates", "20",
-            "--output", out, *SMALL)
+    r = _py(
+        "plcql_ray.train",
+        "--dataset",
+        ds,
+        "--num-learners",
+        "2",
+        "--num-updates",
+        "20",
+        "--output",
+        out,
+        *SMALL,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     assert f"outputs: {out}" in r.stdout
     keys = _keys(s3, "runs/r1/")
-    for k in ("result.json", "metrics.jsonl", "metrics.csv", "curves.png", "run.json",
-              "checkpoints/update_00000020/.complete"):
+    for k in (
+        "result.json",
+        "metrics.jsonl",
+        "metrics.csv",
+        "curves.png",
+        "run.json",
+        "checkpoints/update_00000020/.complete",
+    ):
         assert k in keys, k
     res = json.loads(s3.get_object(Bucket="plcql", Key="runs/r1/result.json")["Body"].read())
     assert res["updates"] == 20 and res["num_learners"] == 2 and res["dataset"] == ds
@@ -129,8 +205,19 @@ def test_build_train_with_two_learners_and_resume_on_s3(s3, monkeypatch, tmp_pat
     import shutil
 
     shutil.rmtree(storage.staging_dir(out))
-    r = _py("plcql_ray.train", "--dataset", ds, "--num-learners", "2", "--num-updates", "30",
-            "--output", out, "--resume", *SMALL)
+    r = _py(
+        "plcql_ray.train",
+        "--dataset",
+        ds,
+        "--num-learners",
+        "2",
+        "--num-updates",
+        "30",
+        "--output",
+        out,
+        "--resume",
+        *SMALL,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     assert "at update 20" in r.stdout
     body = s3.get_object(Bucket="plcql", Key="runs/r1/metrics.jsonl")["Body"].read().decode()
@@ -140,14 +227,32 @@ def test_build_train_with_two_learners_and_resume_on_s3(s3, monkeypatch, tmp_pat
     assert r.returncode == 2 and "exists and is not empty" in r.stderr
 
 
-@pytest.mark.parametrize("args,msg", [
-    (["plcql_ray.train", "--dataset", "s3://nobucket/ds"], "bucket 'nobucket' does not exist"),
-    (["plcql_ray.train", "--dataset", "s3://plcql/no/such/ds"],
-     "s3://plcql/no/such/ds/card.json: no such dataset card"),
-    (["plcql_ray.data", "collect", "--task", "mpe/spread", "--quality", "random",
-      "--transitions", "100", "--out", "s3://nobucket/ds"], "bucket 'nobucket' does not exist"),
-    (["plcql_ray.data", "validate", "s3://plcql/no/such/ds"], "no such dataset card"),
-])
+@pytest.mark.parametrize(
+    "args,msg",
+    [
+        (["plcql_ray.train", "--dataset", "s3://nobucket/ds"], "bucket 'nobucket' does not exist"),
+        (
+            ["plcql_ray.train", "--dataset", "s3://plcql/no/such/ds"],
+            "s3://plcql/no/such/ds/card.json: no such dataset card",
+        ),
+        (
+            [
+                "plcql_ray.data",
+                "collect",
+                "--task",
+                "mpe/spread",
+                "--quality",
+                "random",
+                "--transitions",
+                "100",
+                "--out",
+                "s3://nobucket/ds",
+            ],
+            "bucket 'nobucket' does not exist",
+        ),
+        (["plcql_ray.data", "validate", "s3://plcql/no/such/ds"], "no such dataset card"),
+    ],
+)
 def test_bad_remote_locations_fail_fast_with_one_line(s3, args, msg, capsys):
     # in this process (each entry point's own subprocess start-up is tested elsewhere)
     import importlib
@@ -221,19 +326,29 @@ def test_a_grid_on_s3_checks_its_datasets_rows_once_before_any_trial(s3, tmp_pat
     f.write_text(yaml.safe_dump(spec))
     assert main(["run", str(f), "--output", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("error: s3://plcql/bad/spread-nan/part-00001.parquet: column "
-                          "'reward': NaN or inf at row 3"), err
+    assert err.startswith(
+        "error: s3://plcql/bad/spread-nan/part-00001.parquet: column 'reward': NaN or inf at row 3"
+    ), err
     assert not (tmp_path / "out" / "smoke").exists()
 
 
-@pytest.mark.parametrize("args", [
-    ["plcql_ray.train", "--dataset", "{ds}", "--quiet"],
-    ["plcql_ray.tune", str(ROOT / "tune_configs" / "smoke.yaml"), "--verify", "none"],
-    ["plcql_ray.experiments", "run", str(ROOT / "experiments" / "smoke.yaml"),
-     "--verify", "none"],
-])
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["plcql_ray.train", "--dataset", "{ds}", "--quiet"],
+        ["plcql_ray.tune", str(ROOT / "tune_configs" / "smoke.yaml"), "--verify", "none"],
+        [
+            "plcql_ray.experiments",
+            "run",
+            str(ROOT / "experiments" / "smoke.yaml"),
+            "--verify",
+            "none",
+        ],
+    ],
+)
 def test_results_location_from_the_environment_is_every_commands_default(
-        s3, args, monkeypatch, capsys, synthetic_dataset):
+    s3, args, monkeypatch, capsys, synthetic_dataset
+):
     """$PLCQL_RAY_RESULTS as a URI is where train, tune and experiments write when no
     --output is given: a missing bucket there is refused before anything runs."""
     import importlib
@@ -243,11 +358,13 @@ def test_results_location_from_the_environment_is_every_commands_default(
     monkeypatch.setenv("PLCQL_RAY_RESULTS", "s3://nobucket/results")
     module = {"plcql_ray.experiments": "plcql_ray.experiments.__main__"}.get(args[0], args[0])
     if args[0] == "plcql_ray.tune":  # no dataset build: the smoke sweep's task as a file
-        monkeypatch.setattr("plcql_ray.tune.task_dataset",
-                            lambda sweep, entry: str(synthetic_dataset[0]))
+        monkeypatch.setattr(
+            "plcql_ray.tune.task_dataset", lambda sweep, entry: str(synthetic_dataset[0])
+        )
     if args[0] == "plcql_ray.experiments":
-        monkeypatch.setattr("plcql_ray.data.cache.ensure_dataset",
-                            lambda *a, **k: synthetic_dataset[0])
+        monkeypatch.setattr(
+            "plcql_ray.data.cache.ensure_dataset", lambda *a, **k: synthetic_dataset[0]
+        )
     argv = [a.replace("{ds}", str(synthetic_dataset[0])) for a in args[1:]]
     rc = importlib.import_module(module).main(argv)
     err = capsys.readouterr().err.strip()

@@ -12,11 +12,18 @@ from plcql_ray.tracking import Tracking, flatten, numeric
 from tests.tracked import mlflow_runs, wandb_offline_runs
 
 
-@pytest.mark.parametrize("value, backends", [
-    (None, ()), ("", ()), ([], ()), ("mlflow", ("mlflow",)),
-    ("mlflow, wandb", ("mlflow", "wandb")), (["wandb", "wandb"], ("wandb",)),
-    ({"backends": ["mlflow"], "project": "p"}, ("mlflow",)),
-])
+@pytest.mark.parametrize(
+    "value, backends",
+    [
+        (None, ()),
+        ("", ()),
+        ([], ()),
+        ("mlflow", ("mlflow",)),
+        ("mlflow, wandb", ("mlflow", "wandb")),
+        (["wandb", "wandb"], ("wandb",)),
+        ({"backends": ["mlflow"], "project": "p"}, ("mlflow",)),
+    ],
+)
 def test_of_reads_names_lists_and_mappings(value, backends):
     t = Tracking.of(value)
     assert t.backends == backends
@@ -43,8 +50,9 @@ def test_command_line_replaces_the_files_values():
 
 def test_missing_package_is_named_with_its_extra(monkeypatch):
     real = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec",
-                        lambda name, *a: None if name == "wandb" else real(name, *a))
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a)
+    )
     Tracking.of("mlflow").check()
     with pytest.raises(ConfigError, match=r"pip install 'plcql_ray\[wandb\]'"):
         Tracking.of("mlflow,wandb").check()
@@ -53,8 +61,7 @@ def test_missing_package_is_named_with_its_extra(monkeypatch):
 def test_flatten_and_numeric_keep_only_finite_numbers():
     cfg = flatten({"a": {"b": 1, "c": {"d": "x"}}, "e": [1, 2]})
     assert cfg == {"a.b": 1, "a.c.d": "x", "e": [1, 2]}
-    row = {"update": 3, "loss": {"q": 0.5, "pi": float("nan")}, "ok": True, "name": "s",
-           "k": [1.0]}
+    row = {"update": 3, "loss": {"q": 0.5, "pi": float("nan")}, "ok": True, "name": "s", "k": [1.0]}
     assert numeric(row) == {"update": 3.0, "loss/q": 0.5}
 
 

@@ -35,11 +35,20 @@ def test_sweep_files_load(name):
     assert sweep.tasks and sweep.num_samples >= 4
 
 
-@pytest.mark.parametrize("name", ["mpe_spread.yaml", "mpe_tag.yaml", "mpe_world.yaml",
-                                  "mamujoco_halfcheetah_2x3.yaml",
-                                  "mamujoco_halfcheetah_6x1.yaml", "smax_2s3z.yaml",
-                                  "smax_3s_vs_5z.yaml", "smax_5m_vs_6m.yaml",
-                                  "smax_6h_vs_8z.yaml"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "mpe_spread.yaml",
+        "mpe_tag.yaml",
+        "mpe_world.yaml",
+        "mamujoco_halfcheetah_2x3.yaml",
+        "mamujoco_halfcheetah_6x1.yaml",
+        "smax_2s3z.yaml",
+        "smax_3s_vs_5z.yaml",
+        "smax_5m_vs_6m.yaml",
+        "smax_6h_vs_8z.yaml",
+    ],
+)
 def test_task_files_hold_valid_fields(name):
     doc = yaml.safe_load((CONFIGS / name).read_text())
     from plcql_ray.train import RUN_KEYS
@@ -59,16 +68,30 @@ def test_task_file_is_accepted_by_train():
     CoreConfig.from_dict(s["training"]).validate(3)
 
 
-@pytest.mark.parametrize("doc,msg", [
-    ({"tasks": []}, "'tasks' must list at least one task"),
-    ({"tasks": [{"task": "mpe/spread", "quality": "random"}],
-      "search": {"alpha": {"type": "loguniform", "low": 0, "high": 1}}},
-     "loguniform needs low > 0"),
-    ({"tasks": [{"task": "mpe/spread", "quality": "random"}],
-      "search": {"alfa": {"type": "uniform", "low": 0, "high": 1}}},
-     r"search: unknown field\(s\) 'alfa' \(did you mean 'alpha'\?\)"),
-    ({"tasks": [{"task": "mpe/spread", "quality": "random"}], "trail": {}}, r"unknown key\(s\)"),
-])
+@pytest.mark.parametrize(
+    "doc,msg",
+    [
+        ({"tasks": []}, "'tasks' must list at least one task"),
+        (
+            {
+                "tasks": [{"task": "mpe/spread", "quality": "random"}],
+                "search": {"alpha": {"type": "loguniform", "low": 0, "high": 1}},
+            },
+            "loguniform needs low > 0",
+        ),
+        (
+            {
+                "tasks": [{"task": "mpe/spread", "quality": "random"}],
+                "search": {"alfa": {"type": "uniform", "low": 0, "high": 1}},
+            },
+            r"search: unknown field\(s\) 'alfa' \(did you mean 'alpha'\?\)",
+        ),
+        (
+            {"tasks": [{"task": "mpe/spread", "quality": "random"}], "trail": {}},
+            r"unknown key\(s\)",
+        ),
+    ],
+)
 def test_bad_sweep_files_fail_clearly(tmp_path, doc, msg):
     from plcql_ray.core.config import ConfigError
 
@@ -99,13 +122,17 @@ def test_plcql_config_training_takes_every_core_field_and_rejects_others():
     from plcql_ray.algorithm import PLCQLConfig
     from plcql_ray.core.config import ConfigError, field_docs
 
-    values = {f.name: getattr(CoreConfig(alpha=0.5, implementation="plain"), f.name)
-              for f in fields(CoreConfig)}
-    cfg = PLCQLConfig().training(**values, train_batch_size_per_learner=32,
-                                 updates_per_iteration=7)
+    values = {
+        f.name: getattr(CoreConfig(alpha=0.5, implementation="plain"), f.name)
+        for f in fields(CoreConfig)
+    }
+    cfg = PLCQLConfig().training(**values, train_batch_size_per_learner=32, updates_per_iteration=7)
     assert cfg.core_config().alpha == 0.5 and cfg.core_config().implementation == "plain"
     assert cfg.train_batch_size_per_learner == 32 and cfg.updates_per_iteration == 7
     assert all(f"    {name} (" in PLCQLConfig.training.__doc__ for name in field_docs())
-    with pytest.raises(ConfigError, match=r"PLCQLConfig.training: unknown field\(s\) "
-                                          r"'temprature' \(did you mean 'temperature'\?\)"):
+    with pytest.raises(
+        ConfigError,
+        match=r"PLCQLConfig.training: unknown field\(s\) "
+        r"'temprature' \(did you mean 'temperature'\?\)",
+    ):
         PLCQLConfig().training(temprature=2.0)

@@ -19,8 +19,15 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SCRIPTS = ("plcql-train", "plcql-tune", "plcql-experiments", "plcql-data", "plcql-bench",
-           "plcql-evaluate", "plcql-export")
+SCRIPTS = (
+    "plcql-train",
+    "plcql-tune",
+    "plcql-experiments",
+    "plcql-data",
+    "plcql-bench",
+    "plcql-evaluate",
+    "plcql-export",
+)
 
 
 def _uv() -> str | None:
@@ -32,8 +39,11 @@ def _uv() -> str | None:
 def wheel(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("wheel")
     uv = _uv()
-    cmd = ([uv, "build", "--wheel", "-q", "-o", str(out), str(ROOT)] if uv else
-           [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(out), str(ROOT)])
+    cmd = (
+        [uv, "build", "--wheel", "-q", "-o", str(out), str(ROOT)]
+        if uv
+        else [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(out), str(ROOT)]
+    )
     subprocess.run(cmd, check=True, cwd=out, timeout=600)
     [whl] = out.glob("plcql_ray-*.whl")
     return whl
@@ -44,13 +54,20 @@ def venv(wheel, tmp_path_factory) -> Path:
     env_dir = tmp_path_factory.mktemp("venv") / "env"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(env_dir)], check=True)
     py = env_dir / "bin" / "python"
-    site = subprocess.run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()"
-                           "['purelib'])"], check=True, capture_output=True, text=True)
+    site = subprocess.run(
+        [str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
     deps = {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}
     (Path(site.stdout.strip()) / "_deps.pth").write_text("\n".join(sorted(deps)) + "\n")
     uv = _uv()
-    cmd = ([uv, "pip", "install", "-q", "--python", str(py), "--no-deps", str(wheel)] if uv
-           else [str(py), "-m", "pip", "install", "-q", "--no-deps", str(wheel)])
+    cmd = (
+        [uv, "pip", "install", "-q", "--python", str(py), "--no-deps", str(wheel)]
+        if uv
+        else [str(py), "-m", "pip", "install", "-q", "--no-deps", str(wheel)]
+    )
     subprocess.run(cmd, check=True, timeout=300)
     return env_dir
 
@@ -71,8 +88,9 @@ def _start(venv: Path, cwd: Path, *cmd: str) -> subprocess.Popen:
     env["PATH"] = f"{venv / 'bin'}{os.pathsep}{env.get('PATH', '')}"
     env["PLCQL_RAY_RESULTS"] = str(cwd / "results")
     exe = str(venv / "bin" / cmd[0])
-    return subprocess.Popen([exe, *cmd[1:]], cwd=cwd, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [exe, *cmd[1:]], cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
 
 
 def _done(p: subprocess.Popen) -> tuple[int, str, str]:
@@ -82,8 +100,14 @@ def _done(p: subprocess.Popen) -> tuple[int, str, str]:
 
 def test_installed_wheel_runs_outside_the_checkout(venv, tmp_path):
     # started together (each is mostly imports), read in turn
-    where = _start(venv, tmp_path, "python", "-c", "import plcql_ray.experiments.spec as s; "
-                   "print(s.__file__); print(s.find_experiment('paper/ablation_spread'))")
+    where = _start(
+        venv,
+        tmp_path,
+        "python",
+        "-c",
+        "import plcql_ray.experiments.spec as s; "
+        "print(s.__file__); print(s.find_experiment('paper/ablation_spread'))",
+    )
     helps = {s: _start(venv, tmp_path, s, "--help") for s in SCRIPTS}
     dry = _start(venv, tmp_path, "plcql-train", "--dry-run")
     sweep = _start(venv, tmp_path, "plcql-tune", "smoke", "--dry-run")
@@ -110,8 +134,7 @@ def test_installed_wheel_runs_outside_the_checkout(venv, tmp_path):
     assert rc == 2, err
     assert "no such experiment file; by name:" in err and "paper/ablation_spread" in err
 
-    rc, out, err = _done(_start(venv, tmp_path, "plcql-experiments", "run", "smoke",
-                                "--plan"))
+    rc, out, err = _done(_start(venv, tmp_path, "plcql-experiments", "run", "smoke", "--plan"))
     assert rc == 0, err[-3000:]
     assert "_files/experiments/smoke.yaml" in out and "total" in out
 

@@ -18,12 +18,20 @@ def mlflow_runs(uri: str, project: str = "plcql_ray") -> list[dict]:
     out = []
     for r in c.search_runs([exp.experiment_id]):
         rid = r.info.run_id
-        out.append({
-            "id": rid, "name": r.info.run_name, "status": r.info.status,
-            "params": r.data.params, "tags": r.data.tags,
-            "metrics": {k: {m.step: m.value for m in c.get_metric_history(rid, k)}
-                        for k in r.data.metrics},
-            "artifacts": _artifacts(c, rid)})
+        out.append(
+            {
+                "id": rid,
+                "name": r.info.run_name,
+                "status": r.info.status,
+                "params": r.data.params,
+                "tags": r.data.tags,
+                "metrics": {
+                    k: {m.step: m.value for m in c.get_metric_history(rid, k)}
+                    for k in r.data.metrics
+                },
+                "artifacts": _artifacts(c, rid),
+            }
+        )
     return out
 
 
@@ -46,11 +54,11 @@ def _records(path: Path):
         if left < 7:
             pos += left
             continue
-        _crc, length, kind = struct.unpack("<IHB", data[pos:pos + 7])
+        _crc, length, kind = struct.unpack("<IHB", data[pos : pos + 7])
         if kind == 0 and length == 0:
             pos += left
             continue
-        chunk = data[pos + 7:pos + 7 + length]
+        chunk = data[pos + 7 : pos + 7 + length]
         pos += 7 + length
         if kind == 1:
             yield chunk
@@ -84,8 +92,12 @@ def wandb_offline_runs(wandb_dir: Path) -> list[dict]:
                     for item in r.config.update:
                         info["config"][item.key] = json.loads(item.value_json)
                 elif kind == "history":
-                    info["history"].append({(i.key or "/".join(i.nested_key)):
-                                            json.loads(i.value_json) for i in r.history.item})
+                    info["history"].append(
+                        {
+                            (i.key or "/".join(i.nested_key)): json.loads(i.value_json)
+                            for i in r.history.item
+                        }
+                    )
                 elif kind == "files":
                     info["files"] += [x.path for x in r.files.files]
                 elif kind == "exit":

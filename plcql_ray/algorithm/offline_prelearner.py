@@ -44,9 +44,12 @@ class PLCQLOfflineData(OfflineData):
             raise bad from e
         self.data = data.map_batches(
             prelearn_batch,
-            fn_kwargs={"discrete": self.card.discrete,
-                       "state_source": config.core_config().state_source or "env",
-                       "bounds": Bounds.from_card(self.card), "dataset": str(self.path)},
+            fn_kwargs={
+                "discrete": self.card.discrete,
+                "state_source": config.core_config().state_source or "env",
+                "bounds": Bounds.from_card(self.card),
+                "dataset": str(self.path),
+            },
             batch_format="numpy",
             num_cpus=config.data_num_cpus,
         )

@@ -92,8 +92,9 @@ class PLCQLConfig(AlgorithmConfig):
             self.updates_per_iteration = updates_per_iteration
         return self
 
-    def dataset(self, path: str, *, task: str | None = None,
-                data_num_cpus: float | None = None) -> PLCQLConfig:
+    def dataset(
+        self, path: str, *, task: str | None = None, data_num_cpus: float | None = None
+    ) -> PLCQLConfig:
         """Train on the joint-transition dataset at ``path`` (local directory or URI)."""
         from plcql_ray.algorithm.offline_prelearner import PLCQLOfflineData
 
@@ -106,16 +107,26 @@ class PLCQLConfig(AlgorithmConfig):
         self.offline_data_class = PLCQLOfflineData
         return self
 
-    def evaluation_plcql(self, *, interval: int | None = None, episodes: int | None = None,
-                         workers: int | None = None, num_cpus: float | None = None,
-                         seed: int | None = None) -> PLCQLConfig:
+    def evaluation_plcql(
+        self,
+        *,
+        interval: int | None = None,
+        episodes: int | None = None,
+        workers: int | None = None,
+        num_cpus: float | None = None,
+        seed: int | None = None,
+    ) -> PLCQLConfig:
         """Evaluation of the decentralised actors in the task's real environment.
 
         ``seed``: the evaluation episodes' seeds start there (default: the training seed),
         so runs that share it are scored on the same episodes."""
-        for name, v in (("eval_interval", interval), ("eval_episodes", episodes),
-                        ("eval_workers", workers), ("eval_num_cpus", num_cpus),
-                        ("eval_seed", seed)):
+        for name, v in (
+            ("eval_interval", interval),
+            ("eval_episodes", episodes),
+            ("eval_workers", workers),
+            ("eval_num_cpus", num_cpus),
+            ("eval_seed", seed),
+        ):
             if v is not None:
                 setattr(self, name, v)
         return self
@@ -158,8 +169,11 @@ class PLCQLConfig(AlgorithmConfig):
         if spec.discrete:
             act = gym.spaces.MultiDiscrete(list(spec.num_actions))
         else:
-            act = gym.spaces.Box(np.asarray(spec.low, np.float32),
-                                 np.asarray(spec.high, np.float32), dtype=np.float32)
+            act = gym.spaces.Box(
+                np.asarray(spec.low, np.float32),
+                np.asarray(spec.high, np.float32),
+                dtype=np.float32,
+            )
         return obs, act
 
     @override(AlgorithmConfig)
@@ -174,7 +188,9 @@ class PLCQLConfig(AlgorithmConfig):
 
         obs, act = self._spaces()
         return RLModuleSpec(
-            module_class=PLCQLTorchRLModule, observation_space=obs, action_space=act,
+            module_class=PLCQLTorchRLModule,
+            observation_space=obs,
+            action_space=act,
             model_config={"spec": asdict(self.agent_spec()), "core": self.core_config().to_dict()},
         )
 
@@ -219,8 +235,9 @@ def _values(results) -> list:
     return out
 
 
-PLCQLConfig.training.__doc__ = inspect.cleandoc(PLCQLConfig.training.__doc__) + "\n" + \
-    field_listing("text", indent="    ")
+PLCQLConfig.training.__doc__ = (
+    inspect.cleandoc(PLCQLConfig.training.__doc__) + "\n" + field_listing("text", indent="    ")
+)
 
 
 class PLCQL(Algorithm):
@@ -246,8 +263,11 @@ class PLCQL(Algorithm):
         from ray.tune.execution.placement_groups import PlacementGroupFactory
 
         pgf = super().default_resource_request(config)
-        cfg = config if isinstance(config, AlgorithmConfig) else \
-            cls.get_default_config().update_from_dict(config)
+        cfg = (
+            config
+            if isinstance(config, AlgorithmConfig)
+            else cls.get_default_config().update_from_dict(config)
+        )
         # one worker plays inline in the algorithm's own process: no bundle of its own
         extra = [{"CPU": cfg.eval_num_cpus}] * cfg.eval_workers if cfg.eval_workers > 1 else []
         return PlacementGroupFactory(bundles=pgf.bundles + extra, strategy=pgf.strategy)
@@ -262,12 +282,16 @@ class PLCQL(Algorithm):
         splits = self.offline_data.splits(max(1, self.config.num_learners))
         # "batch" normalises the critic per call, but the actors, the PAR policy and the
         # critic in eval mode use the dataset's statistics
-        keys = self.offline_data.stats_keys if self.config.input_norm in ("dataset", "batch") \
-            else ()
+        keys = (
+            self.offline_data.stats_keys if self.config.input_norm in ("dataset", "batch") else ()
+        )
         # one pass over the data: each learner loads its split and sums its rows' moments
         try:
-            loaded = _values(self.learner_group.foreach_learner(
-                lambda learner, splits=splits, keys=keys: learner.load_data(splits, keys)))
+            loaded = _values(
+                self.learner_group.foreach_learner(
+                    lambda learner, splits=splits, keys=keys: learner.load_data(splits, keys)
+                )
+            )
         except Exception as e:  # a bad row or an unreadable shard: the dataset's fault
             from plcql_ray.data.verify import read_failure
 
@@ -284,13 +308,19 @@ class PLCQL(Algorithm):
             sums = [s for _, s in loaded]
 
             stats = moments_from_sums(sums)
-            _values(self.learner_group.foreach_learner(
-                lambda learner, stats=stats: learner.set_input_stats(stats)))
+            _values(
+                self.learner_group.foreach_learner(
+                    lambda learner, stats=stats: learner.set_input_stats(stats)
+                )
+            )
             self.input_stats = stats
         import ray
 
-        self.learner_nodes = _values(self.learner_group.foreach_learner(
-            lambda learner: ray.get_runtime_context().get_node_id()))
+        self.learner_nodes = _values(
+            self.learner_group.foreach_learner(
+                lambda learner: ray.get_runtime_context().get_node_id()
+            )
+        )
 
     @override(Algorithm)
     def training_step(self) -> None:
@@ -301,7 +331,8 @@ class PLCQL(Algorithm):
         self._eval_fresh = False
         B = self.config.train_batch_size_per_learner
         results = self.learner_group.foreach_learner(
-            lambda learner, n=n, B=B: learner.run_updates(n, B))
+            lambda learner, n=n, B=B: learner.run_updates(n, B)
+        )
         self.metrics.aggregate(_values(results), key=LEARNER_RESULTS)
         every = self.config.eval_interval
         if every and (self.iteration + 1) % every == 0:
@@ -326,22 +357,29 @@ class PLCQL(Algorithm):
     def speed_settings(self) -> dict[str, Any]:
         """The penalty's resolved precision and compile setting, why, and the measured times
         (``plcql_ray.core.speed.SpeedChoice``, from the first learner; all learners agree)."""
-        return _values(self.learner_group.foreach_learner(
-            lambda learner: learner.speed_choice()))[0]
+        return _values(self.learner_group.foreach_learner(lambda learner: learner.speed_choice()))[
+            0
+        ]
 
     def actor_state(self) -> dict[str, Any]:
-        return _values(self.learner_group.foreach_learner(
-            lambda learner: learner.actor_state()))[0]
+        return _values(self.learner_group.foreach_learner(lambda learner: learner.actor_state()))[0]
 
     def evaluate_actors(self, episodes: int | None = None):
         """Run the decentralised actors in the real environment; logs and returns the result."""
         from plcql_ray.evaluation import evaluate
 
         cfg = self.config
-        res = evaluate(cfg.dataset_card.task, cfg.agent_spec(), cfg.core_config(),
-                       self.actor_state(), episodes or cfg.eval_episodes, cfg.eval_workers,
-                       seed=self.eval_seed(self.iteration + 1),
-                       card=cfg.dataset_card, num_cpus_per_worker=cfg.eval_num_cpus)
+        res = evaluate(
+            cfg.dataset_card.task,
+            cfg.agent_spec(),
+            cfg.core_config(),
+            self.actor_state(),
+            episodes or cfg.eval_episodes,
+            cfg.eval_workers,
+            seed=self.eval_seed(self.iteration + 1),
+            card=cfg.dataset_card,
+            num_cpus_per_worker=cfg.eval_num_cpus,
+        )
         self._last_eval = res
         self._last_eval_iteration = self.iteration + 1
         self._eval_fresh = True
@@ -353,8 +391,9 @@ class PLCQL(Algorithm):
         seed (default the training seed) plus a step per iteration, the same for every
         variant and seed of a grid that shares ``eval_seed``."""
         cfg = self.config
-        return int(cfg.eval_seed if cfg.eval_seed is not None else cfg.seed or 0) \
-            + 100_003 * iteration
+        return (
+            int(cfg.eval_seed if cfg.eval_seed is not None else cfg.seed or 0) + 100_003 * iteration
+        )
 
     @override(Checkpointable)
     def save_to_path(self, path=None, *, state=None, filesystem=None, use_msgpack=False):
@@ -363,8 +402,9 @@ class PLCQL(Algorithm):
         settings, the reference returns, this checkpoint's evaluation)."""
         import json
 
-        path = super().save_to_path(path, state=state, filesystem=filesystem,
-                                    use_msgpack=use_msgpack)
+        path = super().save_to_path(
+            path, state=state, filesystem=filesystem, use_msgpack=use_msgpack
+        )
         from plcql_ray.policy import POLICY_FILE, policy_record
 
         text = json.dumps(policy_record(self), indent=1, default=float) + "\n"
@@ -411,8 +451,11 @@ def _ensure_ray(cfg: PLCQLConfig) -> None:
 
     cpl = cfg.num_cpus_per_learner  # RLlib's "auto": one CPU, none beside a GPU
     cpl = (0.0 if cfg.num_gpus_per_learner else 1.0) if cpl == "auto" else float(cpl)
-    s = {"num_learners": cfg.num_learners, "num_cpus_per_learner": cpl,
-         "num_gpus_per_learner": cfg.num_gpus_per_learner}
+    s = {
+        "num_learners": cfg.num_learners,
+        "num_cpus_per_learner": cpl,
+        "num_gpus_per_learner": cfg.num_gpus_per_learner,
+    }
     if not ray.is_initialized():
         ray_setup.connect(local_cpus=math.ceil(cfg.num_learners * cpl) + cfg.eval_workers + 2)
     elif ray.get_runtime_context().get_actor_id() is not None:

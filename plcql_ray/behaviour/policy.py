@@ -35,8 +35,11 @@ class TeamPolicy:
     def _forward(self, obs: np.ndarray) -> np.ndarray:
         """(n, O) -> (n, out), or a batch (B, n, O) -> (B, n, out)."""
         batched = obs.ndim == 3
-        x = (obs.astype(np.float32).transpose(1, 0, 2) if batched  # (n, B, O)
-             else obs.astype(np.float32)[:, None, :])  # (n, 1, O)
+        x = (
+            obs.astype(np.float32).transpose(1, 0, 2)
+            if batched  # (n, B, O)
+            else obs.astype(np.float32)[:, None, :]
+        )  # (n, 1, O)
         for j, (w, b) in enumerate(zip(self.weights, self.biases)):
             if j:
                 x = np.maximum(x, 0.0)
@@ -48,8 +51,9 @@ class TeamPolicy:
         out = self._forward(obs)
         if self.kind == "continuous":  # (single observations only)
             mask = (self.high > self.low).astype(np.float32)
-            return ((self.low + 0.5 * (np.tanh(out) + 1.0) * (self.high - self.low)) * mask
-                    ).astype(np.float32)
+            return ((self.low + 0.5 * (np.tanh(out) + 1.0) * (self.high - self.low)) * mask).astype(
+                np.float32
+            )
         return np.argmax(self._masked(out, legal), axis=-1).astype(np.int64)
 
     def _masked(self, logits: np.ndarray, legal: np.ndarray | None) -> np.ndarray:
@@ -57,8 +61,13 @@ class TeamPolicy:
         ok = ok | ~ok.any(axis=-1, keepdims=True)
         return np.where(ok, logits, -np.inf)
 
-    def act(self, obs: np.ndarray, legal: np.ndarray | None, rng: np.random.Generator,
-            noise: float | None = None) -> np.ndarray:
+    def act(
+        self,
+        obs: np.ndarray,
+        legal: np.ndarray | None,
+        rng: np.random.Generator,
+        noise: float | None = None,
+    ) -> np.ndarray:
         """Exploratory action (the behaviour that generates data)."""
         noise = self.noise if noise is None else noise
         if self.kind == "continuous":
@@ -71,11 +80,13 @@ class TeamPolicy:
         p = np.exp(z)
         p /= p.sum(axis=-1, keepdims=True)
         u = rng.random((*p.shape[:-1], 1))
-        return np.minimum((np.cumsum(p, axis=-1) < u).sum(axis=-1),
-                          p.shape[-1] - 1).astype(np.int64)
+        return np.minimum((np.cumsum(p, axis=-1) < u).sum(axis=-1), p.shape[-1] - 1).astype(
+            np.int64
+        )
 
-    def act_batch(self, obs: np.ndarray, legal: np.ndarray | None,
-                  rng: np.random.Generator) -> np.ndarray:
+    def act_batch(
+        self, obs: np.ndarray, legal: np.ndarray | None, rng: np.random.Generator
+    ) -> np.ndarray:
         """Discrete actions of a batch of teams: obs (B, n, O), legal (B, n, K) -> (B, n),
         the same draws as ``act`` would make team by team."""
         if self.kind != "discrete":
@@ -91,8 +102,9 @@ class TeamPolicy:
         return out
 
     @classmethod
-    def from_arrays(cls, arrays, prefix: str, kind: str, low=None, high=None, valid=None,
-                    noise: float = 0.1) -> TeamPolicy:
+    def from_arrays(
+        cls, arrays, prefix: str, kind: str, low=None, high=None, valid=None, noise: float = 0.1
+    ) -> TeamPolicy:
         ws, bs, j = [], [], 0
         while f"{prefix}/layer{j}.weight" in arrays:
             ws.append(np.asarray(arrays[f"{prefix}/layer{j}.weight"], np.float32))

@@ -83,8 +83,7 @@ SETTINGS: dict[str, PPOSettings] = {
 def _sample(logits: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     """Categorical samples of masked logits (B, n, K) -> (B, n)."""
     p = torch.softmax(logits, dim=-1)
-    return torch.multinomial(p.reshape(-1, p.shape[-1]), 1, generator=gen).reshape(
-        p.shape[:-1])
+    return torch.multinomial(p.reshape(-1, p.shape[-1]), 1, generator=gen).reshape(p.shape[:-1])
 
 
 class PPOTrainer:
@@ -92,21 +91,25 @@ class PPOTrainer:
 
     def __init__(self, task, settings: PPOSettings, progress: bool = True):
         if not hasattr(task, "make_vec_env"):
-            raise ValueError(f"task {task.spec.task_id} has no vectorised environment; "
-                             "PPO behaviour training needs one")
+            raise ValueError(
+                f"task {task.spec.task_id} has no vectorised environment; "
+                "PPO behaviour training needs one"
+            )
         self.task, self.st, self.progress = task, settings, progress
         torch.set_num_threads(settings.threads)
         torch.manual_seed(settings.seed)
         self.gen = torch.Generator().manual_seed(settings.seed)
         spec = task.spec
-        self.spec = AgentSpec.discrete_agents(spec.n_agents, spec.state_size,
-                                              max(spec.obs_sizes), max(spec.num_actions))
+        self.spec = AgentSpec.discrete_agents(
+            spec.n_agents, spec.state_size, max(spec.obs_sizes), max(spec.num_actions)
+        )
         self.actors = DiscreteActors(self.spec, settings.actor_hidden, settings.share_actor)
         self.valid = self.actors.valid.numpy()  # (n, K): each agent's own actions
         self.critic = MLP(spec.state_size, settings.critic_hidden, 1)
         self._eval_env = None
-        self.opt = torch.optim.Adam([*self.actors.parameters(), *self.critic.parameters()],
-                                    lr=settings.lr, eps=1e-5)
+        self.opt = torch.optim.Adam(
+            [*self.actors.parameters(), *self.critic.parameters()], lr=settings.lr, eps=1e-5
+        )
 
     def policy(self) -> TeamPolicy:
         ws, bs = per_agent_weights(self.actors.net)
@@ -129,7 +132,7 @@ class PPOTrainer:
         for _ in range(st.epochs):
             perm = torch.randperm(N, generator=self.gen)
             for j in range(0, N, mb):
-                i = perm[j: j + mb]
+                i = perm[j : j + mb]
                 logits = self.actors(buf["obs"][i], buf["avail"][i])  # (b, n, K)
                 logp_all = F.log_softmax(logits, dim=-1)
                 logp = logp_all.gather(-1, buf["act"][i].unsqueeze(-1)).squeeze(-1)
@@ -144,7 +147,8 @@ class PPOTrainer:
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(
-                    [*self.actors.parameters(), *self.critic.parameters()], st.max_grad_norm)
+                    [*self.actors.parameters(), *self.critic.parameters()], st.max_grad_norm
+                )
                 self.opt.step()
                 stats.append((float(v_loss.detach()), float(ent.detach().mean())))
         v, e = np.mean(stats, axis=0)
@@ -153,7 +157,6 @@ class PPOTrainer:
     def run(self):
         """The learners' phase as a ``PhaseResult`` (no fixed opponents on SMAX)."""
         from tqdm.auto import tqdm
-
 
         st = self.st
         B, T = st.num_envs, st.rollout_steps
@@ -165,8 +168,13 @@ class PPOTrainer:
         snaps, curve, win_curve = [], [], []
         t0 = time.perf_counter()
         ep_ret, recent_ret, recent_win = np.zeros(B), [], []
-        bar = tqdm(total=iters * B * T, desc=f"{self.task.spec.task_id} ppo", unit="step",
-                   disable=not self.progress, mininterval=2.0)
+        bar = tqdm(
+            total=iters * B * T,
+            desc=f"{self.task.spec.task_id} ppo",
+            unit="step",
+            disable=not self.progress,
+            mininterval=2.0,
+        )
 
         def snapshot(step: int) -> None:
             pol = self.policy()
@@ -182,8 +190,7 @@ class PPOTrainer:
             keys = ("obs", "avail", "state", "act", "logp", "rew", "done", "val")
             roll = {k: [] for k in keys}
             for _ in range(T):
-                ot, avt, stt = (torch.from_numpy(o), torch.from_numpy(av),
-                                torch.from_numpy(s))
+                ot, avt, stt = (torch.from_numpy(o), torch.from_numpy(av), torch.from_numpy(s))
                 with torch.no_grad():
                     logits = self.actors(ot, avt)
                     a = _sample(logits, self.gen)
@@ -191,10 +198,16 @@ class PPOTrainer:
                     val = self.critic(stt).squeeze(-1)
                 o, s, av, r, term, trunc, won = vec.step(a.numpy())
                 done = term | trunc
-                for k, x in (("obs", ot), ("avail", avt), ("state", stt), ("act", a),
-                             ("logp", logp), ("rew", torch.from_numpy(r)),
-                             ("done", torch.from_numpy(done.astype(np.float32))),
-                             ("val", val)):
+                for k, x in (
+                    ("obs", ot),
+                    ("avail", avt),
+                    ("state", stt),
+                    ("act", a),
+                    ("logp", logp),
+                    ("rew", torch.from_numpy(r)),
+                    ("done", torch.from_numpy(done.astype(np.float32))),
+                    ("val", val),
+                ):
                     roll[k].append(x)
                 ep_ret += r
                 for i in np.flatnonzero(done):
@@ -213,15 +226,20 @@ class PPOTrainer:
                 adv[t] = gae
             ret = adv + val
             adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-            flat = {k: torch.stack(roll[k]).flatten(0, 1)
-                    for k in ("obs", "avail", "state", "act", "logp")}
+            flat = {
+                k: torch.stack(roll[k]).flatten(0, 1)
+                for k in ("obs", "avail", "state", "act", "logp")
+            }
             flat.update(adv=adv.flatten(), ret=ret.flatten())
             self._update(flat)
             bar.update(B * T)
             if recent_win:
-                bar.set_postfix(train_win=f"{np.mean(recent_win[-200:]):.2f}",
-                                ret=f"{np.mean(recent_ret[-200:]):.3f}")
+                bar.set_postfix(
+                    train_win=f"{np.mean(recent_win[-200:]):.2f}",
+                    ret=f"{np.mean(recent_ret[-200:]):.3f}",
+                )
         bar.close()
         snapshot(iters * B * T)
-        return PhaseResult(snaps, 0, iters * B * T, curve, wall_s=time.perf_counter() - t0,
-                           win_curve=win_curve)
+        return PhaseResult(
+            snaps, 0, iters * B * T, curve, wall_s=time.perf_counter() - t0, win_curve=win_curve
+        )

@@ -31,9 +31,14 @@ def vectorised(task) -> bool:
     return hasattr(task, "make_vec_env") and not task.opponent_ids
 
 
-def rollout_outcomes(task, policy: TeamPolicy | None, episodes: int, seed: int,
-                     opponent: TeamPolicy | None = None, deterministic: bool = False
-                     ) -> tuple[np.ndarray, np.ndarray | None]:
+def rollout_outcomes(
+    task,
+    policy: TeamPolicy | None,
+    episodes: int,
+    seed: int,
+    opponent: TeamPolicy | None = None,
+    deterministic: bool = False,
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Team return of each of ``episodes`` episodes, and each one's win flag where the
     task reports one (SMAX), else None. ``policy=None``: uniform random.
 
@@ -45,6 +50,7 @@ def rollout_outcomes(task, policy: TeamPolicy | None, episodes: int, seed: int,
     if policy is None:
         act = random_policy_batch(task) if vectorised(task) else random_policy(task)
     elif deterministic:
+
         def act(o, legal, rng):
             return policy.mean_action(o, legal)
     else:
@@ -60,15 +66,21 @@ def rollout_outcomes(task, policy: TeamPolicy | None, episodes: int, seed: int,
         tenv.close()
 
 
-def rollout_returns(task, policy: TeamPolicy, episodes: int, seed: int,
-                    opponent: TeamPolicy | None = None, deterministic: bool = False
-                    ) -> np.ndarray:
+def rollout_returns(
+    task,
+    policy: TeamPolicy,
+    episodes: int,
+    seed: int,
+    opponent: TeamPolicy | None = None,
+    deterministic: bool = False,
+) -> np.ndarray:
     """Team return of each of ``episodes`` episodes (see ``rollout_outcomes``)."""
     return rollout_outcomes(task, policy, episodes, seed, opponent, deterministic)[0]
 
 
-def random_returns(task, episodes: int, seed: int, opponent: TeamPolicy | None = None
-                   ) -> np.ndarray:
+def random_returns(
+    task, episodes: int, seed: int, opponent: TeamPolicy | None = None
+) -> np.ndarray:
     """Episode returns of the uniform-random policy (the 'random' reference), against
     ``opponent`` (default: the task's shipped fixed agents, where it has any)."""
     return rollout_outcomes(task, None, episodes, seed, opponent)[0]

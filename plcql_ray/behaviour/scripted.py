@@ -69,8 +69,10 @@ def spread_n_agents(task) -> int:
     """The spread task's agent count, or a clear error for any other task."""
     m = re.fullmatch(r"mpe/spread(?:-omar)?(?:-n(\d+))?", task.spec.task_id)
     if not m:
-        raise ConfigError(f"the scripted behaviour is for mpe/spread[-omar][-nN] (continuous), "
-                          f"not {task.spec.task_id!r}")
+        raise ConfigError(
+            f"the scripted behaviour is for mpe/spread[-omar][-nN] (continuous), "
+            f"not {task.spec.task_id!r}"
+        )
     return int(m[1]) if m[1] else 3
 
 
@@ -85,9 +87,11 @@ def spread_controller(task, gain: float, st: ScriptedSettings) -> TeamPolicy:
     spec = task.spec
     O, A = max(spec.obs_sizes), max(spec.action_sizes)
     if _LANDMARKS + 2 * n > O or A not in (2, 5):
-        raise ConfigError(f"{spec.task_id}: expected mpe2 spread's observation layout "
-                          f"(at least {_LANDMARKS + 2 * n} entries) and 5 action components "
-                          f"or a 2-D force, got {O} entries and {A} components")
+        raise ConfigError(
+            f"{spec.task_id}: expected mpe2 spread's observation layout "
+            f"(at least {_LANDMARKS + 2 * n} entries) and 5 action components "
+            f"or a 2-D force, got {O} entries and {A} components"
+        )
     W = np.zeros((n, O, A), np.float32)
     B = np.full((n, 1, A), -st.bias if A == 5 else 0.0, np.float32)
     for i in range(n):
@@ -101,8 +105,9 @@ def spread_controller(task, gain: float, st: ScriptedSettings) -> TeamPolicy:
     return TeamPolicy("continuous", [W], [B], low, high, noise=st.noise)
 
 
-def scripted_behaviour(task_id: str, out_dir: Path, st: ScriptedSettings | None = None,
-                       log=print) -> Path:
+def scripted_behaviour(
+    task_id: str, out_dir: Path, st: ScriptedSettings | None = None, log=print
+) -> Path:
     """Measure the references, find medium's gain, write the bundle (as ``train_behaviour``
     does for a trained one)."""
     from plcql_ray.envs import get_task
@@ -111,8 +116,9 @@ def scripted_behaviour(task_id: str, out_dir: Path, st: ScriptedSettings | None 
     task = get_task(task_id)
     spread_n_agents(task)
     if task.spec.action_kind != "continuous":
-        raise ConfigError(f"the scripted behaviour needs continuous actions, {task_id!r} "
-                          "has discrete ones")
+        raise ConfigError(
+            f"the scripted behaviour needs continuous actions, {task_id!r} has discrete ones"
+        )
     t0 = time.perf_counter()
 
     def measure(gain: float | None, episodes: int, seed: int) -> float:
@@ -120,12 +126,17 @@ def scripted_behaviour(task_id: str, out_dir: Path, st: ScriptedSettings | None 
         return float(rollout_returns(task, pol, episodes, seed).mean())
 
     spec_random = task.spec.reference_returns.get("random")
-    rand = (float(spec_random) if spec_random is not None
-            else measure(None, st.reference_episodes, st.seed))
+    rand = (
+        float(spec_random)
+        if spec_random is not None
+        else measure(None, st.reference_episodes, st.seed)
+    )
     expert = measure(1.0, st.reference_episodes, st.seed + 1)
     if expert <= rand:
-        raise RuntimeError(f"{task_id}: the controller ({expert:.2f}) is not better than "
-                           f"random ({rand:.2f}); raise kp")
+        raise RuntimeError(
+            f"{task_id}: the controller ({expert:.2f}) is not better than "
+            f"random ({rand:.2f}); raise kp"
+        )
     lo, hi, cands = 0.0, 1.0, []
     for _ in range(st.search_steps):  # normalised return rises with the gain
         g = 0.5 * (lo + hi)
@@ -136,8 +147,10 @@ def scripted_behaviour(task_id: str, out_dir: Path, st: ScriptedSettings | None 
     g_med = best["gain"]
     medium = measure(g_med, st.reference_episodes // 2, st.seed + 3)
 
-    arrays = {**spread_controller(task, 1.0, st).to_arrays("expert"),
-              **spread_controller(task, g_med, st).to_arrays("medium")}
+    arrays = {
+        **spread_controller(task, 1.0, st).to_arrays("expert"),
+        **spread_controller(task, g_med, st).to_arrays("medium"),
+    }
     schedule = [{"policy": "random", "steps": int(st.start_steps)}]
     share = st.replay_steps // st.replay_levels
     for j in range(st.replay_levels):
@@ -147,27 +160,40 @@ def scripted_behaviour(task_id: str, out_dir: Path, st: ScriptedSettings | None 
     wall = time.perf_counter() - t0
     meta = {
         "task": task_id,
-        "trainer": ("plcql_ray.behaviour.scripted (no training: agent i steers to landmark "
-                    "i with a PD law on its observation, a linear tanh actor)"),
+        "trainer": (
+            "plcql_ray.behaviour.scripted (no training: agent i steers to landmark "
+            "i with a PD law on its observation, a linear tanh actor)"
+        ),
         "scripted": True,
         "settings": st.to_dict(),
         "noise": st.noise,
         "train_wall_s": round(wall, 1),
         "curve": [[0, round(c["return"], 4)] for c in cands],
-        "expert": {"step": 0, "gain": 1.0, "return": expert,
-                   "episodes": st.reference_episodes},
-        "medium": {"step": 0, "gain": g_med, "return": medium,
-                   "normalised": normalised_score(medium, rand, expert),
-                   "episodes": st.reference_episodes // 2, "candidates": cands},
-        "medium_replay": {"schedule": schedule,
-                          "transitions": int(sum(x["steps"] for x in schedule))},
-        "reference_returns": {"random": rand, "expert": expert,
-                              "random_episodes": st.reference_episodes,
-                              "expert_episodes": st.reference_episodes},
+        "expert": {"step": 0, "gain": 1.0, "return": expert, "episodes": st.reference_episodes},
+        "medium": {
+            "step": 0,
+            "gain": g_med,
+            "return": medium,
+            "normalised": normalised_score(medium, rand, expert),
+            "episodes": st.reference_episodes // 2,
+            "candidates": cands,
+        },
+        "medium_replay": {
+            "schedule": schedule,
+            "transitions": int(sum(x["steps"] for x in schedule)),
+        },
+        "reference_returns": {
+            "random": rand,
+            "expert": expert,
+            "random_episodes": st.reference_episodes,
+            "expert_episodes": st.reference_episodes,
+        },
         "packages": task.package_versions(),
     }
     path = save_bundle(task_id, meta, arrays, out_dir)
-    log(f"{task_id}: random {rand:.2f}  medium {medium:.2f} (gain {g_med:.3f}, normalised "
+    log(
+        f"{task_id}: random {rand:.2f}  medium {medium:.2f} (gain {g_med:.3f}, normalised "
         f"{meta['medium']['normalised']:.1f})  expert {expert:.2f}  medium-replay "
-        f"{meta['medium_replay']['transitions']} steps  {wall:.0f} s -> {path}.npz/.json")
+        f"{meta['medium_replay']['transitions']} steps  {wall:.0f} s -> {path}.npz/.json"
+    )
     return path

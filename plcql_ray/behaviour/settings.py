@@ -36,5 +36,7 @@ def settings_for(task_id: str):
         return dataclasses.replace(SETTINGS["mpe/spread"], share_actor=True)
     if task_id.startswith("mpe/spread"):
         return copy.deepcopy(SETTINGS["mpe/spread"])
-    raise ConfigError(f"no behaviour-training settings for task {task_id!r}; known: "
-                      + ", ".join([*SETTINGS, *PPO_SETTINGS]))
+    raise ConfigError(
+        f"no behaviour-training settings for task {task_id!r}; known: "
+        + ", ".join([*SETTINGS, *PPO_SETTINGS])
+    )

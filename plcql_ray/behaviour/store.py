@@ -43,8 +43,14 @@ class Bundle:
         spec = task.spec
         if spec.action_kind == "continuous":
             low, high = spec.padded_bounds()
-            pol = TeamPolicy.from_arrays(self.arrays, name, "continuous", low, high,
-                                         noise=self.meta["noise"] if noise is None else noise)
+            pol = TeamPolicy.from_arrays(
+                self.arrays,
+                name,
+                "continuous",
+                low,
+                high,
+                noise=self.meta["noise"] if noise is None else noise,
+            )
         else:
             valid = np.zeros((spec.n_agents, spec.num_actions_max), bool)
             for i, k in enumerate(spec.num_actions):
@@ -54,8 +60,7 @@ class Bundle:
 
     def opponent(self, task) -> TeamPolicy:
         low, high = task.opponent_bounds()
-        return TeamPolicy.from_arrays(self.arrays, "opponents", "continuous", low, high,
-                                      noise=0.0)
+        return TeamPolicy.from_arrays(self.arrays, "opponents", "continuous", low, high, noise=0.0)
 
 
 _CACHE: dict[Path, Bundle] = {}
@@ -78,7 +83,8 @@ def load_bundle(task_id: str, directory: Path | None = None) -> Bundle:
         raise MissingBundleError(
             f"no behaviour policies for task {task_id!r} in {d} (expected {npz.name} and "
             f"{js.name}); train them with `python -m plcql_ray.data train-behaviour --task "
-            f"{task_id}`")
+            f"{task_id}`"
+        )
     if base not in _CACHE:
         with np.load(npz) as z:
             arrays = {k: z[k] for k in z.files}
@@ -92,8 +98,7 @@ def has_bundle(task_id: str, directory: Path | None = None) -> bool:
     return base.with_suffix(".npz").exists() and base.with_suffix(".json").exists()
 
 
-def save_bundle(task_id: str, meta: dict, arrays: dict[str, np.ndarray],
-                directory: Path) -> Path:
+def save_bundle(task_id: str, meta: dict, arrays: dict[str, np.ndarray], directory: Path) -> Path:
     """Write both files atomically (temp files, then rename)."""
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)

@@ -76,13 +76,31 @@ SETTINGS: dict[str, TrainSettings] = {
     "mpe/world": TrainSettings(steps=100_000, opponent_steps=50_000),
     "mpe/world-omar": TrainSettings(steps=100_000, opponent_steps=50_000),
     "mamujoco/halfcheetah-2x3": TrainSettings(
-        steps=150_000, start_steps=10_000, gamma=0.99, tau=0.005, lr_actor=3e-4,
-        lr_critic=3e-4, critic_hidden=(256, 256), update_every=1, snapshots=40,
-        eval_episodes=3, final_eval_episodes=100),
+        steps=150_000,
+        start_steps=10_000,
+        gamma=0.99,
+        tau=0.005,
+        lr_actor=3e-4,
+        lr_critic=3e-4,
+        critic_hidden=(256, 256),
+        update_every=1,
+        snapshots=40,
+        eval_episodes=3,
+        final_eval_episodes=100,
+    ),
     "mamujoco/halfcheetah-6x1": TrainSettings(
-        steps=150_000, start_steps=10_000, gamma=0.99, tau=0.005, lr_actor=3e-4,
-        lr_critic=3e-4, critic_hidden=(256, 256), update_every=1, snapshots=40,
-        eval_episodes=3, final_eval_episodes=100),
+        steps=150_000,
+        start_steps=10_000,
+        gamma=0.99,
+        tau=0.005,
+        lr_actor=3e-4,
+        lr_critic=3e-4,
+        critic_hidden=(256, 256),
+        update_every=1,
+        snapshots=40,
+        eval_episodes=3,
+        final_eval_episodes=100,
+    ),
 }
 
 
@@ -109,15 +127,27 @@ class Team:
             valid = np.zeros((n, max(nums)), bool)
             for i, k in enumerate(nums):
                 valid[i, :k] = True
-            return cls(tuple(agent_ids), obs_sizes,
-                       AgentSpec(n, state_dim, O, True, num_actions=nums), valid=valid)
+            return cls(
+                tuple(agent_ids),
+                obs_sizes,
+                AgentSpec(n, state_dim, O, True, num_actions=nums),
+                valid=valid,
+            )
         sizes = tuple(int(s.shape[0]) for s in spaces)
         A = max(sizes)
         low, high = np.zeros((n, A), np.float32), np.zeros((n, A), np.float32)
         for i, s in enumerate(spaces):
             low[i, : sizes[i]], high[i, : sizes[i]] = s.low, s.high
-        spec = AgentSpec(n, state_dim, O, False, A, tuple(map(tuple, low.tolist())),
-                         tuple(map(tuple, high.tolist())), sizes)
+        spec = AgentSpec(
+            n,
+            state_dim,
+            O,
+            False,
+            A,
+            tuple(map(tuple, low.tolist())),
+            tuple(map(tuple, high.tolist())),
+            sizes,
+        )
         return cls(tuple(agent_ids), obs_sizes, spec, low, high)
 
     @property
@@ -140,8 +170,9 @@ class TeamLearner:
             self.actors = DiscreteActors(spec, st.actor_hidden, st.share_actor)
         else:
             self.actors = ContinuousActors(spec, st.actor_hidden, st.share_actor)
-        self.critic = QEnsemble(2, spec.state_dim, spec.n_agents, spec.critic_action_dim,
-                                st.critic_hidden)
+        self.critic = QEnsemble(
+            2, spec.state_dim, spec.n_agents, spec.critic_action_dim, st.critic_hidden
+        )
         self.actors_t, self.critic_t = copy.deepcopy(self.actors), copy.deepcopy(self.critic)
         for p in [*self.actors_t.parameters(), *self.critic_t.parameters()]:
             p.requires_grad_(False)
@@ -151,10 +182,13 @@ class TeamLearner:
         A = 1 if team.discrete else spec.act_dim
         adt = np.int64 if team.discrete else np.float32
         self.buf = {
-            "s": np.zeros((capacity, S), np.float32), "o": np.zeros((capacity, n, O), np.float32),
-            "a": np.zeros((capacity, n, A), adt), "r": np.zeros(capacity, np.float32),
+            "s": np.zeros((capacity, S), np.float32),
+            "o": np.zeros((capacity, n, O), np.float32),
+            "a": np.zeros((capacity, n, A), adt),
+            "r": np.zeros(capacity, np.float32),
             "s2": np.zeros((capacity, S), np.float32),
-            "o2": np.zeros((capacity, n, O), np.float32), "d": np.zeros(capacity, np.float32),
+            "o2": np.zeros((capacity, n, O), np.float32),
+            "d": np.zeros(capacity, np.float32),
         }
         self.size, self.updates = 0, 0
         if not team.discrete:
@@ -172,8 +206,9 @@ class TeamLearner:
                 p = np.exp(z)
                 p /= p.sum(axis=1, keepdims=True)
                 u = rng.random((p.shape[0], 1))
-                return np.minimum((np.cumsum(p, axis=1) < u).sum(axis=1),
-                                  p.shape[1] - 1).astype(np.int64)
+                return np.minimum((np.cumsum(p, axis=1) < u).sum(axis=1), p.shape[1] - 1).astype(
+                    np.int64
+                )
             a = self.actors(x)[0][0].numpy()
         a = a + self.st.noise * self.half.numpy() * rng.standard_normal(a.shape)
         return np.clip(a, self.team.low, self.team.high).astype(np.float32)
@@ -190,8 +225,7 @@ class TeamLearner:
         ws, bs = per_agent_weights(self.actors.net)
         if self.team.discrete:
             return TeamPolicy("discrete", ws, bs, valid=self.team.valid)
-        return TeamPolicy("continuous", ws, bs, self.team.low, self.team.high,
-                          noise=self.st.noise)
+        return TeamPolicy("continuous", ws, bs, self.team.low, self.team.high, noise=self.st.noise)
 
     # -- learning -------------------------------------------------------------------------
     def _critic_actions(self, a: torch.Tensor) -> torch.Tensor:
@@ -246,8 +280,9 @@ class TeamLearner:
         return out
 
 
-def evaluate(task, policy: TeamPolicy, episodes: int, seed: int,
-             opponent: TeamPolicy | None = None) -> np.ndarray:
+def evaluate(
+    task, policy: TeamPolicy, episodes: int, seed: int, opponent: TeamPolicy | None = None
+) -> np.ndarray:
     """Episode team returns of ``policy`` (with its exploration noise) for ``task``."""
     return rollout_returns(task, policy, episodes, seed, opponent=opponent)
 
@@ -255,8 +290,7 @@ def evaluate(task, policy: TeamPolicy, episodes: int, seed: int,
 class BehaviourTrainer:
     """Runs the phases for one task; see the module doc."""
 
-    def __init__(self, task, settings: TrainSettings, progress: bool = True,
-                 log=print):
+    def __init__(self, task, settings: TrainSettings, progress: bool = True, log=print):
         self.task, self.st, self.progress, self.log = task, settings, progress, log
         torch.set_num_threads(settings.threads)
         self.gen = torch.Generator().manual_seed(settings.seed)
@@ -268,14 +302,19 @@ class BehaviourTrainer:
         opp = tuple(task.opponent_ids)
         self.opponents = Team.from_env(self.env, opp, state_dim) if opp else None
 
-    def _phase(self, steps: int, learn_opponents: bool, frozen: TeamPolicy | None,
-               snapshots: int, desc: str) -> PhaseResult:
+    def _phase(
+        self,
+        steps: int,
+        learn_opponents: bool,
+        frozen: TeamPolicy | None,
+        snapshots: int,
+        desc: str,
+    ) -> PhaseResult:
         from tqdm.auto import tqdm
 
         st, task, env, rng = self.st, self.task, self.env, self.rng
         learners = TeamLearner(self.learners, st, steps, self.gen)
-        opp_learner = (TeamLearner(self.opponents, st, steps, self.gen)
-                       if learn_opponents else None)
+        opp_learner = TeamLearner(self.opponents, st, steps, self.gen) if learn_opponents else None
         interval = max(1, (steps - st.start_steps) // max(1, snapshots))
         snaps: list[Snapshot] = []
         curve: list[tuple[int, float]] = []
@@ -283,24 +322,27 @@ class BehaviourTrainer:
         tenv.reset(seed=int(rng.integers(2**31)))
         t0 = time.perf_counter()
         ep_ret, recent = 0.0, []
-        bar = tqdm(total=steps, desc=desc, unit="step", disable=not self.progress,
-                   mininterval=2.0)
+        bar = tqdm(total=steps, desc=desc, unit="step", disable=not self.progress, mininterval=2.0)
         for t in range(steps):
             if t >= st.start_steps and (t - st.start_steps) % interval == 0 and snapshots:
                 pol = learners.policy()
-                r = evaluate(task, pol, st.eval_episodes, seed=int(rng.integers(2**31)),
-                             opponent=frozen)
+                r = evaluate(
+                    task, pol, st.eval_episodes, seed=int(rng.integers(2**31)), opponent=frozen
+                )
                 snaps.append(Snapshot(t, float(r.mean()), pol))
                 curve.append((t, float(r.mean())))
                 bar.set_postfix(eval=f"{r.mean():.1f}", train=f"{np.mean(recent[-20:] or [0]):.1f}")
             s, o = tenv.state(), tenv.observe()
-            a = (self.learners.random_action(rng) if t < st.start_steps else learners.act(o, rng))
+            a = self.learners.random_action(rng) if t < st.start_steps else learners.act(o, rng)
             ao = oo = None
             if self.opponents is not None:
                 oo = tenv.observe_opponents()
                 if opp_learner is not None:
-                    ao = (self.opponents.random_action(rng) if t < st.start_steps
-                          else opp_learner.act(oo, rng))
+                    ao = (
+                        self.opponents.random_action(rng)
+                        if t < st.start_steps
+                        else opp_learner.act(oo, rng)
+                    )
                 else:
                     ao = frozen.mean_action(oo)
             step = tenv.step(a, ao)
@@ -325,25 +367,35 @@ class BehaviourTrainer:
         bar.close()
         if snapshots:
             pol = learners.policy()
-            r = evaluate(task, pol, st.eval_episodes, seed=int(rng.integers(2**31)),
-                         opponent=frozen)
+            r = evaluate(
+                task, pol, st.eval_episodes, seed=int(rng.integers(2**31)), opponent=frozen
+            )
             snaps.append(Snapshot(steps, float(r.mean()), pol))
             curve.append((steps, float(r.mean())))
-        return PhaseResult(snaps, st.start_steps, steps, curve,
-                           opponent=opp_learner.policy() if opp_learner else None,
-                           wall_s=time.perf_counter() - t0)
+        return PhaseResult(
+            snaps,
+            st.start_steps,
+            steps,
+            curve,
+            opponent=opp_learner.policy() if opp_learner else None,
+            wall_s=time.perf_counter() - t0,
+        )
 
     def run(self) -> tuple[PhaseResult, TeamPolicy | None, PhaseResult | None]:
         """(learners' phase, frozen opponents or None, opponents' phase or None)."""
         opp_phase, frozen = None, None
         if self.opponents is not None:
             if self.st.opponent_steps <= 0:
-                raise ValueError(f"task {self.task.spec.task_id} has fixed opponents: "
-                                 "opponent_steps must be positive")
-            opp_phase = self._phase(self.st.opponent_steps, True, None, 0,
-                                    f"{self.task.spec.task_id} opponents")
+                raise ValueError(
+                    f"task {self.task.spec.task_id} has fixed opponents: "
+                    "opponent_steps must be positive"
+                )
+            opp_phase = self._phase(
+                self.st.opponent_steps, True, None, 0, f"{self.task.spec.task_id} opponents"
+            )
             frozen = opp_phase.opponent
             frozen.noise = 0.0
-        main = self._phase(self.st.steps, False, frozen, self.st.snapshots,
-                           f"{self.task.spec.task_id} learners")
+        main = self._phase(
+            self.st.steps, False, frozen, self.st.snapshots, f"{self.task.spec.task_id} learners"
+        )
         return main, frozen, opp_phase

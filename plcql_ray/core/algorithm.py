@@ -132,28 +132,37 @@ def bootstrap_rows(up: Learner, q: torch.Tensor) -> torch.Tensor | None:
 
 
 @torch.no_grad()
-def bandit_reward(up: Learner, b: Batch, a: torch.Tensor, target: ParTarget
-                  ) -> BanditReward:
+def bandit_reward(up: Learner, b: Batch, a: torch.Tensor, target: ParTarget) -> BanditReward:
     """r_par = w Q_1(s', a'(k)), w = sigmoid(-u T) + 0.5 (or the configured reward form)."""
     cfg, nets = up.cfg, up.nets
     q_next = nets.critic(b.next_state, target.a_next)  # (E, B)
-    u = q_next.std(dim=0, unbiased=False) if cfg.ensemble > 1 else \
-        torch.zeros(b.size, device=up.device)
+    u = (
+        q_next.std(dim=0, unbiased=False)
+        if cfg.ensemble > 1
+        else torch.zeros(b.size, device=up.device)
+    )
     w = losses.uncertainty_weight(u, cfg.temperature)
     novelty = None
     if nets.coverage is not None:
         with torch.enable_grad():
             novelty = coverage_step(up, b, a, target.a_next)
     r_par = losses.bandit_reward(
-        q_next[0], u, cfg.temperature, weighted=cfg.method.uncertainty_weight,
-        form=cfg.bandit_reward, beta=cfg.lcb_beta, novelty=novelty, price=cfg.coverage_price,
-        q_mean=q_next.mean(dim=0) if cfg.bandit_reward in ("lower-confidence",
-                                                           "coverage-priced") else None)
+        q_next[0],
+        u,
+        cfg.temperature,
+        weighted=cfg.method.uncertainty_weight,
+        form=cfg.bandit_reward,
+        beta=cfg.lcb_beta,
+        novelty=novelty,
+        price=cfg.coverage_price,
+        q_mean=q_next.mean(dim=0)
+        if cfg.bandit_reward in ("lower-confidence", "coverage-priced")
+        else None,
+    )
     return BanditReward(u, w, r_par, novelty)
 
 
-def coverage_step(up: Learner, b: Batch, a: torch.Tensor, a_next: torch.Tensor
-                  ) -> torch.Tensor:
+def coverage_step(up: Learner, b: Batch, a: torch.Tensor, a_next: torch.Tensor) -> torch.Tensor:
     """One step of the coverage model on the batch's (s, a), then the relative novelty
     (B,) of the targets' (s', a'(k)) under the updated model (``coverage-priced``)."""
     cov = up.nets.coverage
@@ -184,8 +193,7 @@ def move_targets(up: Learner) -> None:
 
 def polyak(target: nn.Module, online: nn.Module, tau: float) -> None:
     """target <- (1 - tau) target + tau online."""
-    torch._foreach_lerp_(list(target.parameters()),
-                         [p.detach() for p in online.parameters()], tau)
+    torch._foreach_lerp_(list(target.parameters()), [p.detach() for p in online.parameters()], tau)
 
 
 def par_step(up: Learner, b: Batch, target: ParTarget, reward: BanditReward) -> ParStep:
@@ -194,9 +202,15 @@ def par_step(up: Learner, b: Batch, target: ParTarget, reward: BanditReward) -> 
     if not (cfg.method.par_policy and up.num_updates >= cfg.par_warmup_updates):
         nan = torch.full((), float("nan"), device=up.device)
         return ParStep(nan, nan, nan, trained=False)
-    pg, v, clip = up.path.par_step(b.next_state, target.k, target.logp_old, reward.r_par,
-                                   b.has_next, target.order,
-                                   lambda: up.apply_gradients("par"))
+    pg, v, clip = up.path.par_step(
+        b.next_state,
+        target.k,
+        target.logp_old,
+        reward.r_par,
+        b.has_next,
+        target.order,
+        lambda: up.apply_gradients("par"),
+    )
     return ParStep(pg.detach(), v.detach(), clip.detach(), trained=True)
 
 
@@ -216,9 +230,12 @@ class PlainPath:
         q = up.nets.critic(b.state, a)  # (E, B)
         td = losses.critic_td_loss(q, y, bootstrap_rows(up, q))
         q_data = up.cf_weights.sum() * q.mean(dim=1).sum()
-        cf = counterfactual_term(cfg, up.spec, up.nets, b, a, up.gen, up.cf_weights, up.box) \
-            if cfg.penalty_weight else torch.zeros((), device=up.device)
-        penalty = cfg.penalty_weight * (cf - q_data)
+        cf = (
+            counterfactual_term(cfg, up.spec, up.nets, b, a, up.gen, up.cf_weights, up.box)
+            if cfg.effective_alpha
+            else torch.zeros((), device=up.device)
+        )
+        penalty = cfg.effective_alpha * (cf - q_data)
         (td + penalty).backward()
         return CriticGrad(q.detach(), td.detach(), penalty.detach())
 
@@ -230,16 +247,23 @@ class PlainPath:
 
     def par_step(self, context, k, logp_old, r_par, valid, order, step):
         up = self.up
-        return par_ppo_epochs(up.nets.par, up.par_opt, context, k, logp_old, r_par, valid,
-                              up.cfg, step, order)
+        return par_ppo_epochs(
+            up.nets.par, up.par_opt, context, k, logp_old, r_par, valid, up.cfg, step, order
+        )
 
 
-def par_ppo_epochs(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Tensor,
-                   k: torch.Tensor, logp_old: torch.Tensor, r_par: torch.Tensor,
-                   valid: torch.Tensor | None, cfg: CoreConfig,
-                   step: Callable[[], object] | None = None,
-                   order: torch.Tensor | None = None
-                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def par_ppo_epochs(
+    par: PARPolicy,
+    opt: torch.optim.Optimizer,
+    context: torch.Tensor,
+    k: torch.Tensor,
+    logp_old: torch.Tensor,
+    r_par: torch.Tensor,
+    valid: torch.Tensor | None,
+    cfg: CoreConfig,
+    step: Callable[[], object] | None = None,
+    order: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """PPO on the contextual bandit over k, plus the value baseline: ``ppo_epochs``
     full-batch epochs of the clipped surrogate, the value loss and the entropy bonus.
     context (B, S) = s'; k (B,) in 1..n; logp_old (B,); r_par (B,); valid (B,) rows whose
@@ -264,7 +288,8 @@ def par_ppo_epochs(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Te
         loss = pg_loss + v_loss - cfg.par_entropy * entropy
         if order is not None and cfg.par_score_reg:
             loss = loss + cfg.par_score_reg * losses.masked_mean(
-                scores.var(1, unbiased=False), valid)
+                scores.var(1, unbiased=False), valid
+            )
         opt.zero_grad(set_to_none=True)
         loss.backward()
         step() if step is not None else opt.step()
@@ -290,21 +315,46 @@ def behaviour_cloning_update(up: Learner, b: Batch) -> UpdateResult:
     norm = up.apply_gradients("actor")
     res = UpdateResult(
         update=up.num_updates,
-        critic=CriticPhase(td=nan, penalty=nan, q_mean=nan, q_min=nan, q_max=nan,
-                           target_mean=nan, grad_norm=nan, used=False),
-        actor=ActorPhase(updated=True, loss=loss.detach(), grad_norm=norm,
-                         saturation=saturation),
-        par=ParPhase(policy_loss=nan, value_loss=nan, entropy=nan, clip_frac=nan,
-                     expected_k=nan, u_q=nan, r_par=nan, w=nan, used=False),
-        target=TargetPhase(mean_k=nan, k_hist=torch.zeros(n, device=up.device),
-                           evals_per_transition=0))
+        critic=CriticPhase(
+            td=nan,
+            penalty=nan,
+            q_mean=nan,
+            q_min=nan,
+            q_max=nan,
+            target_mean=nan,
+            grad_norm=nan,
+            used=False,
+        ),
+        actor=ActorPhase(updated=True, loss=loss.detach(), grad_norm=norm, saturation=saturation),
+        par=ParPhase(
+            policy_loss=nan,
+            value_loss=nan,
+            entropy=nan,
+            clip_frac=nan,
+            expected_k=nan,
+            u_q=nan,
+            r_par=nan,
+            w=nan,
+            used=False,
+        ),
+        target=TargetPhase(
+            mean_k=nan, k_hist=torch.zeros(n, device=up.device), evals_per_transition=0
+        ),
+    )
     up.num_updates += 1
     return res
 
 
 @torch.no_grad()
-def summarise(up: Learner, b: Batch, target: ParTarget, critic: CriticStep,
-              reward: BanditReward, actor: ActorStep | None, par: ParStep) -> UpdateResult:
+def summarise(
+    up: Learner,
+    b: Batch,
+    target: ParTarget,
+    critic: CriticStep,
+    reward: BanditReward,
+    actor: ActorStep | None,
+    par: ParStep,
+) -> UpdateResult:
     """The update's metrics, left on the device (no host sync)."""
     n, nets = up.spec.n_agents, up.nets
     nan = torch.full((), float("nan"), device=up.device)
@@ -328,18 +378,37 @@ def summarise(up: Learner, b: Batch, target: ParTarget, critic: CriticStep,
     q = critic.loss.q
     return UpdateResult(
         update=up.num_updates,
-        critic=CriticPhase(td=critic.loss.td, penalty=critic.loss.penalty, q_mean=q.mean(),
-                           q_min=q.min(), q_max=q.max(), target_mean=target.y.mean(),
-                           grad_norm=critic.grad_norm),
-        actor=ActorPhase(updated=actor is not None,
-                         loss=nan if actor is None else actor.loss,
-                         grad_norm=nan if actor is None else actor.grad_norm,
-                         saturation=nan if actor is None else actor.saturation),
-        par=ParPhase(policy_loss=par.policy_loss, value_loss=par.value_loss,
-                     entropy=par_entropy, clip_frac=par.clip_frac, expected_k=expected_k,
-                     u_q=u_mean, r_par=reward.r_par.mean(), w=reward.w.mean(),
-                     used=par.trained,
-                     novelty=None if reward.novelty is None else reward.novelty.mean()),
-        target=TargetPhase(mean_k=k_used.mean(), k_hist=hist,
-                           evals_per_transition=target.target_evals,
-                           u_per_k=None if target.spacql_u is None else target.spacql_u.mean(1)))
+        critic=CriticPhase(
+            td=critic.loss.td,
+            penalty=critic.loss.penalty,
+            q_mean=q.mean(),
+            q_min=q.min(),
+            q_max=q.max(),
+            target_mean=target.y.mean(),
+            grad_norm=critic.grad_norm,
+        ),
+        actor=ActorPhase(
+            updated=actor is not None,
+            loss=nan if actor is None else actor.loss,
+            grad_norm=nan if actor is None else actor.grad_norm,
+            saturation=nan if actor is None else actor.saturation,
+        ),
+        par=ParPhase(
+            policy_loss=par.policy_loss,
+            value_loss=par.value_loss,
+            entropy=par_entropy,
+            clip_frac=par.clip_frac,
+            expected_k=expected_k,
+            u_q=u_mean,
+            r_par=reward.r_par.mean(),
+            w=reward.w.mean(),
+            used=par.trained,
+            novelty=None if reward.novelty is None else reward.novelty.mean(),
+        ),
+        target=TargetPhase(
+            mean_k=k_used.mean(),
+            k_hist=hist,
+            evals_per_transition=target.target_evals,
+            u_per_k=None if target.spacql_u is None else target.spacql_u.mean(1),
+        ),
+    )

@@ -42,13 +42,19 @@ class Batch:
             return x.to(device=device, dtype=dtype, non_blocking=True)
 
         x = a["actions"]  # dtype only: never move data to the host to learn it
-        discrete = not (x.is_floating_point() if isinstance(x, torch.Tensor)
-                        else np.issubdtype(np.asarray(x).dtype, np.floating))
+        discrete = not (
+            x.is_floating_point()
+            if isinstance(x, torch.Tensor)
+            else np.issubdtype(np.asarray(x).dtype, np.floating)
+        )
         act_dtype = torch.int64 if discrete else torch.float32
         return cls(
-            state=t("state", torch.float32), obs=t("obs", torch.float32),
-            actions=t("actions", act_dtype), reward=t("reward", torch.float32),
-            next_state=t("next_state", torch.float32), next_obs=t("next_obs", torch.float32),
+            state=t("state", torch.float32),
+            obs=t("obs", torch.float32),
+            actions=t("actions", act_dtype),
+            reward=t("reward", torch.float32),
+            next_state=t("next_state", torch.float32),
+            next_obs=t("next_obs", torch.float32),
             next_actions=t("next_actions", act_dtype),
             has_next=t("has_next_actions", torch.bool),
             terminated=t("terminated", torch.float32),
@@ -57,8 +63,9 @@ class Batch:
         )
 
 
-def random_batch(spec: AgentSpec, B: int, device: torch.device | str = "cpu",
-                 seed: int | torch.Generator = 0) -> Batch:
+def random_batch(
+    spec: AgentSpec, B: int, device: torch.device | str = "cpu", seed: int | torch.Generator = 0
+) -> Batch:
     """A batch of the right shapes and dtypes with random values (speed measurements)."""
     g = seed if isinstance(seed, torch.Generator) else torch.Generator().manual_seed(seed)
     n, O, S = spec.n_agents, spec.obs_dim, spec.state_dim
@@ -77,11 +84,21 @@ def random_batch(spec: AgentSpec, B: int, device: torch.device | str = "cpu",
         low, high, mask = spec.bounds()
         act = (low + torch.rand(B, n, spec.act_dim, generator=g) * (high - low)) * mask
         nxt = (low + torch.rand(B, n, spec.act_dim, generator=g) * (high - low)) * mask
-    b = Batch(r(B, S), r(B, n, O), act, r(B), r(B, S), r(B, n, O), nxt,
-              torch.rand(B, generator=g) > 0.04, (torch.rand(B, generator=g) < 0.01).float(),
-              **extra)
-    return Batch(**{k: (v.to(device) if isinstance(v, torch.Tensor) else v)
-                    for k, v in b.__dict__.items()})
+    b = Batch(
+        r(B, S),
+        r(B, n, O),
+        act,
+        r(B),
+        r(B, S),
+        r(B, n, O),
+        nxt,
+        torch.rand(B, generator=g) > 0.04,
+        (torch.rand(B, generator=g) < 0.01).float(),
+        **extra,
+    )
+    return Batch(
+        **{k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in b.__dict__.items()}
+    )
 
 
 def encode_actions(actions: torch.Tensor, spec: AgentSpec) -> torch.Tensor:

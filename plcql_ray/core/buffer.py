@@ -21,21 +21,26 @@ from plcql_ray.core.results import CHECKED, NonFiniteError, UpdateResult
 class DeviceBuffer:
     """Dataset columns (name -> (N, ...) array or tensor) kept on ``device``."""
 
-    def __init__(self, arrays: Mapping[str, np.ndarray | torch.Tensor],
-                 device: torch.device | str = "cpu"):
+    def __init__(
+        self, arrays: Mapping[str, np.ndarray | torch.Tensor], device: torch.device | str = "cpu"
+    ):
         self.device = torch.device(device)
-        self.columns = {k: (v if isinstance(v, torch.Tensor) else torch.from_numpy(
-            np.ascontiguousarray(v))).to(self.device) for k, v in arrays.items()}
+        self.columns = {
+            k: (v if isinstance(v, torch.Tensor) else torch.from_numpy(np.ascontiguousarray(v))).to(
+                self.device
+            )
+            for k, v in arrays.items()
+        }
         if "reward" not in self.columns:
             raise ValueError("buffer needs a 'reward' column")
         self.size = int(self.columns["reward"].shape[0])
 
     def sample(self, batch_size: int, generator: torch.Generator) -> Batch:
         """A minibatch drawn uniformly with replacement, entirely on the device."""
-        idx = torch.randint(0, self.size, (batch_size,), generator=generator,
-                            device=self.device)
-        return Batch.from_arrays({k: v.index_select(0, idx) for k, v in self.columns.items()},
-                                 self.device)
+        idx = torch.randint(0, self.size, (batch_size,), generator=generator, device=self.device)
+        return Batch.from_arrays(
+            {k: v.index_select(0, idx) for k, v in self.columns.items()}, self.device
+        )
 
 
 class MetricSums:
@@ -66,19 +71,20 @@ class MetricSums:
             self.first_bad = torch.full((), -1, dtype=torch.long, device=bad.device)
         fresh = bad.any() & (self.first_bad < 0)
         self.bad = torch.where(fresh, bad, self.bad)  # the first bad update's quantities
-        self.first_bad = torch.where(fresh, torch.full_like(self.first_bad, res.update),
-                                     self.first_bad)
+        self.first_bad = torch.where(
+            fresh, torch.full_like(self.first_bad, res.update), self.first_bad
+        )
 
-    def check_finite(self, params_finite: torch.Tensor | None = None,
-                     last_update: int = -1) -> None:
+    def check_finite(
+        self, params_finite: torch.Tensor | None = None, last_update: int = -1
+    ) -> None:
         """Raise ``NonFiniteError`` naming the first bad update and its quantities (or the
         parameters); call after ``means()`` or on its own (one host sync)."""
         if self.bad is None:
             return
         first = int(self.first_bad)
         if first >= 0:
-            raise NonFiniteError(first + 1, [n for n, b in zip(CHECKED, self.bad.tolist())
-                                             if b])
+            raise NonFiniteError(first + 1, [n for n, b in zip(CHECKED, self.bad.tolist()) if b])
         if params_finite is not None and not bool(params_finite):
             raise NonFiniteError(last_update, ["parameters"])
 

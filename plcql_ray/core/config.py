@@ -131,12 +131,12 @@ class CoreConfig:
         return self.uses_par_policy and self.bandit_reward == "coverage-priced"
 
     @property
-    def bc_weight(self) -> float:
+    def effective_actor_bc(self) -> float:
         """The actor's behaviour-cloning weight (``actor_bc``, or the variant's)."""
         return self.method.actor_bc if self.actor_bc is None else float(self.actor_bc)
 
     @property
-    def penalty_weight(self) -> float:
+    def effective_alpha(self) -> float:
         """alpha where the variant has the conservative penalty, else 0."""
         return self.alpha if self.method.penalty else 0.0
 
@@ -149,27 +149,28 @@ class CoreConfig:
 
     def _check_method(self, n_agents: int | None, discrete: bool | None) -> None:
         """The choices among named options, the variant, k and the ensemble."""
-        choices = {"target_update": ("with-actor", "every-step"),
-                   "actor_reg_on": ("tanh", "pre-tanh"),
-                   "input_norm": ("dataset", "batch", "none"),
-                   "bandit_reward": ("paper", "sign-aware", "lower-confidence",
-                                     "coverage-priced"),
-                   "par_agents": ("uniform", "scored"),
-                   "implementation": ("fast", "plain"),
-                   "state_source": (None, "obs", "env")}
+        choices = {
+            "target_update": ("with-actor", "every-step"),
+            "actor_reg_on": ("tanh", "pre-tanh"),
+            "input_norm": ("dataset", "batch", "none"),
+            "bandit_reward": ("paper", "sign-aware", "lower-confidence", "coverage-priced"),
+            "par_agents": ("uniform", "scored"),
+            "implementation": ("fast", "plain"),
+            "state_source": (None, "obs", "env"),
+        }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
-                raise ConfigError(f"{name}: expected one of {allowed}, "
-                                  f"got {getattr(self, name)!r}")
+                raise ConfigError(f"{name}: expected one of {allowed}, got {getattr(self, name)!r}")
         if self.max_grad_norm is not None and self.max_grad_norm <= 0:
-            raise ConfigError(f"max_grad_norm: must be > 0 or null (off), "
-                              f"got {self.max_grad_norm}")
+            raise ConfigError(f"max_grad_norm: must be > 0 or null (off), got {self.max_grad_norm}")
         if self.reward_scale is not None and not self.reward_scale > 0:
             raise ConfigError(f"reward_scale: must be > 0, got {self.reward_scale}")
         if discrete and self.penalty_form == "expectation":
-            raise ConfigError("penalty_form: 'expectation' is defined for continuous actions "
-                              "(samples from the actors); discrete tasks use the exact "
-                              "'logsumexp' over legal actions")
+            raise ConfigError(
+                "penalty_form: 'expectation' is defined for continuous actions "
+                "(samples from the actors); discrete tasks use the exact "
+                "'logsumexp' over legal actions"
+            )
         if self.variant not in VARIANTS:
             raise ConfigError(f"variant: unknown {self.variant!r}; expected one of {VARIANTS}")
         if self.method.uses_k:
@@ -190,11 +191,15 @@ class CoreConfig:
     def _check_training(self) -> None:
         """The TD, actor and PAR policy fields."""
         if not 0.0 <= self.critic_bootstrap < 1.0:
-            raise ConfigError(f"critic_bootstrap: expected a row share in [0, 1) (0: off), "
-                              f"got {self.critic_bootstrap}")
+            raise ConfigError(
+                f"critic_bootstrap: expected a row share in [0, 1) (0: off), "
+                f"got {self.critic_bootstrap}"
+            )
         if self.par_agents == "scored" and not self.uses_par_policy:
-            raise ConfigError("par_agents scored: needs a learned PAR policy (variant plcql "
-                              f"or one with par_policy), got variant {self.variant!r}")
+            raise ConfigError(
+                "par_agents scored: needs a learned PAR policy (variant plcql "
+                f"or one with par_policy), got variant {self.variant!r}"
+            )
         if not self.par_score_reg >= 0:
             raise ConfigError(f"par_score_reg: must be >= 0, got {self.par_score_reg}")
         if self.lcb_beta < 0:
@@ -203,10 +208,11 @@ class CoreConfig:
             raise ConfigError(f"par_warmup: must be >= 0 updates or null, got {self.par_warmup}")
         if not self.coverage_price >= 0:
             raise ConfigError(f"coverage_price: must be >= 0, got {self.coverage_price}")
-        if self.bandit_reward == "lower-confidence" and self.ensemble < 2 and \
-                self.uses_par_policy:
-            raise ConfigError("bandit_reward lower-confidence: needs an ensemble "
-                              f"(ensemble_size >= 2), got {self.ensemble}")
+        if self.bandit_reward == "lower-confidence" and self.ensemble < 2 and self.uses_par_policy:
+            raise ConfigError(
+                "bandit_reward lower-confidence: needs an ensemble "
+                f"(ensemble_size >= 2), got {self.ensemble}"
+            )
         if self.temperature <= 0:
             raise ConfigError(f"temperature: must be > 0, got {self.temperature}")
         for name in ("gamma", "tau"):
@@ -219,8 +225,7 @@ class CoreConfig:
         if self.alpha < 0:
             raise ConfigError(f"alpha: must be >= 0, got {self.alpha}")
         if self.actor_bc is not None and not self.actor_bc >= 0:  # NaN fails too
-            raise ConfigError(f"actor_bc: must be >= 0 (0: the paper's actor), got "
-                              f"{self.actor_bc}")
+            raise ConfigError(f"actor_bc: must be >= 0 (0: the paper's actor), got {self.actor_bc}")
 
     def _check_penalty_and_speed(self, n_agents: int | None) -> None:
         """The penalty's fields, the network sizes and the speed settings."""
@@ -255,8 +260,11 @@ class CoreConfig:
                 f"penalty_precision: expected 'auto', 'float32' or 'bfloat16', "
                 f"got {self.penalty_precision!r}"
             )
-        if self.compile not in (True, False, "auto") or isinstance(self.compile, int) and \
-                not isinstance(self.compile, bool):
+        if (
+            self.compile not in (True, False, "auto")
+            or isinstance(self.compile, int)
+            and not isinstance(self.compile, bool)
+        ):
             raise ConfigError(f"compile: expected true, false or 'auto', got {self.compile!r}")
         if self.penalty_chunk < 0:
             raise ConfigError(f"penalty_chunk: must be >= 0, got {self.penalty_chunk}")
@@ -265,11 +273,9 @@ class CoreConfig:
             if v == "all":
                 continue
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ConfigError(f"{name}: expected 'all' or a number of agents >= 1, "
-                                  f"got {v!r}")
+                raise ConfigError(f"{name}: expected 'all' or a number of agents >= 1, got {v!r}")
             if n_agents is not None and v > n_agents:
-                raise ConfigError(f"{name}: {v} sampled agents, but the task has "
-                                  f"{n_agents}")
+                raise ConfigError(f"{name}: {v} sampled agents, but the task has {n_agents}")
 
     def sampled_agents(self, name: str, n_agents: int) -> int | None:
         """m for a sampled estimator (``penalty_agents``/``actor_agents``), None for the
@@ -300,10 +306,15 @@ def check_fields(names: Iterable[str], where: str) -> None:
     known = [f.name for f in fields(CoreConfig)]
     unknown = sorted(set(names) - set(known))
     if unknown:
-        hints = [f"{u!r} (did you mean {close[0]!r}?)" if (close := difflib.get_close_matches(
-            u, known, n=1)) else repr(u) for u in unknown]
-        raise ConfigError(f"{where}: unknown field(s) {', '.join(hints)}; known: "
-                          f"{', '.join(known)}")
+        hints = [
+            f"{u!r} (did you mean {close[0]!r}?)"
+            if (close := difflib.get_close_matches(u, known, n=1))
+            else repr(u)
+            for u in unknown
+        ]
+        raise ConfigError(
+            f"{where}: unknown field(s) {', '.join(hints)}; known: {', '.join(known)}"
+        )
 
 
 @functools.cache
@@ -351,13 +362,18 @@ def field_listing(fmt: str = "markdown", indent: str = "") -> str:
             out.append(f"| `{f.name}` | `{default}` | {docs[f.name].replace('|', '/')} |")
         else:
             out.append(f"{indent}{f.name} ({default}):")
-            out += textwrap.wrap(docs[f.name], 88 - 2 * len(indent),
-                                 initial_indent=2 * indent, subsequent_indent=2 * indent)
+            out += textwrap.wrap(
+                docs[f.name],
+                88 - 2 * len(indent),
+                initial_indent=2 * indent,
+                subsequent_indent=2 * indent,
+            )
     return "\n".join(out)
 
 
-def read_yaml_mapping(path, where: str, missing: str = "no such file",
-                      known: list[str] | None = None) -> dict[str, Any]:
+def read_yaml_mapping(
+    path, where: str, missing: str = "no such file", known: list[str] | None = None
+) -> dict[str, Any]:
     """A YAML file whose top level is a mapping (settings, sweeps, experiments); every
     error names ``where``. ``known``: the keys allowed at the top level, in the order the
     message lists them."""
@@ -377,4 +393,3 @@ def read_yaml_mapping(path, where: str, missing: str = "no such file",
         if unknown:
             raise ConfigError(f"{where}: unknown key(s) {unknown}; known: {known}")
     return y
-

@@ -16,8 +16,9 @@ import torch
 from torch.nn import functional as F
 
 
-def td_target(reward: torch.Tensor, terminated: torch.Tensor, q_next: torch.Tensor,
-              gamma: float) -> torch.Tensor:
+def td_target(
+    reward: torch.Tensor, terminated: torch.Tensor, q_next: torch.Tensor, gamma: float
+) -> torch.Tensor:
     """[PLCQL Alg. 1 l.10] Y = r + gamma (1 - terminated) min_j Qbar_j(s', a'(k)).
 
     reward, terminated (B,); q_next (E, B) target-ensemble values -> Y (B,).
@@ -25,8 +26,13 @@ def td_target(reward: torch.Tensor, terminated: torch.Tensor, q_next: torch.Tens
     return reward + gamma * (1.0 - terminated) * q_next.min(dim=0).values
 
 
-def spacql_target(reward: torch.Tensor, terminated: torch.Tensor, q_next: torch.Tensor,
-                  gamma: float, eps: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
+def spacql_target(
+    reward: torch.Tensor,
+    terminated: torch.Tensor,
+    q_next: torch.Tensor,
+    gamma: float,
+    eps: float = 1e-6,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """[SPaCQL] Y = r + gamma (1 - term) sum_k w_k min_j Qbar_j(s', a'(k)), w_k ∝ 1 / u_k.
 
     q_next (n, E, B): one target evaluation per subset size k. u_k is the ensemble's
@@ -40,8 +46,9 @@ def spacql_target(reward: torch.Tensor, terminated: torch.Tensor, q_next: torch.
     return reward + gamma * (1.0 - terminated) * (w * q_min).sum(dim=1), w
 
 
-def critic_td_loss(q: torch.Tensor, target: torch.Tensor,
-                   members_rows: torch.Tensor | None = None) -> torch.Tensor:
+def critic_td_loss(
+    q: torch.Tensor, target: torch.Tensor, members_rows: torch.Tensor | None = None
+) -> torch.Tensor:
     """[PLCQL Alg. 1 l.11] sum_j mean_b (Q_j(s, a) - Y)^2. q (E, B), target (B,) -> scalar.
     ``members_rows`` (E, B) bool: each member's mean over its own rows only (the
     bootstrapped ensemble, ``critic_bootstrap``)."""
@@ -52,8 +59,12 @@ def critic_td_loss(q: torch.Tensor, target: torch.Tensor,
     return ((err * m).sum(dim=1) / m.sum(dim=1).clamp_min(1.0)).sum()
 
 
-def cf_logsumexp(q_cf: torch.Tensor, log_density: torch.Tensor | float,
-                 weights: torch.Tensor, temperature: float = 1.0) -> torch.Tensor:
+def cf_logsumexp(
+    q_cf: torch.Tensor,
+    log_density: torch.Tensor | float,
+    weights: torch.Tensor,
+    temperature: float = 1.0,
+) -> torch.Tensor:
     """[CFCQL eq. 6, continuous] sum_i lambda_i T logsumexp_m ((Q_j(s, a_i^m, a_-i) - log mu) / T).
 
     q_cf (E, n, B, M) (agent-major): Q with only agent i's action replaced by sample m;
@@ -85,8 +96,14 @@ def agent_slots(n: int, m: int, B: int) -> int:
     return m * -(-B // n)
 
 
-def agent_rows(n: int, m: int, B: int, generator: torch.Generator | None = None,
-               device: torch.device | str = "cpu", slots: int | None = None) -> AgentRows:
+def agent_rows(
+    n: int,
+    m: int,
+    B: int,
+    generator: torch.Generator | None = None,
+    device: torch.device | str = "cpu",
+    slots: int | None = None,
+) -> AgentRows:
     """m distinct agents per transition, each agent drawn for m B / n transitions of the
     batch (give or take m where n does not divide B), grouped by agent so that each
     agent's rows go through its own first-layer block in one batched matmul (no per-row
@@ -128,8 +145,9 @@ def cf_expectation(q_cf: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     return (q_cf.mean(dim=-1) * _rows(weights)).sum(dim=1)
 
 
-def cf_logsumexp_discrete(q_all: torch.Tensor, legal: torch.Tensor, weights: torch.Tensor,
-                          temperature: float = 1.0) -> torch.Tensor:
+def cf_logsumexp_discrete(
+    q_all: torch.Tensor, legal: torch.Tensor, weights: torch.Tensor, temperature: float = 1.0
+) -> torch.Tensor:
     """[CFCQL eq. 6, discrete] sum_i lambda_i logsumexp over agent i's legal actions.
 
     q_all (E, n, B, K): Q for every action of agent i, others from the dataset;
@@ -146,10 +164,16 @@ def weighted_mean(x: torch.Tensor, weights: torch.Tensor | None) -> torch.Tensor
     return x.mean() if weights is None else (x * weights).sum() / weights.sum()
 
 
-def actor_loss_continuous(q1_cf: torch.Tensor, pre_tanh: torch.Tensor, act_mask: torch.Tensor,
-                          reg: float = 1e-3, on: str = "tanh",
-                          row_weights: torch.Tensor | None = None, bc: float = 0.0,
-                          data_unit: torch.Tensor | None = None) -> torch.Tensor:
+def actor_loss_continuous(
+    q1_cf: torch.Tensor,
+    pre_tanh: torch.Tensor,
+    act_mask: torch.Tensor,
+    reg: float = 1e-3,
+    on: str = "tanh",
+    row_weights: torch.Tensor | None = None,
+    bc: float = 0.0,
+    data_unit: torch.Tensor | None = None,
+) -> torch.Tensor:
     """[PLCQL Alg. 1 l.22; CFCQL's regulariser] -mean_{i,b} Q_1(s, a_i = pi_i(o_i), a_-i)
     + reg * sum_i mean_{b,d} x_i^2, the mean over agent i's true action dims, where x is
     the tanh output (``on="tanh"``, CFCQL's) or its input (``"pre-tanh"``, which grows
@@ -174,12 +198,12 @@ def actor_loss_continuous(q1_cf: torch.Tensor, pre_tanh: torch.Tensor, act_mask:
     if data_unit is None:
         raise ValueError("actor_loss_continuous: bc > 0 needs the data's actions (data_unit)")
     scale = weighted_mean(q1_cf.abs(), row_weights).detach().clamp_min(1e-6)
-    return -q_term / scale + bc * bc_loss_continuous(t, data_unit, act_mask) + \
-        reg * per_agent.sum()
+    return -q_term / scale + bc * bc_loss_continuous(t, data_unit, act_mask) + reg * per_agent.sum()
 
 
-def bc_loss_continuous(tanh_actions: torch.Tensor, data_unit: torch.Tensor,
-                       act_mask: torch.Tensor) -> torch.Tensor:
+def bc_loss_continuous(
+    tanh_actions: torch.Tensor, data_unit: torch.Tensor, act_mask: torch.Tensor
+) -> torch.Tensor:
     """Behaviour cloning: mean_{b,i,d} (tanh(pre)_i - data_unit_i)^2 over true action dims,
     both (B, n, A) on the actors' tanh scale [-1, 1]; act_mask (n, A)."""
     B = tanh_actions.shape[0]
@@ -187,8 +211,9 @@ def bc_loss_continuous(tanh_actions: torch.Tensor, data_unit: torch.Tensor,
     return sq.sum() / (B * act_mask.sum()).clamp_min(1.0)
 
 
-def bc_loss_discrete(logp: torch.Tensor, data_actions: torch.Tensor,
-                     row_weights: torch.Tensor | None = None) -> torch.Tensor:
+def bc_loss_discrete(
+    logp: torch.Tensor, data_actions: torch.Tensor, row_weights: torch.Tensor | None = None
+) -> torch.Tensor:
     """Behaviour cloning: the mean negative log-likelihood of the data's actions
     ``data_actions`` (the leading dims, int) under log-probabilities ``logp`` (..., K);
     a data action the mask calls illegal (-inf) is left out, not infinite."""
@@ -197,20 +222,21 @@ def bc_loss_discrete(logp: torch.Tensor, data_actions: torch.Tensor,
     return weighted_mean(nll, row_weights)
 
 
-def unit_actions(actions: torch.Tensor, low: torch.Tensor, high: torch.Tensor,
-                 act_mask: torch.Tensor) -> torch.Tensor:
+def unit_actions(
+    actions: torch.Tensor, low: torch.Tensor, high: torch.Tensor, act_mask: torch.Tensor
+) -> torch.Tensor:
     """Actions (B, n, A) in their bounds -> the actors' tanh scale: 2 (a - low) / (high -
     low) - 1 in [-1, 1] on true dims, 0 on padded ones."""
     width = (high - low).clamp_min(1e-12)
-    return torch.where(act_mask > 0, 2.0 * (actions - low) / width - 1.0,
-                       torch.zeros_like(actions))
+    return torch.where(act_mask > 0, 2.0 * (actions - low) / width - 1.0, torch.zeros_like(actions))
 
 
 SATURATION_MARGIN = 0.01  # within 1% of the action range from a bound: |tanh| >= 0.98
 
 
-def action_saturation(pre_tanh: torch.Tensor, act_mask: torch.Tensor,
-                      margin: float = SATURATION_MARGIN) -> torch.Tensor:
+def action_saturation(
+    pre_tanh: torch.Tensor, act_mask: torch.Tensor, margin: float = SATURATION_MARGIN
+) -> torch.Tensor:
     """Fraction of the agents' true action components within ``margin`` of the action
     range from a bound (a diagnostic, no gradient): the action is
     low + (tanh(x) + 1) / 2 (high - low), so that is |tanh(x)| >= 1 - 2 margin, where
@@ -221,10 +247,14 @@ def action_saturation(pre_tanh: torch.Tensor, act_mask: torch.Tensor,
         return (at * m).sum() / m.sum().clamp_min(1.0)
 
 
-def actor_loss_discrete(logits: torch.Tensor, q1_all: torch.Tensor,
-                        entropy_coef: float = 0.0, row_weights: torch.Tensor | None = None,
-                        bc: float = 0.0, data_actions: torch.Tensor | None = None
-                        ) -> tuple[torch.Tensor, torch.Tensor]:
+def actor_loss_discrete(
+    logits: torch.Tensor,
+    q1_all: torch.Tensor,
+    entropy_coef: float = 0.0,
+    row_weights: torch.Tensor | None = None,
+    bc: float = 0.0,
+    data_actions: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Exact expectation over legal actions: -mean_{b,i} sum_a pi_i(a|o_i) Q_1(s, a, a_-i) - beta H.
 
     logits, q1_all: same shape, (..., K); logits masked (-inf illegal); ``row_weights``
@@ -254,10 +284,17 @@ def uncertainty_weight(u: torch.Tensor, temperature: float) -> torch.Tensor:
     return torch.sigmoid(-u * temperature) + 0.5
 
 
-def bandit_reward(q1_next: torch.Tensor, u: torch.Tensor, temperature: float,
-                  weighted: bool = True, form: str = "paper",
-                  q_mean: torch.Tensor | None = None, beta: float = 0.0,
-                  novelty: torch.Tensor | None = None, price: float = 0.0) -> torch.Tensor:
+def bandit_reward(
+    q1_next: torch.Tensor,
+    u: torch.Tensor,
+    temperature: float,
+    weighted: bool = True,
+    form: str = "paper",
+    q_mean: torch.Tensor | None = None,
+    beta: float = 0.0,
+    novelty: torch.Tensor | None = None,
+    price: float = 0.0,
+) -> torch.Tensor:
     """[PLCQL Alg. 1 l.14] the PAR policy's reward; ``weighted=False`` is the w = 1 ablation.
 
     ``paper``: r = w Q_1(s', a'(k)). With w in (0.5, 1.5) this shrinks |Q_1| under
@@ -273,8 +310,9 @@ def bandit_reward(q1_next: torch.Tensor, u: torch.Tensor, temperature: float,
     """
     if form == "coverage-priced":
         if q_mean is None or novelty is None:
-            raise ValueError("bandit_reward coverage-priced: needs the ensemble mean and "
-                             "the novelty")
+            raise ValueError(
+                "bandit_reward coverage-priced: needs the ensemble mean and the novelty"
+            )
         return (q_mean - price * novelty).detach()
     if form == "lower-confidence":
         if q_mean is None:
@@ -288,20 +326,24 @@ def bandit_reward(q1_next: torch.Tensor, u: torch.Tensor, temperature: float,
     elif form == "sign-aware":
         r = q1_next - q1_next.abs() * (1.0 - w)
     else:
-        raise ValueError("bandit_reward: expected 'paper', 'sign-aware', 'lower-confidence' "
-                         f"or 'coverage-priced', got {form!r}")
+        raise ValueError(
+            "bandit_reward: expected 'paper', 'sign-aware', 'lower-confidence' "
+            f"or 'coverage-priced', got {form!r}"
+        )
     return r.detach()
 
 
-def relative_novelty(err_next: torch.Tensor, err_data: torch.Tensor,
-                     eps: float = 1e-8) -> torch.Tensor:
+def relative_novelty(
+    err_next: torch.Tensor, err_data: torch.Tensor, eps: float = 1e-8
+) -> torch.Tensor:
     """nu = err(s', a'(k)) / mean_b err(s_b, a_b): a target's distillation error in units
     of the data batch's (about 1 inside the data, growing away from it)."""
     return err_next / err_data.mean().clamp_min(eps)
 
 
-def normalise_advantage(adv: torch.Tensor, mask: torch.Tensor | None = None,
-                        eps: float = 1e-8) -> torch.Tensor:
+def normalise_advantage(
+    adv: torch.Tensor, mask: torch.Tensor | None = None, eps: float = 1e-8
+) -> torch.Tensor:
     """(A - mean) / std over the rows in ``mask`` (all rows if None)."""
     if mask is None:
         return (adv - adv.mean()) / (adv.std(unbiased=False) + eps)
@@ -319,9 +361,13 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
     return (x * m).sum() / m.sum().clamp_min(1.0)
 
 
-def ppo_clip_loss(logp_new: torch.Tensor, logp_old: torch.Tensor, adv: torch.Tensor,
-                  clip: float, mask: torch.Tensor | None = None
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
+def ppo_clip_loss(
+    logp_new: torch.Tensor,
+    logp_old: torch.Tensor,
+    adv: torch.Tensor,
+    clip: float,
+    mask: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """[PLCQL Alg. 1 l.27] -E[min(rho A, clip(rho, 1-eps, 1+eps) A)], rho = pi/pi_old.
 
     Returns (loss, fraction of rows where the clip was active).
@@ -333,8 +379,9 @@ def ppo_clip_loss(logp_new: torch.Tensor, logp_old: torch.Tensor, adv: torch.Ten
     return -masked_mean(surr, mask), masked_mean(clipped, mask)
 
 
-def value_loss(v: torch.Tensor, target: torch.Tensor,
-               mask: torch.Tensor | None = None) -> torch.Tensor:
+def value_loss(
+    v: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None
+) -> torch.Tensor:
     """[PLCQL Alg. 1 l.15] mean (V_par(s') - r_par)^2."""
     return masked_mean((v - target.detach()).pow(2), mask)
 

@@ -53,8 +53,9 @@ class InputNorm(nn.Module):
         with torch.no_grad():
             self.mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
             std = torch.as_tensor(std, dtype=torch.float32)
-            self.inv_std.copy_(torch.where(std > eps, 1.0 / std.clamp_min(eps),
-                                           torch.ones_like(std)))
+            self.inv_std.copy_(
+                torch.where(std > eps, 1.0 / std.clamp_min(eps), torch.ones_like(std))
+            )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.mean) * self.inv_std
@@ -117,8 +118,9 @@ class EnsembleLinear(nn.Module):
         self.weight = nn.Parameter(_uniform_(torch.empty(groups, in_dim, out_dim), in_dim))
         self.bias = nn.Parameter(_uniform_(torch.empty(groups, 1, out_dim), in_dim))
 
-    def forward(self, x: torch.Tensor, members: slice | None = None,
-                detach: bool = False) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, members: slice | None = None, detach: bool = False
+    ) -> torch.Tensor:
         w, b = self.weight, self.bias
         if members is not None:
             w, b = w[members], b[members]
@@ -130,9 +132,16 @@ class EnsembleLinear(nn.Module):
 class QEnsemble(nn.Module):
     """E centralised critics Q_j(s, a) with a split first layer (see module doc)."""
 
-    def __init__(self, ensemble: int, state_dim: int, n_agents: int, act_dim: int,
-                 hidden: tuple[int, ...] = (64, 64), batch_norm: bool = False,
-                 continuous: bool = True):
+    def __init__(
+        self,
+        ensemble: int,
+        state_dim: int,
+        n_agents: int,
+        act_dim: int,
+        hidden: tuple[int, ...] = (64, 64),
+        batch_norm: bool = False,
+        continuous: bool = True,
+    ):
         super().__init__()
         if not hidden:
             raise ValueError("critic needs at least one hidden layer")
@@ -186,8 +195,9 @@ class QEnsemble(nn.Module):
         """Batch statistics of the rows (s, a): s (R, S), a (R, n, A)."""
         return self._with_actions(*_moments(s, (0,)), *_moments(a, (0,)))
 
-    def stats_counterfactual(self, s: torch.Tensor, a: torch.Tensor,
-                             cand: torch.Tensor | None) -> NormStats:
+    def stats_counterfactual(
+        self, s: torch.Tensor, a: torch.Tensor, cand: torch.Tensor | None
+    ) -> NormStats:
         """Batch statistics of ``counterfactual``'s n B X rows: agent j's column holds its
         candidates in block j (B X rows) and its logged action in the n - 1 others; the
         state is each transition's, repeated. ``cand=None``: one-hot, state only."""
@@ -197,11 +207,17 @@ class QEnsemble(nn.Module):
         n = cand.shape[0]
         c_mean, c_sq = _moments(cand, (1, 2))  # (n, A)
         d_mean, d_sq = _moments(a, (0,))  # (n, A)
-        return self._with_actions(*s_stats, (c_mean + (n - 1) * d_mean) / n,
-                                  (c_sq + (n - 1) * d_sq) / n)
+        return self._with_actions(
+            *s_stats, (c_mean + (n - 1) * d_mean) / n, (c_sq + (n - 1) * d_sq) / n
+        )
 
-    def stats_rows(self, s_rows: torch.Tensor, a_rows: torch.Tensor,
-                   cand: torch.Tensor | None, valid: torch.Tensor | None = None) -> NormStats:
+    def stats_rows(
+        self,
+        s_rows: torch.Tensor,
+        a_rows: torch.Tensor,
+        cand: torch.Tensor | None,
+        valid: torch.Tensor | None = None,
+    ) -> NormStats:
         """Batch statistics of ``counterfactual_rows``' n R X rows (block i: agent i's
         rows, agent i replaced by its X candidates). ``valid`` (n, R): the rows that count
         (padding slots excluded); None: all."""
@@ -223,19 +239,20 @@ class QEnsemble(nn.Module):
         agents = torch.arange(n, device=a_rows.device)
         others = lambda d: d.sum(0) - d[agents, agents]  # noqa: E731  (blocks i != j)
         rows = X * total
-        return self._with_actions(*s_stats, (c_sum + X * others(d_sum)) / rows,
-                                  (c_sq + X * others(d_sq)) / rows)
+        return self._with_actions(
+            *s_stats, (c_sum + X * others(d_sum)) / rows, (c_sq + X * others(d_sq)) / rows
+        )
 
     def _resolve(self, stats: NormStats | None, make) -> NormStats | None:
         if stats is not None or not self.uses_batch_stats:
             return stats
         return make()
 
-    def _w_a(self, members: slice | None, detach: bool,
-             stats: NormStats | None = None) -> torch.Tensor:
+    def _w_a(
+        self, members: slice | None, detach: bool, stats: NormStats | None = None
+    ) -> torch.Tensor:
         """Action weights with the action normalisation's scale folded in: (E', n, A, H)."""
-        istd = self.action_norm.inv_std if stats is None or stats.a_istd is None \
-            else stats.a_istd
+        istd = self.action_norm.inv_std if stats is None or stats.a_istd is None else stats.a_istd
         if self._a_affine:
             istd = istd * self._p(self.bn_a_weight, None, detach)
         return self._p(self.w_a, members, detach) * istd[None, :, :, None]
@@ -244,8 +261,13 @@ class QEnsemble(nn.Module):
     def _a_affine(self) -> bool:
         return self.batch_stats and self.batch_action_stats
 
-    def state_block(self, s: torch.Tensor, members: slice | None = None, detach: bool = False,
-                    stats: NormStats | None = None) -> torch.Tensor:
+    def state_block(
+        self,
+        s: torch.Tensor,
+        members: slice | None = None,
+        detach: bool = False,
+        stats: NormStats | None = None,
+    ) -> torch.Tensor:
         """The state's part of the first-layer pre-activation, bias included:
         s (B, S) -> (E', B, H). Every row of a transition shares it; ``base`` adds the
         joint action's part. An update computes it once for the TD step and the penalty
@@ -264,14 +286,19 @@ class QEnsemble(nn.Module):
                 s = self.state_norm(s)
             else:
                 s, gamma = s - stats.s_mean, gamma * stats.s_istd
-            b1 = b1 + torch.einsum("s,esh->eh", self._p(self.bn_s_bias, None, detach),
-                                   w_s)[:, None]
+            b1 = b1 + torch.einsum("s,esh->eh", self._p(self.bn_s_bias, None, detach), w_s)[:, None]
             w_s = w_s * gamma[None, :, None]
         return torch.baddbmm(b1, s.unsqueeze(0).expand(E, -1, -1), w_s)  # (E', B, H)
 
-    def base(self, s: torch.Tensor | None, a: torch.Tensor, members: slice | None = None,
-             detach: bool = False, stats: NormStats | None = None,
-             hs: torch.Tensor | None = None) -> torch.Tensor:
+    def base(
+        self,
+        s: torch.Tensor | None,
+        a: torch.Tensor,
+        members: slice | None = None,
+        detach: bool = False,
+        stats: NormStats | None = None,
+        hs: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """First-layer pre-activation of the joint (s, a). s (B, S), a (B, n, A) -> (E', B, H).
         ``stats``: this call's normalisation (None: the fixed buffers). ``hs`` (E', B, H):
         ``state_block(s)`` computed already (then s is not read)."""
@@ -279,23 +306,38 @@ class QEnsemble(nn.Module):
             hs = self.state_block(s, members, detach, stats)  # once per call
         return hs + self.action_block(a, members, detach, stats)
 
-    def action_block(self, a: torch.Tensor, members: slice | None = None, detach: bool = False,
-                     stats: NormStats | None = None) -> torch.Tensor:
+    def action_block(
+        self,
+        a: torch.Tensor,
+        members: slice | None = None,
+        detach: bool = False,
+        stats: NormStats | None = None,
+    ) -> torch.Tensor:
         """The joint action's part of the first-layer pre-activation: a (B, n, A) -> (E', B, H)."""
         w_a = self._w_a(members, detach, stats)
-        a_mean = self.action_norm.mean if stats is None or stats.a_mean is None \
-            else stats.a_mean
+        a_mean = self.action_norm.mean if stats is None or stats.a_mean is None else stats.a_mean
         a = a - a_mean  # (B, n, A); the scale is in w_a
         E = w_a.shape[0]
         ha = a.reshape(1, a.shape[0], -1).expand(E, -1, -1).bmm(w_a.reshape(E, -1, w_a.shape[-1]))
         if self._a_affine:  # the action shift: sum_j beta_j w_a[j] (the scale is in w_a)
-            ha = ha + torch.einsum("na,enah->eh", self._p(self.bn_a_bias, None, detach),
-                                   self._p(self.w_a, members, detach))[:, None]
+            ha = (
+                ha
+                + torch.einsum(
+                    "na,enah->eh",
+                    self._p(self.bn_a_bias, None, detach),
+                    self._p(self.w_a, members, detach),
+                )[:, None]
+            )
         return ha
 
-    def agent_contrib(self, a: torch.Tensor, members: slice | None = None,
-                      detach: bool = False, stats: NormStats | None = None,
-                      fused: bool = False) -> torch.Tensor:
+    def agent_contrib(
+        self,
+        a: torch.Tensor,
+        members: slice | None = None,
+        detach: bool = False,
+        stats: NormStats | None = None,
+        fused: bool = False,
+    ) -> torch.Tensor:
         """Each agent's own first-layer term, agent-major. a (n, B, X, A) -> (E', n, B, X, H).
 
         One broadcast matmul over (member, agent) pairs; agent-major rows keep the
@@ -315,8 +357,13 @@ class QEnsemble(nn.Module):
         out = torch.matmul(a.reshape(1, n, B * X, A), w_a)  # (E', n, B*X, H)
         return out.view(out.shape[0], n, B, X, out.shape[-1])
 
-    def head(self, h1: torch.Tensor, members: slice | None = None,
-             detach: bool = False, fused: bool = False) -> torch.Tensor:
+    def head(
+        self,
+        h1: torch.Tensor,
+        members: slice | None = None,
+        detach: bool = False,
+        fused: bool = False,
+    ) -> torch.Tensor:
         """ReLU and the remaining layers. h1 (E', *mid, H) -> Q (E', *mid).
 
         The output layer (one unit) runs as a product and a sum over the hidden units: a
@@ -338,16 +385,23 @@ class QEnsemble(nn.Module):
                 x = torch.baddbmm(b, F.relu(x), w)
         return x.reshape(E, *mid)
 
-    def forward(self, s: torch.Tensor, a: torch.Tensor, members: slice | None = None,
-                detach: bool = False, stats: NormStats | None = None,
-                hs: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        s: torch.Tensor,
+        a: torch.Tensor,
+        members: slice | None = None,
+        detach: bool = False,
+        stats: NormStats | None = None,
+        hs: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Q (E', B) of joint actions a (B, n, A); ``hs``: ``state_block(s)``, computed
         already with this call's statistics."""
         stats = self._resolve(stats, lambda: self.stats_joint(s, a))
         return self.head(self.base(s, a, members, detach, stats, hs), members, detach)
 
-    def forward_actions(self, s: torch.Tensor, a: torch.Tensor,
-                        budget: int = 1 << 20) -> torch.Tensor:
+    def forward_actions(
+        self, s: torch.Tensor, a: torch.Tensor, budget: int = 1 << 20
+    ) -> torch.Tensor:
         """Q (E, G, B) of G joint actions per state: s (B, S), a (G, B, n, A). The state
         block is computed once per state, not once per joint action (SPaCQL's target
         evaluates n subsets of one next state). With batch statistics it normalises the
@@ -356,8 +410,9 @@ class QEnsemble(nn.Module):
         actions evaluated at once."""
         G, B = a.shape[:2]
         flat = a.reshape(G * B, *a.shape[2:])
-        stats = self._resolve(None, lambda: self._with_actions(*_moments(s, (0,)),
-                                                               *_moments(flat, (0,))))
+        stats = self._resolve(
+            None, lambda: self._with_actions(*_moments(s, (0,)), *_moments(flat, (0,)))
+        )
         hs = self.state_block(s, stats=stats)  # (E, B, H)
         # a few joint actions at a time: each group's (E, g B, H) activations stay
         # cache-sized (about 4 MiB) instead of every group's at once (31 MB at E = 10,
@@ -365,15 +420,22 @@ class QEnsemble(nn.Module):
         g = max(1, min(G, budget // max(1, hs.shape[0] * B * hs.shape[-1])))
         out = []
         for j in range(0, G, g):
-            part = a[j:j + g]
+            part = a[j : j + g]
             ha = self.action_block(part.reshape(-1, *a.shape[2:]), stats=stats)
             out.append(self.head(ha.view(ha.shape[0], part.shape[0], B, -1) + hs[:, None]))
         return out[0] if len(out) == 1 else torch.cat(out, dim=1)
 
-    def counterfactual(self, s: torch.Tensor, a: torch.Tensor, cand: torch.Tensor,
-                       members: slice | None = None, detach: bool = False,
-                       stats: NormStats | None = None, fused: bool = False,
-                       hs: torch.Tensor | None = None) -> torch.Tensor:
+    def counterfactual(
+        self,
+        s: torch.Tensor,
+        a: torch.Tensor,
+        cand: torch.Tensor,
+        members: slice | None = None,
+        detach: bool = False,
+        stats: NormStats | None = None,
+        fused: bool = False,
+        hs: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Q with agent i's action replaced by each candidate, all others from ``a``.
 
         s (B, S), a (B, n, A), cand (n, B, X, A) agent-major -> Q (E', n, B, X).
@@ -390,11 +452,17 @@ class QEnsemble(nn.Module):
         # backward is one sum over them (new - own + base would take a negation and two)
         return self.head(new + (base[:, None, :, None, :] - own), members, detach, fused)
 
-    def counterfactual_rows(self, s_rows: torch.Tensor, a_rows: torch.Tensor,
-                            cand: torch.Tensor | None, members: slice | None = None,
-                            detach: bool = False, stats: NormStats | None = None,
-                            fused: bool = False, hs: torch.Tensor | None = None
-                            ) -> torch.Tensor:
+    def counterfactual_rows(
+        self,
+        s_rows: torch.Tensor,
+        a_rows: torch.Tensor,
+        cand: torch.Tensor | None,
+        members: slice | None = None,
+        detach: bool = False,
+        stats: NormStats | None = None,
+        fused: bool = False,
+        hs: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Q with one agent replaced per row: the sampled estimators' rows, grouped by agent.
 
         Row (i, r) replaces agent i of the transition (s_rows[i, r], a_rows[i, r]) by each
@@ -408,9 +476,14 @@ class QEnsemble(nn.Module):
         """
         stats = self._resolve(stats, lambda: self.stats_rows(s_rows, a_rows, cand))
         n, R = a_rows.shape[:2]
-        base = self.base(None if s_rows is None else s_rows.reshape(n * R, -1),
-                         a_rows.reshape(n * R, n, -1), members, detach, stats,
-                         None if hs is None else hs.reshape(hs.shape[0], n * R, -1))
+        base = self.base(
+            None if s_rows is None else s_rows.reshape(n * R, -1),
+            a_rows.reshape(n * R, n, -1),
+            members,
+            detach,
+            stats,
+            None if hs is None else hs.reshape(hs.shape[0], n * R, -1),
+        )
         base = base.view(base.shape[0], n, R, 1, base.shape[-1])  # (E', n, R, 1, H)
         agents = torch.arange(n, device=a_rows.device)
         a_own = a_rows[agents, :, agents]  # (n, R, A): agent i's own logged action
@@ -421,10 +494,15 @@ class QEnsemble(nn.Module):
             new = self.agent_contrib(cand, members, detach, stats, fused)  # (E', n, R, X, H)
         return self.head(new + (base - own), members, detach, fused)  # as ``counterfactual``
 
-    def counterfactual_onehot(self, s: torch.Tensor, a: torch.Tensor,
-                              members: slice | None = None, detach: bool = False,
-                              stats: NormStats | None = None,
-                              hs: torch.Tensor | None = None) -> torch.Tensor:
+    def counterfactual_onehot(
+        self,
+        s: torch.Tensor,
+        a: torch.Tensor,
+        members: slice | None = None,
+        detach: bool = False,
+        stats: NormStats | None = None,
+        hs: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Discrete: Q for every action of every agent (others from ``a``, one-hot).
 
         s (B, S), a (B, n, K) one-hot -> Q (E', n, B, K). A one-hot candidate's first-layer
@@ -433,8 +511,9 @@ class QEnsemble(nn.Module):
         """
         stats = self._resolve(stats, lambda: self.stats_counterfactual(s, a, None))
         base = self.base(s, a, members, detach, stats, hs)  # (E', B, H)
-        own = self.agent_contrib(a.transpose(0, 1).unsqueeze(2), members, detach,
-                                 stats)  # (E', n, B, 1, H)
+        own = self.agent_contrib(
+            a.transpose(0, 1).unsqueeze(2), members, detach, stats
+        )  # (E', n, B, 1, H)
         w_a = self._p(self.w_a, members, detach)  # (E', n, K, H)
         return self.head(w_a[:, :, None] + (base[:, None, :, None, :] - own), members, detach)
 
@@ -446,8 +525,15 @@ class AgentMLP(nn.Module):
     obs (B, n, O) -> (B, n, out).
     """
 
-    def __init__(self, n_agents: int, in_dim: int, hidden: tuple[int, ...], out_dim: int,
-                 shared: bool = False, batch_norm: bool = False):
+    def __init__(
+        self,
+        n_agents: int,
+        in_dim: int,
+        hidden: tuple[int, ...],
+        out_dim: int,
+        shared: bool = False,
+        batch_norm: bool = False,
+    ):
         super().__init__()
         self.n_agents, self.shared = n_agents, shared
         self.obs_norm = (BatchInputNorm if batch_norm else InputNorm)(n_agents, in_dim)
@@ -475,11 +561,15 @@ class AgentMLP(nn.Module):
 class ContinuousActors(nn.Module):
     """Deterministic tanh actors scaled to each agent's bounds; padded dims are 0."""
 
-    def __init__(self, spec: AgentSpec, hidden: tuple[int, ...] = (64, 64), shared: bool = False,
-                 batch_norm: bool = False):
+    def __init__(
+        self,
+        spec: AgentSpec,
+        hidden: tuple[int, ...] = (64, 64),
+        shared: bool = False,
+        batch_norm: bool = False,
+    ):
         super().__init__()
-        self.net = AgentMLP(spec.n_agents, spec.obs_dim, hidden, spec.act_dim, shared,
-                            batch_norm)
+        self.net = AgentMLP(spec.n_agents, spec.obs_dim, hidden, spec.act_dim, shared, batch_norm)
         with torch.no_grad():  # output layer starts small, tanh unsaturated (CFCQL/DDPG)
             self.net.layers[-1].weight.uniform_(-3e-3, 3e-3)
         low, high, mask = spec.bounds()
@@ -506,8 +596,13 @@ def masked_logits(logits: torch.Tensor, legal: torch.Tensor | None) -> torch.Ten
 class DiscreteActors(nn.Module):
     """Categorical actors over each agent's legal actions."""
 
-    def __init__(self, spec: AgentSpec, hidden: tuple[int, ...] = (64, 64), shared: bool = False,
-                 batch_norm: bool = False):
+    def __init__(
+        self,
+        spec: AgentSpec,
+        hidden: tuple[int, ...] = (64, 64),
+        shared: bool = False,
+        batch_norm: bool = False,
+    ):
         super().__init__()
         K = spec.n_actions_max
         self.net = AgentMLP(spec.n_agents, spec.obs_dim, hidden, K, shared, batch_norm)
@@ -526,8 +621,13 @@ class MLP(nn.Module):
     """Plain MLP, tanh hidden units by default (the PAR policy and its value baseline;
     the coverage model's networks use ReLU)."""
 
-    def __init__(self, in_dim: int, hidden: tuple[int, ...], out_dim: int,
-                 activation: type[nn.Module] = nn.Tanh):
+    def __init__(
+        self,
+        in_dim: int,
+        hidden: tuple[int, ...],
+        out_dim: int,
+        activation: type[nn.Module] = nn.Tanh,
+    ):
         super().__init__()
         dims = [in_dim, *hidden]
         layers: list[nn.Module] = []
@@ -546,8 +646,13 @@ class PARPolicy(nn.Module):
     ``scored``: the policy network has n more outputs, one score per agent, from which the
     replaced subset is drawn (``par_agents: scored``, ``core.par.scored_subset``)."""
 
-    def __init__(self, state_dim: int, n_agents: int, hidden: tuple[int, ...] = (64, 64),
-                 scored: bool = False):
+    def __init__(
+        self,
+        state_dim: int,
+        n_agents: int,
+        hidden: tuple[int, ...] = (64, 64),
+        scored: bool = False,
+    ):
         super().__init__()
         self.n_agents, self.scored = n_agents, scored
         self.state_norm = InputNorm(state_dim)
@@ -560,10 +665,11 @@ class PARPolicy(nn.Module):
     def logits(self, s: torch.Tensor, x: torch.Tensor | None = None) -> torch.Tensor:
         """Logits (B, n) of states s (B, S); ``x``: ``features(s)`` computed already."""
         out = self.policy(self.state_norm(s) if x is None else x)
-        return out[:, :self.n_agents] if self.scored else out
+        return out[:, : self.n_agents] if self.scored else out
 
-    def logits_and_scores(self, s: torch.Tensor, x: torch.Tensor | None = None
-                          ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def logits_and_scores(
+        self, s: torch.Tensor, x: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(logits over k (B, n), agent scores (B, n) or None) from one network pass."""
         out = self.policy(self.state_norm(s) if x is None else x)
         n = self.n_agents
@@ -590,8 +696,14 @@ class CoverageModel(nn.Module):
     travel with every state dict.
     """
 
-    def __init__(self, state_dim: int, n_agents: int, act_dim: int,
-                 hidden: tuple[int, ...] = (64, 64), features: int = 16):
+    def __init__(
+        self,
+        state_dim: int,
+        n_agents: int,
+        act_dim: int,
+        hidden: tuple[int, ...] = (64, 64),
+        features: int = 16,
+    ):
         super().__init__()
         self.state_norm = InputNorm(state_dim)
         self.action_norm = InputNorm(n_agents, act_dim)
@@ -621,19 +733,30 @@ class PLCQLNetworks(nn.Module):
         super().__init__()
         self.spec = spec
         bn = cfg.input_norm == "batch"
-        self.critic = QEnsemble(cfg.ensemble, spec.state_dim, spec.n_agents,
-                                spec.critic_action_dim, tuple(cfg.critic_hidden),
-                                batch_norm=bn, continuous=not spec.discrete)
+        self.critic = QEnsemble(
+            cfg.ensemble,
+            spec.state_dim,
+            spec.n_agents,
+            spec.critic_action_dim,
+            tuple(cfg.critic_hidden),
+            batch_norm=bn,
+            continuous=not spec.discrete,
+        )
         actor_cls = DiscreteActors if spec.discrete else ContinuousActors
         self.actor = actor_cls(spec, tuple(cfg.actor_hidden), cfg.share_actor, batch_norm=bn)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
-        self.par = PARPolicy(spec.state_dim, spec.n_agents, tuple(cfg.par_hidden),
-                             scored=cfg.par_agents == "scored")
+        self.par = PARPolicy(
+            spec.state_dim, spec.n_agents, tuple(cfg.par_hidden), scored=cfg.par_agents == "scored"
+        )
         # built last, so the other networks' initialisation is the same with or without it
-        self.coverage = CoverageModel(spec.state_dim, spec.n_agents, spec.critic_action_dim,
-                                      tuple(cfg.critic_hidden)) \
-            if cfg.uses_coverage_model else None
+        self.coverage = (
+            CoverageModel(
+                spec.state_dim, spec.n_agents, spec.critic_action_dim, tuple(cfg.critic_hidden)
+            )
+            if cfg.uses_coverage_model
+            else None
+        )
 
     def set_input_stats(self, stats: Mapping[str, Any]) -> None:
         """Dataset statistics for the inputs (``input_norm: dataset``): ``state_mean`` /
@@ -653,16 +776,19 @@ class PLCQLNetworks(nn.Module):
 
     def input_stats(self) -> dict[str, torch.Tensor]:
         """The statistics in use (identity: mean 0, inv_std 1, until set)."""
-        return {"state_mean": self.critic.state_norm.mean.clone(),
-                "state_inv_std": self.critic.state_norm.inv_std.clone(),
-                "obs_mean": self.actor.net.obs_norm.mean.clone(),
-                "obs_inv_std": self.actor.net.obs_norm.inv_std.clone(),
-                "actions_mean": self.critic.action_norm.mean.clone(),
-                "actions_inv_std": self.critic.action_norm.inv_std.clone()}
+        return {
+            "state_mean": self.critic.state_norm.mean.clone(),
+            "state_inv_std": self.critic.state_norm.inv_std.clone(),
+            "obs_mean": self.actor.net.obs_norm.mean.clone(),
+            "obs_inv_std": self.actor.net.obs_norm.inv_std.clone(),
+            "actions_mean": self.critic.action_norm.mean.clone(),
+            "actions_inv_std": self.critic.action_norm.inv_std.clone(),
+        }
 
     @torch.no_grad()
-    def act(self, obs: torch.Tensor, legal: torch.Tensor | None = None,
-            explore: bool = False) -> torch.Tensor:
+    def act(
+        self, obs: torch.Tensor, legal: torch.Tensor | None = None, explore: bool = False
+    ) -> torch.Tensor:
         """Decentralised actions from each agent's own observation. obs (B, n, O).
         Acting normalises as in eval mode (the dataset's statistics), whatever the mode."""
         was = self.actor.training

@@ -23,8 +23,9 @@ def subset_mask(k: torch.Tensor, n: int, generator: torch.Generator | None = Non
     return ranks < k.unsqueeze(1)
 
 
-def spacql_masks(batch: int, n: int, generator: torch.Generator | None = None,
-                 device=None) -> torch.Tensor:
+def spacql_masks(
+    batch: int, n: int, generator: torch.Generator | None = None, device=None
+) -> torch.Tensor:
     """SPaCQL: for every k = 1..n an independent random subset of size k. -> (n, B, n) bool."""
     keys = torch.rand(n, batch, n, generator=generator, device=device)
     ranks = keys.argsort(dim=2).argsort(dim=2)
@@ -46,9 +47,15 @@ def replace_actions(logged: torch.Tensor, policy: torch.Tensor, mask: torch.Tens
     return torch.where(m, policy, logged)
 
 
-def smoothed_target_actions(actions: torch.Tensor, low: torch.Tensor, high: torch.Tensor,
-                            mask: torch.Tensor, sigma: float, clip: float,
-                            generator: torch.Generator | None = None) -> torch.Tensor:
+def smoothed_target_actions(
+    actions: torch.Tensor,
+    low: torch.Tensor,
+    high: torch.Tensor,
+    mask: torch.Tensor,
+    sigma: float,
+    clip: float,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
     """TD3 target-policy smoothing: a + clip(N(0, sigma), -clip, clip) * half-range, in bounds.
 
     actions (B, n, A); low/high/mask (n, A). Noise is relative to each dim's half-range.
@@ -60,8 +67,9 @@ def smoothed_target_actions(actions: torch.Tensor, low: torch.Tensor, high: torc
     return torch.maximum(torch.minimum(actions + noise, high), low) * mask
 
 
-def sample_categorical(logits: torch.Tensor,
-                       generator: torch.Generator | None = None) -> torch.Tensor:
+def sample_categorical(
+    logits: torch.Tensor, generator: torch.Generator | None = None
+) -> torch.Tensor:
     """Gumbel-max sample from (masked) logits (..., K) -> (...,) int64."""
     u = torch.rand(logits.shape, generator=generator, device=logits.device)
     g = -torch.log((-torch.log(u.clamp_min(1e-20))).clamp_min(1e-20))
@@ -76,9 +84,10 @@ def sample_categorical(logits: torch.Tensor,
 # (k, the ordered first k agents) for k < n and k alone for k = n, where the set is
 # certain: log pi = log pi(k | s') + [k < n] sum_{j<k} (s_{o_j} - logsumexp_{m>=j} s_{o_m}).
 
-def scored_subset(k: torch.Tensor, scores: torch.Tensor,
-                  generator: torch.Generator | None = None
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
+
+def scored_subset(
+    k: torch.Tensor, scores: torch.Tensor, generator: torch.Generator | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The first ``k[b]`` agents of a Plackett-Luce permutation of ``scores`` (B, n).
 
     Returns (mask (B, n) bool with exactly k[b] True, order (B, n) int64: agent indices in
@@ -91,8 +100,9 @@ def scored_subset(k: torch.Tensor, scores: torch.Tensor,
     return ranks < k.unsqueeze(1), order
 
 
-def plackett_luce_terms(scores: torch.Tensor, order: torch.Tensor, k: torch.Tensor
-                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def plackett_luce_terms(
+    scores: torch.Tensor, order: torch.Tensor, k: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """What the ordered draw's log-probability and its gradient share.
 
     scores (B, n); order (B, n) draw order; k (B,). Returns (s_sorted (B, n) the scores in
@@ -107,16 +117,16 @@ def plackett_luce_terms(scores: torch.Tensor, order: torch.Tensor, k: torch.Tens
     return s_sorted, lse, counted
 
 
-def plackett_luce_logp(scores: torch.Tensor, order: torch.Tensor, k: torch.Tensor
-                       ) -> torch.Tensor:
+def plackett_luce_logp(scores: torch.Tensor, order: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
     """log P(the first k agents of ``order``, in that order | scores); 0 where k = n.
     scores (B, n); order (B, n); k (B,) -> (B,). Differentiable in ``scores``."""
     s_sorted, lse, counted = plackett_luce_terms(scores, order, k)
     return ((s_sorted - lse) * counted).sum(1)
 
 
-def plackett_luce_logp_and_grad(scores: torch.Tensor, order: torch.Tensor, k: torch.Tensor
-                                ) -> tuple[torch.Tensor, torch.Tensor]:
+def plackett_luce_logp_and_grad(
+    scores: torch.Tensor, order: torch.Tensor, k: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``plackett_luce_logp`` (B,) and its gradient in the scores (B, n), in closed form
     from one pass over the shared terms (the written-out PPO step needs both per epoch).
 
@@ -131,7 +141,6 @@ def plackett_luce_logp_and_grad(scores: torch.Tensor, order: torch.Tensor, k: to
     return logp, torch.zeros_like(scores).scatter_(1, order, g_sorted)
 
 
-def plackett_luce_grad(scores: torch.Tensor, order: torch.Tensor, k: torch.Tensor
-                       ) -> torch.Tensor:
+def plackett_luce_grad(scores: torch.Tensor, order: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
     """d plackett_luce_logp / d scores in closed form, (B, n) in agent order."""
     return plackett_luce_logp_and_grad(scores, order, k)[1]

@@ -36,9 +36,15 @@ class Bounds(NamedTuple):
     mask: torch.Tensor
 
 
-def candidates(cfg: CoreConfig, spec: AgentSpec, nets: PLCQLNetworks, b: Batch,
-               gen: torch.Generator, box: Bounds, idx: torch.Tensor | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor | float]:
+def candidates(
+    cfg: CoreConfig,
+    spec: AgentSpec,
+    nets: PLCQLNetworks,
+    b: Batch,
+    gen: torch.Generator,
+    box: Bounds,
+    idx: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor | float]:
     """Continuous penalty samples (n, X, M', A), agent-major, and their log densities
     (n, X, M'): M uniform in the box (``cql_sampling: uniform``), plus M around pi_i(o_i)
     and M around pi_i(o'_i) with Gaussian noise (``uniform+policy``); ``penalty_form:
@@ -76,13 +82,15 @@ def candidates(cfg: CoreConfig, spec: AgentSpec, nets: PLCQLNetworks, b: Batch,
             pi = policy(o)
             eps = torch.randn((n, X, M, A), generator=gen, device=device) * sig * m
             parts.append(torch.maximum(torch.minimum(pi + eps, hi), lo) * m)
-            logds.append(-0.5 * (eps / sig).pow(2).sum(-1)
-                         - d * (np.log(sig) + 0.5 * np.log(2 * np.pi)))
+            logds.append(
+                -0.5 * (eps / sig).pow(2).sum(-1) - d * (np.log(sig) + 0.5 * np.log(2 * np.pi))
+            )
         return torch.cat(parts, dim=2), torch.cat(logds, dim=2)
 
 
-def counterfactual_q(critic: QEnsemble, s: torch.Tensor, a: torch.Tensor,
-                     agent: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
+def counterfactual_q(
+    critic: QEnsemble, s: torch.Tensor, a: torch.Tensor, agent: torch.Tensor, cand: torch.Tensor
+) -> torch.Tensor:
     """Q_j of every counterfactual joint action, materialised: row r is the transition
     (s[r], a[r]) with agent ``agent[r]``'s action replaced by each of ``cand[r]``.
     s (N, S), a (N, n, A), agent (N,), cand (N, X, A) -> (E, N, X). One critic call over
@@ -90,16 +98,23 @@ def counterfactual_q(critic: QEnsemble, s: torch.Tensor, a: torch.Tensor,
     N, X, A = cand.shape
     n = a.shape[1]
     joint = a[:, None].expand(N, X, n, A).clone()  # (N, X, n, A)
-    joint[torch.arange(N, device=a.device)[:, None], torch.arange(X, device=a.device),
-          agent[:, None]] = cand  # the row's agent <- its candidates
-    q = critic(s[:, None].expand(N, X, s.shape[-1]).reshape(N * X, -1),
-               joint.reshape(N * X, n, A))
+    joint[
+        torch.arange(N, device=a.device)[:, None], torch.arange(X, device=a.device), agent[:, None]
+    ] = cand  # the row's agent <- its candidates
+    q = critic(s[:, None].expand(N, X, s.shape[-1]).reshape(N * X, -1), joint.reshape(N * X, n, A))
     return q.reshape(q.shape[0], N, X)
 
 
-def counterfactual_term(cfg: CoreConfig, spec: AgentSpec, nets: PLCQLNetworks, b: Batch,
-                        a_enc: torch.Tensor, gen: torch.Generator, cf_weights: torch.Tensor,
-                        box: Bounds | None) -> torch.Tensor:
+def counterfactual_term(
+    cfg: CoreConfig,
+    spec: AgentSpec,
+    nets: PLCQLNetworks,
+    b: Batch,
+    a_enc: torch.Tensor,
+    gen: torch.Generator,
+    cf_weights: torch.Tensor,
+    box: Bounds | None,
+) -> torch.Tensor:
     """sum_j mean_b sum_i lambda_i LSE_i,j (a scalar with the critic's gradient): exact over
     every agent, or over m agents drawn per transition (``penalty_agents``, weights
     lambda_i n / m). Continuous: M' sampled a_i with the importance correction (or their
@@ -125,8 +140,7 @@ def counterfactual_term(cfg: CoreConfig, spec: AgentSpec, nets: PLCQLNetworks, b
     q = counterfactual_q(nets.critic, b.state[trans], a_enc[trans], agent, cand[real])
     q, w = q.float()[:, None], weight[real][None]  # (E, 1, N, X), (1, N)
     if spec.discrete:
-        term = losses.cf_logsumexp_discrete(q, b.legal[trans, agent][None], w,
-                                            cfg.lse_temperature)
+        term = losses.cf_logsumexp_discrete(q, b.legal[trans, agent][None], w, cfg.lse_temperature)
     elif cfg.penalty_form == "expectation":
         term = losses.cf_expectation(q, w)
     else:

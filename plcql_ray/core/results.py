@@ -69,8 +69,15 @@ class NonFiniteError(FloatingPointError):
 
 # what must be finite wherever it is defined (the others may be NaN by design: the actor
 # loss of updates without an actor step, the PAR losses of variants without a PAR policy)
-CHECKED = ("losses/critic_td", "losses/penalty", "grad/critic_norm", "losses/actor",
-           "grad/actor_norm_max", "par/policy_loss", "par/value_loss")
+CHECKED = (
+    "losses/critic_td",
+    "losses/penalty",
+    "grad/critic_norm",
+    "losses/actor",
+    "grad/actor_norm_max",
+    "par/policy_loss",
+    "par/value_loss",
+)
 
 
 @dataclass(frozen=True)
@@ -86,11 +93,28 @@ class UpdateResult:
     target: TargetPhase
 
     def metric_names(self) -> list[str]:
-        names = ["losses/critic_td", "losses/penalty", "losses/critic", "losses/actor",
-                 "q/mean", "q/min", "q/max", "q/target_mean", "grad/critic_norm",
-                 "grad/actor_norm_max", "par/policy_loss", "par/value_loss", "par/entropy",
-                 "par/clip_frac", "par/mean_k", "par/expected_k", "par/u_q", "par/r_par",
-                 "par/w", "actor/saturation"]
+        names = [
+            "losses/critic_td",
+            "losses/penalty",
+            "losses/critic",
+            "losses/actor",
+            "q/mean",
+            "q/min",
+            "q/max",
+            "q/target_mean",
+            "grad/critic_norm",
+            "grad/actor_norm_max",
+            "par/policy_loss",
+            "par/value_loss",
+            "par/entropy",
+            "par/clip_frac",
+            "par/mean_k",
+            "par/expected_k",
+            "par/u_q",
+            "par/r_par",
+            "par/w",
+            "actor/saturation",
+        ]
         n = self.target.k_hist.shape[0]
         names += [f"par/k_frac_{i + 1}" for i in range(n)]
         if self.target.u_per_k is not None:
@@ -102,12 +126,30 @@ class UpdateResult:
     def metric_vector(self) -> torch.Tensor:
         """All metrics as one float tensor on the device, in ``metric_names()`` order."""
         c, a, p, t = self.critic, self.actor, self.par, self.target
-        scalars = torch.stack([
-            c.td, c.penalty, c.td + c.penalty, a.loss, c.q_mean, c.q_min, c.q_max,
-            c.target_mean, c.grad_norm, a.grad_norm, p.policy_loss, p.value_loss, p.entropy,
-            p.clip_frac, t.mean_k, p.expected_k, p.u_q, p.r_par, p.w,
-            a.saturation,
-        ]).float()
+        scalars = torch.stack(
+            [
+                c.td,
+                c.penalty,
+                c.td + c.penalty,
+                a.loss,
+                c.q_mean,
+                c.q_min,
+                c.q_max,
+                c.target_mean,
+                c.grad_norm,
+                a.grad_norm,
+                p.policy_loss,
+                p.value_loss,
+                p.entropy,
+                p.clip_frac,
+                t.mean_k,
+                p.expected_k,
+                p.u_q,
+                p.r_par,
+                p.w,
+                a.saturation,
+            ]
+        ).float()
         parts = [scalars, t.k_hist.float()]
         if t.u_per_k is not None:
             parts.append(t.u_per_k.float())
@@ -120,11 +162,15 @@ class UpdateResult:
         c, a, p = self.critic, self.actor, self.par
         zero = torch.zeros((), device=c.td.device)
         critic = (c.td, c.penalty, c.grad_norm) if c.used else (zero, zero, zero)
-        return torch.stack([
-            *critic,
-            a.loss if a.updated else zero, a.grad_norm if a.updated else zero,
-            p.policy_loss if p.used else zero, p.value_loss if p.used else zero,
-        ]).float()
+        return torch.stack(
+            [
+                *critic,
+                a.loss if a.updated else zero,
+                a.grad_norm if a.updated else zero,
+                p.policy_loss if p.used else zero,
+                p.value_loss if p.used else zero,
+            ]
+        ).float()
 
     def metrics(self) -> dict[str, float]:
         """Flat metrics with stable prefixes (losses/, q/, grad/, actor/, par/, spacql/,
@@ -135,9 +181,11 @@ class UpdateResult:
 
     # host views (each one syncs; for tests and interactive use): name -> device value
     _HOST = {
-        "critic_td": lambda r: r.critic.td, "penalty": lambda r: r.critic.penalty,
+        "critic_td": lambda r: r.critic.td,
+        "penalty": lambda r: r.critic.penalty,
         "critic_loss": lambda r: r.critic.td + r.critic.penalty,
-        "actor_loss": lambda r: r.actor.loss, "par_policy_loss": lambda r: r.par.policy_loss,
+        "actor_loss": lambda r: r.actor.loss,
+        "par_policy_loss": lambda r: r.par.policy_loss,
         "expected_k": lambda r: r.par.expected_k,
     }
 
@@ -186,6 +234,8 @@ class SpeedChoice:
 
     def summary(self) -> str:
         times = ", ".join(f"{k} {v:.3g}" for k, v in self.measured.items())
-        return (f"speed: penalty {self.penalty_precision}, "
-                f"{'compiled' if self.compile else 'eager'} ({self.reason})"
-                + (f"; measured [us/transition] {times}" if times else ""))
+        return (
+            f"speed: penalty {self.penalty_precision}, "
+            f"{'compiled' if self.compile else 'eager'} ({self.reason})"
+            + (f"; measured [us/transition] {times}" if times else "")
+        )

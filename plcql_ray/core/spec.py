@@ -76,28 +76,53 @@ class AgentSpec:
         """From a ``DatasetCard`` (or anything with the same fields)."""
         n = len(card.agent_ids)
         if card.action_kind == "discrete":
-            return cls(n, card.state_size, max(card.obs_sizes), True,
-                       num_actions=tuple(card.num_actions))
+            return cls(
+                n, card.state_size, max(card.obs_sizes), True, num_actions=tuple(card.num_actions)
+            )
         A = max(card.action_sizes)
         low = [list(x) + [0.0] * (A - len(x)) for x in card.action_low]
         high = [list(x) + [0.0] * (A - len(x)) for x in card.action_high]
-        return cls(n, card.state_size, max(card.obs_sizes), False, A,
-                   tuple(map(tuple, low)), tuple(map(tuple, high)), tuple(card.action_sizes))
+        return cls(
+            n,
+            card.state_size,
+            max(card.obs_sizes),
+            False,
+            A,
+            tuple(map(tuple, low)),
+            tuple(map(tuple, high)),
+            tuple(card.action_sizes),
+        )
 
     @classmethod
-    def continuous(cls, n: int, state_dim: int, obs_dim: int, act_dim: int,
-                   low: float = -1.0, high: float = 1.0) -> AgentSpec:
+    def continuous(
+        cls,
+        n: int,
+        state_dim: int,
+        obs_dim: int,
+        act_dim: int,
+        low: float = -1.0,
+        high: float = 1.0,
+    ) -> AgentSpec:
         """Homogeneous continuous agents (tests and benchmarks)."""
-        return cls(n, state_dim, obs_dim, False, act_dim, ((low,) * act_dim,) * n,
-                   ((high,) * act_dim,) * n, (act_dim,) * n)
+        return cls(
+            n,
+            state_dim,
+            obs_dim,
+            False,
+            act_dim,
+            ((low,) * act_dim,) * n,
+            ((high,) * act_dim,) * n,
+            (act_dim,) * n,
+        )
 
     @classmethod
     def discrete_agents(cls, n: int, state_dim: int, obs_dim: int, num_actions: int) -> AgentSpec:
         return cls(n, state_dim, obs_dim, True, num_actions=(num_actions,) * n)
 
 
-def normalised_score(episode_return: float, random: float | None,
-                     expert: float | None) -> float | None:
+def normalised_score(
+    episode_return: float, random: float | None, expert: float | None
+) -> float | None:
     """100 (R - R_random) / (R_expert - R_random): 0 is the uniform-random policy, 100
     the expert behaviour policy; None without both references (or with equal ones)."""
     if random is None or expert is None or expert == random:

@@ -33,8 +33,11 @@ def optimizer_groups(nets: PLCQLNetworks, cfg: CoreConfig) -> list[tuple[str, nn
     """(name, module, learning rate) of each network group with an optimiser of its own:
     critic ensemble, actors, PAR policy + value, and the coverage model's predictor where
     the reward uses one. The RLlib learner registers its optimisers under these names."""
-    groups = [("critic", nets.critic, cfg.critic_lr), ("actor", nets.actor, cfg.actor_lr),
-              ("par", nets.par, cfg.par_lr)]
+    groups = [
+        ("critic", nets.critic, cfg.critic_lr),
+        ("actor", nets.actor, cfg.actor_lr),
+        ("par", nets.par, cfg.par_lr),
+    ]
     if nets.coverage is not None:
         groups.append(("coverage", nets.coverage.predictor, cfg.critic_lr))
     return groups
@@ -46,10 +49,9 @@ def make_optimizers(nets: PLCQLNetworks, cfg: CoreConfig) -> tuple[torch.optim.O
 
 
 def adam(params: Iterable[nn.Parameter], lr: float) -> torch.optim.Optimizer:
-    """Adam with torch's fused kernel (one kernel per parameter for the whole step; on CPU
-    about 3x faster than the multi-tensor ``foreach`` form on these networks, which
-    matters most for the PAR policy's four PPO steps per update), where the parameters'
-    device has one; ``foreach`` elsewhere."""
+    """Adam with torch's fused kernel (one kernel per parameter for the whole step, faster
+    than the multi-tensor ``foreach`` form on these small networks: docs/performance.md),
+    where the parameters' device has one; ``foreach`` elsewhere."""
     params = list(params)
     fused = all(p.device.type in ("cpu", "cuda") for p in params)
     return torch.optim.Adam(params, lr=lr, fused=fused, foreach=None if fused else True)
@@ -62,10 +64,16 @@ class PLCQLUpdater:
     step: data-parallel learners pass an all-reduce there (core stays Ray-free).
     """
 
-    def __init__(self, cfg: CoreConfig, spec: AgentSpec, device: torch.device | str = "cpu",
-                 seed: int = 0, grad_hook: GradHook | None = None,
-                 nets: PLCQLNetworks | None = None,
-                 optimizers: tuple[torch.optim.Optimizer, ...] | None = None):
+    def __init__(
+        self,
+        cfg: CoreConfig,
+        spec: AgentSpec,
+        device: torch.device | str = "cpu",
+        seed: int = 0,
+        grad_hook: GradHook | None = None,
+        nets: PLCQLNetworks | None = None,
+        optimizers: tuple[torch.optim.Optimizer, ...] | None = None,
+    ):
         """``nets``/``optimizers`` (critic, actor, par) may come from outside, e.g. an
         RLlib RLModule and the optimizers its Learner registered."""
         self.cfg = cfg.validate(spec.n_agents, spec.discrete)
@@ -118,11 +126,12 @@ class PLCQLUpdater:
         (``optimizer_groups``). Clipping comes after the all-reduce, so every learner
         applies the same step. Returns the gradient norm before clipping (a device
         tensor; the largest agent's for the actors)."""
-        opt, module = {"critic": (self.critic_opt, self.nets.critic),
-                       "actor": (self.actor_opt, self.nets.actor),
-                       "par": (self.par_opt, self.nets.par),
-                       "coverage": (self.coverage_opt, getattr(self.nets.coverage, "predictor",
-                                                               None))}[group]
+        opt, module = {
+            "critic": (self.critic_opt, self.nets.critic),
+            "actor": (self.actor_opt, self.nets.actor),
+            "par": (self.par_opt, self.nets.par),
+            "coverage": (self.coverage_opt, getattr(self.nets.coverage, "predictor", None)),
+        }[group]
         params = list(module.parameters())
         if self.grad_hook is not None:
             self.grad_hook(params)
@@ -145,8 +154,12 @@ class PLCQLUpdater:
         """Resolve the speed settings for this batch size (``FastPath.prepare``; the plain
         path runs in float32, eager)."""
         if isinstance(self.path, algorithm.PlainPath):
-            self.speed = SpeedChoice("float32", False, "the plain path: float32, eager",
-                                     requested={"implementation": "plain"})
+            self.speed = SpeedChoice(
+                "float32",
+                False,
+                "the plain path: float32, eager",
+                requested={"implementation": "plain"},
+            )
         else:
             self.speed = self.path.prepare(batch_size, hardware)
             self.path.prepare_compiled(batch_size)
@@ -160,24 +173,28 @@ class PLCQLUpdater:
     def set_speed(self, choice: SpeedChoice | dict[str, Any]) -> None:
         """Adopt settings resolved elsewhere (a checkpoint, or rank 0 of several learners),
         so a resumed run or every data-parallel learner computes with the same numerics."""
-        self.speed = choice if isinstance(choice, SpeedChoice) else \
-            SpeedChoice.from_dict(choice)
+        self.speed = choice if isinstance(choice, SpeedChoice) else SpeedChoice.from_dict(choice)
 
     # ---- checkpointing -----------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
         """Networks, targets, optimisers, RNG stream and counters (a copy, never aliased)."""
-        return copy.deepcopy({
-            "nets": self.nets.state_dict(),
-            "critic_opt": self.critic_opt.state_dict(),
-            "actor_opt": self.actor_opt.state_dict(),
-            "par_opt": self.par_opt.state_dict(),
-            **({} if self.coverage_opt is None else
-               {"coverage_opt": self.coverage_opt.state_dict()}),
-            "rng": self.gen.get_state(),
-            "num_updates": self.num_updates,
-            "config": self.cfg.to_dict(),
-            "speed": self.speed.to_dict() if self.speed is not None else None,
-        })
+        return copy.deepcopy(
+            {
+                "nets": self.nets.state_dict(),
+                "critic_opt": self.critic_opt.state_dict(),
+                "actor_opt": self.actor_opt.state_dict(),
+                "par_opt": self.par_opt.state_dict(),
+                **(
+                    {}
+                    if self.coverage_opt is None
+                    else {"coverage_opt": self.coverage_opt.state_dict()}
+                ),
+                "rng": self.gen.get_state(),
+                "num_updates": self.num_updates,
+                "config": self.cfg.to_dict(),
+                "speed": self.speed.to_dict() if self.speed is not None else None,
+            }
+        )
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         self.nets.load_state_dict(state["nets"])

@@ -73,8 +73,7 @@ class Variant:
 
     def draw_k(self, up: Learner, b: Batch) -> KDraw:
         """k = n: every agent's next action from the target actors."""
-        return KDraw(torch.full((b.size,), up.spec.n_agents, device=up.device,
-                                dtype=torch.int64))
+        return KDraw(torch.full((b.size,), up.spec.n_agents, device=up.device, dtype=torch.int64))
 
     @torch.no_grad()
     def target(self, up: Learner, b: Batch) -> ParTarget:
@@ -133,11 +132,11 @@ class EveryK(Variant):
         pi_next = next_policy_actions(up, b)
         logged_next = encode_actions(b.next_actions, up.spec)
         masks = par_math.force_full_replacement(
-            par_math.spacql_masks(B, n, up.gen, up.device), b.has_next)
+            par_math.spacql_masks(B, n, up.gen, up.device), b.has_next
+        )
         a_next_all = par_math.replace_actions(logged_next, pi_next, masks)  # (n, B, n, A)
         q_t = up.path.every_k_target_q(b.next_state, a_next_all)  # (n, E, B)
-        y, w_k = losses.spacql_target(b.reward * up.reward_scale, b.terminated, q_t,
-                                      up.cfg.gamma)
+        y, w_k = losses.spacql_target(b.reward * up.reward_scale, b.terminated, q_t, up.cfg.gamma)
         u_k = q_t.std(dim=1, unbiased=False)  # (n, B)
         # the bandit-reward/log path uses the k = n configuration
         return ParTarget(k, None, masks[-1], a_next_all[-1], y, n, w_k, u_k)
@@ -152,8 +151,9 @@ def next_policy_actions(up: Learner, b: Batch) -> torch.Tensor:
         logits = nets.actor_target(b.next_obs, b.next_legal)
         return encode_actions(par_math.sample_categorical(logits, up.gen), spec)
     act, _ = nets.actor_target(b.next_obs)
-    return par_math.smoothed_target_actions(act, up.low, up.high, up.act_mask,
-                                            cfg.target_noise, cfg.target_noise_clip, up.gen)
+    return par_math.smoothed_target_actions(
+        act, up.low, up.high, up.act_mask, cfg.target_noise, cfg.target_noise_clip, up.gen
+    )
 
 
 METHODS: dict[str, Variant] = {

@@ -6,6 +6,13 @@ from plcql_ray.data.validate import validate_dataset
 from plcql_ray.data.writer import DatasetWriter
 
 __all__ = [
-    "DatasetCard", "DatasetError", "DatasetWriter", "columns_for", "iter_batches",
-    "load_arrays", "load_card", "read_dataset", "validate_dataset",
+    "DatasetCard",
+    "DatasetError",
+    "DatasetWriter",
+    "columns_for",
+    "iter_batches",
+    "load_arrays",
+    "load_card",
+    "read_dataset",
+    "validate_dataset",
 ]

@@ -22,10 +22,22 @@ from plcql_ray.envs import get_task
 from plcql_ray.paths import dataset_cache_path
 
 SCALES: dict[str, dict[str, int | None]] = {
-    "small": {"random": 50_000, "medium-replay": 50_000, "medium": 50_000, "expert": 50_000,
-              "mixed": 50_000, "coverage": 20_000},
-    "paper": {"random": 1_000_000, "medium-replay": None, "medium": 1_000_000,
-              "expert": 1_000_000, "mixed": 1_000_000, "coverage": 100_000},
+    "small": {
+        "random": 50_000,
+        "medium-replay": 50_000,
+        "medium": 50_000,
+        "expert": 50_000,
+        "mixed": 50_000,
+        "coverage": 20_000,
+    },
+    "paper": {
+        "random": 1_000_000,
+        "medium-replay": None,
+        "medium": 1_000_000,
+        "expert": 1_000_000,
+        "mixed": 1_000_000,
+        "coverage": 100_000,
+    },
 }
 
 
@@ -43,7 +55,7 @@ def scale_label(path: Path, quality: str) -> str:
     """The ``<scale>[-seed<S>]`` part of a cached dataset's directory (the inverse of
     ``cached_path``); the whole directory name for datasets placed there by hand."""
     name = Path(path).name
-    return name[len(quality) + 1:] if name.startswith(quality + "-") else name
+    return name[len(quality) + 1 :] if name.startswith(quality + "-") else name
 
 
 def is_complete(path: Path) -> bool:
@@ -56,16 +68,24 @@ def is_complete(path: Path) -> bool:
     return all((path / s["file"]).exists() for s in card.shards)
 
 
-def ensure_dataset(task: str, quality: str, transitions: int | None = None,
-                   seed: int = 0, progress: bool = True, scale: str = "small") -> Path:
+def ensure_dataset(
+    task: str,
+    quality: str,
+    transitions: int | None = None,
+    seed: int = 0,
+    progress: bool = True,
+    scale: str = "small",
+) -> Path:
     """Path of the cached (task, quality) dataset, collecting it first if absent.
 
     ``transitions`` overrides the scale's size (cached under that number instead).
     """
     own = get_task(task).qualities
     if quality not in ALL_QUALITIES and quality not in own:
-        raise ConfigError(f"unknown quality {quality!r}; available: "
-                          f"{', '.join(dict.fromkeys(ALL_QUALITIES + tuple(own)))}")
+        raise ConfigError(
+            f"unknown quality {quality!r}; available: "
+            f"{', '.join(dict.fromkeys(ALL_QUALITIES + tuple(own)))}"
+        )
     if transitions is None:
         n = scale_transitions(scale, quality)
         path = cached_path(task, quality, scale, seed)
@@ -91,8 +111,10 @@ def build_lock(path: Path):
         path.parent.mkdir(parents=True, exist_ok=True)
         f = open(path.parent / f".{path.name}.lock", "a+")  # noqa: SIM115 (held below)
     except OSError as e:
-        raise ConfigError(f"dataset cache {path.parent}: cannot write ({e.strerror}); set "
-                          "PLCQL_RAY_CACHE to a writable directory") from None
+        raise ConfigError(
+            f"dataset cache {path.parent}: cannot write ({e.strerror}); set "
+            "PLCQL_RAY_CACHE to a writable directory"
+        ) from None
     with f:
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -105,8 +127,9 @@ def build_lock(path: Path):
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
-def _build_locked(task: str, quality: str, n: int | None, path: Path, seed: int,
-                  progress: bool) -> Path:
+def _build_locked(
+    task: str, quality: str, n: int | None, path: Path, seed: int, progress: bool
+) -> Path:
     if n is None:
         size = "as collected"
     elif quality == "medium-replay":  # the behaviour learner's own history, capped
@@ -119,17 +142,22 @@ def _build_locked(task: str, quality: str, n: int | None, path: Path, seed: int,
     except OSError as e:  # the writer removed its temporary directory: nothing is kept
         if e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES):
             why = os.strerror(e.errno)
-            raise DatasetError(f"{path}: cannot write the dataset ({why}); nothing was "
-                               "kept. Free space or set PLCQL_RAY_CACHE elsewhere") from None
+            raise DatasetError(
+                f"{path}: cannot write the dataset ({why}); nothing was "
+                "kept. Free space or set PLCQL_RAY_CACHE elsewhere"
+            ) from None
         raise
     if card is not None:
-        print(f"built {task}/{quality}: {card.transitions} transitions, "
-              f"{card.episodes} episodes", flush=True)
+        print(
+            f"built {task}/{quality}: {card.transitions} transitions, {card.episodes} episodes",
+            flush=True,
+        )
     return path
 
 
-def build(task: str, scale: str = "small", seed: int = 0, qualities=None,
-          progress: bool = True, log=print) -> dict[str, Path]:
+def build(
+    task: str, scale: str = "small", seed: int = 0, qualities=None, progress: bool = True, log=print
+) -> dict[str, Path]:
     """All qualities of ``task`` at ``scale`` into the cache; complete ones are kept."""
 
     t = get_task(task)  # unknown task: fail before anything is written

@@ -58,12 +58,18 @@ def _bundle_facts(task_id: str) -> dict:
 
     b = load_bundle(task_id)
     digest = hashlib.sha256(b.path.with_suffix(".npz").read_bytes()).hexdigest()
-    return {"bundle": b.path.name, "npz_sha256": digest, "trainer": b.meta.get("trainer"),
-            "noise": b.meta.get("noise"), "reference_returns": b.meta.get("reference_returns")}
+    return {
+        "bundle": b.path.name,
+        "npz_sha256": digest,
+        "trainer": b.meta.get("trainer"),
+        "noise": b.meta.get("noise"),
+        "reference_returns": b.meta.get("reference_returns"),
+    }
 
 
-def behaviour_plan(task: Task, quality: str, transitions: int | None
-                   ) -> tuple[list[tuple[Policy, int]], str, dict]:
+def behaviour_plan(
+    task: Task, quality: str, transitions: int | None
+) -> tuple[list[tuple[Policy, int]], str, dict]:
     """[(policy, transitions)] segments, a description and provenance for ``quality``.
 
     ``transitions=None`` means the quality's natural size: only medium-replay has one
@@ -75,15 +81,19 @@ def behaviour_plan(task: Task, quality: str, transitions: int | None
             raise ConfigError(f"quality {quality!r} needs a number of transitions")
         return [(scripted[0], transitions)], scripted[1], {}
     if quality not in ALL_QUALITIES:
-        raise ConfigError(f"unknown quality {quality!r}; available: "
-                          f"{', '.join(ALL_QUALITIES + task.qualities)}")
+        raise ConfigError(
+            f"unknown quality {quality!r}; available: {', '.join(ALL_QUALITIES + task.qualities)}"
+        )
     if transitions is not None and transitions <= 0:
         raise ConfigError(f"transitions must be positive, got {transitions}")
     if quality == "random":
         if transitions is None:
             raise ConfigError("quality 'random' needs a number of transitions")
-        return ([(random_policy(task), transitions)],
-                "uniform random over each agent's action space", {})
+        return (
+            [(random_policy(task), transitions)],
+            "uniform random over each agent's action space",
+            {},
+        )
     b = load_bundle(task.spec.task_id)
     facts = _bundle_facts(task.spec.task_id)
     if quality in ("expert", "medium"):
@@ -91,21 +101,32 @@ def behaviour_plan(task: Task, quality: str, transitions: int | None
             raise ConfigError(f"quality {quality!r} needs a number of transitions")
         m = b.meta[quality]
         if b.meta.get("scripted"):
-            desc = (f"{quality}: the scripted controller at gain {m['gain']:.3f} (return "
-                    f"{m['return']:.2f}) with exploration noise {b.meta['noise']}")
+            desc = (
+                f"{quality}: the scripted controller at gain {m['gain']:.3f} (return "
+                f"{m['return']:.2f}) with exploration noise {b.meta['noise']}"
+            )
         else:
-            desc = (f"{quality} snapshot (env step {m['step']} of online training, return "
-                    f"{m['return']:.2f}) with exploration noise {b.meta['noise']}")
+            desc = (
+                f"{quality} snapshot (env step {m['step']} of online training, return "
+                f"{m['return']:.2f}) with exploration noise {b.meta['noise']}"
+            )
         return [(b.policy(quality, task).act, transitions)], desc, {**facts, "snapshot": m}
     if quality == "mixed":
         if transitions is None:
             raise ConfigError("quality 'mixed' needs a number of transitions")
         half = transitions // 2
-        desc = (f"mixed: medium and expert in equal parts ({half} and {transitions - half} "
-                f"transitions), each with exploration noise {b.meta['noise']}")
-        return ([(b.policy("medium", task).act, half),
-                 (b.policy("expert", task).act, transitions - half)], desc,
-                {**facts, "snapshots": {k: b.meta[k] for k in ("medium", "expert")}})
+        desc = (
+            f"mixed: medium and expert in equal parts ({half} and {transitions - half} "
+            f"transitions), each with exploration noise {b.meta['noise']}"
+        )
+        return (
+            [
+                (b.policy("medium", task).act, half),
+                (b.policy("expert", task).act, transitions - half),
+            ],
+            desc,
+            {**facts, "snapshots": {k: b.meta[k] for k in ("medium", "expert")}},
+        )
     schedule = b.meta["medium_replay"]["schedule"]
     total = sum(x["steps"] for x in schedule)
     want = total if transitions is None else min(transitions, total)
@@ -120,13 +141,17 @@ def behaviour_plan(task: Task, quality: str, transitions: int | None
         pol = random_policy(task) if x["policy"] == "random" else b.policy(x["policy"], task).act
         segments.append((pol, target))
     if b.meta.get("scripted"):
-        desc = (f"medium-replay: uniform warm-up, then the scripted controller at gains "
-                f"rising to medium's ({total} env steps, {len(schedule)} segments), "
-                f"{want} transitions")
+        desc = (
+            f"medium-replay: uniform warm-up, then the scripted controller at gains "
+            f"rising to medium's ({total} env steps, {len(schedule)} segments), "
+            f"{want} transitions"
+        )
     else:
-        desc = (f"medium-replay: the online learner's behaviour until medium ({total} env "
-                f"steps, {len(schedule)} segments: warm-up then snapshots), {want} "
-                "transitions")
+        desc = (
+            f"medium-replay: the online learner's behaviour until medium ({total} env "
+            f"steps, {len(schedule)} segments: warm-up then snapshots), {want} "
+            "transitions"
+        )
     return segments, desc, {**facts, "schedule": schedule, "scale": want / total}
 
 
@@ -161,8 +186,9 @@ def collect(
     total = sum(n for _, n in segments)
     with (
         DatasetWriter(out, card, shard_rows=shard_rows, overwrite=overwrite) as writer,
-        tqdm(total=total, unit="step", desc=f"collect {task_id}/{quality}",
-             disable=not progress) as bar,
+        tqdm(
+            total=total, unit="step", desc=f"collect {task_id}/{quality}", disable=not progress
+        ) as bar,
     ):
         first, done, goal = True, 0, 0
         for policy, n in segments:
@@ -177,7 +203,8 @@ def collect(
     return writer.card
 
 
-def evaluate_random_returns(task_id: str, episodes: int = 1000, seed: int = 0,
-                            opponent: MeanActor | None = None) -> np.ndarray:
+def evaluate_random_returns(
+    task_id: str, episodes: int = 1000, seed: int = 0, opponent: MeanActor | None = None
+) -> np.ndarray:
     """Episode returns of the uniform-random policy (the 'random' reference)."""
     return random_returns(get_task(task_id), episodes, seed, opponent)

@@ -95,8 +95,9 @@ def vault_uids(vault_dir: str | Path) -> list[str]:
     """The uids (sub-directories with a ``metadata.json``) of ``<name>.vlt``."""
     d = Path(vault_dir)
     if not d.is_dir():
-        raise DatasetError(f"{d}: no such directory (expected an OG-MARL vault, "
-                           "<name>.vlt/<uid>/metadata.json)")
+        raise DatasetError(
+            f"{d}: no such directory (expected an OG-MARL vault, <name>.vlt/<uid>/metadata.json)"
+        )
     return sorted(p.name for p in d.iterdir() if (p / METADATA_FILE).is_file())
 
 
@@ -109,14 +110,18 @@ def _locate(vault_dir: str | Path, uid: str | None) -> list[tuple[Path, str]]:
         return [(d.parent, d.name)]
     uids = vault_uids(d)
     if not uids:
-        raise DatasetError(f"{d}: not an OG-MARL vault (no <uid>/{METADATA_FILE} in it; a vault "
-                           "is <name>.vlt/<uid>/ as flashbax writes it)")
+        raise DatasetError(
+            f"{d}: not an OG-MARL vault (no <uid>/{METADATA_FILE} in it; a vault "
+            "is <name>.vlt/<uid>/ as flashbax writes it)"
+        )
     if uid == "all":
         return [(d, u) for u in uids]
     if uid is None:
         if len(uids) > 1:
-            raise DatasetError(f"{d}: holds {len(uids)} datasets ({', '.join(uids)}): pass "
-                               "--uid NAME, or --uid all for each into OUT/<uid>")
+            raise DatasetError(
+                f"{d}: holds {len(uids)} datasets ({', '.join(uids)}): pass "
+                "--uid NAME, or --uid all for each into OUT/<uid>"
+            )
         return [(d, uids[0])]
     if uid not in uids:
         raise DatasetError(f"{d}: no uid {uid!r}; the vault has {', '.join(uids)}")
@@ -134,8 +139,11 @@ def _metadata(vault_dir: Path, uid: str) -> dict[str, Any]:
         raise DatasetError(f"{f}: no 'structure_shape' (not written by flashbax's Vault)")
     missing = [k for k in REQUIRED if k not in shape]
     if missing:
-        raise DatasetError(f"{f}: no field(s) {missing}; OG-MARL's layout has "
-                           + ", ".join(REQUIRED) + " (and infos.state, infos.legals)")
+        raise DatasetError(
+            f"{f}: no field(s) {missing}; OG-MARL's layout has "
+            + ", ".join(REQUIRED)
+            + " (and infos.state, infos.legals)"
+        )
     return meta
 
 
@@ -158,12 +166,14 @@ def read_vault(vault_dir: str | Path, uid: str) -> tuple[dict[str, np.ndarray], 
     Vault = _flashbax()
     try:
         with _quiet():
-            v = Vault(vault_name=vault_dir.name, rel_dir=str(vault_dir.parent.resolve()),
-                      vault_uid=uid)
+            v = Vault(
+                vault_name=vault_dir.name, rel_dir=str(vault_dir.parent.resolve()), vault_uid=uid
+            )
             exp = v.read().experience
     except Exception as e:  # noqa: BLE001 - tensorstore/zarr errors: one line naming the vault
-        raise DatasetError(f"{vault_dir / uid}: flashbax cannot read the vault "
-                           f"({type(e).__name__}: {e})") from None
+        raise DatasetError(
+            f"{vault_dir / uid}: flashbax cannot read the vault ({type(e).__name__}: {e})"
+        ) from None
     out: dict[str, np.ndarray] = {}
 
     def walk(tree, prefix=""):
@@ -187,12 +197,23 @@ def _per_agent(a: np.ndarray, name: str, where: str, B: int, T: int, N: int) -> 
         return a
     if a.shape == (B, T, N, 1):
         return a[..., 0]
-    raise DatasetError(f"{where}: field {name!r} has shape {list(a.shape)}, expected "
-                       f"[{B}, {T}, {N}] (one per agent) or [{B}, {T}]")
+    raise DatasetError(
+        f"{where}: field {name!r} has shape {list(a.shape)}, expected "
+        f"[{B}, {T}, {N}] (one per agent) or [{B}, {T}]"
+    )
 
 
-def _link(task: str | None, name: str, n: int, obs_size: int, discrete: bool, act_size: int,
-          num_actions: int | None, state_size: int | None, where: str):
+def _link(
+    task: str | None,
+    name: str,
+    n: int,
+    obs_size: int,
+    discrete: bool,
+    act_size: int,
+    num_actions: int | None,
+    state_size: int | None,
+    where: str,
+):
     """(registered task or None, card task name, why it is not linked or None)."""
     from plcql_ray.data.convert import check_against, registered
 
@@ -202,26 +223,38 @@ def _link(task: str | None, name: str, n: int, obs_size: int, discrete: bool, ac
         return None, f"external/og-marl-{name}", f"no task here plays OG-MARL's {name!r}"
     reg = registered(candidate)
     if reg is None:
-        why = (f"task {candidate!r} is not registered here" if explicit else
-               f"{candidate} is not installed ({_install_hint(candidate)})")
+        why = (
+            f"task {candidate!r} is not registered here"
+            if explicit
+            else f"{candidate} is not installed ({_install_hint(candidate)})"
+        )
         return None, candidate if explicit else f"external/og-marl-{name}", why
     try:
         check_against(reg, where, n, [obs_size] * n, discrete, [act_size] * n)
         spec = reg.spec
         if discrete and num_actions is not None and list(spec.num_actions) != [num_actions] * n:
-            raise DatasetError(f"{where}: does not match task {spec.task_id!r}: {num_actions} "
-                               f"actions per agent, task has {list(spec.num_actions)}")
+            raise DatasetError(
+                f"{where}: does not match task {spec.task_id!r}: {num_actions} "
+                f"actions per agent, task has {list(spec.num_actions)}"
+            )
         if state_size is not None and state_size != spec.state_size:
-            raise DatasetError(f"{where}: does not match task {spec.task_id!r}: state size "
-                               f"{state_size}, task has {spec.state_size}")
+            raise DatasetError(
+                f"{where}: does not match task {spec.task_id!r}: state size "
+                f"{state_size}, task has {spec.state_size}"
+            )
         if state_size is None and "observations" not in spec.state:
-            raise DatasetError(f"{where}: does not match task {spec.task_id!r}: the vault has "
-                               f"no infos.state and the task's state is {spec.state!r}")
+            raise DatasetError(
+                f"{where}: does not match task {spec.task_id!r}: the vault has "
+                f"no infos.state and the task's state is {spec.state!r}"
+            )
     except DatasetError as e:
         if explicit:
             raise
-        return None, f"external/og-marl-{name}", str(e).removeprefix(f"{where}: ").split(
-            " (omit")[0]
+        return (
+            None,
+            f"external/og-marl-{name}",
+            str(e).removeprefix(f"{where}: ").split(" (omit")[0],
+        )
     return reg, spec.task_id, None
 
 
@@ -234,9 +267,14 @@ def _install_hint(task_id: str) -> str:
     return "not available"
 
 
-def convert_og_marl(vault_dir: str | Path, out: str | Path, uid: str | None = None,
-                    task: str | None = None, overwrite: bool = False,
-                    shard_rows: int = 100_000) -> list[tuple[DatasetCard, str | None]]:
+def convert_og_marl(
+    vault_dir: str | Path,
+    out: str | Path,
+    uid: str | None = None,
+    task: str | None = None,
+    overwrite: bool = False,
+    shard_rows: int = 100_000,
+) -> list[tuple[DatasetCard, str | None]]:
     """Convert one uid of a vault (or, with ``uid='all'``, each into ``out/<uid>``).
 
     Returns ``[(card, why it is not linked to an evaluable task, or None)]``.
@@ -269,8 +307,10 @@ def _read_fields(f: dict, where: str) -> _Vault:
     """The vault's fields with their shapes and values checked; errors name the field."""
     obs = f["observations"]
     if obs.ndim != 4:
-        raise DatasetError(f"{where}: field 'observations' has shape {list(obs.shape)}, "
-                           "expected [B, T, agents, obs]")
+        raise DatasetError(
+            f"{where}: field 'observations' has shape {list(obs.shape)}, "
+            "expected [B, T, agents, obs]"
+        )
     B, T, N, _ = obs.shape
     if B * T == 0:
         raise DatasetError(f"{where}: the vault is empty")
@@ -279,15 +319,19 @@ def _read_fields(f: dict, where: str) -> _Vault:
     if discrete:
         acts = _per_agent(acts, "actions", where, B, T, N).astype(np.int64)
     elif acts.shape[:3] != (B, T, N) or acts.ndim != 4:
-        raise DatasetError(f"{where}: field 'actions' has shape {list(acts.shape)}, expected "
-                           f"[{B}, {T}, {N}] (discrete) or [{B}, {T}, {N}, dim] (continuous)")
+        raise DatasetError(
+            f"{where}: field 'actions' has shape {list(acts.shape)}, expected "
+            f"[{B}, {T}, {N}] (discrete) or [{B}, {T}, {N}, dim] (continuous)"
+        )
     rewards = _per_agent(f["rewards"], "rewards", where, B, T, N).astype(np.float32)
     term = _per_agent(f["terminals"], "terminals", where, B, T, N) > 0.5
     trunc = _per_agent(f["truncations"], "truncations", where, B, T, N) > 0.5
     state = f.get("infos.state")
     if state is not None and (state.ndim != 3 or state.shape[:2] != (B, T)):
-        raise DatasetError(f"{where}: field 'infos.state' has shape {list(state.shape)}, "
-                           f"expected [{B}, {T}, state]")
+        raise DatasetError(
+            f"{where}: field 'infos.state' has shape {list(state.shape)}, "
+            f"expected [{B}, {T}, state]"
+        )
     legals = f.get("infos.legals")
     K = None
     if discrete:
@@ -295,13 +339,17 @@ def _read_fields(f: dict, where: str) -> _Vault:
             K = int(acts.max()) + 1
             legals = np.ones((B, T, N, K), bool)
         elif legals.shape[:3] != (B, T, N) or legals.ndim != 4:
-            raise DatasetError(f"{where}: field 'infos.legals' has shape {list(legals.shape)}, "
-                               f"expected [{B}, {T}, {N}, actions]")
+            raise DatasetError(
+                f"{where}: field 'infos.legals' has shape {list(legals.shape)}, "
+                f"expected [{B}, {T}, {N}, actions]"
+            )
         legals = legals > 0.5
         K = legals.shape[3]
         if acts.min() < 0 or acts.max() >= K:
-            raise DatasetError(f"{where}: field 'actions' holds {int(acts.min())}..."
-                               f"{int(acts.max())}, outside the {K} legal-action slots")
+            raise DatasetError(
+                f"{where}: field 'actions' holds {int(acts.min())}..."
+                f"{int(acts.max())}, outside the {K} legal-action slots"
+            )
     return _Vault(obs, acts, discrete, rewards, term, trunc, state, legals, K)
 
 
@@ -320,8 +368,9 @@ def _team_reward(f: dict, v: _Vault, card: DatasetCard, reg, extras: bool) -> np
     return v.rewards.sum(axis=2)
 
 
-def _convert_one(vault_dir: Path, uid: str, out: Path, task: str | None, overwrite: bool,
-                 shard_rows: int) -> tuple[DatasetCard, str | None]:
+def _convert_one(
+    vault_dir: Path, uid: str, out: Path, task: str | None, overwrite: bool, shard_rows: int
+) -> tuple[DatasetCard, str | None]:
     where = str(vault_dir / uid)
     f, meta = read_vault(vault_dir, uid)
     v = _read_fields(f, where)
@@ -334,21 +383,44 @@ def _convert_one(vault_dir: Path, uid: str, out: Path, task: str | None, overwri
     vault_name = vault_dir.name.removesuffix(".vlt")
     why = None
     if extras:
-        card = DatasetCard.from_dict({k: x for k, x in ours.items() if k != "shards"},
-                                     where=f"{where}/{METADATA_FILE}: {CARD_KEY}")
+        card = DatasetCard.from_dict(
+            {k: x for k, x in ours.items() if k != "shards"},
+            where=f"{where}/{METADATA_FILE}: {CARD_KEY}",
+        )
         reg = None
     else:
-        reg, name, why = _link(task, vault_name, N, O, discrete,
-                               1 if discrete else acts.shape[3], v.K,
-                               None if state is None else state.shape[2], where)
-        card = _card(reg, name, N, O, state, discrete, acts, v.K, uid, vault_name,
-                     _longest_episode(v.term.all(axis=2), v.trunc.any(axis=2)))
+        reg, name, why = _link(
+            task,
+            vault_name,
+            N,
+            O,
+            discrete,
+            1 if discrete else acts.shape[3],
+            v.K,
+            None if state is None else state.shape[2],
+            where,
+        )
+        card = _card(
+            reg,
+            name,
+            N,
+            O,
+            state,
+            discrete,
+            acts,
+            v.K,
+            uid,
+            vault_name,
+            _longest_episode(v.term.all(axis=2), v.trunc.any(axis=2)),
+        )
     team = _team_reward(f, v, card, reg, extras)
     if not extras and not discrete and reg is not None:
         lo, hi = reg.spec.padded_bounds()
         if (acts < lo - 1e-5).any() or (acts > hi + 1e-5).any():
-            raise DatasetError(f"{where}: field 'actions' in [{acts.min():.3g}, "
-                               f"{acts.max():.3g}], outside task {reg.spec.task_id!r}'s bounds")
+            raise DatasetError(
+                f"{where}: field 'actions' in [{acts.min():.3g}, "
+                f"{acts.max():.3g}], outside task {reg.spec.task_id!r}'s bounds"
+            )
     for k in ("observations", "rewards") + (() if discrete else ("actions",)):
         if not np.all(np.isfinite(f[k])):
             raise DatasetError(f"{where}: field {k!r} contains NaN or inf")
@@ -357,7 +429,7 @@ def _convert_one(vault_dir: Path, uid: str, out: Path, task: str | None, overwri
     terminated = v.term.all(axis=2)
     truncated = v.trunc.any(axis=2) & ~terminated
     if not discrete and acts.shape[3] > card.act_max:  # padded past every agent's size
-        acts = acts[..., :card.act_max]
+        acts = acts[..., : card.act_max]
     steps = v._replace(acts=acts, state=state)
     dropped = 0
     with DatasetWriter(out, card, shard_rows=shard_rows, overwrite=overwrite) as w:
@@ -366,20 +438,33 @@ def _convert_one(vault_dir: Path, uid: str, out: Path, task: str | None, overwri
                 _write_exported(w, f, steps, b, team, terminated, truncated, card)
             else:
                 dropped += _write_vault_episodes(w, steps, b, team, terminated, truncated)
-        og = {"vault": vault_name, "uid": uid, "sha256": _vault_sha256(vault_dir / uid),
-              "metadata": {k: x for k, x in meta.items() if k != CARD_KEY},
-              "fields": {k: list(x.shape) for k, x in f.items()},
-              "field_mapping": _mapping(f, extras), "dropped_steps": dropped,
-              "linked_task": None if extras else (None if reg is None else reg.spec.task_id),
-              "not_linked_because": why}
+        og = {
+            "vault": vault_name,
+            "uid": uid,
+            "sha256": _vault_sha256(vault_dir / uid),
+            "metadata": {k: x for k, x in meta.items() if k != CARD_KEY},
+            "fields": {k: list(x.shape) for k, x in f.items()},
+            "field_mapping": _mapping(f, extras),
+            "dropped_steps": dropped,
+            "linked_task": None if extras else (None if reg is None else reg.spec.task_id),
+            "not_linked_because": why,
+        }
         if not extras:
             w.card.generator.update({"converted_from": "og-marl", "source": vault_name})
         w.card.generator["og_marl"] = og
     return w.card, why
 
 
-def _write_exported(w: DatasetWriter, f: dict, v: _Vault, b: int, team: np.ndarray,
-                    terminated: np.ndarray, truncated: np.ndarray, card: DatasetCard) -> None:
+def _write_exported(
+    w: DatasetWriter,
+    f: dict,
+    v: _Vault,
+    b: int,
+    team: np.ndarray,
+    terminated: np.ndarray,
+    truncated: np.ndarray,
+    card: DatasetCard,
+) -> None:
     """Vault episode row ``b`` of a vault exported here: its next observations, states and
     legal actions are stored, so every step is kept."""
     T, width = v.obs.shape[1], card.obs_max
@@ -389,22 +474,34 @@ def _write_exported(w: DatasetWriter, f: dict, v: _Vault, b: int, team: np.ndarr
     starts = np.r_[0, np.flatnonzero(ends[:-1]) + 1]
     stops = np.r_[starts[1:], T]
     for s, e in zip(starts, stops):
-        ep = dict(state=v.state[b, s:e], obs=v.obs[b, s:e, :, :width],
-                  actions=v.acts[b, s:e], reward=team[b, s:e],
-                  next_state=nxt["next_state"][s:e].astype(np.float32),
-                  next_obs=nxt["next_observations"][s:e, :, :width],
-                  terminated=terminated[b, s:e], truncated=truncated[b, s:e])
+        ep = dict(
+            state=v.state[b, s:e],
+            obs=v.obs[b, s:e, :, :width],
+            actions=v.acts[b, s:e],
+            reward=team[b, s:e],
+            next_state=nxt["next_state"][s:e].astype(np.float32),
+            next_obs=nxt["next_observations"][s:e, :, :width],
+            terminated=terminated[b, s:e],
+            truncated=truncated[b, s:e],
+        )
         if card.has_agent_rewards:
             ep["agent_rewards"] = v.rewards[b, s:e]
         if v.discrete:
             ep["legal_actions"] = v.legals[b, s:e].astype(np.uint8)
-            ep["next_legal_actions"] = (
-                f[f"infos.{EXTRA_PREFIX}next_legals"][b, s:e] > 0.5).astype(np.uint8)
+            ep["next_legal_actions"] = (f[f"infos.{EXTRA_PREFIX}next_legals"][b, s:e] > 0.5).astype(
+                np.uint8
+            )
         w.add_episode(**ep)
 
 
-def _write_vault_episodes(w: DatasetWriter, v: _Vault, b: int, team: np.ndarray,
-                          terminated: np.ndarray, truncated: np.ndarray) -> int:
+def _write_vault_episodes(
+    w: DatasetWriter,
+    v: _Vault,
+    b: int,
+    team: np.ndarray,
+    terminated: np.ndarray,
+    truncated: np.ndarray,
+) -> int:
     """Vault episode row ``b`` of an OG-MARL vault: the next observation is the next
     step's, so an episode that does not terminate loses its last step (no next state).
     Returns the steps dropped."""
@@ -425,13 +522,17 @@ def _write_vault_episodes(w: DatasetWriter, v: _Vault, b: int, team: np.ndarray,
         nx = np.minimum(idx + 1, T - 1)
         if terminated[b, last]:
             nx[-1] = last  # no bootstrap from a terminal: any in-range row
-        ep = dict(state=v.state[b, s:e], obs=v.obs[b, s:e].astype(np.float32),
-                  actions=v.acts[b, s:e].astype(np.int64 if v.discrete else np.float32),
-                  reward=team[b, s:e], next_state=v.state[b, nx],
-                  next_obs=v.obs[b, nx].astype(np.float32),
-                  terminated=terminated[b, s:e],
-                  truncated=np.r_[np.zeros(e - s - 1, bool), not terminated[b, last]],
-                  agent_rewards=v.rewards[b, s:e])
+        ep = dict(
+            state=v.state[b, s:e],
+            obs=v.obs[b, s:e].astype(np.float32),
+            actions=v.acts[b, s:e].astype(np.int64 if v.discrete else np.float32),
+            reward=team[b, s:e],
+            next_state=v.state[b, nx],
+            next_obs=v.obs[b, nx].astype(np.float32),
+            terminated=terminated[b, s:e],
+            truncated=np.r_[np.zeros(e - s - 1, bool), not terminated[b, last]],
+            agent_rewards=v.rewards[b, s:e],
+        )
         if v.discrete:
             ep["legal_actions"] = v.legals[b, s:e].astype(np.uint8)
             ep["next_legal_actions"] = v.legals[b, nx].astype(np.uint8)
@@ -440,20 +541,33 @@ def _write_vault_episodes(w: DatasetWriter, v: _Vault, b: int, team: np.ndarray,
 
 
 def _mapping(f: dict, extras: bool) -> dict[str, str]:
-    m = {"observations": "obs, next_obs (the next step's)",
-         "actions": "actions, next_actions (the next step's)",
-         "rewards": "agent_rewards (reward: the team reward of them)",
-         "terminals": "terminated (every agent's set)",
-         "truncations": "truncated (any agent's set)"}
-    m["infos.state"] = ("state, next_state" if "infos.state" in f else
-                        "absent: state = the agents' observations concatenated")
+    m = {
+        "observations": "obs, next_obs (the next step's)",
+        "actions": "actions, next_actions (the next step's)",
+        "rewards": "agent_rewards (reward: the team reward of them)",
+        "terminals": "terminated (every agent's set)",
+        "truncations": "truncated (any agent's set)",
+    }
+    m["infos.state"] = (
+        "state, next_state"
+        if "infos.state" in f
+        else "absent: state = the agents' observations concatenated"
+    )
     if "infos.legals" in f:
         m["infos.legals"] = "legal_actions, next_legal_actions"
     if extras:
-        m.update({f"infos.{EXTRA_PREFIX}{k}": v for k, v in (
-            ("next_observations", "next_obs"), ("next_state", "next_state"),
-            ("next_legals", "next_legal_actions"), ("reward", "reward"))
-            if f"infos.{EXTRA_PREFIX}{k}" in f})
+        m.update(
+            {
+                f"infos.{EXTRA_PREFIX}{k}": v
+                for k, v in (
+                    ("next_observations", "next_obs"),
+                    ("next_state", "next_state"),
+                    ("next_legals", "next_legal_actions"),
+                    ("reward", "reward"),
+                )
+                if f"infos.{EXTRA_PREFIX}{k}" in f
+            }
+        )
     return m
 
 
@@ -467,8 +581,9 @@ def _longest_episode(terminated: np.ndarray, truncated: np.ndarray) -> int:
     return longest
 
 
-def _card(reg, name, N, O, state, discrete, acts, K, uid, vault_name,
-          episode_length) -> DatasetCard:
+def _card(
+    reg, name, N, O, state, discrete, acts, K, uid, vault_name, episode_length
+) -> DatasetCard:
     desc = f"OG-MARL vault {vault_name} ({uid})"
     if reg is not None:
         card = empty_card(reg, uid, desc, None)
@@ -482,25 +597,38 @@ def _card(reg, name, N, O, state, discrete, acts, K, uid, vault_name,
         A = acts.shape[3]
         lo, hi = float(acts.min()), float(acts.max())
         lo, hi = (-1.0, 1.0) if lo >= -1.0 - 1e-6 and hi <= 1.0 + 1e-6 else (lo, hi)
-        bounds = dict(action_sizes=[A] * N, action_low=[[lo] * A] * N,
-                      action_high=[[hi] * A] * N)
+        bounds = dict(action_sizes=[A] * N, action_low=[[lo] * A] * N, action_high=[[hi] * A] * N)
     return DatasetCard(
-        task=name, agent_ids=[f"agent_{i}" for i in range(N)], obs_sizes=[O] * N,
-        action_kind="discrete" if discrete else "continuous", **bounds,
+        task=name,
+        agent_ids=[f"agent_{i}" for i in range(N)],
+        obs_sizes=[O] * N,
+        action_kind="discrete" if discrete else "continuous",
+        **bounds,
         state_size=int(state.shape[2]) if state is not None else N * O,
-        episode_length=int(episode_length), quality=uid, behaviour_policy=desc, seed=None,
+        episode_length=int(episode_length),
+        quality=uid,
+        behaviour_policy=desc,
+        seed=None,
         reference_returns={"random": None, "expert": None},
-        state="infos.state of the vault" if state is not None
+        state="infos.state of the vault"
+        if state is not None
         else "concatenation of the agents' observations",
-        has_agent_rewards=True, env_settings={}, generator={},
+        has_agent_rewards=True,
+        env_settings={},
+        generator={},
     )
 
 
 # ---- dataset -> vault ------------------------------------------------------------------
 
 
-def export_og_marl(dataset: str | Path, vault_dir: str | Path, uid: str | None = None,
-                   overwrite: bool = False, chunk: int = 100_000) -> Path:
+def export_og_marl(
+    dataset: str | Path,
+    vault_dir: str | Path,
+    uid: str | None = None,
+    overwrite: bool = False,
+    chunk: int = 100_000,
+) -> Path:
     """Write ``dataset`` as ``vault_dir/<uid>`` (default uid: the dataset's quality) in
     OG-MARL's layout; atomic: built beside it and moved into place when complete."""
     from plcql_ray.data.reader import load_arrays, load_card
@@ -523,35 +651,51 @@ def export_og_marl(dataset: str | Path, vault_dir: str | Path, uid: str | None =
     exp: dict[str, Any] = {
         "observations": a["obs"].astype(np.float32),
         "actions": a["actions"].astype(np.int32 if card.discrete else np.float32),
-        "rewards": (a["agent_rewards"] if card.has_agent_rewards
-                    else per_agent(a["reward"])).astype(np.float32),
+        "rewards": (
+            a["agent_rewards"] if card.has_agent_rewards else per_agent(a["reward"])
+        ).astype(np.float32),
         "terminals": per_agent(a["terminated"]).astype(bool),
         "truncations": per_agent(a["truncated"]).astype(bool),
-        "infos": {"state": a["state"].astype(np.float32),
-                  f"{EXTRA_PREFIX}next_observations": a["next_obs"].astype(np.float32),
-                  f"{EXTRA_PREFIX}next_state": a["next_state"].astype(np.float32),
-                  f"{EXTRA_PREFIX}reward": a["reward"].astype(np.float32)},
+        "infos": {
+            "state": a["state"].astype(np.float32),
+            f"{EXTRA_PREFIX}next_observations": a["next_obs"].astype(np.float32),
+            f"{EXTRA_PREFIX}next_state": a["next_state"].astype(np.float32),
+            f"{EXTRA_PREFIX}reward": a["reward"].astype(np.float32),
+        },
     }
     if card.discrete:
         exp["infos"]["legals"] = a["legal_actions"].astype(bool)
         exp["infos"][f"{EXTRA_PREFIX}next_legals"] = a["next_legal_actions"].astype(bool)
 
     def tree(fn):
-        return {k: ({kk: fn(vv) for kk, vv in v.items()} if isinstance(v, dict) else fn(v))
-                for k, v in exp.items()}
+        return {
+            k: ({kk: fn(vv) for kk, vv in v.items()} if isinstance(v, dict) else fn(v))
+            for k, v in exp.items()
+        }
 
     vault_dir.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{uid}.tmp-", dir=vault_dir))
     try:
-        meta = {CARD_KEY: card.to_dict(with_shards=False), "source": "plcql_ray",
-                "task": card.task, "n_agents": n, "transitions": T}
+        meta = {
+            CARD_KEY: card.to_dict(with_shards=False),
+            "source": "plcql_ray",
+            "task": card.task,
+            "n_agents": n,
+            "transitions": T,
+        }
         with _quiet():
-            v = Vault(vault_name="v", experience_structure=tree(lambda x: x[None, :1]),
-                      rel_dir=str(tmp.resolve()), vault_uid=uid, metadata=meta)
+            v = Vault(
+                vault_name="v",
+                experience_structure=tree(lambda x: x[None, :1]),
+                rel_dir=str(tmp.resolve()),
+                vault_uid=uid,
+                metadata=meta,
+            )
             for s in range(0, T, chunk):
-                part = tree(lambda x, s=s: x[None, s:s + chunk])
-                state = TrajectoryBufferState(experience=part, current_index=min(chunk, T - s),
-                                              is_full=False)
+                part = tree(lambda x, s=s: x[None, s : s + chunk])
+                state = TrajectoryBufferState(
+                    experience=part, current_index=min(chunk, T - s), is_full=False
+                )
                 v.write(state, source_interval=(0, min(chunk, T - s)))
         if dest.exists():
             trash = Path(tempfile.mkdtemp(prefix=f".{uid}.old-", dir=vault_dir))

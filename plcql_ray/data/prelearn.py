@@ -17,21 +17,34 @@ from plcql_ray.data.values import Bounds, check_rows
 
 # dataset column -> dtype the learner expects
 LEARNER_COLUMNS_CONTINUOUS = {
-    "state": np.float32, "obs": np.float32, "actions": np.float32, "reward": np.float32,
-    "next_state": np.float32, "next_obs": np.float32, "next_actions": np.float32,
-    "has_next_actions": np.bool_, "terminated": np.bool_,
+    "state": np.float32,
+    "obs": np.float32,
+    "actions": np.float32,
+    "reward": np.float32,
+    "next_state": np.float32,
+    "next_obs": np.float32,
+    "next_actions": np.float32,
+    "has_next_actions": np.bool_,
+    "terminated": np.bool_,
 }
 # Legal-action masks travel as uint8: Ray Data cannot build bool tensor columns from the
 # pre-learner's NumPy output; ``Batch.from_arrays`` casts them back to bool.
 LEARNER_COLUMNS_DISCRETE = {
-    **LEARNER_COLUMNS_CONTINUOUS, "actions": np.int64, "next_actions": np.int64,
-    "legal_actions": np.uint8, "next_legal_actions": np.uint8,
+    **LEARNER_COLUMNS_CONTINUOUS,
+    "actions": np.int64,
+    "next_actions": np.int64,
+    "legal_actions": np.uint8,
+    "next_legal_actions": np.uint8,
 }
 
 
-def prelearn_batch(batch: dict[str, Any], discrete: bool,
-                   state_source: str = "env", bounds: Bounds | None = None,
-                   dataset: str | None = None) -> dict[str, np.ndarray]:
+def prelearn_batch(
+    batch: dict[str, Any],
+    discrete: bool,
+    state_source: str = "env",
+    bounds: Bounds | None = None,
+    dataset: str | None = None,
+) -> dict[str, np.ndarray]:
     """``map_batches`` function: NumPy batch of dataset rows -> learner columns.
 
     ``state_source="obs"``: the critic's state is the learning agents' observations
@@ -41,8 +54,9 @@ def prelearn_batch(batch: dict[str, Any], discrete: bool,
     episode and step, and ``dataset``.
     """
     if bounds is not None:
-        bad = check_rows({k: v for k, v in batch.items()
-                          if isinstance(v, np.ndarray) and k != "path"}, bounds)
+        bad = check_rows(
+            {k: v for k, v in batch.items() if isinstance(v, np.ndarray) and k != "path"}, bounds
+        )
         if bad is not None:
             raise DatasetError(bad_row_message(batch, bad, dataset))
     columns = LEARNER_COLUMNS_DISCRETE if discrete else LEARNER_COLUMNS_CONTINUOUS
@@ -57,8 +71,7 @@ def prelearn_batch(batch: dict[str, Any], discrete: bool,
     return out
 
 
-def bad_row_message(batch: dict[str, Any], bad: tuple[str, int, str],
-                    dataset: str | None) -> str:
+def bad_row_message(batch: dict[str, Any], bad: tuple[str, int, str], dataset: str | None) -> str:
     """One line for a bad value found in a batch: the shard and its row (found again in
     the shard by episode and step, since a batch does not know its offset)."""
     column, i, what = bad
@@ -71,9 +84,11 @@ def bad_row_message(batch: dict[str, Any], bad: tuple[str, int, str],
             row = _row_in_shard(f"{str(dataset).rstrip('/')}/{shard}", ep, t)
     where = f"{str(dataset).rstrip('/')}/{shard}" if dataset else shard
     at = f"row {row}" if row is not None else "a row"
-    return (f"{where}: column {column!r}: {what} at {at} (episode {ep}, t {t}); the "
-            "dataset is bad, not the training: fix or rebuild it, then run "
-            "`python -m plcql_ray.data validate` on it")
+    return (
+        f"{where}: column {column!r}: {what} at {at} (episode {ep}, t {t}); the "
+        "dataset is bad, not the training: fix or rebuild it, then run "
+        "`python -m plcql_ray.data validate` on it"
+    )
 
 
 def _row_in_shard(shard: str, episode: int, t: int) -> int | None:
@@ -90,8 +105,9 @@ def _row_in_shard(shard: str, episode: int, t: int) -> int | None:
             table = pq.read_table(shard, columns=["episode_id", "t"])
     except Exception:
         return None
-    hit = np.flatnonzero((table.column("episode_id").to_numpy() == episode)
-                         & (table.column("t").to_numpy() == t))
+    hit = np.flatnonzero(
+        (table.column("episode_id").to_numpy() == episode) & (table.column("t").to_numpy() == t)
+    )
     return int(hit[0]) if len(hit) else None
 
 
@@ -125,7 +141,7 @@ def moments_from_sums(parts: list[dict[str, list]]) -> dict[str, np.ndarray]:
     for k, (n, s1, s2) in total.items():
         mean = s1 / n
         out[f"{k}_mean"] = mean.astype(np.float32)
-        out[f"{k}_std"] = np.sqrt(np.maximum(s2 / n - mean ** 2, 0.0)).astype(np.float32)
+        out[f"{k}_std"] = np.sqrt(np.maximum(s2 / n - mean**2, 0.0)).astype(np.float32)
     return out
 
 

@@ -35,8 +35,7 @@ def load_card(path: str | Path) -> DatasetCard:
         return read_card(path)
     where = f"{str(path).rstrip('/')}/{CARD_FILE}"
     try:  # a missing bucket or key, said as such
-        storage.require_file(where, "dataset card (not a dataset, or its upload never "
-                             "finished)")
+        storage.require_file(where, "dataset card (not a dataset, or its upload never finished)")
     except storage.StorageError as e:
         raise DatasetError(str(e)) from None
     fs, root = pafs.FileSystem.from_uri(str(path))
@@ -82,8 +81,9 @@ def read_dataset(
     if before is None:
         os.environ[key] = str(max(1, min(32, math.ceil(len(card.shards) / 10))))
     try:
-        return ray.data.read_parquet(shard_paths(path, card), columns=columns,
-                                     **read_parquet_kwargs)
+        return ray.data.read_parquet(
+            shard_paths(path, card), columns=columns, **read_parquet_kwargs
+        )
     finally:
         if before is None:
             os.environ.pop(key, None)
@@ -121,9 +121,7 @@ def iter_batches(
     ``epochs=None`` repeats forever (sampling by permutation blocks, never
     ``choice(replace=False)`` per batch).
     """
-    arrays = (
-        path_or_arrays if isinstance(path_or_arrays, dict) else load_arrays(path_or_arrays)
-    )
+    arrays = path_or_arrays if isinstance(path_or_arrays, dict) else load_arrays(path_or_arrays)
     n = len(next(iter(arrays.values())))
     rng = np.random.default_rng(seed)
     epoch = 0

@@ -71,13 +71,15 @@ class DatasetCard(AgentSizes):
     def discrete(self) -> bool:
         return self.action_kind == "discrete"
 
-
     def normalised_score(self, episode_return: float) -> float | None:
         """100 (R - R_random) / (R_expert - R_random), or None without both references."""
         from plcql_ray.core.spec import normalised_score
 
-        return normalised_score(episode_return, self.reference_returns.get("random"),
-                                self.reference_returns.get("expert"))
+        return normalised_score(
+            episode_return,
+            self.reference_returns.get("random"),
+            self.reference_returns.get("expert"),
+        )
 
     # ---- (de)serialisation ---------------------------------------------------------
     def to_dict(self, with_shards: bool = True) -> dict[str, Any]:
@@ -99,8 +101,8 @@ class DatasetCard(AgentSizes):
             newer = isinstance(version, int) and version > FORMAT_VERSION
             raise DatasetError(
                 f"{where}: field 'format_version': expected {FORMAT_VERSION}, found "
-                f"{version!r}" + ("; written by a newer plcql_ray: upgrade to read it"
-                                  if newer else "")
+                f"{version!r}"
+                + ("; written by a newer plcql_ray: upgrade to read it" if newer else "")
             )
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
@@ -139,8 +141,12 @@ class DatasetCard(AgentSizes):
         if d["action_kind"] == "continuous":
             for name in ("action_low", "action_high"):
                 b = d.get(name)
-                if not isinstance(b, list) or len(b) != n or any(
-                    not isinstance(x, list) or len(x) != s for x, s in zip(b, d["action_sizes"])
+                if (
+                    not isinstance(b, list)
+                    or len(b) != n
+                    or any(
+                        not isinstance(x, list) or len(x) != s for x, s in zip(b, d["action_sizes"])
+                    )
                 ):
                     raise DatasetError(
                         f"{where}: field {name!r}: expected one list of "

@@ -73,8 +73,10 @@ def validate_dataset(path: str | Path, check_checksums: bool = True) -> DatasetC
         if not shard.exists():
             raise DatasetError(f"{where}: missing (listed in card.json)")
         if "bytes" in s and shard.stat().st_size != s["bytes"]:
-            raise DatasetError(f"{where}: size: card says {s['bytes']} bytes, file has "
-                               f"{shard.stat().st_size} (truncated or rewritten)")
+            raise DatasetError(
+                f"{where}: size: card says {s['bytes']} bytes, file has "
+                f"{shard.stat().st_size} (truncated or rewritten)"
+            )
         if check_checksums and sha256_file(shard) != s.get("sha256"):
             raise DatasetError(f"{where}: checksum mismatch (file changed or corrupt)")
         try:
@@ -96,10 +98,15 @@ def validate_dataset(path: str | Path, check_checksums: bool = True) -> DatasetC
         cols = {c.name: to_numpy(table.column(c.name), c) for c in expected}
         _check_values(cols, card, expected, where)
         shard_eps, shard_returns = _check_episodes(cols, card, where)
-        if (check_checksums and "content_sha256" in s
-                and content_sha256(cols, expected) != s["content_sha256"]):
-            raise DatasetError(f"{where}: content digest mismatch (values valid but not the "
-                               "ones card.json records: edited after writing?)")
+        if (
+            check_checksums
+            and "content_sha256" in s
+            and content_sha256(cols, expected) != s["content_sha256"]
+        ):
+            raise DatasetError(
+                f"{where}: content digest mismatch (values valid but not the "
+                "ones card.json records: edited after writing?)"
+            )
         dup = episodes & shard_eps
         if dup:
             raise DatasetError(f"{where}: column 'episode_id': episode {min(dup)} spans shards")

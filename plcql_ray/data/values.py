@@ -54,23 +54,32 @@ def check_rows(cols: dict[str, np.ndarray], bounds: Bounds) -> tuple[str, int, s
         k = bounds.num_actions[None, :]
         for name in ("legal_actions", "next_legal_actions"):
             if name in cols and np.any(cols[name] > 1):
-                return (name, int(np.argwhere(cols[name] > 1)[0][0]),
-                        "expected 0/1, found another value")
+                return (
+                    name,
+                    int(np.argwhere(cols[name] > 1)[0][0]),
+                    "expected 0/1, found another value",
+                )
         for name in ("actions", "next_actions"):
             if name not in cols:
                 continue
             a = cols[name]
             out = (a < 0) | (a >= k)
             if out.any():
-                return (name, int(np.argwhere(out)[0][0]),
-                        "action outside 0..num_actions-1")
+                return (name, int(np.argwhere(out)[0][0]), "action outside 0..num_actions-1")
         if "actions" in cols and "legal_actions" in cols:
             a = cols["actions"]
-            ok = np.take_along_axis(cols["legal_actions"], a[..., None].astype(np.int64),
-                                    axis=2)[..., 0] > 0
+            ok = (
+                np.take_along_axis(cols["legal_actions"], a[..., None].astype(np.int64), axis=2)[
+                    ..., 0
+                ]
+                > 0
+            )
             if not ok.all():
-                return ("actions", int(np.argwhere(~ok)[0][0]),
-                        "illegal action (not in legal_actions)")
+                return (
+                    "actions",
+                    int(np.argwhere(~ok)[0][0]),
+                    "illegal action (not in legal_actions)",
+                )
     else:
         for name in ("actions", "next_actions"):
             if name not in cols:
@@ -78,6 +87,5 @@ def check_rows(cols: dict[str, np.ndarray], bounds: Bounds) -> tuple[str, int, s
             a = cols[name]
             out = (a < bounds.low - _TOL) | (a > bounds.high + _TOL)
             if out.any():
-                return (name, int(np.argwhere(out)[0][0]),
-                        "action outside the card's bounds")
+                return (name, int(np.argwhere(out)[0][0]), "action outside the card's bounds")
     return None

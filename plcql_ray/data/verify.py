@@ -48,10 +48,14 @@ class Verification:
 
     def to_dict(self) -> dict[str, Any]:
         mb_s = self.bytes / 1e6 / self.seconds if self.seconds > 0 and self.bytes else None
-        return {"mode": self.mode, "shards": self.shards, "bytes": self.bytes,
-                "rows_checked": self.rows,
-                "seconds": round(self.seconds, 3),
-                "mb_per_s": None if mb_s is None else round(mb_s, 1)}
+        return {
+            "mode": self.mode,
+            "shards": self.shards,
+            "bytes": self.bytes,
+            "rows_checked": self.rows,
+            "seconds": round(self.seconds, 3),
+            "mb_per_s": None if mb_s is None else round(mb_s, 1),
+        }
 
 
 class _Files:
@@ -77,8 +81,9 @@ class _Files:
                 raise DatasetError(str(e)) from None
             return {k: v for k, v in listed.items() if "/" not in k and k.endswith(".parquet")}
         p = Path(self.base)
-        return {f.name: f.stat().st_size for f in p.iterdir()
-                if f.suffix == ".parquet" and f.is_file()}
+        return {
+            f.name: f.stat().st_size for f in p.iterdir() if f.suffix == ".parquet" and f.is_file()
+        }
 
     def open(self, name: str):
         if self.remote:
@@ -116,14 +121,17 @@ def schema_problem(found, card: DatasetCard) -> str | None:
     missing = [n for n in names if n not in have]
     extra = [n for n in have if n not in names]
     if missing or extra:
-        return ("columns: " + "; ".join(
-            ([f"missing {missing}"] if missing else []) +
-            ([f"not in the format {extra}"] if extra else []))
-            + f" (the format's columns: {names})")
+        return (
+            "columns: "
+            + "; ".join(
+                ([f"missing {missing}"] if missing else [])
+                + ([f"not in the format {extra}"] if extra else [])
+            )
+            + f" (the format's columns: {names})"
+        )
     for n in names:
         if not found.field(n).type.equals(want.field(n).type):
-            return (f"column {n!r}: expected type {want.field(n).type}, "
-                    f"found {found.field(n).type}")
+            return f"column {n!r}: expected type {want.field(n).type}, found {found.field(n).type}"
     return None
 
 
@@ -139,8 +147,9 @@ def _short(digest: str | None) -> str:
     return "none recorded" if not digest else f"{digest[:12]}..."
 
 
-def verify_dataset(path: str | Path, mode: str = "full",
-                   card: DatasetCard | None = None, rows: bool = False) -> Verification:
+def verify_dataset(
+    path: str | Path, mode: str = "full", card: DatasetCard | None = None, rows: bool = False
+) -> Verification:
     """Check ``path``'s shards against its card (see the module docstring); return what
     was checked or raise ``DatasetError`` with one line per failing shard.
 
@@ -162,35 +171,42 @@ def verify_dataset(path: str | Path, mode: str = "full",
     problems: list[str] = []
     listed = [s.get("file") for s in card.shards]
     for name in sorted(set(present) - set(listed)):
-        problems.append(f"{name}: extra shard: on disk ({present[name]} bytes) but not "
-                        f"listed in {CARD_FILE}")
+        problems.append(
+            f"{name}: extra shard: on disk ({present[name]} bytes) but not listed in {CARD_FILE}"
+        )
     total = 0
     for s in card.shards:
         name = s.get("file")
         if name not in present:
-            problems.append(f"{name}: missing: listed in {CARD_FILE} "
-                            f"({s.get('bytes', '?')} bytes), not found")
+            problems.append(
+                f"{name}: missing: listed in {CARD_FILE} ({s.get('bytes', '?')} bytes), not found"
+            )
             continue
         size = present[name]
         want = s.get("bytes")
         if want is not None and size != want:
-            problems.append(f"{name}: size: expected {want} bytes, found {size} "
-                            "(truncated, partly synced or rewritten)")
+            problems.append(
+                f"{name}: size: expected {want} bytes, found {size} "
+                "(truncated, partly synced or rewritten)"
+            )
             continue
         try:
             if mode == "full":
                 got = _sha256(files, name)
                 total += size
                 if got != s.get("sha256"):
-                    problems.append(f"{name}: sha256: expected {_short(s.get('sha256'))}, "
-                                    f"found {_short(got)} (contents changed)")
+                    problems.append(
+                        f"{name}: sha256: expected {_short(s.get('sha256'))}, "
+                        f"found {_short(got)} (contents changed)"
+                    )
                     continue
             footer = files.footer(name)  # the columns, and (size mode) the row count
             if (why := schema_problem(footer.schema.to_arrow_schema(), card)) is not None:
                 problems.append(f"{name}: {why}")
             elif mode == "size" and footer.num_rows != s.get("rows"):
-                problems.append(f"{name}: rows: expected {s.get('rows')}, "
-                                f"Parquet footer says {footer.num_rows}")
+                problems.append(
+                    f"{name}: rows: expected {s.get('rows')}, Parquet footer says {footer.num_rows}"
+                )
         except Exception as e:  # unreadable footer, I/O error, permission
             problems.append(f"{name}: unreadable: {_reason(e)}")
     if not problems and rows:
@@ -201,7 +217,8 @@ def verify_dataset(path: str | Path, mode: str = "full",
         raise DatasetError(
             f"{base}: dataset failed verification ({mode}; {len(problems)} problem"
             f"{'s' if len(problems) > 1 else ''}; expected what {CARD_FILE} records):\n"
-            + "\n".join(f"  {base}/{p}" for p in problems))
+            + "\n".join(f"  {base}/{p}" for p in problems)
+        )
     return Verification(mode, len(card.shards), total, time.perf_counter() - t0, rows)
 
 
@@ -235,8 +252,14 @@ def first_bad_row(path: str | Path, card: DatasetCard) -> str | None:
             table = files.read_table(s["file"])
         except Exception as e:
             return f"{files.base}/{s['file']}: unreadable Parquet file ({_reason(e)})"
-        bad = check_rows({c.name: to_numpy(table.column(c.name), c) for c in cols
-                          if c.name in table.column_names}, bounds)
+        bad = check_rows(
+            {
+                c.name: to_numpy(table.column(c.name), c)
+                for c in cols
+                if c.name in table.column_names
+            },
+            bounds,
+        )
         if bad is not None:
             name, row, what = bad
             return f"{files.base}/{s['file']}: column {name!r}: {what} at row {row}"
@@ -293,12 +316,15 @@ def describe_verification(v: Verification) -> str:
     if v.mode == "none":
         return "none (the card only; shards not checked)"
     if v.mode == "size":
-        return (f"size ({v.shards} shards: names, sizes and Parquet footers, "
-                f"{v.seconds:.2f} s)")
+        return f"size ({v.shards} shards: names, sizes and Parquet footers, {v.seconds:.2f} s)"
     rate = v.to_dict()["mb_per_s"]
-    return (f"full ({v.shards} shards, {v.bytes / 1e6:.1f} MB of SHA-256"
-            + (" and every row's values" if v.rows else "") + f" in {v.seconds:.2f} s"
-            + (f", {rate:g} MB/s" if rate and not v.rows else "") + ")")
+    return (
+        f"full ({v.shards} shards, {v.bytes / 1e6:.1f} MB of SHA-256"
+        + (" and every row's values" if v.rows else "")
+        + f" in {v.seconds:.2f} s"
+        + (f", {rate:g} MB/s" if rate and not v.rows else "")
+        + ")"
+    )
 
 
 def verify_grid_datasets(paths, mode: str, log=print) -> None:

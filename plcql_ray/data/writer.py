@@ -40,8 +40,14 @@ from plcql_ray.data.validate import validate_dataset
 
 # Per-episode arrays the caller provides (leading dim T); the writer adds the rest.
 EPISODE_KEYS = (
-    "state", "obs", "actions", "reward", "next_state", "next_obs",
-    "terminated", "truncated",
+    "state",
+    "obs",
+    "actions",
+    "reward",
+    "next_state",
+    "next_obs",
+    "terminated",
+    "truncated",
 )
 
 
@@ -90,7 +96,8 @@ class DatasetWriter:
             if present and not overwrite:
                 raise DatasetError(
                     f"{self.remote}: output location exists and is not empty "
-                    f"({len(present)} files; pass overwrite=True / --overwrite to replace it)")
+                    f"({len(present)} files; pass overwrite=True / --overwrite to replace it)"
+                )
             self._staging = Path(tempfile.mkdtemp(prefix="plcql-upload-"))
             out = self._staging / Path(self.remote.split("://", 1)[1]).name
         self.out = Path(out)
@@ -177,9 +184,7 @@ class DatasetWriter:
         table = pa.table(data, schema=arrow_schema(self.card))
         name = SHARD_PATTERN.format(len(self._shards))
         pq.write_table(table, self._tmp / name, compression=self.compression)
-        self._shards.append(
-            {"file": name, "rows": table.num_rows, "episodes": len(self._buffer)}
-        )
+        self._shards.append({"file": name, "rows": table.num_rows, "episodes": len(self._buffer)})
         self._buffer, self._buffer_rows = [], 0
 
     # ---- finishing ----------------------------------------------------------------------
@@ -196,8 +201,10 @@ class DatasetWriter:
             card.episodes = len(r)
             card.transitions = int(sum(s["rows"] for s in self._shards))
             card.returns = {
-                "mean": float(r.mean()), "std": float(r.std()),
-                "min": float(r.min()), "max": float(r.max()),
+                "mean": float(r.mean()),
+                "std": float(r.std()),
+                "min": float(r.min()),
+                "max": float(r.max()),
             }
             if self._wins and all(w is not None for w in self._wins):
                 card.returns["win_rate"] = float(np.mean(self._wins))  # of the behaviour
@@ -214,8 +221,8 @@ class DatasetWriter:
                 s["bytes"] = path.stat().st_size
                 s["sha256"] = sha256_file(path)
                 s["content_sha256"] = content_sha256(
-                    {c.name: to_numpy(table.column(c.name), c) for c in self.columns},
-                    self.columns)
+                    {c.name: to_numpy(table.column(c.name), c) for c in self.columns}, self.columns
+                )
             card.shards = self._shards
             (self._tmp / CARD_FILE).write_text(card.to_json() + "\n")
 

@@ -19,10 +19,20 @@ class MaMuJoCoTask(Task):
     HalfCheetah never terminates).
     """
 
-    def __init__(self, task_id: str, scenario: str, conf: str, agent_obsk: int = 1,
-                 max_episode_steps: int = 1000):
-        self._kwargs = dict(scenario=scenario, agent_conf=conf, agent_obsk=agent_obsk,
-                            max_episode_steps=max_episode_steps)
+    def __init__(
+        self,
+        task_id: str,
+        scenario: str,
+        conf: str,
+        agent_obsk: int = 1,
+        max_episode_steps: int = 1000,
+    ):
+        self._kwargs = dict(
+            scenario=scenario,
+            agent_conf=conf,
+            agent_obsk=agent_obsk,
+            max_episode_steps=max_episode_steps,
+        )
         env = self.make_env()
         env.reset(seed=0)
         agents = tuple(env.possible_agents)
@@ -68,7 +78,13 @@ class MaMuJoCoTask(Task):
         return {p: version(p) for p in ("gymnasium-robotics", "mujoco", "gymnasium", "pettingzoo")}
 
 
-register_task(r"mamujoco/halfcheetah-2x3", "mamujoco/halfcheetah-2x3",
-              lambda m: MaMuJoCoTask("mamujoco/halfcheetah-2x3", "HalfCheetah", "2x3"))
-register_task(r"mamujoco/halfcheetah-6x1", "mamujoco/halfcheetah-6x1",
-              lambda m: MaMuJoCoTask("mamujoco/halfcheetah-6x1", "HalfCheetah", "6x1"))
+register_task(
+    r"mamujoco/halfcheetah-2x3",
+    "mamujoco/halfcheetah-2x3",
+    lambda m: MaMuJoCoTask("mamujoco/halfcheetah-2x3", "HalfCheetah", "2x3"),
+)
+register_task(
+    r"mamujoco/halfcheetah-6x1",
+    "mamujoco/halfcheetah-6x1",
+    lambda m: MaMuJoCoTask("mamujoco/halfcheetah-6x1", "HalfCheetah", "6x1"),
+)

@@ -11,8 +11,11 @@ from plcql_ray.envs.task import Task, TaskSpec, register_task
 
 def _action_fields(spaces, discrete: bool) -> dict:
     if discrete:
-        return dict(action_kind="discrete", action_sizes=(1,) * len(spaces),
-                    num_actions=tuple(int(s.n) for s in spaces))
+        return dict(
+            action_kind="discrete",
+            action_sizes=(1,) * len(spaces),
+            num_actions=tuple(int(s.n) for s in spaces),
+        )
     return dict(
         action_kind="continuous",
         action_sizes=tuple(int(s.shape[0]) for s in spaces),
@@ -59,23 +62,35 @@ class MPESpread(MPETask):
     observations, as in CFCQL; the team reward is the sum of the agents' rewards.
     """
 
-    def __init__(self, n_agents: int = 3, max_cycles: int = 25, local_ratio: float = 0.5,
-                 discrete: bool = False):
+    def __init__(
+        self,
+        n_agents: int = 3,
+        max_cycles: int = 25,
+        local_ratio: float = 0.5,
+        discrete: bool = False,
+    ):
         from mpe2 import simple_spread_v3
 
         self._module = simple_spread_v3
         self._kwargs = dict(
-            N=n_agents, max_cycles=max_cycles, local_ratio=local_ratio,
+            N=n_agents,
+            max_cycles=max_cycles,
+            local_ratio=local_ratio,
             continuous_actions=not discrete,
         )
         task_id = "mpe/spread" if n_agents == 3 else f"mpe/spread-n{n_agents}"
         if discrete:
             task_id += "-discrete"
-        self.spec = self._spread_spec(task_id, discrete, {"env": "mpe2.simple_spread_v3"},
-                                      SPREAD_RANDOM_RETURNS.get((n_agents, discrete)))
+        self.spec = self._spread_spec(
+            task_id,
+            discrete,
+            {"env": "mpe2.simple_spread_v3"},
+            SPREAD_RANDOM_RETURNS.get((n_agents, discrete)),
+        )
 
-    def _spread_spec(self, task_id: str, discrete: bool, settings: dict,
-                     random_return: float | None, **fields) -> TaskSpec:
+    def _spread_spec(
+        self, task_id: str, discrete: bool, settings: dict, random_return: float | None, **fields
+    ) -> TaskSpec:
         """The spec of a spread world (every agent learns; the state is the agents'
         observations concatenated), read from the env ``make_env`` builds."""
         env = self.make_env()
@@ -226,8 +241,9 @@ def _omar_spread_module():
             if key != self._cover_key:
                 rew = 0.0
                 for lm in world.landmarks:
-                    d = min(float(np.linalg.norm(a.state.p_pos - lm.state.p_pos))
-                            for a in world.agents)
+                    d = min(
+                        float(np.linalg.norm(a.state.p_pos - lm.state.p_pos)) for a in world.agents
+                    )
                     rew += OMAR_COVER_CAP if d * OMAR_COVER_CAP <= 1.0 else 1.0 / d
                 self._cover_key, self._cover = key, rew
             return self._cover
@@ -236,20 +252,37 @@ def _omar_spread_module():
             rew = self.cover(world)
             if agent.collide:
                 rew -= OMAR_COLLISION * sum(
-                    1 for a in world.agents if a is not agent and self.is_collision(a, agent))
+                    1 for a in world.agents if a is not agent and self.is_collision(a, agent)
+                )
             return rew
 
     class raw_env(OmarForceActions, SimpleEnv, EzPickle):  # noqa: N801  (PettingZoo's naming)
-        def __init__(self, N: int = 3, max_cycles: int = 25, continuous_actions: bool = False,
-                     render_mode: str | None = None):
-            EzPickle.__init__(self, N=N, max_cycles=max_cycles,
-                              continuous_actions=continuous_actions, render_mode=render_mode)
+        def __init__(
+            self,
+            N: int = 3,
+            max_cycles: int = 25,
+            continuous_actions: bool = False,
+            render_mode: str | None = None,
+        ):
+            EzPickle.__init__(
+                self,
+                N=N,
+                max_cycles=max_cycles,
+                continuous_actions=continuous_actions,
+                render_mode=render_mode,
+            )
             scenario = OmarScenario()
             world = scenario.make_world(N)
             world.__class__ = OmarWorld  # same state, OMAR's integration order
-            SimpleEnv.__init__(self, scenario=scenario, world=world,
-                               render_mode=render_mode, max_cycles=max_cycles,
-                               continuous_actions=continuous_actions, local_ratio=None)
+            SimpleEnv.__init__(
+                self,
+                scenario=scenario,
+                world=world,
+                render_mode=render_mode,
+                max_cycles=max_cycles,
+                continuous_actions=continuous_actions,
+                local_ratio=None,
+            )
             self.metadata["name"] = "simple_spread_omar"
             if continuous_actions:  # OMAR's 2-D force (spread's agents are silent)
                 _force_spaces(self)
@@ -306,8 +339,9 @@ def _omar_world_module():
 
     class OmarWorldScenario(Scenario):
         def make_world(self):
-            world = super().make_world(num_good_agents=1, num_adversaries=3, num_landmarks=1,
-                                       num_food=2, num_forests=2)
+            world = super().make_world(
+                num_good_agents=1, num_adversaries=3, num_landmarks=1, num_food=2, num_forests=2
+            )
             for agent in world.agents:
                 agent.leader, agent.silent = True, True
             return world
@@ -325,8 +359,9 @@ def _omar_world_module():
             if agent.collide:
                 rew -= 5.0 * sum(1 for adv in preds if self.is_collision(adv, agent))
             for x in np.abs(agent.state.p_pos):
-                rew -= 2.0 * (0.0 if x < 0.9 else (x - 0.9) * 10 if x < 1.0
-                              else min(np.exp(2 * x - 2), 10))
+                rew -= 2.0 * (
+                    0.0 if x < 0.9 else (x - 0.9) * 10 if x < 1.0 else min(np.exp(2 * x - 2), 10)
+                )
             rew += 2.0 * sum(1 for f in world.food if self.is_collision(agent, f))
             return rew + 0.05 * min(dist(f, agent) for f in world.food)
 
@@ -337,26 +372,42 @@ def _omar_world_module():
             others = [o for o in world.agents if o is not agent]
             parts += [o.state.p_pos - pos for o in others]  # every agent sees all (leader)
             parts += [o.state.p_vel for o in others if not o.adversary]
-            parts += [np.array([1.0 if self.is_collision(agent, f) else -1.0])
-                      for f in world.forests]
+            parts += [
+                np.array([1.0 if self.is_collision(agent, f) else -1.0]) for f in world.forests
+            ]
             return np.concatenate(parts)
 
     class raw_env(OmarForceActions, SimpleEnv, EzPickle):  # noqa: N801  (PettingZoo's naming)
-        def __init__(self, max_cycles: int = 25, continuous_actions: bool = False,
-                     render_mode: str | None = None):
-            EzPickle.__init__(self, max_cycles=max_cycles,
-                              continuous_actions=continuous_actions, render_mode=render_mode)
+        def __init__(
+            self,
+            max_cycles: int = 25,
+            continuous_actions: bool = False,
+            render_mode: str | None = None,
+        ):
+            EzPickle.__init__(
+                self,
+                max_cycles=max_cycles,
+                continuous_actions=continuous_actions,
+                render_mode=render_mode,
+            )
             scenario = OmarWorldScenario()
             world = scenario.make_world()
             world.__class__ = OmarExtendedWorld  # same state, OMAR's integration order
-            SimpleEnv.__init__(self, scenario=scenario, world=world, render_mode=render_mode,
-                               max_cycles=max_cycles, continuous_actions=continuous_actions)
+            SimpleEnv.__init__(
+                self,
+                scenario=scenario,
+                world=world,
+                render_mode=render_mode,
+                max_cycles=max_cycles,
+                continuous_actions=continuous_actions,
+            )
             self.metadata["name"] = "simple_world_omar"
             if continuous_actions:
                 _force_spaces(self)
 
-    return _as_module(raw_env,
-                      "mpe2.simple_world_comm_v3 world, OMAR's simple_world cast and rules")
+    return _as_module(
+        raw_env, "mpe2.simple_world_comm_v3 world, OMAR's simple_world cast and rules"
+    )
 
 
 class MPESpreadOmar(MPESpread):
@@ -376,12 +427,17 @@ class MPESpreadOmar(MPESpread):
         self._kwargs = dict(N=n_agents, max_cycles=25, continuous_actions=True)
         task_id = "mpe/spread-omar" if n_agents == 3 else f"mpe/spread-omar-n{n_agents}"
         self.spec = self._spread_spec(
-            task_id, False,
-            {"env": "mpe2.simple_spread_v3 scenario, OMAR reward, 2-D force actions and "
-                    "the original MPE's integration order (velocity, then position)",
-             "cover_cap": OMAR_COVER_CAP, "collision_penalty": OMAR_COLLISION},
+            task_id,
+            False,
+            {
+                "env": "mpe2.simple_spread_v3 scenario, OMAR reward, 2-D force actions and "
+                "the original MPE's integration order (velocity, then position)",
+                "cover_cap": OMAR_COVER_CAP,
+                "collision_penalty": OMAR_COLLISION,
+            },
             None,  # measured with the shipped behaviour bundle (1000 episodes)
-            reward="sum of the agents' OMAR rewards: sum_l min(1/d_min, 10) - 5 per collision")
+            reward="sum of the agents' OMAR rewards: sum_l min(1/d_min, 10) - 5 per collision",
+        )
 
     def training_defaults(self) -> dict:
         """1/n of the team reward is one agent's OMAR reward (CFCQL's ``rews[0]``), whose
@@ -398,8 +454,9 @@ class MPEWithOpponents(MPETask):
     agents included); the team reward is the sum of the learning agents' rewards.
     """
 
-    def __init__(self, task_id: str, module, learner_prefixes: tuple[str, ...], kwargs: dict,
-                 describe: str):
+    def __init__(
+        self, task_id: str, module, learner_prefixes: tuple[str, ...], kwargs: dict, describe: str
+    ):
         self._module = module
         self._kwargs = dict(kwargs, continuous_actions=True)
         env = self.make_env()
@@ -408,7 +465,8 @@ class MPEWithOpponents(MPETask):
         learn = tuple(a for a in agents if a.startswith(learner_prefixes))
         self.opponent_ids = tuple(a for a in agents if a not in learn)
         self.opponent_obs_sizes = tuple(
-            int(env.observation_space(a).shape[0]) for a in self.opponent_ids)
+            int(env.observation_space(a).shape[0]) for a in self.opponent_ids
+        )
         self._opp_spaces = [env.action_space(a) for a in self.opponent_ids]
         spaces = [env.action_space(a) for a in learn]
         self.spec = TaskSpec(
@@ -419,8 +477,12 @@ class MPEWithOpponents(MPETask):
             state_size=int(env.state().shape[0]),
             episode_length=self._kwargs["max_cycles"],
             state="the env's state(): every agent's observation, fixed agents included",
-            env_settings={"env": module.__name__, **self._kwargs,
-                          "fixed_agents": list(self.opponent_ids), "describe": describe},
+            env_settings={
+                "env": module.__name__,
+                **self._kwargs,
+                "fixed_agents": list(self.opponent_ids),
+                "describe": describe,
+            },
             reference_returns=self._references(task_id),
         )
         env.close()
@@ -437,43 +499,58 @@ class MPEWithOpponents(MPETask):
         return low, high
 
     def opponent_env_actions(self, a: np.ndarray) -> dict[str, np.ndarray]:
-        return {ag: a[i, : self._opp_spaces[i].shape[0]].astype(np.float32)
-                for i, ag in enumerate(self.opponent_ids)}
+        return {
+            ag: a[i, : self._opp_spaces[i].shape[0]].astype(np.float32)
+            for i, ag in enumerate(self.opponent_ids)
+        }
 
 
 def _tag() -> MPEWithOpponents:
     from mpe2 import simple_tag_v3
 
     return MPEWithOpponents(
-        "mpe/tag", simple_tag_v3, ("adversary",),
+        "mpe/tag",
+        simple_tag_v3,
+        ("adversary",),
         dict(num_good=1, num_adversaries=3, num_obstacles=2, max_cycles=25),
-        "3 predators (learn) chase 1 faster prey (fixed pre-trained policy)")
+        "3 predators (learn) chase 1 faster prey (fixed pre-trained policy)",
+    )
 
 
 def _tag_omar() -> MPEWithOpponents:
     return MPEWithOpponents(
-        "mpe/tag-omar", _omar_tag_module(), ("adversary",),
+        "mpe/tag-omar",
+        _omar_tag_module(),
+        ("adversary",),
         dict(num_good=1, num_adversaries=3, num_obstacles=2, max_cycles=25),
         "3 predators (learn) chase 1 faster prey (fixed pre-trained policy); OMAR's 2-D "
-        "force actions and the original MPE's integration order (CFCQL's tag)")
+        "force actions and the original MPE's integration order (CFCQL's tag)",
+    )
 
 
 def _world_omar() -> MPEWithOpponents:
     return MPEWithOpponents(
-        "mpe/world-omar", _omar_world_module(), ("leadadversary", "adversary"),
+        "mpe/world-omar",
+        _omar_world_module(),
+        ("leadadversary", "adversary"),
         dict(max_cycles=25),
         "3 predators (learn) chase 1 faster prey (fixed pre-trained policy) among an "
-        "obstacle, 2 food and 2 forests; OMAR's simple_world (CFCQL's world)")
+        "obstacle, 2 food and 2 forests; OMAR's simple_world (CFCQL's world)",
+    )
 
 
 def _world() -> MPEWithOpponents:
     from mpe2 import simple_world_comm_v3
 
     return MPEWithOpponents(
-        "mpe/world", simple_world_comm_v3, ("leadadversary", "adversary"),
-        dict(num_good=2, num_adversaries=4, num_obstacles=1, num_food=2, num_forests=2,
-             max_cycles=25),
-        "leader (9-dim action: move + say) and 3 adversaries learn; 2 good agents fixed")
+        "mpe/world",
+        simple_world_comm_v3,
+        ("leadadversary", "adversary"),
+        dict(
+            num_good=2, num_adversaries=4, num_obstacles=1, num_food=2, num_forests=2, max_cycles=25
+        ),
+        "leader (9-dim action: move + say) and 3 adversaries learn; 2 good agents fixed",
+    )
 
 
 # Mean episode return (sum over agents, 25 steps) of the uniform-random policy over
@@ -487,16 +564,19 @@ SPREAD_RANDOM_RETURNS: dict[tuple[int, bool], float] = {
 
 
 register_task(r"mpe/spread", "mpe/spread", lambda m: MPESpread(3))
+register_task(r"mpe/spread-n(?P<n>[1-9][0-9]*)", "mpe/spread-n6", lambda m: MPESpread(int(m["n"])))
+register_task(r"mpe/spread-discrete", "mpe/spread-discrete", lambda m: MPESpread(3, discrete=True))
 register_task(
-    r"mpe/spread-n(?P<n>[1-9][0-9]*)", "mpe/spread-n6", lambda m: MPESpread(int(m["n"]))
+    r"mpe/spread-n(?P<n>[1-9][0-9]*)-discrete",
+    "mpe/spread-n6-discrete",
+    lambda m: MPESpread(int(m["n"]), discrete=True),
 )
-register_task(r"mpe/spread-discrete", "mpe/spread-discrete",
-              lambda m: MPESpread(3, discrete=True))
-register_task(r"mpe/spread-n(?P<n>[1-9][0-9]*)-discrete", "mpe/spread-n6-discrete",
-              lambda m: MPESpread(int(m["n"]), discrete=True))
 register_task(r"mpe/spread-omar", "mpe/spread-omar", lambda m: MPESpreadOmar(3))
-register_task(r"mpe/spread-omar-n(?P<n>[1-9][0-9]*)", "mpe/spread-omar-n12",
-              lambda m: MPESpreadOmar(int(m["n"])))
+register_task(
+    r"mpe/spread-omar-n(?P<n>[1-9][0-9]*)",
+    "mpe/spread-omar-n12",
+    lambda m: MPESpreadOmar(int(m["n"])),
+)
 register_task(r"mpe/tag", "mpe/tag", lambda m: _tag())
 register_task(r"mpe/tag-omar", "mpe/tag-omar", lambda m: _tag_omar())
 register_task(r"mpe/world", "mpe/world", lambda m: _world())

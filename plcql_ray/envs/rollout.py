@@ -67,30 +67,42 @@ class AgentSlots:
         import gymnasium as gym
 
         discrete = all(isinstance(s, gym.spaces.Discrete) for s in act_spaces)
-        return cls(tuple(ids), tuple(int(o.shape[0]) for o in obs_spaces), discrete,
-                   tuple(1 if discrete else int(s.shape[0]) for s in act_spaces))
+        return cls(
+            tuple(ids),
+            tuple(int(o.shape[0]) for o in obs_spaces),
+            discrete,
+            tuple(1 if discrete else int(s.shape[0]) for s in act_spaces),
+        )
 
 
 def learner_slots(task: Task) -> AgentSlots:
     spec = task.spec
-    return AgentSlots(tuple(spec.agent_ids), tuple(spec.obs_sizes),
-                      spec.action_kind == "discrete", tuple(spec.action_sizes))
+    return AgentSlots(
+        tuple(spec.agent_ids),
+        tuple(spec.obs_sizes),
+        spec.action_kind == "discrete",
+        tuple(spec.action_sizes),
+    )
 
 
 def opponent_slots(task: Task) -> AgentSlots | None:
     if not task.opponent_ids:
         return None
     A = task.opponent_bounds()[0].shape[1]
-    return AgentSlots(tuple(task.opponent_ids), tuple(task.opponent_obs_sizes), False,
-                      (A,) * len(task.opponent_ids))
+    return AgentSlots(
+        tuple(task.opponent_ids),
+        tuple(task.opponent_obs_sizes),
+        False,
+        (A,) * len(task.opponent_ids),
+    )
 
 
-def episode_end(term: Mapping[str, Any], trunc: Mapping[str, Any], agent_ids, env
-                ) -> tuple[bool, bool]:
+def episode_end(
+    term: Mapping[str, Any], trunc: Mapping[str, Any], agent_ids, env
+) -> tuple[bool, bool]:
     """(terminated, truncated) after a step; at most one is True."""
     terminated = all(bool(term[a]) for a in agent_ids)
-    truncated = (not terminated) and (any(bool(trunc[a]) for a in agent_ids)
-                                      or not env.agents)
+    truncated = (not terminated) and (any(bool(trunc[a]) for a in agent_ids) or not env.agents)
     return terminated, truncated
 
 
@@ -142,36 +154,55 @@ class TaskEnv:
     def state(self) -> np.ndarray:
         return self.task.state(self.env, self.obs)
 
-    def step(self, actions: np.ndarray, opponent_actions: np.ndarray | None = None
-             ) -> StepResult:
+    def step(self, actions: np.ndarray, opponent_actions: np.ndarray | None = None) -> StepResult:
         act = self.learners.env_actions(actions)
         if self.opponents is not None:
             if opponent_actions is None:
                 if self.opponent is None:
-                    raise ValueError(f"task {self.task.spec.task_id!r} has fixed agents "
-                                     f"{self.opponents.ids}: give TaskEnv an opponent policy")
+                    raise ValueError(
+                        f"task {self.task.spec.task_id!r} has fixed agents "
+                        f"{self.opponents.ids}: give TaskEnv an opponent policy"
+                    )
                 opponent_actions = self.opponent.mean_action(self.observe_opponents())
             act.update(self.task.opponent_env_actions(opponent_actions))
         obs2, rew, term, trunc, _ = self.env.step(act)
         ids = self.learners.ids
         r_i = np.array([rew[a] for a in ids], np.float32)
-        r_o = (None if self.opponents is None else
-               np.array([rew[a] for a in self.opponents.ids], np.float32))
+        r_o = (
+            None
+            if self.opponents is None
+            else np.array([rew[a] for a in self.opponents.ids], np.float32)
+        )
         terminated, truncated = episode_end(term, trunc, ids, self.env)
         self.obs = obs2
-        return StepResult(obs2, rew, r_i, r_o, np.float32(self.task.team_reward(r_i)),
-                          terminated, truncated)
+        return StepResult(
+            obs2, rew, r_i, r_o, np.float32(self.task.team_reward(r_i)), terminated, truncated
+        )
 
     def close(self) -> None:
         self.env.close()
 
 
-EPISODE_KEYS = ("state", "obs", "actions", "reward", "agent_rewards", "next_state",
-                "next_obs", "terminated", "truncated")
+EPISODE_KEYS = (
+    "state",
+    "obs",
+    "actions",
+    "reward",
+    "agent_rewards",
+    "next_state",
+    "next_obs",
+    "terminated",
+    "truncated",
+)
 
 
-def run_episode(tenv: TaskEnv, policy: Policy, rng: np.random.Generator,
-                seed: int | None = None, record: bool = True) -> dict[str, np.ndarray]:
+def run_episode(
+    tenv: TaskEnv,
+    policy: Policy,
+    rng: np.random.Generator,
+    seed: int | None = None,
+    record: bool = True,
+) -> dict[str, np.ndarray]:
     """One episode. ``record``: every step's arrays (the dataset writer's
     ``add_episode`` keys, plus legal masks on discrete tasks); otherwise only
     ``reward`` (the team reward per step, float32), which is all a return needs."""
@@ -189,10 +220,16 @@ def run_episode(tenv: TaskEnv, policy: Policy, rng: np.random.Generator,
         ep["reward"].append(step.team_reward)
         if record:
             state2 = tenv.state()
-            for k, v in (("state", state), ("obs", o), ("actions", a),
-                         ("agent_rewards", step.agent_rewards), ("next_state", state2),
-                         ("next_obs", o2), ("terminated", step.terminated),
-                         ("truncated", step.truncated)):
+            for k, v in (
+                ("state", state),
+                ("obs", o),
+                ("actions", a),
+                ("agent_rewards", step.agent_rewards),
+                ("next_state", state2),
+                ("next_obs", o2),
+                ("terminated", step.terminated),
+                ("truncated", step.truncated),
+            ):
                 ep[k].append(v)
             if discrete:
                 ep["legal_actions"].append(legal)
@@ -204,28 +241,36 @@ def run_episode(tenv: TaskEnv, policy: Policy, rng: np.random.Generator,
     return {k: np.asarray(v) for k, v in ep.items()}
 
 
-def episode_returns(tenv: TaskEnv, policy: Policy, episodes: int, seed: int,
-                    rng: np.random.Generator | None = None) -> np.ndarray:
+def episode_returns(
+    tenv: TaskEnv, policy: Policy, episodes: int, seed: int, rng: np.random.Generator | None = None
+) -> np.ndarray:
     """Team return of each of ``episodes`` episodes (float64 array); only the first
     reset is seeded, with ``seed``; ``rng`` defaults to ``default_rng(seed)``."""
     rng = np.random.default_rng(seed) if rng is None else rng
-    return np.array([float(run_episode(tenv, policy, rng, seed=seed if i == 0 else None,
-                                       record=False)["reward"].sum())
-                     for i in range(episodes)])
+    return np.array(
+        [
+            float(
+                run_episode(tenv, policy, rng, seed=seed if i == 0 else None, record=False)[
+                    "reward"
+                ].sum()
+            )
+            for i in range(episodes)
+        ]
+    )
 
 
-def episode_outcomes(tenv: TaskEnv, policy: Policy, episodes: int, seed: int,
-                     rng: np.random.Generator | None = None
-                     ) -> tuple[np.ndarray, np.ndarray | None]:
+def episode_outcomes(
+    tenv: TaskEnv, policy: Policy, episodes: int, seed: int, rng: np.random.Generator | None = None
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Team returns as ``episode_returns``, plus each episode's win flag on tasks whose
     environment reports one (``env.won``, e.g. SMAX); None elsewhere."""
     returns, _, wins = episode_records(tenv, policy, episodes, seed, rng)
     return returns, wins
 
 
-def episode_records(tenv: TaskEnv, policy: Policy, episodes: int, seed: int,
-                    rng: np.random.Generator | None = None
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+def episode_records(
+    tenv: TaskEnv, policy: Policy, episodes: int, seed: int, rng: np.random.Generator | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """``episode_outcomes`` with each episode's length (steps) as well: (returns,
     lengths, wins or None)."""
     rng = np.random.default_rng(seed) if rng is None else rng
@@ -236,13 +281,21 @@ def episode_records(tenv: TaskEnv, policy: Policy, episodes: int, seed: int,
         lengths.append(len(ep["reward"]))
         wins.append(getattr(tenv.env, "won", None))
     has = all(w is not None for w in wins)
-    return (np.array(returns), np.array(lengths, np.int64),
-            np.array(wins, dtype=bool) if has else None)
+    return (
+        np.array(returns),
+        np.array(lengths, np.int64),
+        np.array(wins, dtype=bool) if has else None,
+    )
 
 
-def vector_outcomes(vec, policy, episodes: int, seed: int,
-                    rng: np.random.Generator | None = None, lengths: list | None = None
-                    ) -> tuple[np.ndarray, np.ndarray, int]:
+def vector_outcomes(
+    vec,
+    policy,
+    episodes: int,
+    seed: int,
+    rng: np.random.Generator | None = None,
+    lengths: list | None = None,
+) -> tuple[np.ndarray, np.ndarray, int]:
     """Returns and win flags of ``episodes`` episodes played ``vec.num_envs`` at a time on
     a vectorised env (``task.make_vec_env``, e.g. ``SMAXVecEnv``: ``reset(seed)`` ->
     (obs, state, legal); ``step(actions)`` -> (obs, state, legal, reward, terminated,

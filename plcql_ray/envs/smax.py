@@ -45,8 +45,9 @@ def _import_jax():
     if not smax_available():
         raise SMAXUnavailable(f"SMAX tasks need the optional extra: {INSTALL}")
     # one XLA CPU thread: the environment is small, and the learners' threads are torch's
-    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false "
-                                       "intra_op_parallelism_threads=1")
+    os.environ.setdefault(
+        "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+    )
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     import jax
     import jax.numpy as jnp
@@ -56,8 +57,9 @@ def _import_jax():
         # subprocess's fork-and-exec (Ray's daemons and workers), which run no JAX code
         import warnings
 
-        warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called",
-                                category=RuntimeWarning)
+        warnings.filterwarnings(
+            "ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning
+        )
         # compiled steps persist across processes (each evaluation worker would otherwise
         # compile the same battle step again, 10-20 s on 2 cores)
         from plcql_ray.paths import cache_dir
@@ -110,8 +112,9 @@ class SMAXParallelEnv:
         make, map_name_to_scenario = _jaxmarl()
 
         self._jax, self._jnp = jax, jnp
-        self._env = make("HeuristicEnemySMAX", scenario=map_name_to_scenario(map_name),
-                         max_steps=max_steps)
+        self._env = make(
+            "HeuristicEnemySMAX", scenario=map_name_to_scenario(map_name), max_steps=max_steps
+        )
         self.map_name = map_name
         self.possible_agents = list(self._env.agents)
         self.agents: list[str] = []
@@ -169,7 +172,7 @@ class SMAXParallelEnv:
         obs, self._state, rew, dones, _ = self._step(k, self._state, acts)
         self.steps += 1
         alive = np.asarray(self._state.state.unit_alive)
-        won = not alive[self.num_allies:].any()
+        won = not alive[self.num_allies :].any()
         lost = not alive[: self.num_allies].any()
         over = bool(dones["__all__"])
         terminated = over and (won or lost)
@@ -178,10 +181,13 @@ class SMAXParallelEnv:
             self.won = bool(won and not lost)
             self.agents = []
         info = {"won": bool(won and not lost)} if over else {}
-        return (self._obs(obs), {a: float(rew[a]) for a in self.possible_agents},
-                {a: terminated for a in self.possible_agents},
-                {a: truncated for a in self.possible_agents},
-                {a: dict(info) for a in self.possible_agents})
+        return (
+            self._obs(obs),
+            {a: float(rew[a]) for a in self.possible_agents},
+            {a: terminated for a in self.possible_agents},
+            {a: truncated for a in self.possible_agents},
+            {a: dict(info) for a in self.possible_agents},
+        )
 
     FRAME = 480  # rendered frame size (pixels, square)
 
@@ -222,8 +228,7 @@ class SMAXParallelEnv:
             draw.ellipse((x - r, y - r, x + r, y + r), fill=colour)
             frac = float(np.clip(health[i] / max(max_health[i], 1e-6), 0, 1))
             draw.rectangle((x - r, y - r - 6, x + r, y - r - 3), fill=(200, 200, 200))
-            draw.rectangle((x - r, y - r - 6, x - r + 2 * r * frac, y - r - 3),
-                           fill=(60, 170, 60))
+            draw.rectangle((x - r, y - r - 6, x - r + 2 * r * frac, y - r - 3), fill=(60, 170, 60))
         return np.asarray(img)
 
     def close(self) -> None:
@@ -233,9 +238,9 @@ class SMAXParallelEnv:
 class SMAXVecEnv:
     """``num_envs`` SMAX battles stepped together: one jitted, vmapped call per step.
 
-    Measured on the 2-core machine (2s3z): one env steps at about 700 steps/s through
-    ``SMAXParallelEnv`` (1.4 ms a step, mostly dispatch); 64 envs step together in about
-    4 ms, about 17,000 env steps/s. Finished battles reset inside the same call (the
+    One env stepped through ``SMAXParallelEnv`` spends its time in dispatch; batched, the
+    battles share it (docs/performance.md has the rates). Finished battles reset inside
+    the same call (the
     outcome of the one that ended is returned with the step), so ``step`` always returns
     the observations the next actions are chosen on.
 
@@ -250,8 +255,9 @@ class SMAXVecEnv:
         make, map_name_to_scenario = _jaxmarl()
 
         self._jax = jax
-        env = make("HeuristicEnemySMAX", scenario=map_name_to_scenario(map_name),
-                   max_steps=max_steps)
+        env = make(
+            "HeuristicEnemySMAX", scenario=map_name_to_scenario(map_name), max_steps=max_steps
+        )
         self.map_name, self.num_envs = map_name, num_envs
         agents = list(env.agents)
         self.agent_ids = tuple(agents)
@@ -260,21 +266,22 @@ class SMAXVecEnv:
         def observe(obs, state):
             o = jnp.stack([obs[a] for a in agents]).astype(jnp.float32)
             av = env.get_avail_actions(state)
-            return o, obs["world_state"].astype(jnp.float32), jnp.stack(
-                [av[a] > 0 for a in agents])
+            return o, obs["world_state"].astype(jnp.float32), jnp.stack([av[a] > 0 for a in agents])
 
         def reset_one(key):
             obs, state = env.reset(key)
             # reset leaves one leaf weakly typed, a step does not: strong types throughout,
             # so the step compiles once, not once per kind of state
             state = jax.tree_util.tree_map(
-                lambda x: jax.lax.convert_element_type(x, x.dtype), state)
+                lambda x: jax.lax.convert_element_type(x, x.dtype), state
+            )
             return (state, *observe(obs, state))
 
         def step_one(key, state, act):
             k_step, k_reset = jax.random.split(key)
             obs, st, rew, dones, _ = env.step_env(
-                k_step, state, {a: act[i] for i, a in enumerate(agents)})
+                k_step, state, {a: act[i] for i, a in enumerate(agents)}
+            )
             alive = st.state.unit_alive
             lost = ~alive[:n].any()
             won = ~alive[n:].any() & ~lost
@@ -283,8 +290,14 @@ class SMAXVecEnv:
             obs_r, st_r = env.reset(k_reset)
             st = jax.tree_util.tree_map(lambda a, b: jnp.where(over, a, b), st_r, st)
             obs = jax.tree_util.tree_map(lambda a, b: jnp.where(over, a, b), obs_r, obs)
-            return (st, *observe(obs, st), rew[agents[0]].astype(jnp.float32), terminated,
-                    over & ~terminated, over & won)
+            return (
+                st,
+                *observe(obs, st),
+                rew[agents[0]].astype(jnp.float32),
+                terminated,
+                over & ~terminated,
+                over & won,
+            )
 
         self._reset = jax.jit(jax.vmap(reset_one))
         self._step = jax.jit(jax.vmap(step_one))
@@ -337,14 +350,17 @@ class SMAXTask(Task):
             episode_length=max_steps + 1,
             reward="the allies' shared reward (damage dealt to the enemy, plus 1 for a win)",
             state="JaxMARL's world_state (every unit's features)",
-            env_settings={"env": "jaxmarl HeuristicEnemySMAX", "map": map_name,
-                          "max_steps": max_steps, "enemies": env.num_enemies},
+            env_settings={
+                "env": "jaxmarl HeuristicEnemySMAX",
+                "map": map_name,
+                "max_steps": max_steps,
+                "enemies": env.num_enemies,
+            },
             reference_returns={"random": None, "expert": None},
         )
         env.close()
 
-    def make_env(self, seed: int | None = None, render_mode: str | None = None
-                 ) -> SMAXParallelEnv:
+    def make_env(self, seed: int | None = None, render_mode: str | None = None) -> SMAXParallelEnv:
         """``render_mode="rgb_array"``: a plain drawing of the units (``render``)."""
         return SMAXParallelEnv(self.map_name, self.max_steps, render_mode)
 
@@ -383,5 +399,9 @@ def _factory(m):
     return SMAXTask(m["map"])
 
 
-register_task(r"smax/(?P<map>[A-Za-z0-9_]+)", "smax/2s3z", _factory,
-              unavailable=lambda: None if smax_available() else INSTALL)
+register_task(
+    r"smax/(?P<map>[A-Za-z0-9_]+)",
+    "smax/2s3z",
+    _factory,
+    unavailable=lambda: None if smax_available() else INSTALL,
+)

@@ -136,9 +136,13 @@ BUILTIN_ORDER = ("mpe", "mamujoco", "smax", "toy")  # task-id prefixes, as listi
 BUILT: dict[str, Task] = {}
 
 
-def register_task(pattern: str, example: str, factory: _Factory,
-                  unavailable: Callable[[], str | None] | None = None,
-                  rank: int | None = None) -> None:
+def register_task(
+    pattern: str,
+    example: str,
+    factory: _Factory,
+    unavailable: Callable[[], str | None] | None = None,
+    rank: int | None = None,
+) -> None:
     """Register a task family: ``pattern`` is a full-match regex over task ids.
     ``unavailable``: for a family behind an optional extra, says how to install it
     (None when it is installed). ``rank``: its place among its prefix's families in listings

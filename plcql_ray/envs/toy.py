@@ -88,8 +88,7 @@ def random_value(kind: str, n: int) -> float:
     if kind in ("covered", "uneven"):
         risky = 0.0
     else:
-        risky = (SPARSE_BASE + SPARSE_GAIN * n / 4
-                 - SPARSE_CLASH * (n * (n - 1) / 2) / 16)
+        risky = SPARSE_BASE + SPARSE_GAIN * n / 4 - SPARSE_CLASH * (n * (n - 1) / 2) / 16
     return 0.5 * SAFE + 0.5 * risky
 
 
@@ -135,16 +134,18 @@ class ParCoverageEnv:
         return self._obs(), {a: {"kind": self.kinds[self.kind]} for a in self.agents}
 
     def step(self, actions: dict[str, np.ndarray]):
-        a = np.array([float(np.asarray(actions[ag]).reshape(-1)[0])
-                      for ag in self.possible_agents])
+        a = np.array([float(np.asarray(actions[ag]).reshape(-1)[0]) for ag in self.possible_agents])
         a = np.clip(a, -1.0, 1.0)
         if self.pos == 0:
             r, done = 0.0, False
             risky = self._rng.random() < float(p_risky(a))
             self.pos = POSITIONS.index("risky" if risky else "safe")
         else:
-            r = SAFE if POSITIONS[self.pos] == "safe" else float(
-                risky_reward(self.kinds[self.kind], a))
+            r = (
+                SAFE
+                if POSITIONS[self.pos] == "safe"
+                else float(risky_reward(self.kinds[self.kind], a))
+            )
             done, self.pos = True, -1
         obs = self._obs()
         rew = {ag: r for ag in self.possible_agents}
@@ -159,9 +160,9 @@ class ParCoverageEnv:
         pass
 
 
-def coverage_policy(n: int, kinds: tuple[str, ...] = KINDS
-                    ) -> Callable[[np.ndarray, np.ndarray | None, np.random.Generator],
-                                  np.ndarray]:
+def coverage_policy(
+    n: int, kinds: tuple[str, ...] = KINDS
+) -> Callable[[np.ndarray, np.ndarray | None, np.random.Generator], np.ndarray]:
     """The data's behaviour (``Policy``): uniform at start and in the safe state; in
     covered risky states 70% of joint actions near the poor mode (each a_i ~ N(-0.5, 0.3))
     and 30% uniform (in uneven ones the same for agents 1..n-1, agent 0 at
@@ -175,8 +176,11 @@ def coverage_policy(n: int, kinds: tuple[str, ...] = KINDS
         if pos != "risky":
             a = rng.uniform(-1, 1, n)
         elif kind in ("covered", "uneven"):
-            a = (np.clip(rng.normal(COVERED_MODE, 0.3, n), -1, 1) if rng.random() < 0.7
-                 else rng.uniform(-1, 1, n))
+            a = (
+                np.clip(rng.normal(COVERED_MODE, 0.3, n), -1, 1)
+                if rng.random() < 0.7
+                else rng.uniform(-1, 1, n)
+            )
             if kind == "uneven":  # agent 0 at one point whatever the others do
                 a[0] = np.clip(rng.normal(0.0, 0.03), -1, 1)
         else:
@@ -191,21 +195,31 @@ def coverage_policy(n: int, kinds: tuple[str, ...] = KINDS
 class ParCoverageTask(Task):
     qualities = ("coverage",)
 
-    def __init__(self, n: int = 3, kinds: tuple[str, ...] = KINDS,
-                 task_id: str = "toy/par-coverage"):
+    def __init__(
+        self, n: int = 3, kinds: tuple[str, ...] = KINDS, task_id: str = "toy/par-coverage"
+    ):
         self.n, self.kinds = n, kinds
         obs = len(kinds) * len(POSITIONS)
         rand = float(np.mean([random_value(k, n) for k in kinds]))
         best = float(np.mean([optimal_value(k, n) for k in kinds]))
         self.spec = TaskSpec(
-            task_id=task_id, agent_ids=tuple(f"agent_{i}" for i in range(n)),
-            obs_sizes=(obs,) * n, action_kind="continuous", action_sizes=(1,) * n,
-            action_low=((-1.0,),) * n, action_high=((1.0,),) * n, state_size=obs,
+            task_id=task_id,
+            agent_ids=tuple(f"agent_{i}" for i in range(n)),
+            obs_sizes=(obs,) * n,
+            action_kind="continuous",
+            action_sizes=(1,) * n,
+            action_low=((-1.0,),) * n,
+            action_high=((1.0,),) * n,
+            state_size=obs,
             episode_length=2,
             reward="the shared reward of the second step (every agent's is the same)",
             state="one-hot of the episode's kind and position (every agent sees it)",
-            env_settings={"env": "plcql_ray.envs.toy.ParCoverageEnv", "n": n,
-                          "kinds": list(kinds), "safe": SAFE},
+            env_settings={
+                "env": "plcql_ray.envs.toy.ParCoverageEnv",
+                "n": n,
+                "kinds": list(kinds),
+                "safe": SAFE,
+            },
             # exact: the uniform-random policy's expected return and the optimum
             reference_returns={"random": rand, "expert": best},
         )
@@ -222,12 +236,17 @@ class ParCoverageTask(Task):
     def scripted_behaviour(self, quality: str):
         if quality != "coverage":
             return None
-        return (coverage_policy(self.n, self.kinds),
-                "coverage: uniform at start and safe; covered risky states around a poor "
-                "mode (70%) or uniform (30%); sparse risky states at one joint mode with "
-                "one agent's own deviation (80%)"
-                + ("; uneven risky states as covered for agents 1..n-1, agent 0 at one "
-                   "point" if "uneven" in self.kinds else ""))
+        return (
+            coverage_policy(self.n, self.kinds),
+            "coverage: uniform at start and safe; covered risky states around a poor "
+            "mode (70%) or uniform (30%); sparse risky states at one joint mode with "
+            "one agent's own deviation (80%)"
+            + (
+                "; uneven risky states as covered for agents 1..n-1, agent 0 at one point"
+                if "uneven" in self.kinds
+                else ""
+            ),
+        )
 
     # ---- exact evaluation ---------------------------------------------------------------
     def observation(self, kind: str, position: str) -> np.ndarray:
@@ -241,8 +260,13 @@ class ParCoverageTask(Task):
         uniformly): P(risky) from the start's actions times the risky reward of the
         policy's actions there, plus the rest times SAFE."""
         P = len(POSITIONS)
-        obs = np.stack([np.repeat(self.observation(k, p)[None], self.n, 0)
-                        for k in self.kinds for p in POSITIONS])
+        obs = np.stack(
+            [
+                np.repeat(self.observation(k, p)[None], self.n, 0)
+                for k in self.kinds
+                for p in POSITIONS
+            ]
+        )
         a = np.clip(np.asarray(act(obs), np.float64)[..., 0], -1, 1)  # (K*P, n)
         out = {}
         for i, k in enumerate(self.kinds):
@@ -257,10 +281,18 @@ class ParCoverageTask(Task):
 
 
 register_task(r"toy/par-coverage", "toy/par-coverage", lambda m: ParCoverageTask(3))
-register_task(r"toy/par-coverage-n(?P<n>[1-9][0-9]*)", "toy/par-coverage-n6",
-              lambda m: ParCoverageTask(int(m["n"]), task_id=f"toy/par-coverage-n{m['n']}"))
-register_task(r"toy/par-agents", "toy/par-agents",
-              lambda m: ParCoverageTask(3, AGENT_KINDS, task_id="toy/par-agents"))
-register_task(r"toy/par-agents-n(?P<n>[2-9]|[1-9][0-9]+)", "toy/par-agents-n6",
-              lambda m: ParCoverageTask(int(m["n"]), AGENT_KINDS,
-                                        task_id=f"toy/par-agents-n{m['n']}"))
+register_task(
+    r"toy/par-coverage-n(?P<n>[1-9][0-9]*)",
+    "toy/par-coverage-n6",
+    lambda m: ParCoverageTask(int(m["n"]), task_id=f"toy/par-coverage-n{m['n']}"),
+)
+register_task(
+    r"toy/par-agents",
+    "toy/par-agents",
+    lambda m: ParCoverageTask(3, AGENT_KINDS, task_id="toy/par-agents"),
+)
+register_task(
+    r"toy/par-agents-n(?P<n>[2-9]|[1-9][0-9]+)",
+    "toy/par-agents-n6",
+    lambda m: ParCoverageTask(int(m["n"]), AGENT_KINDS, task_id=f"toy/par-agents-n{m['n']}"),
+)

@@ -4,7 +4,7 @@ starts.
 Costs are measured here, on this machine, in the same run: for each distinct learner
 (task and PLCQL fields, seeds aside) a few updates at the trial's batch size and the
 task's shapes (``bench.time_update``: eager float32 on one thread, as a trial runs
-without compilation; a compiled trial is up to about 1.5x faster), and, per task and
+without compilation; a compiled trial is faster), and, per task and
 actor shape, one evaluation of a fresh actor as the trials play it (after a warm-up
 episode). A trial's estimate is
 
@@ -74,10 +74,16 @@ def _testbed_update_seconds(cell: Cell, iters: int) -> float:
     from plcql_ray.data.cache import ensure_dataset
     from plcql_ray.experiments.testbed import TestbedTrial
 
-    ds = ensure_dataset(cell.task, cell.quality, seed=cell.trial["dataset_seed"],
-                        scale=cell.trial["dataset_scale"], progress=False)
-    tr = TestbedTrial(cell.task, str(ds), cell.training, cell.seed,
-                      batch_size=cell.trial["batch_size"])
+    ds = ensure_dataset(
+        cell.task,
+        cell.quality,
+        seed=cell.trial["dataset_seed"],
+        scale=cell.trial["dataset_scale"],
+        progress=False,
+    )
+    tr = TestbedTrial(
+        cell.task, str(ds), cell.training, cell.seed, batch_size=cell.trial["batch_size"]
+    )
     tr.step(2)  # warm-up
     t0 = time.perf_counter()
     tr.step(max(5, iters * 4))
@@ -97,13 +103,20 @@ def plan(exp: Experiment, device: str = "cpu", iters: int = 5) -> list[TrialCost
     out = []
     try:
         for c in exp.cells:
-            key = json.dumps([c.task, c.training, c.trial["batch_size"]], sort_keys=True,
-                             default=str)
+            key = json.dumps(
+                [c.task, c.training, c.trial["batch_size"]], sort_keys=True, default=str
+            )
             t = c.trial
             # the evaluation's cost depends on the task, the actors and the episode count
-            ekey = json.dumps([c.task, c.training.get("actor_hidden"),
-                               c.training.get("share_actor"), t["eval_episodes"]],
-                              default=str)
+            ekey = json.dumps(
+                [
+                    c.task,
+                    c.training.get("actor_hidden"),
+                    c.training.get("share_actor"),
+                    t["eval_episodes"],
+                ],
+                default=str,
+            )
             if exp.protocol.name == "testbed":  # in-process trials, exact evaluation
                 if key not in measured:
                     measured[key] = _testbed_update_seconds(c, iters)
@@ -127,24 +140,40 @@ def plan(exp: Experiment, device: str = "cpu", iters: int = 5) -> list[TrialCost
     return out
 
 
-def format_plan(exp: Experiment, costs: list[TrialCost], at_once: int, device: str,
-                machine: str) -> str:
+def format_plan(
+    exp: Experiment, costs: list[TrialCost], at_once: int, device: str, machine: str
+) -> str:
     unit = "GPU-h" if device.startswith("cuda") else "CPU-h"
-    lines = [f"plan for {exp.name} ({len(costs)} trials, protocol {exp.protocol.name}) on "
-             f"{machine}, {device}:",
-             f"  {'trial':58s} {'updates':>8s} {'ms/upd':>7s} {'s/episode':>9s} {unit:>7s}"]
+    lines = [
+        f"plan for {exp.name} ({len(costs)} trials, protocol {exp.protocol.name}) on "
+        f"{machine}, {device}:",
+        f"  {'trial':58s} {'updates':>8s} {'ms/upd':>7s} {'s/episode':>9s} {unit:>7s}",
+    ]
     for tc in costs:
-        lines.append(f"  {tc.cell.name:58s} {tc.cell.trial['num_updates']:8d} "
-                     f"{1e3 * tc.s_per_update:7.1f} {tc.s_per_episode:9.3f} {tc.hours:7.2f}")
+        lines.append(
+            f"  {tc.cell.name:58s} {tc.cell.trial['num_updates']:8d} "
+            f"{1e3 * tc.s_per_update:7.1f} {tc.s_per_episode:9.3f} {tc.hours:7.2f}"
+        )
     total = sum(tc.hours for tc in costs)
-    lines.append(f"  total {total:.1f} {unit}; about {total / max(1, at_once):.1f} h of wall "
-                 f"clock at {at_once} trial(s) at once (estimates: eager float32 updates, "
-                 "one thread; data loading and start-up not counted)")
+    lines.append(
+        f"  total {total:.1f} {unit}; about {total / max(1, at_once):.1f} h of wall "
+        f"clock at {at_once} trial(s) at once (estimates: eager float32 updates, "
+        "one thread; data loading and start-up not counted)"
+    )
     return "\n".join(lines)
 
 
 def plan_dict(costs: list[TrialCost]) -> dict[str, Any]:
-    return {"trials": [{"trial": tc.cell.name, "updates": tc.cell.trial["num_updates"],
-                        "s_per_update": tc.s_per_update, "s_per_episode": tc.s_per_episode,
-                        "hours": tc.hours} for tc in costs],
-            "total_hours": sum(tc.hours for tc in costs)}
+    return {
+        "trials": [
+            {
+                "trial": tc.cell.name,
+                "updates": tc.cell.trial["num_updates"],
+                "s_per_update": tc.s_per_update,
+                "s_per_episode": tc.s_per_episode,
+                "hours": tc.hours,
+            }
+            for tc in costs
+        ],
+        "total_hours": sum(tc.hours for tc in costs),
+    }

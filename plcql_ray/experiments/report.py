@@ -54,25 +54,37 @@ class RunRecord:
 
     def to_dict(self) -> dict[str, Any]:
         """The record as one line of ``trials.jsonl`` holds it."""
-        return {"cell": self.cell.to_dict(), "evals": [list(e) for e in self.evals],
-                "expected_k": [list(e) for e in self.expected_k],
-                "iterations": self.iterations, "target_iterations": self.target_iterations,
-                "time_s": self.time_s, "cpus": self.cpus, "gpus": self.gpus,
-                "metric": self.metric, "final": dict(self.final), "machine": self.machine,
-                "dataset_sha256": self.dataset_sha256}
+        return {
+            "cell": self.cell.to_dict(),
+            "evals": [list(e) for e in self.evals],
+            "expected_k": [list(e) for e in self.expected_k],
+            "iterations": self.iterations,
+            "target_iterations": self.target_iterations,
+            "time_s": self.time_s,
+            "cpus": self.cpus,
+            "gpus": self.gpus,
+            "metric": self.metric,
+            "final": dict(self.final),
+            "machine": self.machine,
+            "dataset_sha256": self.dataset_sha256,
+        }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> RunRecord:
-        return cls(cell=Cell.from_dict(d["cell"]),
-                   evals=[(float(u), float(v)) for u, v in d.get("evals") or []],
-                   expected_k=[(float(u), float(v)) for u, v in d.get("expected_k") or []],
-                   iterations=int(d["iterations"]),
-                   target_iterations=int(d["target_iterations"]),
-                   time_s=float(d.get("time_s", 0.0)), cpus=float(d.get("cpus", 0.0)),
-                   gpus=float(d.get("gpus", 0.0)), metric=str(d.get("metric", "score")),
-                   final={k: float(v) for k, v in (d.get("final") or {}).items()},
-                   machine=str(d.get("machine", "")),
-                   dataset_sha256=str(d.get("dataset_sha256", "")))
+        return cls(
+            cell=Cell.from_dict(d["cell"]),
+            evals=[(float(u), float(v)) for u, v in d.get("evals") or []],
+            expected_k=[(float(u), float(v)) for u, v in d.get("expected_k") or []],
+            iterations=int(d["iterations"]),
+            target_iterations=int(d["target_iterations"]),
+            time_s=float(d.get("time_s", 0.0)),
+            cpus=float(d.get("cpus", 0.0)),
+            gpus=float(d.get("gpus", 0.0)),
+            metric=str(d.get("metric", "score")),
+            final={k: float(v) for k, v in (d.get("final") or {}).items()},
+            machine=str(d.get("machine", "")),
+            dataset_sha256=str(d.get("dataset_sha256", "")),
+        )
 
     @property
     def finished(self) -> bool:
@@ -104,9 +116,11 @@ def read_records(path: str | Path) -> list[RunRecord]:
         try:
             out.append(RunRecord.from_dict(json.loads(line)))
         except (ValueError, KeyError, TypeError) as e:
-            raise ConfigError(f"{path}:{i}: not a trial record as `report` writes them "
-                              f"({TRIALS_FILE}: cell, evals, iterations, "
-                              f"target_iterations, ...): {type(e).__name__}: {e}") from None
+            raise ConfigError(
+                f"{path}:{i}: not a trial record as `report` writes them "
+                f"({TRIALS_FILE}: cell, evals, iterations, "
+                f"target_iterations, ...): {type(e).__name__}: {e}"
+            ) from None
     return out
 
 
@@ -142,14 +156,21 @@ def read_trial(trial_dir: Path, cells: dict[str, Cell] | None = None) -> RunReco
     else:
         return None
     rows: dict[int, dict[str, Any]] = {}
-    for line in (results.read_text().splitlines() if results.exists() else []):
+    for line in results.read_text().splitlines() if results.exists() else []:
         if line.strip():
             r = json.loads(line)
             rows[int(r["training_iteration"])] = r  # a retried iteration: its last report
     error = error_cause(err.read_text()) if err.exists() else ""
     if not rows:
-        return RunRecord(cell=cell, target_iterations=cell.trial["num_updates"]
-                         // cell.trial["eval_every"], error=error) if error else None
+        return (
+            RunRecord(
+                cell=cell,
+                target_iterations=cell.trial["num_updates"] // cell.trial["eval_every"],
+                error=error,
+            )
+            if error
+            else None
+        )
     rec = RunRecord(cell=cell, error=error)
     for it in sorted(rows):
         r = rows[it]
@@ -183,8 +204,9 @@ def read_trial(trial_dir: Path, cells: dict[str, Cell] | None = None) -> RunReco
             rec.final[k] = float(v)
     exp = last.get("experiment") or {}
     rec.iterations = int(last["training_iteration"])
-    rec.target_iterations = int(exp.get("iterations", cell.trial["num_updates"]
-                                        // cell.trial["eval_every"]))
+    rec.target_iterations = int(
+        exp.get("iterations", cell.trial["num_updates"] // cell.trial["eval_every"])
+    )
     # training time, plus the set-up of the process that ran the last iteration
     rec.time_s = float(last.get("time_total_s", 0.0)) + float(exp.get("setup_s", 0.0))
     rec.cpus, rec.gpus = float(exp.get("cpus", 0.0)), float(exp.get("gpus", 0.0))
@@ -193,8 +215,15 @@ def read_trial(trial_dir: Path, cells: dict[str, Cell] | None = None) -> RunReco
 
 # learner metrics whose end-of-run values explain a score: the PAR policy's k, the
 # critic's values against the evaluated return, the penalty's share of the critic loss
-DIAGNOSTICS = ("par/expected_k", "q/mean", "q/target_mean", "losses/critic_td",
-               "losses/penalty", "losses/critic", "actor/saturation")
+DIAGNOSTICS = (
+    "par/expected_k",
+    "q/mean",
+    "q/target_mean",
+    "losses/critic_td",
+    "losses/penalty",
+    "losses/critic",
+    "actor/saturation",
+)
 
 
 def diagnostics(records: list[RunRecord], cells: list[Cell]) -> list[dict[str, Any]]:
@@ -204,8 +233,9 @@ def diagnostics(records: list[RunRecord], cells: list[Cell]) -> list[dict[str, A
     order = list(dict.fromkeys((c.task, c.quality, c.label) for c in cells))
     out = []
     for key in order:
-        runs = [r for r in records if (r.cell.task, r.cell.quality, r.cell.label) == key
-                and r.finished]
+        runs = [
+            r for r in records if (r.cell.task, r.cell.quality, r.cell.label) == key and r.finished
+        ]
         if not runs:
             continue
 
@@ -213,14 +243,25 @@ def diagnostics(records: list[RunRecord], cells: list[Cell]) -> list[dict[str, A
             v = [r.final[name] for r in runs if name in r.final]
             return float(np.mean(v)) if v else math.nan
 
-        share = [r.final["losses/penalty"] / r.final["losses/critic"] for r in runs
-                 if r.final.get("losses/critic") and "losses/penalty" in r.final]
-        out.append({"task": key[0], "quality": key[1], "variant": key[2],
-                    "expected_k": avg("par/expected_k"), "q_mean": avg("q/mean"),
-                    "eval_return": avg("eval/return_mean"), "td": avg("losses/critic_td"),
-                    "penalty": avg("losses/penalty"),
-                    "penalty_share": float(np.mean(share)) if share else math.nan,
-                    "saturation": avg("actor/saturation")})
+        share = [
+            r.final["losses/penalty"] / r.final["losses/critic"]
+            for r in runs
+            if r.final.get("losses/critic") and "losses/penalty" in r.final
+        ]
+        out.append(
+            {
+                "task": key[0],
+                "quality": key[1],
+                "variant": key[2],
+                "expected_k": avg("par/expected_k"),
+                "q_mean": avg("q/mean"),
+                "eval_return": avg("eval/return_mean"),
+                "td": avg("losses/critic_td"),
+                "penalty": avg("losses/penalty"),
+                "penalty_share": float(np.mean(share)) if share else math.nan,
+                "saturation": avg("actor/saturation"),
+            }
+        )
     return out
 
 
@@ -244,8 +285,9 @@ def _fmt(x: float, nd: int = 1) -> str:
     return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
 
 
-def summarise(records: list[RunRecord], cells: list[Cell], last: int,
-              roles: dict[int, str] | None = None) -> list[dict[str, Any]]:
+def summarise(
+    records: list[RunRecord], cells: list[Cell], last: int, roles: dict[int, str] | None = None
+) -> list[dict[str, Any]]:
     """One row per (task, quality, label) in the experiment's order; with seed ``roles``
     (seed -> "chose"/"confirm") one per role as well, the seeds that chose a setting
     apart from the fresh ones that confirm it."""
@@ -267,19 +309,29 @@ def summarise(records: list[RunRecord], cells: list[Cell], last: int,
         scores = [r.score(last) for r in done]
         lasts = [r.last_eval for r in done]
         m, lo, hi, interval = stats.seed_interval(scores)
-        rows.append({
-            "task": key[0], "quality": key[1], "variant": key[2], "seed_role": key[3],
-            "seeds_done": len(done), "seeds": expected[key],
-            "metric": done[0].metric if done else "",
-            "score_mean": m, "score_std": float(np.std(scores, ddof=1)) if len(scores) > 1
-            else math.nan, "ci_low": lo, "ci_high": hi, "interval": interval,
-            "last_mean": float(np.mean(lasts)) if lasts else math.nan,
-            "seed_scores": " ".join(
-                f"{s:.{2 if done and done[0].metric == 'win_rate' else 1}f}" for s in scores),
-            "cpu_hours": sum(r.time_s * r.cpus for r in runs) / 3600.0,
-            "gpu_hours": sum(r.time_s * r.gpus for r in runs) / 3600.0,
-            "status": _status(runs, len(done), expected[key]),
-        })
+        rows.append(
+            {
+                "task": key[0],
+                "quality": key[1],
+                "variant": key[2],
+                "seed_role": key[3],
+                "seeds_done": len(done),
+                "seeds": expected[key],
+                "metric": done[0].metric if done else "",
+                "score_mean": m,
+                "score_std": float(np.std(scores, ddof=1)) if len(scores) > 1 else math.nan,
+                "ci_low": lo,
+                "ci_high": hi,
+                "interval": interval,
+                "last_mean": float(np.mean(lasts)) if lasts else math.nan,
+                "seed_scores": " ".join(
+                    f"{s:.{2 if done and done[0].metric == 'win_rate' else 1}f}" for s in scores
+                ),
+                "cpu_hours": sum(r.time_s * r.cpus for r in runs) / 3600.0,
+                "gpu_hours": sum(r.time_s * r.gpus for r in runs) / 3600.0,
+                "status": _status(runs, len(done), expected[key]),
+            }
+        )
     return rows
 
 
@@ -287,8 +339,9 @@ def _status(runs: list[RunRecord], done: int, expected: int) -> str:
     failed = sum(r.failed for r in runs)
     if failed and failed == len(runs) == expected:
         return "failed"
-    status = ("done" if done == expected else "not run" if not runs else
-              f"{done}/{expected} seeds done")
+    status = (
+        "done" if done == expected else "not run" if not runs else f"{done}/{expected} seeds done"
+    )
     return f"{status}, {failed} failed" if failed else status
 
 
@@ -305,9 +358,19 @@ def aggregate(rows_runs: dict[str, list[list[float]]]) -> list[dict[str, Any]]:
             continue
         q, qlo, qhi = stats.stratified_bootstrap_ci(groups, stats.iqm)
         m, mlo, mhi = stats.stratified_bootstrap_ci(groups, stats.mean)
-        out.append({"variant": label, "tasks": sum(1 for g in groups if g),
-                    "runs": sum(len(g) for g in groups), "iqm": q, "iqm_low": qlo,
-                    "iqm_high": qhi, "mean": m, "mean_low": mlo, "mean_high": mhi})
+        out.append(
+            {
+                "variant": label,
+                "tasks": sum(1 for g in groups if g),
+                "runs": sum(len(g) for g in groups),
+                "iqm": q,
+                "iqm_low": qlo,
+                "iqm_high": qhi,
+                "mean": m,
+                "mean_low": mlo,
+                "mean_high": mhi,
+            }
+        )
     return out
 
 
@@ -327,8 +390,9 @@ def _curve_band(runs: list[list[tuple[float, float]]]):
     return np.array(xs), np.array(ms), np.array(los), np.array(his)
 
 
-def plot_task(records: list[RunRecord], labels: list[str], path: Path, title: str,
-              par_labels: set[str]) -> None:
+def plot_task(
+    records: list[RunRecord], labels: list[str], path: Path, title: str, par_labels: set[str]
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -350,10 +414,12 @@ def plot_task(records: list[RunRecord], labels: list[str], path: Path, title: st
                 (line,) = a2.plot(x, m, label=label)
                 a2.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2)
     a1.set_xlabel("critic updates")
-    a1.set_ylabel({"score": "normalised score", "win_rate": "win rate"}.get(
-        metric, "episode return"))
-    a1.set_title(f"{title}\nevaluation, mean and 95% CI over seeds (range below "
-                 f"{stats.MIN_CI_SEEDS})")
+    a1.set_ylabel(
+        {"score": "normalised score", "win_rate": "win rate"}.get(metric, "episode return")
+    )
+    a1.set_title(
+        f"{title}\nevaluation, mean and 95% CI over seeds (range below {stats.MIN_CI_SEEDS})"
+    )
     a1.legend(fontsize=7, loc="best")
     a2.set_xlabel("critic updates")
     a2.set_ylabel("E[k | s']")
@@ -368,8 +434,10 @@ def plot_task(records: list[RunRecord], labels: list[str], path: Path, title: st
 def grid_records(d: Path, meta: dict[str, Any]) -> list[RunRecord]:
     """Every trial of the grid in ``d`` (``meta``: its grid file): those its Tune parts
     ran (finished, running or failed) and those adopted from another output."""
-    digests = {key: dataset_digest(path, "content_sha256") or ""
-               for key, path in meta.get("datasets", {}).items()}
+    digests = {
+        key: dataset_digest(path, "content_sha256") or ""
+        for key, path in meta.get("datasets", {}).items()
+    }
     cells = {c.name: c for c in map(Cell.from_dict, meta.get("cells", []))}
     records: list[RunRecord] = []
     for part in grid_parts(meta):
@@ -400,8 +468,10 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
     if not meta_file.exists():
         from plcql_ray.core.config import ConfigError
 
-        raise ConfigError(f"{shown or d}: no {GRID_FILE}; not an experiment directory made by "
-                          "`python -m plcql_ray.experiments run`")
+        raise ConfigError(
+            f"{shown or d}: no {GRID_FILE}; not an experiment directory made by "
+            "`python -m plcql_ray.experiments run`"
+        )
     meta = json.loads(meta_file.read_text())
     # the directory as the commands should name it: relative to here when it is below here,
     # so a published report names no path of the machine that made it
@@ -411,21 +481,31 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
     parts = grid_parts(meta)
     records = grid_records(d, meta)
     order = {c.name: i for i, c in enumerate(cells)}
-    write_records(sorted((r for r in records if r.finished and r.cell.name in order),
-                         key=lambda r: order[r.cell.name]), d / TRIALS_FILE)
+    write_records(
+        sorted(
+            (r for r in records if r.finished and r.cell.name in order),
+            key=lambda r: order[r.cell.name],
+        ),
+        d / TRIALS_FILE,
+    )
     last = cells[0].trial["last_evals"] if cells else 3
     roles = {int(k): v for k, v in (meta.get("seed_roles") or {}).items()}
     rows = summarise(records, cells, last, roles)
 
     labels = list(dict.fromkeys(c.label for c in cells))
     tasks = list(dict.fromkeys((c.task, c.quality) for c in cells))
-    par_labels = {c.label for c in cells
-                  if CoreConfig.from_dict(c.training).method.par_policy}
+    par_labels = {c.label for c in cells if CoreConfig.from_dict(c.training).method.par_policy}
     groups: dict[str, list[list[float]]] = {lb: [] for lb in labels}
-    for (task, quality) in tasks:
+    for task, quality in tasks:
         for lb in labels:
-            done = [r for r in records if (r.cell.task, r.cell.quality, r.cell.label)
-                    == (task, quality, lb) and r.finished and r.evals and r.metric == "score"]
+            done = [
+                r
+                for r in records
+                if (r.cell.task, r.cell.quality, r.cell.label) == (task, quality, lb)
+                and r.finished
+                and r.evals
+                and r.metric == "score"
+            ]
             groups[lb].append([r.score(last) for r in done])
     agg = aggregate(groups)
 
@@ -434,7 +514,7 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
         w.writeheader()
         w.writerows(rows)
     pictures = []
-    for (task, quality) in tasks:
+    for task, quality in tasks:
         recs = [r for r in records if (r.cell.task, r.cell.quality) == (task, quality)]
         if recs:
             name = f"curves_{task.replace('/', '-')}_{quality}.png"
@@ -449,12 +529,19 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
     lines += _per_kind_lines(records, cells, roles)
     if failures(records):
         lines += ["", "## Failed trials", "", "| trial | iterations | cause |", "|---|---|---|"]
-        lines += [f"| {r.cell.name} | {r.iterations}/{r.target_iterations} | "
-                  f"{r.error.replace('|', '/')} |" for r in failures(records)]
+        lines += [
+            f"| {r.cell.name} | {r.iterations}/{r.target_iterations} | "
+            f"{r.error.replace('|', '/')} |"
+            for r in failures(records)
+        ]
     total_cpu = sum(r["cpu_hours"] for r in rows)
     total_gpu = sum(r["gpu_hours"] for r in rows)
-    lines += ["", f"Compute: {total_cpu:.2f} CPU-hours, {total_gpu:.2f} GPU-hours "
-              "(trial wall time x the CPUs/GPUs its placement group held).", ""]
+    lines += [
+        "",
+        f"Compute: {total_cpu:.2f} CPU-hours, {total_gpu:.2f} GPU-hours "
+        "(trial wall time x the CPUs/GPUs its placement group held).",
+        "",
+    ]
     for p in pictures:
         lines += [f"![{p}]({p})", ""]
     md = d / "results.md"
@@ -465,55 +552,72 @@ def write_report(directory: str | Path, shown: str | None = None) -> Path:
 def _header_lines(meta, parts, shown, cells, records, roles, last) -> list[str]:
     """The report's title and its list: file, commands, machine, evaluation, statistics."""
     t0 = cells[0].trial if cells else {}
-    return [f"# Experiment `{meta['name']}`", "",
-             f"- file: `{meta['file']}`; protocol `{meta['protocol']}`: "
-             f"{meta.get('protocol_describe', '')}" + _scale_override(meta, cells),
-             "- made by: " + ", ".join(_commands(meta, parts, shown))
-             + f" then `python -m plcql_ray.experiments report {shown}`",
-             *_not_run_line(meta, cells),
-             *_roles_line(roles),
-             f"- machine: {meta.get('machine', platform.processor() or platform.machine())}",
-             *_adopted_line(parts, records),
-             (f"- evaluation: the deterministic actors' exact value every "
-              f"{t0.get('eval_every')} updates, per state kind and their mean (normalised: "
-              "the score); a run's score is the mean of its last "
-              f"{last} evaluations; 'last' is the final evaluation alone"
-              if meta.get("protocol") == "testbed" else
-              f"- evaluation: deterministic decentralised actors, {t0.get('eval_episodes')} "
-              f"episodes every {t0.get('eval_every')} updates (episode seeds from "
-              f"{t0.get('eval_seed')}, the same for every variant and seed); a run's score is "
-              f"the mean of its last {last} evaluations (on SMAX maps: the win rate, the "
-              "fraction of evaluation battles won, SMAC's measure); 'last' is the final "
-              "evaluation alone"),
-             "- statistics: mean ± standard deviation over seeds; from "
-             f"{stats.MIN_CI_SEEDS} seeds a 95% percentile-bootstrap CI of the mean over "
-             "seeds (2,000 resamples), with fewer the seeds' range [min, max] (marked "
-             "'range'; a bootstrap of 3 values is their range, not a 95% interval); across "
-             "tasks the IQM and the mean "
-             "with 95% stratified-bootstrap CIs (rliable's definitions, "
-             "`plcql_ray/experiments/stats.py`)", ""]
+    return [
+        f"# Experiment `{meta['name']}`",
+        "",
+        f"- file: `{meta['file']}`; protocol `{meta['protocol']}`: "
+        f"{meta.get('protocol_describe', '')}" + _scale_override(meta, cells),
+        "- made by: "
+        + ", ".join(_commands(meta, parts, shown))
+        + f" then `python -m plcql_ray.experiments report {shown}`",
+        *_not_run_line(meta, cells),
+        *_roles_line(roles),
+        f"- machine: {meta.get('machine', platform.processor() or platform.machine())}",
+        *_adopted_line(parts, records),
+        (
+            f"- evaluation: the deterministic actors' exact value every "
+            f"{t0.get('eval_every')} updates, per state kind and their mean (normalised: "
+            "the score); a run's score is the mean of its last "
+            f"{last} evaluations; 'last' is the final evaluation alone"
+            if meta.get("protocol") == "testbed"
+            else f"- evaluation: deterministic decentralised actors, {t0.get('eval_episodes')} "
+            f"episodes every {t0.get('eval_every')} updates (episode seeds from "
+            f"{t0.get('eval_seed')}, the same for every variant and seed); a run's score is "
+            f"the mean of its last {last} evaluations (on SMAX maps: the win rate, the "
+            "fraction of evaluation battles won, SMAC's measure); 'last' is the final "
+            "evaluation alone"
+        ),
+        "- statistics: mean ± standard deviation over seeds; from "
+        f"{stats.MIN_CI_SEEDS} seeds a 95% percentile-bootstrap CI of the mean over "
+        "seeds (2,000 resamples), with fewer the seeds' range [min, max] (marked "
+        "'range'; a bootstrap of 3 values is their range, not a 95% interval); across "
+        "tasks the IQM and the mean "
+        "with 95% stratified-bootstrap CIs (rliable's definitions, "
+        "`plcql_ray/experiments/stats.py`)",
+        "",
+    ]
 
 
 def _dataset_lines(meta: dict[str, Any]) -> list[str]:
     """Each dataset with the digests that identify it."""
     lines: list[str] = []
-    lines += ["## Datasets", "", "| task | quality | path | SHA-256 of shard checksums | "
-              "SHA-256 of the decoded values |", "|---|---|---|---|---|"]
+    lines += [
+        "## Datasets",
+        "",
+        "| task | quality | path | SHA-256 of shard checksums | SHA-256 of the decoded values |",
+        "|---|---|---|---|---|",
+    ]
     for key, path in meta.get("datasets", {}).items():
         t, q = key.split("|")
         content = dataset_digest(path, "content_sha256")
-        lines.append(f"| {t} | {q} | `{Path(path).name}` | `{dataset_digest(path) or '?'}` | "
-                     + (f"`{content}` |" if content else "— (card predates it) |"))
+        lines.append(
+            f"| {t} | {q} | `{Path(path).name}` | `{dataset_digest(path) or '?'}` | "
+            + (f"`{content}` |" if content else "— (card predates it) |")
+        )
     return lines
 
 
 def _per_task_lines(rows: list[dict[str, Any]]) -> list[str]:
     """One row per (task, quality, variant[, seed role])."""
     lines: list[str] = []
-    lines += ["", "## Per task", "",
-              "| task | quality | variant | seeds | score mean ± std | 95% CI or range | last | "
-              "per-seed scores | CPU-h | GPU-h | status |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "## Per task",
+        "",
+        "| task | quality | variant | seeds | score mean ± std | 95% CI or range | last | "
+        "per-seed scores | CPU-h | GPU-h | status |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         nd = 2 if r["metric"] == "win_rate" else 1  # win rates are fractions
         lines.append(
@@ -523,7 +627,8 @@ def _per_task_lines(rows: list[dict[str, Any]]) -> list[str]:
             f"{'range ' if r['interval'] == 'range' and r['seeds_done'] else ''}"
             f"[{_fmt(r['ci_low'], nd)}, {_fmt(r['ci_high'], nd)}] | {_fmt(r['last_mean'], nd)} | "
             f"{r['seed_scores'] or '—'} | {r['cpu_hours']:.2f} | {r['gpu_hours']:.2f} | "
-            f"{r['status']} |")
+            f"{r['status']} |"
+        )
     return lines
 
 
@@ -531,13 +636,19 @@ def _aggregate_lines(agg: list[dict[str, Any]]) -> list[str]:
     """IQM and mean of the normalised scores across tasks, per variant."""
     lines: list[str] = []
     if agg:
-        lines += ["", "## Across tasks (normalised scores)", "",
-                  "| variant | tasks | runs | IQM | 95% CI | mean | 95% CI |",
-                  "|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "## Across tasks (normalised scores)",
+            "",
+            "| variant | tasks | runs | IQM | 95% CI | mean | 95% CI |",
+            "|---|---|---|---|---|---|---|",
+        ]
         for a in agg:
-            lines.append(f"| {a['variant']} | {a['tasks']} | {a['runs']} | {_fmt(a['iqm'])} | "
-                         f"[{_fmt(a['iqm_low'])}, {_fmt(a['iqm_high'])}] | {_fmt(a['mean'])} "
-                         f"| [{_fmt(a['mean_low'])}, {_fmt(a['mean_high'])}] |")
+            lines.append(
+                f"| {a['variant']} | {a['tasks']} | {a['runs']} | {_fmt(a['iqm'])} | "
+                f"[{_fmt(a['iqm_low'])}, {_fmt(a['iqm_high'])}] | {_fmt(a['mean'])} "
+                f"| [{_fmt(a['mean_low'])}, {_fmt(a['mean_high'])}] |"
+            )
     return lines
 
 
@@ -546,23 +657,30 @@ def _diagnostic_lines(records, cells) -> list[str]:
     lines: list[str] = []
     diag = diagnostics(records, cells)
     if diag:
-        lines += ["", "## Diagnostics at the end of training (means over finished seeds)", "",
-                  "E[k | s']: the PAR policy's expected agents replaced (fixed for the "
-                  "other variants); Q mean: the critic on dataset (s, a) (training reward "
-                  "scale, per step discounted) beside the evaluated episode return; penalty "
-                  "share: the conservative penalty's part of the critic loss; at a bound: the "
-                  "fraction of the actors' action components within 1% of the range from a "
-                  "bound on the training batches (continuous tasks; where tanh's gradient "
-                  "has vanished).", "",
-                  "| task | quality | variant | E[k \\| s'] | Q mean | eval return | TD loss | "
-                  "penalty | penalty share | at a bound |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "## Diagnostics at the end of training (means over finished seeds)",
+            "",
+            "E[k | s']: the PAR policy's expected agents replaced (fixed for the "
+            "other variants); Q mean: the critic on dataset (s, a) (training reward "
+            "scale, per step discounted) beside the evaluated episode return; penalty "
+            "share: the conservative penalty's part of the critic loss; at a bound: the "
+            "fraction of the actors' action components within 1% of the range from a "
+            "bound on the training batches (continuous tasks; where tanh's gradient "
+            "has vanished).",
+            "",
+            "| task | quality | variant | E[k \\| s'] | Q mean | eval return | TD loss | "
+            "penalty | penalty share | at a bound |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
         for g in diag:
-            lines.append(f"| {g['task']} | {g['quality']} | {g['variant']} | "
-                         f"{_fmt(g['expected_k'], 2)} | {_fmt(g['q_mean'], 2)} | "
-                         f"{_fmt(g['eval_return'], 2)} | {_fmt(g['td'], 3)} | "
-                         f"{_fmt(g['penalty'], 3)} | {_fmt(g['penalty_share'], 2)} | "
-                         f"{_fmt(g['saturation'], 3)} |")
+            lines.append(
+                f"| {g['task']} | {g['quality']} | {g['variant']} | "
+                f"{_fmt(g['expected_k'], 2)} | {_fmt(g['q_mean'], 2)} | "
+                f"{_fmt(g['eval_return'], 2)} | {_fmt(g['td'], 3)} | "
+                f"{_fmt(g['penalty'], 3)} | {_fmt(g['penalty_share'], 2)} | "
+                f"{_fmt(g['saturation'], 3)} |"
+            )
     return lines
 
 
@@ -575,10 +693,13 @@ def _commands(meta: dict[str, Any], parts: list[dict[str, Any]], shown: str) -> 
         src = p.get("adopted_from") or p.get("adopt")
         if p.get("adopted_from") and j + 1 < len(parts) and parts[j + 1].get("adopt") == src:
             continue  # the next part's command adopted these
-        out.append(f"`python -m plcql_ray.experiments run {meta['file']} --output {shown}"
-                   + (" --resume" if out else "")
-                   + (f" --adopt {src}" if src else "")
-                   + (f" --only '{p['only']}'" if p.get("only") else "") + "`")
+        out.append(
+            f"`python -m plcql_ray.experiments run {meta['file']} --output {shown}"
+            + (" --resume" if out else "")
+            + (f" --adopt {src}" if src else "")
+            + (f" --only '{p['only']}'" if p.get("only") else "")
+            + "`"
+        )
     return out
 
 
@@ -590,10 +711,12 @@ def _adopted_line(parts: list[dict[str, Any]], records: list[RunRecord]) -> list
             continue
         names = set(p["cells"])
         machines = sorted({r.machine for r in records if r.cell.name in names} - {""})
-        lines.append(f"- adopted: {len(names)} finished trial{'s' * (len(names) != 1)} "
-                     f"from `{p['adopted_from']}`, "
-                     "not rerun (their settings and their dataset's decoded values equal "
-                     "this grid's), run on: " + ("; ".join(machines) or "not recorded"))
+        lines.append(
+            f"- adopted: {len(names)} finished trial{'s' * (len(names) != 1)} "
+            f"from `{p['adopted_from']}`, "
+            "not rerun (their settings and their dataset's decoded values equal "
+            "this grid's), run on: " + ("; ".join(machines) or "not recorded")
+        )
     return lines
 
 
@@ -617,10 +740,12 @@ def _roles_line(roles: dict[int, str]) -> list[str]:
         return []
     chose = [s for s, r in roles.items() if r == "chose"]
     confirm = [s for s, r in roles.items() if r == "confirm"]
-    return [f"- seeds: the settings were chosen on seeds {_ranges(chose) or '(elsewhere)'} "
-            f"(rows marked 'chose'); seeds {_ranges(confirm)} are fresh and confirm them "
-            "(rows marked 'confirm'): a chosen setting's figure is its confirm row, not "
-            "the seeds that chose it"]
+    return [
+        f"- seeds: the settings were chosen on seeds {_ranges(chose) or '(elsewhere)'} "
+        f"(rows marked 'chose'); seeds {_ranges(confirm)} are fresh and confirm them "
+        "(rows marked 'confirm'): a chosen setting's figure is its confirm row, not "
+        "the seeds that chose it"
+    ]
 
 
 def _scale_override(meta: dict[str, Any], cells: list[Cell]) -> str:
@@ -629,8 +754,10 @@ def _scale_override(meta: dict[str, Any], cells: list[Cell]) -> str:
     scales = sorted({c.trial.get("dataset_scale") for c in cells} - {None})
     if proto is None or scales in ([], [proto.scale]):
         return ""
-    return (f"; this grid's datasets: scale {', '.join(f'`{x}`' for x in scales)} "
-            "(the file's `trial` override)")
+    return (
+        f"; this grid's datasets: scale {', '.join(f'`{x}`' for x in scales)} "
+        "(the file's `trial` override)"
+    )
 
 
 def _not_run_line(meta: dict[str, Any], cells: list[Cell]) -> list[str]:
@@ -639,13 +766,16 @@ def _not_run_line(meta: dict[str, Any], cells: list[Cell]) -> list[str]:
     rest = [n for n in meta.get("file_cells") or [] if n not in ran]
     if not rest:
         return []
-    return [f"- not run: {len(rest)} of the file's {len(meta['file_cells'])} cells "
-            f"({', '.join(rest[:6])}{', ...' if len(rest) > 6 else ''}); "
-            "`--resume` with the file, or with an `--only` naming them, adds them here"]
+    return [
+        f"- not run: {len(rest)} of the file's {len(meta['file_cells'])} cells "
+        f"({', '.join(rest[:6])}{', ...' if len(rest) > 6 else ''}); "
+        "`--resume` with the file, or with an `--only` naming them, adds them here"
+    ]
 
 
-def per_kind(records: list[RunRecord], cells: list[Cell],
-             roles: dict[int, str] | None = None) -> list[dict[str, Any]]:
+def per_kind(
+    records: list[RunRecord], cells: list[Cell], roles: dict[int, str] | None = None
+) -> list[dict[str, Any]]:
     """The PAR testbed's final exact value and E[k | s'] per state kind, per (task,
     quality, label, seed role): mean and interval over finished seeds
     (``stats.seed_interval``)."""
@@ -658,66 +788,104 @@ def per_kind(records: list[RunRecord], cells: list[Cell],
     out = []
     for key in order:
         runs = [r for r in records if key_of(r.cell) == key and r.finished]
-        kinds = [k[len("value/"):] for k in (runs[0].final if runs else {})
-                 if k.startswith("value/")]
+        kinds = [
+            k[len("value/") :] for k in (runs[0].final if runs else {}) if k.startswith("value/")
+        ]
         if not kinds:
             continue
-        row: dict[str, Any] = {"task": key[0], "quality": key[1], "variant": key[2],
-                               "seeds": len(runs), "seed_role": key[3], "kinds": {}}
+        row: dict[str, Any] = {
+            "task": key[0],
+            "quality": key[1],
+            "variant": key[2],
+            "seeds": len(runs),
+            "seed_role": key[3],
+            "kinds": {},
+        }
         for kind in kinds:
             vals = [r.final[f"value/{kind}"] for r in runs]
             m, lo, hi, row["interval"] = stats.seed_interval(vals)
-            ks = [r.final[f"par/expected_k_{kind}"] for r in runs
-                  if f"par/expected_k_{kind}" in r.final]
+            ks = [
+                r.final[f"par/expected_k_{kind}"]
+                for r in runs
+                if f"par/expected_k_{kind}" in r.final
+            ]
             rates = []  # P(agent i replaced) in the kind's risky state, mean over seeds
             while all(f"par/replaced_{kind}_{len(rates)}" in r.final for r in runs):
-                rates.append(float(np.mean([r.final[f"par/replaced_{kind}_{len(rates)}"]
-                                            for r in runs])))
-            row["kinds"][kind] = {"mean": m, "low": lo, "high": hi,
-                                  "expected_k": float(np.mean(ks)) if ks else math.nan,
-                                  "replaced": rates}
+                rates.append(
+                    float(np.mean([r.final[f"par/replaced_{kind}_{len(rates)}"] for r in runs]))
+                )
+            row["kinds"][kind] = {
+                "mean": m,
+                "low": lo,
+                "high": hi,
+                "expected_k": float(np.mean(ks)) if ks else math.nan,
+                "replaced": rates,
+            }
         out.append(row)
     return out
 
 
-def _per_kind_lines(records: list[RunRecord], cells: list[Cell],
-                    roles: dict[int, str] | None = None) -> list[str]:
+def _per_kind_lines(
+    records: list[RunRecord], cells: list[Cell], roles: dict[int, str] | None = None
+) -> list[str]:
     rows = per_kind(records, cells, roles)
     if not rows:
         return []
     kinds = [k for k in rows[0]["kinds"] if k != "mean"]
-    lines = ["", "## Per state kind (exact values at the end of training)", "",
-             "The actors' exact return per kind of episode (the testbed's evaluation has no "
-             "noise: the episode is deterministic given its kind) with its interval over "
-             f"seeds (a 95% bootstrap CI from {stats.MIN_CI_SEEDS} seeds, else the range, "
-             "marked), and E[k | s'], the agents the target replaces in that kind's risky "
-             "state (the PAR policy's, or the fixed variants' k).", "",
-             "| task | variant | seeds | " + " | ".join(
-                 f"{k} value | E[k \\| {k}]" for k in kinds) + " | mean value |",
-             "|---|---|---|" + "---|---|" * len(kinds) + "---|"]
+    lines = [
+        "",
+        "## Per state kind (exact values at the end of training)",
+        "",
+        "The actors' exact return per kind of episode (the testbed's evaluation has no "
+        "noise: the episode is deterministic given its kind) with its interval over "
+        f"seeds (a 95% bootstrap CI from {stats.MIN_CI_SEEDS} seeds, else the range, "
+        "marked), and E[k | s'], the agents the target replaces in that kind's risky "
+        "state (the PAR policy's, or the fixed variants' k).",
+        "",
+        "| task | variant | seeds | "
+        + " | ".join(f"{k} value | E[k \\| {k}]" for k in kinds)
+        + " | mean value |",
+        "|---|---|---|" + "---|---|" * len(kinds) + "---|",
+    ]
     for r in rows:
         cellv = []
         tag = "range " if r.get("interval") == "range" else ""
         for k in kinds:
             v = r["kinds"][k]
-            cellv.append(f"{v['mean']:.3f} {tag}[{v['low']:.3f}, {v['high']:.3f}] | "
-                         f"{_fmt(v['expected_k'], 2)}")
+            cellv.append(
+                f"{v['mean']:.3f} {tag}[{v['low']:.3f}, {v['high']:.3f}] | "
+                f"{_fmt(v['expected_k'], 2)}"
+            )
         mv = r["kinds"].get("mean")
         seeds = f"{r['seeds']}" + (f" {r['seed_role']}" if r["seed_role"] else "")
-        lines.append(f"| {r['task']} | {r['variant']} | {seeds} | " + " | ".join(cellv)
-                     + (f" | {mv['mean']:.3f} {tag}[{mv['low']:.3f}, {mv['high']:.3f}] |"
-                        if mv else " | — |"))
+        lines.append(
+            f"| {r['task']} | {r['variant']} | {seeds} | "
+            + " | ".join(cellv)
+            + (
+                f" | {mv['mean']:.3f} {tag}[{mv['low']:.3f}, {mv['high']:.3f}] |"
+                if mv
+                else " | — |"
+            )
+        )
     if any(r["kinds"][k]["replaced"] for r in rows for k in kinds):
-        lines += ["", "Which agents the target replaces: P(agent i is replaced) in each "
-                  "kind's risky state, agents 0, 1, ... (E[k] / n each for a uniformly "
-                  "random subset), mean over seeds.", "",
-                  "| task | variant | " + " | ".join(f"{k}: P(replaced)" for k in kinds)
-                  + " |", "|---|---|" + "---|" * len(kinds)]
+        lines += [
+            "",
+            "Which agents the target replaces: P(agent i is replaced) in each "
+            "kind's risky state, agents 0, 1, ... (E[k] / n each for a uniformly "
+            "random subset), mean over seeds.",
+            "",
+            "| task | variant | " + " | ".join(f"{k}: P(replaced)" for k in kinds) + " |",
+            "|---|---|" + "---|" * len(kinds),
+        ]
         for r in rows:
             role = f" ({r['seed_role']})" if r["seed_role"] else ""
-            lines.append(f"| {r['task']} | {r['variant']}{role} | " + " | ".join(
-                " / ".join(f"{v:.2f}" for v in r["kinds"][k]["replaced"]) or "—"
-                for k in kinds) + " |")
+            lines.append(
+                f"| {r['task']} | {r['variant']}{role} | "
+                + " | ".join(
+                    " / ".join(f"{v:.2f}" for v in r["kinds"][k]["replaced"]) or "—" for k in kinds
+                )
+                + " |"
+            )
     return lines
 
 
@@ -753,6 +921,8 @@ def publish(directory: str | Path, docs: str | Path) -> Path:
     if (d / TRIALS_FILE).exists():  # what a later `run --adopt` continues from
         shutil.copy2(d / TRIALS_FILE, pics / TRIALS_FILE)
     out = docs / f"{name}.md"
-    out.write_text("<!-- generated by `python -m plcql_ray.experiments report --publish`; "
-                   "do not edit -->\n" + text)
+    out.write_text(
+        "<!-- generated by `python -m plcql_ray.experiments report --publish`; "
+        "do not edit -->\n" + text
+    )
     return out

@@ -37,13 +37,24 @@ def cell_config(cell: Cell, dataset: str):
     return (
         PLCQLConfig()
         .dataset(dataset, task=cell.task, data_num_cpus=t["data_num_cpus"])
-        .training(train_batch_size_per_learner=t["batch_size"],
-                  updates_per_iteration=t["eval_every"], **cell.training)
-        .learners(num_learners=t["num_learners"], num_gpus_per_learner=t["num_gpus_per_learner"],
-                  num_cpus_per_learner=t["num_cpus_per_learner"])
+        .training(
+            train_batch_size_per_learner=t["batch_size"],
+            updates_per_iteration=t["eval_every"],
+            **cell.training,
+        )
+        .learners(
+            num_learners=t["num_learners"],
+            num_gpus_per_learner=t["num_gpus_per_learner"],
+            num_cpus_per_learner=t["num_cpus_per_learner"],
+        )
         .debugging(seed=cell.seed)
-        .evaluation_plcql(interval=1, episodes=t["eval_episodes"], workers=t["eval_workers"],
-                          num_cpus=t["eval_num_cpus"], seed=t["eval_seed"])
+        .evaluation_plcql(
+            interval=1,
+            episodes=t["eval_episodes"],
+            workers=t["eval_workers"],
+            num_cpus=t["eval_num_cpus"],
+            seed=t["eval_seed"],
+        )
     )
 
 
@@ -56,7 +67,7 @@ def _from_param_space(config):
 
 def resolved_cell(config: dict[str, Any]) -> dict[str, Any]:
     """A trial's resolved PLCQL fields (for the trackers' parameters)."""
-    from plcql_ray.train import resolved_training
+    from plcql_ray.train_run import resolved_training
 
     return resolved_training(_from_param_space(config))
 
@@ -74,8 +85,11 @@ class ExperimentTrial(PLCQL):
 
     def __init__(self, config=None, **kwargs):
         t0 = time.perf_counter()
-        self._cell = Cell.from_dict(config["cell"]) if isinstance(config, dict) and \
-            "cell" in config else None
+        self._cell = (
+            Cell.from_dict(config["cell"])
+            if isinstance(config, dict) and "cell" in config
+            else None
+        )
         cfg = _from_param_space(config)
         self._footprint = footprint(cfg)
         if cfg.num_learners == 0 and cfg.num_gpus_per_learner == 0:
@@ -97,9 +111,15 @@ class ExperimentTrial(PLCQL):
         if self._cell is not None:
             c = self._cell
             result["experiment"] = {
-                "cell": c.name, "task": c.task, "quality": c.quality, "label": c.label,
-                "seed": c.seed, "iterations": c.trial["num_updates"] // c.trial["eval_every"],
-                "setup_s": self._setup_s, **self._footprint}
+                "cell": c.name,
+                "task": c.task,
+                "quality": c.quality,
+                "label": c.label,
+                "seed": c.seed,
+                "iterations": c.trial["num_updates"] // c.trial["eval_every"],
+                "setup_s": self._setup_s,
+                **self._footprint,
+            }
         return result
 
 
@@ -113,16 +133,16 @@ def machine_description() -> str:
 
     hw = probe_hardware("cpu")
     gpu = f", GPU {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else ""
-    return (f"{hw.name} ({os.cpu_count()} CPUs, torch kernels {hw.capability}){gpu}, "
-            f"{platform.system()} {platform.machine()}, torch {torch.__version__}")
+    return (
+        f"{hw.name} ({os.cpu_count()} CPUs, torch kernels {hw.capability}){gpu}, "
+        f"{platform.system()} {platform.machine()}, torch {torch.__version__}"
+    )
 
 
 def _stop(trial_id: str, result: dict[str, Any]) -> bool:
     """A trial ends after its own number of iterations (budgets differ per task)."""
     exp = result.get("experiment") or {}
     return result.get("training_iteration", 0) >= exp.get("iterations", math.inf)
-
-
 
 
 def concurrent_trials(cluster_cpus: float, per_trial_cpus: float) -> int:
@@ -136,7 +156,8 @@ def concurrent_trials(cluster_cpus: float, per_trial_cpus: float) -> int:
         raise ConfigError(
             f"resources: one trial needs {per_trial_cpus:g} CPUs plus {DATA_CPUS:g} for its "
             f"data tasks; the cluster has {cluster_cpus:g} CPUs. Use fewer learners or "
-            "evaluation workers per trial (trial: num_learners, eval_workers)")
+            "evaluation workers per trial (trial: num_learners, eval_workers)"
+        )
     return n
 
 
@@ -145,9 +166,14 @@ def _cell_key(cell: dict[str, Any]) -> str:
     return json.dumps(cell, sort_keys=True)
 
 
-def plan_parts(out: Path, before: dict[str, Any], exp: Experiment, file_cells: list[Cell],
-               only: str | None = None, adopted: list[dict[str, Any]] | None = None,
-               ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+def plan_parts(
+    out: Path,
+    before: dict[str, Any],
+    exp: Experiment,
+    file_cells: list[Cell],
+    only: str | None = None,
+    adopted: list[dict[str, Any]] | None = None,
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """(every part of the grid in ``out`` after this run, the parts to run now) for the
     selected ``exp.cells``, given the grid file written before (``{}``: a fresh start)
     and the part ``adopted`` from another output in this run (finished: never run).
@@ -163,16 +189,22 @@ def plan_parts(out: Path, before: dict[str, Any], exp: Experiment, file_cells: l
     known = {key(c.to_dict()) for c in file_cells}
     gone = [Cell.from_dict(c).name for c in before.get("cells") or [] if key(c) not in known]
     if gone:
-        raise ConfigError(f"{out / GRID_FILE}: the experiment file changed since this grid "
-                          f"started ({exp.path}): {gone[0]}"
-                          + (f" (and {len(gone) - 1} more)" if len(gone) > 1 else "")
-                          + " ran with settings it no longer has; resume it unchanged, add "
-                          "cells only, or use a new --output")
+        raise ConfigError(
+            f"{out / GRID_FILE}: the experiment file changed since this grid "
+            f"started ({exp.path}): {gone[0]}"
+            + (f" (and {len(gone) - 1} more)" if len(gone) > 1 else "")
+            + " ran with settings it no longer has; resume it unchanged, add "
+            "cells only, or use a new --output"
+        )
     by_name = {c.name: c for c in file_cells}
     selected = {c.name for c in exp.cells}
     held = {n for p in parts for n in p["cells"]}
-    todo = [p for p in parts if not p.get("adopted_from") and not _all_finished(
-        [by_name[n] for n in p["cells"] if n in selected], out / p["dir"])]
+    todo = [
+        p
+        for p in parts
+        if not p.get("adopted_from")
+        and not _all_finished([by_name[n] for n in p["cells"] if n in selected], out / p["dir"])
+    ]
     new_cells = [c for c in exp.cells if c.name not in held]
     if new_cells:
         dir_name = exp.name
@@ -182,8 +214,10 @@ def plan_parts(out: Path, before: dict[str, Any], exp: Experiment, file_cells: l
                 i += 1
             dir_name = f"{exp.name}-part{i}"
         elif (out / dir_name).exists() and any((out / dir_name).iterdir()):
-            raise ConfigError(f"--output {out}: {dir_name}/ exists (use --resume to "
-                              "continue it, or to add the cells --only names)")
+            raise ConfigError(
+                f"--output {out}: {dir_name}/ exists (use --resume to "
+                "continue it, or to add the cells --only names)"
+            )
         todo.append({"dir": dir_name, "only": only, "cells": [c.name for c in new_cells]})
         if adopted:  # the command that adopted those trials started this part
             todo[-1]["adopt"] = adopted[-1]["adopted_from"]
@@ -191,8 +225,7 @@ def plan_parts(out: Path, before: dict[str, Any], exp: Experiment, file_cells: l
     return parts, todo
 
 
-def adopt_records(src: str | Path, exp: Experiment, file_cells: list[Cell],
-                  held: set[str]) -> list:
+def adopt_records(src: str | Path, exp: Experiment, file_cells: list[Cell], held: set[str]) -> list:
     """The finished trials recorded in ``src`` (a report's ``trials.jsonl``) of the
     selected ``exp.cells`` that no part in ``held`` has yet. A record of a cell the file
     has under other settings is a ``ConfigError`` naming it (it is another experiment);
@@ -202,9 +235,11 @@ def adopt_records(src: str | Path, exp: Experiment, file_cells: list[Cell],
 
     path = Path(src)
     if not path.is_file():
-        raise ConfigError(f"--adopt {src}: no such file (a report's {TRIALS_FILE}: "
-                          f"results/experiments/<name>/{TRIALS_FILE}, or a published one "
-                          f"in docs/results/<purpose>/<name>/{TRIALS_FILE})")
+        raise ConfigError(
+            f"--adopt {src}: no such file (a report's {TRIALS_FILE}: "
+            f"results/experiments/<name>/{TRIALS_FILE}, or a published one "
+            f"in docs/results/<purpose>/<name>/{TRIALS_FILE})"
+        )
     by_name = {c.name: c for c in file_cells}
     selected = {c.name for c in exp.cells}
     chosen: dict[str, Any] = {}
@@ -213,12 +248,18 @@ def adopt_records(src: str | Path, exp: Experiment, file_cells: list[Cell],
         if mine is None or r.cell.name not in selected or r.cell.name in held:
             continue
         if _cell_key(mine.to_dict()) != _cell_key(r.cell.to_dict()):
-            changed = [f"{group}.{k}" for group in ("training", "trial")
-                       for a, b in [(getattr(mine, group), getattr(r.cell, group))]
-                       for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
-            raise ConfigError(f"--adopt {src}: {r.cell.name} ran with other settings than "
-                              f"{exp.path} gives it ({', '.join(changed) or 'its cell'}); "
-                              "adopt only trials of the same experiment")
+            changed = [
+                f"{group}.{k}"
+                for group in ("training", "trial")
+                for a, b in [(getattr(mine, group), getattr(r.cell, group))]
+                for k in sorted(set(a) | set(b))
+                if a.get(k) != b.get(k)
+            ]
+            raise ConfigError(
+                f"--adopt {src}: {r.cell.name} ran with other settings than "
+                f"{exp.path} gives it ({', '.join(changed) or 'its cell'}); "
+                "adopt only trials of the same experiment"
+            )
         if r.cell.name in chosen:
             raise ConfigError(f"--adopt {src}: {r.cell.name} is recorded twice")
         if r.finished:
@@ -226,12 +267,20 @@ def adopt_records(src: str | Path, exp: Experiment, file_cells: list[Cell],
     return [chosen[c.name] for c in exp.cells if c.name in chosen]
 
 
-def run_experiment(exp: Experiment, out: Path | Output, *, address: str | None = None,
-                   resume: bool = False, verbose: int = 1,
-                   max_concurrent: int | None = None, resume_or_start: bool = False,
-                   verify: str = "full", only: str | None = None,
-                   file_cells: list[Cell] | None = None,
-                   adopt: str | Path | None = None) -> Path:
+def run_experiment(
+    exp: Experiment,
+    out: Path | Output,
+    *,
+    address: str | None = None,
+    resume: bool = False,
+    verbose: int = 1,
+    max_concurrent: int | None = None,
+    resume_or_start: bool = False,
+    verify: str = "full",
+    only: str | None = None,
+    file_cells: list[Cell] | None = None,
+    adopt: str | Path | None = None,
+) -> Path:
     """Run (or continue) the grid in ``out``; returns ``out``.
 
     ``exp.cells`` are the cells to run (``only``, the ``--only`` that selected them from
@@ -247,30 +296,14 @@ def run_experiment(exp: Experiment, out: Path | Output, *, address: str | None =
     the same dataset values, checked, or a ``ConfigError`` before anything is written).
     Every dataset is verified once (``verify``: full, size or none; rows checked unless
     none) before any trial starts."""
-    from plcql_ray.core.config import ConfigError
-
     output = out if isinstance(out, Output) else Output.of(out)
-    output.check()
-    if output.uri is not None:  # the grid's files as the storage holds them
-        if not (resume or resume_or_start) and not output.is_empty():
-            raise ConfigError(f"--output {output} exists and is not empty (use --resume to "
-                              "continue the grid there, or a new --output)")
-        output.pull()
+    _open_grid(output, exp.name, resume, resume_or_start, adopt)
+    resume = resume or resume_or_start
     out = output.local
-    out.mkdir(parents=True, exist_ok=True)
     grid_file = out / GRID_FILE
     file_cells = list(file_cells) if file_cells is not None else list(exp.cells)
-    if resume and not resume_or_start and not grid_file.exists():
-        raise ConfigError(f"--resume: {output} holds no grid of {exp.name} to resume "
-                          f"({GRID_FILE} missing; check --output, or use --resume-or-start "
-                          "to start it there)")
-    resume = resume or resume_or_start
-    if adopt and not resume and grid_file.exists():
-        raise ConfigError(f"--adopt into {out}: it holds a grid already; add --resume to "
-                          "adopt into it, or use a new --output")
     before = json.loads(grid_file.read_text()) if resume and grid_file.exists() else {}
-    adopted, adopted_part = _adopt(adopt, exp, file_cells, before, out, only) if adopt \
-        else ([], [])
+    adopted, adopted_part = _adopt(adopt, exp, file_cells, before, out, only) if adopt else ([], [])
     parts, todo = plan_parts(out, before, exp, file_cells, only, adopted_part)
     by_name = {c.name: c for c in file_cells}
     if before and not todo and not adopted:
@@ -286,51 +319,132 @@ def run_experiment(exp: Experiment, out: Path | Output, *, address: str | None =
     from plcql_ray.experiments.report import TRIALS_FILE, write_records
 
     if adopted:  # their records, in the part's own folder, before the grid file names it
-
         (out / adopted_part[0]["dir"]).mkdir(parents=True, exist_ok=True)
         write_records(adopted, out / adopted_part[0]["dir"] / TRIALS_FILE)
-    ran = {n for p in parts for n in p["cells"]}
-    grid_file.write_text(json.dumps({
-        "name": exp.name, "file": exp.path, "protocol": exp.protocol.name,
-        "protocol_describe": exp.protocol.describe,
-        "started": before.get("started", time.time()), "machine": machine_description(),
-        "datasets": {**before.get("datasets", {}),
-                     **{f"{t}|{q}": p for (t, q), p in datasets.items()}},
-        # the cells of every part, in the file's order
-        "cells": [c.to_dict() for c in file_cells if c.name in ran],
-        "file_cells": [c.name for c in file_cells],  # what the report names as not run
-        # which seeds chose the file's settings and which confirm them (report rows each)
-        "seed_roles": {**before.get("seed_roles", {}),
-                       **{str(k): v for k, v in exp.seed_roles.items()}},
-        "parts": parts}, indent=1))
+    _write_grid_file(grid_file, exp, before, datasets, file_cells, parts)
     output.push_top([f"{p['dir']}/{TRIALS_FILE}" for p in adopted_part])
     if not todo:
         print(f"{output}: every selected trial adopted; nothing to run", flush=True)
         return out
     exp.track.check()
-    _run_parts(output, todo, by_name, datasets, per_trial, trainable, testbed,
-               address=address, verbose=verbose, max_concurrent=max_concurrent,
-               callbacks=exp.track.tune_callbacks(
-                   exp.name, resolve=None if testbed else resolved_cell))
+    _run_parts(
+        output,
+        todo,
+        by_name,
+        datasets,
+        per_trial,
+        trainable,
+        testbed,
+        address=address,
+        verbose=verbose,
+        max_concurrent=max_concurrent,
+        callbacks=exp.track.tune_callbacks(exp.name, resolve=None if testbed else resolved_cell),
+    )
     output.pull()  # what the trials wrote to the storage, for the report
     return out
 
 
-def _adopt(adopt, exp: Experiment, file_cells: list[Cell], before: dict[str, Any], out: Path,
-           only: str | None) -> tuple[list, list[dict[str, Any]]]:
+def _open_grid(output: Output, name: str, resume: bool, resume_or_start: bool, adopt) -> None:
+    """Check the output and bring an object-storage grid's files here; a new grid into a
+    used output, ``--resume`` of none, or ``--adopt`` into a grid without ``--resume``,
+    is refused."""
+    from plcql_ray.core.config import ConfigError
+
+    output.check()
+    if output.uri is not None:  # the grid's files as the storage holds them
+        if not (resume or resume_or_start) and not output.is_empty():
+            raise ConfigError(
+                f"--output {output} exists and is not empty (use --resume to "
+                "continue the grid there, or a new --output)"
+            )
+        output.pull()
+    out = output.local
+    out.mkdir(parents=True, exist_ok=True)
+    grid_file = out / GRID_FILE
+    if resume and not resume_or_start and not grid_file.exists():
+        raise ConfigError(
+            f"--resume: {output} holds no grid of {name} to resume "
+            f"({GRID_FILE} missing; check --output, or use --resume-or-start "
+            "to start it there)"
+        )
+    if adopt and not (resume or resume_or_start) and grid_file.exists():
+        raise ConfigError(
+            f"--adopt into {out}: it holds a grid already; add --resume to "
+            "adopt into it, or use a new --output"
+        )
+
+
+def _write_grid_file(
+    grid_file: Path,
+    exp: Experiment,
+    before: dict[str, Any],
+    datasets: dict[tuple[str, str], str],
+    file_cells: list[Cell],
+    parts: list[dict[str, Any]],
+) -> None:
+    """The grid's own record (GRID_FILE): the file, its protocol, the machine, the datasets,
+    the cells of every part in the file's order, the seeds' roles and the parts."""
+    ran = {n for p in parts for n in p["cells"]}
+    grid_file.write_text(
+        json.dumps(
+            {
+                "name": exp.name,
+                "file": exp.path,
+                "protocol": exp.protocol.name,
+                "protocol_describe": exp.protocol.describe,
+                "started": before.get("started", time.time()),
+                "machine": machine_description(),
+                "datasets": {
+                    **before.get("datasets", {}),
+                    **{f"{t}|{q}": p for (t, q), p in datasets.items()},
+                },
+                # the cells of every part, in the file's order
+                "cells": [c.to_dict() for c in file_cells if c.name in ran],
+                "file_cells": [c.name for c in file_cells],  # what the report names as not run
+                # which seeds chose the file's settings and which confirm them (report rows each)
+                "seed_roles": {
+                    **before.get("seed_roles", {}),
+                    **{str(k): v for k, v in exp.seed_roles.items()},
+                },
+                "parts": parts,
+            },
+            indent=1,
+        )
+    )
+
+
+def _adopt(
+    adopt,
+    exp: Experiment,
+    file_cells: list[Cell],
+    before: dict[str, Any],
+    out: Path,
+    only: str | None,
+) -> tuple[list, list[dict[str, Any]]]:
     """``--adopt``: the report's finished records of the selected cells, and the grid part
     that holds them (none where nothing was adopted)."""
     earlier = grid_parts(before) if before else []
-    adopted = adopt_records(adopt, exp, file_cells,
-                            held={n for p in earlier for n in p["cells"]})
+    adopted = adopt_records(adopt, exp, file_cells, held={n for p in earlier for n in p["cells"]})
     taken = {p["dir"] for p in earlier}
     name, i = f"{exp.name}-adopted", 2
     while name in taken or (out / name).exists():
         name, i = f"{exp.name}-adopted{i}", i + 1
-    part = [{"dir": name, "adopted_from": str(adopt), "only": only,
-             "cells": [r.cell.name for r in adopted]}] if adopted else []
-    print(f"--adopt {adopt}: {len(adopted)} finished trials of the selected cells "
-          "adopted, not rerun", flush=True)
+    part = (
+        [
+            {
+                "dir": name,
+                "adopted_from": str(adopt),
+                "only": only,
+                "cells": [r.cell.name for r in adopted],
+            }
+        ]
+        if adopted
+        else []
+    )
+    print(
+        f"--adopt {adopt}: {len(adopted)} finished trials of the selected cells adopted, not rerun",
+        flush=True,
+    )
     return adopted, part
 
 
@@ -346,11 +460,20 @@ def _grid_datasets(cells: list[Cell], verify: str, verbose: int) -> dict[tuple[s
         if key not in datasets and c.trial.get("dataset"):
             datasets[key] = c.trial["dataset"]
         elif key not in datasets:
-            datasets[key] = str(ensure_dataset(
-                c.task, c.quality, seed=c.trial["dataset_seed"],
-                scale=c.trial["dataset_scale"], progress=verbose > 0))
-    verify_grid_datasets(datasets.values(), verify,  # once per dataset, not per trial
-                         log=lambda m: verbose and print(m, flush=True))
+            datasets[key] = str(
+                ensure_dataset(
+                    c.task,
+                    c.quality,
+                    seed=c.trial["dataset_seed"],
+                    scale=c.trial["dataset_scale"],
+                    progress=verbose > 0,
+                )
+            )
+    verify_grid_datasets(
+        datasets.values(),
+        verify,  # once per dataset, not per trial
+        log=lambda m: verbose and print(m, flush=True),
+    )
     return datasets
 
 
@@ -371,11 +494,20 @@ def _trainable(run_cells: list[Cell], datasets: dict[tuple[str, str], str], test
     return 1.0, None
 
 
-def _run_parts(output: Output, todo: list[dict[str, Any]],
-               by_name: dict[str, Cell], datasets: dict[tuple[str, str], str],
-               per_trial: float, trainable, testbed: bool, *, address: str | None,
-               verbose: int, max_concurrent: int | None,
-               callbacks: list | None = None) -> None:
+def _run_parts(
+    output: Output,
+    todo: list[dict[str, Any]],
+    by_name: dict[str, Cell],
+    datasets: dict[tuple[str, str], str],
+    per_trial: float,
+    trainable,
+    testbed: bool,
+    *,
+    address: str | None,
+    verbose: int,
+    max_concurrent: int | None,
+    callbacks: list | None = None,
+) -> None:
     """One Tuner per part, one after the other: ``Tuner.restore`` where Tune's state is
     there (finished trials are kept, the rest continue from their last checkpoint), a
     new grid search over the part's cells where it is not."""
@@ -389,8 +521,9 @@ def _run_parts(output: Output, todo: list[dict[str, Any]],
     os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
     # a local instance: the physical cores for trials (at least one trial's group), plus
     # the CPU outside every group for Ray Data's tasks
-    ray_setup.connect(address, local_cpus=int(math.ceil(
-        max(os.cpu_count() or 2, per_trial) + DATA_CPUS)))
+    ray_setup.connect(
+        address, local_cpus=int(math.ceil(max(os.cpu_count() or 2, per_trial) + DATA_CPUS))
+    )
     import ray
 
     fits = concurrent_trials(float(ray.cluster_resources().get("CPU", 0.0)), per_trial)
@@ -398,42 +531,65 @@ def _run_parts(output: Output, todo: list[dict[str, Any]],
     for part in todo:
         cells = [by_name[n] for n in part["cells"]]
         exp_dir, fs = output.tune_experiment(part["dir"])
-        print(f"{part['dir']}: {len(cells)} trials" +
-              (f" (--only {part['only']})" if part.get("only") else "") +
-              f", {at_once} at once ({per_trial:g} CPUs each, {DATA_CPUS:g} kept for data "
-              "tasks)", flush=True)
-        param_space = {"cell": tune.grid_search(
-            [{**c.to_dict(), "dataset": datasets[(c.task, c.quality)]} for c in cells])}
+        print(
+            f"{part['dir']}: {len(cells)} trials"
+            + (f" (--only {part['only']})" if part.get("only") else "")
+            + f", {at_once} at once ({per_trial:g} CPUs each, {DATA_CPUS:g} kept for data "
+            "tasks)",
+            flush=True,
+        )
+        param_space = {
+            "cell": tune.grid_search(
+                [{**c.to_dict(), "dataset": datasets[(c.task, c.quality)]} for c in cells]
+            )
+        }
         if tune.Tuner.can_restore(exp_dir, storage_filesystem=fs):
-            print(f"resuming {output}/{part['dir']}: finished trials are kept, the rest "
-                  "continue from their last checkpoint", flush=True)
-            tuner = tune.Tuner.restore(exp_dir, trainable=trainable, param_space=param_space,
-                                       resume_errored=True, restart_errored=False,
-                                       storage_filesystem=fs)
+            print(
+                f"resuming {output}/{part['dir']}: finished trials are kept, the rest "
+                "continue from their last checkpoint",
+                flush=True,
+            )
+            tuner = tune.Tuner.restore(
+                exp_dir,
+                trainable=trainable,
+                param_space=param_space,
+                resume_errored=True,
+                restart_errored=False,
+                storage_filesystem=fs,
+            )
         else:
             tuner = tune.Tuner(
                 trainable,
                 param_space=param_space,
-                tune_config=tune.TuneConfig(max_concurrent_trials=at_once,
-                                            trial_name_creator=_trial_name,
-                                            trial_dirname_creator=_trial_name,
-                                            # testbed trials take seconds: one process per
-                                            # slot for the whole grid, not one per trial
-                                            reuse_actors=testbed),
+                tune_config=tune.TuneConfig(
+                    max_concurrent_trials=at_once,
+                    trial_name_creator=_trial_name,
+                    trial_dirname_creator=_trial_name,
+                    # testbed trials take seconds: one process per
+                    # slot for the whole grid, not one per trial
+                    reuse_actors=testbed,
+                ),
                 run_config=RunConfig(
-                    name=part["dir"], storage_path=output.tune_storage()[0],
-                    storage_filesystem=fs, stop=_stop, callbacks=callbacks or None,
+                    name=part["dir"],
+                    storage_path=output.tune_storage()[0],
+                    storage_filesystem=fs,
+                    stop=_stop,
+                    callbacks=callbacks or None,
                     failure_config=FailureConfig(
-                        max_failures=max(c.trial["max_failures"] for c in cells)),
-                    checkpoint_config=CheckpointConfig(checkpoint_frequency=1, num_to_keep=1,
-                                                       checkpoint_at_end=True),
-                    verbose=verbose),
+                        max_failures=max(c.trial["max_failures"] for c in cells)
+                    ),
+                    checkpoint_config=CheckpointConfig(
+                        checkpoint_frequency=1, num_to_keep=1, checkpoint_at_end=True
+                    ),
+                    verbose=verbose,
+                ),
             )
         tuner.fit()
 
 
-def _check_adopted_data(adopted: list, datasets: dict[tuple[str, str], str],
-                        src: str | Path | None) -> None:
+def _check_adopted_data(
+    adopted: list, datasets: dict[tuple[str, str], str], src: str | Path | None
+) -> None:
     """Each adopted trial trained on the values this grid's dataset holds (the SHA-256 of
     the decoded values, from the cards), or a ``ConfigError`` naming both digests."""
     from plcql_ray.core.config import ConfigError
@@ -449,7 +605,8 @@ def _check_adopted_data(adopted: list, datasets: dict[tuple[str, str], str],
                 f"--adopt {src}: {r.cell.name} trained on data whose decoded values have "
                 f"SHA-256 {r.dataset_sha256 or '(not recorded)'}; this grid's "
                 f"{datasets[key]} has {here[key] or '(not recorded in its card)'}: not the "
-                "same data, so the trial is not adopted (run it here instead)")
+                "same data, so the trial is not adopted (run it here instead)"
+            )
 
 
 def _all_finished(cells: list[Cell], exp_dir: Path) -> bool:
@@ -461,8 +618,9 @@ def _all_finished(cells: list[Cell], exp_dir: Path) -> bool:
         return True
     if not exp_dir.is_dir():
         return False
-    done = {r.cell.name for p in exp_dir.glob("*/")
-            if (r := read_trial(p)) is not None and r.finished}
+    done = {
+        r.cell.name for p in exp_dir.glob("*/") if (r := read_trial(p)) is not None and r.finished
+    }
     return all(c.name in done for c in cells)
 
 

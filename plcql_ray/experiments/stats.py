@@ -33,10 +33,13 @@ def mean(scores) -> float:
     return float(x.mean()) if x.size else float("nan")
 
 
-def stratified_bootstrap_ci(per_task: Sequence[Sequence[float]],
-                            aggregate: Callable[[np.ndarray], float] = iqm,
-                            reps: int = 2000, confidence: float = 0.95,
-                            seed: int = 0) -> tuple[float, float, float]:
+def stratified_bootstrap_ci(
+    per_task: Sequence[Sequence[float]],
+    aggregate: Callable[[np.ndarray], float] = iqm,
+    reps: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> tuple[float, float, float]:
     """(point estimate, low, high) of ``aggregate`` over tasks' run scores.
 
     ``per_task``: one sequence of run scores (one per seed) per task; tasks may have
@@ -49,26 +52,28 @@ def stratified_bootstrap_ci(per_task: Sequence[Sequence[float]],
     rng = np.random.default_rng(seed)
     values = np.empty(reps)
     for r in range(reps):
-        values[r] = aggregate(np.concatenate(
-            [g[rng.integers(0, len(g), len(g))] for g in groups]))
+        values[r] = aggregate(np.concatenate([g[rng.integers(0, len(g), len(g))] for g in groups]))
     a = (1.0 - confidence) / 2.0
     lo, hi = np.percentile(values, [100 * a, 100 * (1 - a)])
     return float(point), float(lo), float(hi)
 
 
-def bootstrap_mean_ci(scores: Sequence[float], reps: int = 2000, confidence: float = 0.95,
-                      seed: int = 0) -> tuple[float, float, float]:
+def bootstrap_mean_ci(
+    scores: Sequence[float], reps: int = 2000, confidence: float = 0.95, seed: int = 0
+) -> tuple[float, float, float]:
     """(mean, low, high): the percentile bootstrap interval of one cell's mean over seeds
     (the stratified bootstrap with a single task)."""
-    return stratified_bootstrap_ci([scores], aggregate=mean, reps=reps,
-                                   confidence=confidence, seed=seed)
+    return stratified_bootstrap_ci(
+        [scores], aggregate=mean, reps=reps, confidence=confidence, seed=seed
+    )
 
 
 MIN_CI_SEEDS = 5  # below this many seeds a cell's interval is the seeds' range
 
 
-def seed_interval(scores: Sequence[float], reps: int = 2000, seed: int = 0
-                  ) -> tuple[float, float, float, str]:
+def seed_interval(
+    scores: Sequence[float], reps: int = 2000, seed: int = 0
+) -> tuple[float, float, float, str]:
     """(mean, low, high, what the interval is) of one cell over seeds: the 95% percentile
     bootstrap interval of the mean from ``MIN_CI_SEEDS`` seeds on ("95% CI"), else the
     seeds' own [min, max] ("range"). With 3 seeds the bootstrap's percentiles are the

@@ -20,8 +20,12 @@ from plcql_ray.core.update import PLCQLUpdater
 
 # the testbed's learner, where a cell says nothing: its inputs are one-hot (no
 # normalisation), its networks small; everything else is CoreConfig's default
-TESTBED_TRAINING: dict[str, Any] = {"input_norm": "none", "critic_hidden": [64, 64],
-                                    "actor_hidden": [32, 32], "par_hidden": [32, 32]}
+TESTBED_TRAINING: dict[str, Any] = {
+    "input_norm": "none",
+    "critic_hidden": [64, 64],
+    "actor_hidden": [32, 32],
+    "par_hidden": [32, 32],
+}
 
 
 # performance knobs (no effect on the math) the testbed's tiny networks do not gain from
@@ -37,8 +41,15 @@ def _arrays(path: str) -> dict[str, np.ndarray]:
 class TestbedTrial:
     """One (variant, seed) on a testbed dataset, run in steps of ``eval_every`` updates."""
 
-    def __init__(self, task_id: str, dataset: str, training: dict[str, Any], seed: int,
-                 batch_size: int = 256, threads: int = 1):
+    def __init__(
+        self,
+        task_id: str,
+        dataset: str,
+        training: dict[str, Any],
+        seed: int,
+        batch_size: int = 256,
+        threads: int = 1,
+    ):
         from plcql_ray.data.reader import load_card
         from plcql_ray.envs import get_task
 
@@ -95,15 +106,19 @@ class TestbedTrial:
         the updater's generator is put back, so training is not touched."""
         if kind not in self._risky_rows:
             risky = self.task.risky_state(kind).astype(np.float32)
-            hit = np.flatnonzero(np.all(np.isclose(self.a["next_state"], risky), axis=1)
-                                 & ~self.a["terminated"].astype(bool))
+            hit = np.flatnonzero(
+                np.all(np.isclose(self.a["next_state"], risky), axis=1)
+                & ~self.a["terminated"].astype(bool)
+            )
             if not len(hit):
-                raise ValueError(f"{self.task.spec.task_id}: no transition reaches the "
-                                 f"{kind} kind's risky state")
+                raise ValueError(
+                    f"{self.task.spec.task_id}: no transition reaches the {kind} kind's risky state"
+                )
             self._risky_rows[kind] = int(hit[0])
         row = self._risky_rows[kind]
-        b = Batch.from_arrays({k: np.repeat(v[row:row + 1], draws, axis=0)
-                               for k, v in self.a.items()})
+        b = Batch.from_arrays(
+            {k: np.repeat(v[row : row + 1], draws, axis=0) for k, v in self.a.items()}
+        )
         state = self.up.gen.get_state()
         try:
             return self.up.par_target(b).mask.bool()
@@ -112,20 +127,29 @@ class TestbedTrial:
 
     def expected_k(self) -> dict[str, float]:
         """E[k | s'] in each kind's risky state, measured from the target's draws."""
-        return {kind: float(self.target_draws(kind).sum(-1).float().mean())
-                for kind in self.task.kinds}
+        return {
+            kind: float(self.target_draws(kind).sum(-1).float().mean()) for kind in self.task.kinds
+        }
 
     def replacement_rates(self) -> dict[str, list[float]]:
         """P(agent i is replaced) in each kind's risky state, measured from the target's
         draws (8,192 of them from a fixed point of the generator: a standard error of at
         most 0.006)."""
-        return {kind: [float(v) for v in self.target_draws(kind).float().mean(0)]
-                for kind in self.task.kinds}
+        return {
+            kind: [float(v) for v in self.target_draws(kind).float().mean(0)]
+            for kind in self.task.kinds
+        }
 
 
-def run_trial(task_id: str, dataset: str, training: dict[str, Any], seed: int,
-              num_updates: int, eval_every: int, batch_size: int = 256
-              ) -> Iterator[dict[str, Any]]:
+def run_trial(
+    task_id: str,
+    dataset: str,
+    training: dict[str, Any],
+    seed: int,
+    num_updates: int,
+    eval_every: int,
+    batch_size: int = 256,
+) -> Iterator[dict[str, Any]]:
     t = TestbedTrial(task_id, dataset, training, seed, batch_size)
     for _ in range(num_updates // eval_every):
         yield t.step(eval_every)
@@ -154,9 +178,13 @@ def tune_trainable():
         def setup(self, config):
             t0 = time.perf_counter()
             self.cell = Cell.from_dict(config["cell"])
-            self.trial = TestbedTrial(self.cell.task, config["cell"]["dataset"],
-                                      self.cell.training, self.cell.seed,
-                                      batch_size=self.cell.trial["batch_size"])
+            self.trial = TestbedTrial(
+                self.cell.task,
+                config["cell"]["dataset"],
+                self.cell.training,
+                self.cell.seed,
+                batch_size=self.cell.trial["batch_size"],
+            )
             self.setup_s = time.perf_counter() - t0
 
         def step(self):
@@ -168,19 +196,34 @@ def tune_trainable():
 
             score = normalised_score(values["mean"], card_refs["random"], card_refs["expert"])
             return {
-                "eval": {"iteration": self.iteration + 1, "return_mean": values["mean"],
-                         "score_mean": score, "per_kind": values},
+                "eval": {
+                    "iteration": self.iteration + 1,
+                    "return_mean": values["mean"],
+                    "score_mean": score,
+                    "per_kind": values,
+                },
                 "learners": {"default_policy": r["metrics"]},
-                "experiment": {"cell": c.name, "task": c.task, "quality": c.quality,
-                               "label": c.label, "seed": c.seed,
-                               "iterations": t["num_updates"] // t["eval_every"],
-                               "setup_s": self.setup_s, "cpus": 1.0, "gpus": 0.0},
+                "experiment": {
+                    "cell": c.name,
+                    "task": c.task,
+                    "quality": c.quality,
+                    "label": c.label,
+                    "seed": c.seed,
+                    "iterations": t["num_updates"] // t["eval_every"],
+                    "setup_s": self.setup_s,
+                    "cpus": 1.0,
+                    "gpus": 0.0,
+                },
             }
 
         def save_checkpoint(self, checkpoint_dir):
             tr = self.trial
-            state = {"updater": tr.up.state_dict(), "rng": tr.rng.bit_generator.state,
-                     "updates": tr.updates, "seconds": tr.seconds}
+            state = {
+                "updater": tr.up.state_dict(),
+                "rng": tr.rng.bit_generator.state,
+                "updates": tr.updates,
+                "seconds": tr.seconds,
+            }
             with open(f"{checkpoint_dir}/testbed.pkl", "wb") as f:
                 pickle.dump(state, f)
 

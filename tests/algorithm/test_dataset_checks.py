@@ -16,11 +16,29 @@ from tests import damage
 from tests.conftest import write_synthetic
 
 ROOT = Path(__file__).parents[2]
-TINY = ["--set", "critic_hidden=[16,16]", "--set", "actor_hidden=[16]", "--set",
-        "par_hidden=[16]", "--set", "ensemble_size=2", "--batch-size", "16",
-        "--set", "compile=false", "--set", "penalty_precision=float32",
-        "--updates-per-iteration", "5", "--num-updates", "10", "--eval-workers", "1",
-        "--quiet"]
+TINY = [
+    "--set",
+    "critic_hidden=[16,16]",
+    "--set",
+    "actor_hidden=[16]",
+    "--set",
+    "par_hidden=[16]",
+    "--set",
+    "ensemble_size=2",
+    "--batch-size",
+    "16",
+    "--set",
+    "compile=false",
+    "--set",
+    "penalty_precision=float32",
+    "--updates-per-iteration",
+    "5",
+    "--num-updates",
+    "10",
+    "--eval-workers",
+    "1",
+    "--quiet",
+]
 
 
 @pytest.fixture(scope="module")
@@ -48,10 +66,10 @@ VERIFY_CASES = [
 ]
 
 
-@pytest.mark.parametrize("hurt,pattern", VERIFY_CASES, ids=lambda x: getattr(x, "__name__",
-                                                                               ""))
-def test_train_refuses_a_dataset_that_is_not_what_its_card_says(clean, tmp_path, hurt,
-                                                                 pattern, capsys):
+@pytest.mark.parametrize("hurt,pattern", VERIFY_CASES, ids=lambda x: getattr(x, "__name__", ""))
+def test_train_refuses_a_dataset_that_is_not_what_its_card_says(
+    clean, tmp_path, hurt, pattern, capsys
+):
     import ray
 
     from plcql_ray import train
@@ -65,13 +83,11 @@ def test_train_refuses_a_dataset_that_is_not_what_its_card_says(clean, tmp_path,
     assert not out.exists() and not ray.is_initialized()  # nothing started, nothing written
 
 
-def test_resume_with_nothing_to_resume_is_refused_unless_asked_to_start(clean, tmp_path,
-                                                                        capsys):
+def test_resume_with_nothing_to_resume_is_refused_unless_asked_to_start(clean, tmp_path, capsys):
     from plcql_ray import train
 
     out = tmp_path / "never-ran"
-    assert train.main(["--dataset", str(clean), "--output", str(out), "--resume",
-                       *TINY]) == 2
+    assert train.main(["--dataset", str(clean), "--output", str(out), "--resume", *TINY]) == 2
     err = _one_error_line(capsys.readouterr().err)
     assert "--resume: " in err and "holds no checkpoint to resume from" in err
     assert "--resume-or-start" in err and not out.exists()
@@ -79,9 +95,9 @@ def test_resume_with_nothing_to_resume_is_refused_unless_asked_to_start(clean, t
 
 @pytest.mark.ray
 @pytest.mark.timeout(900)
-def test_bad_rows_and_unreadable_shards_stop_training_before_its_first_update(clean,
-                                                                              tmp_path,
-                                                                              capsys):
+def test_bad_rows_and_unreadable_shards_stop_training_before_its_first_update(
+    clean, tmp_path, capsys
+):
     """In this process, one Ray instance for both cases: a NaN reward under checksums that
     match it (a converter's bug), and a truncated shard whose card was re-recorded, read
     with --verify none. Each stops as the learners load the rows: one error line naming
@@ -93,10 +109,17 @@ def test_bad_rows_and_unreadable_shards_stop_training_before_its_first_update(cl
     from plcql_ray import train
 
     cases = [
-        (damage.nan_reward, [], r"part-00001\.parquet: column 'reward': NaN or inf at "
-                                r"row 3 \(episode \d+, t \d+\); the dataset is bad"),
-        (damage.truncated_checksummed, ["--verify", "none"],
-         r"part-00001\.parquet: unreadable Parquet file in dataset .*magic bytes"),
+        (
+            damage.nan_reward,
+            [],
+            r"part-00001\.parquet: column 'reward': NaN or inf at "
+            r"row 3 \(episode \d+, t \d+\); the dataset is bad",
+        ),
+        (
+            damage.truncated_checksummed,
+            ["--verify", "none"],
+            r"part-00001\.parquet: unreadable Parquet file in dataset .*magic bytes",
+        ),
     ]
     try:
         for hurt, extra, pattern in cases:
@@ -104,8 +127,11 @@ def test_bad_rows_and_unreadable_shards_stop_training_before_its_first_update(cl
             out = tmp_path / f"run-{hurt.__name__}"
             rc = train.main(["--dataset", str(ds), "--output", str(out), *extra, *TINY])
             err = capsys.readouterr().err
-            errors = [ln for ln in err.splitlines()
-                      if ln.startswith("error") or " ERROR " in ln or "Error:" in ln]
+            errors = [
+                ln
+                for ln in err.splitlines()
+                if ln.startswith("error") or " ERROR " in ln or "Error:" in ln
+            ]
             assert rc == 2 and len(errors) == 1, err[-3000:]
             assert errors[0].startswith("error: ") and re.search(pattern, errors[0]), err
             assert "Traceback" not in err, err[-3000:]
@@ -114,8 +140,7 @@ def test_bad_rows_and_unreadable_shards_stop_training_before_its_first_update(cl
         ray.shutdown()
 
 
-def test_a_shard_with_other_columns_fails_verification_before_ray_starts(clean, tmp_path,
-                                                                      capsys):
+def test_a_shard_with_other_columns_fails_verification_before_ray_starts(clean, tmp_path, capsys):
     """Checksums that match a shard whose columns are not the format's: verification reads
     each shard's footer schema, so train stops with exit 2 and one line for the shard."""
     import ray
@@ -126,10 +151,18 @@ def test_a_shard_with_other_columns_fails_verification_before_ray_starts(clean, 
     out = tmp_path / "run"
     assert train.main(["--dataset", str(ds), "--output", str(out), *TINY]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[0].startswith("error: ") and "dataset failed verification (full; 1 problem" \
-        in err[0] and len(err) == 2, err
-    assert err[1].strip().startswith(f"{ds}/part-00001.parquet: columns: missing ['reward']; "
-                                     "not in the format ['rewards']"), err
+    assert (
+        err[0].startswith("error: ")
+        and "dataset failed verification (full; 1 problem" in err[0]
+        and len(err) == 2
+    ), err
+    assert (
+        err[1]
+        .strip()
+        .startswith(
+            f"{ds}/part-00001.parquet: columns: missing ['reward']; not in the format ['rewards']"
+        )
+    ), err
     assert "Traceback" not in "\n".join(err)
     assert not out.exists() and not ray.is_initialized()
 
@@ -153,14 +186,17 @@ def _grid(tmp_path, dataset) -> Path:
     return f
 
 
-@pytest.mark.parametrize("hurt,pattern", [
-    (damage.truncated, r"part-00001\.parquet: size: expected"),
-    (damage.extra, r"part-00099\.parquet: extra shard"),
-    (damage.nan_reward, r"part-00001\.parquet: column 'reward': NaN or inf at row 3"),
-    (damage.action_out_of_bounds, r"part-00001\.parquet: column 'actions': action outside"),
-], ids=lambda x: getattr(x, "__name__", ""))
-def test_a_grid_whose_dataset_fails_stops_before_any_trial(spread, tmp_path, hurt, pattern,
-                                                           capsys):
+@pytest.mark.parametrize(
+    "hurt,pattern",
+    [
+        (damage.truncated, r"part-00001\.parquet: size: expected"),
+        (damage.extra, r"part-00099\.parquet: extra shard"),
+        (damage.nan_reward, r"part-00001\.parquet: column 'reward': NaN or inf at row 3"),
+        (damage.action_out_of_bounds, r"part-00001\.parquet: column 'actions': action outside"),
+    ],
+    ids=lambda x: getattr(x, "__name__", ""),
+)
+def test_a_grid_whose_dataset_fails_stops_before_any_trial(spread, tmp_path, hurt, pattern, capsys):
     import ray
 
     from plcql_ray.experiments.__main__ import main
@@ -176,8 +212,10 @@ def test_a_grid_whose_dataset_fails_stops_before_any_trial(spread, tmp_path, hur
 def test_grid_resume_with_no_grid_is_refused(spread, tmp_path, capsys):
     from plcql_ray.experiments.__main__ import main
 
-    assert main(["run", str(_grid(tmp_path, spread)), "--output", str(tmp_path / "o"),
-                 "--resume"]) == 2
+    assert (
+        main(["run", str(_grid(tmp_path, spread)), "--output", str(tmp_path / "o"), "--resume"])
+        == 2
+    )
     err = _one_error_line(capsys.readouterr().err)
     assert "holds no grid of smoke to resume" in err and "--resume-or-start" in err
 
@@ -198,13 +236,30 @@ def test_a_grid_whose_every_trial_fails_exits_non_zero_naming_each(spread, tmp_p
     f.write_text(yaml.safe_dump(spec))
     out = tmp_path / "out"
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
-    p = subprocess.run([sys.executable, "-m", "plcql_ray.experiments", "run", str(f),
-                        "--output", str(out), "--verify", "none"], cwd=ROOT, env=env,
-                       capture_output=True, text=True, timeout=800)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "plcql_ray.experiments",
+            "run",
+            str(f),
+            "--output",
+            str(out),
+            "--verify",
+            "none",
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=800,
+    )
     assert p.returncode == 1, p.stdout[-3000:] + p.stderr[-3000:]
-    tail = p.stderr[p.stderr.index("error: 2 trial(s) failed"):].splitlines()
+    tail = p.stderr[p.stderr.index("error: 2 trial(s) failed") :].splitlines()
     assert sorted(ln.split(":")[0].strip() for ln in tail[1:3]) == [
-        "mpe-spread-random-cfcql-s0", "mpe-spread-random-plcql-s0"]
+        "mpe-spread-random-cfcql-s0",
+        "mpe-spread-random-plcql-s0",
+    ]
     for ln in tail[1:3]:
         cause = ln.split(": ", 1)[1]
         assert cause and "\n" not in cause and "reward" in cause, tail
@@ -218,8 +273,7 @@ def test_a_grid_whose_every_trial_fails_exits_non_zero_naming_each(spread, tmp_p
 
 
 @pytest.mark.parametrize("command", ["train", "tune", "experiments"])
-def test_an_output_that_is_a_file_is_one_line_and_exit_2(clean, spread, tmp_path, capsys,
-                                                         command):
+def test_an_output_that_is_a_file_is_one_line_and_exit_2(clean, spread, tmp_path, capsys, command):
     import ray
 
     taken = tmp_path / "notes.txt"

@@ -15,14 +15,25 @@ from plcql_ray.runstate import UnsafeCheckpointError
 
 pytestmark = [pytest.mark.ray, pytest.mark.timeout(600)]
 
-SMALL = dict(critic_hidden=(32, 32), actor_hidden=(32,), par_hidden=(16,), ensemble_size=4,
-             updates_per_iteration=5, train_batch_size_per_learner=64)
+SMALL = dict(
+    critic_hidden=(32, 32),
+    actor_hidden=(32,),
+    par_hidden=(16,),
+    ensemble_size=4,
+    updates_per_iteration=5,
+    train_batch_size_per_learner=64,
+)
 
 
 def _config(path, num_learners=0, **kw):
-    return (PLCQLConfig().dataset(str(path)).training(**{**SMALL, **kw})
-            .learners(num_learners=num_learners).debugging(seed=3)
-            .evaluation_plcql(episodes=2, workers=2, num_cpus=0.25))
+    return (
+        PLCQLConfig()
+        .dataset(str(path))
+        .training(**{**SMALL, **kw})
+        .learners(num_learners=num_learners)
+        .debugging(seed=3)
+        .evaluation_plcql(episodes=2, workers=2, num_cpus=0.25)
+    )
 
 
 def _learner_metrics(result):
@@ -35,8 +46,14 @@ def test_single_learner_trains_with_finite_losses(spread_dataset, ray_local, num
     try:
         for _ in range(2):
             m = _learner_metrics(algo.train())
-        for key in ("losses/critic_td", "losses/penalty", "losses/actor", "par/policy_loss",
-                    "par/value_loss", "q/mean"):
+        for key in (
+            "losses/critic_td",
+            "losses/penalty",
+            "losses/actor",
+            "par/policy_loss",
+            "par/value_loss",
+            "q/mean",
+        ):
             assert math.isfinite(m[key]), key
         assert m["num_updates"] == 10
         assert 1.0 <= m["par/mean_k"] <= 3.0
@@ -54,9 +71,15 @@ def test_two_learners_data_parallel(spread_dataset, ray_local):
         m = _learner_metrics(algo.train())
         assert math.isfinite(m["losses/critic_td"]) and math.isfinite(m["par/policy_loss"])
         # gradients are averaged: both learners hold identical networks afterwards
-        states = [r.get() for r in algo.learner_group.foreach_learner(
-            lambda learner: {k: v.detach().cpu().clone() for k, v in
-                             learner.module["default_policy"].nets.state_dict().items()})]
+        states = [
+            r.get()
+            for r in algo.learner_group.foreach_learner(
+                lambda learner: {
+                    k: v.detach().cpu().clone()
+                    for k, v in learner.module["default_policy"].nets.state_dict().items()
+                }
+            )
+        ]
         assert len(states) == 2
         for k in states[0]:
             torch.testing.assert_close(states[0][k], states[1][k], msg=k)
@@ -107,20 +130,30 @@ def test_checkpoint_restore_continues_identically(spread_dataset, ray_local, tmp
     bad = tmp_path / "tampered"
     shutil.copytree(tmp_path / "ck", bad)
     (bad / "learner_group" / "learner" / "state.pkl").write_bytes(
-        pickle.dumps({"x": os.system}))  # (not print: Ray may have replaced it)
+        pickle.dumps({"x": os.system})
+    )  # (not print: Ray may have replaced it)
     other = _config(spread_dataset).debugging(seed=123).build_algo()
     try:
         other.restore_from_path(str(tmp_path / "ck"))
         got = _learner_metrics(other.train())
-        with pytest.raises(UnsafeCheckpointError,
-                           match=r"tampered/learner_group/learner: a checkpoint state file "
-                           r"needs (posix|os).system, which is not plain data"):
+        with pytest.raises(
+            UnsafeCheckpointError,
+            match=r"tampered/learner_group/learner: a checkpoint state file "
+            r"needs (posix|os).system, which is not plain data",
+        ):
             other.restore_from_path(str(bad))
     finally:
         other.stop()
     assert got["num_updates"] == expected["num_updates"] == 15
-    for k in ("losses/critic_td", "losses/penalty", "losses/actor", "par/policy_loss",
-              "par/mean_k", "q/mean", "par/r_par"):
+    for k in (
+        "losses/critic_td",
+        "losses/penalty",
+        "losses/actor",
+        "par/policy_loss",
+        "par/mean_k",
+        "q/mean",
+        "par/r_par",
+    ):
         assert got[k] == pytest.approx(expected[k], rel=1e-6, abs=1e-7), k
 
 
@@ -158,8 +191,15 @@ def test_training_builder_covers_every_core_field():
 
     names = [f.name for f in fields(CoreConfig)]
     assert [n for n in names if f"    {n} (" not in PLCQLConfig.training.__doc__] == []
-    values = {"variant": "fixed-k", "k": 2, "temperature": 3.5, "alpha": 0.25,
-              "compile": True, "penalty_precision": "bfloat16", "gamma": 0.9}
+    values = {
+        "variant": "fixed-k",
+        "k": 2,
+        "temperature": 3.5,
+        "alpha": 0.25,
+        "compile": True,
+        "penalty_precision": "bfloat16",
+        "gamma": 0.9,
+    }
     cfg = PLCQLConfig().training(**values)
     core = cfg.core_config()
     assert all(getattr(core, k) == v for k, v in values.items())
@@ -216,9 +256,15 @@ def test_batch_input_norm_trains_evaluates_and_restores(spread_dataset, ray_loca
         for _ in range(2):
             m = _learner_metrics(algo.train())
         assert math.isfinite(m["losses/critic_td"]) and math.isfinite(m["losses/actor"])
-        state = [r.get() for r in algo.learner_group.foreach_learner(
-            lambda learner: {k: v.detach().cpu().clone() for k, v in
-                             learner.module["default_policy"].nets.state_dict().items()})][0]
+        state = [
+            r.get()
+            for r in algo.learner_group.foreach_learner(
+                lambda learner: {
+                    k: v.detach().cpu().clone()
+                    for k, v in learner.module["default_policy"].nets.state_dict().items()
+                }
+            )
+        ][0]
         # the learned scale moved off 1 (it is trained with the critic), and the dataset's
         # statistics are set for eval mode
         assert not torch.allclose(state["critic.bn_s_weight"], torch.ones(1))
@@ -230,8 +276,9 @@ def test_batch_input_norm_trains_evaluates_and_restores(spread_dataset, ray_loca
         expected = _learner_metrics(algo.train())
     finally:
         algo.stop()
-    other = _config(spread_dataset, num_learners=1, input_norm="batch").debugging(
-        seed=123).build_algo()
+    other = (
+        _config(spread_dataset, num_learners=1, input_norm="batch").debugging(seed=123).build_algo()
+    )
     try:
         other.restore_from_path(str(tmp_path / "ck"))
         got = _learner_metrics(other.train())

@@ -23,11 +23,29 @@ from plcql_ray.core.config import ConfigError
 
 ROOT = Path(__file__).parents[2]
 
-SMALL = ["--set", "critic_hidden=[16,16]", "--set", "actor_hidden=[16]", "--set",
-         "par_hidden=[16]", "--set", "ensemble_size=2", "--batch-size", "64",
-         "--set", "compile=false", "--set", "penalty_precision=float32",
-         "--eval-episodes", "2", "--eval-workers", "1", "--updates-per-iteration", "10",
-         "--quiet"]
+SMALL = [
+    "--set",
+    "critic_hidden=[16,16]",
+    "--set",
+    "actor_hidden=[16]",
+    "--set",
+    "par_hidden=[16]",
+    "--set",
+    "ensemble_size=2",
+    "--batch-size",
+    "64",
+    "--set",
+    "compile=false",
+    "--set",
+    "penalty_precision=float32",
+    "--eval-episodes",
+    "2",
+    "--eval-workers",
+    "1",
+    "--updates-per-iteration",
+    "10",
+    "--quiet",
+]
 
 
 def _env():
@@ -37,8 +55,14 @@ def _env():
 
 
 def _train(*args, timeout=600):
-    return subprocess.run([sys.executable, "-m", "plcql_ray.train", *args, *SMALL], cwd=ROOT,
-                          capture_output=True, text=True, timeout=timeout, env=_env())
+    return subprocess.run(
+        [sys.executable, "-m", "plcql_ray.train", *args, *SMALL],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=_env(),
+    )
 
 
 # ---- unit level ---------------------------------------------------------------------------
@@ -50,8 +74,9 @@ def test_metric_sums_name_the_first_bad_update_and_quantity():
     from plcql_ray.core.update import PLCQLUpdater
 
     spec = AgentSpec.continuous(2, 8, 4, 2, low=0.0, high=1.0)
-    up = PLCQLUpdater(CoreConfig(critic_hidden=(8,), actor_hidden=(8,), par_hidden=(8,),
-                                 ensemble_size=2), spec)
+    up = PLCQLUpdater(
+        CoreConfig(critic_hidden=(8,), actor_hidden=(8,), par_hidden=(8,), ensemble_size=2), spec
+    )
     sums = MetricSums()
     b = random_batch(spec, 16)
     for i in range(4):
@@ -67,17 +92,25 @@ def test_metric_sums_name_the_first_bad_update_and_quantity():
 def test_resource_check_names_what_was_asked_and_what_fits():
     two_small = [{"CPU": 1.0}, {"CPU": 1.0}]
     s = {"num_learners": 2, "num_cpus_per_learner": 1, "num_gpus_per_learner": 0}
-    with pytest.raises(ConfigError, match=r"3 CPUs asked, the cluster has 2; fits: "
-                                          r"--num-learners 1"):
+    with pytest.raises(
+        ConfigError,
+        match=r"3 CPUs asked, the cluster has 2; fits: "
+        r"--num-learners 1",
+    ):
         runstate.check_resources(s, two_small)
     runstate.check_resources({**s, "num_learners": 1}, two_small)
     runstate.check_resources({**s, "num_learners": 0}, two_small)  # learns in the driver
     with pytest.raises(ConfigError, match=r"2 GPUs asked, the cluster has none"):
         runstate.check_resources({**s, "num_gpus_per_learner": 1}, [{"CPU": 8.0}])
-    with pytest.raises(ConfigError, match=r"asks for 4 CPUs on one node, the largest node "
-                                          r"has 2"):
-        runstate.check_resources({**s, "num_learners": 1, "num_cpus_per_learner": 4},
-                                 [{"CPU": 2.0}, {"CPU": 2.0}, {"CPU": 2.0}])
+    with pytest.raises(
+        ConfigError,
+        match=r"asks for 4 CPUs on one node, the largest node "
+        r"has 2",
+    ):
+        runstate.check_resources(
+            {**s, "num_learners": 1, "num_cpus_per_learner": 4},
+            [{"CPU": 2.0}, {"CPU": 2.0}, {"CPU": 2.0}],
+        )
 
 
 def test_a_truncated_last_metrics_line_is_dropped_and_others_are_errors(tmp_path):
@@ -124,12 +157,23 @@ def test_checkpoint_checksums_catch_truncation_and_fall_back(tmp_path):
 
 # ---- the train job ----------------------------------------------------------------------
 
+
 @pytest.mark.ray
 @pytest.mark.timeout(600)
 def test_non_finite_loss_stops_with_one_line_and_no_checkpoint(spread_dataset, tmp_path):
     out = tmp_path / "nf"
-    r = _train("--dataset", str(spread_dataset), "--num-updates", "20", "--checkpoint-every",
-               "10", "--set", "reward_scale=1e39", "--output", str(out))
+    r = _train(
+        "--dataset",
+        str(spread_dataset),
+        "--num-updates",
+        "20",
+        "--checkpoint-every",
+        "10",
+        "--set",
+        "reward_scale=1e39",
+        "--output",
+        str(out),
+    )
     assert r.returncode == 3, r.stderr[-2000:]
     line = r.stderr.strip().splitlines()[-1]
     assert "non-finite losses/critic_td" in line and "at update 1" in line
@@ -142,15 +186,30 @@ def test_non_finite_loss_stops_with_one_line_and_no_checkpoint(spread_dataset, t
 @pytest.mark.timeout(900)
 def test_sigterm_checkpoints_and_resume_refuses_another_run(spread_dataset, tmp_path):
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "plcql_ray.train", "--dataset", str(spread_dataset),
-           "--num-updates", "5000", "--checkpoint-every", "5000", "--eval-every", "0",
-           "--output", str(out), *SMALL]
-    p = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
+    cmd = [
+        sys.executable,
+        "-m",
+        "plcql_ray.train",
+        "--dataset",
+        str(spread_dataset),
+        "--num-updates",
+        "5000",
+        "--checkpoint-every",
+        "5000",
+        "--eval-every",
+        "0",
+        "--output",
+        str(out),
+        *SMALL,
+    ]
+    p = subprocess.Popen(
+        cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     metrics = out / "metrics.jsonl"
     t0 = time.time()
-    while time.time() - t0 < 300 and not (metrics.exists() and metrics.read_text().count("\n")
-                                          >= 2):
+    while time.time() - t0 < 300 and not (
+        metrics.exists() and metrics.read_text().count("\n") >= 2
+    ):
         time.sleep(0.5)
     p.send_signal(signal.SIGTERM)
     _, err = p.communicate(timeout=300)
@@ -163,13 +222,32 @@ def test_sigterm_checkpoints_and_resume_refuses_another_run(spread_dataset, tmp_
     assert rows[-1]["num_updates"] == stopped
 
     # a different algorithm setting may not continue this run's checkpoint
-    r = _train("--dataset", str(spread_dataset), "--num-updates", str(stopped + 10),
-               "--output", str(out), "--resume", "--set", "alpha=2.5")
+    r = _train(
+        "--dataset",
+        str(spread_dataset),
+        "--num-updates",
+        str(stopped + 10),
+        "--output",
+        str(out),
+        "--resume",
+        "--set",
+        "alpha=2.5",
+    )
     assert r.returncode == 2 and "training.alpha was 1.0, now 2.5" in r.stderr
     # a new budget may, and is recorded
-    r = _train("--dataset", str(spread_dataset), "--num-updates", str(stopped + 10),
-               "--eval-every", "0", "--checkpoint-every", "10", "--output", str(out),
-               "--resume")
+    r = _train(
+        "--dataset",
+        str(spread_dataset),
+        "--num-updates",
+        str(stopped + 10),
+        "--eval-every",
+        "0",
+        "--checkpoint-every",
+        "10",
+        "--output",
+        str(out),
+        "--resume",
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     assert f"at update {stopped}" in r.stdout
     rows = [json.loads(x) for x in metrics.read_text().splitlines()]
@@ -180,8 +258,7 @@ def test_sigterm_checkpoints_and_resume_refuses_another_run(spread_dataset, tmp_
 
 def _learner_pids() -> set[int]:
     # RLlib runs remote learners in its "_WrappedExecutable" actors
-    r = subprocess.run(["pgrep", "-f", "ray::_WrappedExecutable"], capture_output=True,
-                       text=True)
+    r = subprocess.run(["pgrep", "-f", "ray::_WrappedExecutable"], capture_output=True, text=True)
     return {int(x) for x in r.stdout.split()}
 
 
@@ -207,8 +284,16 @@ def _same_run(out: Path, ref: Path) -> None:
         assert np.array_equal(np.asarray(got[k]), np.asarray(want[k])), k
 
 
-COMMON = ["--num-updates", "200", "--num-learners", "1", "--checkpoint-every", "30",
-          "--eval-every", "200"]
+COMMON = [
+    "--num-updates",
+    "200",
+    "--num-learners",
+    "1",
+    "--checkpoint-every",
+    "30",
+    "--eval-every",
+    "200",
+]
 
 
 @pytest.fixture(scope="module")
@@ -221,17 +306,33 @@ def reference_run(spread_dataset, tmp_path_factory):
 
 
 def _start(spread_dataset, out: Path, **kw) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "plcql_ray.train", "--dataset",
-                             str(spread_dataset), *COMMON, "--output", str(out), *SMALL],
-                            cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, **kw)
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "plcql_ray.train",
+            "--dataset",
+            str(spread_dataset),
+            *COMMON,
+            "--output",
+            str(out),
+            *SMALL,
+        ],
+        cwd=ROOT,
+        env=_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **kw,
+    )
 
 
 def _wait_rows(out: Path, n: int, timeout: float = 300) -> None:
     metrics = out / "metrics.jsonl"
     t0 = time.time()
-    while time.time() - t0 < timeout and not (metrics.exists()
-                                              and metrics.read_text().count("\n") >= n):
+    while time.time() - t0 < timeout and not (
+        metrics.exists() and metrics.read_text().count("\n") >= n
+    ):
         time.sleep(0.2)
 
 
@@ -239,7 +340,8 @@ def _wait_rows(out: Path, n: int, timeout: float = 300) -> None:
 @pytest.mark.ray
 @pytest.mark.timeout(900)
 def test_a_killed_learner_is_restarted_from_the_checkpoint_and_ends_identical(
-        spread_dataset, reference_run, tmp_path):
+    spread_dataset, reference_run, tmp_path
+):
     out = tmp_path / "faulty"
     before = _learner_pids()
     p = _start(spread_dataset, out)
@@ -257,8 +359,7 @@ def test_a_killed_learner_is_restarted_from_the_checkpoint_and_ends_identical(
 @pytest.mark.slow  # fault injection end to end: make test-all
 @pytest.mark.ray
 @pytest.mark.timeout(900)
-def test_a_killed_driver_resumes_to_the_same_final_state(spread_dataset, reference_run,
-                                                         tmp_path):
+def test_a_killed_driver_resumes_to_the_same_final_state(spread_dataset, reference_run, tmp_path):
     from tests.conftest import cmdline_matches, in_session, kill_processes
 
     out = tmp_path / "killed"

@@ -21,17 +21,42 @@ pytestmark = [pytest.mark.ray, pytest.mark.timeout(900)]
 def _run(*args, env_extra=None, timeout=600):
     import os
 
-    env = {**os.environ, "RAY_DATA_DISABLE_PROGRESS_BARS": "1", "TQDM_DISABLE": "1",
-           **(env_extra or {})}
+    env = {
+        **os.environ,
+        "RAY_DATA_DISABLE_PROGRESS_BARS": "1",
+        "TQDM_DISABLE": "1",
+        **(env_extra or {}),
+    }
     env.pop("RAY_ADDRESS", None)
-    return subprocess.run([sys.executable, "-m", "plcql_ray.train", *args], cwd=ROOT,
-                          capture_output=True, text=True, timeout=timeout, env=env)
+    return subprocess.run(
+        [sys.executable, "-m", "plcql_ray.train", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
 
 
-SMALL = ["--set", "critic_hidden=[32,32]", "--set", "ensemble_size=4", "--batch-size", "64",
-         "--set", "compile=false", "--set", "penalty_precision=float32",
-         "--eval-episodes", "4", "--eval-workers", "2", "--updates-per-iteration", "10",
-         "--quiet"]
+SMALL = [
+    "--set",
+    "critic_hidden=[32,32]",
+    "--set",
+    "ensemble_size=4",
+    "--batch-size",
+    "64",
+    "--set",
+    "compile=false",
+    "--set",
+    "penalty_precision=float32",
+    "--eval-episodes",
+    "4",
+    "--eval-workers",
+    "2",
+    "--updates-per-iteration",
+    "10",
+    "--quiet",
+]
 
 
 def _tracking_env(tmp_path):
@@ -39,10 +64,15 @@ def _tracking_env(tmp_path):
     from mlflow.tracking import MlflowClient
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    MlflowClient(uri).create_experiment("plcql_ray",
-                                        artifact_location=(tmp_path / "mlruns").as_uri())
-    return uri, {"MLFLOW_TRACKING_URI": uri, "WANDB_MODE": "offline",
-                 "WANDB_DIR": str(tmp_path / "wandb"), "WANDB_SILENT": "true"}
+    MlflowClient(uri).create_experiment(
+        "plcql_ray", artifact_location=(tmp_path / "mlruns").as_uri()
+    )
+    return uri, {
+        "MLFLOW_TRACKING_URI": uri,
+        "WANDB_MODE": "offline",
+        "WANDB_DIR": str(tmp_path / "wandb"),
+        "WANDB_SILENT": "true",
+    }
 
 
 def test_cli_writes_every_output_and_resumes(spread_dataset, tmp_path):
@@ -53,9 +83,22 @@ def test_cli_writes_every_output_and_resumes(spread_dataset, tmp_path):
     uri, env = _tracking_env(tmp_path)
     track = ["--track", "mlflow", "--track", "wandb"]
     # --resume-or-start on an empty --output: a fresh run (plain --resume would refuse)
-    r = _run("--dataset", str(spread_dataset), "--num-updates", "20", "--eval-every", "10",
-             "--checkpoint-every", "10", "--output", str(out), "--resume-or-start", *SMALL,
-             *track, env_extra=env)
+    r = _run(
+        "--dataset",
+        str(spread_dataset),
+        "--num-updates",
+        "20",
+        "--eval-every",
+        "10",
+        "--checkpoint-every",
+        "10",
+        "--output",
+        str(out),
+        "--resume-or-start",
+        *SMALL,
+        *track,
+        env_extra=env,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     assert f"outputs: {out.resolve()}" in r.stdout
     assert "no checkpoint to resume from; starting fresh" in r.stdout
@@ -63,17 +106,28 @@ def test_cli_writes_every_output_and_resumes(spread_dataset, tmp_path):
     res = json.loads((out / "result.json").read_text())
     assert res["dataset_verification"]["mode"] == "full"
     assert res["dataset_verification"]["bytes"] == sum(
-        p.stat().st_size for p in Path(spread_dataset).glob("*.parquet"))
+        p.stat().st_size for p in Path(spread_dataset).glob("*.parquet")
+    )
     res = json.loads((out / "result.json").read_text())
-    for key in ("score_mean", "score_std", "return_mean", "updates", "wall_time_s",
-                "updates_per_s", "config", "dataset_return_mean", "final_evaluation"):
+    for key in (
+        "score_mean",
+        "score_std",
+        "return_mean",
+        "updates",
+        "wall_time_s",
+        "updates_per_s",
+        "config",
+        "dataset_return_mean",
+        "final_evaluation",
+    ):
         assert key in res, key
     assert res["updates"] == 20 and res["config"]["training"]["ensemble_size"] == 4
     if res["score_mean"] is not None:  # normalised with the shipped expert/random references
         lo = res["reference_returns"]["random"]
         assert lo == get_task("mpe/spread").spec.reference_returns["random"]  # the registry's
         assert res["score_mean"] == pytest.approx(
-            100 * (res["return_mean"] - lo) / (res["reference_returns"]["expert"] - lo))
+            100 * (res["return_mean"] - lo) / (res["reference_returns"]["expert"] - lo)
+        )
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r_["num_updates"] for r_ in rows] == [10, 20]
     assert all("losses/critic_td" in r_ and "par/expected_k" in r_ for r_ in rows)
@@ -88,7 +142,8 @@ def test_cli_writes_every_output_and_resumes(spread_dataset, tmp_path):
     assert ml["params"]["training.ensemble_size"] == "4"  # the resolved configuration
     assert ml["params"]["training.variant"] == "plcql" and ml["params"]["seed"] == "0"
     assert ml["metrics"]["eval/return_mean"] == {
-        r_["num_updates"]: pytest.approx(r_["eval/return_mean"]) for r_ in rows}
+        r_["num_updates"]: pytest.approx(r_["eval/return_mean"]) for r_ in rows
+    }
     assert set(ml["metrics"]["losses/critic_td"]) == {10, 20}
     assert sorted(ml["artifacts"]) == ["curves.png", "metrics.csv", "result.json"]
     (wb,) = wandb_offline_runs(tmp_path / "wandb")
@@ -96,12 +151,26 @@ def test_cli_writes_every_output_and_resumes(spread_dataset, tmp_path):
     assert wb["config"]["training"]["ensemble_size"] == 4
     assert [h["_step"] for h in wb["history"]] == [10, 20]
     assert [h["eval/return_mean"] for h in wb["history"]] == pytest.approx(
-        [r_["eval/return_mean"] for r_ in rows])
+        [r_["eval/return_mean"] for r_ in rows]
+    )
     assert {"curves.png", "result.json", "metrics.csv"} <= set(wb["files"])
     # resume continues from the last checkpoint to the new budget, in the same tracked runs
-    r2 = _run("--dataset", str(spread_dataset), "--num-updates", "30", "--eval-every", "10",
-              "--checkpoint-every", "10", "--output", str(out), "--resume", *SMALL, *track,
-              env_extra=env)
+    r2 = _run(
+        "--dataset",
+        str(spread_dataset),
+        "--num-updates",
+        "30",
+        "--eval-every",
+        "10",
+        "--checkpoint-every",
+        "10",
+        "--output",
+        str(out),
+        "--resume",
+        *SMALL,
+        *track,
+        env_extra=env,
+    )
     assert r2.returncode == 0, r2.stderr[-3000:]
     assert "resumed from" in r2.stdout and "at update 20" in r2.stdout
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
@@ -116,7 +185,6 @@ def test_cli_writes_every_output_and_resumes(spread_dataset, tmp_path):
     assert 30 in [h["_step"] for h in runs[1]["history"]]
 
 
-
 def test_coverage_priced_reward_trains_and_checkpoints_its_optimiser(spread_dataset, tmp_path):
     """The coverage model's optimiser is registered with RLlib, so it is checkpointed with
     the others (resuming restores every registered optimiser by name, as the test above
@@ -125,30 +193,60 @@ def test_coverage_priced_reward_trains_and_checkpoints_its_optimiser(spread_data
     import pickle
 
     out = tmp_path / "run"
-    r = _run("--dataset", str(spread_dataset), "--num-updates", "20", "--set",
-             "bandit_reward=coverage-priced", "--set", "par_warmup=10", "--set",
-             "par_agents=scored", "--eval-every", "0",
-             "--checkpoint-every", "20", "--output", str(out), *SMALL)
+    r = _run(
+        "--dataset",
+        str(spread_dataset),
+        "--num-updates",
+        "20",
+        "--set",
+        "bandit_reward=coverage-priced",
+        "--set",
+        "par_warmup=10",
+        "--set",
+        "par_agents=scored",
+        "--eval-every",
+        "0",
+        "--checkpoint-every",
+        "20",
+        "--output",
+        str(out),
+        *SMALL,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
-    state = pickle.loads((out / "checkpoints" / "update_00000020" / "learner_group" /
-                          "learner" / "state.pkl").read_bytes())
+    state = pickle.loads(
+        (
+            out / "checkpoints" / "update_00000020" / "learner_group" / "learner" / "state.pkl"
+        ).read_bytes()
+    )
     assert any("coverage" in k for k in state["optimizer"])
-    module = pickle.loads((out / "checkpoints" / "update_00000020" / "learner_group" /
-                           "learner" / "rl_module" / "default_policy" /
-                           "module_state.pkl").read_bytes())
+    module = pickle.loads(
+        (
+            out
+            / "checkpoints"
+            / "update_00000020"
+            / "learner_group"
+            / "learner"
+            / "rl_module"
+            / "default_policy"
+            / "module_state.pkl"
+        ).read_bytes()
+    )
     assert tuple(module["nets.par.policy.net.4.bias"].shape) == (6,)  # 3 k-logits, 3 scores
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r_["num_updates"] for r_ in rows] == [10, 20]
     assert all(r_["par/novelty"] > 0 for r_ in rows)
     assert math.isfinite(rows[-1]["par/policy_loss"])  # PPO runs after the warm-up
 
+
 BAD_INPUT = [
     (["--dataset", "/nonexistent/plcql-data"], "no such dataset directory"),
     (["--task", "mpe/nope"], "unknown task 'mpe/nope'"),
     (["--variant", "fixed-k", "--k", "9"], r"k: must be within 1..n \(n = 3\)"),
     (["--set", "temperature=0"], "temperature: must be > 0"),
-    (["--set", "alhpa=1"],
-     r"training \(--set, --config\): unknown field\(s\) 'alhpa' \(did you mean 'alpha'\?\)"),
+    (
+        ["--set", "alhpa=1"],
+        r"training \(--set, --config\): unknown field\(s\) 'alhpa' \(did you mean 'alpha'\?\)",
+    ),
 ]
 
 
@@ -199,12 +297,18 @@ def test_converted_smac_dataset_trains_without_an_env(tmp_path):
     from plcql_ray.data.convert import convert_cfcql_smac
     from tests.layouts import smac_file
 
-    smac_file(tmp_path / "3m.h5", lengths=(5, 4, 5, 3, 5, 5, 4, 5), T1=6, n=3,
-               terminated=(1, 0, 1, 1, 0, 1, 1, 0))
+    smac_file(
+        tmp_path / "3m.h5",
+        lengths=(5, 4, 5, 3, 5, 5, 4, 5),
+        T1=6,
+        n=3,
+        terminated=(1, 0, 1, 1, 0, 1, 1, 0),
+    )
     convert_cfcql_smac(tmp_path / "3m.h5", tmp_path / "data", task="smac/3m")
     out = tmp_path / "run"
-    r = _run("--dataset", str(tmp_path / "data"), "--num-updates", "10", "--output", str(out),
-             *SMALL)
+    r = _run(
+        "--dataset", str(tmp_path / "data"), "--num-updates", "10", "--output", str(out), *SMALL
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     assert "has no registered environment; training without evaluation" in r.stdout
     res = json.loads((out / "result.json").read_text())
@@ -218,8 +322,17 @@ def test_world_heterogeneous_actions_train_and_evaluate_against_fixed_opponents(
     card = collect("mpe/world", "medium", 250, tmp_path / "data", progress=False)
     assert card.action_sizes == [9, 5, 5, 5]
     out = tmp_path / "run"
-    r = _run("--task", "mpe/world", "--dataset", str(tmp_path / "data"), "--num-updates", "10",
-             "--output", str(out), *SMALL)
+    r = _run(
+        "--task",
+        "mpe/world",
+        "--dataset",
+        str(tmp_path / "data"),
+        "--num-updates",
+        "10",
+        "--output",
+        str(out),
+        *SMALL,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads((out / "result.json").read_text())
     assert res["updates"] == 10 and res["eval_episodes"] == 4
@@ -227,12 +340,22 @@ def test_world_heterogeneous_actions_train_and_evaluate_against_fixed_opponents(
     assert res["score_mean"] is not None and np.isfinite(res["score_mean"])
 
 
-def test_auto_speed_on_an_avx2_only_cpu_chooses_float32_and_records_why(spread_dataset,
-                                                                          tmp_path):
+def test_auto_speed_on_an_avx2_only_cpu_chooses_float32_and_records_why(spread_dataset, tmp_path):
     """The AVX2 limits imitate a CPU without native bf16: 'auto' must not pick bf16."""
     out = tmp_path / "run"
-    args = ["--dataset", str(spread_dataset), "--num-updates", "10", "--output", str(out),
-            *SMALL, "--set", "penalty_precision=auto", "--set", "compile=false"]
+    args = [
+        "--dataset",
+        str(spread_dataset),
+        "--num-updates",
+        "10",
+        "--output",
+        str(out),
+        *SMALL,
+        "--set",
+        "penalty_precision=auto",
+        "--set",
+        "compile=false",
+    ]
     r = _run(*args, env_extra={"ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"})
     assert r.returncode == 0, r.stderr[-3000:]
     assert "speed: penalty float32, eager" in r.stdout
@@ -248,8 +371,16 @@ def test_auto_speed_on_an_avx2_only_cpu_chooses_float32_and_records_why(spread_d
 
 
 def test_dry_run_prints_the_resolved_configuration_without_ray(spread_dataset):
-    r = _run("--dataset", str(spread_dataset), "--variant", "cfcql", "--dry-run",
-             "--set", "bandit_reward=sign-aware", timeout=120)
+    r = _run(
+        "--dataset",
+        str(spread_dataset),
+        "--variant",
+        "cfcql",
+        "--dry-run",
+        "--set",
+        "bandit_reward=sign-aware",
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     assert "Started a local Ray" not in r.stdout + r.stderr
     import yaml

@@ -40,15 +40,17 @@ def test_short_training_learns(use_bundle):
     assert m["expert"]["return"] > RANDOM + 5.0, m["curve"]
     assert m["expert"]["episodes"] == 50
     assert m["medium"]["normalised"] == pytest.approx(
-        normalised(m["medium"]["return"], RANDOM, m["expert"]["return"]))
+        normalised(m["medium"]["return"], RANDOM, m["expert"]["return"])
+    )
 
 
 def test_medium_replay_schedule_covers_training_until_medium(use_bundle):
     m, arrays = use_bundle.meta, use_bundle.arrays
     sched = m["medium_replay"]["schedule"]
     assert sched[0] == {"policy": "random", "steps": 1000}
-    assert sum(x["steps"] for x in sched) == m["medium"]["step"] == m["medium_replay"][
-        "transitions"]
+    assert (
+        sum(x["steps"] for x in sched) == m["medium"]["step"] == m["medium_replay"]["transitions"]
+    )
     starts = [x["from_step"] for x in sched[1:]]
     assert starts == sorted(starts) and (not starts or starts[0] == 1000)
     for x in sched[1:]:
@@ -62,8 +64,7 @@ def test_collect_each_quality_and_determinism(use_bundle, tmp_path):
     segs = len(use_bundle.meta["medium_replay"]["schedule"])
     assert total <= mr.transitions < total + 25 * segs
     assert mr.generator["behaviour"]["schedule"] == use_bundle.meta["medium_replay"]["schedule"]
-    small = collect("mpe/spread", "medium-replay", 500, tmp_path / "mr500", seed=0,
-                    progress=False)
+    small = collect("mpe/spread", "medium-replay", 500, tmp_path / "mr500", seed=0, progress=False)
     assert 500 <= small.transitions < 500 + 25 * segs
     a = collect("mpe/spread", "expert", 500, tmp_path / "e0", seed=0, progress=False)
     b = collect("mpe/spread", "expert", 500, tmp_path / "e0b", seed=0, progress=False)
@@ -74,11 +75,15 @@ def test_collect_each_quality_and_determinism(use_bundle, tmp_path):
         validate_dataset(tmp_path / p)
     arr = load_arrays(tmp_path / "e0", columns=["actions"])
     assert arr["actions"].min() >= 0.0 and arr["actions"].max() <= 1.0
-    assert a.generator["behaviour"]["npz_sha256"] == json.loads(json.dumps(
-        a.generator))["behaviour"]["npz_sha256"]
+    assert (
+        a.generator["behaviour"]["npz_sha256"]
+        == json.loads(json.dumps(a.generator))["behaviour"]["npz_sha256"]
+    )
     # the expert data's mean return is the bundle's expert reference, within noise
-    assert abs(a.returns["mean"] - use_bundle.meta["expert"]["return"]) < 3 * a.returns[
-        "std"] / np.sqrt(a.episodes) + 2.0
+    assert (
+        abs(a.returns["mean"] - use_bundle.meta["expert"]["return"])
+        < 3 * a.returns["std"] / np.sqrt(a.episodes) + 2.0
+    )
 
 
 def test_train_behaviour_cli_rejects_unknown_task(tmp_path, capsys):

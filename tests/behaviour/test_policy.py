@@ -16,8 +16,11 @@ def _learner(task_id, seed=0, **settings):
     env = task.make_env()
     env.reset(seed=0)
     team = Team.from_env(env, task.spec.agent_ids, task.spec.state_size)
-    return task, team, TeamLearner(team, TrainSettings(**settings), 10,
-                                   torch.Generator().manual_seed(seed))
+    return (
+        task,
+        team,
+        TeamLearner(team, TrainSettings(**settings), 10, torch.Generator().manual_seed(seed)),
+    )
 
 
 def test_numpy_forward_matches_torch_continuous():

@@ -29,10 +29,15 @@ def test_controller_is_the_pd_law_on_each_agents_own_landmark():
     obs = rng.normal(scale=0.3, size=(6, task.spec.obs_sizes[0])).astype(np.float32)
     a = pol.mean_action(obs)
     for i in range(6):
-        rel, vel = obs[i, 4 + 2 * i: 6 + 2 * i], obs[i, 0:2]
+        rel, vel = obs[i, 4 + 2 * i : 6 + 2 * i], obs[i, 0:2]
         f = 0.5 * (st.kp * rel - st.kd * vel)  # per axis (x, y)
-        want = [_push(0.0, st.bias), _push(-f[0], st.bias), _push(f[0], st.bias),
-                _push(-f[1], st.bias), _push(f[1], st.bias)]
+        want = [
+            _push(0.0, st.bias),
+            _push(-f[0], st.bias),
+            _push(f[0], st.bias),
+            _push(-f[1], st.bias),
+            _push(f[1], st.bias),
+        ]
         np.testing.assert_allclose(a[i], want, rtol=1e-5, atol=1e-6)
     # agent i reads only its own landmark and velocity: other landmarks change nothing
     moved = obs.copy()
@@ -55,9 +60,10 @@ def test_controller_on_omar_force_actions():
     obs = rng.normal(scale=0.3, size=(6, task.spec.obs_sizes[0])).astype(np.float32)
     a = pol.mean_action(obs)
     for i in range(6):
-        rel, vel = obs[i, 4 + 2 * i: 6 + 2 * i], obs[i, 0:2]
-        np.testing.assert_allclose(a[i], np.tanh(0.5 * (st.kp * rel - st.kd * vel)),
-                                   rtol=1e-5, atol=1e-6)
+        rel, vel = obs[i, 4 + 2 * i : 6 + 2 * i], obs[i, 0:2]
+        np.testing.assert_allclose(
+            a[i], np.tanh(0.5 * (st.kp * rel - st.kd * vel)), rtol=1e-5, atol=1e-6
+        )
     np.testing.assert_allclose(pol.mean_action(np.zeros_like(obs)), 0.0, atol=1e-7)
 
 
@@ -86,8 +92,14 @@ def test_only_continuous_spread_gets_the_controller():
 @pytest.fixture(scope="module")
 def bundle_dir(tmp_path_factory):
     d = tmp_path_factory.mktemp("scripted")
-    st = ScriptedSettings(reference_episodes=60, search_episodes=30, search_steps=5,
-                          start_steps=200, replay_levels=3, replay_steps=600)
+    st = ScriptedSettings(
+        reference_episodes=60,
+        search_episodes=30,
+        search_steps=5,
+        start_steps=200,
+        replay_levels=3,
+        replay_steps=600,
+    )
     train_behaviour("mpe/spread", d, st, log=lambda *a: None)  # dispatches on the settings
     return d
 
@@ -102,8 +114,9 @@ def test_bundle_grades_quality_by_gain(bundle_dir):
     assert 25.0 < m["medium"]["normalised"] < 75.0, m["medium"]
     sched = m["medium_replay"]["schedule"]
     assert [x["policy"] for x in sched] == ["random", "r0", "r1", "r2"]
-    np.testing.assert_allclose([x["gain"] for x in sched[1:]],
-                               m["medium"]["gain"] * np.array([1, 2, 3]) / 3)
+    np.testing.assert_allclose(
+        [x["gain"] for x in sched[1:]], m["medium"]["gain"] * np.array([1, 2, 3]) / 3
+    )
     assert m["medium_replay"]["transitions"] == 200 + 3 * 200
 
 
@@ -114,8 +127,7 @@ def test_datasets_from_the_scripted_bundle(bundle_dir, tmp_path, monkeypatch):
     assert [n for _, n in segs] == [200, 200, 200, 200] and "scripted" in desc
     _, desc, _ = behaviour_plan(task, "expert", 100)
     assert desc.startswith("expert: the scripted controller at gain 1.000")
-    card = collect("mpe/spread", "expert", 1000, tmp_path / "expert", seed=0,
-                   progress=False)
+    card = collect("mpe/spread", "expert", 1000, tmp_path / "expert", seed=0, progress=False)
     validate_dataset(tmp_path / "expert")
     assert 1000 <= card.transitions < 1025
     arr = load_arrays(tmp_path / "expert", columns=["actions"])
@@ -123,4 +135,5 @@ def test_datasets_from_the_scripted_bundle(bundle_dir, tmp_path, monkeypatch):
     # the data's mean return is the bundle's expert reference, within noise
     ref = load_bundle("mpe/spread", bundle_dir).meta["expert"]
     assert abs(card.returns["mean"] - ref["return"]) < 3 * card.returns["std"] / np.sqrt(
-        card.episodes) + 3 * 10.0 / np.sqrt(ref["episodes"])
+        card.episodes
+    ) + 3 * 10.0 / np.sqrt(ref["episodes"])

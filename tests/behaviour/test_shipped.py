@@ -9,9 +9,16 @@ from plcql_ray.behaviour.rollout import rollout_returns
 from plcql_ray.behaviour.store import PACKAGE_DIR, has_bundle, load_bundle, reference_returns
 from plcql_ray.envs import get_task
 
-TASKS = ["mpe/spread", "mpe/spread-discrete", "mpe/tag", "mpe/world", "mpe/tag-omar",
-         "mpe/world-omar",
-         "mamujoco/halfcheetah-2x3", "mamujoco/halfcheetah-6x1"]
+TASKS = [
+    "mpe/spread",
+    "mpe/spread-discrete",
+    "mpe/tag",
+    "mpe/world",
+    "mpe/tag-omar",
+    "mpe/world-omar",
+    "mamujoco/halfcheetah-2x3",
+    "mamujoco/halfcheetah-6x1",
+]
 
 
 @pytest.mark.parametrize("task_id", TASKS)

@@ -103,10 +103,15 @@ def _bn_reference_grads(q: QEnsemble, s, a) -> dict[str, torch.Tensor]:
     for layer in q.layers:
         h = layer(F.relu(h))
     h.sum().backward()
-    return {"w_s": w_s.grad, "w_a": w_a.grad, "b1": b1.grad,
-            "bn_s_weight": bn.weight.grad[:S], "bn_s_bias": bn.bias.grad[:S],
-            "bn_a_weight": bn.weight.grad[S:].reshape(n, A),
-            "bn_a_bias": bn.bias.grad[S:].reshape(n, A)}
+    return {
+        "w_s": w_s.grad,
+        "w_a": w_a.grad,
+        "b1": b1.grad,
+        "bn_s_weight": bn.weight.grad[:S],
+        "bn_s_bias": bn.bias.grad[:S],
+        "bn_a_weight": bn.weight.grad[S:].reshape(n, A),
+        "bn_a_bias": bn.bias.grad[S:].reshape(n, A),
+    }
 
 
 @pytest.mark.parametrize("rows", [False, True])
@@ -132,8 +137,9 @@ def test_parameter_gradients_are_batchnorms_and_detach_routes_none(rows):
         q.counterfactual(s, a, cand).sum().backward()
         want = _bn_reference_grads(q, *_materialise(s, a, cand))
     for name, g in want.items():
-        torch.testing.assert_close(getattr(q, name).grad, g, rtol=1e-4, atol=1e-4,
-                                   msg=lambda m, name=name: f"{name}: {m}")
+        torch.testing.assert_close(
+            getattr(q, name).grad, g, rtol=1e-4, atol=1e-4, msg=lambda m, name=name: f"{name}: {m}"
+        )
     q.zero_grad(set_to_none=True)
     c = cand.clone().requires_grad_(True)
     if rows:
@@ -168,8 +174,9 @@ def test_eval_mode_uses_the_dataset_statistics_then_the_learned_affine():
     xs = ref.state_norm(s) * q.bn_s_weight + q.bn_s_bias  # ...then the affine
     xa = ref.action_norm(a) * q.bn_a_weight + q.bn_a_bias
     w1 = torch.cat([q.w_s, q.w_a.reshape(E, -1, q.w_a.shape[-1])], dim=1)
-    h = torch.baddbmm(q.b1, torch.cat([xs, xa.reshape(6, -1)], 1).unsqueeze(0).expand(E, -1, -1),
-                      w1)
+    h = torch.baddbmm(
+        q.b1, torch.cat([xs, xa.reshape(6, -1)], 1).unsqueeze(0).expand(E, -1, -1), w1
+    )
     for layer in q.layers:
         h = layer(F.relu(h))
     torch.testing.assert_close(q(s, a), h.squeeze(-1), rtol=1e-4, atol=1e-4)
@@ -192,8 +199,13 @@ def test_one_hot_actions_keep_the_identity_and_states_use_batch_statistics():
 
 
 SPEC = AgentSpec.continuous(3, 12, 4, 2, low=-1.0, high=1.0)
-SMALL = dict(critic_hidden=(16, 16), actor_hidden=(16,), par_hidden=(16,), ensemble_size=4,
-             input_norm="batch")
+SMALL = dict(
+    critic_hidden=(16, 16),
+    actor_hidden=(16,),
+    par_hidden=(16,),
+    ensemble_size=4,
+    input_norm="batch",
+)
 
 
 @pytest.mark.parametrize("sampled", [False, True], ids=["exact", "sampled"])
@@ -206,8 +218,9 @@ def test_penalty_chunks_share_the_whole_calls_statistics(sampled):
         up = PLCQLUpdater(CoreConfig(**SMALL, penalty_chunk=chunk, **kw), SPEC, seed=2)
         assert up.nets.critic.uses_batch_stats and up.nets.critic_target.batch_stats
         got = []
-        up.grad_hook = lambda ps, got=got: got.append([p.grad.clone() for p in ps]) \
-            if not got else None
+        up.grad_hook = lambda ps, got=got: (
+            got.append([p.grad.clone() for p in ps]) if not got else None
+        )
         r = up.update(b)
         grads[chunk] = (got[0], r.critic_loss)
     assert grads[3][1] == pytest.approx(grads[10_000][1], rel=1e-5)
@@ -271,8 +284,9 @@ def test_forward_actions_equals_the_critic_on_every_repeated_state(batch):
     torch.testing.assert_close(got, rows, rtol=1e-4, atol=1e-4)
     # evaluated a group of joint actions at a time (1 and 2 of the 3 per group): the same
     for budget in (1, 2 * E * B * H[0]):
-        torch.testing.assert_close(q.forward_actions(s, a, budget=budget), got,
-                                   rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(
+            q.forward_actions(s, a, budget=budget), got, rtol=1e-5, atol=1e-5
+        )
     if batch:
         want = _bn_reference(q, s.repeat(G, 1), a.reshape(G * B, n, A)).reshape(E, G, B)
         torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)

@@ -9,7 +9,7 @@ import math
 import pytest
 import torch
 
-from plcql_ray.core import losses as L
+from plcql_ray.core import losses
 from plcql_ray.core.batch import random_batch
 from plcql_ray.core.config import ConfigError, CoreConfig
 from plcql_ray.core.networks import CoverageModel
@@ -56,29 +56,43 @@ def test_novelty_grows_away_from_the_data():
         single = torch.zeros(1, 3, 1)
         single[0, 0, 0] = 1.0
         corner = torch.ones(1, 3, 1)
-        nu_single = L.relative_novelty(m.error(s[:1], single), err_data)
-        nu_corner = L.relative_novelty(m.error(s[:1], corner), err_data)
+        nu_single = losses.relative_novelty(m.error(s[:1], single), err_data)
+        nu_corner = losses.relative_novelty(m.error(s[:1], corner), err_data)
     assert float(nu_single) < 3.0
     assert float(nu_corner) > 5.0 * float(nu_single)
 
 
 def test_coverage_priced_reward_and_relative_novelty_by_hand():
     q_mean = torch.tensor([1.0, 0.5, -0.2])
-    nu = L.relative_novelty(torch.tensor([0.2, 1.0, 4.0]), torch.tensor([0.1, 0.3]))  # /0.2
+    nu = losses.relative_novelty(torch.tensor([0.2, 1.0, 4.0]), torch.tensor([0.1, 0.3]))  # /0.2
     assert torch.allclose(nu, torch.tensor([1.0, 5.0, 20.0]))
-    r = L.bandit_reward(torch.zeros(3), torch.zeros(3), 1.0, form="coverage-priced",
-                        q_mean=q_mean, novelty=nu, price=0.1)
+    r = losses.bandit_reward(
+        torch.zeros(3),
+        torch.zeros(3),
+        1.0,
+        form="coverage-priced",
+        q_mean=q_mean,
+        novelty=nu,
+        price=0.1,
+    )
     assert torch.allclose(r, torch.tensor([0.9, 0.0, -2.2]))
     with pytest.raises(ValueError, match="coverage-priced: needs"):
-        L.bandit_reward(torch.zeros(3), torch.zeros(3), 1.0, form="coverage-priced")
+        losses.bandit_reward(torch.zeros(3), torch.zeros(3), 1.0, form="coverage-priced")
 
 
-@pytest.mark.parametrize("kw,msg", [
-    (dict(coverage_price=-0.1, **{k: v for k, v in COVERAGE.items() if k != "coverage_price"}),
-     "coverage_price: must be >= 0"),
-    (dict(par_warmup=-1), "par_warmup: must be >= 0"),
-    (dict(bandit_reward="coverage"), "bandit_reward: expected one of"),
-])
+@pytest.mark.parametrize(
+    "kw,msg",
+    [
+        (
+            dict(
+                coverage_price=-0.1, **{k: v for k, v in COVERAGE.items() if k != "coverage_price"}
+            ),
+            "coverage_price: must be >= 0",
+        ),
+        (dict(par_warmup=-1), "par_warmup: must be >= 0"),
+        (dict(bandit_reward="coverage"), "bandit_reward: expected one of"),
+    ],
+)
 def test_config_errors(kw, msg):
     with pytest.raises(ConfigError, match=msg):
         CoreConfig(**kw).validate(3)
@@ -107,8 +121,7 @@ def test_updater_trains_the_coverage_model_and_holds_pi_par_during_warmup(spec):
     m = up.update(b).metrics()
     assert math.isfinite(m["par/policy_loss"])
     assert not all(torch.equal(a, p) for a, p in zip(par0, up.nets.par.parameters()))
-    assert all(torch.equal(v, up.nets.coverage.target.state_dict()[k])
-               for k, v in target0.items())
+    assert all(torch.equal(v, up.nets.coverage.target.state_dict()[k]) for k, v in target0.items())
     pred = up.nets.coverage.predictor.parameters()
     assert not all(torch.equal(a, p) for a, p in zip(pred0, pred))
 

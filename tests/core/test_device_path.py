@@ -22,9 +22,17 @@ from plcql_ray.core.config import CoreConfig
 from plcql_ray.core.spec import AgentSpec
 from plcql_ray.core.update import PLCQLUpdater
 
-HOST = {torch.Tensor.numpy, torch.Tensor.__array__, torch.Tensor.item, torch.Tensor.tolist,
-        torch.Tensor.__float__, torch.Tensor.__int__, torch.Tensor.__bool__,
-        torch.Tensor.__index__, torch.Tensor.cpu}
+HOST = {
+    torch.Tensor.numpy,
+    torch.Tensor.__array__,
+    torch.Tensor.item,
+    torch.Tensor.tolist,
+    torch.Tensor.__float__,
+    torch.Tensor.__int__,
+    torch.Tensor.__bool__,
+    torch.Tensor.__index__,
+    torch.Tensor.cpu,
+}
 
 
 class NoHostTransfers(TorchFunctionMode):
@@ -45,10 +53,15 @@ class NoHostTransfers(TorchFunctionMode):
 def _arrays(spec: AgentSpec, N: int) -> dict[str, np.ndarray]:
     r = np.random.default_rng(0)
     n, O, S = spec.n_agents, spec.obs_dim, spec.state_dim
-    d = {"state": r.normal(size=(N, S)), "obs": r.normal(size=(N, n, O)),
-         "reward": r.normal(size=N), "next_state": r.normal(size=(N, S)),
-         "next_obs": r.normal(size=(N, n, O)), "has_next_actions": r.random(N) > 0.05,
-         "terminated": r.random(N) < 0.01}
+    d = {
+        "state": r.normal(size=(N, S)),
+        "obs": r.normal(size=(N, n, O)),
+        "reward": r.normal(size=N),
+        "next_state": r.normal(size=(N, S)),
+        "next_obs": r.normal(size=(N, n, O)),
+        "has_next_actions": r.random(N) > 0.05,
+        "terminated": r.random(N) < 0.01,
+    }
     if spec.discrete:
         d["actions"] = r.integers(0, 5, (N, n))
         d["next_actions"] = r.integers(0, 5, (N, n))
@@ -63,11 +76,20 @@ def _arrays(spec: AgentSpec, N: int) -> dict[str, np.ndarray]:
 @pytest.mark.parametrize("variant", ["plcql", "spacql", "cfcql"])
 @pytest.mark.parametrize("discrete", [False, True], ids=["continuous", "discrete"])
 def test_sampling_and_updates_stay_on_the_device(variant, discrete):
-    spec = (AgentSpec.discrete_agents(3, 12, 4, 5) if discrete
-            else AgentSpec.continuous(3, 12, 4, 2, low=0.0, high=1.0))
-    cfg = CoreConfig(variant=variant, critic_hidden=(16, 16), actor_hidden=(16,),
-                     par_hidden=(16,), ensemble_size=None if variant == "cfcql" else 3,
-                     policy_delay=2, cql_samples=4)
+    spec = (
+        AgentSpec.discrete_agents(3, 12, 4, 5)
+        if discrete
+        else AgentSpec.continuous(3, 12, 4, 2, low=0.0, high=1.0)
+    )
+    cfg = CoreConfig(
+        variant=variant,
+        critic_hidden=(16, 16),
+        actor_hidden=(16,),
+        par_hidden=(16,),
+        ensemble_size=None if variant == "cfcql" else 3,
+        policy_delay=2,
+        cql_samples=4,
+    )
     up = PLCQLUpdater(cfg, spec, seed=0)
     up.prepare(32)
     buf = DeviceBuffer(_arrays(spec, 200))
@@ -92,13 +114,13 @@ def test_the_guard_catches_the_old_bug():
 
 
 def test_batch_from_tensors_keeps_device_and_dtypes():
-    cols = {k: torch.as_tensor(v) for k, v in _arrays(AgentSpec.discrete_agents(
-        3, 12, 4, 5), 8).items()}
+    cols = {
+        k: torch.as_tensor(v) for k, v in _arrays(AgentSpec.discrete_agents(3, 12, 4, 5), 8).items()
+    }
     with NoHostTransfers():
         b = Batch.from_arrays(cols)
     assert b.actions.dtype == torch.int64 and b.legal.dtype == torch.bool
-    cols = {k: torch.as_tensor(v) for k, v in _arrays(AgentSpec.continuous(
-        3, 12, 4, 2), 8).items()}
+    cols = {k: torch.as_tensor(v) for k, v in _arrays(AgentSpec.continuous(3, 12, 4, 2), 8).items()}
     with NoHostTransfers():
         b = Batch.from_arrays(cols)
     assert b.actions.dtype == torch.float32 and b.has_next.dtype == torch.bool

@@ -58,10 +58,16 @@ def _matrix_game() -> tuple[AgentSpec, Batch]:
     B = 512
     zeros = torch.zeros(B, 2, dtype=torch.int64)
     return spec, Batch(
-        state=torch.tensor([[1.0, 0.0]]).expand(B, 2), obs=torch.zeros(B, 2, 2),
-        actions=zeros, reward=torch.zeros(B), next_state=torch.tensor([[0.0, 1.0]]).expand(B, 2),
-        next_obs=torch.zeros(B, 2, 2), next_actions=zeros, has_next=torch.ones(B, dtype=torch.bool),
-        terminated=torch.zeros(B), legal=torch.ones(B, 2, 2, dtype=torch.bool),
+        state=torch.tensor([[1.0, 0.0]]).expand(B, 2),
+        obs=torch.zeros(B, 2, 2),
+        actions=zeros,
+        reward=torch.zeros(B),
+        next_state=torch.tensor([[0.0, 1.0]]).expand(B, 2),
+        next_obs=torch.zeros(B, 2, 2),
+        next_actions=zeros,
+        has_next=torch.ones(B, dtype=torch.bool),
+        terminated=torch.zeros(B),
+        legal=torch.ones(B, 2, 2, dtype=torch.bool),
         next_legal=torch.ones(B, 2, 2, dtype=torch.bool),
     )
 
@@ -90,8 +96,16 @@ def test_full_replacement_overestimates_ood_joint_action_par_does_not():
     gamma = 0.9
     results = {}
     for variant, k in (("k-n", None), ("fixed-k", 1)):
-        cfg = CoreConfig(variant=variant, k=k, ensemble_size=2, critic_hidden=(2,),
-                         actor_hidden=(8,), gamma=gamma, actor_lr=0.05, actor_entropy=0.0)
+        cfg = CoreConfig(
+            variant=variant,
+            k=k,
+            ensemble_size=2,
+            critic_hidden=(2,),
+            actor_hidden=(8,),
+            gamma=gamma,
+            actor_lr=0.05,
+            actor_entropy=0.0,
+        )
         up = PLCQLUpdater(cfg, spec, seed=0)
         _additive_critic(up)
         _train_actors(up, b)
@@ -113,13 +127,20 @@ def test_the_papers_bandit_reward_drives_pi_par_to_k_equals_n_on_the_matrix_game
     the ensemble agrees (u = 0, w = 1) whatever T, so PPO moves pi_par to k = n: the
     out-of-data joint action the previous test shows k = 1 avoids. A change to the
     paper's path that alters this shows here."""
-    from plcql_ray.core import losses as L
+    from plcql_ray.core import losses
 
     spec, b = _matrix_game()
     for temperature in (1.0, 100.0):
-        cfg = CoreConfig(variant="plcql", ensemble_size=2, critic_hidden=(2,),
-                         actor_hidden=(8,), actor_lr=0.05, actor_entropy=0.0,
-                         temperature=temperature, par_lr=3e-3)
+        cfg = CoreConfig(
+            variant="plcql",
+            ensemble_size=2,
+            critic_hidden=(2,),
+            actor_hidden=(8,),
+            actor_lr=0.05,
+            actor_entropy=0.0,
+            temperature=temperature,
+            par_lr=3e-3,
+        )
         up = PLCQLUpdater(cfg, spec, seed=0)
         _additive_critic(up)
         _train_actors(up, b)
@@ -128,9 +149,10 @@ def test_the_papers_bandit_reward_drives_pi_par_to_k_equals_n_on_the_matrix_game
             with torch.no_grad():
                 q = up.nets.critic(b.next_state, tgt.a_next)  # (E, B)
                 u = q.std(dim=0, unbiased=False)
-                r = L.bandit_reward(q[0], u, temperature, weighted=True, form="paper")
-            par_ppo_update(up.nets.par, up.par_opt, b.next_state, tgt.k, tgt.logp_old, r,
-                           b.has_next, cfg)
+                r = losses.bandit_reward(q[0], u, temperature, weighted=True, form="paper")
+            par_ppo_update(
+                up.nets.par, up.par_opt, b.next_state, tgt.k, tgt.logp_old, r, b.has_next, cfg
+            )
         with torch.no_grad():
             p = torch.softmax(up.nets.par.logits(b.next_state[:1]), -1)[0]
         assert p[1] > 0.95, (temperature, p)  # k = n = 2

@@ -44,10 +44,12 @@ def test_counterfactual_equals_materialised_joint_inputs():
         for x in range(X):
             joint = a.clone()
             joint[:, i] = cand[i, :, x]
-            torch.testing.assert_close(got[:, i, :, x], concatenated_forward(q, s, joint),
-                                       rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(got, concatenated_counterfactual(q, s, a, cand), rtol=1e-5,
-                               atol=1e-5)
+            torch.testing.assert_close(
+                got[:, i, :, x], concatenated_forward(q, s, joint), rtol=1e-5, atol=1e-5
+            )
+    torch.testing.assert_close(
+        got, concatenated_counterfactual(q, s, a, cand), rtol=1e-5, atol=1e-5
+    )
 
 
 def test_counterfactual_onehot_enumerates_every_action():
@@ -60,8 +62,9 @@ def test_counterfactual_onehot_enumerates_every_action():
     got = q.counterfactual_onehot(s, a)  # (E, n, B, K)
     eye = torch.eye(K)
     cand = eye[None, None].expand(n, B, K, K)
-    torch.testing.assert_close(got, concatenated_counterfactual(q, s, a, cand), rtol=1e-5,
-                               atol=1e-5)
+    torch.testing.assert_close(
+        got, concatenated_counterfactual(q, s, a, cand), rtol=1e-5, atol=1e-5
+    )
 
 
 def test_gradients_of_split_layer_match_reference():
@@ -90,8 +93,7 @@ def test_fused_formulation_equals_the_matmul_one(A, batch_norm):
         out.logsumexp(-1).sum().backward()
         outs.append(out.detach())
         grads.append([p.grad.clone() for p in q.parameters()])
-        rows = q.counterfactual_rows(s.expand(3, 6, 7), a.expand(3, 6, 3, A), cand,
-                                     fused=fused)
+        rows = q.counterfactual_rows(s.expand(3, 6, 7), a.expand(3, 6, 3, A), cand, fused=fused)
         outs.append(rows.detach())
     torch.testing.assert_close(outs[2], outs[0], rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(outs[3], outs[1], rtol=1e-5, atol=1e-5)
@@ -100,8 +102,16 @@ def test_fused_formulation_equals_the_matmul_one(A, batch_norm):
 
 
 def test_continuous_actors_respect_heterogeneous_bounds():
-    spec = AgentSpec(2, 9, 5, False, 3, ((0.0, 0.0, 0.0), (-2.0, -2.0, 0.0)),
-                     ((1.0, 1.0, 1.0), (2.0, 2.0, 0.0)), (3, 2))
+    spec = AgentSpec(
+        2,
+        9,
+        5,
+        False,
+        3,
+        ((0.0, 0.0, 0.0), (-2.0, -2.0, 0.0)),
+        ((1.0, 1.0, 1.0), (2.0, 2.0, 0.0)),
+        (3, 2),
+    )
     for shared in (False, True):
         actor = ContinuousActors(spec, (16,), shared)
         with torch.no_grad():
@@ -121,7 +131,8 @@ def test_shared_actor_uses_agent_id():
     act, _ = actor(obs)
     assert not torch.allclose(act[0, 0], act[0, 1])  # the id input tells agents apart
     assert sum(p.numel() for p in actor.parameters()) < sum(
-        p.numel() for p in ContinuousActors(spec, (16,), shared=False).parameters())
+        p.numel() for p in ContinuousActors(spec, (16,), shared=False).parameters()
+    )
 
 
 def test_discrete_actors_never_pick_illegal_or_padding_actions():

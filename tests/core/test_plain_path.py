@@ -24,8 +24,9 @@ AGREE = [c for c in CASES if "bf16" not in c[0]]
 
 def _run(spec, fields, implementation, updates=8):
     torch.manual_seed(0)
-    up = PLCQLUpdater(CoreConfig(**{**SMALL, **fields, "implementation": implementation}),
-                      spec, seed=0)
+    up = PLCQLUpdater(
+        CoreConfig(**{**SMALL, **fields, "implementation": implementation}), spec, seed=0
+    )
     g = torch.Generator().manual_seed(1)
     metrics = [up.update(random_batch(spec, 64, seed=g)).metrics() for _ in range(updates)]
     return up, metrics
@@ -42,8 +43,9 @@ def test_the_plain_and_fast_paths_agree(name, spec, fields):
             if k.startswith("perf/"):
                 continue
             x, y = a[k], b[k]
-            assert (math.isnan(x) and math.isnan(y)) or x == pytest.approx(y, rel=1e-4, abs=1e-5), \
+            assert (math.isnan(x) and math.isnan(y)) or x == pytest.approx(y, rel=1e-4, abs=1e-5), (
                 f"update {i}: {k} fast {x} plain {y}"
+            )
     for (n, p), q in zip(fast.nets.named_parameters(), plain.nets.parameters()):
         torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-5, msg=lambda m, n=n: f"{n}: {m}")
 

@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from plcql_ray.core import losses as L
+from plcql_ray.core import losses
 from plcql_ray.core.batch import Batch, random_batch
 from plcql_ray.core.config import CoreConfig
 from plcql_ray.core.spec import AgentSpec
@@ -24,8 +24,9 @@ def _deterministic_policy_batch(spec: AgentSpec, size: int, seed: int) -> Batch:
     own observation (continuous: inside the bounds; discrete: an argmax over legal ones)."""
     b = random_batch(spec, size, seed=seed)
     if spec.discrete:
-        w = torch.randn(b.obs.shape[-1], spec.n_actions_max,
-                        generator=torch.Generator().manual_seed(11))
+        w = torch.randn(
+            b.obs.shape[-1], spec.n_actions_max, generator=torch.Generator().manual_seed(11)
+        )
         scores = (3.0 * b.obs @ w).masked_fill(~b.legal, -float("inf"))
         act = scores.argmax(-1)
     else:
@@ -50,8 +51,11 @@ def test_bc_recovers_a_deterministic_behaviour_policy(spec):
             assert agree > 0.9, float(agree)
         else:
             act, _ = up.nets.actor(held_out.obs)  # in the bounds
-            err = ((act - held_out.actions).abs() * up.act_mask).sum() / up.act_mask.sum() \
+            err = (
+                ((act - held_out.actions).abs() * up.act_mask).sum()
+                / up.act_mask.sum()
                 / held_out.size
+            )
             assert err < 0.05 * 3.0, float(err)  # 5% of the action range (high - low = 3)
 
 
@@ -88,8 +92,7 @@ def test_ma_td3bc_at_weight_zero_is_plain_ma_td3(spec):
     b = random_batch(spec, 64, seed=3)
     runs = {
         "ma-td3bc": CoreConfig(variant="ma-td3bc", actor_bc=0.0, alpha=5.0, **SMALL),
-        "ma-td3": CoreConfig(variant="k-n", ensemble_size=2, alpha=0.0, actor_bc=0.0,
-                             **SMALL),
+        "ma-td3": CoreConfig(variant="k-n", ensemble_size=2, alpha=0.0, actor_bc=0.0, **SMALL),
     }
     ups = {k: PLCQLUpdater(c, spec, seed=7) for k, c in runs.items()}
     for _ in range(11):  # two actor rounds (policy_delay 5) and a bit
@@ -102,8 +105,8 @@ def test_ma_td3bc_at_weight_zero_is_plain_ma_td3(spec):
 
 def test_ma_td3bc_defaults_to_td3bc_weight_and_differs_from_weight_zero():
     cfg = CoreConfig(variant="ma-td3bc", **SMALL)
-    assert cfg.bc_weight == 0.4 and cfg.penalty_weight == 0.0  # TD3+BC's alpha 2.5
-    assert CoreConfig(variant="plcql").bc_weight == 0.0  # Algorithm 1's actor
+    assert cfg.effective_actor_bc == 0.4 and cfg.effective_alpha == 0.0  # TD3+BC's alpha 2.5
+    assert CoreConfig(variant="plcql").effective_actor_bc == 0.0  # Algorithm 1's actor
     b = random_batch(SPEC, 64, seed=3)
     a = PLCQLUpdater(cfg, SPEC, seed=7)
     z = PLCQLUpdater(CoreConfig(variant="ma-td3bc", actor_bc=0.0, **SMALL), SPEC, seed=7)
@@ -113,7 +116,7 @@ def test_ma_td3bc_defaults_to_td3bc_weight_and_differs_from_weight_zero():
     assert ra.metrics()["losses/critic_td"] == rz.metrics()["losses/critic_td"]
     with torch.no_grad():
         _, pre = a.nets.actor(b.obs)
-        data = L.unit_actions(b.actions, a.low, a.high, a.act_mask)
-        clone = L.bc_loss_continuous(torch.tanh(pre), data, a.act_mask)
+        data = losses.unit_actions(b.actions, a.low, a.high, a.act_mask)
+        clone = losses.bc_loss_continuous(torch.tanh(pre), data, a.act_mask)
     assert float(clone) > 0
     assert ra.metrics()["losses/actor"] != rz.metrics()["losses/actor"]

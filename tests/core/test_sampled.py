@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from plcql_ray.core import losses as L
+from plcql_ray.core import losses
 from plcql_ray.core.batch import encode_actions as _encode
 from plcql_ray.core.batch import random_batch
 from plcql_ray.core.config import ConfigError, CoreConfig
@@ -24,40 +24,60 @@ SMALL = dict(critic_hidden=(16, 16), actor_hidden=(16,), par_hidden=(16,), ensem
 def _stats(spec):
     """Non-trivial input statistics, so the action normalisation is exercised."""
     g = torch.Generator().manual_seed(3)
-    return {"state_mean": torch.randn(spec.state_dim, generator=g),
-            "state_std": torch.rand(spec.state_dim, generator=g) + 0.5,
-            "obs_mean": torch.randn(spec.n_agents, spec.obs_dim, generator=g),
-            "obs_std": torch.rand(spec.n_agents, spec.obs_dim, generator=g) + 0.5,
-            **({} if spec.discrete else {
+    return {
+        "state_mean": torch.randn(spec.state_dim, generator=g),
+        "state_std": torch.rand(spec.state_dim, generator=g) + 0.5,
+        "obs_mean": torch.randn(spec.n_agents, spec.obs_dim, generator=g),
+        "obs_std": torch.rand(spec.n_agents, spec.obs_dim, generator=g) + 0.5,
+        **(
+            {}
+            if spec.discrete
+            else {
                 "actions_mean": torch.rand(spec.n_agents, spec.act_dim, generator=g),
-                "actions_std": torch.rand(spec.n_agents, spec.act_dim, generator=g) + 0.2})}
+                "actions_std": torch.rand(spec.n_agents, spec.act_dim, generator=g) + 0.2,
+            }
+        ),
+    }
 
 
 def _updater(spec, **kw):
-    up = PLCQLUpdater(CoreConfig(**{**SMALL, "variant": "k-n", "cf_weights":
-                                    tuple(0.1 * (i + 1) for i in range(N)), **kw}), spec, seed=0)
+    up = PLCQLUpdater(
+        CoreConfig(
+            **{
+                **SMALL,
+                "variant": "k-n",
+                "cf_weights": tuple(0.1 * (i + 1) for i in range(N)),
+                **kw,
+            }
+        ),
+        spec,
+        seed=0,
+    )
     up.nets.set_input_stats(_stats(spec))
     return up
 
 
 @pytest.mark.parametrize("n,m,B", [(5, 1, 32), (5, 2, 32), (3, 1, 1024), (4, 3, 6), (5, 5, 7)])
 def test_agent_rows_draw_m_distinct_agents_per_transition_in_equal_shares(n, m, B):
-    rows = L.agent_rows(n, m, B, torch.Generator().manual_seed(0))
+    rows = losses.agent_rows(n, m, B, torch.Generator().manual_seed(0))
     valid = rows.weight > 0
     assert rows.idx.shape == (n, m * -(-B // n))
     drawn = torch.zeros(n, B, dtype=torch.long)  # how often (agent, transition) appears
     for i in range(n):
-        drawn[i].index_add_(0, rows.idx[i][valid[i]], torch.ones(int(valid[i].sum()),
-                                                                  dtype=torch.long))
+        drawn[i].index_add_(
+            0, rows.idx[i][valid[i]], torch.ones(int(valid[i].sum()), dtype=torch.long)
+        )
     assert drawn.max() <= 1  # no agent twice in a transition
     assert (drawn.sum(0) == m).all()  # exactly m agents per transition
     share = valid.sum(1)  # each agent's rows: m B / n, give or take m
     assert int(share.max() - share.min()) <= m and int(share.sum()) == m * B
     assert torch.all(rows.weight[valid] == n / m) and torch.all(rows.weight[~valid] == 0)
-    padded = L.agent_rows(n, m, B, torch.Generator().manual_seed(0), slots=rows.idx.shape[1] + 3)
+    padded = losses.agent_rows(
+        n, m, B, torch.Generator().manual_seed(0), slots=rows.idx.shape[1] + 3
+    )
     assert torch.equal(padded.idx[:, :-3], rows.idx) and float(padded.weight[:, -3:].sum()) == 0
     with pytest.raises(ValueError, match="slots"):
-        L.agent_rows(n, m, B, slots=rows.idx.shape[1] - 1)
+        losses.agent_rows(n, m, B, slots=rows.idx.shape[1] - 1)
 
 
 @pytest.mark.parametrize("n,m,B", [(5, 1, 32), (5, 2, 12), (3, 2, 4)])
@@ -66,7 +86,7 @@ def test_agent_rows_draw_each_agent_with_probability_m_over_n(n, m, B):
     draws, g = 4000, torch.Generator().manual_seed(1)
     freq = torch.zeros(n, B)
     for _ in range(draws):
-        rows = L.agent_rows(n, m, B, g)
+        rows = losses.agent_rows(n, m, B, g)
         v = rows.weight > 0
         for i in range(n):
             freq[i, rows.idx[i][v[i]]] += 1
@@ -84,7 +104,7 @@ def test_rows_equal_the_full_counterfactual_at_the_chosen_agents(spec):
     up = _updater(spec)
     b = random_batch(spec, 6)
     a = _encode(b.actions, spec)
-    rows = L.agent_rows(N, 2, 6, torch.Generator().manual_seed(1))
+    rows = losses.agent_rows(N, 2, 6, torch.Generator().manual_seed(1))
     critic = up.nets.critic
     with torch.no_grad():
         if spec.discrete:
@@ -115,7 +135,7 @@ def test_candidates_drawn_for_the_chosen_rows_only(sampling):
         full, lf = up.path.penalty.candidates(b, _gen(4))
         rows, lr = up.path.penalty.candidates(b, _gen(4), every)
         assert torch.equal(full, rows) and torch.equal(torch.as_tensor(lf), torch.as_tensor(lr))
-        idx = L.agent_rows(N, 1, 12, _gen(5)).idx  # (N, R), R = 3
+        idx = losses.agent_rows(N, 1, 12, _gen(5)).idx  # (N, R), R = 3
         cand, logd = up.path.penalty.candidates(b, _gen(6), idx)
         M = up.cfg.cql_samples
         assert cand.shape == (N, idx.shape[1], M * (3 if sampling != "uniform" else 1), 2)
@@ -124,7 +144,7 @@ def test_candidates_drawn_for_the_chosen_rows_only(sampling):
         if sampling != "uniform":
             pi = up.nets.actor(b.obs)[0].transpose(0, 1)  # (N, B, A)
             own = pi[torch.arange(N)[:, None], idx]  # (N, R, A)
-            dev = (cand[:, :, M:2 * M] - own[:, :, None]).abs()
+            dev = (cand[:, :, M : 2 * M] - own[:, :, None]).abs()
             assert float(dev.mean()) < 3 * up.cfg.cql_policy_noise  # near their own pi
 
 
@@ -135,16 +155,21 @@ def test_sampled_penalty_with_every_row_at_weight_lambda_is_the_exact_term(spec)
     up = _updater(spec)
     b = random_batch(spec, 16)
     a = _encode(b.actions, spec)
-    every = L.AgentRows(torch.arange(16).repeat(N, 1), torch.ones(N, 16))
+    every = losses.AgentRows(torch.arange(16).repeat(N, 1), torch.ones(N, 16))
     with torch.no_grad():
         c0, l0 = (None, 0.0) if spec.discrete else up.path.penalty.candidates(b, _gen(9))
         lg = b.legal.transpose(0, 1) if spec.discrete else None
         exact = float(up.path.penalty.term(b.state, a, c0, l0, lg))
-        rows = float(up.path.penalty.term(
-            b.state[every.idx], a[every.idx], None if c0 is None else _rows_of(c0, every),
-            l0 if isinstance(l0, float) else _rows_of(l0, every),
-            None if lg is None else _rows_of(lg, every),
-            up.cf_weights[:, None] * every.weight))
+        rows = float(
+            up.path.penalty.term(
+                b.state[every.idx],
+                a[every.idx],
+                None if c0 is None else _rows_of(c0, every),
+                l0 if isinstance(l0, float) else _rows_of(l0, every),
+                None if lg is None else _rows_of(lg, every),
+                up.cf_weights[:, None] * every.weight,
+            )
+        )
     assert rows == pytest.approx(exact, rel=1e-5)
 
 
@@ -182,8 +207,9 @@ def test_sampled_penalty_gradient_sums_its_chunks_exactly():
         up = _updater(SPEC, penalty_agents=2, penalty_chunk=chunk or 10_000)
         up.nets.critic.zero_grad(set_to_none=True)
         up.path.penalty.backward(b, a, "float32", False, _gen(3))
-        grads.append(torch.cat([p.grad.flatten() for p in up.nets.critic.parameters()
-                                if p.grad is not None]))
+        grads.append(
+            torch.cat([p.grad.flatten() for p in up.nets.critic.parameters() if p.grad is not None])
+        )
     torch.testing.assert_close(grads[0], grads[1], rtol=1e-5, atol=1e-6)
 
 
@@ -203,13 +229,14 @@ def test_sampled_actor_loss_is_unbiased_and_routes_gradients_to_chosen_agents():
     b = random_batch(SPEC, 3)
     a = _encode(b.actions, SPEC)
     up = _updater(SPEC, actor_agents=1, actor_reg=0.0)
-    rows = L.agent_rows(N, 1, 3, _gen(7))
+    rows = losses.agent_rows(N, 1, 3, _gen(7))
     chosen = {i for i in range(N) if float(rows.weight[i].sum()) > 0}
     up.gen.manual_seed(7)  # the update's sampler makes the same draw
     up.nets.zero_grad(set_to_none=True)
     up.actor_objective.loss(b, a)[0].backward()
-    assert all(p.grad is None or float(p.grad.abs().sum()) == 0
-               for p in up.nets.critic.parameters())
+    assert all(
+        p.grad is None or float(p.grad.abs().sum()) == 0 for p in up.nets.critic.parameters()
+    )
     w_first = up.nets.actor.net.layers[0].weight.grad  # one block per agent
     moved = {i for i in range(N) if float(w_first[i].abs().sum()) > 0}
     assert moved == chosen and len(chosen) == 3
@@ -230,9 +257,12 @@ def test_exact_default_and_validation():
 @pytest.mark.parametrize("spec", [SPEC, DSPEC], ids=["continuous", "discrete"])
 def test_sampled_updates_run_finite_for_every_variant(spec):
     for variant in ("plcql", "spacql", "cfcql"):
-        cfg = CoreConfig(**{**SMALL, "variant": variant,
-                            "ensemble_size": None if variant == "cfcql" else 3},
-                         penalty_agents=1, actor_agents=2, policy_delay=1)
+        cfg = CoreConfig(
+            **{**SMALL, "variant": variant, "ensemble_size": None if variant == "cfcql" else 3},
+            penalty_agents=1,
+            actor_agents=2,
+            policy_delay=1,
+        )
         up = PLCQLUpdater(cfg, spec, seed=0)
         for _ in range(2):
             r = up.update(random_batch(spec, 32))

@@ -32,10 +32,18 @@ class Timer:
         return self.times[(precision, compiled)]
 
 
-FAST_BF16 = {("float32", False): 100.0, ("bfloat16", False): 50.0,
-             ("float32", True): 70.0, ("bfloat16", True): 30.0}
-EMULATED_BF16 = {("float32", False): 100.0, ("bfloat16", False): 800.0,
-                 ("float32", True): 70.0, ("bfloat16", True): 700.0}
+FAST_BF16 = {
+    ("float32", False): 100.0,
+    ("bfloat16", False): 50.0,
+    ("float32", True): 70.0,
+    ("bfloat16", True): 30.0,
+}
+EMULATED_BF16 = {
+    ("float32", False): 100.0,
+    ("bfloat16", False): 800.0,
+    ("float32", True): 70.0,
+    ("bfloat16", True): 700.0,
+}
 
 
 def test_auto_uses_bf16_only_with_native_support_and_a_faster_measurement():
@@ -63,8 +71,12 @@ def test_auto_on_cuda_follows_compute_capability():
 
 
 def test_near_tie_keeps_float32_and_eager():
-    tie = {("float32", False): 100.0, ("bfloat16", False): 95.0, ("float32", True): 96.0,
-           ("bfloat16", True): 90.0}
+    tie = {
+        ("float32", False): 100.0,
+        ("bfloat16", False): 95.0,
+        ("float32", True): 96.0,
+        ("bfloat16", True): 90.0,
+    }
     c = S.choose("auto", "auto", NATIVE, Timer(tie))
     assert (c.penalty_precision, c.compile) == ("float32", False)
 
@@ -84,14 +96,17 @@ def test_explicit_settings_are_obeyed_and_bf16_without_hardware_warns():
     assert not S.choose("bfloat16", False, NATIVE, None).warnings
 
 
-@pytest.mark.parametrize("flags,cap,isa,native", [
-    ({"avx2", "fma"}, "AVX2", "", False),
-    ({"avx2", "avx512f", "avx512_bf16"}, "AVX512", "", True),
-    ({"avx2", "avx512f", "amx_bf16", "amx_tile"}, "AVX512", "", True),
-    ({"avx2", "avx512f", "amx_bf16"}, "AVX2", "", False),  # ATEN_CPU_CAPABILITY=avx2
-    ({"avx2", "avx512f", "amx_bf16"}, "AVX512", "AVX2", False),  # ONEDNN_MAX_CPU_ISA=AVX2
-    ({"avx2", "avx512f"}, "AVX512", "", False),  # AVX-512 without bf16
-])
+@pytest.mark.parametrize(
+    "flags,cap,isa,native",
+    [
+        ({"avx2", "fma"}, "AVX2", "", False),
+        ({"avx2", "avx512f", "avx512_bf16"}, "AVX512", "", True),
+        ({"avx2", "avx512f", "amx_bf16", "amx_tile"}, "AVX512", "", True),
+        ({"avx2", "avx512f", "amx_bf16"}, "AVX2", "", False),  # ATEN_CPU_CAPABILITY=avx2
+        ({"avx2", "avx512f", "amx_bf16"}, "AVX512", "AVX2", False),  # ONEDNN_MAX_CPU_ISA=AVX2
+        ({"avx2", "avx512f"}, "AVX512", "", False),  # AVX-512 without bf16
+    ],
+)
 def test_cpu_probe(monkeypatch, flags, cap, isa, native):
     monkeypatch.setattr(S, "_cpu_flags", lambda: set(flags))
     monkeypatch.setattr(S.platform, "machine", lambda: "x86_64")
@@ -113,8 +128,14 @@ SPEC = AgentSpec.continuous(3, 12, 4, 2)
 
 
 def _small(**kw):
-    return CoreConfig(critic_hidden=(16, 16), actor_hidden=(16,), par_hidden=(16,),
-                      ensemble_size=3, cql_samples=4, **kw)
+    return CoreConfig(
+        critic_hidden=(16, 16),
+        actor_hidden=(16,),
+        par_hidden=(16,),
+        ensemble_size=3,
+        cql_samples=4,
+        **kw,
+    )
 
 
 def test_prepare_measures_without_touching_training_state():
@@ -148,7 +169,6 @@ def test_resume_keeps_the_stored_choice():
     explicit = PLCQLUpdater(_small(penalty_precision="float32", compile=False), SPEC, seed=0)
     explicit.load_state_dict(state)
     assert explicit.prepare(64).penalty_precision == "float32"
-
 
 
 GLIBC = __import__("platform").libc_ver()[0] == "glibc"
@@ -185,8 +205,9 @@ def test_updates_reuse_freed_memory_without_page_faults():
     faults = {}
     for flag in ("1", "0"):
         env = {**os.environ, "PLCQL_RETAIN_FREED_MEMORY": flag}
-        out = subprocess.run([sys.executable, "-c", _FAULTS], env=env, check=True,
-                             capture_output=True, text=True).stdout
+        out = subprocess.run(
+            [sys.executable, "-c", _FAULTS], env=env, check=True, capture_output=True, text=True
+        ).stdout
         faults[flag] = float(out.split()[-1])
     assert faults["0"] > 1_000, faults  # the defaults' behaviour the setting removes
     assert faults["1"] < faults["0"] / 4, faults

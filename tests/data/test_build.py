@@ -16,14 +16,17 @@ from plcql_ray.data.collect import QUALITIES
 @pytest.fixture
 def tiny_scale(monkeypatch, tmp_path):
     monkeypatch.setenv("PLCQL_RAY_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setitem(cache.SCALES, "tiny", {"random": 300, "medium-replay": 400,
-                                               "medium": 300, "expert": 300})
+    monkeypatch.setitem(
+        cache.SCALES, "tiny", {"random": 300, "medium-replay": 400, "medium": 300, "expert": 300}
+    )
     return tmp_path / "cache"
 
 
 def _checksums(paths):
-    return {q: [s["sha256"] for s in json.loads((p / "card.json").read_text())["shards"]]
-            for q, p in paths.items()}
+    return {
+        q: [s["sha256"] for s in json.loads((p / "card.json").read_text())["shards"]]
+        for q, p in paths.items()
+    }
 
 
 def test_build_all_qualities_resume_and_identical_checksums(tiny_scale):
@@ -45,17 +48,22 @@ def test_build_all_qualities_resume_and_identical_checksums(tiny_scale):
     assert (paths["expert"] / "card.json").stat().st_mtime_ns == mtime
     assert sum("complete, kept" in x for x in logs) == 3
     assert _checksums(again) == first  # same seed -> byte-identical shards
-    other = cache.build("mpe/spread", "tiny", seed=1, qualities=["expert"], progress=False,
-                        log=lambda *a: None)
+    other = cache.build(
+        "mpe/spread", "tiny", seed=1, qualities=["expert"], progress=False, log=lambda *a: None
+    )
     assert _checksums(other)["expert"] != first["expert"]
 
 
 def test_list_shows_normalised_scores(tiny_scale):
-    cache.build("mpe/spread", "tiny", qualities=["random", "expert"], progress=False,
-                log=lambda *a: None)
-    out = subprocess.run([sys.executable, "-m", "plcql_ray.data", "list"], capture_output=True,
-                         text=True, env={**__import__("os").environ,
-                                         "PLCQL_RAY_CACHE": str(tiny_scale)})
+    cache.build(
+        "mpe/spread", "tiny", qualities=["random", "expert"], progress=False, log=lambda *a: None
+    )
+    out = subprocess.run(
+        [sys.executable, "-m", "plcql_ray.data", "list"],
+        capture_output=True,
+        text=True,
+        env={**__import__("os").environ, "PLCQL_RAY_CACHE": str(tiny_scale)},
+    )
     assert out.returncode == 0, out.stderr
     rows = [ln.split() for ln in out.stdout.splitlines() if ln.startswith("mpe/spread")]
     scores = {r[1]: float(r[6]) for r in rows}
@@ -74,8 +82,12 @@ def test_build_unknown_task_or_scale(tiny_scale):
 def test_build_small_spread_meets_the_quality_order(tmp_path):
     """`data build --task mpe/spread --scale small` (the acceptance run, a few minutes)."""
     env = {**__import__("os").environ, "PLCQL_RAY_CACHE": str(tmp_path)}
-    out = subprocess.run([sys.executable, "-m", "plcql_ray.data", "build", "--task",
-                          "mpe/spread", "--quiet"], capture_output=True, text=True, env=env)
+    out = subprocess.run(
+        [sys.executable, "-m", "plcql_ray.data", "build", "--task", "mpe/spread", "--quiet"],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     assert out.returncode == 0, out.stderr
     score = {}
     for ln in out.stdout.splitlines():

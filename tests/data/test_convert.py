@@ -15,8 +15,16 @@ from plcql_ray.data.reader import load_arrays
 from tests.layouts import smac_file
 
 
-def _omar_dir(tmp_path, obs_dims=(4, 4, 6), act_dim=2, lengths=(25, 25, 25), states=0,
-              seed=0, name="omar", act_range=(-1, 1)):
+def _omar_dir(
+    tmp_path,
+    obs_dims=(4, 4, 6),
+    act_dim=2,
+    lengths=(25, 25, 25),
+    states=0,
+    seed=0,
+    name="omar",
+    act_range=(-1, 1),
+):
     """Per-agent OMAR arrays of consecutive episodes (next_obs[t] == obs[t+1] inside one)."""
     rng = np.random.default_rng(seed)
     d = tmp_path / name
@@ -140,8 +148,9 @@ def test_omar_checked_against_registered_task(tmp_path):
     src2, _ = _omar_dir(tmp_path, obs_dims=(18, 18, 18), act_dim=5, name="spread")
     with pytest.raises(DatasetError, match=r"acs_0\.npy: actions in .* outside task 'mpe/spread'"):
         convert_omar(src2, tmp_path / "ok", task="mpe/spread")
-    src2, _ = _omar_dir(tmp_path, obs_dims=(18, 18, 18), act_dim=5, name="spread01",
-                        act_range=(0, 1))
+    src2, _ = _omar_dir(
+        tmp_path, obs_dims=(18, 18, 18), act_dim=5, name="spread01", act_range=(0, 1)
+    )
     card = convert_omar(src2, tmp_path / "ok", task="mpe/spread")
     assert card.task == "mpe/spread" and card.reference_returns["random"] == pytest.approx(-74.868)
     assert card.generator["converted_from"] == "omar"
@@ -190,13 +199,27 @@ def test_cfcql_smac_bad_files(tmp_path):
 
 def test_convert_cli(tmp_path, capsys):
     smac_file(tmp_path / "m.h5")
-    out = subprocess.run([sys.executable, "-m", "plcql_ray.data", "convert", "--from",
-                          "cfcql-smac", str(tmp_path / "m.h5"), "--out", str(tmp_path / "o")],
-                         capture_output=True, text=True)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "plcql_ray.data",
+            "convert",
+            "--from",
+            "cfcql-smac",
+            str(tmp_path / "m.h5"),
+            "--out",
+            str(tmp_path / "o"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert out.returncode == 0, out.stderr
     assert "12 transitions, 3 episodes" in out.stdout
     from plcql_ray.data.__main__ import main  # the error path in-process (no start-up)
 
-    assert main(["convert", "--from", "omar", str(tmp_path / "nope"),
-                 "--out", str(tmp_path / "o2")]) == 2
+    assert (
+        main(["convert", "--from", "omar", str(tmp_path / "nope"), "--out", str(tmp_path / "o2")])
+        == 2
+    )
     assert "nope: not a directory" in capsys.readouterr().err

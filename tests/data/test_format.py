@@ -24,8 +24,13 @@ def _expected_rows(card, eps):
         T = len(ep["reward"])
         nxt = np.zeros_like(ep["actions"])
         nxt[:-1] = ep["actions"][1:]
-        full = dict(ep, episode_id=np.full(T, e), t=np.arange(T), next_actions=nxt,
-                    has_next_actions=np.arange(T) < T - 1)
+        full = dict(
+            ep,
+            episode_id=np.full(T, e),
+            t=np.arange(T),
+            next_actions=nxt,
+            has_next_actions=np.arange(T) < T - 1,
+        )
         for c in columns_for(card):
             out[c.name].append(np.asarray(full[c.name]))
     return {k: np.concatenate(v) for k, v in out.items()}
@@ -68,8 +73,7 @@ def test_card_in_schema_metadata_and_tensor_types(synthetic_dataset):
 
 def test_iter_batches_covers_every_row_once(synthetic_dataset):
     path, card, _ = synthetic_dataset
-    seen = np.concatenate([b["episode_id"] * 100 + b["t"]
-                           for b in iter_batches(path, 7, seed=3)])
+    seen = np.concatenate([b["episode_id"] * 100 + b["t"] for b in iter_batches(path, 7, seed=3)])
     assert len(seen) == card.transitions and len(np.unique(seen)) == card.transitions
     b = next(iter_batches(path, 4, as_torch=True))
     assert tuple(b["obs"].shape) == (4, 2, 6)
@@ -95,13 +99,14 @@ import os, numpy as np
 from tests.conftest import synthetic_card, synthetic_episode
 from plcql_ray.data.writer import DatasetWriter
 card = synthetic_card(); rng = np.random.default_rng(0)
-w = DatasetWriter({str(tmp_path / 'd')!r}, card, shard_rows=5)
+w = DatasetWriter({str(tmp_path / "d")!r}, card, shard_rows=5)
 for _ in range(4):
     w.add_episode(**synthetic_episode(card, 5, rng))
 os._exit(9)
 """
-    r = subprocess.run([sys.executable, "-c", code], cwd=str(__import__("pathlib").Path(
-        __file__).parents[2]))
+    r = subprocess.run(
+        [sys.executable, "-c", code], cwd=str(__import__("pathlib").Path(__file__).parents[2])
+    )
     assert r.returncode == 9
     assert not (tmp_path / "d").exists()
     with pytest.raises(DatasetError, match="no such dataset"):
@@ -129,8 +134,9 @@ def test_same_seed_same_checksums(tmp_path):
 @pytest.mark.parametrize("discrete", [False, True])
 def test_ray_data_reader_matches_numpy_reader(tmp_path, ray_2cpu, discrete):
     # several shards; one pass over the dataset (each pass is a Ray Data job)
-    card, _ = write_synthetic(tmp_path / "d", card=synthetic_card(discrete=discrete),
-                              episodes=8, shard_rows=10)
+    card, _ = write_synthetic(
+        tmp_path / "d", card=synthetic_card(discrete=discrete), episodes=8, shard_rows=10
+    )
     assert len(card.shards) >= 2
     ds = read_dataset(tmp_path / "d")
     want = load_arrays(tmp_path / "d")
@@ -155,8 +161,9 @@ def test_content_digest_ignores_the_encoding_and_sees_values(tmp_path):
     eps = [synthetic_episode(card, 5, rng, truncated=False) for _ in range(4)]
     cards = []
     for name, comp in (("z", "zstd"), ("s", "snappy")):
-        with DatasetWriter(tmp_path / name, synthetic_card(episode_length=5),
-                           shard_rows=8, compression=comp) as w:
+        with DatasetWriter(
+            tmp_path / name, synthetic_card(episode_length=5), shard_rows=8, compression=comp
+        ) as w:
             for ep in eps:
                 w.add_episode(**ep)
         cards.append(w.card)
@@ -173,8 +180,9 @@ def test_content_digest_ignores_the_encoding_and_sees_values(tmp_path):
     assert content_sha256(arrays, cols) != z.shards[0]["content_sha256"]
 
 
-@pytest.mark.parametrize("shards,user,want", [(1, None, "1"), (25, None, "3"),
-                                              (1000, None, "32"), (25, "7", "7")])
+@pytest.mark.parametrize(
+    "shards,user,want", [(1, None, "1"), (25, None, "3"), (1000, None, "32"), (25, "7", "7")]
+)
 def test_read_sizes_the_footer_reader_pool_to_the_shards(monkeypatch, shards, user, want):
     """Ray's Parquet reader starts RAY_DATA_PARQUET_FOOTER_NUM_ACTORS processes per read
     (32 by default): read_dataset asks for one per 10 shards, for its own read only, and
@@ -191,8 +199,7 @@ def test_read_sizes_the_footer_reader_pool_to_the_shards(monkeypatch, shards, us
         monkeypatch.delenv(key, raising=False)
     else:
         monkeypatch.setenv(key, user)
-    card = types.SimpleNamespace(shards=[{"file": f"part-{i:05d}.parquet"}
-                                         for i in range(shards)])
+    card = types.SimpleNamespace(shards=[{"file": f"part-{i:05d}.parquet"} for i in range(shards)])
     monkeypatch.setattr(reader, "load_card", lambda path: card)
     seen = {}
 

@@ -62,8 +62,9 @@ def test_continuous_vault_with_state_rows_boundaries_and_next(tmp_path):
 
 
 def test_discrete_vault_without_state_legals_and_an_agents_own_terminal(tmp_path):
-    exp = og_marl_vault(tmp_path, "disc.vlt", "Medium", ENDS, n=3, O=4, K=5, state=False,
-                        agent_terminal=(1, 0))
+    exp = og_marl_vault(
+        tmp_path, "disc.vlt", "Medium", ENDS, n=3, O=4, K=5, state=False, agent_terminal=(1, 0)
+    )
     [(card, _)] = convert_og_marl(tmp_path / "disc.vlt", tmp_path / "data", uid="Medium")
     validate_dataset(tmp_path / "data")
     a = load_arrays(tmp_path / "data")
@@ -73,8 +74,9 @@ def test_discrete_vault_without_state_legals_and_an_agents_own_terminal(tmp_path
     assert card.num_actions == [5, 5, 5] and card.discrete
     np.testing.assert_array_equal(a["actions"], exp["actions"][kept])
     np.testing.assert_array_equal(a["legal_actions"], exp["infos"]["legals"][kept])
-    np.testing.assert_array_equal(a["next_legal_actions"][[0, 1, 2, 7]],
-                                  exp["infos"]["legals"][[1, 2, 3, 8]])
+    np.testing.assert_array_equal(
+        a["next_legal_actions"][[0, 1, 2, 7]], exp["infos"]["legals"][[1, 2, 3, 8]]
+    )
     # no infos.state: the agents' observations concatenated
     np.testing.assert_array_equal(a["state"], exp["observations"][kept].reshape(10, 12))
     assert card.state == "concatenation of the agents' observations"
@@ -83,8 +85,16 @@ def test_discrete_vault_without_state_legals_and_an_agents_own_terminal(tmp_path
 
 def test_a_vault_of_a_task_here_is_linked_to_it_and_a_mismatch_trains_without_it(tmp_path):
     spec = get_task("mamujoco/halfcheetah-2x3").spec
-    og_marl_vault(tmp_path, "2halfcheetah.vlt", "Good", ENDS, n=2, O=spec.obs_sizes[0],
-                  A=spec.action_sizes[0], S=spec.state_size)
+    og_marl_vault(
+        tmp_path,
+        "2halfcheetah.vlt",
+        "Good",
+        ENDS,
+        n=2,
+        O=spec.obs_sizes[0],
+        A=spec.action_sizes[0],
+        S=spec.state_size,
+    )
     [(card, why)] = convert_og_marl(tmp_path / "2halfcheetah.vlt", tmp_path / "hc")
     assert why is None and card.task == "mamujoco/halfcheetah-2x3" and is_registered(card.task)
     assert card.reference_returns["expert"] is not None
@@ -122,8 +132,9 @@ def test_round_trip_ours_vault_ours_is_identical(tmp_path, task):
     np.testing.assert_array_equal(np.asarray(exp["truncations"])[0, :, 1], a["truncated"])
     np.testing.assert_array_equal(np.asarray(exp["infos"]["state"])[0], a["state"])
     if ours.discrete:
-        np.testing.assert_array_equal(np.asarray(exp["infos"]["legals"])[0],
-                                      a["legal_actions"].astype(bool))
+        np.testing.assert_array_equal(
+            np.asarray(exp["infos"]["legals"])[0], a["legal_actions"].astype(bool)
+        )
     [(back, why)] = convert_og_marl(tmp_path / "spread.vlt", tmp_path / "back")
     b = load_arrays(tmp_path / "back")
     assert sorted(a) == sorted(b)
@@ -131,8 +142,9 @@ def test_round_trip_ours_vault_ours_is_identical(tmp_path, task):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     c1, c2 = load_card(tmp_path / "ours").to_dict(), load_card(tmp_path / "back").to_dict()
     assert [k for k in c1 if c1[k] != c2[k]] == ["generator", "shards"]
-    assert [s["content_sha256"] for s in c1["shards"]] == [s["content_sha256"]
-                                                            for s in c2["shards"]]
+    assert [s["content_sha256"] for s in c1["shards"]] == [
+        s["content_sha256"] for s in c2["shards"]
+    ]
     assert c2["generator"]["og_marl"]["dropped_steps"] == 0
 
 
@@ -156,16 +168,53 @@ def test_bad_vaults_name_what_is_wrong_and_write_nothing(tmp_path, capsys):
         convert_og_marl(tmp_path / "v.vlt", tmp_path / "out", uid="all")
     assert not (tmp_path / "out").exists()  # 'all' checks every uid before writing one
     # the CLI: one line, exit 2; --uid all writes OUT/<uid>
-    assert main(["convert", "--from", "og-marl", str(tmp_path / "v.vlt"), "--uid", "Replay",
-                 "--out", str(tmp_path / "out")]) == 2
+    assert (
+        main(
+            [
+                "convert",
+                "--from",
+                "og-marl",
+                str(tmp_path / "v.vlt"),
+                "--uid",
+                "Replay",
+                "--out",
+                str(tmp_path / "out"),
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "no uid 'Replay'" in err
-    assert main(["convert", "--from", "og-marl", str(tmp_path / "v.vlt" / "Good"),
-                 "--out", str(tmp_path / "out")]) == 0
+    assert (
+        main(
+            [
+                "convert",
+                "--from",
+                "og-marl",
+                str(tmp_path / "v.vlt" / "Good"),
+                "--out",
+                str(tmp_path / "out"),
+            ]
+        )
+        == 0
+    )
     assert "it trains without evaluation" in capsys.readouterr().out
     validate_dataset(tmp_path / "out")
-    assert main(["export", "--to", "og-marl", str(tmp_path / "out"),
-                 "--out", str(tmp_path / "v.vlt"), "--uid", "Good"]) == 2
+    assert (
+        main(
+            [
+                "export",
+                "--to",
+                "og-marl",
+                str(tmp_path / "out"),
+                "--out",
+                str(tmp_path / "v.vlt"),
+                "--uid",
+                "Good",
+            ]
+        )
+        == 2
+    )
     assert "Good: exists (pass --overwrite" in capsys.readouterr().err
 
 
@@ -176,7 +225,8 @@ def test_without_the_extra_one_line_names_the_install_command(tmp_path, monkeypa
     (tmp_path / "v.vlt" / "Good").mkdir(parents=True)
     (tmp_path / "v.vlt" / "Good" / "metadata.json").write_text(
         '{"structure_shape": {"observations": 0, "actions": 0, "rewards": 0, '
-        '"terminals": 0, "truncations": 0}}')
+        '"terminals": 0, "truncations": 0}}'
+    )
     with pytest.raises(DatasetError, match=r"need flashbax: pip install -e '\.\[og-marl\]'"):
         convert_og_marl(tmp_path / "v.vlt", tmp_path / "out")
     with pytest.raises(DatasetError, match=r"\[og-marl\]"):

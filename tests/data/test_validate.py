@@ -39,8 +39,9 @@ def _edit_card(path, fn):
 
 def _set_column(table, name, values, col: Column):
     i = table.schema.get_field_index(name)
-    return table.set_column(i, pa.field(name, col.arrow_type(), nullable=False),
-                            to_arrow_array(col, values))
+    return table.set_column(
+        i, pa.field(name, col.arrow_type(), nullable=False), to_arrow_array(col, values)
+    )
 
 
 def _col(table, name):
@@ -72,22 +73,34 @@ def test_extra_column(synthetic_dataset):
 
 def test_wrong_dtype(synthetic_dataset):
     path, _, _ = synthetic_dataset
-    _rewrite_shard(path, lambda t: _set_column(
-        t, "reward", _col(t, "reward").astype(np.float64), Column("reward", np.dtype("f8"), ())))
+    _rewrite_shard(
+        path,
+        lambda t: _set_column(
+            t, "reward", _col(t, "reward").astype(np.float64), Column("reward", np.dtype("f8"), ())
+        ),
+    )
     _expect(path, r"column 'reward': expected float, found double")
 
 
 def test_wrong_tensor_dtype(synthetic_dataset):
     path, _, _ = synthetic_dataset
-    _rewrite_shard(path, lambda t: _set_column(
-        t, "obs", _col(t, "obs").astype(np.float64), Column("obs", np.dtype("f8"), (2, 6))))
+    _rewrite_shard(
+        path,
+        lambda t: _set_column(
+            t, "obs", _col(t, "obs").astype(np.float64), Column("obs", np.dtype("f8"), (2, 6))
+        ),
+    )
     _expect(path, r"column 'obs': expected dtype float, found double")
 
 
 def test_wrong_shape(synthetic_dataset):
     path, _, _ = synthetic_dataset
-    _rewrite_shard(path, lambda t: _set_column(
-        t, "obs", _col(t, "obs")[:, :, :5], Column("obs", np.dtype("f4"), (2, 5))))
+    _rewrite_shard(
+        path,
+        lambda t: _set_column(
+            t, "obs", _col(t, "obs")[:, :, :5], Column("obs", np.dtype("f4"), (2, 5))
+        ),
+    )
     _expect(path, r"column 'obs': expected shape \[2, 6\], found \[2, 5\]")
 
 
@@ -172,8 +185,7 @@ def test_truncated_file(synthetic_dataset):
     f = path / card.shards[1]["file"]
     data = f.read_bytes()
     f.write_bytes(data[: len(data) // 2])
-    _edit_card(path, lambda c: c["shards"][1].update(sha256=sha256_file(f),
-                                                     bytes=f.stat().st_size))
+    _edit_card(path, lambda c: c["shards"][1].update(sha256=sha256_file(f), bytes=f.stat().st_size))
     _expect(path, r"part-00001\.parquet: unreadable Parquet file \(truncated\?\)")
 
 
@@ -201,8 +213,10 @@ def test_writer_refuses_empty_dataset(tmp_path):
     from plcql_ray.data.writer import DatasetWriter
     from tests.conftest import synthetic_card
 
-    with pytest.raises(DatasetError, match="no episodes were written"), \
-            DatasetWriter(tmp_path / "e", synthetic_card()):
+    with (
+        pytest.raises(DatasetError, match="no episodes were written"),
+        DatasetWriter(tmp_path / "e", synthetic_card()),
+    ):
         pass
     assert not (tmp_path / "e").exists()
 
@@ -257,8 +271,11 @@ def test_card_field_wrong_type(synthetic_dataset):
 
 def test_cli_validate_exit_codes(synthetic_dataset, capsys):
     path, _, _ = synthetic_dataset
-    ok = subprocess.run([sys.executable, "-m", "plcql_ray.data", "validate", str(path)],
-                        capture_output=True, text=True)
+    ok = subprocess.run(
+        [sys.executable, "-m", "plcql_ray.data", "validate", str(path)],
+        capture_output=True,
+        text=True,
+    )
     assert ok.returncode == 0 and "OK" in ok.stdout
     _edit_card(path, lambda c: c.update(transitions=5))
     from plcql_ray.data.__main__ import main  # the error path in-process (no start-up)
@@ -289,8 +306,12 @@ def test_cli_list_shows_cached_datasets(tmp_path):
 
     root = tmp_path / "datasets"
     card, _ = write_synthetic(root / "test-synthetic" / "random")
-    out = subprocess.run([sys.executable, "-m", "plcql_ray.data", "list", "--root", str(root)],
-                         capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-m", "plcql_ray.data", "list", "--root", str(root)],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     line = next(ln for ln in out.splitlines() if ln.startswith("test/synthetic"))
     assert "random" in line and " 30 " in f" {line} " and "MiB" in line
     assert f"{card.returns['mean']:.2f}" in line

@@ -28,17 +28,31 @@ def test_a_sound_dataset_passes_every_mode_and_says_what_it_checked(ds):
     assert verify_dataset(ds, "full", rows=True).shards == full.shards
 
 
-@pytest.mark.parametrize("hurt,modes,pattern", [
-    (damage.rewards_1000, ("full", "size"), r"part-00001\.parquet: size: expected \d+ bytes"),
-    (damage.same_size_edit, ("full",), r"part-00001\.parquet: sha256: expected [0-9a-f]{12}"
-                                       r"\.\.\., found [0-9a-f]{12}\.\.\. \(contents changed\)"),
-    (damage.truncated, ("full", "size"), r"part-00001\.parquet: size: expected \d+ bytes, "
-                                         r"found \d+ \(truncated"),
-    (damage.missing, ("full", "size"), r"part-00001\.parquet: missing: listed in card\.json"),
-    (damage.extra, ("full", "size"), r"part-00099\.parquet: extra shard: on disk"),
-    (damage.renamed_column, ("full", "size"),
-     r"part-00001\.parquet: columns: missing \['reward'\]; not in the format \['rewards'\]"),
-])
+@pytest.mark.parametrize(
+    "hurt,modes,pattern",
+    [
+        (damage.rewards_1000, ("full", "size"), r"part-00001\.parquet: size: expected \d+ bytes"),
+        (
+            damage.same_size_edit,
+            ("full",),
+            r"part-00001\.parquet: sha256: expected [0-9a-f]{12}"
+            r"\.\.\., found [0-9a-f]{12}\.\.\. \(contents changed\)",
+        ),
+        (
+            damage.truncated,
+            ("full", "size"),
+            r"part-00001\.parquet: size: expected \d+ bytes, "
+            r"found \d+ \(truncated",
+        ),
+        (damage.missing, ("full", "size"), r"part-00001\.parquet: missing: listed in card\.json"),
+        (damage.extra, ("full", "size"), r"part-00099\.parquet: extra shard: on disk"),
+        (
+            damage.renamed_column,
+            ("full", "size"),
+            r"part-00001\.parquet: columns: missing \['reward'\]; not in the format \['rewards'\]",
+        ),
+    ],
+)
 def test_each_failing_shard_is_named_with_what_was_expected_and_found(ds, hurt, modes, pattern):
     hurt(ds)
     for mode in modes:
@@ -57,7 +71,10 @@ def test_several_bad_shards_give_one_line_each(ds):
     lines = str(e.value).splitlines()
     assert "3 problems" in lines[0] and len(lines) == 4
     assert [ln.split(": ")[0].rsplit("/", 1)[-1] for ln in lines[1:]] == [
-        "part-00099.parquet", "part-00001.parquet", "part-00002.parquet"]
+        "part-00099.parquet",
+        "part-00001.parquet",
+        "part-00002.parquet",
+    ]
 
 
 def test_size_mode_reads_the_footer_where_the_card_records_no_size(ds):
@@ -76,16 +93,22 @@ def test_size_mode_reads_the_footer_where_the_card_records_no_size(ds):
 
 def test_a_card_from_a_newer_format_is_refused_by_its_version(ds):
     damage.newer_format(ds)
-    with pytest.raises(DatasetError, match=r"field 'format_version': expected 1, found 2; "
-                                           "written by a newer plcql_ray"):
+    with pytest.raises(
+        DatasetError,
+        match=r"field 'format_version': expected 1, found 2; "
+        "written by a newer plcql_ray",
+    ):
         verify_dataset(ds, "none")
 
 
 def test_rows_mode_finds_bad_values_a_rechecksummed_card_hides(ds):
     damage.nan_reward(ds, row=3)
     verify_dataset(ds, "full")  # the bytes are what the card says
-    with pytest.raises(DatasetError, match=r"part-00001\.parquet: column 'reward': NaN or inf "
-                                           "at row 3"):
+    with pytest.raises(
+        DatasetError,
+        match=r"part-00001\.parquet: column 'reward': NaN or inf "
+        "at row 3",
+    ):
         verify_dataset(ds, "full", rows=True)
 
 
@@ -112,12 +135,17 @@ def test_check_rows_against_numpy_built_cases():
     legal[:, 0, 3:] = 0
     acts = np.array([[0, 4], [2, 1], [1, 0]])
     assert check_rows({"actions": acts, "legal_actions": legal}, d) is None
-    assert check_rows({"actions": np.array([[0, 5]] * 3), "legal_actions": legal}, d)[:2] == \
-        ("actions", 0)
+    assert check_rows({"actions": np.array([[0, 5]] * 3), "legal_actions": legal}, d)[:2] == (
+        "actions",
+        0,
+    )
     legal2 = legal.copy()
     legal2[1, 1, 1] = 0  # row 1 takes action 1 for agent 1, which is now illegal
-    assert check_rows({"actions": acts, "legal_actions": legal2}, d) == \
-        ("actions", 1, "illegal action (not in legal_actions)")
+    assert check_rows({"actions": acts, "legal_actions": legal2}, d) == (
+        "actions",
+        1,
+        "illegal action (not in legal_actions)",
+    )
 
 
 def test_read_failure_recovers_the_message_a_ray_data_error_carries(ds):
@@ -128,9 +156,11 @@ def test_read_failure_recovers_the_message_a_ray_data_error_carries(ds):
     class UserCodeException(Exception):  # Ray Data's wrapper, which loses the cause
         pass
 
-    text = ("ray::ReadFiles->MapBatches(prelearn_batch)()\n  File prelearn.py\n"
-            "plcql_ray.data.schema.DatasetError: /x/part-00001.parquet: column 'reward': NaN "
-            "or inf at row 3 (episode 1, t 3); the dataset is bad\n\nThe above ...")
+    text = (
+        "ray::ReadFiles->MapBatches(prelearn_batch)()\n  File prelearn.py\n"
+        "plcql_ray.data.schema.DatasetError: /x/part-00001.parquet: column 'reward': NaN "
+        "or inf at row 3 (episode 1, t 3); the dataset is bad\n\nThe above ..."
+    )
     got = read_failure(RuntimeError(text), ds, card)
     assert str(got).startswith("/x/part-00001.parquet: column 'reward': NaN or inf at row 3")
     assert read_failure(ValueError("a bug of ours"), ds, card) is None
@@ -163,8 +193,11 @@ def test_the_pre_learner_names_a_bad_rows_shard_and_its_row(ds):
     sound = {k: v[3:] for k, v in batch.items()}  # the rows after the bad one
     assert prelearn_batch(sound, False, bounds=Bounds.from_card(card), dataset=str(ds))
     late = {k: v[1:] for k, v in batch.items()}  # the bad row is the batch's row 1
-    with pytest.raises(DatasetError, match=rf"{ds}/part-00001\.parquet: column 'actions': "
-                                           r"action outside the card's bounds at row 2 "
-                                           r"\(episode \d+, t \d+\)"):
+    with pytest.raises(
+        DatasetError,
+        match=rf"{ds}/part-00001\.parquet: column 'actions': "
+        r"action outside the card's bounds at row 2 "
+        r"\(episode \d+, t \d+\)",
+    ):
         prelearn_batch(late, False, bounds=Bounds.from_card(card), dataset=str(ds))
     prelearn_batch(late, False)  # without bounds: no check (the training's choice)

@@ -45,4 +45,5 @@ def test_installed_dynamics_package_is_the_recorded_one(bundle, package, recorde
         pytest.skip(f"{package} not installed (optional extra)")
     assert installed == recorded, (
         f"{bundle} was made with {package} {recorded}, but {installed} is installed: "
-        f"pin {package}=={recorded} in pyproject.toml or retrain the bundle")
+        f"pin {package}=={recorded} in pyproject.toml or retrain the bundle"
+    )

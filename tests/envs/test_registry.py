@@ -43,16 +43,19 @@ def test_listing_order_does_not_depend_on_which_module_registered_first():
     import subprocess
     import sys
 
-    code = ("import {m}\nfrom plcql_ray.envs import list_tasks\n"
-            "print(','.join(list_tasks()))")
-    seen = {m: subprocess.run([sys.executable, "-c", code.format(m=m)], capture_output=True,
-                              text=True, check=True).stdout.strip()
-            for m in ("plcql_ray.envs.toy", "plcql_ray.envs.smax", "plcql_ray.envs.registry")}
+    code = "import {m}\nfrom plcql_ray.envs import list_tasks\nprint(','.join(list_tasks()))"
+    seen = {
+        m: subprocess.run(
+            [sys.executable, "-c", code.format(m=m)], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        for m in ("plcql_ray.envs.toy", "plcql_ray.envs.smax", "plcql_ray.envs.registry")
+    }
     assert len(set(seen.values())) == 1, seen
     order = seen["plcql_ray.envs.registry"].split(",")
     assert order[0] == "mpe/spread" and order[-1].startswith("toy/")
     assert [t.split("/")[0] for t in order] == sorted(
-        (t.split("/")[0] for t in order), key=["mpe", "mamujoco", "smax", "toy"].index)
+        (t.split("/")[0] for t in order), key=["mpe", "mamujoco", "smax", "toy"].index
+    )
 
 
 def test_tag_predators_learn_prey_is_fixed():
@@ -80,10 +83,13 @@ def test_world_heterogeneous_actions_and_fixed_good_agents():
     assert spec.state_size == 192
 
 
-@pytest.mark.parametrize("task_id,n,obs_sizes,acts", [
-    ("mamujoco/halfcheetah-2x3", 2, (12, 12), (3, 3)),
-    ("mamujoco/halfcheetah-6x1", 6, (9, 9, 8, 9, 9, 8), (1,) * 6),
-])
+@pytest.mark.parametrize(
+    "task_id,n,obs_sizes,acts",
+    [
+        ("mamujoco/halfcheetah-2x3", 2, (12, 12), (3, 3)),
+        ("mamujoco/halfcheetah-6x1", 6, (9, 9, 8, 9, 9, 8), (1,) * 6),
+    ],
+)
 def test_mamujoco_specs_state_and_shared_reward(task_id, n, obs_sizes, acts):
     task = get_task(task_id)
     spec = task.spec
@@ -98,15 +104,18 @@ def test_mamujoco_specs_state_and_shared_reward(task_id, n, obs_sizes, acts):
     assert np.all(r == r[0]) and task.team_reward(r) == r[0]  # shared, not summed
 
 
-@pytest.mark.parametrize("task_id,scale,state", [
-    ("mpe/tag", 1 / 3, "obs"),  # 3 predators share their reward: 1/3 of the sum is agent 0's
-    ("mpe/world", 1 / 4, "obs"),
-    ("mpe/spread", 1.0, "obs"),  # mpe2's spread reward is not CFCQL's: used as stored
-    ("mpe/spread-n12", 3 / 12, "obs"),  # ... and kept at three agents' worth with more
-    ("mpe/spread-discrete", 1.0, "obs"),
-    ("mamujoco/halfcheetah-2x3", 1.0, "env"),
-    ("smac/3m", 1.0, "env"),  # not registered (converted data): stored as is
-])
+@pytest.mark.parametrize(
+    "task_id,scale,state",
+    [
+        ("mpe/tag", 1 / 3, "obs"),  # 3 predators share their reward: 1/3 of the sum is agent 0's
+        ("mpe/world", 1 / 4, "obs"),
+        ("mpe/spread", 1.0, "obs"),  # mpe2's spread reward is not CFCQL's: used as stored
+        ("mpe/spread-n12", 3 / 12, "obs"),  # ... and kept at three agents' worth with more
+        ("mpe/spread-discrete", 1.0, "obs"),
+        ("mamujoco/halfcheetah-2x3", 1.0, "env"),
+        ("smac/3m", 1.0, "env"),  # not registered (converted data): stored as is
+    ],
+)
 def test_training_defaults_give_cfcqls_reward_scale_and_state(task_id, scale, state):
     from plcql_ray.envs.registry import task_training_defaults
 
@@ -122,8 +131,9 @@ def test_tag_team_reward_over_three_is_agent_zeros_own():
     for ep in range(40):
         env.reset(seed=ep)
         while env.agents:
-            _, rew, _, _, _ = env.step({a: rng.uniform(0, 1, 5).astype(np.float32)
-                                        for a in env.agents})
+            _, rew, _, _, _ = env.step(
+                {a: rng.uniform(0, 1, 5).astype(np.float32) for a in env.agents}
+            )
             r = np.array([rew[a] for a in task.spec.agent_ids], np.float32)
             assert task.team_reward(r) / 3 == pytest.approx(r[0])
             nonzero += bool(r[0])

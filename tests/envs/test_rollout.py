@@ -15,13 +15,16 @@ class _Env:
         self.agents = agents
 
 
-@pytest.mark.parametrize("term,trunc,alive,want", [
-    ({"a": True, "b": True}, {"a": False, "b": False}, ["a"], (True, False)),
-    ({"a": True, "b": False}, {"a": False, "b": False}, ["a"], (False, False)),
-    ({"a": False, "b": False}, {"a": False, "b": True}, ["a"], (False, True)),
-    ({"a": True, "b": True}, {"a": True, "b": True}, [], (True, False)),  # terminal wins
-    ({"a": False, "b": False}, {"a": False, "b": False}, [], (False, True)),  # env emptied
-])
+@pytest.mark.parametrize(
+    "term,trunc,alive,want",
+    [
+        ({"a": True, "b": True}, {"a": False, "b": False}, ["a"], (True, False)),
+        ({"a": True, "b": False}, {"a": False, "b": False}, ["a"], (False, False)),
+        ({"a": False, "b": False}, {"a": False, "b": True}, ["a"], (False, True)),
+        ({"a": True, "b": True}, {"a": True, "b": True}, [], (True, False)),  # terminal wins
+        ({"a": False, "b": False}, {"a": False, "b": False}, [], (False, True)),  # env emptied
+    ],
+)
 def test_episode_end_rule(term, trunc, alive, want):
     assert episode_end(term, trunc, ("a", "b"), _Env(alive)) == want
 
@@ -33,8 +36,7 @@ def test_mpe_episode_is_25_steps_truncated_with_padded_obs():
     tenv = TaskEnv(task, opponent=shipped_opponent(task))
     rng = np.random.default_rng(0)
     low, high = task.spec.padded_bounds()
-    ep = run_episode(tenv, lambda o, legal, r: r.uniform(low, high).astype(np.float32), rng,
-                     seed=0)
+    ep = run_episode(tenv, lambda o, legal, r: r.uniform(low, high).astype(np.float32), rng, seed=0)
     assert len(ep["reward"]) == 25 and ep["truncated"][-1] and not ep["terminated"].any()
     assert ep["obs"].shape == (25, 4, max(task.spec.obs_sizes))
     assert ep["state"].shape == (25, task.spec.state_size)
@@ -47,8 +49,11 @@ def test_mpe_episode_is_25_steps_truncated_with_padded_obs():
 def test_discrete_episode_records_legal_masks():
     task = get_task("mpe/spread-discrete")
     tenv = TaskEnv(task)
-    ep = run_episode(tenv, lambda o, legal, r: np.array([r.choice(np.flatnonzero(x))
-                                                         for x in legal]), np.random.default_rng(1))
+    ep = run_episode(
+        tenv,
+        lambda o, legal, r: np.array([r.choice(np.flatnonzero(x)) for x in legal]),
+        np.random.default_rng(1),
+    )
     assert ep["legal_actions"].shape == (25, 3, 5) and ep["legal_actions"].all()
     assert ep["next_legal_actions"].shape == (25, 3, 5)
 

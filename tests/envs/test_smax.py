@@ -85,6 +85,7 @@ def test_evaluation_reports_the_win_rate_with_its_interval(task):
 
 # ---- the vectorised battles (evaluation and behaviour training) -------------------------
 
+
 @pytest.fixture(scope="module")
 def vec(task):
     return task.make_vec_env(4, seed=0)
@@ -129,8 +130,9 @@ def test_vector_and_single_battles_are_the_same_game(task):
         vector_outcomes,
     )
 
-    rv, wv, steps = vector_outcomes(task.make_vec_env(32, seed=1), random_policy_batch(task),
-                                    128, seed=1)
+    rv, wv, steps = vector_outcomes(
+        task.make_vec_env(32, seed=1), random_policy_batch(task), 128, seed=1
+    )
     assert len(rv) == 128 and wv.dtype == np.bool_ and steps >= 128 * 20
     rs, ws = episode_outcomes(TaskEnv(task), random_policy(task), 128, seed=2)
     se = np.sqrt(rv.var() / 128 + rs.var() / 128)
@@ -152,8 +154,15 @@ def test_vector_outcomes_gives_each_env_its_share():
             self.t += 1
             done = self.t % np.arange(1, 4) == 0
             z = np.zeros(3, bool)
-            return (np.zeros((3, 1, 1)), np.zeros((3, 1)), np.ones((3, 1, 1), bool),
-                    np.ones(3, np.float32), done, z, z)
+            return (
+                np.zeros((3, 1, 1)),
+                np.zeros((3, 1)),
+                np.ones((3, 1, 1), bool),
+                np.ones(3, np.float32),
+                done,
+                z,
+                z,
+            )
 
     r, w, steps = vector_outcomes(Fake(), lambda o, l, g: np.zeros((3, 1)), 7, seed=0)
     # quotas 3, 2, 2: the fast env does not crowd out the slow ones
@@ -176,16 +185,18 @@ def test_team_policy_batches_as_team_by_team():
     both = pol.act_batch(obs, legal, np.random.default_rng(1))
     assert np.array_equal(np.stack(one), both)
     assert (legal & valid)[np.arange(6)[:, None], np.arange(3), both].all()
-    assert np.array_equal(pol.mean_action(obs, legal),
-                          np.stack([pol.mean_action(obs[b], legal[b]) for b in range(6)]))
+    assert np.array_equal(
+        pol.mean_action(obs, legal), np.stack([pol.mean_action(obs[b], legal[b]) for b in range(6)])
+    )
 
 
 def test_ppo_behaviour_training_learns_on_2s3z(task):
     """A short PPO run raises the team return of its own snapshots (seeded)."""
     from plcql_ray.behaviour.ppo import PPOSettings, PPOTrainer
 
-    st = PPOSettings(steps=40_960, num_envs=32, rollout_steps=32, snapshots=1,
-                     eval_episodes=64, seed=0)
+    st = PPOSettings(
+        steps=40_960, num_envs=32, rollout_steps=32, snapshots=1, eval_episodes=64, seed=0
+    )
     res = PPOTrainer(task, st, progress=False).run()
     first, last = res.snapshots[0], res.snapshots[-1]
     assert first.step == 0 and last.step == 40_960
@@ -201,8 +212,9 @@ def test_build_collects_cfcqls_qualities_with_win_rates(monkeypatch, tmp_path):
     from plcql_ray.data import cache, validate_dataset
 
     monkeypatch.setenv("PLCQL_RAY_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setitem(cache.SCALES, "tiny", {"medium-replay": 400, "medium": 300,
-                                               "expert": 300, "mixed": 400})
+    monkeypatch.setitem(
+        cache.SCALES, "tiny", {"medium-replay": 400, "medium": 300, "expert": 300, "mixed": 400}
+    )
     paths = cache.build("smax/2s3z", "tiny", progress=False, log=lambda *a: None)
     assert list(paths) == ["medium-replay", "medium", "expert", "mixed"]
     cards = {q: validate_dataset(p) for q, p in paths.items()}

@@ -43,8 +43,7 @@ def test_step_rewards_are_the_scenarios_alone_and_the_spec_matches_spread():
     assert task.spec.action_sizes == (2, 2, 2)
     assert task.spec.action_low == ((-1.0, -1.0),) * 3
     assert task.spec.action_high == ((1.0, 1.0),) * 3
-    assert task.training_defaults() == {"reward_scale": pytest.approx(1 / 3),
-                                        "state_source": "obs"}
+    assert task.training_defaults() == {"reward_scale": pytest.approx(1 / 3), "state_source": "obs"}
     env = task.make_env()
     env.reset(seed=3)
     obs, rew, term, trunc, _ = env.step({a: np.full(2, 0.5, np.float32) for a in env.agents})
@@ -188,8 +187,9 @@ def test_world_omar_is_omars_simple_world():
         a.state.p_pos, a.state.p_vel = np.asarray(p, float), np.zeros(2)
     prey.state.p_vel = np.array([0.3, -0.1])
     obstacle, food0, food1, forest0, forest1 = world.landmarks
-    for lm, p in zip(world.landmarks, [(0.9, 0.9), (0.0, 0.6), (-0.8, 0.0), (0.0, 0.0),
-                                       (-0.9, -0.9)]):
+    for lm, p in zip(
+        world.landmarks, [(0.9, 0.9), (0.0, 0.6), (-0.8, 0.0), (0.0, 0.0), (-0.9, -0.9)]
+    ):
         lm.state.p_pos = np.asarray(p, float)
     # prey distances to the predators: 0.05, 0.45, sqrt(0.55^2 + 0.5^2); only predator 0
     # touches it (0.05 < 0.075 + 0.045)
@@ -197,8 +197,9 @@ def test_world_omar_is_omars_simple_world():
     for pred in preds:
         assert sc.reward(pred, world) == pytest.approx(-0.1 * sum(d) + 5.0)
     # prey: +0.1 x distances, -5 for the touch, no boundary, no food, +0.05 x nearest food
-    assert sc.reward(prey, world) == pytest.approx(0.1 * sum(d) - 5.0
-                                                   + 0.05 * float(np.hypot(0.05, 0.6)))
+    assert sc.reward(prey, world) == pytest.approx(
+        0.1 * sum(d) - 5.0 + 0.05 * float(np.hypot(0.05, 0.6))
+    )
     obs = sc.observation(preds[1], world)  # predator at (0.5, 0)
     np.testing.assert_allclose(obs[:4], [0, 0, 0.5, 0])
     np.testing.assert_allclose(obs[4:14], [0.4, 0.9, -0.5, 0.6, -1.3, 0, -0.5, 0, -1.4, -0.9])

@@ -24,9 +24,11 @@ def test_random_reference_is_the_uniform_policys_exact_expected_return(task_id):
 
 def test_sparse_reward_by_hand():
     # d = (1, 0, 0): 0.15 + 0.28; d = (1, 1, 1): 0.15 + 0.84 - 0.5 * 3; negatives count 0
-    np.testing.assert_allclose(risky_reward("sparse", np.array([[1, 0, 0], [1, 1, 1],
-                                                                 [-1, -1, 0.5]])),
-                               [0.43, -0.51, 0.15 + 0.14], rtol=1e-12)
+    np.testing.assert_allclose(
+        risky_reward("sparse", np.array([[1, 0, 0], [1, 1, 1], [-1, -1, 0.5]])),
+        [0.43, -0.51, 0.15 + 0.14],
+        rtol=1e-12,
+    )
     np.testing.assert_allclose(risky_reward("covered", np.array([1.0, -0.5, -0.5])), 0.0)
 
 
@@ -40,6 +42,7 @@ def test_exact_values_follow_the_episode():
             out[hot == 0] = go
             out[hot == 2] = np.asarray(at_risky)[:, None]
             return out
+
         return act
 
     p1 = float(p_risky(np.ones(3)))
@@ -61,8 +64,7 @@ def test_exact_values_follow_the_episode():
         while not done:
             o = np.stack([obs[a] for a in env.possible_agents])[None]
             a = act(o)[0]
-            obs, rew, term, _, _ = env.step({ag: a[i] for i, ag in
-                                             enumerate(env.possible_agents)})
+            obs, rew, term, _, _ = env.step({ag: a[i] for i, ag in enumerate(env.possible_agents)})
             total += rew["agent_0"]
             done = term["agent_0"]
         got.setdefault(kind, []).append(total)
@@ -106,8 +108,9 @@ def test_the_agents_testbed_adds_an_uneven_kind_where_agent_0_does_not_count(tmp
     from plcql_ray.data.collect import collect
     from plcql_ray.data.reader import load_arrays
 
-    np.testing.assert_allclose(risky_reward("uneven", np.array([[-1.0, 1, 1], [1, 1, -0.5]])),
-                               [1.0, 0.25])
+    np.testing.assert_allclose(
+        risky_reward("uneven", np.array([[-1.0, 1, 1], [1, 1, -0.5]])), [1.0, 0.25]
+    )
     task = get_task("toy/par-agents")
     assert task.kinds == ("covered", "sparse", "uneven") and task.spec.n_agents == 3
     assert get_task("toy/par-agents-n5").spec.n_agents == 5
@@ -119,6 +122,7 @@ def test_the_agents_testbed_adds_an_uneven_kind_where_agent_0_does_not_count(tmp
         out = np.ones(obs.shape[:2] + (1,))
         out[obs[:, 0].argmax(-1) % 3 == 2, 0] = -1.0
         return out
+
     assert task.exact_values(act)["uneven"] == pytest.approx(p1 + (1 - p1) * SAFE)
 
     collect("toy/par-agents", "coverage", 6000, tmp_path / "d", progress=False)

@@ -35,9 +35,14 @@ variants:
 def _run(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
     env = {**os.environ, "RAY_DATA_DISABLE_PROGRESS_BARS": "1"}
     env.pop("RAY_ADDRESS", None)
-    return subprocess.run([sys.executable, "-m", "plcql_ray.experiments", "run",
-                           str(tmp_path / "adopt.yaml"), *args], cwd=tmp_path, env=env,
-                          capture_output=True, text=True, timeout=500)
+    return subprocess.run(
+        [sys.executable, "-m", "plcql_ray.experiments", "run", str(tmp_path / "adopt.yaml"), *args],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=500,
+    )
 
 
 def test_a_grid_goes_on_in_another_output_from_the_recorded_trials(tmp_path):

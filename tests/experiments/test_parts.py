@@ -21,10 +21,15 @@ FILE = ROOT / "experiments" / "studies" / "budget_tag_omar_expert_50k.yaml"  # 3
 def _grid(out: Path, exp, parts) -> dict:
     """The grid file the runner writes for ``parts`` (as plan_parts returned them)."""
     ran = {n for p in parts for n in p["cells"]}
-    meta = {"name": exp.name, "file": exp.path, "protocol": exp.protocol.name,
-            "datasets": {"mpe/tag-omar|expert": "/data/expert-small"},
-            "cells": [c.to_dict() for c in exp.cells if c.name in ran], "parts": parts,
-            "file_cells": [c.name for c in exp.cells]}
+    meta = {
+        "name": exp.name,
+        "file": exp.path,
+        "protocol": exp.protocol.name,
+        "datasets": {"mpe/tag-omar|expert": "/data/expert-small"},
+        "cells": [c.to_dict() for c in exp.cells if c.name in ran],
+        "parts": parts,
+        "file_cells": [c.name for c in exp.cells],
+    }
     (out / GRID_FILE).write_text(json.dumps(meta))
     return meta
 
@@ -36,11 +41,16 @@ def _trial(out: Path, part_dir: str, cell, iterations: int, score: float = 50.0)
     (d / "params.json").write_text(json.dumps({"cell": cell.to_dict()}))
     every = cell.trial["eval_every"]
     target = cell.trial["num_updates"] // every
-    rows = [{"training_iteration": it, "time_total_s": 10.0 * it,
-             "eval": {"iteration": it, "score_mean": score},
-             "learners": {"default_policy": {"num_updates": it * every}},
-             "experiment": {"iterations": target, "cpus": 1.0}}
-            for it in range(1, iterations + 1)]
+    rows = [
+        {
+            "training_iteration": it,
+            "time_total_s": 10.0 * it,
+            "eval": {"iteration": it, "score_mean": score},
+            "learners": {"default_policy": {"num_updates": it * every}},
+            "experiment": {"iterations": target, "cpus": 1.0},
+        }
+        for it in range(1, iterations + 1)
+    ]
     (d / "result.json").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
 
 
@@ -51,8 +61,11 @@ def test_parts_are_added_resumed_and_refused_as_the_cells_say(tmp_path):
 
     # a fresh start of a part: one part, named after the grid, holding what --only names
     parts, todo = plan_parts(tmp_path, {}, cfcql, whole.cells, "variant=cfcql")
-    assert parts == todo == [{"dir": whole.name, "only": "variant=cfcql",
-                              "cells": [c.name for c in cfcql.cells]}]
+    assert (
+        parts
+        == todo
+        == [{"dir": whole.name, "only": "variant=cfcql", "cells": [c.name for c in cfcql.cells]}]
+    )
     meta = _grid(tmp_path, whole, parts)
     for c in cfcql.cells:
         _trial(tmp_path, whole.name, c, target)
@@ -63,12 +76,15 @@ def test_parts_are_added_resumed_and_refused_as_the_cells_say(tmp_path):
     wider = select_cells(whole, "variant=cfcql|cfcql-bc")
     parts, todo = plan_parts(tmp_path, meta, wider, whole.cells, "variant=cfcql|cfcql-bc")
     bc = [c.name for c in whole.cells if c.label == "cfcql-bc"]
-    assert todo == [{"dir": f"{whole.name}-part2", "only": "variant=cfcql|cfcql-bc",
-                     "cells": bc}]
+    assert todo == [{"dir": f"{whole.name}-part2", "only": "variant=cfcql|cfcql-bc", "cells": bc}]
     assert [p["dir"] for p in parts] == [whole.name, f"{whole.name}-part2"]
     meta = _grid(tmp_path, whole, parts)
-    _trial(tmp_path, f"{whole.name}-part2", next(c for c in whole.cells if c.label ==
-                                                  "cfcql-bc"), target - 1)  # interrupted
+    _trial(
+        tmp_path,
+        f"{whole.name}-part2",
+        next(c for c in whole.cells if c.label == "cfcql-bc"),
+        target - 1,
+    )  # interrupted
 
     # the whole file: part 2 resumes (it is unfinished), the rest (plcql) is part 3
     parts, todo = plan_parts(tmp_path, meta, whole, whole.cells, None)
@@ -86,10 +102,15 @@ def test_parts_are_added_resumed_and_refused_as_the_cells_say(tmp_path):
 
     more = replace(whole, cells=whole.cells + [replace(whole.cells[0], seed=7)])
     assert plan_parts(tmp_path, meta, more, more.cells)[1][-1]["cells"][-1].endswith("-s7")
-    changed = [replace(c, training={**c.training, "alpha": 5.0}) if c.label == "cfcql" else c
-               for c in whole.cells]
-    with pytest.raises(ConfigError, match=r"experiment file changed .*"
-                                          r"mpe-tag-omar-expert-cfcql-s0 \(and 2 more\)"):
+    changed = [
+        replace(c, training={**c.training, "alpha": 5.0}) if c.label == "cfcql" else c
+        for c in whole.cells
+    ]
+    with pytest.raises(
+        ConfigError,
+        match=r"experiment file changed .*"
+        r"mpe-tag-omar-expert-cfcql-s0 \(and 2 more\)",
+    ):
         plan_parts(tmp_path, meta, replace(whole, cells=changed), changed)
 
     # a fresh start (no --resume) into an output whose first part exists is refused
@@ -100,8 +121,9 @@ def test_parts_are_added_resumed_and_refused_as_the_cells_say(tmp_path):
 def test_a_grid_file_without_parts_is_one_part_named_after_the_grid():
     whole = load_experiment(FILE)
     meta = {"name": whole.name, "cells": [c.to_dict() for c in whole.cells[:2]]}
-    assert grid_parts(meta) == [{"dir": whole.name, "only": None,
-                                 "cells": [c.name for c in whole.cells[:2]]}]
+    assert grid_parts(meta) == [
+        {"dir": whole.name, "only": None, "cells": [c.name for c in whole.cells[:2]]}
+    ]
 
 
 def test_the_report_reads_every_part_and_names_each_command(tmp_path):
@@ -109,34 +131,55 @@ def test_the_report_reads_every_part_and_names_each_command(tmp_path):
 
     whole = load_experiment(FILE)
     target = whole.cells[0].trial["num_updates"] // whole.cells[0].trial["eval_every"]
-    parts = [{"dir": whole.name, "only": "variant=cfcql",
-              "cells": [c.name for c in whole.cells if c.label == "cfcql"]},
-             {"dir": f"{whole.name}-part2", "only": "variant=cfcql-bc",
-              "cells": [c.name for c in whole.cells if c.label == "cfcql-bc"]}]
+    parts = [
+        {
+            "dir": whole.name,
+            "only": "variant=cfcql",
+            "cells": [c.name for c in whole.cells if c.label == "cfcql"],
+        },
+        {
+            "dir": f"{whole.name}-part2",
+            "only": "variant=cfcql-bc",
+            "cells": [c.name for c in whole.cells if c.label == "cfcql-bc"],
+        },
+    ]
     _grid(tmp_path, whole, parts)
     for part, score in zip(parts, (70.0, 110.0)):
         for c in whole.cells:
             if c.name in part["cells"]:
                 _trial(tmp_path, part["dir"], c, target, score)
     md = write_report(tmp_path).read_text()
-    rows = {line.split("|")[3].strip(): line for line in md.splitlines()
-            if line.startswith("| mpe/tag-omar | expert |") and "/3 |" in line}
+    rows = {
+        line.split("|")[3].strip(): line
+        for line in md.splitlines()
+        if line.startswith("| mpe/tag-omar | expert |") and "/3 |" in line
+    }
     assert set(rows) == {"cfcql", "cfcql-bc"}  # plcql never ran: not in the report
     assert "| 3/3 | 70.0 ± 0.0 |" in rows["cfcql"]
     assert "| 3/3 | 110.0 ± 0.0 |" in rows["cfcql-bc"]
     assert "this grid's datasets: scale `small` (the file's `trial` override)" in md
-    assert ("- not run: 3 of the file's 9 cells (mpe-tag-omar-expert-plcql-s0, "
-            "mpe-tag-omar-expert-plcql-s1, mpe-tag-omar-expert-plcql-s2)" in md)
-    assert (f"--output {tmp_path} --only 'variant=cfcql'`, " in md
-            and f"--output {tmp_path} --resume --only 'variant=cfcql-bc'` then" in md)
+    assert (
+        "- not run: 3 of the file's 9 cells (mpe-tag-omar-expert-plcql-s0, "
+        "mpe-tag-omar-expert-plcql-s1, mpe-tag-omar-expert-plcql-s2)" in md
+    )
+    assert (
+        f"--output {tmp_path} --only 'variant=cfcql'`, " in md
+        and f"--output {tmp_path} --resume --only 'variant=cfcql-bc'` then" in md
+    )
 
 
 def _card(path: Path, content: str) -> Path:
     """A dataset folder whose card records one shard's decoded-value digest."""
     path.mkdir(parents=True, exist_ok=True)
-    (path / "card.json").write_text(json.dumps(
-        {"shards": [{"file": "part-00000.parquet", "sha256": "a" * 64,
-                     "content_sha256": content}]}))
+    (path / "card.json").write_text(
+        json.dumps(
+            {
+                "shards": [
+                    {"file": "part-00000.parquet", "sha256": "a" * 64, "content_sha256": content}
+                ]
+            }
+        )
+    )
     return path
 
 
@@ -162,8 +205,13 @@ def test_a_report_records_its_trials_and_another_output_adopts_them(tmp_path):
     first.mkdir()
     data = _card(tmp_path / "expert-small", "c" * 64)
     cfcql = [c for c in whole.cells if c.label == "cfcql"]
-    parts = [{"dir": whole.name, "only": "variant=cfcql|cfcql-bc",
-              "cells": [c.name for c in whole.cells if c.label != "plcql"]}]
+    parts = [
+        {
+            "dir": whole.name,
+            "only": "variant=cfcql|cfcql-bc",
+            "cells": [c.name for c in whole.cells if c.label != "plcql"],
+        }
+    ]
     meta = _grid(first, whole, parts)
     meta["datasets"] = {"mpe/tag-omar|expert": str(data)}
     meta["machine"] = "machine A"
@@ -183,11 +231,17 @@ def test_a_report_records_its_trials_and_another_output_adopts_them(tmp_path):
     # a new output: the finished cfcql trials are adopted, the rest is one part to run
     adopted = adopt_records(first / TRIALS_FILE, whole, whole.cells, held=set())
     assert [r.cell.name for r in adopted] == [c.name for c in cfcql]
-    assert adopt_records(first / TRIALS_FILE, whole, whole.cells,
-                         held={cfcql[0].name})[0].cell.name == cfcql[1].name
+    assert (
+        adopt_records(first / TRIALS_FILE, whole, whole.cells, held={cfcql[0].name})[0].cell.name
+        == cfcql[1].name
+    )
     _check_adopted_data(adopted, {("mpe/tag-omar", "expert"): str(data)}, "src")
-    part = {"dir": f"{whole.name}-adopted", "adopted_from": str(first / TRIALS_FILE),
-            "only": None, "cells": [r.cell.name for r in adopted]}
+    part = {
+        "dir": f"{whole.name}-adopted",
+        "adopted_from": str(first / TRIALS_FILE),
+        "only": None,
+        "cells": [r.cell.name for r in adopted],
+    }
     second.mkdir()
     parts, todo = plan_parts(second, {}, whole, whole.cells, None, [part])
     assert [p["dir"] for p in todo] == [f"{whole.name}-part2"]  # the adopted part: never
@@ -212,13 +266,21 @@ def test_a_report_records_its_trials_and_another_output_adopts_them(tmp_path):
 
     # other data, or a cell the file now has under other settings: refused, named
     other = str(_card(tmp_path / "other", "d" * 64))
-    with pytest.raises(ConfigError, match=rf"trained on data whose decoded values have "
-                       rf"SHA-256 {digest}; .* has {dataset_digest(other, 'content_sha256')}"):
+    with pytest.raises(
+        ConfigError,
+        match=rf"trained on data whose decoded values have "
+        rf"SHA-256 {digest}; .* has {dataset_digest(other, 'content_sha256')}",
+    ):
         _check_adopted_data(adopted, {("mpe/tag-omar", "expert"): other}, "src")
-    changed = [replace(c, training={**c.training, "alpha": 5.0}) if c.label == "cfcql" else c
-               for c in whole.cells]
-    with pytest.raises(ConfigError, match=r"mpe-tag-omar-expert-cfcql-s0 ran with other "
-                                          r"settings .*\(training.alpha\)"):
+    changed = [
+        replace(c, training={**c.training, "alpha": 5.0}) if c.label == "cfcql" else c
+        for c in whole.cells
+    ]
+    with pytest.raises(
+        ConfigError,
+        match=r"mpe-tag-omar-expert-cfcql-s0 ran with other "
+        r"settings .*\(training.alpha\)",
+    ):
         adopt_records(first / TRIALS_FILE, replace(whole, cells=changed), changed, set())
     bad = tmp_path / "bad.jsonl"
     bad.write_text((first / TRIALS_FILE).read_text() + '{"cell": 1}\n')

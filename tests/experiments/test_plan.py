@@ -14,10 +14,14 @@ ROOT = Path(__file__).parents[2]
 
 def test_plan_measures_each_learner_once_and_adds_up(monkeypatch):
     exp = load_experiment(ROOT / "experiments" / "smoke.yaml")
-    exp = exp.__class__(**{**exp.__dict__, "seeds": [0, 1],
-                           "cells": exp.cells + [c.__class__(c.task, c.quality, c.label, 1,
-                                                             c.training, c.trial)
-                                                 for c in exp.cells]})
+    exp = exp.__class__(
+        **{
+            **exp.__dict__,
+            "seeds": [0, 1],
+            "cells": exp.cells
+            + [c.__class__(c.task, c.quality, c.label, 1, c.training, c.trial) for c in exp.cells],
+        }
+    )
     import plcql_ray.bench as bench
 
     calls = []
@@ -33,8 +37,10 @@ def test_plan_measures_each_learner_once_and_adds_up(monkeypatch):
     assert len(costs) == 4
     for tc in costs:
         t = tc.cell.trial
-        want = (t["num_updates"] * tc.s_per_update
-                + t["num_updates"] // t["eval_every"] * t["eval_episodes"] * tc.s_per_episode)
+        want = (
+            t["num_updates"] * tc.s_per_update
+            + t["num_updates"] // t["eval_every"] * t["eval_episodes"] * tc.s_per_episode
+        )
         assert tc.hours == pytest.approx(want / 3600) and tc.s_per_update > 0
     text = P.format_plan(exp, costs, 2, "cpu", "this machine")
     total = sum(tc.hours for tc in costs)

@@ -21,22 +21,35 @@ def _grid(out: Path) -> list:
     second missing, as the runner and Tune leave them on disk."""
     exp = load_experiment(ROOT / "experiments" / "smoke.yaml")
     out.mkdir()
-    (out / GRID_FILE).write_text(json.dumps({
-        "name": exp.name, "file": "experiments/smoke.yaml", "protocol": exp.protocol.name,
-        "protocol_describe": exp.protocol.describe, "machine": "test machine",
-        "datasets": {}, "cells": [c.to_dict() for c in exp.cells]}))
+    (out / GRID_FILE).write_text(
+        json.dumps(
+            {
+                "name": exp.name,
+                "file": "experiments/smoke.yaml",
+                "protocol": exp.protocol.name,
+                "protocol_describe": exp.protocol.describe,
+                "machine": "test machine",
+                "datasets": {},
+                "cells": [c.to_dict() for c in exp.cells],
+            }
+        )
+    )
     c = exp.cells[0]
     d = out / exp.name / f"{c.name}_00000"
     d.mkdir(parents=True)
     (d / "params.json").write_text(json.dumps({"cell": c.to_dict()}))
     every = c.trial["eval_every"]
     its = c.trial["num_updates"] // every
-    rows = [{"training_iteration": i, "time_total_s": 36.0 * i,
-             "eval": {"iteration": i, "score_mean": 10.0 * i, "return_mean": -50.0 + i},
-             "learners": {"default_policy": {"num_updates": every * i,
-                                             "par/expected_k": 1.5}},
-             "experiment": {"iterations": its, "cpus": 1.0, "gpus": 0.0, "setup_s": 0.0}}
-            for i in range(1, its + 1)]
+    rows = [
+        {
+            "training_iteration": i,
+            "time_total_s": 36.0 * i,
+            "eval": {"iteration": i, "score_mean": 10.0 * i, "return_mean": -50.0 + i},
+            "learners": {"default_policy": {"num_updates": every * i, "par/expected_k": 1.5}},
+            "experiment": {"iterations": its, "cpus": 1.0, "gpus": 0.0, "setup_s": 0.0},
+        }
+        for i in range(1, its + 1)
+    ]
     (d / "result.json").write_text("".join(json.dumps(r) + "\n" for r in rows))
     return [c, *exp.cells[1:]], rows
 
@@ -65,7 +78,6 @@ def test_report_of_a_partial_grid_names_no_machine_path(tmp_path, monkeypatch, r
     assert "with fewer the seeds' range [min, max]" in md
 
 
-
 def test_confirming_seeds_get_rows_of_their_own(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     cells, rows = _grid(tmp_path / "out")
@@ -77,12 +89,14 @@ def test_confirming_seeds_get_rows_of_their_own(tmp_path, monkeypatch):
     res = next((tmp_path / "out").glob(f"*/{cells[0].name}_*/result.json"))
     for r in rows:
         r["eval"]["per_kind"] = {"covered": 0.9, "sparse": 0.2, "mean": 0.55}
-        r["learners"]["default_policy"].update({"par/expected_k_covered": 2.8,
-                                                "par/expected_k_sparse": 1.0})
+        r["learners"]["default_policy"].update(
+            {"par/expected_k_covered": 2.8, "par/expected_k_sparse": 1.0}
+        )
     res.write_text("".join(json.dumps(r) + "\n" for r in rows))
     md = write_report("out").read_text()
-    assert (f"| {cells[0].task} | {cells[0].label} | 1 confirm | "
-            "0.900 range [0.900, 0.900] | 2.80 |") in md
+    assert (
+        f"| {cells[0].task} | {cells[0].label} | 1 confirm | 0.900 range [0.900, 0.900] | 2.80 |"
+    ) in md
     with open(tmp_path / "out" / "results.csv") as fh:
         table = {r["variant"]: r for r in csv.DictReader(fh)}
     assert table[cells[0].label]["seed_role"] == "confirm"

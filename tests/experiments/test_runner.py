@@ -21,8 +21,14 @@ pytestmark = [pytest.mark.ray, pytest.mark.timeout(900)]
 
 
 def _run(args, env, cwd=ROOT):
-    return subprocess.run([sys.executable, "-m", "plcql_ray.experiments", *args], cwd=cwd,
-                          env=env, capture_output=True, text=True, timeout=800)
+    return subprocess.run(
+        [sys.executable, "-m", "plcql_ray.experiments", *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=800,
+    )
 
 
 def _smoke_file(tmp_path, dataset, **changes):
@@ -39,8 +45,7 @@ def _smoke_file(tmp_path, dataset, **changes):
     return spec, f, env
 
 
-def test_smoke_experiment_on_object_storage_runs_reports_and_resumes(s3, tmp_path,
-                                                                    spread_dataset):
+def test_smoke_experiment_on_object_storage_runs_reports_and_resumes(s3, tmp_path, spread_dataset):
     """The grid in a bucket (moto's S3 server): Tune's trials and the runner's files go
     there and nothing under the working directory; with the local Ray and Tune state and
     the staging copy deleted, ``--resume`` from the bucket finishes the grid, each trial
@@ -56,10 +61,15 @@ def test_smoke_experiment_on_object_storage_runs_reports_and_resumes(s3, tmp_pat
     # tracked in MLflow (a SQLite store here) and W&B (offline), as the file asks
     spec, f, env = _smoke_file(tmp_path, spread_dataset, track=["mlflow", "wandb"])
     ml_uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    MlflowClient(ml_uri).create_experiment("plcql_ray",
-                                           artifact_location=(tmp_path / "mlruns").as_uri())
-    env.update(MLFLOW_TRACKING_URI=ml_uri, WANDB_MODE="offline", WANDB_SILENT="true",
-               WANDB_DIR=str(tmp_path / "wandb"))
+    MlflowClient(ml_uri).create_experiment(
+        "plcql_ray", artifact_location=(tmp_path / "mlruns").as_uri()
+    )
+    env.update(
+        MLFLOW_TRACKING_URI=ml_uri,
+        WANDB_MODE="offline",
+        WANDB_SILENT="true",
+        WANDB_DIR=str(tmp_path / "wandb"),
+    )
     work = tmp_path / "work"  # the commands' working directory: nothing may appear here
     work.mkdir()
     env["PLCQL_RAY_CACHE"] = str(tmp_path / "cache")  # the staging copies
@@ -72,8 +82,9 @@ def test_smoke_experiment_on_object_storage_runs_reports_and_resumes(s3, tmp_pat
     assert f"report: {uri}/results.md" in p.stdout
     keys = s3_keys(s3, "grids/smoke/")
     assert {"experiment.json", "results.md", "results.csv", "trials.jsonl"} <= set(keys)
-    assert any(k.startswith("smoke/mpe-spread-random-cfcql-s0_") and "/checkpoint_" in k
-               for k in keys)
+    assert any(
+        k.startswith("smoke/mpe-spread-random-cfcql-s0_") and "/checkpoint_" in k for k in keys
+    )
     shutil.rmtree(ray_tmp)  # the driver's Ray session and Tune's local experiment state
     shutil.rmtree(tmp_path / "cache" / "staging")
     p = _run(["run", str(f), "--output", uri, "--resume"], env, cwd=work)
@@ -91,24 +102,27 @@ def test_smoke_experiment_on_object_storage_runs_reports_and_resumes(s3, tmp_pat
         assert r["params"]["resolved/ensemble_size"] == str(spec["training"]["ensemble_size"])
         assert sorted(r["metrics"]["eval/score_mean"]) == [1, 2, 3]
         assert "result.json" in r["artifacts"] and "params.json" in r["artifacts"]
-    assert {"results.md", "results.csv", "trials.jsonl"} <= set(
-        runs["smoke-report"]["artifacts"])
+    assert {"results.md", "results.csv", "trials.jsonl"} <= set(runs["smoke-report"]["artifacts"])
     wb = wandb_offline_runs(tmp_path / "wandb")
     trial_wb = [w for w in wb if w["name"] != "smoke-report"]
     assert sorted(w["config"]["cell"]["label"] for w in trial_wb) == ["cfcql", "plcql"]
     assert all(len(w["history"]) == 3 and w["group"] == "smoke" for w in trial_wb)
-    assert all(w["config"]["resolved"]["ensemble_size"] == spec["training"]["ensemble_size"]
-               for w in trial_wb)
+    assert all(
+        w["config"]["resolved"]["ensemble_size"] == spec["training"]["ensemble_size"]
+        for w in trial_wb
+    )
     reports = [w for w in wb if w["name"] == "smoke-report"]
     assert len(reports) == 2 and len({w["id"] for w in reports}) == 1  # resumed, one run
     assert "results.md" in reports[-1]["files"]
 
     out = tmp_path / "bucket"  # what the bucket holds, to look at
     storage.download_dir(uri, out)
-    assert [d.name.split("_")[0] for d in (out / "smoke").glob("mpe-*")] == \
-        ["mpe-spread-random-cfcql-s0"]
-    assert [d.name.split("_")[0] for d in (out / "smoke-part2").glob("mpe-*")] == \
-        ["mpe-spread-random-plcql-s0"]
+    assert [d.name.split("_")[0] for d in (out / "smoke").glob("mpe-*")] == [
+        "mpe-spread-random-cfcql-s0"
+    ]
+    assert [d.name.split("_")[0] for d in (out / "smoke-part2").glob("mpe-*")] == [
+        "mpe-spread-random-plcql-s0"
+    ]
     trials = sorted(out.glob("smoke*/mpe-spread-random-*"))
     assert len(trials) == 2
     scores = {}
@@ -148,8 +162,9 @@ def test_smoke_experiment_on_object_storage_runs_reports_and_resumes(s3, tmp_pat
     assert "Started a local Ray" not in p.stdout + p.stderr
     again = tmp_path / "again"
     storage.download_dir(uri, again)
-    assert {d.name: (again / d.relative_to(out) / "result.json").read_text()
-            for d in trials} == before
+    assert {
+        d.name: (again / d.relative_to(out) / "result.json").read_text() for d in trials
+    } == before
     assert (again / "results.csv").exists()  # the report is rewritten all the same
     # a new grid into the used prefix is refused, as a non-empty directory is
     p = _run(["run", str(f), "--output", uri], env, cwd=work)
@@ -193,19 +208,28 @@ def _descendants_named(pid: int, name: str) -> list[int]:
 
 
 @pytest.mark.slow  # fault injection end to end: make test-all
-def test_a_trial_killed_mid_training_is_retried_from_its_checkpoint(tmp_path,
-                                                                     spread_dataset):
+def test_a_trial_killed_mid_training_is_retried_from_its_checkpoint(tmp_path, spread_dataset):
     import signal
     import time
 
     trial = yaml.safe_load((ROOT / "experiments" / "smoke.yaml").read_text())["trial"]
-    _, f, env = _smoke_file(tmp_path, spread_dataset, name="retry",
-                            variants={"plcql": {"variant": "plcql"}},
-                            trial={**trial, "num_updates": 200, "eval_every": 20})  # 10 its
+    _, f, env = _smoke_file(
+        tmp_path,
+        spread_dataset,
+        name="retry",
+        variants={"plcql": {"variant": "plcql"}},
+        trial={**trial, "num_updates": 200, "eval_every": 20},
+    )  # 10 its
     out = tmp_path / "out"
-    p = subprocess.Popen([sys.executable, "-m", "plcql_ray.experiments", "run", str(f),
-                          "--output", str(out)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                         stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "plcql_ray.experiments", "run", str(f), "--output", str(out)],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
     results = None
     t0 = time.time()
     while time.time() - t0 < 400:
@@ -225,8 +249,9 @@ def test_a_trial_killed_mid_training_is_retried_from_its_checkpoint(tmp_path,
     its = [r["training_iteration"] for r in rows]
     assert max(its) == 10 and sorted(set(its)) == list(range(1, 11))
     # restored, not restarted: the first iteration after the failure continues the count
-    resumed = [r for r in rows if r.get("iterations_since_restore") == 1
-               and r["training_iteration"] > 1]
+    resumed = [
+        r for r in rows if r.get("iterations_since_restore") == 1 and r["training_iteration"] > 1
+    ]
     assert resumed, "the trial was rerun from scratch instead of from its checkpoint"
     assert rows[-1]["learners"]["default_policy"]["num_updates"] == 200
     with open(out / "results.csv") as fh:

@@ -19,8 +19,7 @@ def test_shipped_files_expand_to_their_grids():
     assert len({c.name for c in abl.cells}) == len(abl.cells)
     by = {(c.task, c.label, c.seed): c for c in abl.cells}
     assert by[("mpe/spread", "fixed-k1", 0)].training["k"] == 1
-    assert by[("mpe/spread-omar", "plcql-sign-aware", 4)].training["bandit_reward"] == \
-        "sign-aware"
+    assert by[("mpe/spread-omar", "plcql-sign-aware", 4)].training["bandit_reward"] == "sign-aware"
     c = by[("mpe/spread", "plcql", 0)]
     small = PROTOCOLS["small"].settings("mpe/spread")
     assert c.trial["num_updates"] == small["num_updates"]
@@ -32,8 +31,7 @@ def test_shipped_files_expand_to_their_grids():
     assert alpha[("mpe/spread-omar", "medium")] == 5.0
     hc = load_experiment(ROOT / "experiments" / "paper" / "table2_halfcheetah.yaml")
     assert all(c.trial["eval_episodes"] >= 10 for c in hc.cells)
-    assert load_experiment(ROOT / "experiments" / "smoke.yaml").cells[0].trial[
-        "num_updates"] == 60
+    assert load_experiment(ROOT / "experiments" / "smoke.yaml").cells[0].trial["num_updates"] == 60
 
 
 def test_grid_is_seed_major():
@@ -47,13 +45,15 @@ def test_grid_is_seed_major():
     assert {c.seed for c in first} == {t2.seeds[0]}
     assert len({(c.task, c.quality, c.label) for c in first}) == per_seed
     # within a seed: the file's task order, then its variants
-    assert [(c.task, c.quality) for c in first[:len(t2.variants)]] == [t2.tasks[0]] * len(
-        t2.variants)
-    assert [c.label for c in first[:len(t2.variants)]] == list(t2.variants)
+    assert [(c.task, c.quality) for c in first[: len(t2.variants)]] == [t2.tasks[0]] * len(
+        t2.variants
+    )
+    assert [c.label for c in first[: len(t2.variants)]] == list(t2.variants)
 
 
-@pytest.mark.parametrize("path", sorted((ROOT / "experiments").rglob("*.yaml")),
-                         ids=lambda p: p.name)
+@pytest.mark.parametrize(
+    "path", sorted((ROOT / "experiments").rglob("*.yaml")), ids=lambda p: p.name
+)
 def test_every_shipped_file_loads(path):
     exp = load_experiment(path)
     assert exp.cells and len({c.name for c in exp.cells}) == len(exp.cells)
@@ -68,11 +68,15 @@ def test_only_selects_a_grids_cells_and_names_what_matches_nothing():
     assert part.cells == want and len(want) == 2 * 4 * 3 * 5  # the order kept
     two = select_cells(full, "task=mpe/tag-omar, variant=plcql|cfcql ,seed=0|3")
     assert {(c.task, c.label, c.seed) for c in two.cells} == {
-        ("mpe/tag-omar", v, s) for v in ("plcql", "cfcql") for s in (0, 3)}
+        ("mpe/tag-omar", v, s) for v in ("plcql", "cfcql") for s in (0, 3)
+    }
     assert len(two.cells) == 4 * 2 * 2  # four qualities
     assert select_cells(full, None) is full
-    with pytest.raises(ConfigError, match=r"variant=pclql matches no cell .*its variants: "
-                                          r"cfcql, plcql, spacql"):
+    with pytest.raises(
+        ConfigError,
+        match=r"variant=pclql matches no cell .*its variants: "
+        r"cfcql, plcql, spacql",
+    ):
         select_cells(full, "variant=pclql")
     with pytest.raises(ConfigError, match=r"term 'colour=red': expected KEY=VALUE"):
         select_cells(full, "colour=red")
@@ -84,7 +88,8 @@ def test_experiment_files_are_found_by_name_in_their_purpose_folders(monkeypatch
     monkeypatch.chdir(ROOT)
     assert find_experiment("ablation_spread") == Path("experiments/paper/ablation_spread.yaml")
     assert find_experiment("budget_tag_omar_expert.yaml") == Path(
-        "experiments/studies/budget_tag_omar_expert.yaml")
+        "experiments/studies/budget_tag_omar_expert.yaml"
+    )
     assert find_experiment("no_such_grid") == Path("no_such_grid")  # the loader names it
     with pytest.raises(ConfigError, match="no such experiment file"):
         load_experiment("no_such_grid")
@@ -107,28 +112,37 @@ def test_paper_protocol_uses_cfcqls_budgets():
     assert p.settings("mpe/spread")["dataset_scale"] == "paper"
 
 
-BASE = {"name": "t", "seeds": [0], "tasks": [{"task": "mpe/spread", "quality": "random"}],
-        "variants": {"plcql": {"variant": "plcql"}}}
+BASE = {
+    "name": "t",
+    "seeds": [0],
+    "tasks": [{"task": "mpe/spread", "quality": "random"}],
+    "variants": {"plcql": {"variant": "plcql"}},
+}
 
 
-@pytest.mark.parametrize("change, message", [
-    ({"protocl": "small"}, r"unknown key\(s\) \['protocl'\]"),
-    ({"protocol": "huge"}, r"protocol: expected one of"),
-    ({"seeds": [0, 0]}, r"seeds: \[0, 0\] repeats a seed"),
-    ({"seeds": "0"}, r"seeds: expected a non-empty list"),
-    ({"seeds": {"chose": [0, 1]}}, r"seeds: a mapping needs 'confirm'"),
-    ({"seeds": {"chose": [0], "confirm": [0, 1]}}, r"seed 0 is in both 'chose' and 'confirm'"),
-    ({"seeds": {"confirm": [1], "chosen": [0]}}, r"found keys \['chosen', 'confirm'\]"),
-    ({"tasks": [{"task": "mpe/nope", "quality": "random"}]}, r"tasks\[0\]\.task: unknown task"),
-    ({"tasks": [{"task": "mpe/spread"}]}, r"tasks\[0\]: expected"),
-    ({"variants": {"x": {"alhpa": 1}}},
-     r"variants\.x: unknown field\(s\) 'alhpa' \(did you mean 'alpha'\?\)"),
-    ({"variants": {"x": {"variant": "fixed-k"}}}, r"variants\.x: .*k"),
-    ({"training": {"temprature": 1}}, r"training: unknown field\(s\) 'temprature'"),
-    ({"trial": {"num_update": 5}}, r"trial: unknown key"),
-    ({"trial": {"num_updates": 100, "eval_every": 30}}, r"multiple of eval_every"),
-    ({"trial": {"num_updates": 40, "eval_every": 20}}, r"fewer than last_evals"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"protocl": "small"}, r"unknown key\(s\) \['protocl'\]"),
+        ({"protocol": "huge"}, r"protocol: expected one of"),
+        ({"seeds": [0, 0]}, r"seeds: \[0, 0\] repeats a seed"),
+        ({"seeds": "0"}, r"seeds: expected a non-empty list"),
+        ({"seeds": {"chose": [0, 1]}}, r"seeds: a mapping needs 'confirm'"),
+        ({"seeds": {"chose": [0], "confirm": [0, 1]}}, r"seed 0 is in both 'chose' and 'confirm'"),
+        ({"seeds": {"confirm": [1], "chosen": [0]}}, r"found keys \['chosen', 'confirm'\]"),
+        ({"tasks": [{"task": "mpe/nope", "quality": "random"}]}, r"tasks\[0\]\.task: unknown task"),
+        ({"tasks": [{"task": "mpe/spread"}]}, r"tasks\[0\]: expected"),
+        (
+            {"variants": {"x": {"alhpa": 1}}},
+            r"variants\.x: unknown field\(s\) 'alhpa' \(did you mean 'alpha'\?\)",
+        ),
+        ({"variants": {"x": {"variant": "fixed-k"}}}, r"variants\.x: .*k"),
+        ({"training": {"temprature": 1}}, r"training: unknown field\(s\) 'temprature'"),
+        ({"trial": {"num_update": 5}}, r"trial: unknown key"),
+        ({"trial": {"num_updates": 100, "eval_every": 30}}, r"multiple of eval_every"),
+        ({"trial": {"num_updates": 40, "eval_every": 20}}, r"fewer than last_evals"),
+    ],
+)
 def test_bad_files_are_refused_with_the_key(tmp_path, change, message):
     f = tmp_path / "exp.yaml"
     f.write_text(yaml.safe_dump({**BASE, **change}))

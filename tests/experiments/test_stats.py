@@ -38,8 +38,9 @@ def test_stratified_bootstrap_resamples_within_each_task():
 def test_stratified_bootstrap_interval_of_the_mean_matches_its_distribution():
     # task A [0, 10], task B [20]: the mean over the 3 pooled runs of a resample is
     # (a1 + a2 + 20) / 3 with a1 + a2 in {0, 10, 20} (prob 1/4, 1/2, 1/4)
-    point, lo, hi = stats.stratified_bootstrap_ci([[0.0, 10.0], [20.0]], stats.mean,
-                                                  reps=4000, seed=2)
+    point, lo, hi = stats.stratified_bootstrap_ci(
+        [[0.0, 10.0], [20.0]], stats.mean, reps=4000, seed=2
+    )
     assert point == pytest.approx(10.0)
     assert lo == pytest.approx(20 / 3) and hi == pytest.approx(40 / 3)
 

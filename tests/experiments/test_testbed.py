@@ -24,14 +24,15 @@ def dataset():
 @pytest.fixture(scope="module")
 def finals(dataset):
     """The final evaluation of each variant (seed 0)."""
-    variants = {"k1": {"variant": "fixed-k", "k": 1}, "kn": {"variant": "k-n"},
-                "paper": {"variant": "plcql", "temperature": 1.0},
-                "coverage": {"variant": "plcql", "bandit_reward": "coverage-priced",
-                             "coverage_price": 0.1}}
+    variants = {
+        "k1": {"variant": "fixed-k", "k": 1},
+        "kn": {"variant": "k-n"},
+        "paper": {"variant": "plcql", "temperature": 1.0},
+        "coverage": {"variant": "plcql", "bandit_reward": "coverage-priced", "coverage_price": 0.1},
+    }
     out = {}
     for name, v in variants.items():
-        *_, last = run_trial(TASK, dataset, {**BASE, **v}, 0, UPDATES, UPDATES // 2,
-                             batch_size=128)
+        *_, last = run_trial(TASK, dataset, {**BASE, **v}, 0, UPDATES, UPDATES // 2, batch_size=128)
         out[name] = last
     return out
 
@@ -110,8 +111,7 @@ def agent_finals():
     out = {}
     for name, extra in {"uniform": {}, "scored": {"par_agents": "scored"}}.items():
         cfg = {**BASE, "variant": "plcql", "bandit_reward": "coverage-priced", **extra}
-        *_, out[name] = run_trial("toy/par-agents", ds, cfg, 0, UPDATES, UPDATES,
-                                  batch_size=128)
+        *_, out[name] = run_trial("toy/par-agents", ds, cfg, 0, UPDATES, UPDATES, batch_size=128)
     return out
 
 
@@ -119,8 +119,10 @@ def keeps_agent_0(final) -> bool:
     """Item 5's property in the uneven state: agent 0 (never moved in the data) is rarely
     replaced, and less than half as often as either of agents 1 and 2 (covered)."""
     m = final["metrics"]
-    p0, others = m["par/replaced_uneven_0"], min(m["par/replaced_uneven_1"],
-                                                 m["par/replaced_uneven_2"])
+    p0, others = (
+        m["par/replaced_uneven_0"],
+        min(m["par/replaced_uneven_1"], m["par/replaced_uneven_2"]),
+    )
     return p0 < 0.2 and p0 < 0.5 * others
 
 

@@ -20,7 +20,7 @@ import torch.distributed as dist
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.learner.torch.torch_learner import TorchLearner
 
-from plcql_ray.algorithm import plcql_learner as K
+from plcql_ray.algorithm import plcql_learner as keys
 from plcql_ray.core.buffer import DeviceBuffer, MetricSums
 from plcql_ray.core.update import PLCQLUpdater, adam, optimizer_groups
 from plcql_ray.data.prelearn import moment_sums
@@ -44,12 +44,16 @@ class PLCQLTorchLearner(TorchLearner):
                 dist.broadcast(p.data if hasattr(p, "data") else p, src=0)
         seed = int(self.config.seed or 0)
         self._updater = PLCQLUpdater(
-            module.core_config, module.agent_spec, device=self._device,
+            module.core_config,
+            module.agent_spec,
+            device=self._device,
             seed=seed + 7919 * self._rank,
             grad_hook=self._allreduce_grads if self._world > 1 else None,
             nets=module.nets,
-            optimizers=tuple(self.get_optimizer(DEFAULT_MODULE_ID, name) for name, _, _ in
-                             optimizer_groups(module.nets, module.core_config)),
+            optimizers=tuple(
+                self.get_optimizer(DEFAULT_MODULE_ID, name)
+                for name, _, _ in optimizer_groups(module.nets, module.core_config)
+            ),
         )
         self._buffer: DeviceBuffer | None = None
         # speed settings ("auto": probe + a short measurement, compiling where tried) are
@@ -70,9 +74,13 @@ class PLCQLTorchLearner(TorchLearner):
         module = self._module[module_id]
         for name, net, lr in optimizer_groups(module.nets, module.core_config):
             params = list(net.parameters())
-            self.register_optimizer(module_id=module_id, optimizer_name=name,
-                                    optimizer=adam(params, lr),
-                                    params=params, lr_or_lr_schedule=lr)
+            self.register_optimizer(
+                module_id=module_id,
+                optimizer_name=name,
+                optimizer=adam(params, lr),
+                params=params,
+                lr_or_lr_schedule=lr,
+            )
 
     def _make_modules_ddp_if_necessary(self) -> None:
         """No DDP wrapper: core.update has several backward passes per step (critic,
@@ -86,12 +94,13 @@ class PLCQLTorchLearner(TorchLearner):
         offset = 0
         for p, g in zip(params, grads):
             numel = g.numel()
-            p.grad = flat[offset:offset + numel].view_as(p)
+            p.grad = flat[offset : offset + numel].view_as(p)
             offset += numel
 
     # ---- data ------------------------------------------------------------------------
-    def load_data(self, splits: list, stats_keys: tuple[str, ...] = ()
-                  ) -> tuple[int, dict[str, list]]:
+    def load_data(
+        self, splits: list, stats_keys: tuple[str, ...] = ()
+    ) -> tuple[int, dict[str, list]]:
         """Consume this learner's split of the Ray Data stream into a device buffer, and
         sum its rows' moments of ``stats_keys`` on the way (``moment_sums``; the driver
         adds every learner's up), so input normalisation needs no second pass over the
@@ -114,8 +123,9 @@ class PLCQLTorchLearner(TorchLearner):
         self.module[DEFAULT_MODULE_ID].nets.set_input_stats(stats)
 
     def input_stats(self) -> dict[str, np.ndarray]:
-        return {k: v.cpu().numpy() for k, v in
-                self.module[DEFAULT_MODULE_ID].nets.input_stats().items()}
+        return {
+            k: v.cpu().numpy() for k, v in self.module[DEFAULT_MODULE_ID].nets.input_stats().items()
+        }
 
     # ---- updates ---------------------------------------------------------------------
     def run_updates(self, num_updates: int, batch_size: int) -> dict[str, Any]:
@@ -130,8 +140,9 @@ class PLCQLTorchLearner(TorchLearner):
             batch = self._buffer.sample(batch_size, self._updater.gen)
             t_data += time.perf_counter() - td
             sums.add(self._updater.update(batch))
-        params_ok = torch.stack([torch.isfinite(p).all() for p in
-                                 self.module[DEFAULT_MODULE_ID].nets.parameters()]).all()
+        params_ok = torch.stack(
+            [torch.isfinite(p).all() for p in self.module[DEFAULT_MODULE_ID].nets.parameters()]
+        ).all()
         means = sums.means()  # the iteration's one host sync
         # a NaN or inf in a loss, gradient norm or parameter ends the run here, before any
         # checkpoint of this iteration is written (NonFiniteError names update and quantity)
@@ -140,17 +151,19 @@ class PLCQLTorchLearner(TorchLearner):
         mid = DEFAULT_MODULE_ID
         for k, v in means.items():
             self.metrics.log_value((mid, k), v, window=1)
-        self.metrics.log_value((mid, K.PERF_UPDATES_PER_S), num_updates / wall, window=1)
-        self.metrics.log_value((mid, K.PERF_UPDATE_MS), 1e3 * wall / num_updates, window=1)
-        self.metrics.log_value((mid, K.PERF_DATA_WAIT_FRAC), t_data / wall, window=1)
-        self.metrics.log_value((mid, K.NUM_UPDATES), self._updater.num_updates, window=1)
+        self.metrics.log_value((mid, keys.PERF_UPDATES_PER_S), num_updates / wall, window=1)
+        self.metrics.log_value((mid, keys.PERF_UPDATE_MS), 1e3 * wall / num_updates, window=1)
+        self.metrics.log_value((mid, keys.PERF_DATA_WAIT_FRAC), t_data / wall, window=1)
+        self.metrics.log_value((mid, keys.NUM_UPDATES), self._updater.num_updates, window=1)
         speed = self._updater.speed
-        self.metrics.log_value((mid, K.PERF_PENALTY_BF16),
-                               float(speed.penalty_precision == "bfloat16"), window=1)
-        self.metrics.log_value((mid, K.PERF_COMPILED), float(speed.compile), window=1)
-        self.metrics.log_value((mid, K.PERF_COMPILE_S), speed.measured.get("compile_s", 0.0),
-                               window=1)
-        self.metrics.log_value((mid, K.PERF_SPEED_SETUP_S), self._speed_setup_s, window=1)
+        self.metrics.log_value(
+            (mid, keys.PERF_PENALTY_BF16), float(speed.penalty_precision == "bfloat16"), window=1
+        )
+        self.metrics.log_value((mid, keys.PERF_COMPILED), float(speed.compile), window=1)
+        self.metrics.log_value(
+            (mid, keys.PERF_COMPILE_S), speed.measured.get("compile_s", 0.0), window=1
+        )
+        self.metrics.log_value((mid, keys.PERF_SPEED_SETUP_S), self._speed_setup_s, window=1)
         return self.metrics.reduce()
 
     def speed_choice(self) -> dict[str, Any]:
@@ -186,12 +199,12 @@ class PLCQLTorchLearner(TorchLearner):
         super().set_state(state)
         if CORE_STATE in state:
             core = state[CORE_STATE]
-            self._updater.gen.set_state(torch.as_tensor(np.asarray(core["rng"]),
-                                                        dtype=torch.uint8))
+            self._updater.gen.set_state(torch.as_tensor(np.asarray(core["rng"]), dtype=torch.uint8))
             self._updater.num_updates = int(core["num_updates"])
             if core.get("speed"):  # keep what "auto" chose before: the same numerics
                 self._updater.restore_speed(core["speed"])
                 self._updater.prepare_compiled(int(self.config.train_batch_size_per_learner))
             if self._rank > 0:  # the checkpoint holds rank 0's stream; keep ranks distinct
                 self._updater.gen.manual_seed(
-                    int(self.config.seed or 0) + 7919 * self._rank + self._updater.num_updates)
+                    int(self.config.seed or 0) + 7919 * self._rank + self._updater.num_updates
+                )

@@ -33,8 +33,11 @@ class PLCQLTorchRLModule(TorchRLModule):
         return {Columns.ACTIONS: self.nets.act(batch[Columns.OBS], batch.get("legal_actions"))}
 
     def _forward_exploration(self, batch: dict[str, Any], **kwargs) -> dict[str, Any]:
-        return {Columns.ACTIONS: self.nets.act(batch[Columns.OBS], batch.get("legal_actions"),
-                                               explore=True)}
+        return {
+            Columns.ACTIONS: self.nets.act(
+                batch[Columns.OBS], batch.get("legal_actions"), explore=True
+            )
+        }
 
     def _forward_train(self, batch: dict[str, Any], **kwargs) -> dict[str, Any]:
         raise NotImplementedError("PLCQL trains through plcql_ray.core.update, not forward_train")

@@ -16,5 +16,12 @@ from plcql_ray.core.speed.choice import (
 )
 from plcql_ray.core.speed.path import FastPath
 
-__all__ = ["FastPath", "Hardware", "SpeedChoice", "choose", "probe_hardware",
-           "retain_freed_memory", "separate_compile_cache"]
+__all__ = [
+    "FastPath",
+    "Hardware",
+    "SpeedChoice",
+    "choose",
+    "probe_hardware",
+    "retain_freed_memory",
+    "separate_compile_cache",
+]

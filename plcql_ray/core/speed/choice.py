@@ -3,7 +3,7 @@
 Neither changes the math (bf16 changes rounding: 0.2-0.6% relative gradient error
 measured), but both can make an update several times slower on the wrong hardware: a
 CPU without native bf16 (AVX2 only, or AVX-512 without ``avx512_bf16``/AMX) emulates
-bf16 matmuls about 8x slower than fp32. ``"auto"`` therefore uses bf16 only where the
+bf16 matmuls several times slower than fp32. ``"auto"`` therefore uses bf16 only where the
 device has native bf16 matmuls *and* a short measurement on the run's own shapes
 confirms it is faster; ``compile="auto"`` compiles and keeps the compiled penalty only
 where it measured faster (and falls back to eager where compiling fails, e.g. no C++
@@ -30,8 +30,15 @@ from plcql_ray.core.results import SpeedChoice
 # near-tie stays on the simpler, deterministic-across-machines setting.
 MARGIN = 1.10
 # oneDNN ISA limits (ONEDNN_MAX_CPU_ISA) below which its bf16 matmuls are emulated
-_ONEDNN_NO_BF16 = ("SSE41", "AVX", "AVX2", "AVX2_VNNI", "AVX2_VNNI_2", "AVX512_CORE",
-                   "AVX512_CORE_VNNI")
+_ONEDNN_NO_BF16 = (
+    "SSE41",
+    "AVX",
+    "AVX2",
+    "AVX2_VNNI",
+    "AVX2_VNNI_2",
+    "AVX512_CORE",
+    "AVX512_CORE_VNNI",
+)
 
 
 @dataclass(frozen=True)
@@ -78,33 +85,62 @@ def probe_hardware(device: torch.device | str = "cpu") -> Hardware:
         major, minor = torch.cuda.get_device_capability(device)
         name = torch.cuda.get_device_name(device)
         ok = major >= 8
-        return Hardware("cuda", name, f"sm_{major}{minor}", ok,
-                        f"compute capability {major}.{minor} "
-                        f"{'>=' if ok else '<'} 8.0 (bf16 tensor cores)")
+        return Hardware(
+            "cuda",
+            name,
+            f"sm_{major}{minor}",
+            ok,
+            f"compute capability {major}.{minor} {'>=' if ok else '<'} 8.0 (bf16 tensor cores)",
+        )
     if device.type != "cpu":
-        return Hardware(device.type, device.type, "unknown", False,
-                        f"no bf16 probe for device type {device.type!r}")
+        return Hardware(
+            device.type,
+            device.type,
+            "unknown",
+            False,
+            f"no bf16 probe for device type {device.type!r}",
+        )
     cap = torch.backends.cpu.get_cpu_capability()  # honours ATEN_CPU_CAPABILITY
     flags = _cpu_flags()
     model = _cpu_model()
     isa_limit = os.environ.get("ONEDNN_MAX_CPU_ISA", "").upper()
     if platform.machine() in ("aarch64", "arm64"):
         ok = "bf16" in flags
-        return Hardware("cpu", model, cap, ok,
-                        "Arm bf16 extension" if ok else "Arm CPU without the bf16 extension")
+        return Hardware(
+            "cpu",
+            model,
+            cap,
+            ok,
+            "Arm bf16 extension" if ok else "Arm CPU without the bf16 extension",
+        )
     hw = [f for f in ("amx_bf16", "avx512_bf16") if f in flags]
     if not hw:
-        return Hardware("cpu", model, cap, False,
-                        f"CPU has no avx512_bf16 or amx_bf16 (torch kernels: {cap}); "
-                        "bf16 matmuls would be emulated")
+        return Hardware(
+            "cpu",
+            model,
+            cap,
+            False,
+            f"CPU has no avx512_bf16 or amx_bf16 (torch kernels: {cap}); "
+            "bf16 matmuls would be emulated",
+        )
     if not cap.startswith("AVX512"):
-        return Hardware("cpu", model, cap, False,
-                        f"CPU has {'/'.join(hw)} but torch runs {cap} kernels "
-                        "(ATEN_CPU_CAPABILITY); bf16 would be emulated")
+        return Hardware(
+            "cpu",
+            model,
+            cap,
+            False,
+            f"CPU has {'/'.join(hw)} but torch runs {cap} kernels "
+            "(ATEN_CPU_CAPABILITY); bf16 would be emulated",
+        )
     if isa_limit in _ONEDNN_NO_BF16:
-        return Hardware("cpu", model, cap, False,
-                        f"CPU has {'/'.join(hw)} but ONEDNN_MAX_CPU_ISA={isa_limit} "
-                        "keeps oneDNN from its bf16 kernels")
+        return Hardware(
+            "cpu",
+            model,
+            cap,
+            False,
+            f"CPU has {'/'.join(hw)} but ONEDNN_MAX_CPU_ISA={isa_limit} "
+            "keeps oneDNN from its bf16 kernels",
+        )
     return Hardware("cpu", model, cap, True, f"CPU has {'/'.join(hw)} ({cap} kernels)")
 
 
@@ -152,14 +188,18 @@ def retain_freed_memory() -> bool:
     global _ALLOCATOR
     if _ALLOCATOR is None:
         _ALLOCATOR = False
-        if os.environ.get("PLCQL_RETAIN_FREED_MEMORY", "1") != "0" and \
-                platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
+        if (
+            os.environ.get("PLCQL_RETAIN_FREED_MEMORY", "1") != "0"
+            and platform.system() == "Linux"
+            and platform.libc_ver()[0] == "glibc"
+        ):
             try:
                 import ctypes
 
                 libc = ctypes.CDLL("libc.so.6")
-                _ALLOCATOR = bool(libc.mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD)) and \
-                    bool(libc.mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD))
+                _ALLOCATOR = bool(libc.mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD)) and bool(
+                    libc.mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD)
+                )
             except (OSError, AttributeError):
                 _ALLOCATOR = False
     return _ALLOCATOR
@@ -169,9 +209,13 @@ def retain_freed_memory() -> bool:
 Measure = Callable[[str, bool], float]
 
 
-def choose(precision: str, compile: bool | str, hardware: Hardware,
-           measure: Measure | None, compile_seconds: Callable[[], float] | None = None
-           ) -> SpeedChoice:
+def choose(
+    precision: str,
+    compile: bool | str,
+    hardware: Hardware,
+    measure: Measure | None,
+    compile_seconds: Callable[[], float] | None = None,
+) -> SpeedChoice:
     """Resolve ``penalty_precision`` ("auto" | "float32" | "bfloat16") and ``compile``
     ("auto" | True | False) for ``hardware``; ``measure`` is called only where "auto"
     needs a measurement (precision first, eager; then compiled vs eager)."""
@@ -193,8 +237,10 @@ def choose(precision: str, compile: bool | str, hardware: Hardware,
     elif precision == "bfloat16":
         prec, why_p = "bfloat16", "bfloat16 as configured"
         if not hardware.native_bf16:
-            w = (f"penalty_precision=bfloat16 without native bf16 ({hardware.reason}): "
-                 "expect it to be several times slower than float32")
+            w = (
+                f"penalty_precision=bfloat16 without native bf16 ({hardware.reason}): "
+                "expect it to be several times slower than float32"
+            )
             warns.append(w)
             warnings.warn(w, stacklevel=2)
     elif precision == "auto":
@@ -203,14 +249,22 @@ def choose(precision: str, compile: bool | str, hardware: Hardware,
         else:
             t32, t16 = m("float32", False), m("bfloat16", False)
             if t16 * MARGIN < t32:
-                prec, why_p = "bfloat16", (f"bfloat16: {hardware.reason}, measured "
-                                           f"{t32 / t16:.2f}x faster than float32")
+                prec, why_p = (
+                    "bfloat16",
+                    (f"bfloat16: {hardware.reason}, measured {t32 / t16:.2f}x faster than float32"),
+                )
             else:
-                prec, why_p = "float32", (f"float32: native bf16 ({hardware.reason}) but "
-                                          f"measured only {t32 / t16:.2f}x float32's speed")
+                prec, why_p = (
+                    "float32",
+                    (
+                        f"float32: native bf16 ({hardware.reason}) but "
+                        f"measured only {t32 / t16:.2f}x float32's speed"
+                    ),
+                )
     else:
-        raise ValueError(f"penalty_precision: expected 'auto', 'float32' or 'bfloat16', "
-                         f"got {precision!r}")
+        raise ValueError(
+            f"penalty_precision: expected 'auto', 'float32' or 'bfloat16', got {precision!r}"
+        )
 
     # --- compile ---
     if compile is True or compile is False:
@@ -223,13 +277,15 @@ def choose(precision: str, compile: bool | str, hardware: Hardware,
         else:
             te = m(prec, False)
             comp = tc * MARGIN < te
-            why_c = (f"{'compiled' if comp else 'eager'}: compiled measured "
-                     f"{te / tc:.2f}x eager's speed")
+            why_c = (
+                f"{'compiled' if comp else 'eager'}: compiled measured {te / tc:.2f}x eager's speed"
+            )
     else:
         raise ValueError(f"compile: expected 'auto', true or false, got {compile!r}")
     if compile_seconds is not None:
         cs = compile_seconds()
         if cs:
             measured["compile_s"] = cs
-    return SpeedChoice(prec, comp, f"{why_p}; {why_c}", hardware.to_dict(), measured,
-                       requested, tuple(warns))
+    return SpeedChoice(
+        prec, comp, f"{why_p}; {why_c}", hardware.to_dict(), measured, requested, tuple(warns)
+    )

@@ -33,8 +33,9 @@ class FastPath:
         self.up = up
         if up.device.type == "cpu":
             speed_choice.retain_freed_memory()  # no page faults for each update's activations
-        self.penalty = CounterfactualPenalty(up.cfg, up.spec, up.nets, up.device, up.gen,
-                                             up.cf_weights)
+        self.penalty = CounterfactualPenalty(
+            up.cfg, up.spec, up.nets, up.device, up.gen, up.cf_weights
+        )
 
     # ---- speed settings ------------------------------------------------------------------
     @property
@@ -49,8 +50,9 @@ class FastPath:
         speed = self.up.speed
         return (speed.compile if speed is not None else self.up.cfg.compile) is True
 
-    def prepare(self, batch_size: int, hardware: speed_choice.Hardware | None = None
-                ) -> speed_choice.SpeedChoice:
+    def prepare(
+        self, batch_size: int, hardware: speed_choice.Hardware | None = None
+    ) -> speed_choice.SpeedChoice:
         """Resolve ``penalty_precision``/``compile`` ("auto": probe the hardware, then time a
         few penalty chunks of this batch size in each candidate setting, about a second or
         two, plus compilation where compiled is tried). Compiles here, not in the first
@@ -63,8 +65,13 @@ class FastPath:
         def measure(precision: str, compiled: bool) -> float:
             return self.penalty.measure(batch_size, precision, compiled)
 
-        return speed_choice.choose(cfg.penalty_precision, cfg.compile, hw, measure,
-                                   compile_seconds=lambda: self.penalty.compile_s)
+        return speed_choice.choose(
+            cfg.penalty_precision,
+            cfg.compile,
+            hw,
+            measure,
+            compile_seconds=lambda: self.penalty.compile_s,
+        )
 
     def prepare_compiled(self, batch_size: int) -> None:
         """Compile the penalty now (not in the first update) where it is to run compiled."""
@@ -72,8 +79,9 @@ class FastPath:
             self.penalty.measure(batch_size, self.precision, True, reps=1)
         speed = self.up.speed
         if self.penalty.compile_s and speed is not None:
-            self.up.speed = dataclasses.replace(speed, measured={
-                **speed.measured, "compile_s": self.penalty.compile_s})
+            self.up.speed = dataclasses.replace(
+                speed, measured={**speed.measured, "compile_s": self.penalty.compile_s}
+            )
 
     # ---- the functions the update calls ---------------------------------------------------
     def critic_backward(self, b: Batch, a_enc: torch.Tensor, y: torch.Tensor) -> CriticGrad:
@@ -84,11 +92,11 @@ class FastPath:
         stats, hs, hs_leaf = self.penalty.state_block(b, a_enc)
         q = up.nets.critic(b.state, a_enc, stats=stats, hs=hs_leaf)  # (E, B)
         td = losses.critic_td_loss(q, y, bootstrap_rows(up, q))
-        q_data = cfg.penalty_weight * up.cf_weights.sum() * q.mean(dim=1).sum()
+        q_data = cfg.effective_alpha * up.cf_weights.sum() * q.mean(dim=1).sum()
         (td - q_data).backward()
         cf = self.penalty.backward(b, a_enc, self.precision, self.compiled, None, hs_leaf)
         hs.backward(hs_leaf.grad)
-        return CriticGrad(q.detach(), td.detach(), cfg.penalty_weight * cf - q_data.detach())
+        return CriticGrad(q.detach(), td.detach(), cfg.effective_alpha * cf - q_data.detach())
 
     def every_k_target_q(self, s_next: torch.Tensor, a_next_all: torch.Tensor) -> torch.Tensor:
         """Target Q of the n joint actions per next state: (n, B, n, A) -> (n, E, B)."""
@@ -97,5 +105,15 @@ class FastPath:
     def par_step(self, context, k, logp_old, r_par, valid, order, step):
         """PPO epochs on the PAR policy (``speed.ppo.par_ppo_update``)."""
         up = self.up
-        return par_ppo_update(up.nets.par, up.par_opt, context, k, logp_old, r_par, valid,
-                              up.cfg, step=step, order=order)
+        return par_ppo_update(
+            up.nets.par,
+            up.par_opt,
+            context,
+            k,
+            logp_old,
+            r_par,
+            valid,
+            up.cfg,
+            step=step,
+            order=order,
+        )

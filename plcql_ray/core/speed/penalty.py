@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import torch
 
-from plcql_ray.core import losses as L
+from plcql_ray.core import losses
 from plcql_ray.core.batch import Batch, encode_actions, random_batch
 from plcql_ray.core.config import CoreConfig
 from plcql_ray.core.networks import PLCQLNetworks
@@ -52,8 +52,15 @@ class CounterfactualPenalty:
     ``gen`` is the updater's training generator (the candidates' draws come from it, in
     the update's order); ``cf_weights`` (n,) are the lambda_i."""
 
-    def __init__(self, cfg: CoreConfig, spec: AgentSpec, nets: PLCQLNetworks,
-                 device: torch.device, gen: torch.Generator, cf_weights: torch.Tensor):
+    def __init__(
+        self,
+        cfg: CoreConfig,
+        spec: AgentSpec,
+        nets: PLCQLNetworks,
+        device: torch.device,
+        gen: torch.Generator,
+        cf_weights: torch.Tensor,
+    ):
         self.cfg, self.spec, self.nets, self.device = cfg, spec, nets, device
         self.gen, self.cf_weights = gen, cf_weights
         self._fns: dict[tuple[str, bool], Callable[..., torch.Tensor]] = {}
@@ -74,9 +81,7 @@ class CounterfactualPenalty:
         hs = critic.state_block(b.state, stats=stats)  # (E, B, H)
         return stats, hs, hs.detach().requires_grad_(True)
 
-
-    def measure(self, batch_size: int, precision: str, compiled: bool,
-                        reps: int = 5) -> float:
+    def measure(self, batch_size: int, precision: str, compiled: bool, reps: int = 5) -> float:
         """Microseconds of penalty forward + backward per transition: the median of ``reps``
         chunks after two warm-ups (the first compiles, where ``compiled``). The chunks are
         sliced from a random batch of ``batch_size`` exactly as an update slices its batch,
@@ -90,8 +95,10 @@ class CounterfactualPenalty:
         _, _, hs = self.state_block(b, a_enc)  # as the update passes it
         inputs = self.inputs(b, a_enc, g, precision, hs)
         stats = self.stats(inputs)  # as the update passes them (one compilation)
-        chunks = [(args, rows if stats is None else {**rows, "stats": stats})
-                  for args, rows, _ in self.chunks(inputs)]
+        chunks = [
+            (args, rows if stats is None else {**rows, "stats": stats})
+            for args, rows, _ in self.chunks(inputs)
+        ]
         per_chunk = batch_size / len(chunks)  # transitions a chunk stands for
         times = []
         for i in range(reps + 2):
@@ -108,16 +115,15 @@ class CounterfactualPenalty:
         self.nets.critic.zero_grad(set_to_none=True)
         return 1e6 * statistics.median(times)
 
-
     def chunk_size(self, B: int, precision: str = "float32") -> int:
         """Transitions per penalty chunk (exact term) at ``precision``."""
         if self.cfg.penalty_chunk:
             return self.cfg.penalty_chunk
         if self.device.type != "cpu":
             return B  # one large kernel per layer is best on accelerators
-        # keep one chunk's hidden activations (E x rows x H) around 4 MiB (the best size on
-        # a 2-core EPYC); a power of two, so common batch sizes split into equal chunks
-        # (one compiled shape)
+        # keep one chunk's hidden activations (E x rows x H) around 4 MiB, within the CPU's
+        # caches (docs/performance.md); a power of two, so common batch sizes split into
+        # equal chunks (one compiled shape)
         per_transition = self.cfg.ensemble * self.spec.n_agents * max(self.cfg.critic_hidden)
         per_transition *= self.samples_per_agent()
         budget = (1 << 21) if precision == "bfloat16" else (1 << 20)
@@ -130,16 +136,25 @@ class CounterfactualPenalty:
         mult = 3 if self.cfg.cql_sampling == "uniform+policy" else 1
         return self.cfg.cql_samples * (1 if self.cfg.penalty_form == "expectation" else mult)
 
-    def candidates(self, b: Batch, gen: torch.Generator | None = None,
-                   idx: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | float]:
+    def candidates(
+        self, b: Batch, gen: torch.Generator | None = None, idx: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor | float]:
         """``core.penalty.candidates`` from the training generator (or ``gen``)."""
         return candidates(self.cfg, self.spec, self.nets, b, gen or self.gen, self.box, idx)
 
-    def term(self, s: torch.Tensor, a: torch.Tensor, cand: torch.Tensor | None,
-                      logd: torch.Tensor | float, legal: torch.Tensor | None,
-                      w_rows: torch.Tensor | None = None,
-                      precision: str = "float32", stats=None,
-                      fused: bool = False, hs: torch.Tensor | None = None) -> torch.Tensor:
+    def term(
+        self,
+        s: torch.Tensor,
+        a: torch.Tensor,
+        cand: torch.Tensor | None,
+        logd: torch.Tensor | float,
+        legal: torch.Tensor | None,
+        w_rows: torch.Tensor | None = None,
+        precision: str = "float32",
+        stats=None,
+        fused: bool = False,
+        hs: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """sum over members and rows of the chunk's counterfactual term (a scalar).
 
         Exact: s (b, S), a (b, n, A), cand (n, b, X, A). Sampled (``w_rows`` (n, r) given,
@@ -151,22 +166,24 @@ class CounterfactualPenalty:
         the rows' critic state block (``state_block``), s then None."""
         cfg, critic = self.cfg, self.nets.critic
         weights = self.cf_weights if w_rows is None else w_rows
-        with torch.autocast(self.device.type, dtype=torch.bfloat16,
-                            enabled=precision == "bfloat16"):
+        with torch.autocast(
+            self.device.type, dtype=torch.bfloat16, enabled=precision == "bfloat16"
+        ):
             if w_rows is not None:
-                q = critic.counterfactual_rows(s, a, cand, stats=stats,
-                                               fused=fused, hs=hs)  # (E, n, r, X)
+                q = critic.counterfactual_rows(
+                    s, a, cand, stats=stats, fused=fused, hs=hs
+                )  # (E, n, r, X)
             elif self.spec.discrete:
                 q = critic.counterfactual_onehot(s, a, stats=stats, hs=hs)  # (E, n, b, K)
             else:
                 q = critic.counterfactual(s, a, cand, stats=stats, fused=fused, hs=hs)
         q = q.float()
         if self.spec.discrete:
-            term = L.cf_logsumexp_discrete(q, legal, weights, cfg.lse_temperature)
+            term = losses.cf_logsumexp_discrete(q, legal, weights, cfg.lse_temperature)
         elif cfg.penalty_form == "expectation":
-            term = L.cf_expectation(q, weights)
+            term = losses.cf_expectation(q, weights)
         else:
-            term = L.cf_logsumexp(q, logd, weights, cfg.lse_temperature)
+            term = losses.cf_logsumexp(q, logd, weights, cfg.lse_temperature)
         return term.sum()
 
     def has(self, precision: str, compiled: bool) -> bool:
@@ -177,22 +194,29 @@ class CounterfactualPenalty:
         """The chunk penalty in ``precision``, compiled or eager (cached per setting)."""
         key = (precision, compiled)
         if key not in self._fns:
+
             def fn(s, a, cand, logd, legal, w_rows=None, stats=None, hs=None):
-                return self.term(s, a, cand, logd, legal, w_rows, precision, stats,
-                                          fused=compiled, hs=hs)
+                return self.term(
+                    s, a, cand, logd, legal, w_rows, precision, stats, fused=compiled, hs=hs
+                )
 
             if compiled:
                 separate_compile_cache()
             self._fns[key] = torch.compile(fn, dynamic=False) if compiled else fn
         return self._fns[key]
 
-    def inputs(self, b: Batch, a_enc: torch.Tensor, gen: torch.Generator | None = None,
-               precision: str = "float32", hs: torch.Tensor | None = None
-               ) -> PenaltyInputs:
+    def inputs(
+        self,
+        b: Batch,
+        a_enc: torch.Tensor,
+        gen: torch.Generator | None = None,
+        precision: str = "float32",
+        hs: torch.Tensor | None = None,
+    ) -> PenaltyInputs:
         """The penalty's inputs with a leading row axis the chunks slice (dim 0 of s and a
         for the exact term, dim 1 of everything else). Exact: s (B, S), a (B, n, A),
         candidates (n, B, M', A), log densities, legal masks (n, B, K). Sampled (m agents
-        per transition): agent-grouped rows (``L.agent_rows``), s (n, R, S), a (n, R, n, A),
+        per transition): agent-grouped rows (``losses.agent_rows``), s (n, R, S), a (n, R, n, A),
         the chosen agents' candidates (n, R, M', A) and row weights lambda_i n / m.
         ``hs``: the batch's critic state block (a leaf), which the chunks read in place of
         recomputing it from s (s then feeds only the batch statistics)."""
@@ -201,10 +225,11 @@ class CounterfactualPenalty:
         m = cfg.sampled_agents("penalty_agents", n)
         if m is None:
             cand, logd = (None, 0.0) if self.spec.discrete else self.candidates(b, gen)
-            return PenaltyInputs(b.state, a_enc, cand, logd, legal, None,
-                                 self.chunk_size(B, precision), hs)
+            return PenaltyInputs(
+                b.state, a_enc, cand, logd, legal, None, self.chunk_size(B, precision), hs
+            )
         slots, chunk = self.row_layout(B, m, precision)
-        rows = L.agent_rows(n, m, B, gen or self.gen, self.device, slots=slots)
+        rows = losses.agent_rows(n, m, B, gen or self.gen, self.device, slots=slots)
         agents = torch.arange(n, device=self.device)[:, None]
         idx = rows.idx
         cand, logd = None, 0.0
@@ -212,7 +237,7 @@ class CounterfactualPenalty:
             # the chosen rows' candidates only, drawn for the rows before padding (so the
             # draws do not depend on the chunk layout); padding slots (weight 0) repeat
             # the first row's
-            r0 = L.agent_slots(n, m, B)
+            r0 = losses.agent_slots(n, m, B)
             cand, logd = self.candidates(b, gen, idx[:, :r0])
             if slots > r0:
                 cand = torch.cat([cand, cand[:, :1].expand(-1, slots - r0, -1, -1)], 1)
@@ -222,15 +247,22 @@ class CounterfactualPenalty:
         # or the batch statistics (the shared block replaces them otherwise)
         s_rows = b.state[idx] if hs is None or self.nets.critic.uses_batch_stats else None
         return PenaltyInputs(
-            s_rows, a_enc[idx], cand, logd,
+            s_rows,
+            a_enc[idx],
+            cand,
+            logd,
             None if legal is None else legal[agents, idx],
-            self.cf_weights[:, None] * rows.weight, chunk, hs, idx)
+            self.cf_weights[:, None] * rows.weight,
+            chunk,
+            hs,
+            idx,
+        )
 
     def row_layout(self, B: int, m: int, precision: str = "float32") -> tuple[int, int]:
         """Slots R per agent and the chunk (in slots) for the sampled penalty: R the least
         multiple of equal chunks >= m ceil(B / n), so every chunk has one shape (one
         compilation) and the chunks stay cache-sized as the exact path's do."""
-        R = L.agent_slots(self.spec.n_agents, m, B)
+        R = losses.agent_slots(self.spec.n_agents, m, B)
         target = self.chunk_size(B, precision)  # >= R (one chunk) off the CPU path
         n_chunks = -(-R // target)
         chunk = -(-R // n_chunks)
@@ -255,9 +287,17 @@ class CounterfactualPenalty:
                 view = p.hs[:, sl] if p.idx is None else p.hs[:, p.idx[:, sl]]
                 w["hs"] = view.detach().requires_grad_(True)
                 s = None
-            yield (s, a, None if p.cand is None else p.cand[:, sl],
-                   p.logd if isinstance(p.logd, float) else p.logd[:, sl],
-                   None if p.legal is None else p.legal[:, sl]), w, sl
+            yield (
+                (
+                    s,
+                    a,
+                    None if p.cand is None else p.cand[:, sl],
+                    p.logd if isinstance(p.logd, float) else p.logd[:, sl],
+                    None if p.legal is None else p.legal[:, sl],
+                ),
+                w,
+                sl,
+            )
 
     @staticmethod
     def add_chunk_grad(p: PenaltyInputs, sl: slice, leaf: torch.Tensor | None) -> None:
@@ -272,8 +312,9 @@ class CounterfactualPenalty:
         if p.idx is None:
             g[:, sl] += leaf.grad
         else:
-            g.index_add_(1, p.idx[:, sl].reshape(-1),
-                         leaf.grad.reshape(g.shape[0], -1, g.shape[-1]))
+            g.index_add_(
+                1, p.idx[:, sl].reshape(-1), leaf.grad.reshape(g.shape[0], -1, g.shape[-1])
+            )
 
     def stats(self, p: PenaltyInputs):
         """``input_norm: batch``: the statistics of all the penalty's rows (one call in
@@ -286,10 +327,15 @@ class CounterfactualPenalty:
                 return critic.stats_counterfactual(p.s, p.a, p.cand)
             return critic.stats_rows(p.s, p.a, p.cand, valid=p.w_rows > 0)
 
-
-    def backward(self, b: Batch, a_enc: torch.Tensor, precision: str, compiled: bool,
-                 gen: torch.Generator | None = None,
-                 hs: torch.Tensor | None = None) -> torch.Tensor:
+    def backward(
+        self,
+        b: Batch,
+        a_enc: torch.Tensor,
+        precision: str,
+        compiled: bool,
+        gen: torch.Generator | None = None,
+        hs: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Backward of alpha * sum_j mean_b cf_term, in cache-sized chunks of the batch.
 
         The chunks' gradients add up to the full batch's exactly; returns the detached
@@ -297,7 +343,7 @@ class CounterfactualPenalty:
         leaf (``state_block``), which receives the state block's gradient.
         """
         cfg, B = self.cfg, b.size
-        if cfg.penalty_weight == 0:
+        if cfg.effective_alpha == 0:
             return torch.zeros((), device=self.device)
         inputs = self.inputs(b, a_enc, gen, precision, hs=hs)
         fn = self.fn(precision, compiled)
@@ -307,7 +353,7 @@ class CounterfactualPenalty:
             if stats is not None:
                 rows = {**rows, "stats": stats}
             part = fn(*args, **rows) / B
-            (cfg.penalty_weight * part).backward()
+            (cfg.effective_alpha * part).backward()
             self.add_chunk_grad(inputs, sl, rows.get("hs"))
             total = total + part.detach()
         return total

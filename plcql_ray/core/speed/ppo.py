@@ -8,18 +8,24 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from plcql_ray.core import losses as L
-from plcql_ray.core import par as P
+from plcql_ray.core import losses
+from plcql_ray.core import par as par_math
 from plcql_ray.core.config import CoreConfig
 from plcql_ray.core.networks import PARPolicy
 
 
-def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Tensor,
-                   k: torch.Tensor, logp_old: torch.Tensor, r_par: torch.Tensor,
-                   valid: torch.Tensor | None, cfg: CoreConfig,
-                   step: Callable[[], None] | None = None,
-                   order: torch.Tensor | None = None
-                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def par_ppo_update(
+    par: PARPolicy,
+    opt: torch.optim.Optimizer,
+    context: torch.Tensor,
+    k: torch.Tensor,
+    logp_old: torch.Tensor,
+    r_par: torch.Tensor,
+    valid: torch.Tensor | None,
+    cfg: CoreConfig,
+    step: Callable[[], None] | None = None,
+    order: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """[PLCQL Alg. 1 l.19, 26-27] PPO on the contextual bandit over k, plus the value baseline.
 
     context (B, S) = s'; k (B,) in 1..n; logp_old (B,); r_par (B,) bandit reward; valid
@@ -41,13 +47,12 @@ def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Te
     with torch.no_grad():
         x = par.features(context)  # normalised once, not twice per epoch
         B = x.shape[0]
-        m = torch.ones(B, dtype=x.dtype, device=x.device) if valid is None else \
-            valid.to(x.dtype)
+        m = torch.ones(B, dtype=x.dtype, device=x.device) if valid is None else valid.to(x.dtype)
         scale = m / m.sum().clamp_min(1.0)  # d masked_mean / d row
         hv = _mlp_forward(val, x)
         adv = r_par - hv[-1][:, 0]
         if cfg.normalize_advantage:
-            adv = L.normalise_advantage(adv, valid)
+            adv = losses.normalise_advantage(adv, valid)
         adv_scaled, adv_pos = adv * scale, adv >= 0
         onehot = torch.zeros(B, par.n_agents, dtype=x.dtype, device=x.device)
         onehot.scatter_(1, (k - 1)[:, None], 1.0)
@@ -57,13 +62,13 @@ def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Te
             hp = _mlp_forward(pol, x)
             if epoch:
                 hv = _mlp_forward(val, x)
-            logits, v = hp[-1][:, :par.n_agents], hv[-1][:, 0]
+            logits, v = hp[-1][:, : par.n_agents], hv[-1][:, 0]
             logp_all = torch.log_softmax(logits, -1)
             p = logp_all.exp()
             logp = (logp_all * onehot).sum(-1)
             if order is not None:
-                scores = hp[-1][:, par.n_agents:]
-                logp_pl, g_pl = P.plackett_luce_logp_and_grad(scores, order, k)
+                scores = hp[-1][:, par.n_agents :]
+                logp_pl, g_pl = par_math.plackett_luce_logp_and_grad(scores, order, k)
                 logp = logp + logp_pl
             ratio = torch.exp(logp - logp_old)
             v_err = v - r_par
@@ -84,8 +89,10 @@ def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Te
                 g_scores = g_logp[:, None] * g_pl
                 if cfg.par_score_reg:  # d/ds of reg * masked_mean(var(s)), var over agents
                     centred = scores - scores.mean(1, keepdim=True)
-                    g_scores = g_scores + (2.0 * cfg.par_score_reg / par.n_agents) * \
-                        scale[:, None] * centred
+                    g_scores = (
+                        g_scores
+                        + (2.0 * cfg.par_score_reg / par.n_agents) * scale[:, None] * centred
+                    )
                 g_logits = torch.cat([g_logits, g_scores], 1)
             g_v = (2.0 * v_err * scale)[:, None]
             grads = _mlp_backward(pol, hp, g_logits) + _mlp_backward(val, hv, g_v)
@@ -101,19 +108,19 @@ def par_ppo_update(par: PARPolicy, opt: torch.optim.Optimizer, context: torch.Te
 def _mlp_forward(linears: list[nn.Linear], x: torch.Tensor) -> list[torch.Tensor]:
     """Inputs of every layer and the output: [x, h1, ..., out] (tanh between layers).
 
-    tanh is computed as 2 sigmoid(2 z) - 1 (the same function to float rounding): torch's
-    CPU tanh kernel takes about 3x as long as its sigmoid on these (B, 64) activations,
-    and the PPO step runs 16 of them."""
+    tanh is computed as 2 sigmoid(2 z) - 1 (the same function to float rounding), since
+    torch's CPU tanh kernel is slower than its sigmoid on these small activations
+    (docs/performance.md)."""
     hs = [x]
     for i, lin in enumerate(linears):
         z = torch.addmm(lin.bias, hs[-1], lin.weight.t())
-        hs.append(torch.sigmoid(z.mul_(2.0)).mul_(2.0).sub_(1.0) if i < len(linears) - 1
-                  else z)
+        hs.append(torch.sigmoid(z.mul_(2.0)).mul_(2.0).sub_(1.0) if i < len(linears) - 1 else z)
     return hs
 
 
-def _mlp_backward(linears: list[nn.Linear], hs: list[torch.Tensor], g: torch.Tensor
-                  ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+def _mlp_backward(
+    linears: list[nn.Linear], hs: list[torch.Tensor], g: torch.Tensor
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """(weight grad, bias grad) of each layer from the output gradient ``g``."""
     out: list[tuple[torch.Tensor, torch.Tensor]] = []
     for i in range(len(linears) - 1, -1, -1):
