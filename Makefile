@@ -45,12 +45,14 @@ render-deps:
 train: $(STAMP)
 	$(BIN)/python -m plcql_ray.train
 
-# two pytest workers (pytest-xdist), tests handed out as workers free up: the tests run one
-# torch thread each and many wait on Ray or a subprocess, so one process leaves a core idle;
-# TEST_WORKERS=0 runs them in this process (each worker starts its own local Ray instances)
-TEST_WORKERS ?= 2
+# four pytest workers (pytest-xdist) on two cores: the tests run one torch thread each and
+# most of a test's time is spent waiting on Ray, a subprocess or a start-up, so two workers
+# leave the cores about half idle; tests are handed out one at a time as workers free up,
+# the longest first (tests/conftest.py, LONG_FIRST). TEST_WORKERS=0 runs them in this
+# process (each worker starts its own local Ray instances)
+TEST_WORKERS ?= 4
 test: $(SMAX)
-	$(BIN)/python -m pytest -m "not slow" -q --durations=25 -n $(TEST_WORKERS) --dist worksteal
+	$(BIN)/python -m pytest -m "not slow" -q --durations=25 -n $(TEST_WORKERS) --dist load --maxschedchunk 1
 
 # the edit loop: unit tests of core, data and envs, no Ray (well under a minute)
 test-fast: $(STAMP)

@@ -355,6 +355,12 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _cmd_rllib_study(args) -> int:
+    from plcql_ray.behaviour.rllib_study import rllib_ppo_study
+
+    return rllib_ppo_study(args)
+
+
 def _add_making_commands(sub) -> None:
     """The commands that make datasets: collect, build, convert."""
     c = sub.add_parser("collect", help="roll out a behaviour policy and write a dataset")
@@ -505,6 +511,15 @@ def _add_other_commands(sub) -> None:
     r.add_argument("--episodes", type=int, default=1000)
     r.add_argument("--seed", type=int, default=0)
     r.set_defaults(fn=_cmd_reference)
+    b = sub.add_parser(
+        "rllib-study",
+        help="RLlib PPO on a task's env for a time budget (behaviour-policy study)",
+    )
+    b.add_argument("--task", default="mpe/spread")
+    b.add_argument("--minutes", type=float, default=5.0)
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--json", help="write the rows here")
+    b.set_defaults(fn=_cmd_rllib_study)
 
 
 def main(argv: list[str] | None = None) -> int:

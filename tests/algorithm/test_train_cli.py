@@ -188,8 +188,10 @@ def test_cli_writes_every_output_and_resumes(spread_dataset, tmp_path):
 def test_coverage_priced_reward_trains_and_checkpoints_its_optimiser(spread_dataset, tmp_path):
     """The coverage model's optimiser is registered with RLlib, so it is checkpointed with
     the others (resuming restores every registered optimiser by name, as the test above
-    checks), and the run logs the targets' novelty. With scored agents (one run for both
-    options): the PAR policy's network carries the n agent scores."""
+    checks), and the run logs the targets' novelty. With scored agents (one run for the
+    three checks): the PAR policy's network carries the n agent scores. And under AVX2
+    limits, which imitate a CPU without native bf16, ``penalty_precision: auto`` must not
+    pick bf16 and the run records why."""
     import pickle
 
     out = tmp_path / "run"
@@ -211,8 +213,19 @@ def test_coverage_priced_reward_trains_and_checkpoints_its_optimiser(spread_data
         "--output",
         str(out),
         *SMALL,
+        "--set",
+        "penalty_precision=auto",
+        env_extra={"ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"},
     )
     assert r.returncode == 0, r.stderr[-3000:]
+    assert "speed: penalty float32, eager" in r.stdout
+    res = json.loads((out / "result.json").read_text())
+    sp = res["speed"]
+    assert sp["penalty_precision"] == "float32" and sp["compile"] is False
+    assert sp["requested"] == {"penalty_precision": "auto", "compile": False}
+    assert sp["hardware"]["capability"] == "AVX2" and not sp["hardware"]["native_bf16"]
+    assert "float32" in sp["reason"] and sp["hardware"]["reason"] in sp["reason"]
+    assert res["config"]["training"]["penalty_precision"] == "auto"  # what was asked
     state = pickle.loads(
         (
             out / "checkpoints" / "update_00000020" / "learner_group" / "learner" / "state.pkl"
@@ -235,6 +248,7 @@ def test_coverage_priced_reward_trains_and_checkpoints_its_optimiser(spread_data
     rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r_["num_updates"] for r_ in rows] == [10, 20]
     assert all(r_["par/novelty"] > 0 for r_ in rows)
+    assert all(r_["perf/penalty_bf16"] == 0.0 and r_["perf/compiled"] == 0.0 for r_ in rows)
     assert math.isfinite(rows[-1]["par/policy_loss"])  # PPO runs after the warm-up
 
 
@@ -338,36 +352,6 @@ def test_world_heterogeneous_actions_train_and_evaluate_against_fixed_opponents(
     assert res["updates"] == 10 and res["eval_episodes"] == 4
     # the score is on the task's shipped references (random and expert predators' returns)
     assert res["score_mean"] is not None and np.isfinite(res["score_mean"])
-
-
-def test_auto_speed_on_an_avx2_only_cpu_chooses_float32_and_records_why(spread_dataset, tmp_path):
-    """The AVX2 limits imitate a CPU without native bf16: 'auto' must not pick bf16."""
-    out = tmp_path / "run"
-    args = [
-        "--dataset",
-        str(spread_dataset),
-        "--num-updates",
-        "10",
-        "--output",
-        str(out),
-        *SMALL,
-        "--set",
-        "penalty_precision=auto",
-        "--set",
-        "compile=false",
-    ]
-    r = _run(*args, env_extra={"ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"})
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert "speed: penalty float32, eager" in r.stdout
-    res = json.loads((out / "result.json").read_text())
-    sp = res["speed"]
-    assert sp["penalty_precision"] == "float32" and sp["compile"] is False
-    assert sp["requested"] == {"penalty_precision": "auto", "compile": False}
-    assert sp["hardware"]["capability"] == "AVX2" and not sp["hardware"]["native_bf16"]
-    assert "float32" in sp["reason"] and sp["hardware"]["reason"] in sp["reason"]
-    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
-    assert all(r_["perf/penalty_bf16"] == 0.0 and r_["perf/compiled"] == 0.0 for r_ in rows)
-    assert res["config"]["training"]["penalty_precision"] == "auto"  # what was asked
 
 
 def test_dry_run_prints_the_resolved_configuration_without_ray(spread_dataset):
