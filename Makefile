@@ -47,12 +47,13 @@ train: $(STAMP)
 
 # four pytest workers (pytest-xdist) on two cores: the tests run one torch thread each and
 # most of a test's time is spent waiting on Ray, a subprocess or a start-up, so two workers
-# leave the cores about half idle; tests are handed out one at a time as workers free up,
-# the longest first (tests/conftest.py, LONG_FIRST). TEST_WORKERS=0 runs them in this
-# process (each worker starts its own local Ray instances)
+# leave the cores about half idle; idle workers take tests from busy ones (worksteal), which
+# keeps the long tests spread among short ones (started together, they contend for the
+# cores and take longer in all). TEST_WORKERS=0 runs them in this process (each worker
+# starts its own local Ray instances)
 TEST_WORKERS ?= 4
 test: $(SMAX)
-	$(BIN)/python -m pytest -m "not slow" -q --durations=25 -n $(TEST_WORKERS) --dist load --maxschedchunk 1
+	$(BIN)/python -m pytest -m "not slow" -q --durations=25 -n $(TEST_WORKERS) --dist worksteal
 
 # the edit loop: unit tests of core, data and envs, no Ray (well under a minute)
 test-fast: $(STAMP)

@@ -231,30 +231,3 @@ def cmdline_matches(pattern: str):
 
     return match
 
-
-# The suite's longest tests (whole training runs, grids and sweeps through subprocesses),
-# slowest first: started before the rest, so that on a few cores the last worker to finish
-# is not one that drew a long test at the end (longest-first scheduling).
-LONG_FIRST = (
-    "tests/experiments/test_runner.py::test_smoke_experiment_on_object_storage",
-    "tests/test_tune_sweep.py::test_sweep_on_object_storage",
-    "tests/test_readme.py::test_the_python_example",
-    "tests/algorithm/test_dataset_checks.py::test_a_grid_whose_every_trial_fails",
-    "tests/experiments/test_adopt.py",
-    "tests/algorithm/test_train_cli.py::test_cli_writes_every_output",
-    "tests/algorithm/test_plcql_algorithm.py::test_batch_input_norm",
-    "tests/algorithm/test_dataset_checks.py::test_bad_rows_and_unreadable_shards",
-    "tests/test_policy.py",
-    "tests/algorithm/test_plcql_algorithm.py::test_two_learners",
-    "tests/algorithm/test_train_cli.py::test_world_heterogeneous",
-)
-
-
-def pytest_collection_modifyitems(config, items):
-    def rank(item):
-        for i, prefix in enumerate(LONG_FIRST):
-            if item.nodeid.startswith(prefix):
-                return i
-        return len(LONG_FIRST)
-
-    items.sort(key=rank)  # stable: the rest keep their order
