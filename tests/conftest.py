@@ -230,4 +230,3 @@ def cmdline_matches(pattern: str):
         return rx.search(" ".join(p.cmdline())) is not None
 
     return match
-

@@ -37,17 +37,26 @@ class Learner(TargetLearner, Protocol):
     """What the update reads and advances of the learner (``core.update.PLCQLUpdater``)."""
 
     cfg: CoreConfig
-    nets: PLCQLNetworks
+    modules: Modules
+    nets: PLCQLNetworks  # modules.nets
     cf_weights: torch.Tensor  # (n,) lambda_i
     box: Bounds | None  # continuous actions' bounds
-    critic_opt: torch.optim.Optimizer
-    actor_opt: torch.optim.Optimizer
-    par_opt: torch.optim.Optimizer
-    coverage_opt: torch.optim.Optimizer | None
     actor_objective: ActorObjective
     num_updates: int
 
     def apply_gradients(self, group: str) -> torch.Tensor: ...
+
+
+@dataclass(frozen=True)
+class Modules:
+    """The learner's networks and their optimisers, one per ``optimizer_groups`` entry
+    (``core.update``): each optimiser steps only its own networks."""
+
+    nets: PLCQLNetworks  # critic ensemble and target, actors and targets, PAR policy, ...
+    critic_opt: torch.optim.Optimizer
+    actor_opt: torch.optim.Optimizer
+    par_opt: torch.optim.Optimizer
+    coverage_opt: torch.optim.Optimizer | None  # the coverage-priced reward's model
 
 
 @dataclass(frozen=True)
@@ -118,7 +127,7 @@ def update(up: Learner, b: Batch) -> UpdateResult:
 
 def critic_step(up: Learner, b: Batch, a: torch.Tensor, y: torch.Tensor) -> CriticStep:
     """Minimise sum_j mean_b (Q_j(s, a) - Y)^2 + xi_c."""
-    up.critic_opt.zero_grad(set_to_none=True)
+    up.modules.critic_opt.zero_grad(set_to_none=True)
     loss = up.path.critic_backward(b, a, y)
     return CriticStep(loss, up.apply_gradients("critic"))
 
@@ -166,7 +175,7 @@ def coverage_step(up: Learner, b: Batch, a: torch.Tensor, a_next: torch.Tensor) 
     """One step of the coverage model on the batch's (s, a), then the relative novelty
     (B,) of the targets' (s', a'(k)) under the updated model (``coverage-priced``)."""
     cov = up.nets.coverage
-    up.coverage_opt.zero_grad(set_to_none=True)
+    up.modules.coverage_opt.zero_grad(set_to_none=True)
     err_data = cov.error(b.state, a)  # (B,)
     err_data.mean().backward()
     up.apply_gradients("coverage")
@@ -176,7 +185,7 @@ def coverage_step(up: Learner, b: Batch, a: torch.Tensor, a_next: torch.Tensor) 
 
 def actor_step(up: Learner, b: Batch, a: torch.Tensor) -> ActorStep:
     """Each agent maximises Q_1(s, a_i = pi_i(o_i), a_-i from the dataset)."""
-    up.actor_opt.zero_grad(set_to_none=True)
+    up.modules.actor_opt.zero_grad(set_to_none=True)
     loss, saturation = up.actor_objective.loss(b, a)
     loss.backward()
     return ActorStep(loss.detach(), up.apply_gradients("actor"), saturation)
@@ -248,7 +257,7 @@ class PlainPath:
     def par_step(self, context, k, logp_old, r_par, valid, order, step):
         up = self.up
         return par_ppo_epochs(
-            up.nets.par, up.par_opt, context, k, logp_old, r_par, valid, up.cfg, step, order
+            up.nets.par, up.modules.par_opt, context, k, logp_old, r_par, valid, up.cfg, step, order
         )
 
 
@@ -302,7 +311,7 @@ def behaviour_cloning_update(up: Learner, b: Batch) -> UpdateResult:
     targets, no PAR policy: their metrics are NaN."""
     nets, n = up.nets, up.spec.n_agents
     nan = torch.full((), float("nan"), device=up.device)
-    up.actor_opt.zero_grad(set_to_none=True)
+    up.modules.actor_opt.zero_grad(set_to_none=True)
     if up.spec.discrete:
         logp = torch.log_softmax(nets.actor(b.obs, b.legal), -1)  # (B, n, K)
         loss, saturation = losses.bc_loss_discrete(logp, b.actions), nan

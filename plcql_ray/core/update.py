@@ -84,12 +84,13 @@ class PLCQLUpdater:
         if nets is None:
             torch.manual_seed(seed)  # parameter initialisation
             nets = PLCQLNetworks(spec, cfg)
-        self.nets = nets.to(self.device)
+        nets = nets.to(self.device)
         if optimizers is None:
-            optimizers = make_optimizers(self.nets, cfg)
-        # one per ``optimizer_groups`` entry, in its order
-        self.critic_opt, self.actor_opt, self.par_opt = optimizers[:3]
-        self.coverage_opt = optimizers[3] if self.nets.coverage is not None else None
+            optimizers = make_optimizers(nets, cfg)
+        # one optimiser per ``optimizer_groups`` entry, in its order
+        self.modules = algorithm.Modules(
+            nets, *optimizers[:3], optimizers[3] if nets.coverage is not None else None
+        )
         self.gen = torch.Generator(device=self.device)
         self.gen.manual_seed(seed)
         self.grad_hook = grad_hook
@@ -110,6 +111,27 @@ class PLCQLUpdater:
             from plcql_ray.core.speed import FastPath
 
             self.path = FastPath(self)
+
+    # the modules by name (``self.modules`` holds them)
+    @property
+    def nets(self) -> PLCQLNetworks:
+        return self.modules.nets
+
+    @property
+    def critic_opt(self) -> torch.optim.Optimizer:
+        return self.modules.critic_opt
+
+    @property
+    def actor_opt(self) -> torch.optim.Optimizer:
+        return self.modules.actor_opt
+
+    @property
+    def par_opt(self) -> torch.optim.Optimizer:
+        return self.modules.par_opt
+
+    @property
+    def coverage_opt(self) -> torch.optim.Optimizer | None:
+        return self.modules.coverage_opt
 
     def update(self, b: Batch) -> UpdateResult:
         """One update of Algorithm 1 (``core.algorithm.update``)."""

@@ -187,8 +187,8 @@ def test_sampled_penalty_is_unbiased_over_random_draws(m):
     with torch.no_grad():
         for d in range(draws):
             p = up_s.path.penalty.inputs(b, a, _gen(d))
-            assert p.w_rows is not None and p.s.shape[:2] == p.w_rows.shape
-            s_vals.append(float(up_s.path.penalty.term(*p[:5], p.w_rows)))
+            assert p.row_weights is not None and p.s.shape[:2] == p.row_weights.shape
+            s_vals.append(float(up_s.path.penalty.term(*p[:5], p.row_weights)))
             p = up_e.path.penalty.inputs(b, a, _gen(d))
             e_vals.append(float(up_e.path.penalty.term(*p[:5])))
     s, e = torch.tensor(s_vals), torch.tensor(e_vals)

@@ -107,7 +107,7 @@ class FastPath:
         up = self.up
         return par_ppo_update(
             up.nets.par,
-            up.par_opt,
+            up.modules.par_opt,
             context,
             k,
             logp_old,

@@ -40,7 +40,7 @@ class PenaltyInputs(NamedTuple):
     cand: torch.Tensor | None
     logd: torch.Tensor | float
     legal: torch.Tensor | None
-    w_rows: torch.Tensor | None  # sampled rows' weights (n, R); None: the exact term
+    row_weights: torch.Tensor | None  # sampled rows' weights (n, R); None: the exact term
     chunk: int
     hs: torch.Tensor | None = None  # the batch's critic state block (E, B, H), shared
     idx: torch.Tensor | None = None  # sampled: row (i, r)'s transition (n, R)
@@ -96,16 +96,16 @@ class CounterfactualPenalty:
         inputs = self.inputs(b, a_enc, g, precision, hs)
         stats = self.stats(inputs)  # as the update passes them (one compilation)
         chunks = [
-            (args, rows if stats is None else {**rows, "stats": stats})
-            for args, rows, _ in self.chunks(inputs)
+            (args, kwargs if stats is None else {**kwargs, "stats": stats})
+            for args, kwargs, _ in self.chunks(inputs)
         ]
         per_chunk = batch_size / len(chunks)  # transitions a chunk stands for
         times = []
         for i in range(reps + 2):
-            args, rows = chunks[i % len(chunks)]
+            args, kwargs = chunks[i % len(chunks)]
             sync(self.device)
             t0 = time.perf_counter()
-            fn(*args, **rows).backward()
+            fn(*args, **kwargs).backward()
             sync(self.device)
             dt = time.perf_counter() - t0
             if i == 0 and compiled and not self.compile_s:
@@ -149,7 +149,7 @@ class CounterfactualPenalty:
         cand: torch.Tensor | None,
         logd: torch.Tensor | float,
         legal: torch.Tensor | None,
-        w_rows: torch.Tensor | None = None,
+        row_weights: torch.Tensor | None = None,
         precision: str = "float32",
         stats=None,
         fused: bool = False,
@@ -157,7 +157,7 @@ class CounterfactualPenalty:
     ) -> torch.Tensor:
         """sum over members and rows of the chunk's counterfactual term (a scalar).
 
-        Exact: s (b, S), a (b, n, A), cand (n, b, X, A). Sampled (``w_rows`` (n, r) given,
+        Exact: s (b, S), a (b, n, A), cand (n, b, X, A). Sampled (``row_weights`` (n, r) given,
         the rows' weights lambda_i n / m, 0 on padding): s (n, r, S) and a (n, r, n, A)
         are agent i's rows (``AgentRows``), cand, logd and legal hold those rows.
         ``stats``: the whole call's batch normalisation (``input_norm: batch``), so that
@@ -165,11 +165,11 @@ class CounterfactualPenalty:
         formulation for ``torch.compile`` (``QEnsemble.agent_contrib``/``head``). ``hs``:
         the rows' critic state block (``state_block``), s then None."""
         cfg, critic = self.cfg, self.nets.critic
-        weights = self.cf_weights if w_rows is None else w_rows
+        weights = self.cf_weights if row_weights is None else row_weights
         with torch.autocast(
             self.device.type, dtype=torch.bfloat16, enabled=precision == "bfloat16"
         ):
-            if w_rows is not None:
+            if row_weights is not None:
                 q = critic.counterfactual_rows(
                     s, a, cand, stats=stats, fused=fused, hs=hs
                 )  # (E, n, r, X)
@@ -195,9 +195,9 @@ class CounterfactualPenalty:
         key = (precision, compiled)
         if key not in self._fns:
 
-            def fn(s, a, cand, logd, legal, w_rows=None, stats=None, hs=None):
+            def fn(s, a, cand, logd, legal, row_weights=None, stats=None, hs=None):
                 return self.term(
-                    s, a, cand, logd, legal, w_rows, precision, stats, fused=compiled, hs=hs
+                    s, a, cand, logd, legal, row_weights, precision, stats, fused=compiled, hs=hs
                 )
 
             if compiled:
@@ -229,9 +229,9 @@ class CounterfactualPenalty:
                 b.state, a_enc, cand, logd, legal, None, self.chunk_size(B, precision), hs
             )
         slots, chunk = self.row_layout(B, m, precision)
-        rows = losses.agent_rows(n, m, B, gen or self.gen, self.device, slots=slots)
+        agent_rows = losses.agent_rows(n, m, B, gen or self.gen, self.device, slots=slots)
         agents = torch.arange(n, device=self.device)[:, None]
-        idx = rows.idx
+        idx = agent_rows.idx
         cand, logd = None, 0.0
         if not self.spec.discrete:
             # the chosen rows' candidates only, drawn for the rows before padding (so the
@@ -252,7 +252,7 @@ class CounterfactualPenalty:
             cand,
             logd,
             None if legal is None else legal[agents, idx],
-            self.cf_weights[:, None] * rows.weight,
+            self.cf_weights[:, None] * agent_rows.weight,
             chunk,
             hs,
             idx,
@@ -270,14 +270,14 @@ class CounterfactualPenalty:
 
     def chunks(self, p: PenaltyInputs) -> Iterator[tuple]:
         """The penalty's arguments chunk by chunk (exact: transitions; sampled: slots)."""
-        total = p.a.shape[0] if p.w_rows is None else p.a.shape[1]
+        total = p.a.shape[0] if p.row_weights is None else p.a.shape[1]
         for s0 in range(0, total, p.chunk):
             sl = slice(s0, min(total, s0 + p.chunk))
-            if p.w_rows is None:
+            if p.row_weights is None:
                 s, a, w = p.s[sl], p.a[sl], {}
             else:
                 s = None if p.s is None else p.s[:, sl]
-                a, w = p.a[:, sl], {"w_rows": p.w_rows[:, sl]}
+                a, w = p.a[:, sl], {"row_weights": p.row_weights[:, sl]}
             if p.hs is not None:
                 # each chunk reads its slice or gather of the shared state block as a leaf
                 # of its own, whose gradient ``add_chunk_grad`` adds into the batch's: a
@@ -323,9 +323,9 @@ class CounterfactualPenalty:
         if not critic.uses_batch_stats:
             return None
         with torch.no_grad():
-            if p.w_rows is None:
+            if p.row_weights is None:
                 return critic.stats_counterfactual(p.s, p.a, p.cand)
-            return critic.stats_rows(p.s, p.a, p.cand, valid=p.w_rows > 0)
+            return critic.stats_rows(p.s, p.a, p.cand, valid=p.row_weights > 0)
 
     def backward(
         self,
@@ -349,11 +349,11 @@ class CounterfactualPenalty:
         fn = self.fn(precision, compiled)
         stats = self.stats(inputs)
         total = torch.zeros((), device=self.device)
-        for args, rows, sl in self.chunks(inputs):
+        for args, kwargs, sl in self.chunks(inputs):
             if stats is not None:
-                rows = {**rows, "stats": stats}
-            part = fn(*args, **rows) / B
+                kwargs = {**kwargs, "stats": stats}
+            part = fn(*args, **kwargs) / B
             (cfg.effective_alpha * part).backward()
-            self.add_chunk_grad(inputs, sl, rows.get("hs"))
+            self.add_chunk_grad(inputs, sl, kwargs.get("hs"))
             total = total + part.detach()
         return total
