@@ -45,13 +45,14 @@ render-deps:
 train: $(STAMP)
 	$(BIN)/python -m plcql_ray.train
 
-# four pytest workers (pytest-xdist) on two cores: the tests run one torch thread each and
-# most of a test's time is spent waiting on Ray, a subprocess or a start-up, so two workers
-# leave the cores about half idle; idle workers take tests from busy ones (worksteal), which
-# keeps the long tests spread among short ones (started together, they contend for the
-# cores and take longer in all). TEST_WORKERS=0 runs them in this process (each worker
-# starts its own local Ray instances)
-TEST_WORKERS ?= 4
+# four pytest workers (pytest-xdist) on two cores, memory permitting: the tests run one
+# torch thread each and most of a test's time is spent waiting on Ray, a subprocess or a
+# start-up, so two workers leave the cores about half idle; idle workers take tests from
+# busy ones (worksteal), which keeps the long tests spread among short ones (started
+# together, they contend for the cores and take longer in all). Each worker starts Ray
+# instances of its own: four workers where the machine has 16 GiB of memory or more, two
+# below that. TEST_WORKERS=0 runs the tests in this process.
+TEST_WORKERS ?= $(shell python3 -c "import os; print(4 if os.sysconf('SC_PAGE_SIZE') * os.sysconf('SC_PHYS_PAGES') >= 16 * 2**30 else 2)" 2>/dev/null || echo 2)
 test: $(SMAX)
 	$(BIN)/python -m pytest -m "not slow" -q --durations=25 -n $(TEST_WORKERS) --dist worksteal
 
