@@ -230,3 +230,28 @@ def cmdline_matches(pattern: str):
         return rx.search(" ".join(p.cmdline())) is not None
 
     return match
+
+
+# PLCQL_TEST_TIMELINE=DIR: each test's start and end (wall clock, per pytest worker) as one
+# JSON line in DIR/<worker>.jsonl, to see how a parallel run spends its time
+_TIMELINE = os.environ.get("PLCQL_TEST_TIMELINE")
+_started: dict[str, float] = {}
+
+
+def pytest_runtest_logstart(nodeid, location):
+    if _TIMELINE:
+        import time
+
+        _started[nodeid] = time.time()
+
+
+def pytest_runtest_logfinish(nodeid, location):
+    if _TIMELINE and nodeid in _started:
+        import json
+        import time
+
+        worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+        os.makedirs(_TIMELINE, exist_ok=True)
+        with open(os.path.join(_TIMELINE, f"{worker}.jsonl"), "a") as fh:
+            row = {"test": nodeid, "start": _started.pop(nodeid), "end": time.time()}
+            fh.write(json.dumps(row) + "\n")

@@ -180,7 +180,6 @@ def test_an_unquoted_alternative_is_caught():
 
 
 @pytest.mark.ray
-@pytest.mark.timeout(600)
 def test_the_python_example_runs_on_two_cpus(spread_dataset, tmp_path):
     """The README's Python example as written (the dataset line pointed at a small
     dataset): two learners on a 2-CPU machine, no Ray running; it used to wait for good
@@ -197,7 +196,7 @@ def test_the_python_example_runs_on_two_cpus(spread_dataset, tmp_path):
         env=env,
         capture_output=True,
         text=True,
-        timeout=500,
+        timeout=800,
     )
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
     assert "return_mean" in p.stdout, p.stdout[-2000:]

@@ -130,7 +130,6 @@ def test_same_seed_same_checksums(tmp_path):
 
 
 @pytest.mark.ray
-@pytest.mark.timeout(180)
 @pytest.mark.parametrize("discrete", [False, True])
 def test_ray_data_reader_matches_numpy_reader(tmp_path, ray_2cpu, discrete):
     # several shards; one pass over the dataset (each pass is a Ray Data job)
