@@ -95,11 +95,16 @@ def update_flops(
     round_ = count_flops(lambda: [up.update(b) for _ in range(cfg.policy_delay)])
     out = {"update": round_ // cfg.policy_delay, "target": count_flops(lambda: up.par_target(b))}
 
-    def penalty():
-        _penalty_backward(up, b, a_enc)
-
-    out["penalty"] = count_flops(penalty)
-    out["actor"] = count_flops(lambda: up.actor_objective.loss(b, a_enc)[0].backward())
+    if cfg.method.fast_path:
+        out["penalty"] = count_flops(lambda: _penalty_backward(up, b, a_enc))
+    elif cfg.method.critic:  # a critic loss of the method's own: its loss less the TD part
+        y = torch.zeros(batch, device=device)
+        whole = count_flops(lambda: cfg.method.critic_loss(up, b, a_enc, y))
+        td = count_flops(
+            lambda: (up.nets.critic(b.state, a_enc) - y).pow(2).mean(1).sum().backward()
+        )
+        out["penalty"] = whole - td
+    out["actor"] = count_flops(lambda: cfg.method.actor_loss(up, b, a_enc)[0].backward())
     if cfg.uses_par_policy:
         tgt = up.par_target(b)
         r = torch.randn(batch, device=device)
@@ -166,7 +171,8 @@ def time_update(
         _sync(device)
         tgt.append(time.perf_counter() - t0)
     med = statistics.median(full)
-    phases = {} if plain or not cfg.method.critic else phase_ms(up, b, max(3, iters // 2), device)
+    fast = not plain and cfg.method.critic and cfg.method.fast_path
+    phases = phase_ms(up, b, max(3, iters // 2), device) if fast else {}
     return {
         "impl": "plain" if plain else "fast",
         "phase_ms": phases,
@@ -237,7 +243,7 @@ def cmd_core(args) -> int:
     runs = []
     impls = {"fast": [False], "plain": [True], "both": [False, True]}[args.impl]
     if args.versus:
-        return _core_versus(args, cfg, spec, shapes, peak, flops)
+        return _core_versus(args, cfg, spec, shapes, peak, flops, kw)
     for ref in impls:
         r = time_update(cfg, spec, args.batch, args.iters, args.warmup, args.device, ref)
         runs.append(r)
@@ -283,12 +289,17 @@ def cmd_core(args) -> int:
 
 
 def _core_versus(
-    args, cfg: CoreConfig, spec: AgentSpec, shapes: dict, peak: float, flops: dict[str, int]
+    args,
+    cfg: CoreConfig,
+    spec: AgentSpec,
+    shapes: dict,
+    peak: float,
+    flops: dict[str, int],
+    given: dict,
 ) -> int:
     """``--versus FIELD=VALUE``: this configuration against the same with one core field
     changed, their updates alternated in one loop (so a busy host slows both alike) and
     the ratio of the medians reported."""
-    import dataclasses
 
     field, _, raw = args.versus.partition("=")
     if not raw:
@@ -299,7 +310,8 @@ def _core_versus(
         raise SystemExit(str(e)) from None
     import yaml
 
-    other = CoreConfig.from_dict({**dataclasses.asdict(cfg), field: yaml.safe_load(raw)})
+    # from the fields given, so another variant's own settings apply (``Variant.settings``)
+    other = CoreConfig.from_dict({**given, field: yaml.safe_load(raw)})
     other = other.validate(spec.n_agents)
     ups = [PLCQLUpdater(c, spec, device=args.device, seed=0) for c in (cfg, other)]
     for up in ups:

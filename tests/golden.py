@@ -64,6 +64,19 @@ CASES: list[tuple[str, AgentSpec, dict]] = [
     ("plcql-chunked", CONT, {"penalty_chunk": 16}),
     ("plcql-bf16", CONT, {"penalty_precision": "bfloat16"}),
     ("ma-td3bc-no-bc", CONT, {"variant": "ma-td3bc", "actor_bc": 0.0}),
+    # the baselines (core/baselines.py)
+    *[
+        (f"{v}-{kind}", spec, {"variant": v})
+        for v, kinds in (
+            ("macql", ("cont", "disc")),
+            ("omar", ("cont",)),
+            ("awac", ("disc",)),
+            ("iql", ("cont", "disc")),
+            ("ma-td3bc-cfcql", ("cont",)),
+        )
+        for kind, spec in (("cont", CONT), ("disc", DISC))
+        if kind in kinds
+    ],
 ]
 
 

@@ -2,7 +2,7 @@
 # This file and plcql_ray/core/config.py:CoreConfig agree field for field
 # (tests/test_tune_configs.py checks it). Defaults follow CFCQL's MPE spread settings.
 training:
-  variant: plcql  # one of VARIANTS
+  variant: plcql  # one of VARIANTS (core/methods.py); baselines set some fields themselves
   k: null  # fixed-k only: agents replaced per transition (1..n)
   ensemble_size: null  # Q members E; None -> 10 (2 for cfcql, its twin Q)
   critic_hidden: [64, 64]  # Q-ensemble hidden widths
@@ -33,6 +33,12 @@ training:
   penalty_form: logsumexp  # "logsumexp" (CFCQL) or "expectation" (eq. 5)
   lse_temperature: 1.0  # temperature of the logsumexp
   cf_weights: null  # lambda_i per agent; None -> uniform 1/n
+  omar_coe: 1.0  # omar: weight of the imitation of the best action found (1 - omar_coe on -Q_1)
+  omar_iters: 3  # omar: rounds of the search (sample, reweight, refit)
+  omar_samples: 10  # omar: actions sampled per agent and transition in each round
+  omar_sigma: 2.0  # omar: the search's first standard deviation (tanh scale)
+  awr_beta: 3.0  # awac, iql: inverse temperature of the advantage weights exp(beta A)
+  iql_expectile: 0.7  # iql: the expectile of Q that V(s) fits (0.5: the mean)
   temperature: 1.0  # T in w = sigmoid(-u_Q T) + 0.5 (CQL's LSE one: lse_temperature)
   bandit_reward: paper  # "paper": w Q_1; "sign-aware": Q_1 - |Q_1| (1 - w); "lower-confidence": mean_E Q - lcb_beta std_E Q; "coverage-priced": mean_E Q - coverage_price x novelty
   lcb_beta: 30.0  # lower-confidence only: ensemble standard deviations subtracted

@@ -13,7 +13,7 @@ tasks:
   - {task: mpe/tag-omar, quality: expert, training: {alpha: 2.0}}
 variants:
   bc: {variant: bc}
-  ma-td3bc: {variant: ma-td3bc}
+  ma-td3bc: {variant: ma-td3bc-cfcql}  # CFCQL's settings, as these results were made
   cfcql-bc: {variant: cfcql, actor_bc: 0.4}
   cfcql: {variant: cfcql}
   plcql: {variant: plcql}

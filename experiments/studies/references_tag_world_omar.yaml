@@ -19,6 +19,6 @@ tasks:
   - {task: mpe/world-omar, quality: random, training: {alpha: 0.5}}
 variants:
   bc: {variant: bc}
-  ma-td3bc: {variant: ma-td3bc}
+  ma-td3bc: {variant: ma-td3bc-cfcql}  # CFCQL's settings, as these results were made
   cfcql-bc: {variant: cfcql, actor_bc: 0.4}
   plcql-bc: {variant: plcql, actor_bc: 0.4}

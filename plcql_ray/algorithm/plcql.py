@@ -44,10 +44,10 @@ class PLCQLConfig(AlgorithmConfig):
 
     def __init__(self, algo_class=None):
         super().__init__(algo_class=algo_class or PLCQL)
-        core = CoreConfig()
-        for name in _CORE_FIELDS:
-            setattr(self, name, getattr(core, name))
-        self.gamma = core.gamma
+        # the declared defaults, so the variant's own settings apply where left alone
+        for f in fields(CoreConfig):
+            setattr(self, f.name, f.default)
+        self.gamma = CoreConfig.gamma
         d = RUN_DEFAULTS  # the jobs' one table of run defaults
         self.train_batch_size_per_learner = d["batch_size"]
         # --- data ---

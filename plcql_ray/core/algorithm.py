@@ -29,8 +29,8 @@ from plcql_ray.core.networks import PARPolicy, PLCQLNetworks
 from plcql_ray.core.penalty import Bounds, counterfactual_term
 from plcql_ray.core.results import ActorPhase, CriticPhase, ParPhase, TargetPhase, UpdateResult
 from plcql_ray.core.steps import ActorObjective
+from plcql_ray.core.variants import CriticGrad, ParTarget, bootstrap_rows
 from plcql_ray.core.variants import Learner as TargetLearner
-from plcql_ray.core.variants import ParTarget
 
 
 class Learner(TargetLearner, Protocol):
@@ -57,15 +57,6 @@ class Modules:
     actor_opt: torch.optim.Optimizer
     par_opt: torch.optim.Optimizer
     coverage_opt: torch.optim.Optimizer | None  # the coverage-priced reward's model
-
-
-@dataclass(frozen=True)
-class CriticGrad:
-    """The critic loss's parts, its gradient already in the critic's ``.grad``."""
-
-    q: torch.Tensor  # (E, B) Q_j(s, a), detached
-    td: torch.Tensor  # sum_j mean_b (Q_j - Y)^2
-    penalty: torch.Tensor  # xi_c, alpha included
 
 
 @dataclass(frozen=True)
@@ -126,18 +117,10 @@ def update(up: Learner, b: Batch) -> UpdateResult:
 
 
 def critic_step(up: Learner, b: Batch, a: torch.Tensor, y: torch.Tensor) -> CriticStep:
-    """Minimise sum_j mean_b (Q_j(s, a) - Y)^2 + xi_c."""
+    """Minimise sum_j mean_b (Q_j(s, a) - Y)^2 + xi_c (the method's ``critic_loss``)."""
     up.modules.critic_opt.zero_grad(set_to_none=True)
-    loss = up.path.critic_backward(b, a, y)
+    loss = up.cfg.method.critic_loss(up, b, a, y)
     return CriticStep(loss, up.apply_gradients("critic"))
-
-
-def bootstrap_rows(up: Learner, q: torch.Tensor) -> torch.Tensor | None:
-    """``critic_bootstrap`` > 0: the (E, B) rows each member trains on; else None."""
-    p = up.cfg.critic_bootstrap
-    if p <= 0:
-        return None
-    return torch.rand(q.shape, generator=up.gen, device=q.device) < p
 
 
 @torch.no_grad()
@@ -184,9 +167,10 @@ def coverage_step(up: Learner, b: Batch, a: torch.Tensor, a_next: torch.Tensor) 
 
 
 def actor_step(up: Learner, b: Batch, a: torch.Tensor) -> ActorStep:
-    """Each agent maximises Q_1(s, a_i = pi_i(o_i), a_-i from the dataset)."""
+    """Each agent maximises Q_1(s, a_i = pi_i(o_i), a_-i from the dataset) (the method's
+    ``actor_loss``)."""
     up.modules.actor_opt.zero_grad(set_to_none=True)
-    loss, saturation = up.actor_objective.loss(b, a)
+    loss, saturation = up.cfg.method.actor_loss(up, b, a)
     loss.backward()
     return ActorStep(loss.detach(), up.apply_gradients("actor"), saturation)
 

@@ -10,11 +10,27 @@ from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
-from plcql_ray.core.variants import METHODS, VARIANTS, Variant
+from plcql_ray.core.methods import METHODS, VARIANTS
+from plcql_ray.core.variants import Variant
 
 
 class ConfigError(ValueError):
     """An invalid or unsupported configuration (raised before any training starts)."""
+
+
+class _DefaultFloat(float):
+    """A field's declared default (a float), which a variant's own setting replaces."""
+
+
+class _DefaultInt(int):
+    """A field's declared default (an int), which a variant's own setting replaces."""
+
+
+def _variant_default(value: float | int) -> float | int:
+    """Mark ``value`` as the field's default for the methods without a setting of their
+    own (``Variant.settings``: ma-td3bc's published TD3+BC settings, OMAR's, ...). A value
+    given explicitly, even an equal one, is never replaced."""
+    return _DefaultInt(value) if isinstance(value, int) else _DefaultFloat(value)
 
 
 @dataclass(frozen=True)
@@ -22,8 +38,8 @@ class CoreConfig:
     """Hyper-parameters of the PLCQL update (docs/algorithm.md). Defaults: MPE spread (CFCQL)."""
 
     # --- which algorithm ---
-    variant: str = "plcql"  # the method (core/variants.py): plcql, plcql-w1, fixed-k,
-    # k-n, spacql, cfcql, ma-td3bc or bc
+    variant: str = "plcql"  # the method (core/methods.py): plcql, plcql-w1, fixed-k,
+    # k-n, spacql, cfcql, and the baselines macql, omar, awac, iql, ma-td3bc, ma-td3bc-cfcql, bc
     k: int | None = None  # fixed-k only: agents replaced per transition (1..n)
     ensemble_size: int | None = None  # Q members E; None -> 10 (2 for cfcql, its twin Q)
     # --- networks ---
@@ -33,14 +49,19 @@ class CoreConfig:
     share_actor: bool = False  # one actor for all agents with an agent-id input
     # --- TD learning ---
     gamma: float = 0.95  # discount
-    tau: float = 0.01  # Polyak rate of target critic and target actors
-    critic_lr: float = 1e-3  # Adam learning rate of the Q ensemble (CFCQL: 0.01 on spread)
-    actor_lr: float = 1e-3  # Adam learning rate of the actors (CFCQL: 0.01 on spread)
-    target_noise: float = 0.05  # target-policy smoothing sigma (fraction of half-range)
-    target_noise_clip: float = 0.1  # clip of that noise (same units)
-    policy_delay: int = 5  # critic updates per actor update (CFCQL's ca_ratio: a round)
+    tau: float = _variant_default(0.01)  # Polyak rate of target critic and target actors
+    # Adam learning rate of the Q ensemble (CFCQL: 0.01 on spread)
+    critic_lr: float = _variant_default(1e-3)
+    # Adam learning rate of the actors (CFCQL: 0.01 on spread)
+    actor_lr: float = _variant_default(1e-3)
+    # target-policy smoothing sigma (fraction of half-range)
+    target_noise: float = _variant_default(0.05)
+    target_noise_clip: float = _variant_default(0.1)  # clip of that noise (same units)
+    # critic updates per actor update (CFCQL's ca_ratio: a round)
+    policy_delay: int = _variant_default(5)
     target_update: str = "with-actor"  # critic targets move "with-actor" (CFCQL) or "every-step"
-    actor_reg: float = 1e-3  # actor regulariser: weight x sum_i mean(tanh output_i^2) (CFCQL)
+    # actor regulariser: weight x sum_i mean(tanh output_i^2) (CFCQL)
+    actor_reg: float = _variant_default(1e-3)
     actor_reg_on: str = "tanh"  # "tanh": CFCQL's (bounded); "pre-tanh": unbounded, no saturation
     actor_entropy: float = 0.01  # discrete actors: entropy bonus beta
     # behaviour-regularised actor (not the paper's; TD3+BC's form with alpha = 1 / actor_bc):
@@ -51,7 +72,8 @@ class CoreConfig:
     # each Q member's TD loss over its own Bernoulli(p) share of the batch's rows (a
     # bootstrapped ensemble, not the paper's; 0: every member on every row, Algorithm 1)
     critic_bootstrap: float = 0.0
-    max_grad_norm: float | None = 0.5  # clip critic (ensemble) and each actor's grad norm
+    # clip critic (ensemble) and each actor's grad norm
+    max_grad_norm: float | None = _variant_default(0.5)
     # --- data and inputs ---
     # "dataset": fixed mean/std of states, obs, actions; "batch": the critic normalises
     # each call's rows with their own statistics (CFCQL's input BatchNorm in training
@@ -67,6 +89,15 @@ class CoreConfig:
     penalty_form: str = "logsumexp"  # "logsumexp" (CFCQL) or "expectation" (eq. 5)
     lse_temperature: float = 1.0  # temperature of the logsumexp
     cf_weights: tuple[float, ...] | None = None  # lambda_i per agent; None -> uniform 1/n
+    # --- the baselines' own fields (core/baselines.py) ---
+    # omar: weight of the imitation of the best action found (zeroth-order search) in the
+    # actor loss, 1 - omar_coe on -Q_1 (OMAR's per-task table: 1.0 on spread, every quality)
+    omar_coe: float = 1.0
+    omar_iters: int = 3  # omar: rounds of the search (sample, reweight, refit)
+    omar_samples: int = 10  # omar: actions sampled per agent and transition in each round
+    omar_sigma: float = 2.0  # omar: the search's first standard deviation (tanh scale)
+    awr_beta: float = 3.0  # awac, iql: inverse temperature of the advantage weights exp(beta A)
+    iql_expectile: float = 0.7  # iql: the expectile of Q that V(s) fits (0.5: the mean)
     # --- PAR policy (contextual bandit, PPO) ---
     temperature: float = 1.0  # T in w = sigmoid(-u_Q T) + 0.5 (CQL's LSE one: lse_temperature)
     bandit_reward: str = "paper"  # "paper": w Q_1; "sign-aware": Q_1 - |Q_1| (1 - w);
@@ -100,6 +131,16 @@ class CoreConfig:
     # "fast": the speed package's path (core/speed); "plain": Algorithm 1 stated plainly on
     # autograd (core/algorithm.py), the specification: the same math, slower
     implementation: str = "fast"
+
+    def __post_init__(self) -> None:
+        """Fields left at their declared default take the variant's own setting where it
+        has one (``Variant.settings``), else that default."""
+        own = dict(METHODS[self.variant].settings) if self.variant in METHODS else {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, _DefaultFloat | _DefaultInt):
+                plain = float(v) if isinstance(v, float) else int(v)
+                object.__setattr__(self, f.name, own.get(f.name, plain))
 
     # ---- derived ----------------------------------------------------------------------
     @property
@@ -180,6 +221,14 @@ class CoreConfig:
                 raise ConfigError(f"k: must be within 1..n (n = {n_agents}), got {self.k}")
         elif self.k is not None:
             raise ConfigError(f"k: only used by variant 'fixed-k', not {self.variant!r}")
+        for problem in self.method.problems(self):
+            raise ConfigError(problem)
+        kinds = self.method.action_kinds
+        if discrete is not None and ("discrete" if discrete else "continuous") not in kinds:
+            raise ConfigError(
+                f"variant: {self.variant!r} is defined for {' and '.join(kinds)} actions "
+                f"only; this task's are {'discrete' if discrete else 'continuous'}"
+            )
         if self.ensemble < 1:
             raise ConfigError(f"ensemble_size: must be >= 1, got {self.ensemble}")
         if self.ensemble < self.method.min_ensemble:
@@ -213,6 +262,16 @@ class CoreConfig:
                 "bandit_reward lower-confidence: needs an ensemble "
                 f"(ensemble_size >= 2), got {self.ensemble}"
             )
+        if not 0.0 <= self.omar_coe <= 1.0:
+            raise ConfigError(f"omar_coe: must be within [0, 1], got {self.omar_coe}")
+        for name in ("omar_iters", "omar_samples"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        if not 0.0 < self.iql_expectile < 1.0:
+            raise ConfigError(f"iql_expectile: must be within (0, 1), got {self.iql_expectile}")
+        for name in ("omar_sigma", "awr_beta"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name}: must be > 0, got {getattr(self, name)}")
         if self.temperature <= 0:
             raise ConfigError(f"temperature: must be > 0, got {self.temperature}")
         for name in ("gamma", "tau"):
@@ -348,12 +407,23 @@ def field_docs() -> dict[str, str]:
     return docs
 
 
+def variant_settings() -> dict[str, dict[str, Any]]:
+    """{field: {variant: its own setting}} for the fields some methods set themselves."""
+    out: dict[str, dict[str, Any]] = {}
+    for name, method in METHODS.items():
+        for field_name, value in method.settings:
+            out.setdefault(field_name, {})[name] = value
+    return out
+
+
 def field_listing(fmt: str = "markdown", indent: str = "") -> str:
     """Every ``CoreConfig`` field with its default and ``field_docs``: a Markdown table
     (docs/configuration.md) or indented text (``PLCQLConfig.training``'s docstring)."""
     import textwrap
 
-    docs, out = field_docs(), []
+    docs, out = dict(field_docs()), []
+    for name, own in variant_settings().items():  # the methods that set a field themselves
+        docs[name] += "; the methods' own: " + ", ".join(f"{v} {x!r}" for v, x in own.items())
     if fmt == "markdown":
         out += ["| field | default | meaning |", "|---|---|---|"]
     for f in fields(CoreConfig):

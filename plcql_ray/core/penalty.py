@@ -13,18 +13,17 @@ chunks on a state block shared with the TD step.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 
 from plcql_ray.core import losses
 from plcql_ray.core.batch import Batch
-from plcql_ray.core.config import CoreConfig
 from plcql_ray.core.spec import AgentSpec
 
-if TYPE_CHECKING:
-    from plcql_ray.core.networks import PLCQLNetworks, QEnsemble
+# The configuration and the networks are typed Any here (``CoreConfig``, ``PLCQLNetworks``,
+# ``QEnsemble``): both modules import the methods, which import this one.
 
 
 class Bounds(NamedTuple):
@@ -37,9 +36,9 @@ class Bounds(NamedTuple):
 
 
 def candidates(
-    cfg: CoreConfig,
+    cfg: Any,
     spec: AgentSpec,
-    nets: PLCQLNetworks,
+    nets: Any,
     b: Batch,
     gen: torch.Generator,
     box: Bounds,
@@ -89,7 +88,7 @@ def candidates(
 
 
 def counterfactual_q(
-    critic: QEnsemble, s: torch.Tensor, a: torch.Tensor, agent: torch.Tensor, cand: torch.Tensor
+    critic: Any, s: torch.Tensor, a: torch.Tensor, agent: torch.Tensor, cand: torch.Tensor
 ) -> torch.Tensor:
     """Q_j of every counterfactual joint action, materialised: row r is the transition
     (s[r], a[r]) with agent ``agent[r]``'s action replaced by each of ``cand[r]``.
@@ -106,9 +105,9 @@ def counterfactual_q(
 
 
 def counterfactual_term(
-    cfg: CoreConfig,
+    cfg: Any,
     spec: AgentSpec,
-    nets: PLCQLNetworks,
+    nets: Any,
     b: Batch,
     a_enc: torch.Tensor,
     gen: torch.Generator,

@@ -105,7 +105,9 @@ class PLCQLUpdater:
             self.box = Bounds(*(x.to(self.device) for x in spec.bounds()))
             self.low, self.high, self.act_mask = self.box
         self.actor_objective = ActorObjective(cfg, spec, self.nets, self.device, self.gen)
-        if cfg.implementation == "plain":  # Algorithm 1 as stated, no speed package
+        # Algorithm 1 as stated, no speed package; also for a method with a critic loss of
+        # its own (the speed package implements the counterfactual penalty's)
+        if cfg.implementation == "plain" or not cfg.method.fast_path:
             self.path = algorithm.PlainPath(self)
         else:
             from plcql_ray.core.speed import FastPath

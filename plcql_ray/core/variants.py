@@ -3,9 +3,13 @@ Algorithm 1) and what it trains, so the update never compares a variant's name.
 
 A method draws the number of agents k whose next actions are replaced (``draw_k``) and
 builds the target from it (``target``); SPaCQL overrides ``target`` with its weighted
-sum over every k. Flags say which of the update's other parts a method has: the PAR
-policy, the uncertainty weight in the bandit reward, the counterfactual penalty, a critic
-at all. A new baseline is a subclass here and a row of ``METHODS``.
+sum over every k. ``critic_loss`` (step 2) and ``actor_loss`` (step 4) are the critic's
+and the actors' losses: the counterfactual penalty and Algorithm 1's actor here, a
+baseline's own in ``core.baselines``. Flags say which of the update's other parts a
+method has: the PAR policy, the uncertainty weight in the bandit reward, the
+counterfactual penalty, a critic at all; ``settings`` are the fields it sets itself
+(ma-td3bc's published TD3+BC settings). A new method is a subclass (here or in
+``core.baselines``) and a row of ``core.methods.METHODS``.
 """
 
 from __future__ import annotations
@@ -34,6 +38,8 @@ class Learner(Protocol):
     high: torch.Tensor
     act_mask: torch.Tensor
     path: Any  # the update's costly functions: core.algorithm.PlainPath or speed.FastPath
+    actor_objective: Any  # core.steps.ActorObjective
+    box: Any  # core.penalty.Bounds of continuous actions (None: discrete)
 
 
 class ParTarget(NamedTuple):
@@ -59,6 +65,15 @@ class KDraw(NamedTuple):
 
 
 @dataclass(frozen=True)
+class CriticGrad:
+    """The critic loss's parts, its gradient already in the critic's ``.grad``."""
+
+    q: torch.Tensor  # (E, B) Q_j(s, a), detached
+    td: torch.Tensor  # sum_j mean_b (Q_j - Y)^2
+    penalty: torch.Tensor  # the conservative term, its weight included (xi_c for CFCQL)
+
+
+@dataclass(frozen=True)
 class Variant:
     """A method of the comparison: what it trains and how its target is built."""
 
@@ -70,6 +85,29 @@ class Variant:
     critic: bool = True  # trains a critic (False: behaviour cloning, the actors alone)
     actor_bc: float = 0.0  # the actor's behaviour-cloning weight when actor_bc is None
     uses_k: bool = False  # reads the config's k (fixed-k)
+    action_kinds: tuple[str, ...] = ("continuous", "discrete")  # the tasks it is defined for
+    # the speed package implements its critic loss (the counterfactual penalty); a method
+    # with a loss of its own runs the plain path (core/algorithm.py)
+    fast_path: bool = True
+    # (field, value) pairs it sets itself where the configuration leaves the field at its
+    # declared default (``CoreConfig``); a value given explicitly wins
+    settings: tuple[tuple[str, Any], ...] = ()
+
+    def problems(self, cfg: Any) -> list[str]:
+        """What in ``cfg`` (a CoreConfig) this method cannot run with, one message each."""
+        return []
+
+    def critic_loss(self, up: Learner, b: Batch, a: torch.Tensor, y: torch.Tensor) -> CriticGrad:
+        """Step 2: TD + alpha x the counterfactual penalty (the path's ``critic_backward``),
+        its gradient left in the critic's ``.grad``."""
+        return up.path.critic_backward(b, a, y)
+
+    def actor_loss(
+        self, up: Learner, b: Batch, a: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Step 4: Algorithm 1's actor loss (TD3+BC's with ``actor_bc``) and the share of
+        action components at a bound (NaN on discrete tasks)."""
+        return up.actor_objective.loss(b, a)
 
     def draw_k(self, up: Learner, b: Batch) -> KDraw:
         """k = n: every agent's next action from the target actors."""
@@ -156,17 +194,9 @@ def next_policy_actions(up: Learner, b: Batch) -> torch.Tensor:
     )
 
 
-METHODS: dict[str, Variant] = {
-    "plcql": ParPolicyK(min_ensemble=2),
-    "plcql-w1": ParPolicyK(uncertainty_weight=False),
-    "fixed-k": FixedK(),
-    "k-n": Variant(),
-    "spacql": EveryK(min_ensemble=2),
-    "cfcql": Variant(default_ensemble=2),  # CFCQL's twin Q
-    # reference learners (Table 2's MA-TD3+BC; behaviour cloning): what the data allows
-    # MA-TD3+BC: twin Q, every agent's next action from the target actors, no penalty,
-    # TD3+BC's actor with its alpha 2.5 (actor_bc = 1 / alpha); actor_bc 0 is MA-TD3
-    "ma-td3bc": Variant(default_ensemble=2, penalty=False, actor_bc=0.4),
-    "bc": Variant(default_ensemble=1, penalty=False, critic=False),
-}
-VARIANTS = tuple(METHODS)
+def bootstrap_rows(up: Learner, q: torch.Tensor) -> torch.Tensor | None:
+    """``critic_bootstrap`` > 0: the (E, B) rows each member trains on; else None."""
+    p = up.cfg.critic_bootstrap
+    if p <= 0:
+        return None
+    return torch.rand(q.shape, generator=up.gen, device=q.device) < p

@@ -308,6 +308,9 @@ def test_task_dataset_mismatch(tmp_path, spread_dataset, capsys):
 
 
 def test_converted_smac_dataset_trains_without_an_env(tmp_path):
+    """A converted SMAC file trains with no environment to evaluate in; the method is the
+    iql baseline, whose value network steps inside the critic's loss through the PAR
+    optimiser the RLlib learner registered."""
     from plcql_ray.data.convert import convert_cfcql_smac
     from tests.layouts import smac_file
 
@@ -321,12 +324,24 @@ def test_converted_smac_dataset_trains_without_an_env(tmp_path):
     convert_cfcql_smac(tmp_path / "3m.h5", tmp_path / "data", task="smac/3m")
     out = tmp_path / "run"
     r = _run(
-        "--dataset", str(tmp_path / "data"), "--num-updates", "10", "--output", str(out), *SMALL
+        "--dataset",
+        str(tmp_path / "data"),
+        "--num-updates",
+        "10",
+        "--output",
+        str(out),
+        "--variant",
+        "iql",
+        *SMALL,
     )
     assert r.returncode == 0, r.stderr[-3000:]
     assert "has no registered environment; training without evaluation" in r.stdout
     res = json.loads((out / "result.json").read_text())
     assert res["updates"] == 10 and res["return_mean"] is None
+    rows = [json.loads(ln) for ln in (out / "metrics.jsonl").read_text().splitlines()]
+    v_loss = [r["losses/penalty"] for r in rows]  # iql reports V's expectile loss there
+    assert all(np.isfinite(v) and v > 0 for v in v_loss), v_loss
+    assert res["config"]["training"]["tau"] == 0.005  # iql's own setting
 
 
 def test_world_heterogeneous_actions_train_and_evaluate_against_fixed_opponents(tmp_path):
@@ -352,6 +367,27 @@ def test_world_heterogeneous_actions_train_and_evaluate_against_fixed_opponents(
     assert res["updates"] == 10 and res["eval_episodes"] == 4
     # the score is on the task's shipped references (random and expert predators' returns)
     assert res["score_mean"] is not None and np.isfinite(res["score_mean"])
+
+
+def test_dry_run_resolves_a_baselines_own_settings(spread_dataset):
+    """ma-td3bc's published TD3+BC settings where the run leaves a field alone; a --set
+    value wins."""
+    r = _run(
+        "--dataset",
+        str(spread_dataset),
+        "--variant",
+        "ma-td3bc",
+        "--set",
+        "tau=0.02",
+        "--dry-run",
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    import yaml
+
+    t = yaml.safe_load(r.stdout)["training"]
+    assert (t["policy_delay"], t["target_noise"], t["target_noise_clip"]) == (2, 0.2, 0.5)
+    assert (t["max_grad_norm"], t["actor_reg"], t["tau"]) == (None, 0.0, 0.02)
 
 
 def test_dry_run_prints_the_resolved_configuration_without_ray(spread_dataset):

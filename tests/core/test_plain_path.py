@@ -15,11 +15,13 @@ import torch
 
 from plcql_ray.core.batch import random_batch
 from plcql_ray.core.config import CoreConfig
+from plcql_ray.core.methods import METHODS
 from plcql_ray.core.update import PLCQLUpdater
 from tests.golden import CASES, SMALL
 
-# bf16 rounds differently by design; every other case must agree
-AGREE = [c for c in CASES if "bf16" not in c[0]]
+# bf16 rounds differently by design; every other case must agree (the methods with a
+# critic loss of their own run the plain path either way)
+AGREE = [c for c in CASES if "bf16" not in c[0] and METHODS[c[2].get("variant", "plcql")].fast_path]
 
 
 def _run(spec, fields, implementation, updates=8):

@@ -89,18 +89,29 @@ def test_ma_td3bc_at_weight_zero_is_plain_ma_td3(spec):
     """MA-TD3: twin Q, every agent's next action from the target actors, no penalty, the
     paper's actor. ma-td3bc with actor_bc 0 must be exactly that: k = n with alpha 0 and
     E = 2, parameter for parameter after several rounds; and its alpha is unused."""
+    from plcql_ray.core.methods import TD3BC_SETTINGS
+
     b = random_batch(spec, 64, seed=3)
-    runs = {
+    plain = dict(variant="k-n", ensemble_size=2, alpha=0.0, actor_bc=0.0, **SMALL)
+    runs = {  # with TD3+BC's settings, and with CFCQL's (ma-td3bc-cfcql)
         "ma-td3bc": CoreConfig(variant="ma-td3bc", actor_bc=0.0, alpha=5.0, **SMALL),
-        "ma-td3": CoreConfig(variant="k-n", ensemble_size=2, alpha=0.0, actor_bc=0.0, **SMALL),
+        "ma-td3": CoreConfig(**plain, **dict(TD3BC_SETTINGS)),
+        "ma-td3bc-cfcql": CoreConfig(variant="ma-td3bc-cfcql", actor_bc=0.0, alpha=5.0, **SMALL),
+        "ma-td3-cfcql": CoreConfig(**plain),
     }
     ups = {k: PLCQLUpdater(c, spec, seed=7) for k, c in runs.items()}
     for _ in range(11):  # two actor rounds (policy_delay 5) and a bit
         res = {k: up.update(b) for k, up in ups.items()}
-    for a, c in zip(_params(ups["ma-td3bc"]), _params(ups["ma-td3"])):
-        torch.testing.assert_close(a, c, rtol=0, atol=0)
-    assert res["ma-td3bc"].metrics()["losses/penalty"] == 0.0
-    assert ups["ma-td3bc"].nets.critic.ensemble == 2
+    for name, same in (("ma-td3bc", "ma-td3"), ("ma-td3bc-cfcql", "ma-td3-cfcql")):
+        for a, c in zip(_params(ups[name]), _params(ups[same])):
+            torch.testing.assert_close(a, c, rtol=0, atol=0)
+        assert res[name].metrics()["losses/penalty"] == 0.0
+        assert ups[name].nets.critic.ensemble == 2
+    # and the two settings are different learners
+    assert any(
+        not torch.equal(a, c)
+        for a, c in zip(_params(ups["ma-td3bc"]), _params(ups["ma-td3bc-cfcql"]))
+    )
 
 
 def test_ma_td3bc_defaults_to_td3bc_weight_and_differs_from_weight_zero():
