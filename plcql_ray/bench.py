@@ -95,7 +95,9 @@ def update_flops(
     round_ = count_flops(lambda: [up.update(b) for _ in range(cfg.policy_delay)])
     out = {"update": round_ // cfg.policy_delay, "target": count_flops(lambda: up.par_target(b))}
 
-    if cfg.method.fast_path:
+    if not cfg.effective_alpha and cfg.method.fast_path:  # no penalty (ma-td3bc, awac)
+        out["penalty"] = 0
+    elif cfg.method.fast_path:
         out["penalty"] = count_flops(lambda: _penalty_backward(up, b, a_enc))
     elif cfg.method.critic:  # a critic loss of the method's own: its loss less the TD part
         y = torch.zeros(batch, device=device)
@@ -174,7 +176,7 @@ def time_update(
     fast = not plain and cfg.method.critic and cfg.method.fast_path
     phases = phase_ms(up, b, max(3, iters // 2), device) if fast else {}
     return {
-        "impl": "plain" if plain else "fast",
+        "impl": up.path.name,  # plain also for a method with a critic loss of its own
         "phase_ms": phases,
         "ms_per_update": 1e3 * med,
         "ms_p90": 1e3 * sorted(full)[int(0.9 * (len(full) - 1))],
@@ -386,10 +388,10 @@ def phase_ms(up: PLCQLUpdater, b, reps: int, device: str) -> dict[str, float]:
         _penalty_backward(up, b, a_enc)
         up.nets.critic.zero_grad(set_to_none=True)
 
-    out["penalty"] = _median_ms(penalty_phase, reps, device)
+    out["penalty"] = _median_ms(penalty_phase, reps, device) if cfg.effective_alpha else 0.0
 
     def actor_phase():
-        up.actor_objective.loss(b, a_enc)[0].backward()
+        cfg.method.actor_loss(up, b, a_enc)[0].backward()
         up.nets.zero_grad(set_to_none=True)
 
     out["actor"] = _median_ms(actor_phase, reps, device)
