@@ -188,17 +188,8 @@ def time_update(
     }
 
 
-def cmd_core(args) -> int:
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    if args.discrete:
-        spec = AgentSpec.discrete_agents(
-            args.agents, args.agents * args.obs, args.obs, args.num_actions
-        )
-    else:
-        spec = AgentSpec.continuous(
-            args.agents, args.agents * args.obs, args.obs, args.act, low=0.0, high=1.0
-        )
+def _core_fields(args) -> dict:
+    """``bench core``'s CoreConfig fields: its shape flags, then ``--set``."""
     kw = dict(
         variant=args.variant,
         ensemble_size=args.ensemble,
@@ -216,8 +207,25 @@ def cmd_core(args) -> int:
     if args.variant == "fixed-k":
         kw["k"] = args.k or 1
     kw["par_warmup"] = 0  # steady state: the PAR policy's PPO step in every timed update
+    kw.update(field_settings(args.set, "bench core"))  # any field, as train's --set
+    return kw
+
+
+def cmd_core(args) -> int:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.discrete:
+        spec = AgentSpec.discrete_agents(
+            args.agents, args.agents * args.obs, args.obs, args.num_actions
+        )
+    else:
+        spec = AgentSpec.continuous(
+            args.agents, args.agents * args.obs, args.obs, args.act, low=0.0, high=1.0
+        )
+    kw = _core_fields(args)
     cfg = CoreConfig(**kw).validate(spec.n_agents)
     shapes = dict(
+        set=field_settings(args.set, "bench core"),
         agents=args.agents,
         batch=args.batch,
         ensemble=cfg.ensemble,
@@ -417,6 +425,24 @@ def phase_ms(up: PLCQLUpdater, b, reps: int, device: str) -> dict[str, float]:
     return out
 
 
+def field_settings(pairs: list[str] | None, where: str) -> dict:
+    """``--set FIELD=VALUE`` (repeatable) as ``train`` reads it: YAML values, every field
+    name checked (``check_fields``); an error names ``where`` and the field."""
+    import yaml
+
+    out = {}
+    for raw in pairs or []:
+        field, sep, value = raw.partition("=")
+        if not sep:
+            raise SystemExit(f"{where} --set: expected FIELD=VALUE, got {raw!r}")
+        out[field.strip()] = yaml.safe_load(value)
+    try:
+        check_fields(out, f"{where} --set")
+    except ConfigError as e:
+        raise SystemExit(str(e)) from None
+    return out
+
+
 def _point_setup(
     n: int, variant: str, m, a: dict, precision, compile_
 ) -> tuple[AgentSpec, CoreConfig]:
@@ -433,6 +459,7 @@ def _point_setup(
         compile=compile_,
         penalty_agents=m,
         actor_agents=m,
+        **a.get("set", {}),
     ).validate(n)
     return spec, cfg
 
@@ -526,6 +553,7 @@ def cmd_scaling(args) -> int:
             "sampled_m",
         )
     }
+    a["set"] = field_settings(args.set, "bench scaling")
     if args.threads:
         torch.set_num_threads(args.threads)
     peak = matmul_peak_gflops(args.device)
@@ -1056,6 +1084,10 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _add_set(parser, text: str) -> None:
+    parser.add_argument("--set", action="append", metavar="FIELD=VALUE", help=text)
+
+
 def _add_update_commands(sub) -> None:
     """The update's timings: core and scaling."""
     c = sub.add_parser("core", help="time one core update at given shapes")
@@ -1118,6 +1150,7 @@ def _add_update_commands(sub) -> None:
         help="time against the same configuration with one core training field "
         "changed (e.g. par_agents=scored), updates alternated in one loop",
     )
+    _add_set(c, "any training field, as train's --set (repeatable), e.g. --set par_every=4")
     c.set_defaults(fn=cmd_core)
 
     sc = sub.add_parser("scaling", help="update cost against the number of agents")
@@ -1129,6 +1162,7 @@ def _add_update_commands(sub) -> None:
         help="exact and/or sampled (penalty_agents = actor_agents = --sampled-m)",
     )
     sc.add_argument("--sampled-m", type=int, default=1)
+    _add_set(sc, "any training field for every point, as train's --set (repeatable)")
     _add_point_shapes(sc)
     sc.add_argument("--iters", type=int, default=10)
     sc.add_argument("--warmup", type=int, default=3)

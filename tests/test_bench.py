@@ -151,6 +151,59 @@ def test_core_versus_times_both_configurations_alternated(tmp_path, capsys):
         bench.main(["core", "--batch", "32", "--iters", "1", "--versus", "alhpa=1"])
 
 
+def test_core_takes_any_field_with_set_as_train_does(tmp_path, monkeypatch):
+    """``bench core --set FIELD=VALUE``: the timed learner runs with the field (the PAR
+    step every 2nd update on 8 rows here), recorded in the JSON; a misspelt field is
+    refused by name; ``--versus variant=...`` gives the other method its own settings."""
+    from plcql_ray.core.update import PLCQLUpdater
+
+    built = []
+    real_init = PLCQLUpdater.__init__
+
+    def recording_init(self, cfg, *a, **k):
+        built.append(cfg)
+        real_init(self, cfg, *a, **k)
+
+    monkeypatch.setattr(PLCQLUpdater, "__init__", recording_init)
+    out = tmp_path / "core.json"
+    small = [
+        "--agents",
+        "3",
+        "--batch",
+        "32",
+        "--ensemble",
+        "2",
+        "--hidden",
+        "8",
+        "--samples",
+        "2",
+        "--iters",
+        "2",
+        "--warmup",
+        "1",
+        "--threads",
+        "1",
+    ]
+    rc = bench.main(
+        ["core", *small, "--set", "par_every=2", "--set", "par_rows=8", "--json", str(out)]
+    )
+    assert rc == 0
+    assert built and all(c.par_every == 2 and c.par_rows == 8 for c in built)
+    assert json.loads(out.read_text())["shapes"]["set"] == {"par_every": 2, "par_rows": 8}
+    import pytest
+
+    with pytest.raises(
+        SystemExit, match=r"unknown field\(s\) .par_evry. \(did you mean .par_every.\?\)"
+    ):
+        bench.main(["core", *small, "--set", "par_evry=2"])
+    built.clear()
+    assert bench.main(["core", *small, "--variant", "cfcql", "--versus", "variant=ma-td3bc"]) == 0
+    assert {(c.variant, c.policy_delay, c.tau) for c in built} >= {
+        ("cfcql", 5, 0.01),
+        ("ma-td3bc", 2, 0.005),
+    }
+
+
 def test_scaling_rounds_report_each_points_median_round(tmp_path, capsys):
     """``--rounds 3``: every point measured three times, the reported row is the round
     with the median time, the per-n goal lines name the PAR step's share, and the goals

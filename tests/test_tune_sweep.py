@@ -16,7 +16,7 @@ import yaml
 from tests.conftest import cmdline_matches, in_session, kill_processes
 
 ROOT = Path(__file__).parents[1]
-pytestmark = [pytest.mark.ray, pytest.mark.timeout(900)]
+pytestmark = [pytest.mark.ray, pytest.mark.timeout(1800)]
 
 
 def _finished_trials(exp: Path, iters: int) -> dict[str, int]:
@@ -89,7 +89,7 @@ def test_sweep_resume_after_killed_driver(tmp_path, spread_dataset):
     kill_processes(cmdline_matches(rf"session_[0-9_-]+_{p.pid}\b"))
 
     r = subprocess.run(
-        [*cmd, "--resume"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600
+        [*cmd, "--resume"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=1200
     )
     assert r.returncode == 0, r.stderr[-3000:]
     assert "resuming the interrupted search" in r.stdout
@@ -169,7 +169,7 @@ def test_sweep_on_object_storage_writes_only_to_the_bucket(s3, tmp_path, spread_
         "--track-project",
         "sweeps",
     ]
-    r = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True, timeout=600)
+    r = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True, timeout=1200)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert f"outputs: {uri}" in r.stdout and f"results: {uri}/results.csv" in r.stdout
     keys = s3_keys(s3, "sweeps/s3sweep/")
@@ -206,7 +206,7 @@ def test_sweep_on_object_storage_writes_only_to_the_bucket(s3, tmp_path, spread_
 
     shutil.rmtree(tmp_path / "cache" / "staging")
     r = subprocess.run(
-        [*cmd, "--resume"], cwd=work, env=env, capture_output=True, text=True, timeout=600
+        [*cmd, "--resume"], cwd=work, env=env, capture_output=True, text=True, timeout=1200
     )
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert "finished earlier; skipped" in r.stdout

@@ -51,6 +51,8 @@ training:
   ppo_epochs: 4  # PPO passes over each batch
   par_entropy: 0.0  # entropy bonus of the PAR policy
   normalize_advantage: true  # batch-normalise the bandit advantage
+  par_every: 1  # the PAR step after every par_every-th critic update (1: every update, Algorithm 1)
+  par_rows: 0  # rows of the batch the PAR step uses, drawn at random (0: every row, Algorithm 1)
   penalty_agents: all  # penalty over every agent, or m sampled per transition
   actor_agents: all  # actor loss over every agent, or m sampled per transition
   penalty_chunk: 0  # transitions per penalty chunk; 0 -> auto (CPU: cache-sized)

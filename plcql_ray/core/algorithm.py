@@ -190,20 +190,19 @@ def polyak(target: nn.Module, online: nn.Module, tau: float) -> None:
 
 
 def par_step(up: Learner, b: Batch, target: ParTarget, reward: BanditReward) -> ParStep:
-    """PPO on the contextual bandit over k (context s'), once the warm-up is over."""
+    """PPO on the contextual bandit over k (context s'), once the warm-up is over; every
+    ``par_every``-th update, on ``par_rows`` random rows (Algorithm 1: every update, every
+    row)."""
     cfg = up.cfg
-    if not (cfg.method.par_policy and up.num_updates >= cfg.par_warmup_updates):
+    since = up.num_updates - cfg.par_warmup_updates
+    if not (cfg.method.par_policy and since >= 0 and since % cfg.par_every == 0):
         nan = torch.full((), float("nan"), device=up.device)
         return ParStep(nan, nan, nan, trained=False)
-    pg, v, clip = up.path.par_step(
-        b.next_state,
-        target.k,
-        target.logp_old,
-        reward.r_par,
-        b.has_next,
-        target.order,
-        lambda: up.apply_gradients("par"),
-    )
+    rows = (b.next_state, target.k, target.logp_old, reward.r_par, b.has_next, target.order)
+    if 0 < cfg.par_rows < b.size:
+        pick = torch.randperm(b.size, generator=up.gen, device=up.device)[: cfg.par_rows]
+        rows = tuple(None if x is None else x[pick] for x in rows)
+    pg, v, clip = up.path.par_step(*rows, lambda: up.apply_gradients("par"))
     return ParStep(pg.detach(), v.detach(), clip.detach(), trained=True)
 
 

@@ -122,6 +122,11 @@ class CoreConfig:
     ppo_epochs: int = 4  # PPO passes over each batch
     par_entropy: float = 0.0  # entropy bonus of the PAR policy
     normalize_advantage: bool = True  # batch-normalise the bandit advantage
+    # amortising the PAR step (not the paper's; 1 and 0 are Algorithm 1's): the PPO step
+    # after every par_every-th critic update (counted from the warm-up's end), on par_rows
+    # rows of the batch drawn at random without replacement (0: every row)
+    par_every: int = 1
+    par_rows: int = 0  # see par_every
     # --- performance knobs (no effect on the math) ---
     penalty_agents: str | int = "all"  # penalty over every agent, or m sampled per transition
     actor_agents: str | int = "all"  # actor loss over every agent, or m sampled per transition
@@ -298,6 +303,10 @@ class CoreConfig:
             raise ConfigError(
                 f"penalty_form: expected 'logsumexp' or 'expectation', got {self.penalty_form!r}"
             )
+        if self.par_every < 1:
+            raise ConfigError(f"par_every: must be >= 1 (1: every update), got {self.par_every}")
+        if self.par_rows < 0:
+            raise ConfigError(f"par_rows: must be >= 0 (0: every row), got {self.par_rows}")
         if self.policy_delay < 1 or self.ppo_epochs < 1:
             raise ConfigError("policy_delay and ppo_epochs must be >= 1")
         if not 0 < self.ppo_clip < 1:

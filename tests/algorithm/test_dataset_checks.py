@@ -94,7 +94,7 @@ def test_resume_with_nothing_to_resume_is_refused_unless_asked_to_start(clean, t
 
 
 @pytest.mark.ray
-@pytest.mark.timeout(900)
+@pytest.mark.timeout(1800)
 def test_bad_rows_and_unreadable_shards_stop_training_before_its_first_update(
     clean, tmp_path, capsys
 ):
@@ -221,7 +221,7 @@ def test_grid_resume_with_no_grid_is_refused(spread, tmp_path, capsys):
 
 
 @pytest.mark.ray
-@pytest.mark.timeout(900)
+@pytest.mark.timeout(1800)
 def test_a_grid_whose_every_trial_fails_exits_non_zero_naming_each(spread, tmp_path):
     """Data whose columns are not the format's, run with --verify none, so each trial fails
     as it reads (no retries): the command exits 1, names every failed trial with a

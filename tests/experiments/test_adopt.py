@@ -17,7 +17,7 @@ import pytest
 from plcql_ray.experiments.report import TRIALS_FILE, read_records
 
 ROOT = Path(__file__).parents[2]
-pytestmark = [pytest.mark.ray, pytest.mark.timeout(600)]
+pytestmark = [pytest.mark.ray, pytest.mark.timeout(1800)]
 
 SPEC = """\
 name: adopt_testbed
@@ -41,7 +41,7 @@ def _run(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
         env=env,
         capture_output=True,
         text=True,
-        timeout=500,
+        timeout=1200,
     )
 
 

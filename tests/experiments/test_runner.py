@@ -17,7 +17,8 @@ import yaml
 from tests.conftest import s3_keys
 
 ROOT = Path(__file__).parents[2]
-pytestmark = [pytest.mark.ray, pytest.mark.timeout(900)]
+# the limits guard against a hang: on two loaded cores one grid here has taken 12 minutes
+pytestmark = [pytest.mark.ray, pytest.mark.timeout(1800)]
 
 
 def _run(args, env, cwd=ROOT):

@@ -40,15 +40,42 @@ N, OBS, ACT, B, M, ALPHA = 3, 18, 2, 256, 10, 1.0
 def their_learner(src: str):
     MATD3CC = load_matd3cc(src)
     learner = MATD3CC(
-        agent_init_params={"num_in_pol": OBS, "num_out_pol": [ACT] * N,
-                           "num_in_critic": N * (OBS + ACT), "num_agent": N},
-        alg_types=["td3"] * N, gamma=0.95, tau=0.01, lr=0.01, hidden_dim=64,
-        discrete_action=False, gaussian_noise_std=0.1, agent_max_actions=[1.0] * N,
-        cql=True, cql_alpha=ALPHA, lse_temp=1.0, num_sampled_actions=M,
-        cql_sample_noise_level=0.2, omar=False, batch_size=B, env_id="simple_spread",
-        logging_interval=1, no_log=False, cf_cql=False, soft_q=True,
-        action_noise_scale=0.0, cf_omar=False, cf_tau=1.0, no_action_reg=False, bc_tau=0.0,
-        sample_action_class="1-0-0", beta_action_noise=1e-5, cf_pol=False, cf_target=False)
+        agent_init_params={
+            "num_in_pol": OBS,
+            "num_out_pol": [ACT] * N,
+            "num_in_critic": N * (OBS + ACT),
+            "num_agent": N,
+        },
+        alg_types=["td3"] * N,
+        gamma=0.95,
+        tau=0.01,
+        lr=0.01,
+        hidden_dim=64,
+        discrete_action=False,
+        gaussian_noise_std=0.1,
+        agent_max_actions=[1.0] * N,
+        cql=True,
+        cql_alpha=ALPHA,
+        lse_temp=1.0,
+        num_sampled_actions=M,
+        cql_sample_noise_level=0.2,
+        omar=False,
+        batch_size=B,
+        env_id="simple_spread",
+        logging_interval=1,
+        no_log=False,
+        cf_cql=False,
+        soft_q=True,
+        action_noise_scale=0.0,
+        cf_omar=False,
+        cf_tau=1.0,
+        no_action_reg=False,
+        bc_tau=0.0,
+        sample_action_class="1-0-0",
+        beta_action_noise=1e-5,
+        cf_pol=False,
+        cf_target=False,
+    )
     learner.prep_training(device="cpu")
     return learner
 
@@ -90,8 +117,14 @@ def one_seed(src: str, seed: int) -> float:
     logged: dict[str, float] = {}
     their_module.log_and_print = lambda keys, values, *a, **k: logged.update(zip(keys, values))
     spec = AgentSpec.continuous(N, N * OBS, OBS, ACT, low=-1.0, high=1.0)
-    cfg = CoreConfig(variant="macql", ensemble_size=2, input_norm="batch", alpha=ALPHA,
-                     cql_samples=M, critic_hidden=(64, 64))
+    cfg = CoreConfig(
+        variant="macql",
+        ensemble_size=2,
+        input_norm="batch",
+        alpha=ALPHA,
+        cql_samples=M,
+        critic_hidden=(64, 64),
+    )
     up = PLCQLUpdater(cfg, spec, seed=seed)
     copy_critic(theirs, up.nets.critic)  # before their step moves their weights
 
@@ -104,18 +137,27 @@ def one_seed(src: str, seed: int) -> float:
     baselines.joint_samples = lambda up_, b_: (joint, logd)
 
     state = torch.cat(obs, dim=1)
-    b = Batch(state=state, obs=torch.stack(obs, 1), actions=torch.stack(acs, 1),
-              reward=rews[0], next_state=torch.cat(next_obs, 1),
-              next_obs=torch.stack(next_obs, 1), next_actions=torch.stack(next_acs, 1),
-              terminated=dones[0], has_next=torch.ones(B, dtype=torch.bool))
+    b = Batch(
+        state=state,
+        obs=torch.stack(obs, 1),
+        actions=torch.stack(acs, 1),
+        reward=rews[0],
+        next_state=torch.cat(next_obs, 1),
+        next_obs=torch.stack(next_obs, 1),
+        next_actions=torch.stack(next_acs, 1),
+        terminated=dones[0],
+        has_next=torch.ones(B, dtype=torch.bool),
+    )
     a = encode_actions(b.actions, spec)
     ours = cfg.method.critic_loss(up, b, a, torch.zeros(B))
     q_data = ours.q.mean(dim=1).sum() / 2  # the mean of the two members' data Q
     rel = abs(float(ours.penalty) - logged["cql_term"]) / max(1e-8, abs(logged["cql_term"]))
-    print(f"seed {seed}: alpha x CQL term  theirs {logged['cql_term']:.6f}  ours "
-          f"{float(ours.penalty):.6f}  (data Q theirs {logged['dataset_q_vals']:.6f} ours "
-          f"{float(q_data):.6f}; LSE half theirs {logged['policy_qvals']:.6f})  "
-          f"relative difference {rel:.2e}")
+    print(
+        f"seed {seed}: alpha x CQL term  theirs {logged['cql_term']:.6f}  ours "
+        f"{float(ours.penalty):.6f}  (data Q theirs {logged['dataset_q_vals']:.6f} ours "
+        f"{float(q_data):.6f}; LSE half theirs {logged['policy_qvals']:.6f})  "
+        f"relative difference {rel:.2e}"
+    )
     return rel
 
 
