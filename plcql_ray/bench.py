@@ -110,17 +110,19 @@ def update_flops(
     if cfg.uses_par_policy:
         tgt = up.par_target(b)
         r = torch.randn(batch, device=device)
-        out["par"] = count_flops(
+        rows = slice(None) if not 0 < cfg.par_rows < batch else slice(0, cfg.par_rows)
+        order = None if tgt.order is None else tgt.order[rows]
+        out["par"] = count_flops(  # one step, on par_rows rows as the update takes it
             lambda: par_ppo_update(
                 up.nets.par,
                 up.par_opt,
-                b.next_state,
-                tgt.k,
-                tgt.logp_old,
-                r,
-                b.has_next,
+                b.next_state[rows],
+                tgt.k[rows],
+                tgt.logp_old[rows],
+                r[rows],
+                b.has_next[rows],
                 twin,
-                order=tgt.order,
+                order=order,
             )
         )
     up.nets.zero_grad(set_to_none=True)
@@ -280,7 +282,10 @@ def cmd_core(args) -> int:
         )
         for name, ms in r["phase_ms"].items():
             if name in flops and name != "target" and ms == ms:  # NaN: no such phase
-                per = " (once per policy_delay updates)" if name == "actor" else ""
+                per = {
+                    "actor": " (once per policy_delay updates)",
+                    "par": f" (once per {cfg.par_every} updates)" if cfg.par_every > 1 else "",
+                }.get(name, "")
                 print(f"  {name}: {ms:.2f} ms, {_rate(flops[name] / 1e9, ms, peak)}{per}")
     out = {
         "variant": args.variant,
@@ -407,17 +412,19 @@ def phase_ms(up: PLCQLUpdater, b, reps: int, device: str) -> dict[str, float]:
     if cfg.uses_par_policy:
         tgt = up.par_target(b)
         r = torch.randn(b.size, device=device)
-        out["par"] = _median_ms(
+        rows = slice(None) if not 0 < cfg.par_rows < b.size else slice(0, cfg.par_rows)
+        order = None if tgt.order is None else tgt.order[rows]
+        out["par"] = _median_ms(  # one step as the update runs it: on par_rows rows
             lambda: par_ppo_update(
                 up.nets.par,
                 up.par_opt,
-                b.next_state,
-                tgt.k,
-                tgt.logp_old,
-                r,
-                b.has_next,
+                b.next_state[rows],
+                tgt.k[rows],
+                tgt.logp_old[rows],
+                r[rows],
+                b.has_next[rows],
                 cfg,
-                order=tgt.order,
+                order=order,
             ),
             reps,
             device,
