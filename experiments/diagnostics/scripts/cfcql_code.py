@@ -15,7 +15,8 @@ def load_matd3cc(src: str):
     import torch
 
     sys.modules["tensorboard_logger"] = types.SimpleNamespace(
-        configure=lambda *a, **k: None, log_value=lambda *a, **k: None)
+        configure=lambda *a, **k: None, log_value=lambda *a, **k: None
+    )
     if src not in sys.path:
         sys.path.insert(0, src)
     torch.Tensor.cuda = lambda self, *a, **k: self
@@ -24,21 +25,49 @@ def load_matd3cc(src: str):
     return MATD3CC
 
 
-def build_matd3cc(src: str, n: int, obs: int, act: int, lr: float = 0.01,
-                  alpha: float = 1.0, batch: int = 1024):
+def build_matd3cc(
+    src: str, n: int, obs: int, act: int, lr: float = 0.01, alpha: float = 1.0, batch: int = 1024
+):
     """A CPU ``MATD3CC`` for n agents with ``obs`` observation and ``act`` action entries:
     gamma 0.95, tau 0.01, hidden 64, 10 sampled actions, counterfactual CQL, central
     critic (CFCQL's MPE settings)."""
     MATD3CC = load_matd3cc(src)
     learner = MATD3CC(
-        agent_init_params={"num_in_pol": obs, "num_out_pol": [act] * n,
-                           "num_in_critic": n * (obs + act), "num_agent": n},
-        alg_types=["td3"] * n, gamma=0.95, tau=0.01, lr=lr, hidden_dim=64,
-        discrete_action=False, gaussian_noise_std=0.1, agent_max_actions=[1.0] * n,
-        cql=True, cql_alpha=alpha, lse_temp=1.0, num_sampled_actions=10,
-        cql_sample_noise_level=0.2, omar=False, batch_size=batch, env_id="simple_spread",
-        logging_interval=10**9, no_log=True, cf_cql=True, soft_q=True,
-        action_noise_scale=0.05, cf_omar=True, cf_tau=1.0, no_action_reg=False, bc_tau=0.0,
-        sample_action_class="1-1-1", beta_action_noise=1e-5, cf_pol=True, cf_target=False)
+        agent_init_params={
+            "num_in_pol": obs,
+            "num_out_pol": [act] * n,
+            "num_in_critic": n * (obs + act),
+            "num_agent": n,
+        },
+        alg_types=["td3"] * n,
+        gamma=0.95,
+        tau=0.01,
+        lr=lr,
+        hidden_dim=64,
+        discrete_action=False,
+        gaussian_noise_std=0.1,
+        agent_max_actions=[1.0] * n,
+        cql=True,
+        cql_alpha=alpha,
+        lse_temp=1.0,
+        num_sampled_actions=10,
+        cql_sample_noise_level=0.2,
+        omar=False,
+        batch_size=batch,
+        env_id="simple_spread",
+        logging_interval=10**9,
+        no_log=True,
+        cf_cql=True,
+        soft_q=True,
+        action_noise_scale=0.05,
+        cf_omar=True,
+        cf_tau=1.0,
+        no_action_reg=False,
+        bc_tau=0.0,
+        sample_action_class="1-1-1",
+        beta_action_noise=1e-5,
+        cf_pol=True,
+        cf_target=False,
+    )
     learner.prep_training(device="cpu")
     return learner

@@ -22,11 +22,11 @@ and the largest relative difference; exits 1 if any differs by more than 1e-4.
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 import torch
 from cfcql_code import load_matd3cc  # this directory's helper
+from seeded_check import seeded_check  # this directory's helper
 
 from plcql_ray.core import baselines
 from plcql_ray.core.batch import Batch, encode_actions
@@ -162,13 +162,7 @@ def one_seed(src: str, seed: int) -> float:
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("src", help="CFCQL's continuous/ directory")
-    p.add_argument("--seeds", type=int, default=3)
-    args = p.parse_args()
-    worst = max(one_seed(args.src, s) for s in range(args.seeds))
-    print(f"largest relative difference {worst:.2e}")
-    return 0 if worst < 1e-4 else 1
+    return seeded_check(__doc__, "CFCQL's continuous/ directory", one_seed)
 
 
 if __name__ == "__main__":

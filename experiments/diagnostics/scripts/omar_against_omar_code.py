@@ -23,12 +23,12 @@ difference over the parameters; exits 1 if any is above 1e-4.
 
 from __future__ import annotations
 
-import argparse
 import copy
 import sys
 import types
 
 import torch
+from seeded_check import seeded_check  # this directory's helper
 
 from plcql_ray.core import baselines
 from plcql_ray.core.batch import Batch, encode_actions
@@ -216,13 +216,7 @@ def one_seed(src: str, seed: int) -> float:
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("src", help="OMAR's checkout (with algorithms/ and utils/)")
-    p.add_argument("--seeds", type=int, default=3)
-    args = p.parse_args()
-    worst = max(one_seed(args.src, s) for s in range(args.seeds))
-    print(f"largest relative difference {worst:.2e}")
-    return 0 if worst < 1e-4 else 1
+    return seeded_check(__doc__, "OMAR's checkout (with algorithms/ and utils/)", one_seed)
 
 
 if __name__ == "__main__":

@@ -20,10 +20,10 @@ after the two updates; exits 1 if any is above 1e-4.
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 import torch
+from seeded_check import seeded_check  # this directory's helper
 
 from plcql_ray.core.batch import Batch
 from plcql_ray.core.config import CoreConfig
@@ -189,13 +189,7 @@ def one_seed(src: str, seed: int) -> float:
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("src", help="the directory holding TD3+BC's TD3_BC.py")
-    p.add_argument("--seeds", type=int, default=3)
-    args = p.parse_args()
-    worst = max(one_seed(args.src, s) for s in range(args.seeds))
-    print(f"largest relative difference {worst:.2e}")
-    return 0 if worst < 1e-4 else 1
+    return seeded_check(__doc__, "the directory holding TD3+BC's TD3_BC.py", one_seed)
 
 
 if __name__ == "__main__":
