@@ -204,6 +204,44 @@ def test_core_takes_any_field_with_set_as_train_does(tmp_path, monkeypatch):
     }
 
 
+def test_core_times_every_baseline_with_its_own_loss(tmp_path, capsys):
+    """Methods without the counterfactual penalty (ma-td3bc, awac) and with a critic loss
+    of their own (macql, iql: the plain path, tagged so) time and count their FLOPs."""
+    small = [
+        "--agents",
+        "2",
+        "--batch",
+        "16",
+        "--hidden",
+        "8",
+        "--samples",
+        "2",
+        "--iters",
+        "1",
+        "--warmup",
+        "1",
+        "--threads",
+        "1",
+        "--precision",
+        "float32",
+        "--compile",
+        "false",
+    ]
+    for variant, extra in (
+        ("ma-td3bc", []),
+        ("macql", []),
+        ("iql", []),
+        ("omar", []),
+        ("awac", ["--discrete", "--num-actions", "3"]),
+    ):
+        out = tmp_path / f"{variant}.json"
+        assert bench.main(["core", *small, *extra, "--variant", variant, "--json", str(out)]) == 0
+        d = json.loads(out.read_text())
+        assert d["runs"][0]["impl"] == ("plain" if variant in ("macql", "iql") else "fast")
+        assert d["gflop_per_update"] > 0 and d["runs"][0]["ms_per_update"] > 0
+    assert "[plain" in capsys.readouterr().out
+
+
 def test_scaling_rounds_report_each_points_median_round(tmp_path, capsys):
     """``--rounds 3``: every point measured three times, the reported row is the round
     with the median time, the per-n goal lines name the PAR step's share, and the goals
