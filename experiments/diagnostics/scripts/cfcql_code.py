@@ -26,13 +26,21 @@ def load_matd3cc(src: str):
 
 
 def build_matd3cc(
-    src: str, n: int, obs: int, act: int, lr: float = 0.01, alpha: float = 1.0, batch: int = 1024
+    src: str,
+    n: int,
+    obs: int,
+    act: int,
+    lr: float = 0.01,
+    alpha: float = 1.0,
+    batch: int = 1024,
+    **flags,
 ):
     """A CPU ``MATD3CC`` for n agents with ``obs`` observation and ``act`` action entries:
     gamma 0.95, tau 0.01, hidden 64, 10 sampled actions, counterfactual CQL, central
-    critic (CFCQL's MPE settings)."""
+    critic (CFCQL's MPE settings); ``flags`` replace any of their constructor's flags
+    (``cf_cql=False``: their MACQL)."""
     MATD3CC = load_matd3cc(src)
-    learner = MATD3CC(
+    settings = dict(
         agent_init_params={
             "num_in_pol": obs,
             "num_out_pol": [act] * n,
@@ -69,5 +77,30 @@ def build_matd3cc(
         cf_pol=True,
         cf_target=False,
     )
+    learner = MATD3CC(**{**settings, **flags})
     learner.prep_training(device="cpu")
     return learner
+
+
+def copy_twin_critic(twins, ours, state_dim: int, n: int, act: int, norm=None) -> None:
+    """A twin critic ``twins`` = ((first, hidden, out) of Q1, the same of Q2), each a
+    ``Linear`` on [state, a_1, ..., a_n], into our E = 2 ``QEnsemble`` ``ours`` (its state
+    block, the agents' action blocks, the hidden and output layers); ``norm``: the input
+    BatchNorm the two share, into our shared batch-statistics scale and shift."""
+    import torch
+
+    with torch.no_grad():
+        for j, (f1, f2, f3) in enumerate(twins):
+            w = f1.weight.T  # (state_dim + n act, H)
+            ours.w_s[j].copy_(w[:state_dim])
+            ours.w_a[j].copy_(w[state_dim:].reshape(n, act, -1))
+            ours.b1[j, 0].copy_(f1.bias)
+            ours.layers[0].weight[j].copy_(f2.weight.T)
+            ours.layers[0].bias[j, 0].copy_(f2.bias)
+            ours.layers[1].weight[j].copy_(f3.weight.T)
+            ours.layers[1].bias[j, 0].copy_(f3.bias)
+        if norm is not None:
+            ours.bn_s_weight.copy_(norm.weight[:state_dim])
+            ours.bn_s_bias.copy_(norm.bias[:state_dim])
+            ours.bn_a_weight.copy_(norm.weight[state_dim:].reshape(n, act))
+            ours.bn_a_bias.copy_(norm.bias[state_dim:].reshape(n, act))

@@ -25,7 +25,7 @@ from __future__ import annotations
 import sys
 
 import torch
-from cfcql_code import load_matd3cc  # this directory's helper
+from cfcql_code import build_matd3cc, copy_twin_critic  # this directory's helpers
 from seeded_check import seeded_check  # this directory's helper
 
 from plcql_ray.core import baselines
@@ -38,67 +38,22 @@ N, OBS, ACT, B, M, ALPHA = 3, 18, 2, 256, 10, 1.0
 
 
 def their_learner(src: str):
-    MATD3CC = load_matd3cc(src)
-    learner = MATD3CC(
-        agent_init_params={
-            "num_in_pol": OBS,
-            "num_out_pol": [ACT] * N,
-            "num_in_critic": N * (OBS + ACT),
-            "num_agent": N,
-        },
-        alg_types=["td3"] * N,
-        gamma=0.95,
-        tau=0.01,
-        lr=0.01,
-        hidden_dim=64,
-        discrete_action=False,
-        gaussian_noise_std=0.1,
-        agent_max_actions=[1.0] * N,
-        cql=True,
-        cql_alpha=ALPHA,
-        lse_temp=1.0,
-        num_sampled_actions=M,
-        cql_sample_noise_level=0.2,
-        omar=False,
-        batch_size=B,
-        env_id="simple_spread",
+    """Their learner as MACQL (``cf_cql=False``), logging every step, no target smoothing."""
+    return build_matd3cc(
+        src,
+        N,
+        OBS,
+        ACT,
+        alpha=ALPHA,
+        batch=B,
         logging_interval=1,
         no_log=False,
         cf_cql=False,
-        soft_q=True,
         action_noise_scale=0.0,
         cf_omar=False,
-        cf_tau=1.0,
-        no_action_reg=False,
-        bc_tau=0.0,
         sample_action_class="1-0-0",
-        beta_action_noise=1e-5,
         cf_pol=False,
-        cf_target=False,
     )
-    learner.prep_training(device="cpu")
-    return learner
-
-
-def copy_critic(theirs, ours) -> None:
-    """Their twin critic (fc1-3: Q1, fc4-6: Q2; one input BatchNorm) into our E = 2
-    ensemble (w_s, w_a, b1, the hidden and output layers; the shared BatchNorm scale and
-    shift)."""
-    c, S = theirs.agent.critic, N * OBS
-    with torch.no_grad():
-        for j, (f1, f2, f3) in enumerate(((c.fc1, c.fc2, c.fc3), (c.fc4, c.fc5, c.fc6))):
-            w = f1.weight.T  # (S + N A, H)
-            ours.w_s[j].copy_(w[:S])
-            ours.w_a[j].copy_(w[S:].reshape(N, ACT, -1))
-            ours.b1[j, 0].copy_(f1.bias)
-            ours.layers[0].weight[j].copy_(f2.weight.T)
-            ours.layers[0].bias[j, 0].copy_(f2.bias)
-            ours.layers[1].weight[j].copy_(f3.weight.T)
-            ours.layers[1].bias[j, 0].copy_(f3.bias)
-        ours.bn_s_weight.copy_(c.in_fn.weight[:S])
-        ours.bn_s_bias.copy_(c.in_fn.bias[:S])
-        ours.bn_a_weight.copy_(c.in_fn.weight[S:].reshape(N, ACT))
-        ours.bn_a_bias.copy_(c.in_fn.bias[S:].reshape(N, ACT))
 
 
 def one_seed(src: str, seed: int) -> float:
@@ -126,7 +81,9 @@ def one_seed(src: str, seed: int) -> float:
         critic_hidden=(64, 64),
     )
     up = PLCQLUpdater(cfg, spec, seed=seed)
-    copy_critic(theirs, up.nets.critic)  # before their step moves their weights
+    c = theirs.agent.critic  # before their step moves their weights
+    twins = ((c.fc1, c.fc2, c.fc3), (c.fc4, c.fc5, c.fc6))
+    copy_twin_critic(twins, up.nets.critic, N * OBS, N, ACT, norm=c.in_fn)
 
     torch.manual_seed(1000 + seed)  # their joint actions: one uniform draw per agent
     theirs.update((obs, acs, rews, next_obs, dones, next_acs), 0, only_critic=True)

@@ -28,7 +28,8 @@ import sys
 import types
 
 import torch
-from seeded_check import seeded_check  # this directory's helper
+from cfcql_code import copy_twin_critic  # this directory's helpers
+from seeded_check import seeded_check
 
 from plcql_ray.core import baselines
 from plcql_ray.core.batch import Batch, encode_actions
@@ -71,23 +72,9 @@ class RecordedNormal(torch.distributions.Normal):
 def copy_into_ours(critic, policy, up: PLCQLUpdater) -> None:
     """Their twin critic (fc1-3, fc4-6, one input BatchNorm) and policy (fc1-3 with tanh,
     an input BatchNorm) into our one-agent ensemble and actor."""
-    ours = up.nets.critic
+    twins = ((critic.fc1, critic.fc2, critic.fc3), (critic.fc4, critic.fc5, critic.fc6))
+    copy_twin_critic(twins, up.nets.critic, OBS, 1, ACT, norm=critic.in_fn)
     with torch.no_grad():
-        for j, (f1, f2, f3) in enumerate(
-            ((critic.fc1, critic.fc2, critic.fc3), (critic.fc4, critic.fc5, critic.fc6))
-        ):
-            w = f1.weight.T  # (OBS + ACT, H)
-            ours.w_s[j].copy_(w[:OBS])
-            ours.w_a[j, 0].copy_(w[OBS:])
-            ours.b1[j, 0].copy_(f1.bias)
-            ours.layers[0].weight[j].copy_(f2.weight.T)
-            ours.layers[0].bias[j, 0].copy_(f2.bias)
-            ours.layers[1].weight[j].copy_(f3.weight.T)
-            ours.layers[1].bias[j, 0].copy_(f3.bias)
-        ours.bn_s_weight.copy_(critic.in_fn.weight[:OBS])
-        ours.bn_s_bias.copy_(critic.in_fn.bias[:OBS])
-        ours.bn_a_weight.copy_(critic.in_fn.weight[OBS:].reshape(1, ACT))
-        ours.bn_a_bias.copy_(critic.in_fn.bias[OBS:].reshape(1, ACT))
         net = up.nets.actor.net
         net.obs_norm.weight.copy_(policy.in_fn.weight[None])
         net.obs_norm.bias.copy_(policy.in_fn.bias[None])
