@@ -206,7 +206,8 @@ def test_core_takes_any_field_with_set_as_train_does(tmp_path, monkeypatch):
 
 def test_core_times_every_baseline_with_its_own_loss(tmp_path, capsys):
     """Methods without the counterfactual penalty (ma-td3bc, awac) and with a critic loss
-    of their own (macql, iql: the plain path, tagged so) time and count their FLOPs."""
+    of their own (macql, iql, maicq: the plain path, tagged so) time and count their
+    FLOPs."""
     small = [
         "--agents",
         "2",
@@ -233,11 +234,13 @@ def test_core_times_every_baseline_with_its_own_loss(tmp_path, capsys):
         ("iql", []),
         ("omar", []),
         ("awac", ["--discrete", "--num-actions", "3"]),
+        ("maicq", ["--discrete", "--num-actions", "3"]),
     ):
         out = tmp_path / f"{variant}.json"
         assert bench.main(["core", *small, *extra, "--variant", variant, "--json", str(out)]) == 0
         d = json.loads(out.read_text())
-        assert d["runs"][0]["impl"] == ("plain" if variant in ("macql", "iql") else "fast")
+        plain = variant in ("macql", "iql", "maicq")
+        assert d["runs"][0]["impl"] == ("plain" if plain else "fast")
         assert d["gflop_per_update"] > 0 and d["runs"][0]["ms_per_update"] > 0
     assert "[plain" in capsys.readouterr().out
 

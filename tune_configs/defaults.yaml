@@ -39,6 +39,11 @@ training:
   omar_sigma: 2.0  # omar: the search's first standard deviation (tanh scale)
   awr_beta: 3.0  # awac, iql: inverse temperature of the advantage weights exp(beta A)
   iql_expectile: 0.7  # iql: the expectile of Q that V(s) fits (0.5: the mean)
+  maicq_hidden: [256, 256]  # maicq: the agents' utility network (ICQ's)
+  mixer_embed: 32  # maicq: the QMIX mixer's width (ICQ's)
+  maicq_critic_beta: 1000.0  # maicq: the batch softmax's temperature in the critic's target
+  maicq_actor_beta: 0.1  # maicq: the same in the actors' weights
+  maicq_target_every: 600  # maicq: critic steps between hard target copies
   temperature: 1.0  # T in w = sigmoid(-u_Q T) + 0.5 (CQL's LSE one: lse_temperature)
   bandit_reward: paper  # "paper": w Q_1; "sign-aware": Q_1 - |Q_1| (1 - w); "lower-confidence": mean_E Q - lcb_beta std_E Q; "coverage-priced": mean_E Q - coverage_price x novelty
   lcb_beta: 30.0  # lower-confidence only: ensemble standard deviations subtracted

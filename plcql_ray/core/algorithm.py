@@ -57,6 +57,7 @@ class Modules:
     actor_opt: torch.optim.Optimizer
     par_opt: torch.optim.Optimizer
     coverage_opt: torch.optim.Optimizer | None  # the coverage-priced reward's model
+    method_opt: torch.optim.Optimizer | None = None  # a method's own networks (MAICQ)
 
 
 @dataclass(frozen=True)
@@ -120,6 +121,8 @@ def critic_step(up: Learner, b: Batch, a: torch.Tensor, y: torch.Tensor) -> Crit
     """Minimise sum_j mean_b (Q_j(s, a) - Y)^2 + xi_c (the method's ``critic_loss``)."""
     up.modules.critic_opt.zero_grad(set_to_none=True)
     loss = up.cfg.method.critic_loss(up, b, a, y)
+    if loss.grad_norm is not None:  # a critic of the method's own, stepped by it
+        return CriticStep(loss, loss.grad_norm)
     return CriticStep(loss, up.apply_gradients("critic"))
 
 

@@ -14,6 +14,10 @@ own, stated plainly on autograd (docs/algorithm.md, "Baselines").
   critic at the data's joint action, Q fits r + gamma V(s'), and each decentralised
   actor is extracted by advantage-weighted regression on the data's actions; no target
   actors and no action outside the data is ever evaluated.
+- ``MAICQ`` (Yang et al., 2021; discrete): a factorised critic of its own (per-agent
+  utilities, a QMIX mixer), its target the data's next joint action weighted by the
+  implicit constraint's batch softmax, and actors by the same softmax over each agent's
+  advantage, scaled by the mixer's per-agent coefficient; one-step form of ICQ's code.
 """
 
 from __future__ import annotations
@@ -25,8 +29,17 @@ import torch
 from plcql_ray.core import losses
 from plcql_ray.core import par as par_math
 from plcql_ray.core.batch import Batch, encode_actions
+from plcql_ray.core.mixing import FactorisedCritic
 from plcql_ray.core.penalty import candidates
-from plcql_ray.core.variants import CriticGrad, Learner, ParTarget, Variant, bootstrap_rows
+from plcql_ray.core.spec import AgentSpec
+from plcql_ray.core.variants import (
+    CriticGrad,
+    Learner,
+    ParTarget,
+    Variant,
+    bootstrap_rows,
+    next_policy_actions,
+)
 
 EXP_ADV_MAX = 100.0  # AWAC's (and IQL's) cap on the advantage weight exp(beta A)
 
@@ -281,3 +294,109 @@ class IQL(Variant):
         data = losses.unit_actions(b.actions, low, high, mask)
         err = ((torch.tanh(pre) - data).pow(2) * mask).sum(-1) / mask.sum(-1).clamp_min(1.0)
         return (w[:, None] * err).mean(), losses.action_saturation(pre, mask)
+
+
+# ---- MAICQ: the implicit constraint, a factorised critic -----------------------------------
+def implicit_weights(x: torch.Tensor, beta: float) -> torch.Tensor:
+    """[ICQ] B softmax_b(x_b / beta) over the batch (dim 0): exp(x / beta) / Z with Z
+    estimated by the batch's mean, so the weights average 1; no gradient."""
+    x = x.detach()
+    return x.shape[0] * torch.softmax(x / beta, dim=0)
+
+
+def maicq_target(
+    reward: torch.Tensor,
+    terminated: torch.Tensor,
+    q_next: torch.Tensor,
+    gamma: float,
+    beta: float,
+) -> torch.Tensor:
+    """[MAICQ's critic target, one step] Y = r + gamma (1 - d) w Q_tot'(s', a'), a' the
+    data's next joint action, w = ``implicit_weights(Q_tot', beta)``. (B,) each."""
+    return reward + gamma * (1.0 - terminated) * implicit_weights(q_next, beta) * q_next
+
+
+def maicq_actor_loss(
+    logits: torch.Tensor,
+    q: torch.Tensor,
+    actions: torch.Tensor,
+    coe: torch.Tensor,
+    beta: float,
+) -> torch.Tensor:
+    """[MAICQ's actors] -mean_{b,i} k_i(s) w_i log pi_i(a_i | o_i), w_i =
+    ``implicit_weights(A_i, beta)`` over the batch per agent, A_i = Q_i(a_i) - sum_c
+    pi_i(c) Q_i(c) (pi and Q detached). logits (B, n, K) masked (-inf illegal); q (B, n,
+    K) the utilities; actions (B, n) int; coe (B, n) the mixer's k."""
+    logp = torch.log_softmax(logits, dim=-1)
+    with torch.no_grad():
+        p = logp.exp()
+        baseline = (p * q.masked_fill(~torch.isfinite(logits), 0.0)).sum(-1)  # (B, n)
+        adv = q.gather(-1, actions[..., None])[..., 0] - baseline
+        w = implicit_weights(adv, beta)
+    return -(coe.detach() * w * logp.gather(-1, actions[..., None])[..., 0]).mean()
+
+
+@dataclass(frozen=True)
+class MAICQ(Variant):
+    """MAICQ (discrete): the learner's Q ensemble is not trained; the factorised critic
+    (``mixing.FactorisedCritic``: utilities Q_i(s, o_i, .) and a QMIX mixer) fits
+    ``maicq_target`` by squared error, its target copied every ``maicq_target_every``
+    critic steps; the actors minimise ``maicq_actor_loss``. No action outside the data
+    is evaluated by the critic's target. ICQ's code trains on episodes with TD(lambda)
+    and RMSprop; here one-step targets from transitions, and Adam."""
+
+    default_ensemble: int = 1  # the Q ensemble is not trained
+    penalty: bool = False
+    fast_path: bool = False
+    action_kinds: tuple[str, ...] = ("discrete",)
+    # ICQ's code: the actors step with every critic step; learning rates 1e-4 (critic and
+    # mixer) and 5e-4 (actors); gradient norms clipped at 10
+    settings: tuple = (
+        ("policy_delay", 1),
+        ("critic_lr", 1e-4),
+        ("actor_lr", 5e-4),
+        ("max_grad_norm", 10.0),
+    )
+
+    def own_networks(self, spec: AgentSpec, cfg) -> FactorisedCritic:
+        return FactorisedCritic(spec, tuple(cfg.maicq_hidden), cfg.mixer_embed)
+
+    @torch.no_grad()
+    def target(self, up: Learner, b: Batch) -> ParTarget:
+        n, B = up.spec.n_agents, b.size
+        mc: FactorisedCritic = up.nets.method_nets
+        # a' the data's; where no next action was logged, the target actors' sample
+        pi_next = next_policy_actions(up, b).argmax(-1)  # (B, n) from the one-hot
+        a_next = torch.where(b.has_next[:, None], b.next_actions, pi_next)
+        q_next = mc.q_tot(b.next_state, b.next_obs, a_next, target=True)  # (B,)
+        y = maicq_target(
+            b.reward * up.reward_scale, b.terminated, q_next, up.cfg.gamma, up.cfg.maicq_critic_beta
+        )
+        k = torch.full((B,), n, device=up.device, dtype=torch.int64)
+        mask = torch.ones((B, n), dtype=torch.bool, device=up.device)
+        return ParTarget(k, None, mask, encode_actions(a_next, up.spec), y, 1)
+
+    def critic_loss(self, up: Learner, b: Batch, a: torch.Tensor, y: torch.Tensor) -> CriticGrad:
+        mc: FactorisedCritic = up.nets.method_nets
+        up.modules.method_opt.zero_grad(set_to_none=True)
+        q_tot = mc.q_tot(b.state, b.obs, b.actions)  # (B,)
+        td = (q_tot - y).pow(2).mean()
+        td.backward()
+        norm = up.apply_gradients("method")
+        if (up.num_updates + 1) % up.cfg.maicq_target_every == 0:
+            with torch.no_grad():
+                for t, o in zip(mc.target.parameters(), mc.online.parameters()):
+                    t.copy_(o)
+        zero = torch.zeros((), device=up.device)
+        return CriticGrad(q_tot.detach()[None], td.detach(), zero, norm)
+
+    def actor_loss(
+        self, up: Learner, b: Batch, a: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        mc: FactorisedCritic = up.nets.method_nets
+        logits = up.nets.actor(b.obs, b.legal)  # (B, n, K)
+        with torch.no_grad():
+            q = mc.utilities(b.state, b.obs)  # (B, n, K), the online critic
+            coe = mc.k(b.state)
+        loss = maicq_actor_loss(logits, q, b.actions, coe, up.cfg.maicq_actor_beta)
+        return loss, torch.full((), float("nan"), device=up.device)

@@ -98,6 +98,13 @@ class CoreConfig:
     omar_sigma: float = 2.0  # omar: the search's first standard deviation (tanh scale)
     awr_beta: float = 3.0  # awac, iql: inverse temperature of the advantage weights exp(beta A)
     iql_expectile: float = 0.7  # iql: the expectile of Q that V(s) fits (0.5: the mean)
+    maicq_hidden: tuple[int, ...] = (256, 256)  # maicq: the agents' utility network (ICQ's)
+    mixer_embed: int = 32  # maicq: the QMIX mixer's width (ICQ's)
+    # maicq: temperature of the implicit constraint's batch softmax in the critic's target,
+    # weights exp(Q_tot'(s', a') / beta) (ICQ's)
+    maicq_critic_beta: float = 1000.0
+    maicq_actor_beta: float = 0.1  # maicq: the same in the actors' weights exp(A_i / beta)
+    maicq_target_every: int = 600  # maicq: critic steps between hard target copies
     # --- PAR policy (contextual bandit, PPO) ---
     temperature: float = 1.0  # T in w = sigmoid(-u_Q T) + 0.5 (CQL's LSE one: lse_temperature)
     bandit_reward: str = "paper"  # "paper": w Q_1; "sign-aware": Q_1 - |Q_1| (1 - w);
@@ -274,7 +281,12 @@ class CoreConfig:
                 raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
         if not 0.0 < self.iql_expectile < 1.0:
             raise ConfigError(f"iql_expectile: must be within (0, 1), got {self.iql_expectile}")
-        for name in ("omar_sigma", "awr_beta"):
+        for name in ("mixer_embed", "maicq_target_every"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        if not self.maicq_hidden or min(self.maicq_hidden) < 1:
+            raise ConfigError(f"maicq_hidden: expected widths >= 1, got {self.maicq_hidden!r}")
+        for name in ("omar_sigma", "awr_beta", "maicq_critic_beta", "maicq_actor_beta"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name}: must be > 0, got {getattr(self, name)}")
         if self.temperature <= 0:
@@ -358,7 +370,7 @@ class CoreConfig:
     def from_dict(cls, d: dict[str, Any]) -> CoreConfig:
         check_fields(d, "config")
         kw = dict(d)
-        for name in ("critic_hidden", "actor_hidden", "par_hidden", "cf_weights"):
+        for name in ("critic_hidden", "actor_hidden", "par_hidden", "maicq_hidden", "cf_weights"):
             if kw.get(name) is not None:
                 kw[name] = tuple(kw[name])
         return cls(**kw)

@@ -4,7 +4,7 @@ losses of their own)."""
 
 from __future__ import annotations
 
-from plcql_ray.core.baselines import AWAC, IQL, OMAR, JointCQL
+from plcql_ray.core.baselines import AWAC, IQL, MAICQ, OMAR, JointCQL
 from plcql_ray.core.variants import EveryK, FixedK, ParPolicyK, Variant
 
 # TD3+BC's published settings (Fujimoto & Gu, 2021): target smoothing 0.2 clipped at 0.5
@@ -34,6 +34,7 @@ METHODS: dict[str, Variant] = {
     "omar": OMAR(),
     "awac": AWAC(),
     "iql": IQL(),
+    "maicq": MAICQ(),
     # MA-TD3+BC: twin Q, every agent's next action from the target actors, no penalty,
     # TD3+BC's actor with alpha 2.5 (actor_bc = 1 / alpha) and its published settings;
     # actor_bc 0 is MA-TD3

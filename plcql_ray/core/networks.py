@@ -23,6 +23,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from plcql_ray.core.config import CoreConfig
+from plcql_ray.core.layers import MLP, InputNorm
 from plcql_ray.core.par import sample_categorical
 from plcql_ray.core.spec import AgentSpec
 
@@ -31,34 +32,6 @@ def _uniform_(t: torch.Tensor, fan_in: int) -> torch.Tensor:
     bound = 1.0 / math.sqrt(fan_in)
     with torch.no_grad():
         return t.uniform_(-bound, bound)
-
-
-class InputNorm(nn.Module):
-    """Fixed affine input normalisation ``(x - mean) * inv_std`` from dataset statistics.
-
-    Plays the role of CFCQL's input BatchNorm without batch-dependent statistics: the
-    buffers are set once from the whole dataset (``PLCQLNetworks.set_input_stats``) and
-    travel with the networks' state (checkpoints, the RLModule, evaluation workers).
-    Identity until set. ``shape`` is the input's trailing shape.
-    """
-
-    def __init__(self, *shape: int):
-        super().__init__()
-        self.register_buffer("mean", torch.zeros(*shape))
-        self.register_buffer("inv_std", torch.ones(*shape))
-
-    def set(self, mean: torch.Tensor, std: torch.Tensor, eps: float = 1e-2) -> None:
-        """Inputs whose std is at most ``eps`` (constant or padded) are centred, not scaled:
-        dividing by a near-zero std would blow up whatever the environment later shows."""
-        with torch.no_grad():
-            self.mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
-            std = torch.as_tensor(std, dtype=torch.float32)
-            self.inv_std.copy_(
-                torch.where(std > eps, 1.0 / std.clamp_min(eps), torch.ones_like(std))
-            )
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return (x - self.mean) * self.inv_std
 
 
 BN_EPS = 1e-5  # torch.nn.BatchNorm1d's
@@ -617,29 +590,6 @@ class DiscreteActors(nn.Module):
         return masked_logits(self.net(obs), legal.expand(obs.shape[0], -1, -1))
 
 
-class MLP(nn.Module):
-    """Plain MLP, tanh hidden units by default (the PAR policy and its value baseline;
-    the coverage model's networks use ReLU)."""
-
-    def __init__(
-        self,
-        in_dim: int,
-        hidden: tuple[int, ...],
-        out_dim: int,
-        activation: type[nn.Module] = nn.Tanh,
-    ):
-        super().__init__()
-        dims = [in_dim, *hidden]
-        layers: list[nn.Module] = []
-        for a, b in zip(dims[:-1], dims[1:]):
-            layers += [nn.Linear(a, b), activation()]
-        layers.append(nn.Linear(dims[-1], out_dim))
-        self.net = nn.Sequential(*layers)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)
-
-
 class PARPolicy(nn.Module):
     """pi_par(k | s'): softmax over k = 1..n (logit j is k = j + 1), and V_par(s').
 
@@ -757,6 +707,8 @@ class PLCQLNetworks(nn.Module):
             if cfg.uses_coverage_model
             else None
         )
+        # a method's networks of its own (MAICQ's factorised critic), built after the rest
+        self.method_nets = cfg.method.own_networks(spec, cfg)
 
     def set_input_stats(self, stats: Mapping[str, Any]) -> None:
         """Dataset statistics for the inputs (``input_norm: dataset``): ``state_mean`` /
@@ -773,6 +725,8 @@ class PLCQLNetworks(nn.Module):
         if "actions_mean" in stats and not self.spec.discrete:  # the critic's action input
             for m in (self.critic, self.critic_target, *extra):
                 m.action_norm.set(stats["actions_mean"], stats["actions_std"])
+        if self.method_nets is not None:
+            self.method_nets.set_input_stats(stats)
 
     def input_stats(self) -> dict[str, torch.Tensor]:
         """The statistics in use (identity: mean 0, inv_std 1, until set)."""

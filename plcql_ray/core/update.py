@@ -40,6 +40,8 @@ def optimizer_groups(nets: PLCQLNetworks, cfg: CoreConfig) -> list[tuple[str, nn
     ]
     if nets.coverage is not None:
         groups.append(("coverage", nets.coverage.predictor, cfg.critic_lr))
+    if nets.method_nets is not None:  # a method's own networks (MAICQ's factorised critic)
+        groups.append(("method", nets.method_nets.online, cfg.critic_lr))
     return groups
 
 
@@ -88,8 +90,14 @@ class PLCQLUpdater:
         if optimizers is None:
             optimizers = make_optimizers(nets, cfg)
         # one optimiser per ``optimizer_groups`` entry, in its order
+        opts = dict(zip((name for name, _, _ in optimizer_groups(nets, cfg)), optimizers))
         self.modules = algorithm.Modules(
-            nets, *optimizers[:3], optimizers[3] if nets.coverage is not None else None
+            nets,
+            opts["critic"],
+            opts["actor"],
+            opts["par"],
+            opts.get("coverage"),
+            opts.get("method"),
         )
         self.gen = torch.Generator(device=self.device)
         self.gen.manual_seed(seed)
@@ -135,6 +143,10 @@ class PLCQLUpdater:
     def coverage_opt(self) -> torch.optim.Optimizer | None:
         return self.modules.coverage_opt
 
+    @property
+    def method_opt(self) -> torch.optim.Optimizer | None:
+        return self.modules.method_opt
+
     def update(self, b: Batch) -> UpdateResult:
         """One update of Algorithm 1 (``core.algorithm.update``)."""
         if self.speed is None:
@@ -155,12 +167,16 @@ class PLCQLUpdater:
             "actor": (self.actor_opt, self.nets.actor),
             "par": (self.par_opt, self.nets.par),
             "coverage": (self.coverage_opt, getattr(self.nets.coverage, "predictor", None)),
+            "method": (self.method_opt, getattr(self.nets.method_nets, "online", None)),
         }[group]
         params = list(module.parameters())
         if self.grad_hook is not None:
             self.grad_hook(params)
         max_norm = self.cfg.max_grad_norm
-        if group == "critic":
+        if group == "method":  # a method's own critic: its whole norm at max_grad_norm
+            limit = float("inf") if max_norm is None else max_norm
+            norm = nn.utils.clip_grad_norm_(params, limit, foreach=True)
+        elif group == "critic":
             # CFCQL clips its twin critic's norm at max_grad_norm; the E-member ensemble
             # gets the same budget per pair of members (sqrt(E/2) x max_grad_norm)
             limit = float("inf") if max_norm is None else max_norm * (self.cfg.ensemble / 2) ** 0.5
@@ -213,6 +229,7 @@ class PLCQLUpdater:
                     if self.coverage_opt is None
                     else {"coverage_opt": self.coverage_opt.state_dict()}
                 ),
+                **({} if self.method_opt is None else {"method_opt": self.method_opt.state_dict()}),
                 "rng": self.gen.get_state(),
                 "num_updates": self.num_updates,
                 "config": self.cfg.to_dict(),
@@ -227,6 +244,8 @@ class PLCQLUpdater:
         self.par_opt.load_state_dict(state["par_opt"])
         if self.coverage_opt is not None:
             self.coverage_opt.load_state_dict(state["coverage_opt"])
+        if self.method_opt is not None:
+            self.method_opt.load_state_dict(state["method_opt"])
         self.gen.set_state(state["rng"].cpu() if hasattr(state["rng"], "cpu") else state["rng"])
         self.num_updates = int(state["num_updates"])
         if state.get("speed") and "auto" in (self.cfg.penalty_precision, self.cfg.compile):

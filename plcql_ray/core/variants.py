@@ -71,6 +71,9 @@ class CriticGrad:
     q: torch.Tensor  # (E, B) Q_j(s, a), detached
     td: torch.Tensor  # sum_j mean_b (Q_j - Y)^2
     penalty: torch.Tensor  # the conservative term, its weight included (xi_c for CFCQL)
+    # a critic of the method's own, already stepped (MAICQ): its gradient norm; the Q
+    # ensemble's optimiser then does not step
+    grad_norm: torch.Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -96,6 +99,13 @@ class Variant:
     def problems(self, cfg: Any) -> list[str]:
         """What in ``cfg`` (a CoreConfig) this method cannot run with, one message each."""
         return []
+
+    def own_networks(self, spec: AgentSpec, cfg: Any) -> torch.nn.Module | None:
+        """Networks of the method's own beside the learner's (``nets.method_nets``), or
+        None. Their ``online`` part gets an optimiser (group ``method``, at ``critic_lr``)
+        and ``set_input_stats(stats)`` the dataset's statistics; they travel with the
+        learner's state (checkpoints, the RLModule)."""
+        return None
 
     def critic_loss(self, up: Learner, b: Batch, a: torch.Tensor, y: torch.Tensor) -> CriticGrad:
         """Step 2: TD + alpha x the counterfactual penalty (the path's ``critic_backward``),

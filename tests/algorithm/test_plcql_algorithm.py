@@ -226,6 +226,36 @@ def test_discrete_task_trains_and_evaluates(tmp_path, ray_local):
         algo.stop()
 
 
+def test_maicq_trains_its_own_critic_evaluates_and_restores(tmp_path, ray_local):
+    """A method with networks of its own (maicq's factorised critic) through RLlib: the
+    learner registers their optimiser, a checkpoint carries both, and a restored copy
+    continues with the same numbers."""
+    from plcql_ray.data.collect import collect
+
+    path = tmp_path / "spread-discrete"
+    collect("mpe/spread-discrete", "random", 500, path, seed=0, progress=False)
+    kw = dict(variant="maicq", maicq_hidden=(32, 32))
+    algo = _config(path, **kw).build_algo()
+    try:
+        first = _learner_metrics(algo.train())
+        assert math.isfinite(first["losses/critic_td"]) and first["grad/critic_norm"] > 0
+        algo.save_to_path(str(tmp_path / "ck"))
+        expected = _learner_metrics(algo.train())
+        ev = algo.evaluate_actors(episodes=2)
+        assert ev.episodes == 2 and math.isfinite(ev.return_mean)
+    finally:
+        algo.stop()
+    other = _config(path, **kw).debugging(seed=123).build_algo()
+    try:
+        other.restore_from_path(str(tmp_path / "ck"))
+        got = _learner_metrics(other.train())
+    finally:
+        other.stop()
+    assert got["num_updates"] == expected["num_updates"] == 10
+    for k in ("losses/critic_td", "losses/actor", "q/mean", "grad/critic_norm"):
+        assert got[k] == pytest.approx(expected[k], rel=1e-6, abs=1e-7), k
+
+
 def test_smax_map_trains_and_reports_a_win_rate(tmp_path, ray_local):
     """SMAX through the algorithm: the medium data of the shipped 2s3z policies, one
     training iteration with finite losses, and an evaluation that reports the win rate

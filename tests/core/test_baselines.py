@@ -58,6 +58,9 @@ def test_ma_td3bc_settings_reach_the_learner_through_plcqlconfig():
     [
         (dict(variant="omar"), True, "'omar' is defined for continuous actions only"),
         (dict(variant="awac"), False, "'awac' is defined for discrete actions only"),
+        (dict(variant="maicq"), False, "'maicq' is defined for discrete actions only"),
+        (dict(maicq_actor_beta=0.0), True, "maicq_actor_beta: must be > 0"),
+        (dict(maicq_hidden=()), True, "maicq_hidden: expected widths"),
         (dict(variant="macql", penalty_form="expectation"), False, "macql's penalty"),
         (dict(omar_coe=1.5), False, "omar_coe: must be within"),
         (dict(omar_samples=0), False, "omar_samples: must be >= 1"),
@@ -255,6 +258,114 @@ def test_iql_target_is_the_value_of_the_next_state_and_v_steps_by_the_expectile(
     assert all(torch.equal(x, p) for x, p in zip(pol_before, up.nets.par.policy.parameters()))
 
 
+# ---- MAICQ -----------------------------------------------------------------------------------
+def test_qmixer_by_hand_monotone_and_its_coefficients():
+    from plcql_ray.core.mixing import QMixer
+
+    torch.manual_seed(0)
+    mix = QMixer(state_dim=3, n_agents=2, embed=4)
+    s, q = torch.randn(5, 3), torch.randn(5, 2)
+    with torch.no_grad():
+        for t in range(5):  # one state at a time, the formula written out
+            w1 = mix.hyper_w1(s[t]).abs().view(2, 4)
+            w2 = mix.hyper_w2(s[t]).abs()
+            h = torch.nn.functional.elu(q[t] @ w1 + mix.hyper_b1(s[t]))
+            want = h @ w2 + mix.value(s[t : t + 1])[0, 0]
+            assert float(mix(q[t : t + 1], s[t : t + 1])[0]) == pytest.approx(float(want), abs=1e-5)
+            k = w1 @ w2
+            torch.testing.assert_close(mix.k(s[t : t + 1])[0], k / k.sum())
+        # monotone: raising any agent's utility never lowers Q_tot
+        for i in range(2):
+            up = q.clone()
+            up[:, i] += 0.5
+            assert torch.all(mix(up, s) >= mix(q, s))
+        k = mix.k(s)
+        assert torch.all(k >= 0) and torch.allclose(k.sum(-1), torch.ones(5))
+
+
+def test_implicit_weights_and_maicq_target_by_hand():
+    q = torch.tensor([1.0, 2.0, -1.0])
+    w = baselines.implicit_weights(q, beta=2.0)
+    e = [math.exp(x / 2.0) for x in (1.0, 2.0, -1.0)]
+    assert [float(x) for x in w] == pytest.approx([3 * x / sum(e) for x in e])
+    assert float(w.mean()) == pytest.approx(1.0)
+    # beta -> infinity: every weight 1, the SARSA target on the data's next action
+    y = baselines.maicq_target(torch.ones(3), torch.tensor([0.0, 1.0, 0.0]), q, 0.9, 1e9)
+    assert [float(x) for x in y] == pytest.approx([1 + 0.9 * 1.0, 1.0, 1 + 0.9 * -1.0])
+    y = baselines.maicq_target(torch.zeros(3), torch.zeros(3), q, 0.5, 2.0)
+    assert [float(x) for x in y] == pytest.approx(
+        [0.5 * float(w[i]) * float(q[i]) for i in range(3)]
+    )
+
+
+def test_maicq_actor_loss_by_hand():
+    logits = torch.tensor(
+        [[[0.0, 1.0, -float("inf")], [2.0, 0.0, 0.0]], [[1.0, 0.0, 0.5], [0.0, 0.0, 0.0]]]
+    )  # (B=2, n=2, K=3), agent 0 cannot take action 2 in row 0
+    q = torch.tensor([[[1.0, 3.0, 100.0], [0.5, -1.0, 2.0]], [[0.0, 1.0, 2.0], [1.0, 1.0, 4.0]]])
+    actions = torch.tensor([[0, 2], [1, 0]])
+    coe = torch.tensor([[0.25, 0.75], [0.5, 0.5]])
+    beta = 0.7
+    got = baselines.maicq_actor_loss(logits, q, actions, coe, beta)
+    logp = torch.log_softmax(logits, -1)
+    adv = torch.zeros(2, 2)
+    for b in range(2):
+        for i in range(2):
+            legal = torch.isfinite(logits[b, i])
+            p = torch.softmax(logits[b, i][legal], 0)
+            adv[b, i] = q[b, i, actions[b, i]] - p @ q[b, i][legal]
+    want = 0.0
+    for i in range(2):  # the softmax over the batch, per agent
+        e = torch.exp(adv[:, i] / beta)
+        w = 2 * e / e.sum()
+        for b in range(2):
+            want -= float(coe[b, i] * w[b] * logp[b, i, actions[b, i]])
+    assert float(got) == pytest.approx(want / 4, rel=1e-6)
+
+
+def test_maicq_step_trains_its_own_critic_and_copies_its_target_on_schedule():
+    cfg = CoreConfig(variant="maicq", maicq_hidden=(16, 16), maicq_target_every=3, **SMALL)
+    assert (cfg.policy_delay, cfg.critic_lr, cfg.actor_lr, cfg.max_grad_norm) == (
+        1,
+        1e-4,
+        5e-4,
+        10.0,
+    )
+    up = PLCQLUpdater(cfg, DSPEC, seed=0)
+    mc = up.nets.method_nets
+    b = random_batch(DSPEC, 32, seed=1)
+    b = Batch(**{**b.__dict__, "has_next": torch.arange(32) % 4 != 0})
+    # the target: the data's next joint action where one was logged, by hand
+    t = cfg.method.target(up, b)
+    with torch.no_grad():
+        q_next = mc.q_tot(b.next_state, b.next_obs, t.a_next.argmax(-1), target=True)
+        want = baselines.maicq_target(b.reward, b.terminated, q_next, cfg.gamma, 1000.0)
+    torch.testing.assert_close(t.y, want)
+    logged = b.has_next
+    assert torch.equal(t.a_next.argmax(-1)[logged], b.next_actions[logged])
+    critic_before = [p.clone() for p in up.nets.critic.parameters()]
+    target_before = [p.clone() for p in mc.target.parameters()]
+    online_before = [p.clone() for p in mc.online.parameters()]
+    res = up.update(b)
+    assert float(res.critic.grad_norm) > 0 and float(res.critic.td) > 0
+    assert all(torch.equal(x, p) for x, p in zip(critic_before, up.nets.critic.parameters()))
+    assert any(not torch.equal(x, p) for x, p in zip(online_before, mc.online.parameters()))
+    up.update(b)
+    assert all(torch.equal(x, p) for x, p in zip(target_before, mc.target.parameters()))
+    up.update(b)  # the third critic step ends with the hard copy
+    assert all(torch.equal(x, p) for x, p in zip(mc.target.parameters(), mc.online.parameters()))
+    # input statistics reach its networks
+    up.nets.set_input_stats(
+        dict(
+            state_mean=torch.ones(12),
+            state_std=torch.full((12,), 2.0),
+            obs_mean=torch.zeros(3, 4),
+            obs_std=torch.ones(3, 4),
+        )
+    )
+    assert torch.equal(mc.state_norm.mean, torch.ones(12))
+
+
 # ---- learning: a one-step problem whose best joint action is known --------------------------
 LSPEC = AgentSpec.continuous(2, 8, 4, 2, low=-1.0, high=1.0)
 LDSPEC = AgentSpec.discrete_agents(2, 8, 4, 5)
@@ -294,8 +405,9 @@ def _one_step(spec: AgentSpec, size: int, seed: int, near_best: bool = False):
         ("iql", LSPEC),
         ("iql", LDSPEC),
         ("ma-td3bc", LSPEC),
+        ("maicq", LDSPEC),
     ],
-    ids=["macql-cont", "macql-disc", "omar", "awac", "iql-cont", "iql-disc", "ma-td3bc"],
+    ids=["macql-cont", "macql-disc", "omar", "awac", "iql-cont", "iql-disc", "ma-td3bc", "maicq"],
 )
 def test_baseline_learns_the_best_action_of_a_one_step_problem(variant, spec):
     """Continuous, uniform data: the actors end nearer the best action than the data's
@@ -320,8 +432,15 @@ def test_baseline_learns_the_best_action_of_a_one_step_problem(variant, spec):
 
 @pytest.mark.parametrize(
     "variant,spec",
-    [("macql", SPEC), ("omar", SPEC), ("awac", DSPEC), ("iql", SPEC), ("ma-td3bc", SPEC)],
-    ids=["macql", "omar", "awac", "iql", "ma-td3bc"],
+    [
+        ("macql", SPEC),
+        ("omar", SPEC),
+        ("awac", DSPEC),
+        ("iql", SPEC),
+        ("ma-td3bc", SPEC),
+        ("maicq", DSPEC),
+    ],
+    ids=["macql", "omar", "awac", "iql", "ma-td3bc", "maicq"],
 )
 def test_baseline_resumes_to_an_identical_next_update(variant, spec):
     b = random_batch(spec, 64, seed=2)

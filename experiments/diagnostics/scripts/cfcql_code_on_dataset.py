@@ -48,17 +48,29 @@ def main() -> None:
     p.add_argument("--alpha", type=float, default=1.0)
     p.add_argument("--lr", type=float, default=0.01)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--reward", choices=("agent0", "team"), default="agent0",
-                   help="agent0: agent 0's own reward, what CFCQL trains on; "
-                        "team: the sum of the agents' rewards")
+    p.add_argument(
+        "--reward",
+        choices=("agent0", "team"),
+        default="agent0",
+        help="agent0: agent 0's own reward, what CFCQL trains on; "
+        "team: the sum of the agents' rewards",
+    )
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--bn", choices=("batch", "fixed", "fixed-actors"), default="batch",
-                   help="batch: their input BatchNorm as published (batch statistics in "
-                        "every training call); fixed: frozen at the dataset's mean/var, "
-                        "what our input_norm=dataset does; fixed-actors: only the actors' "
-                        "(what our input_norm=batch does)")
-    p.add_argument("--bn-affine", choices=("learned", "frozen"), default="learned",
-                   help="frozen: BatchNorm's scale and shift stay 1 and 0 (ours has none)")
+    p.add_argument(
+        "--bn",
+        choices=("batch", "fixed", "fixed-actors"),
+        default="batch",
+        help="batch: their input BatchNorm as published (batch statistics in "
+        "every training call); fixed: frozen at the dataset's mean/var, "
+        "what our input_norm=dataset does; fixed-actors: only the actors' "
+        "(what our input_norm=batch does)",
+    )
+    p.add_argument(
+        "--bn-affine",
+        choices=("learned", "frozen"),
+        default="learned",
+        help="frozen: BatchNorm's scale and shift stay 1 and 0 (ours has none)",
+    )
     p.add_argument("--json", help="write the evaluations here")
     a = p.parse_args()
 
@@ -74,12 +86,17 @@ def main() -> None:
     B = 1024
     agent = build_matd3cc(a.src, n, O, A, lr=a.lr, alpha=a.alpha, batch=B)
     if a.bn_affine == "frozen":
-        nets = [agent.agent.critic, agent.agent.target_critic, *agent.agent.policys,
-                *agent.agent.target_policys]
+        nets = [
+            agent.agent.critic,
+            agent.agent.target_critic,
+            *agent.agent.policys,
+            *agent.agent.target_policys,
+        ]
         for net in nets:
             net.in_fn.weight.requires_grad_(False)
             net.in_fn.bias.requires_grad_(False)
     if a.bn in ("fixed", "fixed-actors"):
+
         def freeze(net, x: np.ndarray) -> None:
             bn = net.in_fn
             bn.running_mean.copy_(torch.as_tensor(x.mean(0)))
@@ -102,9 +119,14 @@ def main() -> None:
 
     def sample():
         i = torch.randint(N, (B,), generator=gen)
-        return ([t["obs"][i, j] for j in range(n)], [t["actions"][i, j] for j in range(n)],
-                [rew[i] for _ in range(n)], [t["next_obs"][i, j] for j in range(n)],
-                [done[i] for _ in range(n)], [t["next_actions"][i, j] for j in range(n)])
+        return (
+            [t["obs"][i, j] for j in range(n)],
+            [t["actions"][i, j] for j in range(n)],
+            [rew[i] for _ in range(n)],
+            [t["next_obs"][i, j] for j in range(n)],
+            [done[i] for _ in range(n)],
+            [t["next_actions"][i, j] for j in range(n)],
+        )
 
     task = get_task(card.task)
     tenv = task_env(task)
@@ -113,7 +135,7 @@ def main() -> None:
     @torch.no_grad()
     def policy(obs, legal, rng):
         o = torch.as_tensor(obs, dtype=torch.float32)
-        return np.stack([agent.agent.policys[j](o[j:j + 1])[0].numpy() for j in range(n)])
+        return np.stack([agent.agent.policys[j](o[j : j + 1])[0].numpy() for j in range(n)])
 
     @torch.no_grad()
     def saturation():
@@ -126,10 +148,15 @@ def main() -> None:
         ret = episode_returns(tenv, policy, a.episodes, seed=10_000 + a.seed)
         for pol in agent.agent.policys:
             pol.train()
-        row = {"round": r, "critic_updates": 5 * r, "return_mean": float(ret.mean()),
-               "return_sem": float(ret.std(ddof=1) / np.sqrt(len(ret))),
-               "score": card.normalised_score(float(ret.mean())),
-               "saturated": saturation(), "wall_s": round(time.perf_counter() - t0, 1)}
+        row = {
+            "round": r,
+            "critic_updates": 5 * r,
+            "return_mean": float(ret.mean()),
+            "return_sem": float(ret.std(ddof=1) / np.sqrt(len(ret))),
+            "score": card.normalised_score(float(ret.mean())),
+            "saturated": saturation(),
+            "wall_s": round(time.perf_counter() - t0, 1),
+        }
         print(json.dumps(row), flush=True)
         return row
 

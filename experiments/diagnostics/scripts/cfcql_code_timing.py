@@ -47,12 +47,14 @@ def time_cfcql_code(src: str, act: int, threads: int, rounds: int, batch: int = 
     g = torch.Generator().manual_seed(0)
 
     def batch_():
-        return ([torch.randn(batch, obs, generator=g) for _ in range(n)],
-                [torch.rand(batch, act, generator=g) * 2 - 1 for _ in range(n)],
-                [torch.randn(batch, generator=g) for _ in range(n)],
-                [torch.randn(batch, obs, generator=g) for _ in range(n)],
-                [torch.zeros(batch) for _ in range(n)],
-                [torch.rand(batch, act, generator=g) * 2 - 1 for _ in range(n)])
+        return (
+            [torch.randn(batch, obs, generator=g) for _ in range(n)],
+            [torch.rand(batch, act, generator=g) * 2 - 1 for _ in range(n)],
+            [torch.randn(batch, generator=g) for _ in range(n)],
+            [torch.randn(batch, obs, generator=g) for _ in range(n)],
+            [torch.zeros(batch) for _ in range(n)],
+            [torch.rand(batch, act, generator=g) * 2 - 1 for _ in range(n)],
+        )
 
     data = [batch_() for _ in range(8)]
     step = [0]
@@ -78,10 +80,32 @@ def time_ours(act: int, threads: int, precision: str = "float32") -> float:
     """ms per update of `bench core --variant cfcql`, in a fresh process."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.json"
-        subprocess.run([sys.executable, "-m", "plcql_ray.bench", "core", "--variant", "cfcql",
-                        "--act", str(act), "--precision", precision, "--compile", "true",
-                        "--threads", str(threads), "--iters", "20", "--json", str(out)],
-                       cwd=ROOT, check=True, capture_output=True, text=True)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "plcql_ray.bench",
+                "core",
+                "--variant",
+                "cfcql",
+                "--act",
+                str(act),
+                "--precision",
+                precision,
+                "--compile",
+                "true",
+                "--threads",
+                str(threads),
+                "--iters",
+                "20",
+                "--json",
+                str(out),
+            ],
+            cwd=ROOT,
+            check=True,
+            capture_output=True,
+            text=True,
+        )
         return float(json.loads(out.read_text())["runs"][0]["ms_per_update"])
 
 
@@ -92,9 +116,13 @@ def main() -> None:
     p.add_argument("--act", type=int, default=2)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--rounds", type=int, default=12)
-    p.add_argument("--precision", choices=["float32", "bfloat16"], default="float32",
-                   help="our penalty's precision (float32: the same math as theirs; "
-                        "bfloat16: our penalty_precision option, 0.2-0.6%% gradient error)")
+    p.add_argument(
+        "--precision",
+        choices=["float32", "bfloat16"],
+        default="float32",
+        help="our penalty's precision (float32: the same math as theirs; "
+        "bfloat16: our penalty_precision option, 0.2-0.6%% gradient error)",
+    )
     p.add_argument("--only-theirs", action="store_true", help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.only_theirs:  # the child process of one pair
@@ -102,17 +130,36 @@ def main() -> None:
         return
     ratios = []
     for i in range(a.pairs):
-        r = subprocess.run([sys.executable, __file__, a.src, "--act", str(a.act), "--threads",
-                            str(a.threads), "--rounds", str(a.rounds), "--only-theirs"],
-                           check=True, capture_output=True, text=True,
-                           env={**os.environ, "PYTHONWARNINGS": "ignore"})
+        r = subprocess.run(
+            [
+                sys.executable,
+                __file__,
+                a.src,
+                "--act",
+                str(a.act),
+                "--threads",
+                str(a.threads),
+                "--rounds",
+                str(a.rounds),
+                "--only-theirs",
+            ],
+            check=True,
+            capture_output=True,
+            text=True,
+            env={**os.environ, "PYTHONWARNINGS": "ignore"},
+        )
         theirs = float(re.search(r"theirs_ms=([0-9.]+)", r.stdout).group(1))
         ours = time_ours(a.act, a.threads, a.precision)
         ratios.append(theirs / ours)
-        print(f"pair {i + 1}: CFCQL's code {theirs:.1f} ms/update, ours {ours:.2f} ms/update: "
-              f"{ratios[-1]:.2f}x", flush=True)
-    print(f"median {statistics.median(ratios):.2f}x over {a.pairs} pairs "
-          f"(min {min(ratios):.2f}x, max {max(ratios):.2f}x)")
+        print(
+            f"pair {i + 1}: CFCQL's code {theirs:.1f} ms/update, ours {ours:.2f} ms/update: "
+            f"{ratios[-1]:.2f}x",
+            flush=True,
+        )
+    print(
+        f"median {statistics.median(ratios):.2f}x over {a.pairs} pairs "
+        f"(min {min(ratios):.2f}x, max {max(ratios):.2f}x)"
+    )
 
 
 if __name__ == "__main__":

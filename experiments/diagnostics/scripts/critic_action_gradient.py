@@ -33,12 +33,17 @@ def load_critic(trial: str) -> QEnsemble:
     if not ckpts:
         sys.exit(f"{trial}: no checkpoint_* directory")
     st = module_state(ckpts[-1])
-    c = {k.split("nets.critic.", 1)[1]: torch.as_tensor(np.asarray(v)) for k, v in st.items()
-         if "nets.critic." in k and "critic_target" not in k}
+    c = {
+        k.split("nets.critic.", 1)[1]: torch.as_tensor(np.asarray(v))
+        for k, v in st.items()
+        if "nets.critic." in k and "critic_target" not in k
+    }
     E, S, H = c["w_s"].shape
     n, A = c["w_a"].shape[1:3]
-    hidden = tuple(c[f"layers.{i}.weight"].shape[1] for i in range(len(
-        [k for k in c if k.startswith("layers.") and k.endswith(".weight")])))
+    hidden = tuple(
+        c[f"layers.{i}.weight"].shape[1]
+        for i in range(len([k for k in c if k.startswith("layers.") and k.endswith(".weight")]))
+    )
     q = QEnsemble(E, S, n, A, hidden)
     q.load_state_dict(c)
     return q
@@ -55,22 +60,29 @@ def main(trial: str, data: str) -> None:
     s = torch.as_tensor(arr["state"][idx])
     a = torch.as_tensor(arr["actions"][idx])
     flat = arr["actions"].reshape(-1, A)
-    print(f"data: corr(left, right) {np.corrcoef(flat[:, 1], flat[:, 2])[0, 1]:.2f}  "
-          f"corr(down, up) {np.corrcoef(flat[:, 3], flat[:, 4])[0, 1]:.2f}  "
-          f"mean left + right {(flat[:, 1] + flat[:, 2]).mean():.2f}  "
-          f"P(left > 0.9 and right > 0.9) {np.mean((flat[:, 1] > .9) & (flat[:, 2] > .9)):.3f}")
+    print(
+        f"data: corr(left, right) {np.corrcoef(flat[:, 1], flat[:, 2])[0, 1]:.2f}  "
+        f"corr(down, up) {np.corrcoef(flat[:, 3], flat[:, 4])[0, 1]:.2f}  "
+        f"mean left + right {(flat[:, 1] + flat[:, 2]).mean():.2f}  "
+        f"P(left > 0.9 and right > 0.9) {np.mean((flat[:, 1] > 0.9) & (flat[:, 2] > 0.9)):.3f}"
+    )
     torch.manual_seed(0)
-    for name, x in (("data actions", a), ("all ones", torch.ones_like(a)),
-                    ("uniform", torch.rand_like(a))):
+    for name, x in (
+        ("data actions", a),
+        ("all ones", torch.ones_like(a)),
+        ("uniform", torch.rand_like(a)),
+    ):
         x = x.clone().requires_grad_(True)
         Q = q(s, x)
         Q.mean(0).sum().backward()
         g = x.grad  # (B, n, 5)
-        force = torch.stack([g[..., 2] - g[..., 1], g[..., 4] - g[..., 3]], -1) / 2 ** 0.5
-        null = torch.stack([g[..., 2] + g[..., 1], g[..., 4] + g[..., 3]], -1) / 2 ** 0.5
-        print(f"{name:13s} Q {Q.mean():7.2f}  |dQ/da| force {force.norm(dim=-1).mean():.3f}  "
-              f"null {null.norm(dim=-1).mean():.3f}  mean null component {null.mean():+.3f}  "
-              f"no-op {g[..., 0].mean():+.3f}")
+        force = torch.stack([g[..., 2] - g[..., 1], g[..., 4] - g[..., 3]], -1) / 2**0.5
+        null = torch.stack([g[..., 2] + g[..., 1], g[..., 4] + g[..., 3]], -1) / 2**0.5
+        print(
+            f"{name:13s} Q {Q.mean():7.2f}  |dQ/da| force {force.norm(dim=-1).mean():.3f}  "
+            f"null {null.norm(dim=-1).mean():.3f}  mean null component {null.mean():+.3f}  "
+            f"no-op {g[..., 0].mean():+.3f}"
+        )
 
 
 if __name__ == "__main__":

@@ -28,21 +28,24 @@ def main(trial: str, data: str) -> None:
     if A not in (2, 5):
         sys.exit(f"{trial}: {A} action components per agent; expected 2 (OMAR) or 5 (mpe2)")
     arr = load_arrays(data, columns=["state", "actions"])
-    idx = np.random.default_rng(0).choice(len(arr["state"]), min(4096, len(arr["state"])),
-                                          replace=False)
+    idx = np.random.default_rng(0).choice(
+        len(arr["state"]), min(4096, len(arr["state"])), replace=False
+    )
     a = torch.as_tensor(arr["actions"][idx]).clone().requires_grad_(True)
     q(torch.as_tensor(arr["state"][idx]), a).mean(0).sum().backward()
     g = a.grad.numpy()
     if A == 5:
         g = np.stack([g[..., 2] - g[..., 1], g[..., 4] - g[..., 3]], -1)
     obs = arr["state"][idx].reshape(len(idx), n, -1)
-    rel = obs[:, :, 4:4 + 2 * n].reshape(len(idx), n, n, 2)  # landmarks - own position
+    rel = obs[:, :, 4 : 4 + 2 * n].reshape(len(idx), n, n, 2)  # landmarks - own position
     nearest = np.linalg.norm(rel, axis=-1).argmin(-1)
     to = rel[np.arange(len(idx))[:, None], np.arange(n)[None], nearest]
     cos = (g * to).sum(-1) / (np.linalg.norm(g, axis=-1) * np.linalg.norm(to, axis=-1) + 1e-9)
     const = np.linalg.norm(g.mean(0), axis=-1).mean() / np.linalg.norm(g, axis=-1).mean()
-    print(f"{Path(trial).name}: cos(force asked, to nearest landmark) {cos.mean():+.2f}  "
-          f"state-independent share {const:.2f}")
+    print(
+        f"{Path(trial).name}: cos(force asked, to nearest landmark) {cos.mean():+.2f}  "
+        f"state-independent share {const:.2f}"
+    )
 
 
 if __name__ == "__main__":
