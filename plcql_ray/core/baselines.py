@@ -7,9 +7,10 @@ own, stated plainly on autograd (docs/algorithm.md, "Baselines").
 - ``OMAR`` (Pan et al., 2022): CFCQL's critic; each actor imitates the best of its own
   action and the best one a zeroth-order search finds around the data's other agents,
   mixed with -Q_1 by ``omar_coe``.
-- ``AWAC`` (discrete): the k = n critic without a penalty; each agent's categorical actor
-  maximises the data actions' log-likelihood weighted by exp(beta A_i), A_i its
-  counterfactual advantage under the target critic.
+- ``AWAC`` (discrete, CFCQL's form): each agent's expected next value under its own
+  policy as the target, no penalty; each agent's categorical actor maximises the data
+  actions' log-likelihood weighted by exp(beta A_i), A_i its counterfactual advantage
+  under the target critic.
 - ``IQL`` (implicit Q-learning, multi-agent form): V(s) fits an expectile of the target
   critic at the data's joint action, Q fits r + gamma V(s'), and each decentralised
   actor is extracted by advantage-weighted regression on the data's actions; no target
@@ -204,24 +205,65 @@ def awac_actor_loss(
     return -(weight * logp.gather(-1, actions[..., None])[..., 0]).mean()
 
 
+def expected_sarsa_target(
+    reward: torch.Tensor,
+    terminated: torch.Tensor,
+    q_cf: torch.Tensor,
+    logits: torch.Tensor,
+    gamma: float,
+) -> torch.Tensor:
+    """[CFCQL's discrete AWAC target, on the centralised critic] Y = r + gamma (1 - d)
+    mean_i sum_c pi_i(c | o_i') Qbar(s', c, a'_-i): each agent's expected next value
+    under its own policy, the others' next actions the data's, averaged over the agents
+    (regressing Q(s, a) on each agent's target is regressing it on their mean). q_cf
+    (n, B, K) the target critic with agent i's next action set to each c (the twin's
+    minimum); logits (B, n, K) the actors' at o' (-inf illegal)."""
+    p = torch.softmax(logits, dim=-1).transpose(0, 1)  # (n, B, K)
+    v = (p * q_cf.masked_fill(p == 0, 0.0)).sum(-1).mean(0)  # (B,)
+    return reward + gamma * (1.0 - terminated) * v
+
+
 @dataclass(frozen=True)
 class AWAC(Variant):
-    """AWAC (discrete): the k = n critic without a penalty; the actors by advantage-weighted
-    likelihood of the data's actions (``awr_beta``), the advantage from the target
-    critic's first member, as CFCQL's AWAC baseline computes it."""
+    """AWAC (discrete), as CFCQL's AWAC baseline: twin critic without a penalty, its
+    target ``expected_sarsa_target``; the actors by advantage-weighted likelihood of the
+    data's actions (``awr_beta``), A_i from the twin target critic's minimum with agent
+    i's action varied."""
 
     default_ensemble: int = 2
     penalty: bool = False
     action_kinds: tuple[str, ...] = ("discrete",)
-    # CFCQL's AWAC baseline: the actors step with every critic step, targets at rate 0.005
-    settings: tuple = (("policy_delay", 1), ("tau", 0.005))
+    # CFCQL's AWAC baseline: the actors step with every critic step, targets at rate
+    # 0.005, learning rates 1e-3, gradient norms clipped at 10
+    settings: tuple = (
+        ("policy_delay", 1),
+        ("tau", 0.005),
+        ("critic_lr", 1e-3),
+        ("actor_lr", 1e-3),
+        ("max_grad_norm", 10.0),
+    )
+
+    @torch.no_grad()
+    def target(self, up: Learner, b: Batch) -> ParTarget:
+        n, B, nets = up.spec.n_agents, b.size, up.nets
+        # a'_-i the data's; where no next action was logged, the target actors' sample
+        logged = encode_actions(b.next_actions, up.spec)
+        a_next = torch.where(b.has_next[:, None, None], logged, next_policy_actions(up, b))
+        q_cf = nets.critic_target.counterfactual_onehot(b.next_state, a_next).min(0).values
+        logits = nets.actor(b.next_obs, b.next_legal)  # (B, n, K), the online actors
+        y = expected_sarsa_target(
+            b.reward * up.reward_scale, b.terminated, q_cf, logits, up.cfg.gamma
+        )
+        k = torch.full((B,), n, device=up.device, dtype=torch.int64)
+        mask = torch.ones((B, n), dtype=torch.bool, device=up.device)
+        return ParTarget(k, None, mask, a_next, y, 1)
 
     def actor_loss(
         self, up: Learner, b: Batch, a: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         logits = up.nets.actor(b.obs, b.legal)  # (B, n, K)
         with torch.no_grad():
-            q_all = up.nets.critic_target.counterfactual_onehot(b.state, a, slice(0, 1))[0]
+            q_all = up.nets.critic_target.counterfactual_onehot(b.state, a).min(0).values
         loss = awac_actor_loss(logits, q_all, b.actions, up.cfg.awr_beta)
         return loss, torch.full((), float("nan"), device=up.device)
 

@@ -217,6 +217,46 @@ def test_awac_actor_loss_by_hand():
     assert float(capped) <= -100 * (math.log(p0[0]) + math.log(p1[2])) / 2 + 1e-4
 
 
+def test_expected_sarsa_target_by_hand_and_awacs_target():
+    logits = torch.tensor([[[0.0, 1.0, -float("inf")], [2.0, 0.0, 0.0]]])  # (B=1, n=2, K=3)
+    q_cf = torch.tensor([[[1.0, 3.0, 100.0]], [[0.5, -1.0, 2.0]]])  # (n, B, K)
+    got = baselines.expected_sarsa_target(
+        torch.tensor([1.0]), torch.tensor([0.0]), q_cf, logits, 0.9
+    )
+    p0 = torch.softmax(torch.tensor([0.0, 1.0]), 0)
+    p1 = torch.softmax(torch.tensor([2.0, 0.0, 0.0]), 0)
+    v = (float(p0 @ torch.tensor([1.0, 3.0])) + float(p1 @ torch.tensor([0.5, -1.0, 2.0]))) / 2
+    assert float(got[0]) == pytest.approx(1.0 + 0.9 * v, rel=1e-6)
+    done = baselines.expected_sarsa_target(
+        torch.tensor([1.0]), torch.tensor([1.0]), q_cf, logits, 0.9
+    )
+    assert float(done[0]) == 1.0
+    # the method's target: the online actors at o', the twin target's minimum with each
+    # agent's next action varied and the others' the data's
+    cfg = CoreConfig(variant="awac", **SMALL)
+    assert (cfg.policy_delay, cfg.tau, cfg.critic_lr, cfg.max_grad_norm) == (1, 0.005, 1e-3, 10.0)
+    up = PLCQLUpdater(cfg, DSPEC, seed=0)
+    b = random_batch(DSPEC, 16, seed=3)
+    b = Batch(**{**b.__dict__, "has_next": torch.ones(16, dtype=torch.bool)})
+    t = cfg.method.target(up, b)
+    with torch.no_grad():
+        for r in range(3):  # one transition at a time
+            want = 0.0
+            for i in range(DSPEC.n_agents):
+                pi = torch.softmax(
+                    up.nets.actor(b.next_obs[r : r + 1], b.next_legal[r : r + 1])[0, i], 0
+                )
+                for c in range(DSPEC.n_actions_max):
+                    if pi[c] == 0:
+                        continue
+                    a_c = b.next_actions[r : r + 1].clone()
+                    a_c[0, i] = c
+                    q = up.nets.critic_target(b.next_state[r : r + 1], encode_actions(a_c, DSPEC))
+                    want += float(pi[c]) * float(q.min(0).values[0]) / DSPEC.n_agents
+            y = float(b.reward[r] * up.reward_scale + cfg.gamma * (1 - b.terminated[r]) * want)
+            assert float(t.y[r]) == pytest.approx(y, rel=1e-5, abs=1e-6)
+
+
 # ---- IQL -------------------------------------------------------------------------------------
 def test_expectile_loss_by_hand_and_its_minimiser():
     diff = torch.tensor([1.0, -2.0, 0.5])

@@ -27,35 +27,28 @@ exits 1 if any is above 1e-4.
 from __future__ import annotations
 
 import sys
-from types import SimpleNamespace
 
 import torch
+from cfcql_discrete import (  # this directory's helpers
+    NO_LOGGER,
+    OurActors,
+    batch_with_illegal_actions,
+    episodes,
+    grads,
+    record_instead_of_step,
+    relative,
+    scheme,
+    their_args,
+    their_learner,
+)
 from seeded_check import seeded_check  # this directory's helper
 
-from plcql_ray.core.batch import Batch, encode_actions, random_batch
+from plcql_ray.core.batch import encode_actions
 from plcql_ray.core.config import CoreConfig
 from plcql_ray.core.spec import AgentSpec
 from plcql_ray.core.update import PLCQLUpdater
 
 N, S, O, K, B = 3, 12, 8, 5, 64
-
-
-class OurActors:
-    """Their controller's interface on our actors: per step, the agents' action
-    probabilities (illegal actions at 0, as their ``mask_before_softmax``)."""
-
-    def __init__(self, up: PLCQLUpdater, b: Batch):
-        self.up, self.b = up, b
-
-    def parameters(self):
-        return self.up.nets.actor.parameters()
-
-    def init_hidden(self, bs: int) -> None:
-        pass
-
-    def forward(self, batch, t: int) -> torch.Tensor:
-        assert t == 0
-        return torch.softmax(self.up.nets.actor(self.b.obs, self.b.legal), -1)
 
 
 def copy_weights(ours, critic, mixer) -> None:
@@ -78,50 +71,13 @@ def copy_weights(ours, critic, mixer) -> None:
             theirs.bias.copy_(mine.bias)
 
 
-def episodes(b: Batch) -> dict[str, torch.Tensor]:
-    """Each transition as a two-step episode, in their buffer's layout."""
-    two = lambda x, y: torch.stack([x, y], dim=1)  # noqa: E731
-    return {
-        "state": two(b.state, b.next_state),
-        "obs": two(b.obs, b.next_obs),
-        "actions": two(b.actions, b.next_actions)[..., None],
-        "avail_actions": two(b.legal, b.next_legal).long(),
-        "reward": two(b.reward, torch.zeros_like(b.reward))[..., None],
-        "terminated": two(b.terminated, torch.zeros_like(b.terminated))[..., None],
-        "filled": torch.ones((b.size, 2, 1)),
-    }
-
-
-def relative(ours: list[torch.Tensor], theirs: list[torch.Tensor]) -> float:
-    num = max(float((x - y).abs().max()) for x, y in zip(ours, theirs))
-    return num / max(float(y.abs().max()) for y in theirs)
-
-
 def one_seed(src: str, seed: int) -> float:
-    sys.path.insert(0, src)
-    from learners.icq_learner import ICQLearner  # their code
-
     spec = AgentSpec.discrete_agents(N, S, O, K)
     cfg = CoreConfig(variant="maicq", reward_scale=1.0, actor_hidden=(64,))
     up = PLCQLUpdater(cfg, spec, seed=seed)
-    b = random_batch(spec, B, seed=100 + seed)
-    g = torch.Generator().manual_seed(seed)
-    legal = torch.ones_like(b.legal)
-    # one illegal action per agent in a third of the rows, never the data's own
-    rows = torch.arange(B) % 3 == 0
-    for i in range(N):
-        bad = (b.actions[:, i] + 1 + torch.randint(0, K - 1, (B,), generator=g)) % K
-        legal[rows, i, bad[rows]] = False
-    next_legal = torch.ones_like(legal)
-    b = Batch(
-        **{
-            **b.__dict__,
-            "legal": legal,
-            "next_legal": next_legal,
-            "has_next": torch.ones(B, dtype=torch.bool),
-        }
-    )
+    b = batch_with_illegal_actions(spec, B, seed)
     mc = up.nets.method_nets
+    g = torch.Generator().manual_seed(seed)
     with torch.no_grad():  # a target unlike the online networks, as after some training
         for p in mc.target.parameters():
             p.add_(0.05 * torch.randn(p.shape, generator=g))
@@ -130,54 +86,38 @@ def one_seed(src: str, seed: int) -> float:
     t = cfg.method.target(up, b)
     mc.online.zero_grad()
     ((mc.q_tot(b.state, b.obs, b.actions) - t.y).pow(2).mean()).backward()
-    our_critic = [p.grad.clone() for p in mc.online.parameters()]
+    our_critic = grads(mc.online.parameters())
     up.nets.actor.zero_grad()
     loss, _ = cfg.method.actor_loss(up, b, encode_actions(b.actions, spec))
     loss.backward()
-    our_actor = [p.grad.clone() for p in up.nets.actor.parameters()]
+    our_actor = grads(up.nets.actor.parameters())
 
     # theirs, unchanged, on the same weights
-    args = SimpleNamespace(
-        n_agents=N,
-        n_actions=K,
-        state_shape=S,
+    mod = their_learner(src, "icq_learner")
+    args = their_args(
+        N,
+        K,
+        S,
         mixing_embed_dim=cfg.mixer_embed,
         lr=5e-4,
         critic_lr=1e-4,
         optim_alpha=0.99,
         optim_eps=1e-5,
-        grad_norm_clip=1e12,
         gamma=cfg.gamma,
         td_lambda=0.8,
-        learner_log_interval=10**9,
-        target_update_interval=10**9,
-        device="cpu",
     )
-    scheme = {"state": {"vshape": S}, "obs": {"vshape": O}}
-    logger = SimpleNamespace(log_stat=lambda *a, **k: None)
-    learner = ICQLearner(OurActors(up, b), scheme, logger, args)
+    learner = mod.ICQLearner(OurActors(up.nets.actor, b), scheme(S, O, K), NO_LOGGER, args)
     copy_weights(mc.online, learner.critic, learner.mixer)
     copy_weights(mc.target, learner.target_critic, learner.target_mixer)
-    grads: dict[str, list[torch.Tensor]] = {}
-
-    def recorder(name, params):
-        def step():
-            grads[name] = [p.grad.clone() for p in params]
-
-        return step
-
-    learner.critic_optimiser.step = recorder("critic", learner.critic_params)
-    learner.mixer_optimiser.step = recorder("mixer", learner.mixer_params)
-    learner.agent_optimiser.step = recorder("agent", learner.agent_params)
+    got: dict[str, list[torch.Tensor]] = {}
+    record_instead_of_step(learner.critic_optimiser, learner.critic_params, got, "critic")
+    record_instead_of_step(learner.mixer_optimiser, learner.mixer_params, got, "mixer")
+    record_instead_of_step(learner.agent_optimiser, learner.agent_params, got, "agent")
     up.nets.actor.zero_grad()
     learner.train(episodes(b), t_env=0, log=None)
-    # their parameter order: fc1, fc2, fc_v, fc3 and hyper_w_1, hyper_w_final, hyper_b_1, V
-    c, m = grads["critic"], grads["mixer"]
-    theirs_critic = c + m  # ours in the same order: body, value, advantage; the mixer's
-    names = [n for n, _ in mc.online.named_parameters()]
-    assert len(names) == len(theirs_critic), names
-    dc = relative(our_critic, theirs_critic)
-    da = relative(our_actor, grads["agent"])
+    # ours in their order: utilities (body, value, advantage), then the mixer's
+    dc = relative(our_critic, got["critic"] + got["mixer"])
+    da = relative(our_actor, got["agent"])
     print(f"seed {seed}: critic gradient rel {dc:.2e}, actor gradient rel {da:.2e}")
     return max(dc, da)
 
