@@ -3,6 +3,9 @@
 # build with pip (a wheel on this machine's disk where pip's find-links hold one, else from
 # PyTorch's CPU index, TORCH_INDEX; never a multi-GB CUDA build by accident), the rest with
 # uv from the package registry where it installs, plain pip otherwise (INSTALLER=pip).
+# Both leave every installed module compiled to bytecode: where PYTHONDONTWRITEBYTECODE is
+# set, Python writes none itself, and each process (every Ray worker of a run) would
+# compile Ray, RLlib and torch's Python from source on import.
 PYTHON    ?= python3.11
 VENV      ?= .venv
 INSTALLER ?= uv
@@ -19,7 +22,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q --no-index --no-deps torch==2.13.0+cpu 2>/dev/null || \
 	  $(BIN)/python -m pip install -q torch==2.13.0 --index-url $(TORCH_INDEX)
 	@if [ "$(INSTALLER)" = uv ] && $(BIN)/python -m pip install -q uv 2>/dev/null; then \
-	  echo "installing with uv"; $(BIN)/uv pip install -q --python $(BIN)/python -e '.[test]'; \
+	  echo "installing with uv"; $(BIN)/uv pip install -q --compile-bytecode --python $(BIN)/python -e '.[test]'; \
 	else \
 	  echo "installing with pip"; $(BIN)/python -m pip install -q -e '.[test]'; \
 	fi
@@ -28,7 +31,7 @@ $(STAMP): pyproject.toml
 # the optional extras (SMAX tasks: jaxmarl + CPU jax; OG-MARL vaults: flashbax): installed for
 # the tests, not for `make train`
 $(SMAX): $(STAMP)
-	@if [ -x $(BIN)/uv ]; then $(BIN)/uv pip install -q --python $(BIN)/python -e '.[test,smax,og-marl]'; \
+	@if [ -x $(BIN)/uv ]; then $(BIN)/uv pip install -q --compile-bytecode --python $(BIN)/python -e '.[test,smax,og-marl]'; \
 	else $(BIN)/python -m pip install -q -e '.[test,smax,og-marl]'; fi
 	-@$(MAKE) --no-print-directory render-deps
 	touch $(SMAX)
@@ -42,7 +45,9 @@ render-deps:
 	  $$([ "$$(id -u)" = 0 ] || echo sudo) apt-get install -y -q --no-install-recommends \
 	    libegl1 libegl-mesa0 libgl1-mesa-dri; fi
 
+# the package's own modules compiled first, for the same reason as the installed ones
 train: $(STAMP)
+	@$(BIN)/python -m compileall -q plcql_ray > /dev/null
 	$(BIN)/python -m plcql_ray.train
 
 # four pytest workers (pytest-xdist) on two cores, memory permitting: the tests run one
@@ -54,6 +59,7 @@ train: $(STAMP)
 # below that. TEST_WORKERS=0 runs the tests in this process.
 TEST_WORKERS ?= $(shell python3 -c "import os; print(4 if os.sysconf('SC_PAGE_SIZE') * os.sysconf('SC_PHYS_PAGES') >= 16 * 2**30 else 2)" 2>/dev/null || echo 2)
 test: $(SMAX)
+	@$(BIN)/python -m compileall -q plcql_ray tests > /dev/null
 	$(BIN)/python -m pytest -m "not slow" -q --durations=25 -n $(TEST_WORKERS) --dist worksteal
 
 # the edit loop: unit tests of core, data and envs, no Ray (well under a minute)

@@ -105,6 +105,8 @@ class Tracking:
     def tune_callbacks(self, group: str, resolve: Callable[[dict], dict] | None = None) -> list:
         """Ray Tune's logger callbacks, one tracked run per trial; ``resolve(config)``
         adds the trial's resolved configuration to the parameters it logs."""
+        if not self.backends:  # nothing tracked: not even the integrations' import
+            return []
         from plcql_ray.tracking_tune import MlflowCallback, WandbCallback
 
         self.env()
