@@ -49,6 +49,7 @@ training:
   lcb_beta: 30.0  # lower-confidence only: ensemble standard deviations subtracted
   coverage_price: 0.1  # coverage-priced only: value per unit of relative novelty
   par_warmup: null  # updates before the PAR policy's first PPO step; null: 0, or 750 under coverage-priced
+  par_warmup_k: 0  # the k every target draws during the warm-up (0: pi_par's near-uniform draw)
   par_agents: uniform  # which agents a'(k) replaces: uniform (Algorithm 1) or scored (a Plackett-Luce draw over the PAR policy's agent scores)
   par_score_reg: 0.1  # scored only: weight of the agent scores' variance in the PAR loss
   par_lr: 0.0003  # Adam learning rate of PAR policy and value baseline

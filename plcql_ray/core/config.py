@@ -116,6 +116,10 @@ class CoreConfig:
     # start meanwhile); None: 0, or 750 under coverage-priced, whose coverage model must
     # learn the data before its novelty means anything
     par_warmup: int | None = None
+    # the k each target draws during the warm-up: 0, pi_par's near-uniform start (every k
+    # alike); K > 0, k = K for every transition (1: the pessimistic target, no joint
+    # deviation off the data before the coverage model can price it)
+    par_warmup_k: int = 0
     # which agents a'(k) replaces: "uniform" (Algorithm 1: a uniformly random k-subset) or
     # "scored" (not the paper's: the PAR policy also scores the agents and the subset is a
     # Plackett-Luce draw of k of them, trained by the same PPO step; docs/par-testbed.md)
@@ -233,6 +237,11 @@ class CoreConfig:
                 raise ConfigError(f"k: must be within 1..n (n = {n_agents}), got {self.k}")
         elif self.k is not None:
             raise ConfigError(f"k: only used by variant 'fixed-k', not {self.variant!r}")
+        if self.par_warmup_k < 0 or (n_agents is not None and self.par_warmup_k > n_agents):
+            raise ConfigError(
+                f"par_warmup_k: expected 0 (pi_par's draw) or a k within 1..n (n = "
+                f"{n_agents}), got {self.par_warmup_k}"
+            )
         for problem in self.method.problems(self):
             raise ConfigError(problem)
         kinds = self.method.action_kinds

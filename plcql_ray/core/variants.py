@@ -154,6 +154,10 @@ class ParPolicyK(Variant):
     def draw_k(self, up: Learner, b: Batch) -> KDraw:
         logits, scores = up.nets.par.logits_and_scores(b.next_state)  # (B, n) each
         k = par_math.sample_categorical(logits, up.gen) + 1  # (B,) in 1..n
+        cfg = up.cfg
+        if cfg.par_warmup_k and up.num_updates < cfg.par_warmup_updates:
+            k = torch.full_like(k, cfg.par_warmup_k)  # the warm-up's fixed k (drawn above
+            # all the same, so the RNG stream does not depend on the option)
         logp = torch.log_softmax(logits, -1).gather(1, (k - 1)[:, None])[:, 0]
         return KDraw(k, logp, scores)
 

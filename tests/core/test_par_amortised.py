@@ -88,3 +88,20 @@ def test_the_step_sees_par_rows_distinct_rows_of_the_batch(implementation):
 def test_amortisation_fields_are_validated(kw, msg):
     with pytest.raises(ConfigError, match=msg):
         CoreConfig(**kw).validate(3)
+
+
+def test_the_warm_up_draws_the_fixed_k_it_is_given_then_pi_pars():
+    """``par_warmup_k: 1``: every target of the warm-up replaces one agent, whatever
+    pi_par would draw; from the warm-up's end the draws are pi_par's again (several k),
+    and the RNG stream is the same as without the option."""
+    kw = dict(par_warmup=4, implementation="plain")
+    up, out = _run(updates=8, par_warmup_k=1, **kw)
+    # (rows without a logged next action replace every agent, whatever the draw)
+    assert all(r["par/k_frac_2"] == 0.0 and r["par/k_frac_1"] > 0.9 for r in out[:4])
+    assert all(r["par/k_frac_2"] > 0.1 for r in out[4:])  # pi_par's near-uniform draws
+    assert all(math.isnan(r["par/policy_loss"]) for r in out[:4])
+    ref_up, ref = _run(updates=8, **kw)
+    assert all(r["par/k_frac_2"] > 0.1 for r in ref[:4])
+    assert torch.equal(up.gen.get_state(), ref_up.gen.get_state())
+    with pytest.raises(ConfigError, match="par_warmup_k: expected 0"):
+        CoreConfig(par_warmup_k=4).validate(3, False)

@@ -1,0 +1,25 @@
+# Why the chosen rule fails at n = 5, and a warm-up that may not (docs/par-testbed.md,
+# "As n grows"): the coverage-priced reward with the warm-up drawing pi_par's near-uniform
+# k (today's rule) or a fixed k = 1 (par_warmup_k: 1: no joint deviation reaches the
+# start's critic before the coverage model can price it), at two warm-up lengths, beside
+# fixed k = 1 and k = n, at n = 3 and n = 5. A setting is chosen on seeds 0-9 and its
+# figure is its row on seeds 10-19.
+name: par_testbed_warmup_k
+protocol: testbed
+seeds:
+  chose: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
+  confirm: [10, 11, 12, 13, 14, 15, 16, 17, 18, 19]
+training: {ensemble_size: 4, alpha: 0.0}
+trial: {batch_size: 128}
+tasks:
+  - {task: toy/par-coverage, quality: coverage}
+  - {task: toy/par-coverage-n5, quality: coverage}
+variants:
+  coverage-w750: {variant: plcql, bandit_reward: coverage-priced, coverage_price: 0.1,
+                  par_warmup: 750}
+  coverage-w750-k1: {variant: plcql, bandit_reward: coverage-priced, coverage_price: 0.1,
+                     par_warmup: 750, par_warmup_k: 1}
+  coverage-w500-k1: {variant: plcql, bandit_reward: coverage-priced, coverage_price: 0.1,
+                     par_warmup: 500, par_warmup_k: 1}
+  fixed-k1: {variant: fixed-k, k: 1}
+  k-n: {variant: k-n}
