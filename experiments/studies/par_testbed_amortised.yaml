@@ -1,9 +1,10 @@
 # The PAR step amortised (par_every, par_rows, ppo_epochs; docs/algorithm.md, "Options
 # outside the paper") on the PAR testbed: the chosen rule (coverage-priced, c 0.1,
-# warm-up 750) with its PPO step every update on every row (Algorithm 1), every 2nd and
-# 4th update, on a quarter or half of the batch's 128 rows, and with one epoch; E[k] per
-# state kind and the value, 10 seeds that compare the settings and 10 that confirm the
-# one chosen.
+# warm-up 750) with its PPO step every 4th update, on a quarter of the batch's 128 rows,
+# or with one epoch; E[k] per state kind and the value, 10 seeds that compare the
+# settings and 10 that confirm the one chosen. The rule with Algorithm 1's step (every
+# update, every row, 4 epochs) on the same seeds is par_testbed_confirm.yaml's
+# coverage-c0.1-w750 (the same code).
 name: par_testbed_amortised
 protocol: testbed
 seeds:
@@ -15,9 +16,6 @@ trial: {batch_size: 128}
 tasks:
   - {task: toy/par-coverage, quality: coverage}
 variants:
-  every-update: {}
-  every-2: {par_every: 2}
   every-4: {par_every: 4}
   rows-32: {par_rows: 32}
-  rows-64: {par_rows: 64}
   epochs-1: {ppo_epochs: 1}

@@ -1,9 +1,10 @@
 # Why the chosen rule fails at n = 5, and a warm-up that may not (docs/par-testbed.md,
-# "As n grows"): the coverage-priced reward with the warm-up drawing pi_par's near-uniform
-# k (today's rule) or a fixed k = 1 (par_warmup_k: 1: no joint deviation reaches the
-# start's critic before the coverage model can price it), at two warm-up lengths, beside
-# fixed k = 1 and k = n, at n = 3 and n = 5. A setting is chosen on seeds 0-9 and its
-# figure is its row on seeds 10-19.
+# "As n grows"): the coverage-priced reward with the warm-up's targets at a fixed k = 1
+# (par_warmup_k: 1: no joint deviation reaches the start's critic before the coverage
+# model can price it) in place of pi_par's near-uniform draw, at n = 3 and n = 5, on the
+# seeds of par_testbed_confirm.yaml, whose report has today's rule, fixed k = 1 and k = n
+# on the same seeds (the same code for those three). Seeds 0-9 compare it with today's
+# rule; its figure is its row on seeds 10-19.
 name: par_testbed_warmup_k
 protocol: testbed
 seeds:
@@ -15,11 +16,5 @@ tasks:
   - {task: toy/par-coverage, quality: coverage}
   - {task: toy/par-coverage-n5, quality: coverage}
 variants:
-  coverage-w750: {variant: plcql, bandit_reward: coverage-priced, coverage_price: 0.1,
-                  par_warmup: 750}
   coverage-w750-k1: {variant: plcql, bandit_reward: coverage-priced, coverage_price: 0.1,
                      par_warmup: 750, par_warmup_k: 1}
-  coverage-w500-k1: {variant: plcql, bandit_reward: coverage-priced, coverage_price: 0.1,
-                     par_warmup: 500, par_warmup_k: 1}
-  fixed-k1: {variant: fixed-k, k: 1}
-  k-n: {variant: k-n}
