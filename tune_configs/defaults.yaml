@@ -50,6 +50,7 @@ training:
   coverage_price: 0.1  # coverage-priced only: value per unit of relative novelty
   par_warmup: null  # updates before the PAR policy's first PPO step; null: 0, or 750 under coverage-priced
   par_warmup_k: 0  # the k every target draws during the warm-up (0: pi_par's near-uniform draw)
+  par_start_k1: 0.0  # pi_par's start: the share of k = 1 (0: close to uniform over k)
   par_agents: uniform  # which agents a'(k) replaces: uniform (Algorithm 1) or scored (a Plackett-Luce draw over the PAR policy's agent scores)
   par_score_reg: 0.1  # scored only: weight of the agent scores' variance in the PAR loss
   par_lr: 0.0003  # Adam learning rate of PAR policy and value baseline

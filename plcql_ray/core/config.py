@@ -120,6 +120,9 @@ class CoreConfig:
     # alike); K > 0, k = K for every transition (1: the pessimistic target, no joint
     # deviation off the data before the coverage model can price it)
     par_warmup_k: int = 0
+    # pi_par's start: the share of k = 1, the rest spread evenly over k = 2..n (0: close to
+    # uniform over k, Algorithm 1's), so the first draws after the warm-up stay near the data
+    par_start_k1: float = 0.0
     # which agents a'(k) replaces: "uniform" (Algorithm 1: a uniformly random k-subset) or
     # "scored" (not the paper's: the PAR policy also scores the agents and the subset is a
     # Plackett-Luce draw of k of them, trained by the same PPO step; docs/par-testbed.md)
@@ -237,6 +240,8 @@ class CoreConfig:
                 raise ConfigError(f"k: must be within 1..n (n = {n_agents}), got {self.k}")
         elif self.k is not None:
             raise ConfigError(f"k: only used by variant 'fixed-k', not {self.variant!r}")
+        if not 0.0 <= self.par_start_k1 < 1.0:
+            raise ConfigError(f"par_start_k1: must be within [0, 1), got {self.par_start_k1}")
         if self.par_warmup_k < 0 or (n_agents is not None and self.par_warmup_k > n_agents):
             raise ConfigError(
                 f"par_warmup_k: expected 0 (pi_par's draw) or a k within 1..n (n = "

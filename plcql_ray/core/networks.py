@@ -602,15 +602,20 @@ class PARPolicy(nn.Module):
         n_agents: int,
         hidden: tuple[int, ...] = (64, 64),
         scored: bool = False,
+        start_k1: float = 0.0,
     ):
+        """``start_k1`` in [0, 1): pi_par's start puts that mass on k = 1 and spreads the
+        rest evenly (0: close to uniform over k)."""
         super().__init__()
         self.n_agents, self.scored = n_agents, scored
         self.state_norm = InputNorm(state_dim)
         self.policy = MLP(state_dim, hidden, 2 * n_agents if scored else n_agents)
         self.value = MLP(state_dim, hidden, 1)
-        with torch.no_grad():  # start close to uniform over k
+        with torch.no_grad():  # start close to uniform over k (or the k = 1 share asked)
             self.policy.net[-1].weight.mul_(0.01)
             self.policy.net[-1].bias.zero_()
+            if start_k1 > 0 and n_agents > 1:
+                self.policy.net[-1].bias[0] = math.log(start_k1 * (n_agents - 1) / (1 - start_k1))
 
     def logits(self, s: torch.Tensor, x: torch.Tensor | None = None) -> torch.Tensor:
         """Logits (B, n) of states s (B, S); ``x``: ``features(s)`` computed already."""
@@ -697,7 +702,11 @@ class PLCQLNetworks(nn.Module):
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.par = PARPolicy(
-            spec.state_dim, spec.n_agents, tuple(cfg.par_hidden), scored=cfg.par_agents == "scored"
+            spec.state_dim,
+            spec.n_agents,
+            tuple(cfg.par_hidden),
+            scored=cfg.par_agents == "scored",
+            start_k1=cfg.par_start_k1,
         )
         # built last, so the other networks' initialisation is the same with or without it
         self.coverage = (

@@ -105,3 +105,17 @@ def test_the_warm_up_draws_the_fixed_k_it_is_given_then_pi_pars():
     assert torch.equal(up.gen.get_state(), ref_up.gen.get_state())
     with pytest.raises(ConfigError, match="par_warmup_k: expected 0"):
         CoreConfig(par_warmup_k=4).validate(3, False)
+
+
+def test_pi_par_starts_with_the_k1_share_it_is_given():
+    """``par_start_k1: 0.8``: the first draws put 0.8 on k = 1 and 0.05 on each other k of
+    n = 5 (measured from 20,000 draws); 0 is the near-uniform start."""
+    spec = AgentSpec.continuous(5, 12, 4, 2, low=-1.0, high=1.0)
+    b = random_batch(spec, 20_000, seed=3)
+    for share, want in ((0.8, [0.8, 0.05, 0.05, 0.05, 0.05]), (0.0, [0.2] * 5)):
+        up = PLCQLUpdater(CoreConfig(**SMALL, par_start_k1=share), spec, seed=0)
+        k = up.cfg.method.draw_k(up, b).k
+        freq = torch.bincount(k - 1, minlength=5).float() / len(k)
+        assert torch.allclose(freq, torch.tensor(want), atol=0.015), freq
+    with pytest.raises(ConfigError, match="par_start_k1: must be within"):
+        CoreConfig(par_start_k1=1.0).validate(3, False)
