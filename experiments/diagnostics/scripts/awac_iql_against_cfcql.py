@@ -105,18 +105,26 @@ def updater(variant: str, n: int, seed: int) -> tuple[PLCQLUpdater, Batch]:
     return up, batch_with_illegal_actions(spec, B, seed)
 
 
+def our_critic_grad(up: PLCQLUpdater, b: Batch, a: torch.Tensor) -> list[torch.Tensor]:
+    """Our critic's TD gradient on the method's own target, at half its size (their critic
+    loss averages the twin's losses, ours sums them)."""
+    y = up.cfg.method.target(up, b).y
+    up.nets.critic.zero_grad()
+    losses.critic_td_loss(up.nets.critic(b.state, a), y, None).backward()
+    return [0.5 * g for g in grads(up.nets.critic.parameters())]
+
+
+def our_actor_grad(up: PLCQLUpdater, b: Batch, a: torch.Tensor) -> list[torch.Tensor]:
+    up.nets.actor.zero_grad()
+    up.cfg.method.actor_loss(up, b, a)[0].backward()
+    return grads(up.nets.actor.parameters())
+
+
 def awac(src: str, seed: int) -> tuple[float, float]:
     up, b = updater("awac", 3, seed)
     cfg, nets, spec = up.cfg, up.nets, up.spec
     a = encode_actions(b.actions, spec)
-    # ours: the critic's TD gradient on our target, the actors' gradient
-    y = cfg.method.target(up, b).y
-    nets.critic.zero_grad()
-    losses.critic_td_loss(nets.critic(b.state, a), y, None).backward()
-    our_critic = [0.5 * g for g in grads(nets.critic.parameters())]
-    nets.actor.zero_grad()
-    cfg.method.actor_loss(up, b, a)[0].backward()
-    our_actor = grads(nets.actor.parameters())
+    our_critic, our_actor = our_critic_grad(up, b, a), our_actor_grad(up, b, a)
 
     mod = their_learner(src, "awac_learner")
     args = their_args(3, K, S, lr=1e-3, beta=cfg.awr_beta, gamma=cfg.gamma, alpha=cfg.tau)
@@ -135,18 +143,13 @@ def iql(src: str, seed: int) -> tuple[float, float, float]:
     up, b = updater("iql", 1, seed)
     cfg, nets, spec = up.cfg, up.nets, up.spec
     a = encode_actions(b.actions, spec)
-    y = cfg.method.target(up, b).y
-    nets.critic.zero_grad()
-    losses.critic_td_loss(nets.critic(b.state, a), y, None).backward()
-    our_critic = [0.5 * g for g in grads(nets.critic.parameters())]
+    our_critic = our_critic_grad(up, b, a)
     with torch.no_grad():
         q_t = nets.critic_target(b.state, a).min(0).values
     nets.par.zero_grad()
     baselines.expectile_loss(q_t - nets.par.v(b.state), cfg.iql_expectile).backward()
     our_value = grads(nets.par.parameters())
-    nets.actor.zero_grad()
-    cfg.method.actor_loss(up, b, a)[0].backward()
-    our_actor = grads(nets.actor.parameters())
+    our_actor = our_actor_grad(up, b, a)
 
     mod = their_learner(src, "iql_learner")
     args = their_args(

@@ -107,7 +107,7 @@ def record_instead_of_step(opt, params, into: dict, name: str) -> None:
     params = list(params)
 
     def step(*a, **k):
-        into[name] = [torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in params]
+        into[name] = grads(params)
 
     opt.step = step
 
