@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import statistics
 import sys
 import time
@@ -81,19 +82,21 @@ def _rate(gflop: float, ms: float, peak: float) -> str:
 def update_flops(
     cfg: CoreConfig, spec: AgentSpec, batch: int, device: str = "cpu"
 ) -> dict[str, int]:
-    """FLOPs of one update and of its phases at these shapes (an eager float32 twin; the
-    actor step counts once per ``policy_delay`` updates, as the update runs it)."""
+    """FLOPs of one update and of its phases at these shapes (an eager float32 twin; an
+    update's figure is a whole ``update_cycle``'s over its length, so the actor step
+    counts once per ``policy_delay`` updates and the PAR step once per ``par_every``)."""
     from plcql_ray.core.batch import encode_actions
     from plcql_ray.core.speed.ppo import par_ppo_update
 
-    twin = dataclasses.replace(cfg, compile=False, penalty_precision="float32")
+    twin = steady(dataclasses.replace(cfg, compile=False, penalty_precision="float32"))
     up = PLCQLUpdater(twin, spec, device=device, seed=0)
     up.prepare(batch)
     b = random_batch(spec, batch, device)
     a_enc = encode_actions(b.actions, spec)
-    # a whole round of policy_delay updates: the last one also steps the actors
-    round_ = count_flops(lambda: [up.update(b) for _ in range(cfg.policy_delay)])
-    out = {"update": round_ // cfg.policy_delay, "target": count_flops(lambda: up.par_target(b))}
+    # a whole cycle: the actors step once per policy_delay updates, pi_par once per par_every
+    cycle = update_cycle(twin)
+    round_ = count_flops(lambda: [up.update(b) for _ in range(cycle)])
+    out = {"update": round_ // cycle, "target": count_flops(lambda: up.par_target(b))}
 
     if not cfg.effective_alpha and cfg.method.fast_path:  # no penalty (ma-td3bc, awac)
         out["penalty"] = 0
@@ -147,10 +150,12 @@ def time_update(
     device: str = "cpu",
     plain: bool = False,
 ) -> dict:
-    """Median (and p90) ms per update, the target phase's and each phase's, on the fast path
-    or (``plain``) Algorithm 1's plain path."""
+    """Median (and p90) ms per update over whole update cycles (``update_cycle``: at least
+    ``iters`` updates), the target phase's and each phase's, on the fast path or
+    (``plain``) Algorithm 1's plain path."""
     if plain:
         cfg = dataclasses.replace(cfg, implementation="plain")
+    cfg = steady(cfg)
     up = PLCQLUpdater(cfg, spec, device=device, seed=0)
     t_prep = time.perf_counter()
     speed = up.prepare(batch)
@@ -160,14 +165,15 @@ def time_update(
     b = random_batch(spec, batch, device)
     for _ in range(warmup):
         up.update(b)
-    full, tgt = [], []
+    tgt = []
     res = None
-    for _ in range(iters):
-        _sync(device)
-        t0 = time.perf_counter()
+
+    def one():
+        nonlocal res
         res = up.update(b)
-        _sync(device)
-        full.append(time.perf_counter() - t0)
+
+    cycle = update_cycle(cfg)
+    full = cycle_seconds(one, cycle, iters, device)
     for _ in range(max(3, iters // 2)):
         _sync(device)
         t0 = time.perf_counter()
@@ -182,6 +188,8 @@ def time_update(
         "phase_ms": phases,
         "ms_per_update": 1e3 * med,
         "ms_p90": 1e3 * sorted(full)[int(0.9 * (len(full) - 1))],
+        "cycle": cycle,
+        "updates_timed": cycle * len(full),
         "updates_per_s": 1.0 / med,
         "target_phase_ms": 1e3 * statistics.median(tgt),
         "target_evals_per_transition": res.target_evals_per_transition,
@@ -328,7 +336,9 @@ def _core_versus(
     # from the fields given, so another variant's own settings apply (``Variant.settings``)
     other = CoreConfig.from_dict({**given, field: yaml.safe_load(raw)})
     other = other.validate(spec.n_agents)
-    ups = [PLCQLUpdater(c, spec, device=args.device, seed=0) for c in (cfg, other)]
+    cfgs = [steady(cfg), steady(other)]
+    ups = [PLCQLUpdater(c, spec, device=args.device, seed=0) for c in cfgs]
+    cycle = math.lcm(*(update_cycle(c) for c in cfgs))  # whole cycles of both, alternated
     for up in ups:
         up.prepare(args.batch)
     b = random_batch(spec, args.batch, args.device)
@@ -336,14 +346,11 @@ def _core_versus(
         for up in ups:
             up.update(b)
     times: list[list[float]] = [[], []]
-    for i in range(2 * args.iters):
+    blocks = max(1, -(-2 * args.iters // cycle))
+    for i in range(blocks):
         order = (0, 1) if i % 2 == 0 else (1, 0)
         for j in order:
-            _sync(args.device)
-            t0 = time.perf_counter()
-            ups[j].update(b)
-            _sync(args.device)
-            times[j].append(time.perf_counter() - t0)
+            times[j] += cycle_seconds(lambda: ups[j].update(b), cycle, cycle, args.device)
     med = [1e3 * statistics.median(t) for t in times]
     other_flops = update_flops(other, spec, args.batch, args.device)["update"]
     names = ["as given", f"{field}={raw}"]
@@ -355,7 +362,7 @@ def _core_versus(
     ratio = med[1] / med[0]
     print(
         f"{field}={raw} against as given: {ratio:.3f}x the time per update "
-        f"({2 * args.iters} updates each, alternated)"
+        f"({blocks * cycle} updates each, alternated in cycles of {cycle})"
     )
     if args.json:
         with open(args.json, "w") as f:
@@ -375,6 +382,35 @@ def _core_versus(
 
 
 # ---- scaling with the number of agents ----------------------------------------------------
+def update_cycle(cfg: CoreConfig) -> int:
+    """Updates in which every phase runs at its own frequency: the actor step once per
+    ``policy_delay`` updates, the PAR step once per ``par_every``. A time per update is a
+    whole cycle's time over its length; the median of single updates would leave out the
+    phases that do not run on most of them."""
+    par = cfg.par_every if cfg.uses_par_policy else 1
+    return math.lcm(max(1, cfg.policy_delay), max(1, par))
+
+
+def steady(cfg: CoreConfig) -> CoreConfig:
+    """``cfg`` past its PAR warm-up (``par_warmup`` 0), so that timed updates include the
+    PAR policy's step as a long run's do; the warm-up changes no update's cost after it."""
+    return dataclasses.replace(cfg, par_warmup=0) if cfg.par_warmup_updates else cfg
+
+
+def cycle_seconds(update, cycle: int, iters: int, device: str) -> list[float]:
+    """Seconds per update of ``ceil(iters / cycle)`` (at least one) consecutive cycles of
+    ``cycle`` updates each, each cycle timed whole; ``update`` is one update."""
+    out = []
+    for _ in range(max(1, -(-iters // cycle))):
+        _sync(device)
+        t0 = time.perf_counter()
+        for _ in range(cycle):
+            update()
+        _sync(device)
+        out.append((time.perf_counter() - t0) / cycle)
+    return out
+
+
 def _median_ms(fn, reps: int, device: str) -> float:
     ts = []
     for _ in range(reps):
@@ -482,6 +518,7 @@ def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
     spec, cfg = _point_setup(
         n, variant, "all" if penalty == "exact" else a["sampled_m"], a, a["precision"], a["compile"]
     )
+    cfg = steady(cfg)
     up = PLCQLUpdater(cfg, spec, device=device, seed=0)
     B = a["batch"]
     speed = up.prepare(B)
@@ -497,7 +534,7 @@ def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
         res = up.update(b)
 
     reps = a["iters"]
-    ms = _median_ms(full, reps, device)
+    ms = 1e3 * statistics.median(cycle_seconds(full, update_cycle(cfg), reps, device))
     ph = phase_ms(up, b, max(3, reps // 2), device)
     target, pen, act, par = ph["target"], ph["penalty"], ph["actor"], ph["par"]
     if device.startswith("cuda"):
@@ -511,6 +548,7 @@ def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
         "penalty": penalty,
         "gflop": fl,
         "ms_per_update": ms,
+        "cycle": update_cycle(cfg),
         "target_ms": target,
         "penalty_ms": pen,
         "actor_ms": act,

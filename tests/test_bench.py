@@ -400,3 +400,57 @@ def test_par_replays_exactly_the_steps_matmuls(tmp_path, capsys):
         assert r["floor_ms"] == 1e3 * r["gflop"] / d["peak_gflops"]
     assert d["rows"][1]["gflop"] > d["rows"][0]["gflop"]  # the context grows with n
     assert "its matmuls alone" in capsys.readouterr().out
+
+
+def test_a_time_per_update_covers_whole_cycles_of_every_phase(monkeypatch):
+    """An update's time is whole cycles' over their length: with the actors every 5th
+    update and the PAR step every 4th, a cycle is 20 updates and the time per update
+    includes a 20th of the slow updates; the median of single updates (the cheap ones)
+    would leave them out. The PAR warm-up is skipped so the PAR step is timed at all."""
+    import time as _time
+
+    from plcql_ray.core.config import CoreConfig
+
+    cfg = CoreConfig(variant="plcql", par_every=4).validate(3)
+    assert bench.update_cycle(cfg) == 20
+    assert bench.update_cycle(CoreConfig(variant="k-n", par_every=4).validate(3)) == 5
+    assert bench.update_cycle(CoreConfig(variant="ma-td3bc").validate(3)) == 2
+    warm = CoreConfig(variant="plcql", bandit_reward="coverage-priced").validate(3)
+    assert warm.par_warmup_updates == 750 and bench.steady(warm).par_warmup_updates == 0
+
+    clock = [0.0]  # a fake clock: an update takes 1 s, every 5th 6 s
+    calls = [0]
+
+    def update():
+        calls[0] += 1
+        clock[0] += 6.0 if calls[0] % 5 == 0 else 1.0
+
+    monkeypatch.setattr(_time, "perf_counter", lambda: clock[0])
+    per = bench.cycle_seconds(update, 5, 12, "cpu")
+    assert calls[0] == 15 and per == [2.0, 2.0, 2.0]  # (4 x 1 + 6) / 5, three cycles
+    assert bench.cycle_seconds(update, 20, 1, "cpu") == [2.0]  # at least one cycle
+
+
+def test_core_times_whole_cycles_and_counts_their_flops(tmp_path):
+    """``bench core --set par_every=2``: the JSON says the cycle (lcm of policy_delay 5
+    and 2) and that whole cycles were timed; the update's FLOPs are a cycle's mean, so
+    skipping the PAR step on half the updates lowers them by half the step's."""
+    out = tmp_path / "core.json"
+    small = "--agents 3 --batch 32 --ensemble 2 --hidden 8 --samples 2 --warmup 1 --threads 1"
+    assert bench.main(["core", *small.split(), "--iters", "3", "--json", str(out)]) == 0
+    every = json.loads(out.read_text())
+    run = every["runs"][0]
+    assert run["cycle"] == 5 and run["updates_timed"] == 5
+    assert bench.main(
+        ["core", *small.split(), "--iters", "3", "--set", "par_every=2", "--json", str(out)]
+    ) == 0
+    half = json.loads(out.read_text())
+    assert half["runs"][0]["cycle"] == 10 and half["runs"][0]["updates_timed"] == 10
+    from plcql_ray.core.config import CoreConfig
+    from plcql_ray.core.spec import AgentSpec
+
+    args = bench.build_parser().parse_args(["core", *small.split()])
+    spec = AgentSpec.continuous(3, 3 * args.obs, args.obs, args.act, low=0.0, high=1.0)
+    cfg = CoreConfig(**bench._core_fields(args)).validate(3)
+    par = bench.update_flops(cfg, spec, 32)["par"]
+    assert abs(every["gflop_per_update"] - half["gflop_per_update"] - par / 2e9) < 1e-6
