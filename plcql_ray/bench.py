@@ -554,6 +554,7 @@ def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
         "actor_ms": act,
         "actor_ms_per_update": act / cfg.policy_delay,
         "par_ms": par,
+        "par_every": cfg.par_every if cfg.uses_par_policy else 1,
         "peak_mb": peak_mb,
         "target_evals_per_transition": res.target_evals_per_transition,
         "speed": f"{speed.penalty_precision}{'+compiled' if speed.compile else ''}",
@@ -763,7 +764,7 @@ def scaling_goals(rows: list[dict], peak: float | None = None) -> dict:
                         (n, "k-n", p),
                         f"plcql_over_kn_n{n}_{p}",
                         "plcql / k-n",
-                        "goal <= 1.1x",
+                        "goal <= 1.05x",
                     ),
                 )
                 if x
@@ -771,15 +772,17 @@ def scaling_goals(rows: list[dict], peak: float | None = None) -> dict:
             q, r = ms(n, "plcql", p), row(n, "plcql", p)
             par = r.get("par_ms") if r else None
             if q and par:
-                out[f"par_share_n{n}_{p}"] = par / q
+                every = r.get("par_every", 1)  # the step runs once per `every` updates
+                out[f"par_share_n{n}_{p}"] = par / every / q
                 floor = ""
                 par_work = (r.get("gflop") or {}).get("par")
                 if peak and par_work:
                     out[f"par_floor_ms_n{n}_{p}"] = 1e3 * par_work / peak
                     floor = f", its work at the peak {1e3 * par_work / peak:.1f} ms"
+                once = f" once per {every} updates" if every > 1 else ""
                 parts.append(
-                    f"PAR step {par:.1f} ms = {100 * par / q:.0f}% of the update"
-                    f"{floor} (goals <= 3 ms, <= 10%)"
+                    f"PAR step {par:.1f} ms{once} = {100 * par / every / q:.0f}% of the "
+                    f"update{floor} (goals <= 3 ms, <= 10%)"
                 )
             if parts:
                 out["lines"].append(f"n = {n} ({p}): " + "; ".join(parts))

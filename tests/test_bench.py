@@ -98,9 +98,13 @@ def test_goals_reprints_a_saved_runs_ratios_and_refuses_other_files(tmp_path, ca
     assert bench.main(["goals", str(f)]) == 0
     out = capsys.readouterr().out
     assert "spacql / plcql 0.90x (work 0.95x)" in out
-    assert "plcql / k-n 1.25x (work 1.11x; goal <= 1.1x)" in out
+    assert "plcql / k-n 1.25x (work 1.11x; goal <= 1.05x)" in out
     assert "PAR step 5.0 ms = 10% of the update, its work at the peak 2.0 ms" in out
     assert "from each point's fastest round:" in out
+    rows[0]["par_every"] = 4  # the step once per 4 updates: a quarter of it per update
+    f.write_text(json.dumps({"rows": rows, "peak_gflops": 150.0}))
+    assert bench.main(["goals", str(f)]) == 0
+    assert "PAR step 5.0 ms once per 4 updates = 2% of the update" in capsys.readouterr().out
     bad = tmp_path / "bad.json"
     bad.write_text('{"shapes": {}}')
     assert bench.main(["goals", str(bad)]) == 2

@@ -9,7 +9,8 @@ fetch (github:thu-rllab/CFCQL), then `git --git-dir=<mirror> archive HEAD contin
 tar -x -C "$SCRATCH"`. It is only imported to be timed, never copied into the project.
 
     python experiments/diagnostics/scripts/cfcql_code_timing.py CFCQL_CONTINUOUS_DIR \\
-        [--pairs 4] [--act 2] [--threads 2] [--rounds 12] [--precision float32]
+        [--pairs 4] [--act 2] [--threads 2] [--rounds 12] [--precision float32] \\
+        [--set FIELD=VALUE ...]
 
 One pair is one fresh process timing CFCQL's round (1 full update + 4 critic-only
 updates + the target update, CFCQL's schedule; reported per update) and one fresh process
@@ -76,8 +77,9 @@ def time_cfcql_code(src: str, act: int, threads: int, rounds: int, batch: int = 
     return 1e3 * statistics.median(times) / 5
 
 
-def time_ours(act: int, threads: int, precision: str = "float32") -> float:
-    """ms per update of `bench core --variant cfcql`, in a fresh process."""
+def time_ours(act: int, threads: int, precision: str = "float32", sets=()) -> float:
+    """ms per update of `bench core --variant cfcql` (with ``--set`` fields), in a fresh
+    process."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench.json"
         subprocess.run(
@@ -100,6 +102,7 @@ def time_ours(act: int, threads: int, precision: str = "float32") -> float:
                 "20",
                 "--json",
                 str(out),
+                *(x for f in sets for x in ("--set", f)),
             ],
             cwd=ROOT,
             check=True,
@@ -122,6 +125,13 @@ def main() -> None:
         default="float32",
         help="our penalty's precision (float32: the same math as theirs; "
         "bfloat16: our penalty_precision option, 0.2-0.6%% gradient error)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="a field for our side, as bench core's --set (e.g. penalty_chunk=256)",
     )
     p.add_argument("--only-theirs", action="store_true", help=argparse.SUPPRESS)
     a = p.parse_args()
@@ -149,7 +159,7 @@ def main() -> None:
             env={**os.environ, "PYTHONWARNINGS": "ignore"},
         )
         theirs = float(re.search(r"theirs_ms=([0-9.]+)", r.stdout).group(1))
-        ours = time_ours(a.act, a.threads, a.precision)
+        ours = time_ours(a.act, a.threads, a.precision, a.set)
         ratios.append(theirs / ours)
         print(
             f"pair {i + 1}: CFCQL's code {theirs:.1f} ms/update, ours {ours:.2f} ms/update: "
