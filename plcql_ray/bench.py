@@ -796,7 +796,9 @@ def cmd_goals(args) -> int:
         with open(args.file) as f:
             d = json.load(f)
         rows, peak = d["rows"], d.get("peak_gflops")
-    except (OSError, ValueError, KeyError, TypeError) as e:
+        every = (d.get("shapes", {}).get("set") or {}).get("par_every", 1)
+        rows = [{"par_every": every, **r} for r in rows]  # a run's --set, where rows lack it
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
         print(
             f"error: {args.file}: expected the JSON of `bench scaling --json` (with 'rows'): {e}",
             file=sys.stderr,
