@@ -1,7 +1,8 @@
 # The PAR step amortised (par_every, par_rows, ppo_epochs; docs/algorithm.md, "Options
 # outside the paper") on the PAR testbed: the chosen rule (coverage-priced, c 0.1,
 # warm-up 750) with its PPO step every 4th update, on a quarter of the batch's 128 rows,
-# or with one epoch; E[k] per state kind and the value, 10 seeds that compare the
+# or with one epoch, and every 8th update (the setting whose work meets the speed goal
+# at n = 24, docs/performance.md); E[k] per state kind and the value, 10 seeds that compare the
 # settings and 10 that confirm the one chosen. The rule with Algorithm 1's step (every
 # update, every row, 4 epochs) on the same seeds is par_testbed_confirm.yaml's
 # coverage-c0.1-w750 (the same code).
@@ -19,3 +20,4 @@ variants:
   every-4: {par_every: 4}
   rows-32: {par_rows: 32}
   epochs-1: {ppo_epochs: 1}
+  every-8: {par_every: 8}
