@@ -20,6 +20,7 @@ import math
 import statistics
 import sys
 import time
+from functools import partial
 
 import torch
 
@@ -350,7 +351,7 @@ def _core_versus(
     for i in range(blocks):
         order = (0, 1) if i % 2 == 0 else (1, 0)
         for j in order:
-            times[j] += cycle_seconds(lambda: ups[j].update(b), cycle, cycle, args.device)
+            times[j] += cycle_seconds(partial(ups[j].update, b), cycle, cycle, args.device)
     med = [1e3 * statistics.median(t) for t in times]
     other_flops = update_flops(other, spec, args.batch, args.device)["update"]
     names = ["as given", f"{field}={raw}"]

@@ -445,9 +445,12 @@ def test_core_times_whole_cycles_and_counts_their_flops(tmp_path):
     every = json.loads(out.read_text())
     run = every["runs"][0]
     assert run["cycle"] == 5 and run["updates_timed"] == 5
-    assert bench.main(
-        ["core", *small.split(), "--iters", "3", "--set", "par_every=2", "--json", str(out)]
-    ) == 0
+    assert (
+        bench.main(
+            ["core", *small.split(), "--iters", "3", "--set", "par_every=2", "--json", str(out)]
+        )
+        == 0
+    )
     half = json.loads(out.read_text())
     assert half["runs"][0]["cycle"] == 10 and half["runs"][0]["updates_timed"] == 10
     from plcql_ray.core.config import CoreConfig
