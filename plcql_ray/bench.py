@@ -413,14 +413,8 @@ def cycle_seconds(update, cycle: int, iters: int, device: str) -> list[float]:
 
 
 def _median_ms(fn, reps: int, device: str) -> float:
-    ts = []
-    for _ in range(reps):
-        _sync(device)
-        t0 = time.perf_counter()
-        fn()
-        _sync(device)
-        ts.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(ts)
+    """Median ms of ``reps`` calls of ``fn``, each timed alone."""
+    return 1e3 * statistics.median(cycle_seconds(fn, 1, reps, device))
 
 
 def phase_ms(up: PLCQLUpdater, b, reps: int, device: str) -> dict[str, float]:
@@ -535,7 +529,8 @@ def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
         res = up.update(b)
 
     reps = a["iters"]
-    ms = 1e3 * statistics.median(cycle_seconds(full, update_cycle(cfg), reps, device))
+    cycle = update_cycle(cfg)
+    ms = 1e3 * statistics.median(cycle_seconds(full, cycle, reps, device))
     ph = phase_ms(up, b, max(3, reps // 2), device)
     target, pen, act, par = ph["target"], ph["penalty"], ph["actor"], ph["par"]
     if device.startswith("cuda"):
@@ -549,7 +544,7 @@ def scaling_point(n: int, variant: str, penalty: str, a: dict) -> dict:
         "penalty": penalty,
         "gflop": fl,
         "ms_per_update": ms,
-        "cycle": update_cycle(cfg),
+        "cycle": cycle,
         "target_ms": target,
         "penalty_ms": pen,
         "actor_ms": act,
